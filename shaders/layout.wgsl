@@ -1,0 +1,66 @@
+// Data movement: one strided copy serves permute, slice and every part of a concat; nearest upsampling of NCHW
+// maps with PyTorch's legacy rule.
+//
+// Conventions (read_write bindings, 2-D folding) are in common.wgsl.
+
+// Copies a region of rank 6 (padded on the left with 1s):
+//   dst[dst_offset + sum(c_i * dst_strides_i)] = src[src_offset + sum(c_i * src_strides_i)]
+// for every coordinate c of `dims`.
+struct CopyParams {
+    n: u32,            // elements in the region
+    src_offset: u32,   // elements
+    dst_offset: u32,   // elements
+    _pad: u32,
+    dims: array<vec4<u32>, 2>,
+    src_strides: array<vec4<u32>, 2>,
+    dst_strides: array<vec4<u32>, 2>,
+}
+@group(0) @binding(0) var<uniform> cp: CopyParams;
+@group(0) @binding(1) var<storage, read_write> csrc: array<f32>; // source tensor
+@group(0) @binding(2) var<storage, read_write> cdst: array<f32>; // destination tensor
+
+@compute @workgroup_size(256)
+fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= cp.n) { return; }
+    var rem = i;
+    var si = cp.src_offset;
+    var di = cp.dst_offset;
+    for (var d = 5i; d >= 0i; d--) {
+        let size = cp.dims[d / 4][d % 4];
+        let c = rem % size;
+        rem = rem / size;
+        si += c * cp.src_strides[d / 4][d % 4];
+        di += c * cp.dst_strides[d / 4][d % 4];
+    }
+    cdst[di] = csrc[si];
+}
+
+struct UpsampleParams {
+    n: u32,   // output elements = planes * oh * ow
+    h: u32,
+    w: u32,
+    oh: u32,
+    ow: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+@group(0) @binding(0) var<uniform> upp: UpsampleParams;
+@group(0) @binding(1) var<storage, read_write> upx: array<f32>; // [planes, h, w]
+@group(0) @binding(2) var<storage, read_write> upy: array<f32>; // [planes, oh, ow]
+
+@compute @workgroup_size(256)
+fn upsample_nearest(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= upp.n) { return; }
+    let x = i % upp.ow;
+    let y = (i / upp.ow) % upp.oh;
+    let plane = i / (upp.ow * upp.oh);
+    // src = floor(dst * in / out), clamped: torch's legacy "nearest".
+    let sy = min((y * upp.h) / upp.oh, upp.h - 1u);
+    let sx = min((x * upp.w) / upp.ow, upp.w - 1u);
+    upy[i] = upx[(plane * upp.h + sy) * upp.w + sx];
+}

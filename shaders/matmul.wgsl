@@ -1,0 +1,144 @@
+// Register-blocked tiled matmul: C[b] = A[b] . op(B[b]) (+ bias) then an optional activation.
+//
+// A workgroup of 16 x 16 threads computes a 64 x 64 tile of C; each thread keeps a 4 x 4 block of accumulators in
+// registers. K advances in steps of 16 through two workgroup tiles stored k-major, so the inner product reads
+// four consecutive rows of A and four consecutive columns of B per k. `matmul_vec4` loads the tiles with vec4
+// reads and needs K % 4 == 0 (and N % 4 == 0 when B is not transposed); `matmul_scalar` takes any shape.
+// Dispatch: (ceil(N / 64), ceil(M / 64), batch).
+//
+// Linear layers are trans_b = 1 with B the [N, K] weight and bias per column; 1x1 convolutions are A = the
+// [O, C] weight shared by the batch (a_batch_stride 0), B = the [C, H*W] map, and bias per row.
+
+const TILE: u32 = 64u;
+const TILE_K: u32 = 16u;
+
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch: u32,
+    a_batch_stride: u32,  // elements between batches of A (0 = shared)
+    b_batch_stride: u32,  // elements between batches of B (0 = shared)
+    trans_b: u32,         // 1: B is [N, K]; 0: B is [K, N]
+    bias_mode: u32,       // 0 none, 1 one per column (n), 2 one per row (m)
+    act: u32,             // activation code (common.wgsl)
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+@group(0) @binding(0) var<uniform> p: MatmulParams;
+@group(0) @binding(1) var<storage, read_write> a: array<f32>;        // [batch, M, K]
+@group(0) @binding(2) var<storage, read_write> b: array<f32>;        // [batch, K, N] or [batch, N, K]
+@group(0) @binding(1) var<storage, read_write> a4: array<vec4<f32>>; // same, read four at a time
+@group(0) @binding(2) var<storage, read_write> b4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> bias: array<f32>;     // [N] or [M] (a dummy when bias_mode 0)
+@group(0) @binding(4) var<storage, read_write> c: array<f32>;        // [batch, M, N]
+
+var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE] : A[m0 + r, k0 + kk] at kk * 64 + r
+var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE] : B'[k0 + kk, n0 + c] at kk * 64 + c
+var<private> acc: array<f32, 16>;
+
+// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile.
+fn multiply_tiles(tx: u32, ty: u32) {
+    for (var kk = 0u; kk < TILE_K; kk++) {
+        let ra = vec4<f32>(tile_a[kk * TILE + ty * 4u], tile_a[kk * TILE + ty * 4u + 1u],
+                           tile_a[kk * TILE + ty * 4u + 2u], tile_a[kk * TILE + ty * 4u + 3u]);
+        let rb = vec4<f32>(tile_b[kk * TILE + tx * 4u], tile_b[kk * TILE + tx * 4u + 1u],
+                           tile_b[kk * TILE + tx * 4u + 2u], tile_b[kk * TILE + tx * 4u + 3u]);
+        for (var i = 0u; i < 4u; i++) {
+            acc[i * 4u + 0u] += ra[i] * rb.x;
+            acc[i * 4u + 1u] += ra[i] * rb.y;
+            acc[i * 4u + 2u] += ra[i] * rb.z;
+            acc[i * 4u + 3u] += ra[i] * rb.w;
+        }
+    }
+}
+
+fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
+    for (var i = 0u; i < 4u; i++) {
+        let row = m0 + ty * 4u + i;
+        if (row >= p.m) { continue; }
+        for (var j = 0u; j < 4u; j++) {
+            let col = n0 + tx * 4u + j;
+            if (col >= p.n) { continue; }
+            var v = acc[i * 4u + j];
+            if (p.bias_mode == 1u) { v += bias[col]; }
+            if (p.bias_mode == 2u) { v += bias[row]; }
+            if (p.act != 0u) { v = activate(v, p.act, 1.0); }
+            c[(batch * p.m + row) * p.n + col] = v;
+        }
+    }
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+                 @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE;
+    let n0 = wid.x * TILE;
+    let a_base = wid.z * p.a_batch_stride;
+    let b_base = wid.z * p.b_batch_stride;
+    for (var i = 0u; i < 16u; i++) { acc[i] = 0.0; }
+    // Loader coordinates: a 64-row x 16-k tile is 256 runs of 4 along k; a 16-k x 64-col tile is 256 runs of 4
+    // along n.
+    let lr = lid / 4u;
+    let lk = (lid % 4u) * 4u;
+    let bk = lid / 16u;
+    let bc = (lid % 16u) * 4u;
+    for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
+        for (var j = 0u; j < 4u; j++) {
+            let k = k0 + lk + j;
+            let row = m0 + lr;
+            tile_a[(lk + j) * TILE + lr] = select(0.0, a[a_base + row * p.k + k], row < p.m && k < p.k);
+            if (p.trans_b == 1u) {
+                let col = n0 + lr;
+                tile_b[(lk + j) * TILE + lr] = select(0.0, b[b_base + col * p.k + k], col < p.n && k < p.k);
+            } else {
+                let kb = k0 + bk;
+                let col = n0 + bc + j;
+                tile_b[bk * TILE + bc + j] = select(0.0, b[b_base + kb * p.n + col], col < p.n && kb < p.k);
+            }
+        }
+        workgroupBarrier();
+        multiply_tiles(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    store_tile(wid.z, m0, n0, lid3.x, lid3.y);
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE;
+    let n0 = wid.x * TILE;
+    let a_base = wid.z * p.a_batch_stride;
+    let b_base = wid.z * p.b_batch_stride;
+    for (var i = 0u; i < 16u; i++) { acc[i] = 0.0; }
+    let lr = lid / 4u;
+    let lk = (lid % 4u) * 4u;
+    let bk = lid / 16u;
+    let bc = (lid % 16u) * 4u;
+    let zero = vec4<f32>(0.0);
+    for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
+        let k = k0 + lk; // K % 4 == 0, so k < K means all four are in range
+        let row = m0 + lr;
+        var va = zero;
+        if (row < p.m && k < p.k) { va = a4[(a_base + row * p.k + k) / 4u]; }
+        for (var j = 0u; j < 4u; j++) { tile_a[(lk + j) * TILE + lr] = va[j]; }
+        if (p.trans_b == 1u) {
+            let col = n0 + lr;
+            var vb = zero;
+            if (col < p.n && k < p.k) { vb = b4[(b_base + col * p.k + k) / 4u]; }
+            for (var j = 0u; j < 4u; j++) { tile_b[(lk + j) * TILE + lr] = vb[j]; }
+        } else {
+            let kb = k0 + bk;
+            let col = n0 + bc; // N % 4 == 0 here
+            var vb = zero;
+            if (col < p.n && kb < p.k) { vb = b4[(b_base + kb * p.n + col) / 4u]; }
+            for (var j = 0u; j < 4u; j++) { tile_b[bk * TILE + bc + j] = vb[j]; }
+        }
+        workgroupBarrier();
+        multiply_tiles(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    store_tile(wid.z, m0, n0, lid3.x, lid3.y);
+}

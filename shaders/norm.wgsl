@@ -1,0 +1,171 @@
+// Row reductions: layer norm over the last dim (Welford per thread, then a tree of Chan merges across the
+// workgroup), layer norm over the channels of NCHW maps, softmax over the last dim, and the mean over one axis.
+//
+// Conventions (read_write bindings, 2-D folding) are in common.wgsl.
+
+var<workgroup> red_count: array<f32, 256>;
+var<workgroup> red_mean: array<f32, 256>;
+var<workgroup> red_m2: array<f32, 256>;
+
+struct LayerNormParams {
+    rows: u32,
+    n: u32,        // normalised length (last dim)
+    has_w: u32,
+    has_b: u32,
+    eps: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+@group(0) @binding(0) var<uniform> lp: LayerNormParams;
+@group(0) @binding(1) var<storage, read_write> lx: array<f32>; // [rows, n]
+@group(0) @binding(2) var<storage, read_write> lw: array<f32>; // [n] (unused unless has_w)
+@group(0) @binding(3) var<storage, read_write> lb: array<f32>; // [n] (unused unless has_b)
+@group(0) @binding(4) var<storage, read_write> ly: array<f32>; // [rows, n]
+
+// One workgroup per row.
+@compute @workgroup_size(256)
+fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let row = wid.y * nwg.x + wid.x;
+    // rows is uniform across the workgroup, so this early return keeps barriers in uniform control flow.
+    if (row >= lp.rows) { return; }
+    let base = row * lp.n;
+    var count = 0.0;
+    var mean = 0.0;
+    var m2 = 0.0;
+    for (var i = lid; i < lp.n; i += WG) {
+        let v = lx[base + i];
+        count += 1.0;
+        let delta = v - mean;
+        mean += delta / count;
+        m2 += delta * (v - mean);
+    }
+    red_count[lid] = count;
+    red_mean[lid] = mean;
+    red_m2[lid] = m2;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
+        if (lid < stride) {
+            let nb = red_count[lid + stride];
+            let na = red_count[lid];
+            let total = na + nb;
+            if (nb > 0.0) {
+                let delta = red_mean[lid + stride] - red_mean[lid];
+                red_mean[lid] += delta * nb / total;
+                red_m2[lid] += red_m2[lid + stride] + delta * delta * na * nb / total;
+                red_count[lid] = total;
+            }
+        }
+        workgroupBarrier();
+    }
+    let mu = red_mean[0];
+    let inv = inverseSqrt(red_m2[0] / f32(lp.n) + lp.eps);
+    for (var i = lid; i < lp.n; i += WG) {
+        var y = (lx[base + i] - mu) * inv;
+        if (lp.has_w == 1u) { y *= lw[i]; }
+        if (lp.has_b == 1u) { y += lb[i]; }
+        ly[base + i] = y;
+    }
+}
+
+struct LayerNorm2dParams {
+    pixels: u32,   // batch * h * w
+    c: u32,
+    hw: u32,
+    has_w: u32,
+    has_b: u32,
+    eps: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+@group(0) @binding(0) var<uniform> cp: LayerNorm2dParams;
+@group(0) @binding(1) var<storage, read_write> cx: array<f32>; // [batch, c, h, w]
+@group(0) @binding(2) var<storage, read_write> cw: array<f32>; // [c]
+@group(0) @binding(3) var<storage, read_write> cb: array<f32>; // [c]
+@group(0) @binding(4) var<storage, read_write> cy: array<f32>; // [batch, c, h, w]
+
+// One thread per pixel, Welford over the channels (neighbouring threads read neighbouring pixels).
+@compute @workgroup_size(256)
+fn layer_norm2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let p = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (p >= cp.pixels) { return; }
+    let base = (p / cp.hw) * cp.c * cp.hw + p % cp.hw;
+    var mean = 0.0;
+    var m2 = 0.0;
+    for (var ch = 0u; ch < cp.c; ch++) {
+        let v = cx[base + ch * cp.hw];
+        let delta = v - mean;
+        mean += delta / f32(ch + 1u);
+        m2 += delta * (v - mean);
+    }
+    let inv = inverseSqrt(m2 / f32(cp.c) + cp.eps);
+    for (var ch = 0u; ch < cp.c; ch++) {
+        var y = (cx[base + ch * cp.hw] - mean) * inv;
+        if (cp.has_w == 1u) { y *= cw[ch]; }
+        if (cp.has_b == 1u) { y += cb[ch]; }
+        cy[base + ch * cp.hw] = y;
+    }
+}
+
+struct SoftmaxParams {
+    rows: u32,
+    n: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+@group(0) @binding(0) var<uniform> sp: SoftmaxParams;
+@group(0) @binding(1) var<storage, read_write> sx: array<f32>; // [rows, n]
+@group(0) @binding(2) var<storage, read_write> sy: array<f32>; // [rows, n]
+
+// One workgroup per row: max, then sum of exponentials, then normalise. A row of -inf gives zeros.
+@compute @workgroup_size(256)
+fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32) {
+    let row = wid.y * nwg.x + wid.x;
+    if (row >= sp.rows) { return; }
+    let base = row * sp.n;
+    var m = -3.4028235e38;
+    for (var i = lid; i < sp.n; i += WG) { m = max(m, sx[base + i]); }
+    red_mean[lid] = m;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
+        if (lid < stride) { red_mean[lid] = max(red_mean[lid], red_mean[lid + stride]); }
+        workgroupBarrier();
+    }
+    let row_max = red_mean[0];
+    var s = 0.0;
+    for (var i = lid; i < sp.n; i += WG) { s += exp(sx[base + i] - row_max); }
+    workgroupBarrier();
+    red_count[lid] = s;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
+        if (lid < stride) { red_count[lid] += red_count[lid + stride]; }
+        workgroupBarrier();
+    }
+    let total = red_count[0];
+    let inv = select(1.0 / total, 0.0, row_max <= -3.4028235e38);
+    for (var i = lid; i < sp.n; i += WG) { sy[base + i] = exp(sx[base + i] - row_max) * inv; }
+}
+
+struct MeanParams {
+    n: u32,      // outputs = outer * inner
+    axis: u32,   // length of the reduced axis
+    inner: u32,
+    _pad: u32,
+}
+@group(0) @binding(0) var<uniform> mp: MeanParams;
+@group(0) @binding(1) var<storage, read_write> mx: array<f32>; // [outer, axis, inner]
+@group(0) @binding(2) var<storage, read_write> my: array<f32>; // [outer, inner]
+
+@compute @workgroup_size(256)
+fn mean_axis(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= mp.n) { return; }
+    let base = (i / mp.inner) * mp.axis * mp.inner + i % mp.inner;
+    var s = 0.0;
+    for (var a = 0u; a < mp.axis; a++) { s += mx[base + a * mp.inner]; }
+    my[i] = s / f32(mp.axis);
+}

@@ -1,0 +1,96 @@
+//! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group.
+
+use super::matmul::{gemm_into, View};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+pub struct ConvShape {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub o: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub ho: usize,
+    pub wo: usize,
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+    pub groups: usize,
+}
+
+pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    let plane = s.ho * s.wo;
+    // Start from the bias (or zero): both paths accumulate into `out`.
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
+    if s.groups == s.c && s.o == s.c {
+        return depthwise(x, w, s, out);
+    }
+    let (cg, og) = (s.c / s.groups, s.o / s.groups);
+    let kdim = cg * s.kh * s.kw;
+    let direct = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0];
+    let mut col = if direct { Vec::new() } else { vec![0.0f32; kdim * plane] };
+    for n in 0..s.n {
+        for g in 0..s.groups {
+            let xg = &x[(n * s.c + g * cg) * s.h * s.w..];
+            let src: &[f32] = if direct {
+                xg
+            } else {
+                im2col(xg, cg, s, &mut col);
+                &col
+            };
+            let dst = &mut out[(n * s.o + g * og) * plane..(n * s.o + (g + 1) * og) * plane];
+            let wg = &w[g * og * kdim..];
+            gemm_into(og, plane, kdim, wg, View::row_major(kdim), src, View::row_major(plane), dst, true, Parallelism::Rayon(rayon::current_num_threads()));
+        }
+    }
+}
+
+/// col [cg * kh * kw, ho * wo], zero where the window falls in the padding.
+fn im2col(x: &[f32], cg: usize, s: &ConvShape, col: &mut [f32]) {
+    let plane = s.ho * s.wo;
+    col.par_chunks_mut(plane).enumerate().for_each(|(row, dst)| {
+        let (c, ky, kx) = (row / (s.kh * s.kw), (row / s.kw) % s.kh, row % s.kw);
+        debug_assert!(c < cg);
+        let src = &x[c * s.h * s.w..(c + 1) * s.h * s.w];
+        for oy in 0..s.ho {
+            let iy = (oy * s.stride[0] + ky) as isize - s.padding[0] as isize;
+            let line = &mut dst[oy * s.wo..(oy + 1) * s.wo];
+            if iy < 0 || iy >= s.h as isize {
+                line.fill(0.0);
+                continue;
+            }
+            for (ox, d) in line.iter_mut().enumerate() {
+                let ix = (ox * s.stride[1] + kx) as isize - s.padding[1] as isize;
+                *d = if ix < 0 || ix >= s.w as isize { 0.0 } else { src[iy as usize * s.w + ix as usize] };
+            }
+        }
+    });
+}
+
+fn depthwise(x: &[f32], w: &[f32], s: &ConvShape, out: &mut [f32]) {
+    let plane = s.ho * s.wo;
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
+        let c = i % s.c;
+        let src = &x[i * s.h * s.w..(i + 1) * s.h * s.w];
+        let k = &w[c * s.kh * s.kw..(c + 1) * s.kh * s.kw];
+        for oy in 0..s.ho {
+            for ox in 0..s.wo {
+                let mut acc = 0.0;
+                for ky in 0..s.kh {
+                    let iy = (oy * s.stride[0] + ky) as isize - s.padding[0] as isize;
+                    if iy < 0 || iy >= s.h as isize {
+                        continue;
+                    }
+                    for kx in 0..s.kw {
+                        let ix = (ox * s.stride[1] + kx) as isize - s.padding[1] as isize;
+                        if ix >= 0 && ix < s.w as isize {
+                            acc += src[iy as usize * s.w + ix as usize] * k[ky * s.kw + kx];
+                        }
+                    }
+                }
+                dst[oy * s.wo + ox] += acc;
+            }
+        }
+    });
+}

@@ -1,0 +1,60 @@
+//! Data movement: strided copies (permute, slice, concat), nearest upsampling, mean over an axis, and the
+//! sinusoidal embedding.
+
+use crate::graph::Sinusoidal;
+use rayon::prelude::*;
+
+/// out[idx] = src[src_offset + sum(idx_i * src_strides_i)] over the region `dims` (row-major in `out`).
+/// Permute, slice and each part of a concat are this one copy with different strides, as on the GPU.
+pub fn copy_strided(src: &[f32], dims: &[usize], src_strides: &[usize], src_offset: usize, out: &mut [f32]) {
+    out.par_chunks_mut(1 << 14).enumerate().for_each(|(c, o)| {
+        for (j, o) in o.iter_mut().enumerate() {
+            let mut rem = c * (1 << 14) + j;
+            let mut si = src_offset;
+            for d in (0..dims.len()).rev() {
+                si += (rem % dims[d]) * src_strides[d];
+                rem /= dims[d];
+            }
+            *o = src[si];
+        }
+    });
+}
+
+/// [N, C, H, W] -> [N, C, OH, OW] with PyTorch's legacy nearest rule.
+pub fn upsample_nearest(x: &[f32], h: usize, w: usize, oh: usize, ow: usize, out: &mut [f32]) {
+    out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
+        let src = &x[p * h * w..(p + 1) * h * w];
+        for y in 0..oh {
+            let sy = ((y * h) / oh).min(h - 1);
+            for xx in 0..ow {
+                let sx = ((xx * w) / ow).min(w - 1);
+                o[y * ow + xx] = src[sy * w + sx];
+            }
+        }
+    });
+}
+
+/// Shape viewed as [outer, axis, inner] -> [outer, inner] (outer = out.len() / inner).
+pub fn mean(x: &[f32], axis: usize, inner: usize, out: &mut [f32]) {
+    out.par_chunks_mut(inner).enumerate().for_each(|(o, dst)| {
+        dst.fill(0.0);
+        for a in 0..axis {
+            dst.iter_mut().zip(&x[(o * axis + a) * inner..][..inner]).for_each(|(d, v)| *d += v);
+        }
+        dst.iter_mut().for_each(|d| *d /= axis as f32);
+    });
+}
+
+pub fn sinusoidal(t: &[f32], p: &Sinusoidal, out: &mut [f32]) {
+    let half = p.dim / 2;
+    let denom = (half - p.denominator_shift) as f32;
+    out.par_chunks_mut(p.dim).zip(t.par_iter()).for_each(|(o, &t)| {
+        for i in 0..half {
+            let arg = p.scale * t * (-(p.max_period.ln()) * i as f32 / denom).exp();
+            let (s, c) = arg.sin_cos();
+            let (first, second) = if p.cos_first { (c, s) } else { (s, c) };
+            o[i] = first;
+            o[half + i] = second;
+        }
+    });
+}

@@ -1,0 +1,210 @@
+//! The CPU backend: every op in plain Rust, multithreaded with rayon, f32. It is the reference that every GPU
+//! kernel is tested against, and the fallback on machines without an adapter.
+//!
+//! Each op writes into a freshly allocated output filled with NaN, so an element a kernel forgets to write shows
+//! up in every comparison. Tensors are dropped after their last reader, as the plan's lifetimes say.
+
+mod attention;
+mod conv;
+mod elementwise;
+mod layout;
+mod matmul;
+mod norm;
+
+pub use elementwise::{activation, broadcast_strides, erf};
+
+use super::{check_inputs, Executable};
+use crate::error::Result;
+use crate::graph::planner::{self, Plan, PlanLimits};
+use crate::graph::{Graph, Node, Op, TensorKind};
+use crate::tensor::{Shape, Tensor};
+use std::sync::Arc;
+
+pub struct CpuExecutable {
+    graph: Graph,
+    plan: Plan,
+    weights: Vec<Option<Arc<Vec<f32>>>>,
+}
+
+type Values = Vec<Option<Arc<Vec<f32>>>>;
+
+impl CpuExecutable {
+    pub fn new(graph: Graph) -> Result<Self> {
+        // The CPU has no binding limit; the plan is used for order and lifetimes.
+        let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
+        let weights = graph
+            .tensors
+            .iter()
+            .map(|t| match &t.kind {
+                TensorKind::Weight(w) => Some(Arc::new(w.data.clone())),
+                _ => None,
+            })
+            .collect();
+        Ok(CpuExecutable { graph, plan, weights })
+    }
+
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
+    /// Runs and keeps every tensor, for debug comparisons: index by tensor id.
+    pub fn run_keep_all(&mut self, inputs: &[Tensor]) -> Result<Vec<Option<Arc<Vec<f32>>>>> {
+        self.execute(inputs, true)
+    }
+
+    fn execute(&mut self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
+        check_inputs(&self.graph, inputs)?;
+        let g = &self.graph;
+        let mut values: Values = self.weights.clone();
+        for (&id, t) in g.inputs.iter().zip(inputs) {
+            values[id.0] = Some(Arc::new(t.data.clone()));
+        }
+        for (step, &n) in self.plan.order.iter().enumerate() {
+            let node = &g.nodes[n];
+            let out = if node.op == Op::Reshape {
+                values[node.inputs[0].0].clone().expect("reshape source computed")
+            } else {
+                let ins: Vec<&[f32]> =
+                    node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
+                let mut out = vec![f32::NAN; g.shape(node.output).numel()];
+                run_node(g, node, &ins, &mut out);
+                Arc::new(out)
+            };
+            values[node.output.0] = Some(out);
+            if !keep_all {
+                for &i in &node.inputs {
+                    let dead = self.plan.lifetime[i.0].is_some_and(|(_, last)| last <= step);
+                    if dead && !g.outputs.contains(&i) {
+                        values[i.0] = None;
+                    }
+                }
+            }
+        }
+        Ok(values)
+    }
+}
+
+impl Executable for CpuExecutable {
+    fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        let values = self.execute(inputs, false)?;
+        Ok(self
+            .graph
+            .outputs
+            .iter()
+            .map(|&o| Tensor {
+                shape: self.graph.shape(o).clone(),
+                data: values[o.0].as_deref().expect("output computed").clone(),
+            })
+            .collect())
+    }
+
+    fn backend_name(&self) -> String {
+        format!("cpu ({} threads)", rayon::current_num_threads())
+    }
+}
+
+/// Executes one op. Shapes were validated when the graph was built.
+pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
+    let shape = |i: usize| -> &Shape { g.shape(node.inputs[i]) };
+    let os = g.shape(node.output);
+    match &node.op {
+        Op::Linear { act } => {
+            let ws = shape(1).dims();
+            matmul::linear(ins[0], ins[1], ins.get(2).copied(), *act, ws[1], ws[0], out)
+        }
+        Op::MatMul { trans_b } => {
+            let (sa, sb) = (shape(0), shape(1));
+            let (m, k) = (sa.dim(-2), sa.dim(-1));
+            let n = os.dim(-1);
+            let batch = sa.numel() / (m * k);
+            matmul::matmul(ins[0], ins[1], batch, m, k, n, *trans_b, sb.rank() > 2, out)
+        }
+        Op::Conv2d { stride, padding, groups } => {
+            let (xs, ws) = (shape(0).dims(), shape(1).dims());
+            let s = conv::ConvShape {
+                n: xs[0],
+                c: xs[1],
+                h: xs[2],
+                w: xs[3],
+                o: ws[0],
+                kh: ws[2],
+                kw: ws[3],
+                ho: os.dims()[2],
+                wo: os.dims()[3],
+                stride: *stride,
+                padding: *padding,
+                groups: *groups,
+            };
+            conv::conv2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
+        }
+        Op::LayerNorm { eps } => norm::layer_norm(ins[0], ins.get(1).copied(), ins.get(2).copied(), os.last(), *eps, out),
+        Op::LayerNorm2d { eps } => {
+            let d = os.dims();
+            norm::layer_norm2d(ins[0], ins.get(1).copied(), ins.get(2).copied(), [d[0], d[1], d[2], d[3]], *eps, out)
+        }
+        Op::Unary(act) => elementwise::unary(ins[0], *act, out),
+        Op::Add => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a + b, out),
+        Op::Mul => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a * b, out),
+        Op::Scale(f) => elementwise::scale(ins[0], *f, out),
+        Op::Softmax => elementwise::softmax(ins[0], os.last(), out),
+        Op::Attention { heads, scale } => {
+            let (sq, sk) = (shape(0).dims(), shape(1).dims());
+            let mask_batch_stride = match ins.get(3) {
+                Some(_) if shape(3).rank() == 3 => sq[1] * sk[1],
+                _ => 0,
+            };
+            let s = attention::AttentionShape {
+
+                lq: sq[1],
+                lk: sk[1],
+                d: sq[2],
+                heads: *heads,
+                scale: *scale,
+                mask_batch_stride,
+            };
+            attention::attention(ins[0], ins[1], ins[2], ins.get(3).copied(), &s, out)
+        }
+        Op::GroupedAttention { heads, scale } => {
+            let sk = shape(1).dims();
+            attention::grouped_attention(ins[0], ins[1], ins[2], sk[2], sk[3], *heads, *scale, out)
+        }
+        Op::UpsampleNearest { size } => {
+            let xs = shape(0).dims();
+            layout::upsample_nearest(ins[0], xs[2], xs[3], size[0], size[1], out)
+        }
+        Op::Reshape => out.copy_from_slice(ins[0]),
+        Op::Permute { perm } => {
+            let st = shape(0).strides();
+            let src_strides: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
+            layout::copy_strided(ins[0], os.dims(), &src_strides, 0, out)
+        }
+        Op::Slice { axis, start, .. } => {
+            let st = shape(0).strides();
+            layout::copy_strided(ins[0], os.dims(), &st, start * st[*axis], out)
+        }
+        Op::Concat { axis } => {
+            // Each part is a block of rows [outer, part_axis * inner] inside the output's [outer, axis * inner].
+            let inner: usize = os.dims()[axis + 1..].iter().product();
+            let outer: usize = os.dims()[..*axis].iter().product();
+            let row = os.dims()[*axis] * inner;
+            let mut col = 0;
+            for (i, part) in ins.iter().enumerate() {
+                let w = shape(i).dims()[*axis] * inner;
+                for o in 0..outer {
+                    out[o * row + col..o * row + col + w].copy_from_slice(&part[o * w..(o + 1) * w]);
+                }
+                col += w;
+            }
+        }
+        Op::Mean { axis } => {
+            let d = shape(0).dims();
+            let inner: usize = d[axis + 1..].iter().product();
+            layout::mean(ins[0], d[*axis], inner, out)
+        }
+        Op::Sinusoidal(p) => layout::sinusoidal(ins[0], p, out),
+    }
+}

@@ -1,0 +1,391 @@
+//! Load once, run many: at load the graph is planned against the device's limits, weights are uploaded into
+//! their own buffers, intermediates get arena slabs, and every pipeline and bind group is created. A run writes
+//! the inputs into a staging buffer, records the whole graph into one command buffer (inputs copied into the
+//! arena, every dispatch in one compute pass, outputs copied out), submits once and reads back only the outputs.
+
+use super::kernels::{self, Bind, DispatchDesc, Kernel};
+use super::Gpu;
+use crate::backend::cpu::CpuExecutable;
+use crate::backend::{check_inputs, Executable};
+use crate::error::{Error, Result};
+use crate::graph::planner::{self, Plan};
+use crate::graph::{Graph, TensorId, TensorKind};
+use crate::tensor::{nmse, Tensor};
+use std::collections::HashMap;
+use std::num::NonZeroU64;
+
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Fill the whole arena with NaN before every run, so that any element no kernel wrote shows up in the
+    /// outputs. For tests and debugging; it costs one buffer copy per run.
+    pub poison: bool,
+}
+
+struct Dispatch {
+    node: usize,
+    pipeline: usize,
+    bind_group: wgpu::BindGroup,
+    workgroups: [u32; 3],
+}
+
+pub struct GpuExecutable {
+    gpu: Gpu,
+    graph: Graph,
+    plan: Plan,
+    slabs: Vec<wgpu::Buffer>,
+    weights: Vec<Option<wgpu::Buffer>>,
+    pipelines: Vec<wgpu::ComputePipeline>,
+    dispatches: Vec<Dispatch>,
+    staging_in: wgpu::Buffer,
+    input_offsets: Vec<u64>,
+    readback: wgpu::Buffer,
+    output_offsets: Vec<u64>,
+    poison: Option<wgpu::Buffer>,
+    // Kept alive for the bind groups.
+    _uniforms: wgpu::Buffer,
+    _dummy: wgpu::Buffer,
+}
+
+fn align(x: u64, a: u64) -> u64 {
+    x.div_ceil(a) * a
+}
+
+fn storage_buffer(device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: size.max(16), usage, mapped_at_creation: false })
+}
+
+fn buffer_with(device: &wgpu::Device, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    let size = align(bytes.len().max(16) as u64, 16);
+    let buffer = device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: true });
+    {
+        let mut view = buffer.slice(..).get_mapped_range_mut().unwrap_or_else(|_| unreachable!("mapped at creation"));
+        view.slice(..bytes.len()).copy_from_slice(bytes);
+    }
+    buffer.unmap();
+    buffer
+}
+
+impl GpuExecutable {
+    pub(super) fn new(gpu: &Gpu, graph: Graph, options: GpuOptions) -> Result<Self> {
+        gpu.check_alive()?;
+        let device = &gpu.device;
+        let limits = gpu.plan_limits();
+        let plan = planner::plan(&graph, limits)?;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+
+        // Weights: one buffer each, each within the binding limit.
+        let mut weights = Vec::with_capacity(graph.tensors.len());
+        for t in &graph.tensors {
+            weights.push(match &t.kind {
+                TensorKind::Weight(w) => {
+                    if t.shape.bytes() > limits.max_binding_bytes {
+                        return Err(Error::Plan {
+                            tensor: t.name.clone(),
+                            msg: format!("weight of {} bytes exceeds the device's max_storage_buffer_binding_size {}", t.shape.bytes(), limits.max_binding_bytes),
+                        });
+                    }
+                    Some(buffer_with(device, &t.name, bytemuck::cast_slice(&w.data), wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST))
+                }
+                _ => None,
+            });
+        }
+        let arena_usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
+        let slabs: Vec<wgpu::Buffer> =
+            plan.slab_bytes.iter().enumerate().map(|(i, &b)| storage_buffer(device, &format!("arena {i}"), align(b, 16), arena_usage)).collect();
+        let dummy = storage_buffer(device, "dummy", 16, wgpu::BufferUsages::STORAGE);
+
+        // Lower every op; collect params into one uniform buffer at aligned offsets.
+        let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
+        for &n in &plan.order {
+            for d in kernels::lower(&graph, &graph.nodes[n])? {
+                descs.push((n, d));
+            }
+        }
+        let ualign = gpu.limits().min_uniform_buffer_offset_alignment as u64;
+        let mut uniform_bytes: Vec<u8> = Vec::new();
+        let mut uniform_offsets = Vec::with_capacity(descs.len());
+        for (_, d) in &descs {
+            uniform_bytes.resize(align(uniform_bytes.len() as u64, ualign) as usize, 0);
+            uniform_offsets.push(uniform_bytes.len() as u64);
+            uniform_bytes.extend_from_slice(bytemuck::cast_slice(&d.params));
+        }
+        let uniforms = buffer_with(device, "params", &uniform_bytes, wgpu::BufferUsages::UNIFORM);
+
+        // One module per file, one pipeline per kernel, compiled once.
+        let mut modules: HashMap<&str, wgpu::ShaderModule> = HashMap::new();
+        let mut pipeline_index: HashMap<Kernel, usize> = HashMap::new();
+        let mut pipelines = Vec::new();
+        let mut dispatches = Vec::with_capacity(descs.len());
+        for (i, (node, d)) in descs.iter().enumerate() {
+            let pipeline = *pipeline_index.entry(d.kernel).or_insert_with(|| {
+                let module = modules.entry(d.kernel.file).or_insert_with(|| {
+                    device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                        label: Some(d.kernel.file),
+                        source: wgpu::ShaderSource::Wgsl(kernels::shader_source(d.kernel.file).into()),
+                    })
+                });
+                pipelines.push(device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(d.kernel.entry),
+                    layout: None,
+                    module,
+                    entry_point: Some(d.kernel.entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                }));
+                pipelines.len() - 1
+            });
+            let param_size = (d.params.len() * 4) as u64;
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &uniforms,
+                    offset: uniform_offsets[i],
+                    size: NonZeroU64::new(param_size),
+                }),
+            }];
+            for (j, b) in d.binds.iter().enumerate() {
+                let (buffer, offset, size) = match *b {
+                    Bind::Dummy => (&dummy, 0, 16),
+                    Bind::Tensor(t) => Self::locate(&graph, &plan, &slabs, &weights, t),
+                };
+                entries.push(wgpu::BindGroupEntry {
+                    binding: j as u32 + 1,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer, offset, size: NonZeroU64::new(size) }),
+                });
+            }
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(&graph.nodes[*node].name),
+                layout: &pipelines[pipeline].get_bind_group_layout(0),
+                entries: &entries,
+            });
+            dispatches.push(Dispatch { node: *node, pipeline, bind_group, workgroups: d.workgroups });
+        }
+
+        // Staging for inputs and outputs, sized once.
+        let mut input_offsets = Vec::new();
+        let mut at = 0u64;
+        for &i in &graph.inputs {
+            input_offsets.push(at);
+            at += align(graph.shape(i).bytes(), 16);
+        }
+        let staging_in = storage_buffer(device, "inputs", at, wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST);
+        let mut output_offsets = Vec::new();
+        let mut at = 0u64;
+        for &o in &graph.outputs {
+            output_offsets.push(at);
+            at += align(graph.shape(o).bytes(), 16);
+        }
+        let readback = storage_buffer(device, "outputs", at, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+        let poison = options.poison.then(|| {
+            let largest = plan.slab_bytes.iter().copied().max().unwrap_or(16);
+            let nan = vec![f32::NAN; (align(largest, 16) / 4) as usize];
+            buffer_with(device, "poison", bytemuck::cast_slice(&nan), wgpu::BufferUsages::COPY_SRC)
+        });
+
+        let oom = pollster::block_on(oom.pop());
+        let err = pollster::block_on(scope.pop());
+        if let Some(e) = err.or(oom) {
+            return Err(Error::Device(format!("{}: loading the graph failed: {e}", gpu.info().name)));
+        }
+        gpu.check_alive()?;
+        Ok(GpuExecutable {
+            gpu: gpu.clone(),
+            graph,
+            plan,
+            slabs,
+            weights,
+            pipelines,
+            dispatches,
+            staging_in,
+            input_offsets,
+            readback,
+            output_offsets,
+            poison,
+            _uniforms: uniforms,
+            _dummy: dummy,
+        })
+    }
+
+    /// Buffer, byte offset and byte size of a tensor.
+    fn locate<'a>(
+        graph: &Graph,
+        plan: &Plan,
+        slabs: &'a [wgpu::Buffer],
+        weights: &'a [Option<wgpu::Buffer>],
+        t: TensorId,
+    ) -> (&'a wgpu::Buffer, u64, u64) {
+        match &weights[t.0] {
+            Some(w) => (w, 0, graph.shape(t).bytes()),
+            None => {
+                let p = plan.range(t);
+                (&slabs[p.slab], p.offset, p.bytes)
+            }
+        }
+    }
+
+    fn tensor_range(&self, t: TensorId) -> (&wgpu::Buffer, u64, u64) {
+        Self::locate(&self.graph, &self.plan, &self.slabs, &self.weights, t)
+    }
+
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    /// Number of distinct compute pipelines (each compiled once at load).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.len()
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches.len()
+    }
+
+    /// Replaces a weight's values on the device without reloading (same shape).
+    pub fn set_weight(&mut self, name: &str, value: &Tensor) -> Result<()> {
+        let id = self.graph.tensors.iter().position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
+        let id = id.ok_or_else(|| Error::Input { name: name.into(), msg: "no weight of this name in the graph".into() })?;
+        if value.shape != self.graph.tensors[id].shape {
+            return Err(Error::Input {
+                name: name.into(),
+                msg: format!("expected shape {}, got {}", self.graph.tensors[id].shape, value.shape),
+            });
+        }
+        let buffer = self.weights[id].as_ref().expect("weights have buffers");
+        self.gpu.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
+        Ok(())
+    }
+
+    /// Writes the inputs to staging and records their copies into the arena, after the poison fill if any.
+    fn record_prologue(&self, inputs: &[Tensor], encoder: &mut wgpu::CommandEncoder) {
+        for (k, t) in inputs.iter().enumerate() {
+            self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
+        }
+        if let Some(poison) = &self.poison {
+            for (slab, &bytes) in self.slabs.iter().zip(&self.plan.slab_bytes) {
+                encoder.copy_buffer_to_buffer(poison, 0, slab, 0, align(bytes, 4));
+            }
+        }
+        for (k, &id) in self.graph.inputs.iter().enumerate() {
+            let p = self.plan.placement[id.0];
+            // An input nobody reads has no placement.
+            if let Some(p) = p {
+                encoder.copy_buffer_to_buffer(&self.staging_in, self.input_offsets[k], &self.slabs[p.slab], p.offset, p.bytes);
+            }
+        }
+    }
+
+    fn record_dispatches(&self, encoder: &mut wgpu::CommandEncoder, which: impl Iterator<Item = usize>) {
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
+        for i in which {
+            let d = &self.dispatches[i];
+            pass.set_pipeline(&self.pipelines[d.pipeline]);
+            pass.set_bind_group(0, &d.bind_group, &[]);
+            pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+        }
+    }
+
+    fn submit_and_read(&self, encoder: wgpu::CommandEncoder, scope: wgpu::ErrorScopeGuard, buffer: &wgpu::Buffer) -> Result<Vec<f32>> {
+        let index = self.gpu.queue.submit([encoder.finish()]);
+        let slice = buffer.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        let polled = self.gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Device(format!("{}: {e}", self.gpu.info().name)));
+        }
+        polled.map_err(|e| Error::Device(format!("{}: waiting for the GPU failed: {e}", self.gpu.info().name)))?;
+        self.gpu.check_alive()?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(Error::Device(format!("reading back results failed: {e}"))),
+            Err(_) => return Err(Error::Device("the GPU never finished mapping the results".into())),
+        }
+        let data = {
+            let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
+            bytemuck::cast_slice::<u8, f32>(&view).to_vec()
+        };
+        buffer.unmap();
+        Ok(data)
+    }
+
+    /// Debug mode: runs the graph one op at a time, reads back every op's output and compares it with the CPU
+    /// backend's. Returns (op name, NMSE) for every op, or names the first op whose NMSE exceeds `threshold`.
+    pub fn run_debug(&mut self, inputs: &[Tensor], threshold: f64) -> Result<Vec<(String, f64)>> {
+        check_inputs(&self.graph, inputs)?;
+        let reference = CpuExecutable::new(self.graph.clone())?.run_keep_all(inputs)?;
+        let device = &self.gpu.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut encoder = device.create_command_encoder(&Default::default());
+        self.record_prologue(inputs, &mut encoder);
+        self.gpu.queue.submit([encoder.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Device(e.to_string()));
+        }
+        let mut report = Vec::new();
+        let mut next = 0;
+        for &n in &self.plan.order {
+            let node = &self.graph.nodes[n];
+            let first = next;
+            while next < self.dispatches.len() && self.dispatches[next].node == n {
+                next += 1;
+            }
+            if first == next {
+                continue; // a reshape: nothing ran
+            }
+            let (buffer, offset, bytes) = self.tensor_range(node.output);
+            let staging = storage_buffer(device, "debug readback", bytes, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+            let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+            let mut encoder = device.create_command_encoder(&Default::default());
+            self.record_dispatches(&mut encoder, first..next);
+            encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, bytes);
+            let got = self.submit_and_read(encoder, scope, &staging)?;
+            let want = reference[node.output.0].as_deref().expect("reference kept every tensor");
+            let e = nmse(&got[..want.len()], want);
+            if e > threshold {
+                return Err(Error::Divergence { op: node.name.clone(), nmse: e, threshold });
+            }
+            report.push((node.name.clone(), e));
+        }
+        Ok(report)
+    }
+}
+
+impl Executable for GpuExecutable {
+    fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        check_inputs(&self.graph, inputs)?;
+        self.gpu.check_alive()?;
+        let device = &self.gpu.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
+        self.record_prologue(inputs, &mut encoder);
+        self.record_dispatches(&mut encoder, 0..self.dispatches.len());
+        for (k, &o) in self.graph.outputs.iter().enumerate() {
+            let (buffer, offset, bytes) = self.tensor_range(o);
+            encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, self.output_offsets[k], bytes);
+        }
+        let all = self.submit_and_read(encoder, scope, &self.readback)?;
+        Ok(self
+            .graph
+            .outputs
+            .iter()
+            .enumerate()
+            .map(|(k, &o)| {
+                let start = (self.output_offsets[k] / 4) as usize;
+                let shape = self.graph.shape(o).clone();
+                let n = shape.numel();
+                Tensor { shape, data: all[start..start + n].to_vec() }
+            })
+            .collect())
+    }
+
+    fn backend_name(&self) -> String {
+        format!("gpu ({})", self.gpu.info().name)
+    }
+}

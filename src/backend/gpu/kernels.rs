@@ -1,0 +1,360 @@
+//! How each op becomes GPU dispatches: which kernel, its uniform parameters (laid out as the WGSL structs), its
+//! bindings, and its workgroup counts. Pure data: the executor turns these into pipelines and bind groups once, at
+//! load.
+
+use crate::error::{unsupported, Result};
+use crate::graph::{Graph, Node, Op, TensorId};
+use crate::tensor::{Shape, MAX_RANK};
+
+/// Every kernel file, embedded at build time. common.wgsl is prepended to each of the others.
+pub const SHADER_FILES: [(&str, &str); 7] = [
+    ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
+    ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
+    ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
+    ("norm.wgsl", include_str!("../../../shaders/norm.wgsl")),
+    ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
+    ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
+    ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
+];
+
+pub fn shader_source(file: &str) -> String {
+    let get = |name: &str| SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s).expect("known shader file");
+    format!("{}\n{}", get("common.wgsl"), get(file))
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Kernel {
+    pub file: &'static str,
+    pub entry: &'static str,
+}
+
+const fn k(file: &'static str, entry: &'static str) -> Kernel {
+    Kernel { file, entry }
+}
+
+/// What a binding points at; binding 0 (the params) is implicit.
+#[derive(Clone, Copy, Debug)]
+pub enum Bind {
+    Tensor(TensorId),
+    /// A small placeholder for an absent optional input (the kernel's flag says not to read it).
+    Dummy,
+}
+
+#[derive(Clone, Debug)]
+pub struct DispatchDesc {
+    pub kernel: Kernel,
+    pub params: Vec<u32>,
+    pub binds: Vec<Bind>,
+    pub workgroups: [u32; 3],
+}
+
+/// Most workgroups per dispatch dimension (WebGPU's default max_compute_workgroups_per_dimension).
+pub const MAX_GROUPS: usize = 65535;
+
+/// Uniform parameters in WGSL layout: scalars take 4 bytes, a rank-6 array takes two vec4s aligned to 16 bytes,
+/// and the struct is padded to 16 bytes.
+#[derive(Default)]
+struct Params(Vec<u32>);
+
+impl Params {
+    fn u(mut self, v: usize) -> Self {
+        self.0.push(v as u32);
+        self
+    }
+    fn f(mut self, v: f32) -> Self {
+        self.0.push(v.to_bits());
+        self
+    }
+    fn pad(mut self) -> Self {
+        while self.0.len() % 4 != 0 {
+            self.0.push(0);
+        }
+        self
+    }
+    /// Six values padded on the left with `fill`, as array<vec4<u32>, 2>.
+    fn six(self, vals: &[usize], fill: usize) -> Self {
+        let mut s = self.pad();
+        let mut v = vec![fill; MAX_RANK - vals.len()];
+        v.extend_from_slice(vals);
+        v.extend([0, 0]);
+        s.0.extend(v.iter().map(|&x| x as u32));
+        s
+    }
+    fn done(self) -> Vec<u32> {
+        self.pad().0
+    }
+}
+
+/// Workgroups for `units` independent units of work, `per_group` per workgroup, folded into 2-D past 65535.
+pub fn fold(op: &str, units: usize, per_group: usize) -> Result<[u32; 3]> {
+    let groups = units.div_ceil(per_group).max(1);
+    if groups <= MAX_GROUPS {
+        return Ok([groups as u32, 1, 1]);
+    }
+    let y = groups.div_ceil(MAX_GROUPS);
+    if y > MAX_GROUPS {
+        return unsupported(op, format!("{units} work items exceed {MAX_GROUPS} x {MAX_GROUPS} workgroups"));
+    }
+    Ok([MAX_GROUPS as u32, y as u32, 1])
+}
+
+fn grid(op: &str, x: usize, y: usize, z: usize) -> Result<[u32; 3]> {
+    if x > MAX_GROUPS || y > MAX_GROUPS || z > MAX_GROUPS {
+        return unsupported(op, format!("dispatch grid {x} x {y} x {z} exceeds {MAX_GROUPS} per dimension"));
+    }
+    Ok([x as u32, y as u32, z as u32])
+}
+
+/// f32 offsets and sizes inside one binding must fit u32 indices.
+fn check_u32(node: &Node, g: &Graph) -> Result<()> {
+    for &t in node.inputs.iter().chain([&node.output]) {
+        if g.shape(t).numel() > u32::MAX as usize {
+            return unsupported(&node.name, format!("tensor {} has more than 2^32 elements", g.info(t).name));
+        }
+    }
+    Ok(())
+}
+
+fn opt(node: &Node, i: usize) -> Bind {
+    node.inputs.get(i).map_or(Bind::Dummy, |&t| Bind::Tensor(t))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_desc(
+    name: &str,
+    batch: usize,
+    m: usize,
+    n: usize,
+    kdim: usize,
+    strides: [usize; 2],
+    trans_b: bool,
+    bias_mode: usize,
+    act: usize,
+    binds: Vec<Bind>,
+) -> Result<DispatchDesc> {
+    let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
+    let params = Params::default()
+        .u(m)
+        .u(n)
+        .u(kdim)
+        .u(batch)
+        .u(strides[0])
+        .u(strides[1])
+        .u(trans_b as usize)
+        .u(bias_mode)
+        .u(act)
+        .done();
+    Ok(DispatchDesc {
+        kernel: k("matmul.wgsl", if vec4 { "matmul_vec4" } else { "matmul_scalar" }),
+        params,
+        binds,
+        workgroups: grid(name, n.div_ceil(64), m.div_ceil(64), batch)?,
+    })
+}
+
+/// Contiguous strides of a shape padded for `six`.
+fn strides_of(s: &Shape) -> Vec<usize> {
+    s.strides()
+}
+
+fn copy_desc(
+    name: &str,
+    src: TensorId,
+    dst: TensorId,
+    dims: &[usize],
+    src_strides: &[usize],
+    src_offset: usize,
+    dst_strides: &[usize],
+    dst_offset: usize,
+) -> Result<DispatchDesc> {
+    let n: usize = dims.iter().product();
+    Ok(DispatchDesc {
+        kernel: k("layout.wgsl", "copy_strided"),
+        params: Params::default()
+            .u(n)
+            .u(src_offset)
+            .u(dst_offset)
+            .pad()
+            .six(dims, 1)
+            .six(src_strides, 0)
+            .six(dst_strides, 0)
+            .done(),
+        binds: vec![Bind::Tensor(src), Bind::Tensor(dst)],
+        workgroups: fold(name, n, 256)?,
+    })
+}
+
+/// The dispatches that compute `node`; none for a reshape, which aliases its input.
+pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
+    check_u32(node, g)?;
+    let name = node.name.as_str();
+    let shape = |i: usize| g.shape(node.inputs[i]);
+    let os = g.shape(node.output);
+    let x = Bind::Tensor(node.inputs[0]);
+    let out = Bind::Tensor(node.output);
+    let one = |kernel: Kernel, params: Vec<u32>, binds: Vec<Bind>, workgroups: [u32; 3]| {
+        Ok(vec![DispatchDesc { kernel, params, binds, workgroups }])
+    };
+    match &node.op {
+        Op::Linear { act } => {
+            let ws = shape(1).dims();
+            let rows = os.numel() / ws[0];
+            let bias_mode = if node.inputs.len() > 2 { 1 } else { 0 };
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
+            Ok(vec![matmul_desc(name, 1, rows, ws[0], ws[1], [0, 0], true, bias_mode, act.map_or(0, |a| a as usize), binds)?])
+        }
+        Op::MatMul { trans_b } => {
+            let (sa, sb) = (shape(0), shape(1));
+            let (m, kd, n) = (sa.dim(-2), sa.dim(-1), os.dim(-1));
+            let batch = sa.numel() / (m * kd);
+            let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out];
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, binds)?])
+        }
+        Op::Conv2d { stride, padding, groups } => {
+            let (xs, ws) = (shape(0).dims(), shape(1).dims());
+            let od = os.dims();
+            let has_bias = node.inputs.len() > 2;
+            if ws[2] == 1 && ws[3] == 1 && *stride == [1, 1] && *padding == [0, 0] && *groups == 1 {
+                // 1x1: out[b] = W [O, C] . x[b] [C, H*W], bias per row.
+                let hw = xs[2] * xs[3];
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                return Ok(vec![matmul_desc(name, xs[0], ws[0], hw, xs[1], [0, xs[1] * hw], false, if has_bias { 2 } else { 0 }, 0, binds)?]);
+            }
+            let n = os.numel();
+            let params = Params::default()
+                .u(n)
+                .u(xs[1])
+                .u(xs[2])
+                .u(xs[3])
+                .u(ws[0])
+                .u(od[2])
+                .u(od[3])
+                .u(ws[2])
+                .u(ws[3])
+                .u(stride[0])
+                .u(stride[1])
+                .u(padding[0])
+                .u(padding[1])
+                .u(ws[1])
+                .u(ws[0] / groups)
+                .u(has_bias as usize)
+                .done();
+            one(k("conv.wgsl", "conv2d"), params, vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out], fold(name, n, 256)?)
+        }
+        Op::LayerNorm { eps } => {
+            let n = os.last();
+            let rows = os.numel() / n;
+            let params = Params::default().u(rows).u(n).u((node.inputs.len() > 1) as usize).u((node.inputs.len() > 2) as usize).f(*eps).done();
+            one(k("norm.wgsl", "layer_norm"), params, vec![x, opt(node, 1), opt(node, 2), out], fold(name, rows, 1)?)
+        }
+        Op::LayerNorm2d { eps } => {
+            let d = os.dims();
+            let pixels = d[0] * d[2] * d[3];
+            let params = Params::default()
+                .u(pixels)
+                .u(d[1])
+                .u(d[2] * d[3])
+                .u((node.inputs.len() > 1) as usize)
+                .u((node.inputs.len() > 2) as usize)
+                .f(*eps)
+                .done();
+            one(k("norm.wgsl", "layer_norm2d"), params, vec![x, opt(node, 1), opt(node, 2), out], fold(name, pixels, 256)?)
+        }
+        Op::Unary(act) => {
+            let n = os.numel();
+            one(k("elementwise.wgsl", "unary"), Params::default().u(n).u(*act as usize).f(1.0).done(), vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Scale(f) => {
+            let n = os.numel();
+            one(k("elementwise.wgsl", "unary"), Params::default().u(n).u(0).f(*f).done(), vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Add | Op::Mul => {
+            let n = os.numel();
+            let sa = crate::backend::cpu::broadcast_strides(shape(0), os);
+            let sb = crate::backend::cpu::broadcast_strides(shape(1), os);
+            let params = Params::default()
+                .u(n)
+                .u((node.op == Op::Mul) as usize)
+                .pad()
+                .six(os.dims(), 1)
+                .six(&sa, 0)
+                .six(&sb, 0)
+                .done();
+            one(k("elementwise.wgsl", "binary"), params, vec![x, Bind::Tensor(node.inputs[1]), out], fold(name, n, 256)?)
+        }
+        Op::Softmax => {
+            let n = os.last();
+            let rows = os.numel() / n;
+            one(k("norm.wgsl", "softmax"), Params::default().u(rows).u(n).done(), vec![x, out], fold(name, rows, 1)?)
+        }
+        Op::Attention { heads, scale } => {
+            let (sq, sk) = (shape(0).dims(), shape(1).dims());
+            let mask_batch_stride = if node.inputs.len() > 3 && shape(3).rank() == 3 { sq[1] * sk[1] } else { 0 };
+            let params = Params::default()
+                .u(sq[1])
+                .u(sk[1])
+                .u(sq[2])
+                .u(sq[2] / heads)
+                .f(*scale)
+                .u((node.inputs.len() > 3) as usize)
+                .u(mask_batch_stride)
+                .done();
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), opt(node, 3), out];
+            one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(64), *heads, sq[0])?)
+        }
+        Op::GroupedAttention { heads, scale } => {
+            let sk = shape(1).dims();
+            let n = sk[0] * sk[1] * heads;
+            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(sk[3] / heads).f(*scale).done();
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
+            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 256)?)
+        }
+        Op::UpsampleNearest { size } => {
+            let xs = shape(0).dims();
+            let n = os.numel();
+            let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(size[0]).u(size[1]).done();
+            one(k("layout.wgsl", "upsample_nearest"), params, vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Reshape => Ok(vec![]),
+        Op::Permute { perm } => {
+            let st = strides_of(shape(0));
+            let src: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
+            Ok(vec![copy_desc(name, node.inputs[0], node.output, os.dims(), &src, 0, &strides_of(os), 0)?])
+        }
+        Op::Slice { axis, start, .. } => {
+            let st = strides_of(shape(0));
+            Ok(vec![copy_desc(name, node.inputs[0], node.output, os.dims(), &st, start * st[*axis], &strides_of(os), 0)?])
+        }
+        Op::Concat { axis } => {
+            let dst_strides = strides_of(os);
+            let mut at = 0;
+            let mut parts = Vec::new();
+            for (i, &part) in node.inputs.iter().enumerate() {
+                let ps = shape(i);
+                parts.push(copy_desc(name, part, node.output, ps.dims(), &strides_of(ps), 0, &dst_strides, at * dst_strides[*axis])?);
+                at += ps.dims()[*axis];
+            }
+            Ok(parts)
+        }
+        Op::Mean { axis } => {
+            let d = shape(0).dims();
+            let inner: usize = d[axis + 1..].iter().product();
+            let n = os.numel();
+            one(k("norm.wgsl", "mean_axis"), Params::default().u(n).u(d[*axis]).u(inner).done(), vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Sinusoidal(p) => {
+            let half = p.dim / 2;
+            let b = shape(0).dims()[0];
+            let params = Params::default()
+                .u(b)
+                .u(half)
+                .u(p.cos_first as usize)
+                .pad()
+                .f(-p.max_period.ln() / (half - p.denominator_shift) as f32)
+                .f(p.scale)
+                .done();
+            one(k("elementwise.wgsl", "sinusoidal"), params, vec![x, out], fold(name, b * half, 256)?)
+        }
+    }
+}

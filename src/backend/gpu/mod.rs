@@ -1,0 +1,202 @@
+//! The wgpu backend: adapter selection, the device and its limits. Kernels are in shaders/*.wgsl; how each op
+//! becomes dispatches is in `kernels.rs`, and the load-once / run-many executor in `executor.rs`.
+
+mod executor;
+mod kernels;
+
+pub use executor::{GpuExecutable, GpuOptions};
+pub use kernels::SHADER_FILES;
+
+use crate::error::{Error, Result};
+use crate::graph::planner::PlanLimits;
+use crate::graph::Graph;
+use std::sync::{Arc, Mutex};
+
+/// Environment variable that overrides adapter selection: a case-insensitive substring of the adapter name
+/// (for example `llvmpipe` or `nvidia`), or the index shown by `imitdiff info`.
+pub const ADAPTER_ENV: &str = "IMITDIFF_ADAPTER";
+
+/// Which adapter to use.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum AdapterChoice {
+    /// The best one: discrete, then integrated, then virtual, then software; `IMITDIFF_ADAPTER` overrides this.
+    #[default]
+    Auto,
+    /// The first adapter whose name contains this (case-insensitive), or whose index this is.
+    Named(String),
+}
+
+/// What the kernels need of a device. Everything else uses WebGPU's defaults, except the storage binding size and
+/// buffer size, where the adapter's own maximum is requested so that the planner can use all of it.
+pub const REQUIRED: [(&str, u64); 5] = [
+    // attention binds q, k, v, mask and out
+    ("max_storage_buffers_per_shader_stage", 5),
+    // attention's two key/value tiles of 16 x 128 floats; the matmul tiles are 8 KiB
+    ("max_compute_workgroup_storage_size", 16384),
+    ("max_compute_invocations_per_workgroup", 256),
+    ("max_compute_workgroup_size_x", 256),
+    // the smallest binding the planner can work with (one 2048 x 2048 f32 map)
+    ("max_storage_buffer_binding_size", 16 << 20),
+];
+
+fn limit_value(l: &wgpu::Limits, name: &str) -> u64 {
+    match name {
+        "max_storage_buffers_per_shader_stage" => l.max_storage_buffers_per_shader_stage as u64,
+        "max_compute_workgroup_storage_size" => l.max_compute_workgroup_storage_size as u64,
+        "max_compute_invocations_per_workgroup" => l.max_compute_invocations_per_workgroup as u64,
+        "max_compute_workgroup_size_x" => l.max_compute_workgroup_size_x as u64,
+        "max_storage_buffer_binding_size" => l.max_storage_buffer_binding_size,
+        _ => unreachable!("unknown limit {name}"),
+    }
+}
+
+/// The limits to request from an adapter that offers `offered`, or the first limit it lacks.
+pub fn required_limits(adapter: &str, offered: &wgpu::Limits) -> Result<wgpu::Limits> {
+    for (name, needed) in REQUIRED {
+        let available = limit_value(offered, name);
+        if available < needed {
+            return Err(Error::AdapterLimit { adapter: adapter.to_string(), limit: name, needed, available });
+        }
+    }
+    Ok(wgpu::Limits {
+        max_storage_buffer_binding_size: offered.max_storage_buffer_binding_size,
+        max_buffer_size: offered.max_buffer_size,
+        max_storage_buffers_per_shader_stage: offered.max_storage_buffers_per_shader_stage.min(8),
+        ..wgpu::Limits::default()
+    })
+}
+
+fn type_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    }
+}
+
+fn backend_rank(b: wgpu::Backend) -> u8 {
+    // GL last: its shader compiles are slow and its compute support the narrowest.
+    match b {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+/// Every adapter wgpu can see, in the order `Auto` ranks them.
+pub fn adapters() -> Vec<wgpu::AdapterInfo> {
+    ranked_adapters(&instance()).iter().map(|a| a.get_info()).collect()
+}
+
+fn ranked_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    let mut all = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    all.sort_by_key(|a| {
+        let i = a.get_info();
+        (type_rank(i.device_type), backend_rank(i.backend))
+    });
+    all
+}
+
+/// A GPU device, shared by every graph loaded on it.
+#[derive(Clone)]
+pub struct Gpu {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    /// Set by the device-lost callback or an uncaptured error; every later call reports it.
+    pub(crate) failure: Arc<Mutex<Option<String>>>,
+}
+
+impl Gpu {
+    /// Picks an adapter (`Auto` honours `IMITDIFF_ADAPTER`) and opens a device with the limits the kernels need.
+    pub fn new(choice: AdapterChoice) -> Result<Gpu> {
+        let choice = match (choice, std::env::var(ADAPTER_ENV)) {
+            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => AdapterChoice::Named(v.trim().to_string()),
+            (c, _) => c,
+        };
+        let instance = instance();
+        let ranked = ranked_adapters(&instance);
+        let names: Vec<String> = ranked.iter().map(|a| a.get_info().name).collect();
+        let adapter = match &choice {
+            AdapterChoice::Auto => ranked.into_iter().next(),
+            AdapterChoice::Named(want) => {
+                let lower = want.to_lowercase();
+                let by_index = want.parse::<usize>().ok();
+                ranked
+                    .into_iter()
+                    .enumerate()
+                    .find(|(i, a)| Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower))
+                    .map(|(_, a)| a)
+            }
+        };
+        let adapter = adapter.ok_or_else(|| {
+            Error::NoAdapter(match &choice {
+                AdapterChoice::Auto => "wgpu found no adapter (on Linux without a GPU, install Mesa's lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)".to_string(),
+                AdapterChoice::Named(n) => format!("none matches `{n}`; available: {names:?}"),
+            })
+        })?;
+        Self::open(adapter)
+    }
+
+    fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
+        let info = adapter.get_info();
+        let limits = required_limits(&info.name, &adapter.limits())?;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("imitdiff"),
+            required_limits: limits.clone(),
+            ..Default::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|e| Error::Device(format!("{}: request_device failed: {e}", info.name)))?;
+        let failure = Arc::new(Mutex::new(None));
+        let f = failure.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("device lost ({reason:?}): {msg}"));
+        });
+        // wgpu's default handler panics; errors are caught by error scopes instead, and anything that escapes
+        // them is recorded here.
+        let f = failure.clone();
+        device.on_uncaptured_error(Arc::new(move |e| {
+            *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("uncaptured error: {e}"));
+        }));
+        Ok(Gpu { device, queue, info, limits, failure })
+    }
+
+    pub fn info(&self) -> &wgpu::AdapterInfo {
+        &self.info
+    }
+
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.limits
+    }
+
+    /// One line naming the adapter, for logs and test output.
+    pub fn describe(&self) -> String {
+        format!("{} ({:?}, {:?}, driver {} {})", self.info.name, self.info.backend, self.info.device_type, self.info.driver, self.info.driver_info)
+    }
+
+    pub fn plan_limits(&self) -> PlanLimits {
+        PlanLimits {
+            max_binding_bytes: self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size),
+            offset_alignment: self.limits.min_storage_buffer_offset_alignment as u64,
+        }
+    }
+
+    pub(crate) fn check_alive(&self) -> Result<()> {
+        match &*self.failure.lock().unwrap_or_else(|p| p.into_inner()) {
+            Some(msg) => Err(Error::Device(format!("{}: {msg}; load the graph again", self.info.name))),
+            None => Ok(()),
+        }
+    }
+
+    /// Plans the graph for this device, uploads its weights and builds every pipeline and bind group.
+    pub fn load(&self, graph: Graph, options: GpuOptions) -> Result<GpuExecutable> {
+        GpuExecutable::new(self, graph, options)
+    }
+}

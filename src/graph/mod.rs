@@ -1,0 +1,497 @@
+//! The graph IR: tensors with static shapes and the ops between them.
+//!
+//! A [`Graph`] is a complete program: its inputs (written at every run), its weights (constants, uploaded once at
+//! load), the ops in the order they were built, and the outputs to read back. Every builder method infers the
+//! output shape and rejects inputs that do not fit, naming the op and the shapes, so a bad model fails when it is
+//! built and never when it runs. Both backends execute the same graph; the CPU backend is the reference.
+
+pub mod planner;
+
+use crate::error::{shape_err, unsupported, Result};
+use crate::tensor::{Shape, Tensor, MAX_RANK};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TensorId(pub usize);
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum TensorKind {
+    /// Written by the caller at every run, in declaration order.
+    Input,
+    /// A constant uploaded once at load.
+    Weight(Tensor),
+    /// Produced by an op.
+    Intermediate,
+}
+
+#[derive(Clone, Debug)]
+pub struct TensorInfo {
+    pub name: String,
+    pub shape: Shape,
+    pub kind: TensorKind,
+}
+
+/// Activations, standalone or fused into a linear layer. Codes match `act` in shaders/elementwise.wgsl.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// x * Phi(x) with the exact erf (PyTorch's default GELU).
+    GeluErf = 1,
+    /// The tanh approximation (DiT's MLP).
+    GeluTanh = 2,
+    /// x * sigmoid(1.702 x) (OpenAI CLIP).
+    QuickGelu = 3,
+    Silu = 4,
+    Mish = 5,
+}
+
+/// Parameters of a sinusoidal embedding. Sources disagree (../shared/SPEC.md, parity hazard 1), so all of them are
+/// explicit: freq_i = exp(-ln(max_period) * i / (half - denominator_shift)), i < half = dim / 2, and
+/// emb = [cos(scale t f), sin(scale t f)] when `cos_first` (DiT), else [sin, cos] (Diffusion Policy, shift 1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sinusoidal {
+    pub dim: usize,
+    pub max_period: f32,
+    pub cos_first: bool,
+    pub denominator_shift: usize,
+    pub scale: f32,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    /// y = x W^T + b, then the optional activation. x [..., K], W [N, K] (PyTorch layout), b [N].
+    Linear { act: Option<Activation> },
+    /// Batched matmul a [..., M, K] x b [..., K, N] (or b [..., N, K] when `trans_b`); equal batch dims, or b
+    /// without batch dims (shared by every batch).
+    MatMul { trans_b: bool },
+    /// NCHW convolution, weight [C_out, C_in / groups, kh, kw], optional bias [C_out].
+    Conv2d { stride: [usize; 2], padding: [usize; 2], groups: usize },
+    /// Over the last dim, optional affine weight and bias.
+    LayerNorm { eps: f32 },
+    /// Over the channels of an NCHW map (timm's LayerNorm2d), optional affine weight and bias [C].
+    LayerNorm2d { eps: f32 },
+    Unary(Activation),
+    /// Elementwise with numpy broadcasting.
+    Add,
+    Mul,
+    /// x * factor.
+    Scale(f32),
+    /// Over the last dim.
+    Softmax,
+    /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
+    /// [Lq, Lk] or [B, Lq, Lk]; D = heads * head_dim.
+    Attention { heads: usize, scale: f32 },
+    /// Patch-grouped attention: query g of batch b attends only to its own group of S keys.
+    /// q [B, G, D], k and v [B, G, S, D].
+    GroupedAttention { heads: usize, scale: f32 },
+    /// NCHW nearest upsampling with PyTorch's legacy rule src = floor(dst * in / out).
+    UpsampleNearest { size: [usize; 2] },
+    /// A view with the same elements; costs nothing (the output aliases the input's storage).
+    Reshape,
+    Permute { perm: Vec<usize> },
+    Concat { axis: usize },
+    Slice { axis: usize, start: usize, end: usize },
+    /// Mean over one axis, which is removed.
+    Mean { axis: usize },
+    /// t [B] -> [B, dim].
+    Sinusoidal(Sinusoidal),
+}
+
+impl Op {
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            Op::Linear { .. } => "linear",
+            Op::MatMul { .. } => "matmul",
+            Op::Conv2d { .. } => "conv2d",
+            Op::LayerNorm { .. } => "layer_norm",
+            Op::LayerNorm2d { .. } => "layer_norm2d",
+            Op::Unary(_) => "unary",
+            Op::Add => "add",
+            Op::Mul => "mul",
+            Op::Scale(_) => "scale",
+            Op::Softmax => "softmax",
+            Op::Attention { .. } => "attention",
+            Op::GroupedAttention { .. } => "grouped_attention",
+            Op::UpsampleNearest { .. } => "upsample_nearest",
+            Op::Reshape => "reshape",
+            Op::Permute { .. } => "permute",
+            Op::Concat { .. } => "concat",
+            Op::Slice { .. } => "slice",
+            Op::Mean { .. } => "mean",
+            Op::Sinusoidal(_) => "sinusoidal",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Node {
+    /// `scope/kind#index`, the name debug mode and errors report.
+    pub name: String,
+    pub op: Op,
+    pub inputs: Vec<TensorId>,
+    pub output: TensorId,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Graph {
+    pub tensors: Vec<TensorInfo>,
+    pub nodes: Vec<Node>,
+    pub inputs: Vec<TensorId>,
+    pub outputs: Vec<TensorId>,
+    scope: String,
+}
+
+/// Numpy broadcasting of two shapes.
+pub fn broadcast_shapes(a: &Shape, b: &Shape) -> Option<Shape> {
+    let rank = a.rank().max(b.rank());
+    let mut out = vec![0; rank];
+    for i in 0..rank {
+        let da = if i + a.rank() >= rank { a.dims()[i + a.rank() - rank] } else { 1 };
+        let db = if i + b.rank() >= rank { b.dims()[i + b.rank() - rank] } else { 1 };
+        out[i] = match (da, db) {
+            (x, y) if x == y => x,
+            (1, y) => y,
+            (x, 1) => x,
+            _ => return None,
+        };
+    }
+    Some(Shape::new(out))
+}
+
+impl Graph {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Prefix for the names of the ops built from now on (for example `vit.blocks.3`).
+    pub fn set_scope(&mut self, scope: impl Into<String>) {
+        self.scope = scope.into();
+    }
+
+    pub fn shape(&self, t: TensorId) -> &Shape {
+        &self.tensors[t.0].shape
+    }
+
+    pub fn info(&self, t: TensorId) -> &TensorInfo {
+        &self.tensors[t.0]
+    }
+
+    fn add_tensor(&mut self, name: String, shape: Shape, kind: TensorKind) -> TensorId {
+        self.tensors.push(TensorInfo { name, shape, kind });
+        TensorId(self.tensors.len() - 1)
+    }
+
+    fn check_rank(op: &str, shape: &Shape) -> Result<()> {
+        if shape.rank() > MAX_RANK {
+            return unsupported(op, format!("rank {} exceeds the maximum {MAX_RANK} (shape {shape})", shape.rank()));
+        }
+        if shape.numel() == 0 {
+            return shape_err(op, format!("shape {shape} is empty"));
+        }
+        Ok(())
+    }
+
+    pub fn input(&mut self, name: &str, shape: impl Into<Shape>) -> Result<TensorId> {
+        let shape = shape.into();
+        Self::check_rank(name, &shape)?;
+        let id = self.add_tensor(name.to_string(), shape, TensorKind::Input);
+        self.inputs.push(id);
+        Ok(id)
+    }
+
+    pub fn weight(&mut self, name: &str, value: Tensor) -> Result<TensorId> {
+        Self::check_rank(name, &value.shape)?;
+        let shape = value.shape.clone();
+        Ok(self.add_tensor(name.to_string(), shape, TensorKind::Weight(value)))
+    }
+
+    /// Marks a tensor as an output: it stays live to the end of a run and is read back.
+    pub fn output(&mut self, t: TensorId) {
+        if !self.outputs.contains(&t) {
+            self.outputs.push(t);
+        }
+    }
+
+    fn push(&mut self, op: Op, inputs: Vec<TensorId>, shape: Shape) -> Result<TensorId> {
+        let kind = op.kind_name();
+        let name = if self.scope.is_empty() {
+            format!("{kind}#{}", self.nodes.len())
+        } else {
+            format!("{}/{kind}#{}", self.scope, self.nodes.len())
+        };
+        Self::check_rank(&name, &shape)?;
+        let output = self.add_tensor(name.clone(), shape, TensorKind::Intermediate);
+        self.nodes.push(Node { name, op, inputs, output });
+        Ok(output)
+    }
+
+    fn describe(&self, ts: &[TensorId]) -> String {
+        ts.iter().map(|t| format!("{} {}", self.info(*t).name, self.shape(*t))).collect::<Vec<_>>().join(", ")
+    }
+
+    pub fn linear(&mut self, x: TensorId, w: TensorId, b: Option<TensorId>, act: Option<Activation>) -> Result<TensorId> {
+        let (xs, ws) = (self.shape(x).clone(), self.shape(w).clone());
+        let mut ins = vec![x, w];
+        ins.extend(b);
+        if ws.rank() != 2 || xs.last() != ws.dims()[1] {
+            return shape_err("linear", format!("x [.., K] and weight [N, K] needed, got {}", self.describe(&ins)));
+        }
+        if let Some(b) = b {
+            if self.shape(b).dims() != [ws.dims()[0]] {
+                return shape_err("linear", format!("bias must be [{}], got {}", ws.dims()[0], self.describe(&ins)));
+            }
+        }
+        let mut out = xs.dims().to_vec();
+        *out.last_mut().unwrap() = ws.dims()[0];
+        self.push(Op::Linear { act }, ins, Shape::new(out))
+    }
+
+    pub fn matmul(&mut self, a: TensorId, b: TensorId, trans_b: bool) -> Result<TensorId> {
+        let (sa, sb) = (self.shape(a).clone(), self.shape(b).clone());
+        let bad = || shape_err("matmul", format!("cannot multiply {} (trans_b {trans_b})", self.describe(&[a, b])));
+        if sa.rank() < 2 || sb.rank() < 2 {
+            return bad();
+        }
+        let (m, k) = (sa.dim(-2), sa.dim(-1));
+        let (kb, n) = if trans_b { (sb.dim(-1), sb.dim(-2)) } else { (sb.dim(-2), sb.dim(-1)) };
+        let (batch_a, batch_b) = (&sa.dims()[..sa.rank() - 2], &sb.dims()[..sb.rank() - 2]);
+        if k != kb || !(batch_b.is_empty() || batch_a == batch_b) {
+            return bad();
+        }
+        let mut out = batch_a.to_vec();
+        out.extend([m, n]);
+        self.push(Op::MatMul { trans_b }, vec![a, b], Shape::new(out))
+    }
+
+    pub fn conv2d(
+        &mut self,
+        x: TensorId,
+        w: TensorId,
+        b: Option<TensorId>,
+        stride: [usize; 2],
+        padding: [usize; 2],
+        groups: usize,
+    ) -> Result<TensorId> {
+        let (xs, ws) = (self.shape(x).clone(), self.shape(w).clone());
+        let mut ins = vec![x, w];
+        ins.extend(b);
+        if stride.contains(&0) || groups == 0 {
+            return unsupported("conv2d", format!("stride {stride:?} and groups {groups} must be positive"));
+        }
+        if xs.rank() != 4 || ws.rank() != 4 {
+            return shape_err("conv2d", format!("x [N, C, H, W] and weight [O, C/g, kh, kw] needed, got {}", self.describe(&ins)));
+        }
+        let (n, c, h, wd) = (xs.dims()[0], xs.dims()[1], xs.dims()[2], xs.dims()[3]);
+        let (o, cg, kh, kw) = (ws.dims()[0], ws.dims()[1], ws.dims()[2], ws.dims()[3]);
+        if c % groups != 0 || o % groups != 0 || cg != c / groups {
+            return shape_err("conv2d", format!("groups {groups} do not fit {}", self.describe(&ins)));
+        }
+        if let Some(b) = b {
+            if self.shape(b).dims() != [o] {
+                return shape_err("conv2d", format!("bias must be [{o}], got {}", self.describe(&ins)));
+            }
+        }
+        if h + 2 * padding[0] < kh || wd + 2 * padding[1] < kw {
+            return shape_err("conv2d", format!("kernel larger than the padded input: {}", self.describe(&ins)));
+        }
+        let ho = (h + 2 * padding[0] - kh) / stride[0] + 1;
+        let wo = (wd + 2 * padding[1] - kw) / stride[1] + 1;
+        self.push(Op::Conv2d { stride, padding, groups }, ins, Shape::new([n, o, ho, wo]))
+    }
+
+    fn check_affine(&self, op: &str, x: TensorId, c: usize, wb: [Option<TensorId>; 2]) -> Result<Vec<TensorId>> {
+        let mut ins = vec![x];
+        for t in wb.into_iter().flatten() {
+            ins.push(t);
+            if self.shape(t).dims() != [c] {
+                return shape_err(op, format!("affine parameters must be [{c}], got {}", self.describe(&ins)));
+            }
+        }
+        if wb[0].is_none() && wb[1].is_some() {
+            return unsupported(op, "a bias without a weight");
+        }
+        Ok(ins)
+    }
+
+    pub fn layer_norm(&mut self, x: TensorId, w: Option<TensorId>, b: Option<TensorId>, eps: f32) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        let ins = self.check_affine("layer_norm", x, s.last(), [w, b])?;
+        self.push(Op::LayerNorm { eps }, ins, s)
+    }
+
+    pub fn layer_norm2d(&mut self, x: TensorId, w: Option<TensorId>, b: Option<TensorId>, eps: f32) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if s.rank() != 4 {
+            return shape_err("layer_norm2d", format!("needs an NCHW map, got {}", self.describe(&[x])));
+        }
+        let ins = self.check_affine("layer_norm2d", x, s.dims()[1], [w, b])?;
+        self.push(Op::LayerNorm2d { eps }, ins, s)
+    }
+
+    pub fn unary(&mut self, x: TensorId, act: Activation) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        self.push(Op::Unary(act), vec![x], s)
+    }
+
+    fn binary(&mut self, op: Op, a: TensorId, b: TensorId) -> Result<TensorId> {
+        let name = op.kind_name();
+        match broadcast_shapes(self.shape(a), self.shape(b)) {
+            Some(s) => self.push(op, vec![a, b], s),
+            None => shape_err(name, format!("cannot broadcast {}", self.describe(&[a, b]))),
+        }
+    }
+    pub fn add(&mut self, a: TensorId, b: TensorId) -> Result<TensorId> {
+        self.binary(Op::Add, a, b)
+    }
+    pub fn mul(&mut self, a: TensorId, b: TensorId) -> Result<TensorId> {
+        self.binary(Op::Mul, a, b)
+    }
+    pub fn scale(&mut self, x: TensorId, factor: f32) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        self.push(Op::Scale(factor), vec![x], s)
+    }
+    pub fn softmax(&mut self, x: TensorId) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        self.push(Op::Softmax, vec![x], s)
+    }
+
+    pub fn attention(
+        &mut self,
+        q: TensorId,
+        k: TensorId,
+        v: TensorId,
+        mask: Option<TensorId>,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let mut ins = vec![q, k, v];
+        ins.extend(mask);
+        let (sq, sk, sv) = (self.shape(q).clone(), self.shape(k).clone(), self.shape(v).clone());
+        if sq.rank() != 3 || sk.rank() != 3 || sk != sv || sq.dims()[0] != sk.dims()[0] || sq.dims()[2] != sk.dims()[2] {
+            return shape_err("attention", format!("q [B, Lq, D], k and v [B, Lk, D] needed, got {}", self.describe(&ins)));
+        }
+        let (b, lq, d, lk) = (sq.dims()[0], sq.dims()[1], sq.dims()[2], sk.dims()[1]);
+        check_heads("attention", d, heads)?;
+        if let Some(m) = mask {
+            let ms = self.shape(m).dims();
+            if ms != [lq, lk] && ms != [b, lq, lk] {
+                return shape_err("attention", format!("mask must be [{lq}, {lk}] or [{b}, {lq}, {lk}], got {}", self.describe(&ins)));
+            }
+        }
+        self.push(Op::Attention { heads, scale }, ins, sq)
+    }
+
+    pub fn grouped_attention(&mut self, q: TensorId, k: TensorId, v: TensorId, heads: usize, scale: f32) -> Result<TensorId> {
+        let ins = vec![q, k, v];
+        let (sq, sk, sv) = (self.shape(q).clone(), self.shape(k).clone(), self.shape(v).clone());
+        let ok = sq.rank() == 3
+            && sk.rank() == 4
+            && sk == sv
+            && sk.dims()[0] == sq.dims()[0]
+            && sk.dims()[1] == sq.dims()[1]
+            && sk.dims()[3] == sq.dims()[2];
+        if !ok {
+            return shape_err(
+                "grouped_attention",
+                format!("q [B, G, D], k and v [B, G, S, D] needed, got {}", self.describe(&ins)),
+            );
+        }
+        check_heads("grouped_attention", sq.dims()[2], heads)?;
+        self.push(Op::GroupedAttention { heads, scale }, ins, sq)
+    }
+
+    pub fn upsample_nearest(&mut self, x: TensorId, size: [usize; 2]) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if s.rank() != 4 || size.contains(&0) {
+            return shape_err("upsample_nearest", format!("needs an NCHW map and a positive size, got {} to {size:?}", self.describe(&[x])));
+        }
+        self.push(Op::UpsampleNearest { size }, vec![x], Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]))
+    }
+
+    pub fn reshape(&mut self, x: TensorId, shape: impl Into<Shape>) -> Result<TensorId> {
+        let shape = shape.into();
+        if shape.numel() != self.shape(x).numel() {
+            return shape_err("reshape", format!("cannot view {} as {shape}", self.describe(&[x])));
+        }
+        // A reshaped weight is just another weight: no op, and weights keep their own buffers.
+        if let TensorKind::Weight(w) = &self.info(x).kind {
+            let value = Tensor { shape, data: w.data.clone() };
+            let name = format!("{}:reshaped", self.info(x).name);
+            return self.weight(&name, value);
+        }
+        self.push(Op::Reshape, vec![x], shape)
+    }
+
+    pub fn permute(&mut self, x: TensorId, perm: &[usize]) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        let mut seen = vec![false; s.rank()];
+        if perm.len() != s.rank() || perm.iter().any(|&p| p >= s.rank() || std::mem::replace(&mut seen[p], true)) {
+            return shape_err("permute", format!("{perm:?} is not a permutation of the axes of {}", self.describe(&[x])));
+        }
+        let out: Vec<usize> = perm.iter().map(|&p| s.dims()[p]).collect();
+        self.push(Op::Permute { perm: perm.to_vec() }, vec![x], Shape::new(out))
+    }
+
+    pub fn concat(&mut self, xs: &[TensorId], axis: usize) -> Result<TensorId> {
+        let first = match xs.first() {
+            Some(&f) => self.shape(f).clone(),
+            None => return shape_err("concat", "no inputs"),
+        };
+        let mut out = first.dims().to_vec();
+        if axis >= first.rank() {
+            return shape_err("concat", format!("axis {axis} out of range for {}", self.describe(xs)));
+        }
+        out[axis] = 0;
+        for &x in xs {
+            let s = self.shape(x);
+            let fits = s.rank() == first.rank() && (0..s.rank()).all(|i| i == axis || s.dims()[i] == first.dims()[i]);
+            if !fits {
+                return shape_err("concat", format!("shapes differ off axis {axis}: {}", self.describe(xs)));
+            }
+            out[axis] += s.dims()[axis];
+        }
+        self.push(Op::Concat { axis }, xs.to_vec(), Shape::new(out))
+    }
+
+    pub fn slice(&mut self, x: TensorId, axis: usize, start: usize, end: usize) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if axis >= s.rank() || start >= end || end > s.dims()[axis] {
+            return shape_err("slice", format!("[{start}, {end}) on axis {axis} does not fit {}", self.describe(&[x])));
+        }
+        let mut out = s.dims().to_vec();
+        out[axis] = end - start;
+        self.push(Op::Slice { axis, start, end }, vec![x], Shape::new(out))
+    }
+
+    pub fn mean(&mut self, x: TensorId, axis: usize) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if axis >= s.rank() || s.rank() == 1 {
+            return shape_err("mean", format!("axis {axis} cannot be reduced in {}", self.describe(&[x])));
+        }
+        let mut out = s.dims().to_vec();
+        out.remove(axis);
+        self.push(Op::Mean { axis }, vec![x], Shape::new(out))
+    }
+
+    pub fn sinusoidal(&mut self, t: TensorId, p: Sinusoidal) -> Result<TensorId> {
+        let s = self.shape(t).clone();
+        if s.rank() != 1 {
+            return shape_err("sinusoidal", format!("needs timesteps [B], got {}", self.describe(&[t])));
+        }
+        if p.dim < 2 || p.dim % 2 != 0 || p.dim / 2 <= p.denominator_shift || p.max_period <= 0.0 {
+            return unsupported("sinusoidal", format!("dim {} must be even and exceed 2 * shift {}, max_period positive", p.dim, p.denominator_shift));
+        }
+        self.push(Op::Sinusoidal(p), vec![t], Shape::new([s.dims()[0], p.dim]))
+    }
+}
+
+/// Widest head the attention kernels hold in registers; ViT-B, ConvNeXt-B and the DiT use 64.
+pub const MAX_HEAD_DIM: usize = 128;
+
+fn check_heads(op: &str, d: usize, heads: usize) -> Result<()> {
+    if heads == 0 || d % heads != 0 {
+        return shape_err(op, format!("width {d} is not divisible by {heads} heads"));
+    }
+    if d / heads > MAX_HEAD_DIM {
+        return unsupported(op, format!("head dim {} exceeds the supported {MAX_HEAD_DIM}", d / heads));
+    }
+    Ok(())
+}

@@ -1,0 +1,232 @@
+//! The planner: execution order, tensor lifetimes, and placement of every input and intermediate into a few
+//! reused arena buffers ("slabs").
+//!
+//! Algorithm (greedy by size, as TFLite's and ggml's allocators): only ops that an output depends on are kept, in
+//! topological order. A tensor lives from the step that writes it (step 0 for inputs) to its last reader (the end
+//! for outputs); a reshape is a view, so it shares its source's storage and extends that storage's lifetime. Storage
+//! blocks are placed largest first, each at the lowest offset where it overlaps no already-placed block whose
+//! lifetime intersects its own; a block that would end past the binding limit goes to the next slab. Offsets are
+//! aligned to the device's storage offset alignment, so every tensor can be bound on its own. A single tensor larger
+//! than the binding limit is refused here, at load time.
+
+use super::{Graph, Op, TensorId, TensorKind};
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug)]
+pub struct PlanLimits {
+    /// Largest range one binding may cover (max_storage_buffer_binding_size); also the slab size cap.
+    pub max_binding_bytes: u64,
+    /// min_storage_buffer_offset_alignment.
+    pub offset_alignment: u64,
+}
+
+impl Default for PlanLimits {
+    fn default() -> Self {
+        // The WebGPU defaults, which many real devices have.
+        PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Placement {
+    pub slab: usize,
+    pub offset: u64,
+    /// Bytes of the tensor itself (unaligned).
+    pub bytes: u64,
+}
+
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// Indices into `graph.nodes`, in execution order.
+    pub order: Vec<usize>,
+    /// For every tensor: where it lives in the arena (inputs and intermediates), or None (weights, dead tensors).
+    pub placement: Vec<Option<Placement>>,
+    /// For every tensor: its live range [first, last] in steps of `order` (None for weights and dead tensors).
+    pub lifetime: Vec<Option<(usize, usize)>>,
+    pub slab_bytes: Vec<u64>,
+    /// Bytes the arena really takes (sum of slabs).
+    pub arena_bytes: u64,
+    /// The largest number of bytes live at one step: no placement can do better.
+    pub peak_live_bytes: u64,
+    /// Sum of all inputs and intermediates, as if nothing were reused.
+    pub total_bytes: u64,
+}
+
+impl Plan {
+    /// Slab and byte range of a tensor; panics only on a weight, which has its own buffer (an internal bug).
+    pub fn range(&self, t: TensorId) -> Placement {
+        self.placement[t.0].expect("tensor has no arena placement")
+    }
+}
+
+fn align_up(x: u64, a: u64) -> u64 {
+    x.div_ceil(a) * a
+}
+
+/// The tensor whose storage `t` uses: itself, or the source of the chain of reshapes that made it.
+pub fn storage_root(graph: &Graph, producer: &[Option<usize>], mut t: TensorId) -> TensorId {
+    while let Some(n) = producer[t.0] {
+        let node = &graph.nodes[n];
+        if node.op != Op::Reshape || matches!(graph.tensors[node.inputs[0].0].kind, TensorKind::Weight(_)) {
+            break;
+        }
+        t = node.inputs[0];
+    }
+    t
+}
+
+pub fn producers(graph: &Graph) -> Vec<Option<usize>> {
+    let mut p = vec![None; graph.tensors.len()];
+    for (i, n) in graph.nodes.iter().enumerate() {
+        p[n.output.0] = Some(i);
+    }
+    p
+}
+
+pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
+    if graph.outputs.is_empty() {
+        return Err(Error::Plan { tensor: "<graph>".into(), msg: "the graph has no outputs".into() });
+    }
+    let producer = producers(graph);
+
+    // Ops needed by an output, in topological order (depth-first post-order; builder order is already a valid
+    // topological order, the walk only drops what nobody reads).
+    let mut order = Vec::new();
+    let mut state = vec![0u8; graph.nodes.len()]; // 0 unvisited, 1 on stack, 2 done
+    for &out in &graph.outputs {
+        if let Some(n) = producer[out.0] {
+            let mut stack = vec![(n, false)];
+            while let Some((n, expanded)) = stack.pop() {
+                if expanded {
+                    state[n] = 2;
+                    order.push(n);
+                    continue;
+                }
+                if state[n] != 0 {
+                    continue;
+                }
+                state[n] = 1;
+                stack.push((n, true));
+                for &i in graph.nodes[n].inputs.iter().rev() {
+                    if let Some(p) = producer[i.0] {
+                        if state[p] == 0 {
+                            stack.push((p, false));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    // Lifetimes of storage roots.
+    let nt = graph.tensors.len();
+    let end = order.len().max(1) - 1;
+    let mut lifetime: Vec<Option<(usize, usize)>> = vec![None; nt];
+    let touch = |lt: &mut Vec<Option<(usize, usize)>>, t: TensorId, step: usize| {
+        let r = storage_root(graph, &producer, t);
+        if matches!(graph.tensors[r.0].kind, TensorKind::Weight(_)) {
+            return;
+        }
+        let e = lt[r.0].get_or_insert((step, step));
+        e.0 = e.0.min(step);
+        e.1 = e.1.max(step);
+    };
+    for &i in &graph.inputs {
+        touch(&mut lifetime, i, 0);
+    }
+    for (step, &n) in order.iter().enumerate() {
+        let node = &graph.nodes[n];
+        touch(&mut lifetime, node.output, step);
+        for &i in &node.inputs {
+            touch(&mut lifetime, i, step);
+        }
+    }
+    for &o in &graph.outputs {
+        touch(&mut lifetime, o, end);
+    }
+
+    // Greedy by size.
+    let align = limits.offset_alignment.max(4);
+    let mut roots: Vec<usize> = (0..nt).filter(|&t| lifetime[t].is_some()).collect();
+    for &t in &roots {
+        let bytes = graph.tensors[t].shape.bytes();
+        if bytes > limits.max_binding_bytes {
+            return Err(Error::Plan {
+                tensor: graph.tensors[t].name.clone(),
+                msg: format!(
+                    "shape {} needs {bytes} bytes, more than the device's max_storage_buffer_binding_size {}; use a smaller batch or resolution, or a device with a larger limit",
+                    graph.tensors[t].shape, limits.max_binding_bytes
+                ),
+            });
+        }
+    }
+    roots.sort_by_key(|&t| (std::cmp::Reverse(graph.tensors[t].shape.bytes()), t));
+    let mut placement: Vec<Option<Placement>> = vec![None; nt];
+    let mut placed: Vec<usize> = Vec::new();
+    let mut slab_bytes: Vec<u64> = Vec::new();
+    for &t in &roots {
+        let bytes = graph.tensors[t].shape.bytes();
+        let size = align_up(bytes, align);
+        let (a0, a1) = lifetime[t].unwrap();
+        let mut slab = 0;
+        let offset = loop {
+            // Blocks in this slab that are live at the same time, by offset.
+            let mut busy: Vec<(u64, u64)> = placed
+                .iter()
+                .filter(|&&p| {
+                    let (b0, b1) = lifetime[p].unwrap();
+                    placement[p].unwrap().slab == slab && a0 <= b1 && b0 <= a1
+                })
+                .map(|&p| {
+                    let pl = placement[p].unwrap();
+                    (pl.offset, pl.offset + align_up(pl.bytes, align))
+                })
+                .collect();
+            busy.sort();
+            let mut candidate = 0u64;
+            for (s, e) in busy {
+                if candidate + size <= s {
+                    break;
+                }
+                candidate = candidate.max(e);
+            }
+            if candidate + bytes <= limits.max_binding_bytes {
+                break candidate;
+            }
+            slab += 1;
+        };
+        if slab_bytes.len() <= slab {
+            slab_bytes.resize(slab + 1, 0);
+        }
+        slab_bytes[slab] = slab_bytes[slab].max(align_up(offset + bytes, 4));
+        placement[t] = Some(Placement { slab, offset, bytes });
+        placed.push(t);
+    }
+
+    // Views take their root's placement.
+    for t in 0..nt {
+        if producer[t].is_some() && lifetime[t].is_none() {
+            let r = storage_root(graph, &producer, TensorId(t));
+            if r.0 != t {
+                placement[t] = placement[r.0];
+                lifetime[t] = lifetime[r.0];
+            }
+        }
+    }
+
+    let mut peak_live_bytes = 0;
+    for step in 0..=end {
+        let live: u64 = roots
+            .iter()
+            .filter(|&&t| {
+                let (a, b) = lifetime[t].unwrap();
+                a <= step && step <= b
+            })
+            .map(|&t| graph.tensors[t].shape.bytes())
+            .sum();
+        peak_live_bytes = peak_live_bytes.max(live);
+    }
+    let total_bytes = roots.iter().map(|&t| graph.tensors[t].shape.bytes()).sum();
+    let arena_bytes = slab_bytes.iter().sum();
+    Ok(Plan { order, placement, lifetime, slab_bytes, arena_bytes, peak_live_bytes, total_bytes })
+}

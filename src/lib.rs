@@ -1,0 +1,17 @@
+//! imitdiff: a portable runtime for the ImitDiff visuomotor diffusion policy, on any GPU that wgpu reaches
+//! (hand-written WGSL kernels) and on a plain-Rust CPU backend.
+//!
+//! The core is a small graph IR with static shapes ([`graph`]), a planner that places intermediates into reused
+//! buffers ([`graph::planner`]), and two backends that execute the same graph ([`backend`]).
+
+pub mod backend;
+pub mod error;
+pub mod graph;
+pub mod tensor;
+
+pub use backend::cpu::CpuExecutable;
+pub use backend::gpu::{Gpu, GpuExecutable, GpuOptions};
+pub use backend::Executable;
+pub use error::{Error, Result};
+pub use graph::{Activation, Graph, Op, TensorId};
+pub use tensor::{Rng, Shape, Tensor};
