@@ -15,3 +15,5 @@ pub use backend::Executable;
 pub use error::{Error, Result};
 pub use graph::{Activation, Graph, Op, TensorId};
 pub use tensor::{Rng, Shape, Tensor};
+/// The wgpu this crate was built with, for callers that pass limits or adapters in.
+pub use wgpu;

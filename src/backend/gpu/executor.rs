@@ -19,6 +19,9 @@ pub struct GpuOptions {
     /// Fill the whole arena with NaN before every run, so that any element no kernel wrote shows up in the
     /// outputs. For tests and debugging; it costs one buffer copy per run.
     pub poison: bool,
+    /// Cap on the bytes one binding (and so one arena slab) may cover, below the device's own limit: lets tests
+    /// exercise multi-slab plans, and users leave headroom on shared devices.
+    pub max_binding_bytes: Option<u64>,
 }
 
 struct Dispatch {
@@ -69,7 +72,10 @@ impl GpuExecutable {
     pub(super) fn new(gpu: &Gpu, graph: Graph, options: GpuOptions) -> Result<Self> {
         gpu.check_alive()?;
         let device = &gpu.device;
-        let limits = gpu.plan_limits();
+        let mut limits = gpu.plan_limits();
+        if let Some(cap) = options.max_binding_bytes {
+            limits.max_binding_bytes = limits.max_binding_bytes.min(cap);
+        }
         let plan = planner::plan(&graph, limits)?;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
