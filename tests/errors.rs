@@ -71,7 +71,7 @@ fn small_graph() -> (Graph, Tensor) {
 }
 
 #[test]
-fn wrong_or_non_finite_inputs_are_refused_at_run_time() {
+fn wrong_or_nan_inputs_are_refused_at_run_time() {
     let (g, x) = small_graph();
     let mut cpu = CpuExecutable::new(g.clone()).unwrap();
     let wrong = Tensor::zeros([4, 15]);

@@ -16,8 +16,8 @@ pub trait Executable {
     fn backend_name(&self) -> String;
 }
 
-/// Checks run inputs against the graph's declared inputs: count, shapes, and finiteness (a NaN or inf in an input
-/// would silently poison every output).
+/// Checks run inputs against the graph's declared inputs: count, shapes, and NaN (which would silently poison every
+/// output). Infinities pass: -inf is how an additive attention mask hides a key.
 pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
     if inputs.len() != graph.inputs.len() {
         return Err(Error::Input {
@@ -33,7 +33,7 @@ pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
                 msg: format!("expected shape {}, got {} with {} values", info.shape, t.shape, t.data.len()),
             });
         }
-        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = t.data.iter().position(|v| v.is_nan()) {
             return Err(Error::Input { name: info.name.clone(), msg: format!("element {i} is {}", t.data[i]) });
         }
     }

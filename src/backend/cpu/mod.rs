@@ -4,12 +4,13 @@
 //! Each op writes into a freshly allocated output filled with NaN, so an element a kernel forgets to write shows
 //! up in every comparison. Tensors are dropped after their last reader, as the plan's lifetimes say.
 
-mod attention;
-mod conv;
-mod elementwise;
-mod layout;
-mod matmul;
-mod norm;
+// The kernels are public so that benchmarks (and users) can time them without graph overhead.
+pub mod attention;
+pub mod conv;
+pub mod elementwise;
+pub mod layout;
+pub mod matmul;
+pub mod norm;
 
 pub use elementwise::{activation, broadcast_strides, erf};
 
