@@ -15,20 +15,36 @@ struct Fixture {
 
 impl Fixture {
     fn load() -> Fixture {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/ops.safetensors");
-        Fixture { bytes: std::fs::read(path).expect("tests/fixtures/ops.safetensors (run tools/gen_op_fixtures.py)") }
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/ops.safetensors"
+        );
+        Fixture {
+            bytes: std::fs::read(path)
+                .expect("tests/fixtures/ops.safetensors (run tools/gen_op_fixtures.py)"),
+        }
     }
     fn get(&self, name: &str) -> Tensor {
         let st = SafeTensors::deserialize(&self.bytes).unwrap();
-        let view = st.tensor(name).unwrap_or_else(|_| panic!("fixture has no tensor {name}"));
+        let view = st
+            .tensor(name)
+            .unwrap_or_else(|_| panic!("fixture has no tensor {name}"));
         assert_eq!(view.dtype(), safetensors::Dtype::F32);
-        let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         Tensor::new(view.shape().to_vec(), data).unwrap()
     }
 }
 
 /// Runs `build` on the case's tensors: `inp` declares a fixture tensor as a graph input.
-fn check(fx: &Fixture, case: &str, build: impl FnOnce(&mut Graph, &mut dyn FnMut(&mut Graph, &str) -> TensorId) -> Result<TensorId>) {
+fn check(
+    fx: &Fixture,
+    case: &str,
+    build: impl FnOnce(&mut Graph, &mut dyn FnMut(&mut Graph, &str) -> TensorId) -> Result<TensorId>,
+) {
     let mut g = Graph::new();
     let mut inputs = Vec::new();
     let mut inp = |g: &mut Graph, name: &str| {
@@ -44,12 +60,28 @@ fn check(fx: &Fixture, case: &str, build: impl FnOnce(&mut Graph, &mut dyn FnMut
     let cpu = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
     let rel = nmse(&cpu[0].data, &want.data).sqrt();
     println!("{case:<20} cpu rel L2 {rel:.2e}");
-    assert!(rel <= 1e-5, "{case}: CPU relative L2 {rel:.3e} against PyTorch");
+    assert!(
+        rel <= 1e-5,
+        "{case}: CPU relative L2 {rel:.3e} against PyTorch"
+    );
     if let Some(gpu) = common::gpu() {
-        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
+        let got = gpu
+            .load(
+                g,
+                GpuOptions {
+                    poison: true,
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+            .run(&inputs)
+            .unwrap();
         let rel = nmse(&got[0].data, &want.data).sqrt();
         println!("{case:<20} gpu rel L2 {rel:.2e}");
-        assert!(rel <= 1e-4, "{case}: GPU relative L2 {rel:.3e} against PyTorch");
+        assert!(
+            rel <= 1e-4,
+            "{case}: GPU relative L2 {rel:.3e} against PyTorch"
+        );
     }
 }
 
@@ -77,9 +109,12 @@ fn convolutions_match_torch() {
         let (x, w) = (inp(g, "x"), inp(g, "w"));
         g.conv2d(x, w, None, [16, 16], [0, 0], 1)
     });
-    for (case, stride, pad, groups) in
-        [("conv_depthwise", 1, 3, 10), ("conv_downsample", 2, 0, 1), ("conv_3x3_groups2", 1, 1, 2), ("conv_1x1", 1, 0, 1)]
-    {
+    for (case, stride, pad, groups) in [
+        ("conv_depthwise", 1, 3, 10),
+        ("conv_downsample", 2, 0, 1),
+        ("conv_3x3_groups2", 1, 1, 2),
+        ("conv_1x1", 1, 0, 1),
+    ] {
         check(&fx, case, |g, inp| {
             let (x, w, b) = (inp(g, "x"), inp(g, "w"), inp(g, "b"));
             g.conv2d(x, w, Some(b), [stride, stride], [pad, pad], groups)
@@ -134,6 +169,15 @@ fn upsampling_and_embedding_match_torch() {
     });
     check(&fx, "sinusoidal_dit", |g, inp| {
         let t = inp(g, "t");
-        g.sinusoidal(t, Sinusoidal { dim: 256, max_period: 10000.0, cos_first: true, denominator_shift: 0, scale: 1.0 })
+        g.sinusoidal(
+            t,
+            Sinusoidal {
+                dim: 256,
+                max_period: 10000.0,
+                cos_first: true,
+                denominator_shift: 0,
+                scale: 1.0,
+            },
+        )
     });
 }

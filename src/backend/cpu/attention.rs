@@ -14,7 +14,14 @@ pub struct AttentionShape {
 }
 
 /// q [B, Lq, D], k and v [B, Lk, D] -> out [B, Lq, D]; head h uses columns [h * dh, (h + 1) * dh).
-pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
+pub fn attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    mask: Option<&[f32]>,
+    s: &AttentionShape,
+    out: &mut [f32],
+) {
     let dh = s.d / s.heads;
     // One task per (batch, query row): each writes its own output row.
     out.par_chunks_mut(s.d).enumerate().for_each(|(row, o)| {
@@ -27,7 +34,8 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &Atte
             for (j, sc) in scores.iter_mut().enumerate() {
                 let kh = &k[(b * s.lk + j) * s.d + h * dh..][..dh];
                 let dot: f32 = qh.iter().zip(kh).map(|(a, b)| a * b).sum();
-                *sc = dot * s.scale + mask.map_or(0.0, |m| m[b * s.mask_batch_stride + i * s.lk + j]);
+                *sc =
+                    dot * s.scale + mask.map_or(0.0, |m| m[b * s.mask_batch_stride + i * s.lk + j]);
             }
             softmax_row(&scores, &mut p);
             let oh = &mut o[h * dh..(h + 1) * dh];
@@ -41,7 +49,16 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &Atte
 }
 
 /// q [B, G, D], k and v [B, G, S, D] -> out [B, G, D]: query g attends only to the S keys of group g.
-pub fn grouped_attention(q: &[f32], k: &[f32], v: &[f32], s_keys: usize, d: usize, heads: usize, scale: f32, out: &mut [f32]) {
+pub fn grouped_attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    s_keys: usize,
+    d: usize,
+    heads: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
     let dh = d / heads;
     out.par_chunks_mut(d).enumerate().for_each(|(g, o)| {
         let kg = &k[g * s_keys * d..(g + 1) * s_keys * d];
@@ -51,13 +68,20 @@ pub fn grouped_attention(q: &[f32], k: &[f32], v: &[f32], s_keys: usize, d: usiz
         for h in 0..heads {
             let qh = &q[g * d + h * dh..][..dh];
             for (j, sc) in scores.iter_mut().enumerate() {
-                *sc = qh.iter().zip(&kg[j * d + h * dh..][..dh]).map(|(a, b)| a * b).sum::<f32>() * scale;
+                *sc = qh
+                    .iter()
+                    .zip(&kg[j * d + h * dh..][..dh])
+                    .map(|(a, b)| a * b)
+                    .sum::<f32>()
+                    * scale;
             }
             softmax_row(&scores, &mut p);
             let oh = &mut o[h * dh..(h + 1) * dh];
             oh.fill(0.0);
             for (j, &pj) in p.iter().enumerate() {
-                oh.iter_mut().zip(&vg[j * d + h * dh..][..dh]).for_each(|(o, v)| *o += pj * v);
+                oh.iter_mut()
+                    .zip(&vg[j * d + h * dh..][..dh])
+                    .for_each(|(o, v)| *o += pj * v);
             }
         }
     });

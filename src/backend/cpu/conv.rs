@@ -22,14 +22,20 @@ pub struct ConvShape {
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Start from the bias (or zero): both paths accumulate into `out`.
-    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
+    out.par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
     if s.groups == s.c && s.o == s.c {
         return depthwise(x, w, s, out);
     }
     let (cg, og) = (s.c / s.groups, s.o / s.groups);
     let kdim = cg * s.kh * s.kw;
     let direct = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0];
-    let mut col = if direct { Vec::new() } else { vec![0.0f32; kdim * plane] };
+    let mut col = if direct {
+        Vec::new()
+    } else {
+        vec![0.0f32; kdim * plane]
+    };
     for n in 0..s.n {
         for g in 0..s.groups {
             let xg = &x[(n * s.c + g * cg) * s.h * s.w..];
@@ -41,55 +47,92 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
             };
             let dst = &mut out[(n * s.o + g * og) * plane..(n * s.o + (g + 1) * og) * plane];
             let wg = &w[g * og * kdim..];
-            gemm_into(og, plane, kdim, wg, View::row_major(kdim), src, View::row_major(plane), dst, true, Parallelism::Rayon(rayon::current_num_threads()));
+            gemm_into(
+                og,
+                plane,
+                kdim,
+                wg,
+                View::row_major(kdim),
+                src,
+                View::row_major(plane),
+                dst,
+                true,
+                Parallelism::Rayon(rayon::current_num_threads()),
+            );
         }
     }
 }
 
-/// col [cg * kh * kw, ho * wo], zero where the window falls in the padding.
+/// Output columns [lo, hi) whose input column ox * stride + k - pad falls inside [0, w).
+fn valid_span(out_len: usize, stride: usize, k: usize, pad: usize, w: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(k).div_ceil(stride).min(out_len);
+    // ox * stride + k - pad < w  <=>  ox * stride < w + pad - k
+    let hi = if w + pad <= k { 0 } else { (w + pad - k).div_ceil(stride).min(out_len) };
+    (lo, hi.max(lo))
+}
+
+/// col [cg * kh * kw, ho * wo], zero where the window falls in the padding. Rows are filled span by span, so the
+/// inner loop is a plain (vectorisable) copy when the stride is 1.
 fn im2col(x: &[f32], cg: usize, s: &ConvShape, col: &mut [f32]) {
     let plane = s.ho * s.wo;
     col.par_chunks_mut(plane).enumerate().for_each(|(row, dst)| {
         let (c, ky, kx) = (row / (s.kh * s.kw), (row / s.kw) % s.kh, row % s.kw);
         debug_assert!(c < cg);
         let src = &x[c * s.h * s.w..(c + 1) * s.h * s.w];
+        let (lo, hi) = valid_span(s.wo, s.stride[1], kx, s.padding[1], s.w);
         for oy in 0..s.ho {
             let iy = (oy * s.stride[0] + ky) as isize - s.padding[0] as isize;
             let line = &mut dst[oy * s.wo..(oy + 1) * s.wo];
-            if iy < 0 || iy >= s.h as isize {
+            if iy < 0 || iy >= s.h as isize || lo == hi {
                 line.fill(0.0);
                 continue;
             }
-            for (ox, d) in line.iter_mut().enumerate() {
-                let ix = (ox * s.stride[1] + kx) as isize - s.padding[1] as isize;
-                *d = if ix < 0 || ix >= s.w as isize { 0.0 } else { src[iy as usize * s.w + ix as usize] };
+            let srow = &src[iy as usize * s.w..(iy as usize + 1) * s.w];
+            line[..lo].fill(0.0);
+            line[hi..].fill(0.0);
+            let ix0 = lo * s.stride[1] + kx - s.padding[1];
+            if s.stride[1] == 1 {
+                line[lo..hi].copy_from_slice(&srow[ix0..ix0 + (hi - lo)]);
+            } else {
+                for (j, d) in line[lo..hi].iter_mut().enumerate() {
+                    *d = srow[ix0 + j * s.stride[1]];
+                }
             }
         }
     });
 }
 
+/// One plane per task; for each tap, a sweep over the output rows adds weight * the shifted input row over the
+/// columns where the tap lands inside the image (a vectorisable multiply-add when the stride is 1).
 fn depthwise(x: &[f32], w: &[f32], s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
         let c = i % s.c;
         let src = &x[i * s.h * s.w..(i + 1) * s.h * s.w];
         let k = &w[c * s.kh * s.kw..(c + 1) * s.kh * s.kw];
-        for oy in 0..s.ho {
-            for ox in 0..s.wo {
-                let mut acc = 0.0;
-                for ky in 0..s.kh {
+        for ky in 0..s.kh {
+            for kx in 0..s.kw {
+                let wt = k[ky * s.kw + kx];
+                let (lo, hi) = valid_span(s.wo, s.stride[1], kx, s.padding[1], s.w);
+                if lo == hi {
+                    continue;
+                }
+                let ix0 = lo * s.stride[1] + kx - s.padding[1];
+                for oy in 0..s.ho {
                     let iy = (oy * s.stride[0] + ky) as isize - s.padding[0] as isize;
                     if iy < 0 || iy >= s.h as isize {
                         continue;
                     }
-                    for kx in 0..s.kw {
-                        let ix = (ox * s.stride[1] + kx) as isize - s.padding[1] as isize;
-                        if ix >= 0 && ix < s.w as isize {
-                            acc += src[iy as usize * s.w + ix as usize] * k[ky * s.kw + kx];
+                    let srow = &src[iy as usize * s.w..(iy as usize + 1) * s.w];
+                    let line = &mut dst[oy * s.wo + lo..oy * s.wo + hi];
+                    if s.stride[1] == 1 {
+                        line.iter_mut().zip(&srow[ix0..ix0 + (hi - lo)]).for_each(|(d, v)| *d += wt * v);
+                    } else {
+                        for (j, d) in line.iter_mut().enumerate() {
+                            *d += wt * srow[ix0 + j * s.stride[1]];
                         }
                     }
                 }
-                dst[oy * s.wo + ox] += acc;
             }
         }
     });

@@ -25,16 +25,33 @@ pub struct View {
 
 impl View {
     pub fn row_major(cols: usize) -> View {
-        View { rs: cols as isize, cs: 1 }
+        View {
+            rs: cols as isize,
+            cs: 1,
+        }
     }
     pub fn transposed(cols_of_stored: usize) -> View {
-        View { rs: 1, cs: cols_of_stored as isize }
+        View {
+            rs: 1,
+            cs: cols_of_stored as isize,
+        }
     }
 }
 
 /// c[m, n] = a[m, k] b[k, n] (+ c when `accumulate`), c row-major and contiguous.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_into(m: usize, n: usize, k: usize, a: &[f32], av: View, b: &[f32], bv: View, c: &mut [f32], accumulate: bool, par: Parallelism) {
+pub fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    c: &mut [f32],
+    accumulate: bool,
+    par: Parallelism,
+) {
     debug_assert!(c.len() >= m * n);
     // SAFETY: the slices cover every element the strides address: a has m rows of k, b has k rows of n (as views),
     // and c has m * n elements; the shapes were checked when the graph was built.
@@ -64,12 +81,31 @@ pub fn gemm_into(m: usize, n: usize, k: usize, a: &[f32], av: View, b: &[f32], b
 }
 
 /// y [rows, N] = x [rows, K] W^T + b, then the activation.
-pub fn linear(x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Option<Activation>, k: usize, n: usize, out: &mut [f32]) {
+pub fn linear(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    act: Option<Activation>,
+    k: usize,
+    n: usize,
+    out: &mut [f32],
+) {
     let rows = x.len() / k;
     if let Some(b) = bias {
         out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
     }
-    gemm_into(rows, n, k, x, View::row_major(k), w, View::transposed(k), out, bias.is_some(), parallelism(rows, n, k));
+    gemm_into(
+        rows,
+        n,
+        k,
+        x,
+        View::row_major(k),
+        w,
+        View::transposed(k),
+        out,
+        bias.is_some(),
+        parallelism(rows, n, k),
+    );
     if let Some(act) = act {
         apply_activation(out, act);
     }
@@ -77,18 +113,54 @@ pub fn linear(x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Option<Activation
 
 /// out [batch, M, N] = a [batch, M, K] b; b is [batch, K, N] (or [batch, N, K] when trans_b), or has no batch dim.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul(a: &[f32], b: &[f32], batch: usize, m: usize, k: usize, n: usize, trans_b: bool, b_batched: bool, out: &mut [f32]) {
-    let bv = if trans_b { View::transposed(k) } else { View::row_major(n) };
+pub fn matmul(
+    a: &[f32],
+    b: &[f32],
+    batch: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+    trans_b: bool,
+    b_batched: bool,
+    out: &mut [f32],
+) {
+    let bv = if trans_b {
+        View::transposed(k)
+    } else {
+        View::row_major(n)
+    };
     let b_step = if b_batched { k * n } else { 0 };
     if batch == 1 || m * n * k >= PARALLEL_MIN_MACS {
         for i in 0..batch {
             let c = &mut out[i * m * n..(i + 1) * m * n];
-            gemm_into(m, n, k, &a[i * m * k..], View::row_major(k), &b[i * b_step..], bv, c, false, parallelism(m, n, k));
+            gemm_into(
+                m,
+                n,
+                k,
+                &a[i * m * k..],
+                View::row_major(k),
+                &b[i * b_step..],
+                bv,
+                c,
+                false,
+                parallelism(m, n, k),
+            );
         }
     } else {
         // Many small products (attention-sized): one per thread.
         out.par_chunks_mut(m * n).enumerate().for_each(|(i, c)| {
-            gemm_into(m, n, k, &a[i * m * k..], View::row_major(k), &b[i * b_step..], bv, c, false, Parallelism::None);
+            gemm_into(
+                m,
+                n,
+                k,
+                &a[i * m * k..],
+                View::row_major(k),
+                &b[i * b_step..],
+                bv,
+                c,
+                false,
+                Parallelism::None,
+            );
         });
     }
 }

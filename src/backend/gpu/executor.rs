@@ -3,7 +3,7 @@
 //! the inputs into a staging buffer, records the whole graph into one command buffer (inputs copied into the
 //! arena, every dispatch in one compute pass, outputs copied out), submits once and reads back only the outputs.
 
-use super::kernels::{self, Bind, DispatchDesc, Kernel};
+use super::kernels::{self, Bind, DispatchDesc};
 use super::Gpu;
 use crate::backend::cpu::CpuExecutable;
 use crate::backend::{check_inputs, Executable};
@@ -11,7 +11,6 @@ use crate::error::{Error, Result};
 use crate::graph::planner::{self, Plan};
 use crate::graph::{Graph, TensorId, TensorKind};
 use crate::tensor::{nmse, Tensor};
-use std::collections::HashMap;
 use std::num::NonZeroU64;
 
 #[derive(Clone, Debug, Default)]
@@ -26,7 +25,7 @@ pub struct GpuOptions {
 
 struct Dispatch {
     node: usize,
-    pipeline: usize,
+    pipeline: wgpu::ComputePipeline,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
 }
@@ -37,7 +36,6 @@ pub struct GpuExecutable {
     plan: Plan,
     slabs: Vec<wgpu::Buffer>,
     weights: Vec<Option<wgpu::Buffer>>,
-    pipelines: Vec<wgpu::ComputePipeline>,
     dispatches: Vec<Dispatch>,
     staging_in: wgpu::Buffer,
     input_offsets: Vec<u64>,
@@ -53,15 +51,38 @@ fn align(x: u64, a: u64) -> u64 {
     x.div_ceil(a) * a
 }
 
-fn storage_buffer(device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
-    device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: size.max(16), usage, mapped_at_creation: false })
+fn storage_buffer(
+    device: &wgpu::Device,
+    label: &str,
+    size: u64,
+    usage: wgpu::BufferUsages,
+) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: size.max(16),
+        usage,
+        mapped_at_creation: false,
+    })
 }
 
-fn buffer_with(device: &wgpu::Device, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+fn buffer_with(
+    device: &wgpu::Device,
+    label: &str,
+    bytes: &[u8],
+    usage: wgpu::BufferUsages,
+) -> wgpu::Buffer {
     let size = align(bytes.len().max(16) as u64, 16);
-    let buffer = device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: true });
+    let buffer = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size,
+        usage,
+        mapped_at_creation: true,
+    });
     {
-        let mut view = buffer.slice(..).get_mapped_range_mut().unwrap_or_else(|_| unreachable!("mapped at creation"));
+        let mut view = buffer
+            .slice(..)
+            .get_mapped_range_mut()
+            .unwrap_or_else(|_| unreachable!("mapped at creation"));
         view.slice(..bytes.len()).copy_from_slice(bytes);
     }
     buffer.unmap();
@@ -96,9 +117,15 @@ impl GpuExecutable {
                 _ => None,
             });
         }
-        let arena_usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
-        let slabs: Vec<wgpu::Buffer> =
-            plan.slab_bytes.iter().enumerate().map(|(i, &b)| storage_buffer(device, &format!("arena {i}"), align(b, 16), arena_usage)).collect();
+        let arena_usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::COPY_SRC;
+        let slabs: Vec<wgpu::Buffer> = plan
+            .slab_bytes
+            .iter()
+            .enumerate()
+            .map(|(i, &b)| storage_buffer(device, &format!("arena {i}"), align(b, 16), arena_usage))
+            .collect();
         let dummy = storage_buffer(device, "dummy", 16, wgpu::BufferUsages::STORAGE);
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
@@ -116,31 +143,17 @@ impl GpuExecutable {
             uniform_offsets.push(uniform_bytes.len() as u64);
             uniform_bytes.extend_from_slice(bytemuck::cast_slice(&d.params));
         }
-        let uniforms = buffer_with(device, "params", &uniform_bytes, wgpu::BufferUsages::UNIFORM);
+        let uniforms = buffer_with(
+            device,
+            "params",
+            &uniform_bytes,
+            wgpu::BufferUsages::UNIFORM,
+        );
 
-        // One module per file, one pipeline per kernel, compiled once.
-        let mut modules: HashMap<&str, wgpu::ShaderModule> = HashMap::new();
-        let mut pipeline_index: HashMap<Kernel, usize> = HashMap::new();
-        let mut pipelines = Vec::new();
+        // Pipelines come from the device's cache; bind groups are built here, once.
         let mut dispatches = Vec::with_capacity(descs.len());
         for (i, (node, d)) in descs.iter().enumerate() {
-            let pipeline = *pipeline_index.entry(d.kernel).or_insert_with(|| {
-                let module = modules.entry(d.kernel.file).or_insert_with(|| {
-                    device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(d.kernel.file),
-                        source: wgpu::ShaderSource::Wgsl(kernels::shader_source(d.kernel.file).into()),
-                    })
-                });
-                pipelines.push(device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(d.kernel.entry),
-                    layout: None,
-                    module,
-                    entry_point: Some(d.kernel.entry),
-                    compilation_options: Default::default(),
-                    cache: None,
-                }));
-                pipelines.len() - 1
-            });
+            let pipeline = gpu.pipeline(d.kernel);
             let param_size = (d.params.len() * 4) as u64;
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,
@@ -157,15 +170,24 @@ impl GpuExecutable {
                 };
                 entries.push(wgpu::BindGroupEntry {
                     binding: j as u32 + 1,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer, offset, size: NonZeroU64::new(size) }),
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer,
+                        offset,
+                        size: NonZeroU64::new(size),
+                    }),
                 });
             }
             let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some(&graph.nodes[*node].name),
-                layout: &pipelines[pipeline].get_bind_group_layout(0),
+                layout: &pipeline.get_bind_group_layout(0),
                 entries: &entries,
             });
-            dispatches.push(Dispatch { node: *node, pipeline, bind_group, workgroups: d.workgroups });
+            dispatches.push(Dispatch {
+                node: *node,
+                pipeline,
+                bind_group,
+                workgroups: d.workgroups,
+            });
         }
 
         // Staging for inputs and outputs, sized once.
@@ -175,24 +197,42 @@ impl GpuExecutable {
             input_offsets.push(at);
             at += align(graph.shape(i).bytes(), 16);
         }
-        let staging_in = storage_buffer(device, "inputs", at, wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST);
+        let staging_in = storage_buffer(
+            device,
+            "inputs",
+            at,
+            wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        );
         let mut output_offsets = Vec::new();
         let mut at = 0u64;
         for &o in &graph.outputs {
             output_offsets.push(at);
             at += align(graph.shape(o).bytes(), 16);
         }
-        let readback = storage_buffer(device, "outputs", at, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+        let readback = storage_buffer(
+            device,
+            "outputs",
+            at,
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        );
         let poison = options.poison.then(|| {
             let largest = plan.slab_bytes.iter().copied().max().unwrap_or(16);
             let nan = vec![f32::NAN; (align(largest, 16) / 4) as usize];
-            buffer_with(device, "poison", bytemuck::cast_slice(&nan), wgpu::BufferUsages::COPY_SRC)
+            buffer_with(
+                device,
+                "poison",
+                bytemuck::cast_slice(&nan),
+                wgpu::BufferUsages::COPY_SRC,
+            )
         });
 
         let oom = pollster::block_on(oom.pop());
         let err = pollster::block_on(scope.pop());
         if let Some(e) = err.or(oom) {
-            return Err(Error::Device(format!("{}: loading the graph failed: {e}", gpu.info().name)));
+            return Err(Error::Device(format!(
+                "{}: loading the graph failed: {e}",
+                gpu.info().name
+            )));
         }
         gpu.check_alive()?;
         Ok(GpuExecutable {
@@ -201,7 +241,6 @@ impl GpuExecutable {
             plan,
             slabs,
             weights,
-            pipelines,
             dispatches,
             staging_in,
             input_offsets,
@@ -242,34 +281,45 @@ impl GpuExecutable {
         &self.graph
     }
 
-    /// Number of distinct compute pipelines (each compiled once at load).
-    pub fn pipeline_count(&self) -> usize {
-        self.pipelines.len()
-    }
-
     pub fn dispatch_count(&self) -> usize {
         self.dispatches.len()
     }
 
     /// Replaces a weight's values on the device without reloading (same shape).
     pub fn set_weight(&mut self, name: &str, value: &Tensor) -> Result<()> {
-        let id = self.graph.tensors.iter().position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
-        let id = id.ok_or_else(|| Error::Input { name: name.into(), msg: "no weight of this name in the graph".into() })?;
+        let id = self
+            .graph
+            .tensors
+            .iter()
+            .position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
+        let id = id.ok_or_else(|| Error::Input {
+            name: name.into(),
+            msg: "no weight of this name in the graph".into(),
+        })?;
         if value.shape != self.graph.tensors[id].shape {
             return Err(Error::Input {
                 name: name.into(),
-                msg: format!("expected shape {}, got {}", self.graph.tensors[id].shape, value.shape),
+                msg: format!(
+                    "expected shape {}, got {}",
+                    self.graph.tensors[id].shape, value.shape
+                ),
             });
         }
         let buffer = self.weights[id].as_ref().expect("weights have buffers");
-        self.gpu.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
+        self.gpu
+            .queue
+            .write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
         Ok(())
     }
 
     /// Writes the inputs to staging and records their copies into the arena, after the poison fill if any.
     fn record_prologue(&self, inputs: &[Tensor], encoder: &mut wgpu::CommandEncoder) {
         for (k, t) in inputs.iter().enumerate() {
-            self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
+            self.gpu.queue.write_buffer(
+                &self.staging_in,
+                self.input_offsets[k],
+                bytemuck::cast_slice(&t.data),
+            );
         }
         if let Some(poison) = &self.poison {
             for (slab, &bytes) in self.slabs.iter().zip(&self.plan.slab_bytes) {
@@ -280,41 +330,73 @@ impl GpuExecutable {
             let p = self.plan.placement[id.0];
             // An input nobody reads has no placement.
             if let Some(p) = p {
-                encoder.copy_buffer_to_buffer(&self.staging_in, self.input_offsets[k], &self.slabs[p.slab], p.offset, p.bytes);
+                encoder.copy_buffer_to_buffer(
+                    &self.staging_in,
+                    self.input_offsets[k],
+                    &self.slabs[p.slab],
+                    p.offset,
+                    p.bytes,
+                );
             }
         }
     }
 
-    fn record_dispatches(&self, encoder: &mut wgpu::CommandEncoder, which: impl Iterator<Item = usize>) {
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
+    fn record_dispatches(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        which: impl Iterator<Item = usize>,
+    ) {
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("graph"),
+            timestamp_writes: None,
+        });
         for i in which {
             let d = &self.dispatches[i];
-            pass.set_pipeline(&self.pipelines[d.pipeline]);
+            pass.set_pipeline(&d.pipeline);
             pass.set_bind_group(0, &d.bind_group, &[]);
             pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
         }
     }
 
-    fn submit_and_read(&self, encoder: wgpu::CommandEncoder, scope: wgpu::ErrorScopeGuard, buffer: &wgpu::Buffer) -> Result<Vec<f32>> {
+    fn submit_and_read(
+        &self,
+        encoder: wgpu::CommandEncoder,
+        scope: wgpu::ErrorScopeGuard,
+        buffer: &wgpu::Buffer,
+    ) -> Result<Vec<f32>> {
         let index = self.gpu.queue.submit([encoder.finish()]);
         let slice = buffer.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        let polled = self.gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
+        let polled = self.gpu.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index),
+            timeout: None,
+        });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Device(format!("{}: {e}", self.gpu.info().name)));
         }
-        polled.map_err(|e| Error::Device(format!("{}: waiting for the GPU failed: {e}", self.gpu.info().name)))?;
+        polled.map_err(|e| {
+            Error::Device(format!(
+                "{}: waiting for the GPU failed: {e}",
+                self.gpu.info().name
+            ))
+        })?;
         self.gpu.check_alive()?;
         match rx.recv() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => return Err(Error::Device(format!("reading back results failed: {e}"))),
-            Err(_) => return Err(Error::Device("the GPU never finished mapping the results".into())),
+            Err(_) => {
+                return Err(Error::Device(
+                    "the GPU never finished mapping the results".into(),
+                ))
+            }
         }
         let data = {
-            let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
             bytemuck::cast_slice::<u8, f32>(&view).to_vec()
         };
         buffer.unmap();
@@ -346,16 +428,27 @@ impl GpuExecutable {
                 continue; // a reshape: nothing ran
             }
             let (buffer, offset, bytes) = self.tensor_range(node.output);
-            let staging = storage_buffer(device, "debug readback", bytes, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+            let staging = storage_buffer(
+                device,
+                "debug readback",
+                bytes,
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            );
             let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
             let mut encoder = device.create_command_encoder(&Default::default());
             self.record_dispatches(&mut encoder, first..next);
             encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, bytes);
             let got = self.submit_and_read(encoder, scope, &staging)?;
-            let want = reference[node.output.0].as_deref().expect("reference kept every tensor");
+            let want = reference[node.output.0]
+                .as_deref()
+                .expect("reference kept every tensor");
             let e = nmse(&got[..want.len()], want);
             if e > threshold {
-                return Err(Error::Divergence { op: node.name.clone(), nmse: e, threshold });
+                return Err(Error::Divergence {
+                    op: node.name.clone(),
+                    nmse: e,
+                    threshold,
+                });
             }
             report.push((node.name.clone(), e));
         }
@@ -369,12 +462,19 @@ impl Executable for GpuExecutable {
         self.gpu.check_alive()?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
+        let mut encoder =
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
         self.record_prologue(inputs, &mut encoder);
         self.record_dispatches(&mut encoder, 0..self.dispatches.len());
         for (k, &o) in self.graph.outputs.iter().enumerate() {
             let (buffer, offset, bytes) = self.tensor_range(o);
-            encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, self.output_offsets[k], bytes);
+            encoder.copy_buffer_to_buffer(
+                buffer,
+                offset,
+                &self.readback,
+                self.output_offsets[k],
+                bytes,
+            );
         }
         let all = self.submit_and_read(encoder, scope, &self.readback)?;
         Ok(self
@@ -386,7 +486,10 @@ impl Executable for GpuExecutable {
                 let start = (self.output_offsets[k] / 4) as usize;
                 let shape = self.graph.shape(o).clone();
                 let n = shape.numel();
-                Tensor { shape, data: all[start..start + n].to_vec() }
+                Tensor {
+                    shape,
+                    data: all[start..start + n].to_vec(),
+                }
             })
             .collect())
     }

@@ -10,6 +10,8 @@ pub use kernels::SHADER_FILES;
 use crate::error::{Error, Result};
 use crate::graph::planner::PlanLimits;
 use crate::graph::Graph;
+use kernels::Kernel;
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 /// Environment variable that overrides adapter selection: a case-insensitive substring of the adapter name
@@ -55,7 +57,12 @@ pub fn required_limits(adapter: &str, offered: &wgpu::Limits) -> Result<wgpu::Li
     for (name, needed) in REQUIRED {
         let available = limit_value(offered, name);
         if available < needed {
-            return Err(Error::AdapterLimit { adapter: adapter.to_string(), limit: name, needed, available });
+            return Err(Error::AdapterLimit {
+                adapter: adapter.to_string(),
+                limit: name,
+                needed,
+                available,
+            });
         }
     }
     Ok(wgpu::Limits {
@@ -90,7 +97,10 @@ fn instance() -> wgpu::Instance {
 
 /// Every adapter wgpu can see, in the order `Auto` ranks them.
 pub fn adapters() -> Vec<wgpu::AdapterInfo> {
-    ranked_adapters(&instance()).iter().map(|a| a.get_info()).collect()
+    ranked_adapters(&instance())
+        .iter()
+        .map(|a| a.get_info())
+        .collect()
 }
 
 fn ranked_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
@@ -109,15 +119,20 @@ pub struct Gpu {
     pub(crate) queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
     limits: wgpu::Limits,
+    features: wgpu::Features,
     /// Set by the device-lost callback or an uncaptured error; every later call reports it.
     pub(crate) failure: Arc<Mutex<Option<String>>>,
+    /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once.
+    pipelines: Arc<Mutex<HashMap<Kernel, wgpu::ComputePipeline>>>,
 }
 
 impl Gpu {
     /// Picks an adapter (`Auto` honours `IMITDIFF_ADAPTER`) and opens a device with the limits the kernels need.
     pub fn new(choice: AdapterChoice) -> Result<Gpu> {
         let choice = match (choice, std::env::var(ADAPTER_ENV)) {
-            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => AdapterChoice::Named(v.trim().to_string()),
+            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => {
+                AdapterChoice::Named(v.trim().to_string())
+            }
             (c, _) => c,
         };
         let instance = instance();
@@ -131,7 +146,9 @@ impl Gpu {
                 ranked
                     .into_iter()
                     .enumerate()
-                    .find(|(i, a)| Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower))
+                    .find(|(i, a)| {
+                        Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower)
+                    })
                     .map(|(_, a)| a)
             }
         };
@@ -157,7 +174,8 @@ impl Gpu {
         let failure = Arc::new(Mutex::new(None));
         let f = failure.clone();
         device.set_device_lost_callback(move |reason, msg| {
-            *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("device lost ({reason:?}): {msg}"));
+            *f.lock().unwrap_or_else(|p| p.into_inner()) =
+                Some(format!("device lost ({reason:?}): {msg}"));
         });
         // wgpu's default handler panics; errors are caught by error scopes instead, and anything that escapes
         // them is recorded here.
@@ -165,34 +183,97 @@ impl Gpu {
         device.on_uncaptured_error(Arc::new(move |e| {
             *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("uncaptured error: {e}"));
         }));
-        Ok(Gpu { device, queue, info, limits, failure })
+        let features = adapter.features();
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            failure,
+            pipelines: Default::default(),
+        })
     }
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
         &self.info
     }
 
+    /// The limits requested for (and granted to) the device.
     pub fn limits(&self) -> &wgpu::Limits {
         &self.limits
     }
 
+    /// What the adapter offers; the runtime requires none of these (f16 and subgroups are later, optional tiers).
+    pub fn adapter_features(&self) -> wgpu::Features {
+        self.features
+    }
+
     /// One line naming the adapter, for logs and test output.
     pub fn describe(&self) -> String {
-        format!("{} ({:?}, {:?}, driver {} {})", self.info.name, self.info.backend, self.info.device_type, self.info.driver, self.info.driver_info)
+        format!(
+            "{} ({:?}, {:?}, driver {} {})",
+            self.info.name,
+            self.info.backend,
+            self.info.device_type,
+            self.info.driver,
+            self.info.driver_info
+        )
     }
 
     pub fn plan_limits(&self) -> PlanLimits {
         PlanLimits {
-            max_binding_bytes: self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size),
+            max_binding_bytes: self
+                .limits
+                .max_storage_buffer_binding_size
+                .min(self.limits.max_buffer_size),
             offset_alignment: self.limits.min_storage_buffer_offset_alignment as u64,
         }
     }
 
     pub(crate) fn check_alive(&self) -> Result<()> {
         match &*self.failure.lock().unwrap_or_else(|p| p.into_inner()) {
-            Some(msg) => Err(Error::Device(format!("{}: {msg}; load the graph again", self.info.name))),
+            Some(msg) => Err(Error::Device(format!(
+                "{}: {msg}; load the graph again",
+                self.info.name
+            ))),
             None => Ok(()),
         }
+    }
+
+    /// The pipeline of a kernel, compiled on first use (common.wgsl prepended to its file).
+    pub(crate) fn pipeline(&self, kernel: Kernel) -> wgpu::ComputePipeline {
+        let mut cache = self.pipelines.lock().unwrap_or_else(|p| p.into_inner());
+        cache
+            .entry(kernel)
+            .or_insert_with(|| {
+                let module = self
+                    .device
+                    .create_shader_module(wgpu::ShaderModuleDescriptor {
+                        label: Some(kernel.file),
+                        source: wgpu::ShaderSource::Wgsl(
+                            kernels::shader_source(kernel.file).into(),
+                        ),
+                    });
+                self.device
+                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some(kernel.entry),
+                        layout: None,
+                        module: &module,
+                        entry_point: Some(kernel.entry),
+                        compilation_options: Default::default(),
+                        cache: None,
+                    })
+            })
+            .clone()
+    }
+
+    /// Number of pipelines compiled on this device so far.
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .len()
     }
 
     /// Plans the graph for this device, uploads its weights and builds every pipeline and bind group.

@@ -1,0 +1,123 @@
+//! The `imitdiff` command line. For now: `info` (adapters, the chosen one, its limits and features) and
+//! `selftest` (a small graph on the CPU and the chosen GPU, compared op by op).
+
+use imitdiff::backend::gpu::{adapters, AdapterChoice, ADAPTER_ENV};
+use imitdiff::graph::{Activation, Graph};
+use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
+use std::process::ExitCode;
+
+const USAGE: &str = "usage: imitdiff <command>
+
+commands:
+  info       list the GPU adapters, the one the runtime picks, and its limits
+  selftest   run a small graph on the CPU and the GPU and compare every op (debug mode)
+
+environment:
+  IMITDIFF_ADAPTER   adapter to use: a substring of its name (e.g. llvmpipe, nvidia) or its index in `info`";
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.first().map(String::as_str) {
+        Some("info") => info(),
+        Some("selftest") => selftest(),
+        Some("-h" | "--help" | "help") => {
+            println!("{USAGE}");
+            Ok(())
+        }
+        _ => {
+            eprintln!("{USAGE}");
+            return ExitCode::from(2);
+        }
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn info() -> imitdiff::Result<()> {
+    let all = adapters();
+    println!("adapters ({}):", all.len());
+    for (i, a) in all.iter().enumerate() {
+        println!(
+            "  [{i}] {} ({:?}, {:?}, driver {} {})",
+            a.name, a.backend, a.device_type, a.driver, a.driver_info
+        );
+    }
+    if let Ok(v) = std::env::var(ADAPTER_ENV) {
+        println!("{ADAPTER_ENV}={v}");
+    }
+    match Gpu::new(AdapterChoice::Auto) {
+        Ok(gpu) => {
+            println!("chosen: {}", gpu.describe());
+            let l = gpu.limits();
+            println!("limits requested:");
+            println!(
+                "  max_storage_buffer_binding_size     {}",
+                l.max_storage_buffer_binding_size
+            );
+            println!(
+                "  max_buffer_size                     {}",
+                l.max_buffer_size
+            );
+            println!(
+                "  max_storage_buffers_per_shader_stage {}",
+                l.max_storage_buffers_per_shader_stage
+            );
+            println!(
+                "  max_compute_workgroup_storage_size  {}",
+                l.max_compute_workgroup_storage_size
+            );
+            println!(
+                "  max_compute_invocations_per_workgroup {}",
+                l.max_compute_invocations_per_workgroup
+            );
+            println!(
+                "  min_storage_buffer_offset_alignment {}",
+                l.min_storage_buffer_offset_alignment
+            );
+            println!("adapter features: {:?}", gpu.adapter_features());
+        }
+        Err(e) => println!("chosen: none ({e}); the CPU backend will be used"),
+    }
+    println!("cpu backend: {} threads", rayon::current_num_threads());
+    Ok(())
+}
+
+fn selftest() -> imitdiff::Result<()> {
+    let mut rng = Rng::new(0);
+    let mut g = Graph::new();
+    g.set_scope("selftest");
+    let x = g.input("x", [2, 3, 32, 32])?;
+    let w = g.weight("patch.weight", Tensor::randn([48, 3, 8, 8], 0.1, &mut rng))?;
+    let p = g.conv2d(x, w, None, [8, 8], [0, 0], 1)?;
+    let t = g.reshape(p, [2, 48, 16])?;
+    let t = g.permute(t, &[0, 2, 1])?;
+    let t = g.layer_norm(t, None, None, 1e-5)?;
+    let fc = g.weight("fc.weight", Tensor::randn([96, 48], 0.1, &mut rng))?;
+    let h = g.linear(t, fc, None, Some(Activation::GeluErf))?;
+    let q = g.slice(h, 2, 0, 48)?;
+    let a = g.attention(q, t, t, None, 4, 0.25)?;
+    let y = g.add(a, t)?;
+    g.output(y);
+    let input = Tensor::randn([2, 3, 32, 32], 1.0, &mut rng);
+    let cpu = CpuExecutable::new(g.clone())?.run(std::slice::from_ref(&input))?;
+    println!("cpu: ok ({} outputs)", cpu.len());
+    let gpu = Gpu::new(AdapterChoice::Auto)?;
+    println!("gpu: {}", gpu.describe());
+    let mut exe = gpu.load(
+        g,
+        GpuOptions {
+            poison: true,
+            ..Default::default()
+        },
+    )?;
+    for (op, nmse) in exe.run_debug(&[input], 1e-6)? {
+        println!("  {op:<32} nmse {nmse:.2e}");
+    }
+    println!("selftest passed");
+    Ok(())
+}
