@@ -32,25 +32,13 @@ fn randn(dims: &[usize], rng: &mut Rng) -> Tensor {
 
 /// Benchmarks a one-op graph on the GPU: `build` gets the graph and returns the output; inputs are the tensors
 /// declared with `g.input` in order.
-fn bench_gpu(
-    c: &mut Criterion,
-    gpu: &Option<Gpu>,
-    group: &str,
-    id: &str,
-    flops: u64,
-    g: Graph,
-    inputs: Vec<Tensor>,
-) {
+fn bench_gpu(c: &mut Criterion, gpu: &Option<Gpu>, group: &str, id: &str, flops: u64, g: Graph, inputs: Vec<Tensor>) {
     let Some(gpu) = gpu else { return };
     let mut exe = gpu.load(g, GpuOptions::default()).expect("load");
     let mut grp = c.benchmark_group(format!("gpu/{group}"));
-    grp.sample_size(10)
-        .measurement_time(Duration::from_secs(5))
-        .warm_up_time(Duration::from_secs(1));
+    grp.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
     grp.throughput(Throughput::Elements(flops));
-    grp.bench_function(BenchmarkId::from_parameter(id), |b| {
-        b.iter(|| exe.run(&inputs).unwrap())
-    });
+    grp.bench_function(BenchmarkId::from_parameter(id), |b| b.iter(|| exe.run(&inputs).unwrap()));
     grp.finish();
 }
 
@@ -60,10 +48,7 @@ fn one_op(
 ) -> (Graph, Vec<Tensor>) {
     let mut rng = Rng::new(1);
     let mut g = Graph::new();
-    let ids: Vec<TensorId> = inputs
-        .iter()
-        .map(|(n, d)| g.input(n, *d).unwrap())
-        .collect();
+    let ids: Vec<TensorId> = inputs.iter().map(|(n, d)| g.input(n, *d).unwrap()).collect();
     let out = build(&mut g, &ids);
     g.output(out);
     (g, inputs.iter().map(|(_, d)| randn(d, &mut rng)).collect())
@@ -85,38 +70,19 @@ fn benches(c: &mut Criterion) {
             bch.iter(|| matmul::matmul(&a.data, &b.data, 1, m, k, n, false, false, &mut out))
         });
         grp.finish();
-        let (g, inputs) = one_op(&[("a", &[m, k]), ("b", &[k, n])], |g, i| {
-            g.matmul(i[0], i[1], false).unwrap()
-        });
+        let (g, inputs) = one_op(&[("a", &[m, k]), ("b", &[k, n])], |g, i| g.matmul(i[0], i[1], false).unwrap());
         bench_gpu(c, &gpu, "matmul", &id, flops, g, inputs);
     }
 
     // Convolutions of the perception stack: ConvNeXt depthwise 7x7, an FPN 3x3, the ViT patchify.
     let convs: [(&str, [usize; 4], [usize; 4], usize, usize, usize); 3] = [
-        (
-            "depthwise7x7_128x56x56",
-            [1, 128, 56, 56],
-            [128, 1, 7, 7],
-            1,
-            3,
-            128,
-        ),
+        ("depthwise7x7_128x56x56", [1, 128, 56, 56], [128, 1, 7, 7], 1, 3, 128),
         ("3x3_64to64_56x56", [1, 64, 56, 56], [64, 64, 3, 3], 1, 1, 1),
-        (
-            "patchify16_3x224x224",
-            [1, 3, 224, 224],
-            [768, 3, 16, 16],
-            16,
-            0,
-            1,
-        ),
+        ("patchify16_3x224x224", [1, 3, 224, 224], [768, 3, 16, 16], 16, 0, 1),
     ];
     for (name, xs, ws, s, p, groups) in convs {
         let (x, w) = (randn(&xs, &mut rng), randn(&ws, &mut rng));
-        let (ho, wo) = (
-            (xs[2] + 2 * p - ws[2]) / s + 1,
-            (xs[3] + 2 * p - ws[3]) / s + 1,
-        );
+        let (ho, wo) = ((xs[2] + 2 * p - ws[2]) / s + 1, (xs[3] + 2 * p - ws[3]) / s + 1);
         let shape = conv::ConvShape {
             n: xs[0],
             c: xs[1],
@@ -139,27 +105,15 @@ fn benches(c: &mut Criterion) {
             b.iter(|| conv::conv2d(&x.data, &w.data, None, &shape, &mut out))
         });
         grp.finish();
-        let (g, inputs) = one_op(&[("x", &xs), ("w", &ws)], |g, i| {
-            g.conv2d(i[0], i[1], None, [s, s], [p, p], groups).unwrap()
-        });
+        let (g, inputs) =
+            one_op(&[("x", &xs), ("w", &ws)], |g, i| g.conv2d(i[0], i[1], None, [s, s], [p, p], groups).unwrap());
         bench_gpu(c, &gpu, "conv2d", name, flops, g, inputs);
     }
 
     // Attention: ViT-B self-attention (197 tokens, 12 heads of 64), and a decoder cross-attention over memory.
     for &(lq, lk, d, heads) in &[(197usize, 197usize, 768usize, 12usize), (16, 394, 512, 8)] {
-        let (q, k, v) = (
-            randn(&[1, lq, d], &mut rng),
-            randn(&[1, lk, d], &mut rng),
-            randn(&[1, lk, d], &mut rng),
-        );
-        let shape = attention::AttentionShape {
-            lq,
-            lk,
-            d,
-            heads,
-            scale: 0.125,
-            mask_batch_stride: 0,
-        };
+        let (q, k, v) = (randn(&[1, lq, d], &mut rng), randn(&[1, lk, d], &mut rng), randn(&[1, lk, d], &mut rng));
+        let shape = attention::AttentionShape { lq, lk, d, heads, scale: 0.125, mask_batch_stride: 0 };
         let mut out = vec![0.0; lq * d];
         let flops = 4 * (lq * lk * d) as u64;
         let id = format!("q{lq}_k{lk}_d{d}_h{heads}");
@@ -169,10 +123,9 @@ fn benches(c: &mut Criterion) {
             b.iter(|| attention::attention(&q.data, &k.data, &v.data, None, &shape, &mut out))
         });
         grp.finish();
-        let (g, inputs) = one_op(
-            &[("q", &[1, lq, d]), ("k", &[1, lk, d]), ("v", &[1, lk, d])],
-            |g, i| g.attention(i[0], i[1], i[2], None, heads, 0.125).unwrap(),
-        );
+        let (g, inputs) = one_op(&[("q", &[1, lq, d]), ("k", &[1, lk, d]), ("v", &[1, lk, d])], |g, i| {
+            g.attention(i[0], i[1], i[2], None, heads, 0.125).unwrap()
+        });
         bench_gpu(c, &gpu, "attention", &id, flops, g, inputs);
     }
 
@@ -187,13 +140,10 @@ fn benches(c: &mut Criterion) {
     });
     grp.finish();
     if let Some(gpu) = &gpu {
-        let (g, inputs) = one_op(&[("x", &[rows, n])], |g, i| {
-            g.layer_norm(i[0], None, None, 1e-5).unwrap()
-        });
+        let (g, inputs) = one_op(&[("x", &[rows, n])], |g, i| g.layer_norm(i[0], None, None, 1e-5).unwrap());
         let mut exe = gpu.load(g, GpuOptions::default()).unwrap();
         let mut grp = c.benchmark_group("gpu/layer_norm");
-        grp.sample_size(10)
-            .throughput(Throughput::Bytes(2 * 4 * (rows * n) as u64));
+        grp.sample_size(10).throughput(Throughput::Bytes(2 * 4 * (rows * n) as u64));
         grp.bench_function(BenchmarkId::from_parameter(format!("{rows}x{n}")), |b| {
             b.iter(|| exe.run(&inputs).unwrap())
         });

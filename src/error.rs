@@ -14,12 +14,7 @@ pub enum Error {
     /// No adapter matched the request.
     NoAdapter(String),
     /// The adapter offers less of a limit than the runtime needs.
-    AdapterLimit {
-        adapter: String,
-        limit: &'static str,
-        needed: u64,
-        available: u64,
-    },
+    AdapterLimit { adapter: String, limit: &'static str, needed: u64, available: u64 },
     /// The adapter lacks a feature the runtime needs.
     AdapterFeature { adapter: String, feature: String },
     /// The device failed or was lost; the executable must be loaded again.
@@ -27,11 +22,7 @@ pub enum Error {
     /// A run was given inputs that do not match the graph's declared inputs.
     Input { name: String, msg: String },
     /// Debug mode: the first op whose GPU output departs from the CPU reference.
-    Divergence {
-        op: String,
-        nmse: f64,
-        threshold: f64,
-    },
+    Divergence { op: String, nmse: f64, threshold: f64 },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -64,15 +55,9 @@ impl std::error::Error for Error {}
 
 /// Shorthand used by the graph builder.
 pub(crate) fn shape_err<T>(op: &str, msg: impl Into<String>) -> Result<T> {
-    Err(Error::Shape {
-        op: op.to_string(),
-        msg: msg.into(),
-    })
+    Err(Error::Shape { op: op.to_string(), msg: msg.into() })
 }
 
 pub(crate) fn unsupported<T>(op: &str, msg: impl Into<String>) -> Result<T> {
-    Err(Error::Unsupported {
-        op: op.to_string(),
-        msg: msg.into(),
-    })
+    Err(Error::Unsupported { op: op.to_string(), msg: msg.into() })
 }

@@ -42,10 +42,7 @@ fn info() -> imitdiff::Result<()> {
     let all = adapters();
     println!("adapters ({}):", all.len());
     for (i, a) in all.iter().enumerate() {
-        println!(
-            "  [{i}] {} ({:?}, {:?}, driver {} {})",
-            a.name, a.backend, a.device_type, a.driver, a.driver_info
-        );
+        println!("  [{i}] {} ({:?}, {:?}, driver {} {})", a.name, a.backend, a.device_type, a.driver, a.driver_info);
     }
     if let Ok(v) = std::env::var(ADAPTER_ENV) {
         println!("{ADAPTER_ENV}={v}");
@@ -55,30 +52,12 @@ fn info() -> imitdiff::Result<()> {
             println!("chosen: {}", gpu.describe());
             let l = gpu.limits();
             println!("limits requested:");
-            println!(
-                "  max_storage_buffer_binding_size     {}",
-                l.max_storage_buffer_binding_size
-            );
-            println!(
-                "  max_buffer_size                     {}",
-                l.max_buffer_size
-            );
-            println!(
-                "  max_storage_buffers_per_shader_stage {}",
-                l.max_storage_buffers_per_shader_stage
-            );
-            println!(
-                "  max_compute_workgroup_storage_size  {}",
-                l.max_compute_workgroup_storage_size
-            );
-            println!(
-                "  max_compute_invocations_per_workgroup {}",
-                l.max_compute_invocations_per_workgroup
-            );
-            println!(
-                "  min_storage_buffer_offset_alignment {}",
-                l.min_storage_buffer_offset_alignment
-            );
+            println!("  max_storage_buffer_binding_size     {}", l.max_storage_buffer_binding_size);
+            println!("  max_buffer_size                     {}", l.max_buffer_size);
+            println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
+            println!("  max_compute_workgroup_storage_size  {}", l.max_compute_workgroup_storage_size);
+            println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+            println!("  min_storage_buffer_offset_alignment {}", l.min_storage_buffer_offset_alignment);
             println!("adapter features: {:?}", gpu.adapter_features());
         }
         Err(e) => println!("chosen: none ({e}); the CPU backend will be used"),
@@ -108,13 +87,7 @@ fn selftest() -> imitdiff::Result<()> {
     println!("cpu: ok ({} outputs)", cpu.len());
     let gpu = Gpu::new(AdapterChoice::Auto)?;
     println!("gpu: {}", gpu.describe());
-    let mut exe = gpu.load(
-        g,
-        GpuOptions {
-            poison: true,
-            ..Default::default()
-        },
-    )?;
+    let mut exe = gpu.load(g, GpuOptions { poison: true, ..Default::default() })?;
     for (op, nmse) in exe.run_debug(&[input], 1e-6)? {
         println!("  {op:<32} nmse {nmse:.2e}");
     }

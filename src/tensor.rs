@@ -85,11 +85,7 @@ impl Tensor {
         if shape.numel() != data.len() {
             return Err(Error::Input {
                 name: "tensor".into(),
-                msg: format!(
-                    "shape {shape} holds {} elements but {} were given",
-                    shape.numel(),
-                    data.len()
-                ),
+                msg: format!("shape {shape} holds {} elements but {} were given", shape.numel(), data.len()),
             });
         }
         Ok(Tensor { shape, data })
@@ -97,10 +93,7 @@ impl Tensor {
     pub fn zeros(shape: impl Into<Shape>) -> Self {
         let shape = shape.into();
         let n = shape.numel();
-        Tensor {
-            shape,
-            data: vec![0.0; n],
-        }
+        Tensor { shape, data: vec![0.0; n] }
     }
     /// Standard-normal entries times `std`, from a seeded generator.
     pub fn randn(shape: impl Into<Shape>, std: f32, rng: &mut Rng) -> Self {
@@ -111,9 +104,7 @@ impl Tensor {
     /// Uniform entries in [lo, hi), from a seeded generator.
     pub fn uniform(shape: impl Into<Shape>, lo: f32, hi: f32, rng: &mut Rng) -> Self {
         let shape = shape.into();
-        let data = (0..shape.numel())
-            .map(|_| lo + (hi - lo) * rng.uniform())
-            .collect();
+        let data = (0..shape.numel()).map(|_| lo + (hi - lo) * rng.uniform()).collect();
         Tensor { shape, data }
     }
 }
@@ -128,10 +119,7 @@ pub struct Rng {
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Rng {
-            state: seed,
-            spare: None,
-        }
+        Rng { state: seed, spare: None }
     }
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);

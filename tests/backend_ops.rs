@@ -27,19 +27,10 @@ fn case(name: &str, threshold: f64, build: impl FnOnce(&mut Builder) -> Result<T
     for b in name.bytes() {
         seed = seed.wrapping_mul(31).wrapping_add(b as u64);
     }
-    let mut b = Builder {
-        g: Graph::new(),
-        rng: Rng::new(seed),
-        inputs: Vec::new(),
-    };
+    let mut b = Builder { g: Graph::new(), rng: Rng::new(seed), inputs: Vec::new() };
     let out = build(&mut b).unwrap_or_else(|e| panic!("{name}: building failed: {e}"));
     b.g.output(out);
-    Case {
-        name: name.to_string(),
-        threshold,
-        graph: b.g,
-        inputs: b.inputs,
-    }
+    Case { name: name.to_string(), threshold, graph: b.g, inputs: b.inputs }
 }
 
 struct Builder {
@@ -51,10 +42,7 @@ struct Builder {
 impl Builder {
     fn input(&mut self, dims: &[usize], std: f32) -> TensorId {
         let t = Tensor::randn(dims, std, &mut self.rng);
-        let id = self
-            .g
-            .input(&format!("in{}", self.inputs.len()), dims)
-            .unwrap();
+        let id = self.g.input(&format!("in{}", self.inputs.len()), dims).unwrap();
         self.inputs.push(t);
         id
     }
@@ -72,27 +60,15 @@ fn check(cases: Vec<Case>) {
         let mut cpu = CpuExecutable::new(c.graph.clone()).unwrap();
         let want = cpu.run(&c.inputs).unwrap();
         for w in &want {
-            assert!(
-                w.data.iter().all(|v| v.is_finite()),
-                "{}: the CPU reference has non-finite values",
-                c.name
-            );
+            assert!(w.data.iter().all(|v| v.is_finite()), "{}: the CPU reference has non-finite values", c.name);
         }
         let Some(gpu) = gpu else { continue };
         let mut exe = gpu
-            .load(
-                c.graph.clone(),
-                GpuOptions {
-                    poison: true,
-                    ..Default::default()
-                },
-            )
+            .load(c.graph.clone(), GpuOptions { poison: true, ..Default::default() })
             .unwrap_or_else(|e| panic!("{}: {e}", c.name));
         // Twice: the second run must not depend on what the first left behind.
         for run in 0..2 {
-            let got = exe
-                .run(&c.inputs)
-                .unwrap_or_else(|e| panic!("{}: {e}", c.name));
+            let got = exe.run(&c.inputs).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             for (g, w) in got.iter().zip(&want) {
                 let e = nmse(&g.data, &w.data);
                 let nonfinite = g.data.iter().filter(|v| !v.is_finite()).count();
@@ -111,11 +87,7 @@ fn check(cases: Vec<Case>) {
             }
         }
     }
-    assert!(
-        failures.is_empty(),
-        "GPU departs from CPU:\n{}",
-        failures.join("\n")
-    );
+    assert!(failures.is_empty(), "GPU departs from CPU:\n{}", failures.join("\n"));
 }
 
 #[test]
@@ -127,42 +99,26 @@ fn matmul_family() {
         (45, Some(Activation::GeluErf)),
         (128, Some(Activation::GeluTanh)),
     ] {
-        cases.push(case(
-            &format!("linear x[3,37,{k}] w[67,{k}] act {act:?}"),
-            TRANSCENDENTAL,
-            |b| {
-                let x = b.input(&[3, 37, k], 1.0);
-                let w = b.weight(&[67, k], 0.2);
-                let bias = b.weight(&[67], 0.5);
-                b.g.linear(x, w, Some(bias), act)
-            },
-        ));
+        cases.push(case(&format!("linear x[3,37,{k}] w[67,{k}] act {act:?}"), TRANSCENDENTAL, |b| {
+            let x = b.input(&[3, 37, k], 1.0);
+            let w = b.weight(&[67, k], 0.2);
+            let bias = b.weight(&[67], 0.5);
+            b.g.linear(x, w, Some(bias), act)
+        }));
     }
     cases.push(case("linear no bias x[1,7] w[130,7]", ARITH, |b| {
         let x = b.input(&[1, 7], 1.0);
         let w = b.weight(&[130, 7], 1.0);
         b.g.linear(x, w, None, None)
     }));
-    for (m, k, n, trans) in [
-        (70, 33, 29, false),
-        (70, 33, 29, true),
-        (65, 36, 20, false),
-        (17, 36, 130, true),
-        (1, 1, 1, false),
-    ] {
-        cases.push(case(
-            &format!("matmul [2,3,{m},{k}] x {n} trans_b {trans}"),
-            ARITH,
-            |b| {
-                let a = b.input(&[2, 3, m, k], 1.0);
-                let bb = if trans {
-                    b.input(&[2, 3, n, k], 1.0)
-                } else {
-                    b.input(&[2, 3, k, n], 1.0)
-                };
-                b.g.matmul(a, bb, trans)
-            },
-        ));
+    for (m, k, n, trans) in
+        [(70, 33, 29, false), (70, 33, 29, true), (65, 36, 20, false), (17, 36, 130, true), (1, 1, 1, false)]
+    {
+        cases.push(case(&format!("matmul [2,3,{m},{k}] x {n} trans_b {trans}"), ARITH, |b| {
+            let a = b.input(&[2, 3, m, k], 1.0);
+            let bb = if trans { b.input(&[2, 3, n, k], 1.0) } else { b.input(&[2, 3, k, n], 1.0) };
+            b.g.matmul(a, bb, trans)
+        }));
     }
     cases.push(case("matmul shared b [4,50,36] x [36,44]", ARITH, |b| {
         let a = b.input(&[4, 50, 36], 1.0);
@@ -176,55 +132,15 @@ fn matmul_family() {
 fn conv_family() {
     // (name, x, w, stride, padding, groups, bias)
     let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 9] = [
-        (
-            "patchify 16x16/16",
-            [2, 3, 48, 40],
-            [16, 3, 16, 16],
-            16,
-            0,
-            1,
-            false,
-        ),
+        ("patchify 16x16/16", [2, 3, 48, 40], [16, 3, 16, 16], 16, 0, 1, false),
         ("stem 4x4/4", [1, 3, 36, 28], [12, 3, 4, 4], 4, 0, 1, true),
-        (
-            "downsample 2x2/2 odd",
-            [2, 12, 9, 9],
-            [20, 12, 2, 2],
-            2,
-            0,
-            1,
-            true,
-        ),
-        (
-            "depthwise 7x7",
-            [2, 10, 13, 11],
-            [10, 1, 7, 7],
-            1,
-            3,
-            10,
-            true,
-        ),
-        (
-            "1x1 (matmul path)",
-            [2, 13, 9, 7],
-            [17, 13, 1, 1],
-            1,
-            0,
-            1,
-            true,
-        ),
+        ("downsample 2x2/2 odd", [2, 12, 9, 9], [20, 12, 2, 2], 2, 0, 1, true),
+        ("depthwise 7x7", [2, 10, 13, 11], [10, 1, 7, 7], 1, 3, 10, true),
+        ("1x1 (matmul path)", [2, 13, 9, 7], [17, 13, 1, 1], 1, 0, 1, true),
         ("1x1 vec4", [1, 16, 8, 8], [12, 16, 1, 1], 1, 0, 1, false),
         ("3x3 pad 1", [1, 6, 10, 12], [5, 6, 3, 3], 1, 1, 1, true),
         ("grouped 3x3", [1, 8, 7, 7], [6, 4, 3, 3], 1, 1, 2, true),
-        (
-            "3x3 stride 2 pad 1",
-            [2, 5, 11, 10],
-            [7, 5, 3, 3],
-            2,
-            1,
-            1,
-            false,
-        ),
+        ("3x3 stride 2 pad 1", [2, 5, 11, 10], [7, 5, 3, 3], 2, 1, 1, false),
     ];
     let cases = shapes
         .iter()
@@ -291,40 +207,17 @@ fn norm_and_elementwise_family() {
             b.g.mean(x, 0)
         }),
     ];
-    for act in [
-        Activation::GeluErf,
-        Activation::GeluTanh,
-        Activation::QuickGelu,
-        Activation::Silu,
-        Activation::Mish,
-    ] {
-        cases.push(case(
-            &format!("unary {act:?} [3,1000] std 8"),
-            TRANSCENDENTAL,
-            |b| {
-                let x = b.input(&[3, 1000], 8.0);
-                b.g.unary(x, act)
-            },
-        ));
+    for act in [Activation::GeluErf, Activation::GeluTanh, Activation::QuickGelu, Activation::Silu, Activation::Mish] {
+        cases.push(case(&format!("unary {act:?} [3,1000] std 8"), TRANSCENDENTAL, |b| {
+            let x = b.input(&[3, 1000], 8.0);
+            b.g.unary(x, act)
+        }));
     }
     for (cos_first, shift, scale) in [(true, 0, 1.0), (false, 1, 250.0)] {
-        cases.push(case(
-            &format!("sinusoidal dim 64 cos_first {cos_first} shift {shift}"),
-            TRANSCENDENTAL,
-            |b| {
-                let t = b.input(&[5], 1.0);
-                b.g.sinusoidal(
-                    t,
-                    Sinusoidal {
-                        dim: 64,
-                        max_period: 10000.0,
-                        cos_first,
-                        denominator_shift: shift,
-                        scale,
-                    },
-                )
-            },
-        ));
+        cases.push(case(&format!("sinusoidal dim 64 cos_first {cos_first} shift {shift}"), TRANSCENDENTAL, |b| {
+            let t = b.input(&[5], 1.0);
+            b.g.sinusoidal(t, Sinusoidal { dim: 64, max_period: 10000.0, cos_first, denominator_shift: shift, scale })
+        }));
     }
     check(cases);
 }
@@ -333,66 +226,34 @@ fn norm_and_elementwise_family() {
 fn attention_family() {
     let mut cases = vec![
         case("self attention [2,37,48] 3 heads", TRANSCENDENTAL, |b| {
-            let (q, k, v) = (
-                b.input(&[2, 37, 48], 1.0),
-                b.input(&[2, 37, 48], 1.0),
-                b.input(&[2, 37, 48], 1.0),
-            );
+            let (q, k, v) = (b.input(&[2, 37, 48], 1.0), b.input(&[2, 37, 48], 1.0), b.input(&[2, 37, 48], 1.0));
             b.g.attention(q, k, v, None, 3, 0.25)
         }),
-        case(
-            "cross attention [2,19,64] over 70 keys, shared mask",
-            TRANSCENDENTAL,
-            |b| {
-                let (q, k, v) = (
-                    b.input(&[2, 19, 64], 1.0),
-                    b.input(&[2, 70, 64], 1.0),
-                    b.input(&[2, 70, 64], 1.0),
-                );
-                let mut m = Tensor::randn([19, 70], 1.0, &mut b.rng);
-                // A causal-style band of -inf, and one fully masked row.
-                for i in 0..19 {
-                    for j in 0..70 {
-                        if j > i + 40 || i == 5 {
-                            m.data[i * 70 + j] = f32::NEG_INFINITY;
-                        }
+        case("cross attention [2,19,64] over 70 keys, shared mask", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[2, 19, 64], 1.0), b.input(&[2, 70, 64], 1.0), b.input(&[2, 70, 64], 1.0));
+            let mut m = Tensor::randn([19, 70], 1.0, &mut b.rng);
+            // A causal-style band of -inf, and one fully masked row.
+            for i in 0..19 {
+                for j in 0..70 {
+                    if j > i + 40 || i == 5 {
+                        m.data[i * 70 + j] = f32::NEG_INFINITY;
                     }
                 }
-                let mask = b.g.weight("mask", m)?;
-                b.g.attention(q, k, v, Some(mask), 2, 1.0 / 32f32.sqrt())
-            },
-        ),
-        case(
-            "cross attention batched mask [2,5,16] x 3 keys",
-            TRANSCENDENTAL,
-            |b| {
-                let (q, k, v) = (
-                    b.input(&[2, 5, 16], 1.0),
-                    b.input(&[2, 3, 16], 1.0),
-                    b.input(&[2, 3, 16], 1.0),
-                );
-                let mask = b.input(&[2, 5, 3], 1.0);
-                b.g.attention(q, k, v, Some(mask), 4, 0.5)
-            },
-        ),
-        case(
-            "attention head_dim 128 [1,20,256] one key",
-            TRANSCENDENTAL,
-            |b| {
-                let (q, k, v) = (
-                    b.input(&[1, 20, 256], 1.0),
-                    b.input(&[1, 1, 256], 1.0),
-                    b.input(&[1, 1, 256], 1.0),
-                );
-                b.g.attention(q, k, v, None, 2, 0.1)
-            },
-        ),
+            }
+            let mask = b.g.weight("mask", m)?;
+            b.g.attention(q, k, v, Some(mask), 2, 1.0 / 32f32.sqrt())
+        }),
+        case("cross attention batched mask [2,5,16] x 3 keys", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[2, 5, 16], 1.0), b.input(&[2, 3, 16], 1.0), b.input(&[2, 3, 16], 1.0));
+            let mask = b.input(&[2, 5, 3], 1.0);
+            b.g.attention(q, k, v, Some(mask), 4, 0.5)
+        }),
+        case("attention head_dim 128 [1,20,256] one key", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[1, 20, 256], 1.0), b.input(&[1, 1, 256], 1.0), b.input(&[1, 1, 256], 1.0));
+            b.g.attention(q, k, v, None, 2, 0.1)
+        }),
         case("attention 130 queries over 17 keys", TRANSCENDENTAL, |b| {
-            let (q, k, v) = (
-                b.input(&[1, 130, 24], 1.0),
-                b.input(&[1, 17, 24], 1.0),
-                b.input(&[1, 17, 24], 1.0),
-            );
+            let (q, k, v) = (b.input(&[1, 130, 24], 1.0), b.input(&[1, 17, 24], 1.0), b.input(&[1, 17, 24], 1.0));
             b.g.attention(q, k, v, None, 1, 0.2)
         }),
     ];
@@ -430,11 +291,7 @@ fn layout_family() {
             b.g.permute(x, &[0, 1, 3, 2, 4, 5])
         }),
         case("concat axis 1 of three", ARITH, |b| {
-            let (x, y, z) = (
-                b.input(&[2, 3, 5], 1.0),
-                b.input(&[2, 4, 5], 1.0),
-                b.input(&[2, 1, 5], 1.0),
-            );
+            let (x, y, z) = (b.input(&[2, 3, 5], 1.0), b.input(&[2, 4, 5], 1.0), b.input(&[2, 1, 5], 1.0));
             b.g.concat(&[x, y, z], 1)
         }),
         case("concat axis 0", ARITH, |b| {
@@ -467,21 +324,8 @@ fn dispatch_beyond_65535_workgroups_folds_into_2d() {
     g.output(y);
     let input = Tensor::uniform([n], 1.0, 2.0, &mut Rng::new(7));
     let Some(gpu) = common::gpu() else { return };
-    let mut exe = gpu
-        .load(
-            g,
-            GpuOptions {
-                poison: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let mut exe = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap();
     let out = exe.run(std::slice::from_ref(&input)).unwrap();
-    let bad = out[0]
-        .data
-        .iter()
-        .zip(&input.data)
-        .filter(|(o, i)| **o != 2.0 * **i)
-        .count();
+    let bad = out[0].data.iter().zip(&input.data).filter(|(o, i)| **o != 2.0 * **i).count();
     assert_eq!(bad, 0, "{bad} of {n} elements wrong");
 }

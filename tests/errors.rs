@@ -30,29 +30,15 @@ fn mismatched_shapes_are_refused_when_the_graph_is_built() {
     shape_error(g.matmul(a, b, false), "matmul", "[5, 2]");
     shape_error(g.add(a, b), "add", "cannot broadcast");
     let img = g.input("img", [1, 6, 8, 8]).unwrap();
-    let cw = g
-        .weight("conv.weight", Tensor::zeros([4, 4, 3, 3]))
-        .unwrap();
-    shape_error(
-        g.conv2d(img, cw, None, [1, 1], [1, 1], 1),
-        "conv2d",
-        "groups 1",
-    );
+    let cw = g.weight("conv.weight", Tensor::zeros([4, 4, 3, 3])).unwrap();
+    shape_error(g.conv2d(img, cw, None, [1, 1], [1, 1], 1), "conv2d", "groups 1");
     let q = g.input("q", [1, 4, 30]).unwrap();
-    shape_error(
-        g.attention(q, q, q, None, 4, 1.0),
-        "attention",
-        "not divisible by 4 heads",
-    );
+    shape_error(g.attention(q, q, q, None, 4, 1.0), "attention", "not divisible by 4 heads");
     shape_error(g.reshape(q, [7, 7]), "reshape", "[7, 7]");
     shape_error(g.slice(q, 2, 10, 40), "slice", "[10, 40)");
     shape_error(g.permute(q, &[0, 0, 1]), "permute", "not a permutation");
     let k = g.input("k", [1, 4, 9, 31]).unwrap();
-    shape_error(
-        g.grouped_attention(q, k, k, 2, 1.0),
-        "grouped_attention",
-        "k and v [B, G, S, D]",
-    );
+    shape_error(g.grouped_attention(q, k, k, 2, 1.0), "grouped_attention", "k and v [B, G, S, D]");
 }
 
 #[test]
@@ -67,14 +53,8 @@ fn unsupported_parameters_are_refused() {
     }
     let img = g.input("img", [1, 3, 8, 8]).unwrap();
     let cw = g.weight("w", Tensor::zeros([4, 3, 3, 3])).unwrap();
-    assert!(matches!(
-        g.conv2d(img, cw, None, [0, 1], [0, 0], 1),
-        Err(Error::Unsupported { .. })
-    ));
-    assert!(matches!(
-        g.input("deep", [1, 1, 1, 1, 1, 1, 2]),
-        Err(Error::Unsupported { .. })
-    ));
+    assert!(matches!(g.conv2d(img, cw, None, [0, 1], [0, 0], 1), Err(Error::Unsupported { .. })));
+    assert!(matches!(g.input("deep", [1, 1, 1, 1, 1, 1, 2]), Err(Error::Unsupported { .. })));
     assert!(matches!(g.input("empty", [3, 0]), Err(Error::Shape { .. })));
 }
 
@@ -83,12 +63,8 @@ fn small_graph() -> (Graph, Tensor) {
     let mut g = Graph::new();
     g.set_scope("block");
     let x = g.input("x", [4, 16]).unwrap();
-    let w = g
-        .weight("fc.weight", Tensor::randn([24, 16], 0.3, &mut rng))
-        .unwrap();
-    let b = g
-        .weight("fc.bias", Tensor::randn([24], 0.3, &mut rng))
-        .unwrap();
+    let w = g.weight("fc.weight", Tensor::randn([24, 16], 0.3, &mut rng)).unwrap();
+    let b = g.weight("fc.bias", Tensor::randn([24], 0.3, &mut rng)).unwrap();
     let h = g.linear(x, w, Some(b), Some(Activation::GeluErf)).unwrap();
     let y = g.layer_norm(h, None, None, 1e-5).unwrap();
     let z = g.scale(y, 3.0).unwrap();
@@ -121,17 +97,9 @@ fn wrong_or_nan_inputs_are_refused_at_run_time() {
 
 #[test]
 fn an_adapter_lacking_a_limit_is_refused_with_the_limit_named() {
-    let weak = imitdiff::wgpu::Limits {
-        max_storage_buffers_per_shader_stage: 4,
-        ..imitdiff::wgpu::Limits::default()
-    };
+    let weak = imitdiff::wgpu::Limits { max_storage_buffers_per_shader_stage: 4, ..imitdiff::wgpu::Limits::default() };
     match required_limits("toy adapter", &weak) {
-        Err(Error::AdapterLimit {
-            adapter,
-            limit,
-            needed,
-            available,
-        }) => {
+        Err(Error::AdapterLimit { adapter, limit, needed, available }) => {
             assert_eq!(
                 (adapter.as_str(), limit, needed, available),
                 ("toy adapter", "max_storage_buffers_per_shader_stage", 5, 4)
@@ -139,16 +107,11 @@ fn an_adapter_lacking_a_limit_is_refused_with_the_limit_named() {
         }
         other => panic!("{other:?}"),
     }
-    let small = imitdiff::wgpu::Limits {
-        max_compute_workgroup_storage_size: 8192,
-        ..imitdiff::wgpu::Limits::default()
-    };
+    let small =
+        imitdiff::wgpu::Limits { max_compute_workgroup_storage_size: 8192, ..imitdiff::wgpu::Limits::default() };
     assert!(matches!(
         required_limits("a", &small),
-        Err(Error::AdapterLimit {
-            limit: "max_compute_workgroup_storage_size",
-            ..
-        })
+        Err(Error::AdapterLimit { limit: "max_compute_workgroup_storage_size", .. })
     ));
     assert!(required_limits("b", &imitdiff::wgpu::Limits::default()).is_ok());
 }
@@ -166,23 +129,11 @@ fn an_adapter_that_does_not_exist_is_a_typed_error() {
 fn debug_mode_names_the_first_op_that_departs_from_the_cpu() {
     let Some(gpu) = common::gpu() else { return };
     let (g, x) = small_graph();
-    let mut exe = gpu
-        .load(
-            g,
-            GpuOptions {
-                poison: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let mut exe = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap();
     let report = exe.run_debug(std::slice::from_ref(&x), 1e-8).unwrap();
     assert_eq!(report.len(), 3, "{report:?}");
     // Corrupt the linear layer's weight on the device only: the linear op must be named, not a later one.
-    exe.set_weight(
-        "fc.weight",
-        &Tensor::randn([24, 16], 0.3, &mut Rng::new(99)),
-    )
-    .unwrap();
+    exe.set_weight("fc.weight", &Tensor::randn([24, 16], 0.3, &mut Rng::new(99))).unwrap();
     match exe.run_debug(&[x], 1e-8) {
         Err(Error::Divergence { op, nmse, .. }) => {
             assert!(op == "block/linear#0" && nmse > 1e-3, "{op} {nmse}")

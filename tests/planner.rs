@@ -24,18 +24,14 @@ fn random_graph(seed: u64) -> (Graph, Vec<Tensor>) {
     }
     let steps = 10 + (rng.next_u64() % 30) as usize;
     for s in 0..steps {
-        let pick = |rng: &mut Rng, live: &Vec<TensorId>| {
-            live[(rng.next_u64() % live.len() as u64) as usize]
-        };
+        let pick = |rng: &mut Rng, live: &Vec<TensorId>| live[(rng.next_u64() % live.len() as u64) as usize];
         let a = pick(&mut rng, &live);
         let cols = g.shape(a).dims()[1];
         let t = match rng.next_u64() % 6 {
             0 => g.scale(a, 0.5).unwrap(),
             1 => {
                 let n = 1 + (rng.next_u64() % 70) as usize;
-                let w = g
-                    .weight(&format!("w{s}"), Tensor::randn([n, cols], 0.3, &mut rng))
-                    .unwrap();
+                let w = g.weight(&format!("w{s}"), Tensor::randn([n, cols], 0.3, &mut rng)).unwrap();
                 g.linear(a, w, None, None).unwrap()
             }
             2 => {
@@ -72,27 +68,12 @@ fn random_graph(seed: u64) -> (Graph, Vec<Tensor>) {
 
 fn check_plan(g: &Graph, limits: PlanLimits) {
     let p = plan(g, limits).unwrap();
-    let placed: Vec<usize> = (0..g.tensors.len())
-        .filter(|&t| p.placement[t].is_some())
-        .collect();
+    let placed: Vec<usize> = (0..g.tensors.len()).filter(|&t| p.placement[t].is_some()).collect();
     for &a in &placed {
         let pa = p.placement[a].unwrap();
-        assert_eq!(
-            pa.offset % limits.offset_alignment,
-            0,
-            "misaligned {}",
-            g.tensors[a].name
-        );
-        assert!(
-            pa.offset + pa.bytes <= p.slab_bytes[pa.slab],
-            "{} overruns its slab",
-            g.tensors[a].name
-        );
-        assert!(
-            pa.offset + pa.bytes <= limits.max_binding_bytes,
-            "{} exceeds the binding limit",
-            g.tensors[a].name
-        );
+        assert_eq!(pa.offset % limits.offset_alignment, 0, "misaligned {}", g.tensors[a].name);
+        assert!(pa.offset + pa.bytes <= p.slab_bytes[pa.slab], "{} overruns its slab", g.tensors[a].name);
+        assert!(pa.offset + pa.bytes <= limits.max_binding_bytes, "{} exceeds the binding limit", g.tensors[a].name);
         let (a0, a1) = p.lifetime[a].unwrap();
         for &b in &placed {
             if a >= b {
@@ -104,9 +85,7 @@ fn check_plan(g: &Graph, limits: PlanLimits) {
             }
             let (b0, b1) = p.lifetime[b].unwrap();
             let live_together = a0 <= b1 && b0 <= a1;
-            let overlap = pa.slab == pb.slab
-                && pa.offset < pb.offset + pb.bytes
-                && pb.offset < pa.offset + pa.bytes;
+            let overlap = pa.slab == pb.slab && pa.offset < pb.offset + pb.bytes && pb.offset < pa.offset + pa.bytes;
             assert!(
                 !(live_together && overlap),
                 "{} and {} are live together and share bytes",
@@ -121,12 +100,7 @@ fn check_plan(g: &Graph, limits: PlanLimits) {
         p.arena_bytes,
         p.total_bytes
     );
-    assert!(
-        p.peak_live_bytes <= p.arena_bytes,
-        "peak {} > arena {}",
-        p.peak_live_bytes,
-        p.arena_bytes
-    );
+    assert!(p.peak_live_bytes <= p.arena_bytes, "peak {} > arena {}", p.peak_live_bytes, p.arena_bytes);
 }
 
 #[test]
@@ -134,32 +108,17 @@ fn random_graphs_never_share_live_bytes() {
     let mut reused = 0;
     for seed in 0..200 {
         let (g, _) = random_graph(seed);
-        check_plan(
-            &g,
-            PlanLimits {
-                max_binding_bytes: 128 << 20,
-                offset_alignment: 256,
-            },
-        );
+        check_plan(&g, PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256 });
         // A limit just above the largest tensor forces several slabs.
         let largest = g.tensors.iter().map(|t| t.shape.bytes()).max().unwrap();
-        check_plan(
-            &g,
-            PlanLimits {
-                max_binding_bytes: largest.max(4096),
-                offset_alignment: 64,
-            },
-        );
+        check_plan(&g, PlanLimits { max_binding_bytes: largest.max(4096), offset_alignment: 64 });
         let p = plan(&g, PlanLimits::default()).unwrap();
         if p.arena_bytes < p.total_bytes {
             reused += 1;
         }
     }
     // The planner is worth having only if it reuses memory on most graphs.
-    assert!(
-        reused > 150,
-        "storage was reused in only {reused} of 200 graphs"
-    );
+    assert!(reused > 150, "storage was reused in only {reused} of 200 graphs");
 }
 
 #[test]
@@ -168,14 +127,7 @@ fn a_tensor_larger_than_the_binding_limit_is_refused_at_plan_time() {
     let x = g.input("x", [64, 64]).unwrap();
     let y = g.scale(x, 2.0).unwrap();
     g.output(y);
-    let err = plan(
-        &g,
-        PlanLimits {
-            max_binding_bytes: 8192,
-            offset_alignment: 256,
-        },
-    )
-    .unwrap_err();
+    let err = plan(&g, PlanLimits { max_binding_bytes: 8192, offset_alignment: 256 }).unwrap_err();
     match err {
         Error::Plan { tensor, msg } => {
             assert_eq!(tensor, "x");
@@ -192,10 +144,7 @@ fn gpu_runs_plans_split_over_several_slabs() {
     for seed in 0..12 {
         let (g, inputs) = random_graph(1000 + seed);
         let want = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
-        let options = GpuOptions {
-            poison: true,
-            max_binding_bytes: Some(16 << 10),
-        };
+        let options = GpuOptions { poison: true, max_binding_bytes: Some(16 << 10) };
         let mut exe = match gpu.load(g, options) {
             Ok(e) => e,
             Err(Error::Plan { .. }) => continue, // a tensor above 16 KiB: refused, as it should be
@@ -204,11 +153,7 @@ fn gpu_runs_plans_split_over_several_slabs() {
         slabs_seen = slabs_seen.max(exe.plan().slab_bytes.len());
         let got = exe.run(&inputs).unwrap();
         for (g, w) in got.iter().zip(&want) {
-            assert!(
-                nmse(&g.data, &w.data) < 1e-9,
-                "seed {seed}: nmse {}",
-                nmse(&g.data, &w.data)
-            );
+            assert!(nmse(&g.data, &w.data) < 1e-9, "seed {seed}: nmse {}", nmse(&g.data, &w.data));
         }
     }
     assert!(slabs_seen > 1, "no graph needed more than one slab");

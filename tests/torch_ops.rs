@@ -15,26 +15,14 @@ struct Fixture {
 
 impl Fixture {
     fn load() -> Fixture {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/fixtures/ops.safetensors"
-        );
-        Fixture {
-            bytes: std::fs::read(path)
-                .expect("tests/fixtures/ops.safetensors (run tools/gen_op_fixtures.py)"),
-        }
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/ops.safetensors");
+        Fixture { bytes: std::fs::read(path).expect("tests/fixtures/ops.safetensors (run tools/gen_op_fixtures.py)") }
     }
     fn get(&self, name: &str) -> Tensor {
         let st = SafeTensors::deserialize(&self.bytes).unwrap();
-        let view = st
-            .tensor(name)
-            .unwrap_or_else(|_| panic!("fixture has no tensor {name}"));
+        let view = st.tensor(name).unwrap_or_else(|_| panic!("fixture has no tensor {name}"));
         assert_eq!(view.dtype(), safetensors::Dtype::F32);
-        let data = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         Tensor::new(view.shape().to_vec(), data).unwrap()
     }
 }
@@ -60,28 +48,12 @@ fn check(
     let cpu = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
     let rel = nmse(&cpu[0].data, &want.data).sqrt();
     println!("{case:<20} cpu rel L2 {rel:.2e}");
-    assert!(
-        rel <= 1e-5,
-        "{case}: CPU relative L2 {rel:.3e} against PyTorch"
-    );
+    assert!(rel <= 1e-5, "{case}: CPU relative L2 {rel:.3e} against PyTorch");
     if let Some(gpu) = common::gpu() {
-        let got = gpu
-            .load(
-                g,
-                GpuOptions {
-                    poison: true,
-                    ..Default::default()
-                },
-            )
-            .unwrap()
-            .run(&inputs)
-            .unwrap();
+        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
         let rel = nmse(&got[0].data, &want.data).sqrt();
         println!("{case:<20} gpu rel L2 {rel:.2e}");
-        assert!(
-            rel <= 1e-4,
-            "{case}: GPU relative L2 {rel:.3e} against PyTorch"
-        );
+        assert!(rel <= 1e-4, "{case}: GPU relative L2 {rel:.3e} against PyTorch");
     }
 }
 
@@ -169,15 +141,6 @@ fn upsampling_and_embedding_match_torch() {
     });
     check(&fx, "sinusoidal_dit", |g, inp| {
         let t = inp(g, "t");
-        g.sinusoidal(
-            t,
-            Sinusoidal {
-                dim: 256,
-                max_period: 10000.0,
-                cos_first: true,
-                denominator_shift: 0,
-                scale: 1.0,
-            },
-        )
+        g.sinusoidal(t, Sinusoidal { dim: 256, max_period: 10000.0, cos_first: true, denominator_shift: 0, scale: 1.0 })
     });
 }

@@ -22,11 +22,7 @@ pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
     if inputs.len() != graph.inputs.len() {
         return Err(Error::Input {
             name: "<inputs>".into(),
-            msg: format!(
-                "the graph takes {} inputs but {} were given",
-                graph.inputs.len(),
-                inputs.len()
-            ),
+            msg: format!("the graph takes {} inputs but {} were given", graph.inputs.len(), inputs.len()),
         });
     }
     for (&id, t) in graph.inputs.iter().zip(inputs) {
@@ -34,19 +30,11 @@ pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
         if t.shape != info.shape || t.data.len() != info.shape.numel() {
             return Err(Error::Input {
                 name: info.name.clone(),
-                msg: format!(
-                    "expected shape {}, got {} with {} values",
-                    info.shape,
-                    t.shape,
-                    t.data.len()
-                ),
+                msg: format!("expected shape {}, got {} with {} values", info.shape, t.shape, t.data.len()),
             });
         }
         if let Some(i) = t.data.iter().position(|v| v.is_nan()) {
-            return Err(Error::Input {
-                name: info.name.clone(),
-                msg: format!("element {i} is {}", t.data[i]),
-            });
+            return Err(Error::Input { name: info.name.clone(), msg: format!("element {i} is {}", t.data[i]) });
         }
     }
     Ok(())

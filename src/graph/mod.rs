@@ -174,16 +174,8 @@ pub fn broadcast_shapes(a: &Shape, b: &Shape) -> Option<Shape> {
     let rank = a.rank().max(b.rank());
     let mut out = vec![0; rank];
     for i in 0..rank {
-        let da = if i + a.rank() >= rank {
-            a.dims()[i + a.rank() - rank]
-        } else {
-            1
-        };
-        let db = if i + b.rank() >= rank {
-            b.dims()[i + b.rank() - rank]
-        } else {
-            1
-        };
+        let da = if i + a.rank() >= rank { a.dims()[i + a.rank() - rank] } else { 1 };
+        let db = if i + b.rank() >= rank { b.dims()[i + b.rank() - rank] } else { 1 };
         out[i] = match (da, db) {
             (x, y) if x == y => x,
             (1, y) => y,
@@ -219,13 +211,7 @@ impl Graph {
 
     fn check_rank(op: &str, shape: &Shape) -> Result<()> {
         if shape.rank() > MAX_RANK {
-            return unsupported(
-                op,
-                format!(
-                    "rank {} exceeds the maximum {MAX_RANK} (shape {shape})",
-                    shape.rank()
-                ),
-            );
+            return unsupported(op, format!("rank {} exceeds the maximum {MAX_RANK} (shape {shape})", shape.rank()));
         }
         if shape.numel() == 0 {
             return shape_err(op, format!("shape {shape} is empty"));
@@ -263,20 +249,12 @@ impl Graph {
         };
         Self::check_rank(&name, &shape)?;
         let output = self.add_tensor(name.clone(), shape, TensorKind::Intermediate);
-        self.nodes.push(Node {
-            name,
-            op,
-            inputs,
-            output,
-        });
+        self.nodes.push(Node { name, op, inputs, output });
         Ok(output)
     }
 
     fn describe(&self, ts: &[TensorId]) -> String {
-        ts.iter()
-            .map(|t| format!("{} {}", self.info(*t).name, self.shape(*t)))
-            .collect::<Vec<_>>()
-            .join(", ")
+        ts.iter().map(|t| format!("{} {}", self.info(*t).name, self.shape(*t))).collect::<Vec<_>>().join(", ")
     }
 
     pub fn linear(
@@ -290,24 +268,11 @@ impl Graph {
         let mut ins = vec![x, w];
         ins.extend(b);
         if ws.rank() != 2 || xs.last() != ws.dims()[1] {
-            return shape_err(
-                "linear",
-                format!(
-                    "x [.., K] and weight [N, K] needed, got {}",
-                    self.describe(&ins)
-                ),
-            );
+            return shape_err("linear", format!("x [.., K] and weight [N, K] needed, got {}", self.describe(&ins)));
         }
         if let Some(b) = b {
             if self.shape(b).dims() != [ws.dims()[0]] {
-                return shape_err(
-                    "linear",
-                    format!(
-                        "bias must be [{}], got {}",
-                        ws.dims()[0],
-                        self.describe(&ins)
-                    ),
-                );
+                return shape_err("linear", format!("bias must be [{}], got {}", ws.dims()[0], self.describe(&ins)));
             }
         }
         let mut out = xs.dims().to_vec();
@@ -317,24 +282,12 @@ impl Graph {
 
     pub fn matmul(&mut self, a: TensorId, b: TensorId, trans_b: bool) -> Result<TensorId> {
         let (sa, sb) = (self.shape(a).clone(), self.shape(b).clone());
-        let bad = || {
-            shape_err(
-                "matmul",
-                format!(
-                    "cannot multiply {} (trans_b {trans_b})",
-                    self.describe(&[a, b])
-                ),
-            )
-        };
+        let bad = || shape_err("matmul", format!("cannot multiply {} (trans_b {trans_b})", self.describe(&[a, b])));
         if sa.rank() < 2 || sb.rank() < 2 {
             return bad();
         }
         let (m, k) = (sa.dim(-2), sa.dim(-1));
-        let (kb, n) = if trans_b {
-            (sb.dim(-1), sb.dim(-2))
-        } else {
-            (sb.dim(-2), sb.dim(-1))
-        };
+        let (kb, n) = if trans_b { (sb.dim(-1), sb.dim(-2)) } else { (sb.dim(-2), sb.dim(-1)) };
         let (batch_a, batch_b) = (&sa.dims()[..sa.rank() - 2], &sb.dims()[..sb.rank() - 2]);
         if k != kb || !(batch_b.is_empty() || batch_a == batch_b) {
             return bad();
@@ -357,76 +310,38 @@ impl Graph {
         let mut ins = vec![x, w];
         ins.extend(b);
         if stride.contains(&0) || groups == 0 {
-            return unsupported(
-                "conv2d",
-                format!("stride {stride:?} and groups {groups} must be positive"),
-            );
+            return unsupported("conv2d", format!("stride {stride:?} and groups {groups} must be positive"));
         }
         if xs.rank() != 4 || ws.rank() != 4 {
             return shape_err(
                 "conv2d",
-                format!(
-                    "x [N, C, H, W] and weight [O, C/g, kh, kw] needed, got {}",
-                    self.describe(&ins)
-                ),
+                format!("x [N, C, H, W] and weight [O, C/g, kh, kw] needed, got {}", self.describe(&ins)),
             );
         }
         let (n, c, h, wd) = (xs.dims()[0], xs.dims()[1], xs.dims()[2], xs.dims()[3]);
         let (o, cg, kh, kw) = (ws.dims()[0], ws.dims()[1], ws.dims()[2], ws.dims()[3]);
         if c % groups != 0 || o % groups != 0 || cg != c / groups {
-            return shape_err(
-                "conv2d",
-                format!("groups {groups} do not fit {}", self.describe(&ins)),
-            );
+            return shape_err("conv2d", format!("groups {groups} do not fit {}", self.describe(&ins)));
         }
         if let Some(b) = b {
             if self.shape(b).dims() != [o] {
-                return shape_err(
-                    "conv2d",
-                    format!("bias must be [{o}], got {}", self.describe(&ins)),
-                );
+                return shape_err("conv2d", format!("bias must be [{o}], got {}", self.describe(&ins)));
             }
         }
         if h + 2 * padding[0] < kh || wd + 2 * padding[1] < kw {
-            return shape_err(
-                "conv2d",
-                format!(
-                    "kernel larger than the padded input: {}",
-                    self.describe(&ins)
-                ),
-            );
+            return shape_err("conv2d", format!("kernel larger than the padded input: {}", self.describe(&ins)));
         }
         let ho = (h + 2 * padding[0] - kh) / stride[0] + 1;
         let wo = (wd + 2 * padding[1] - kw) / stride[1] + 1;
-        self.push(
-            Op::Conv2d {
-                stride,
-                padding,
-                groups,
-            },
-            ins,
-            Shape::new([n, o, ho, wo]),
-        )
+        self.push(Op::Conv2d { stride, padding, groups }, ins, Shape::new([n, o, ho, wo]))
     }
 
-    fn check_affine(
-        &self,
-        op: &str,
-        x: TensorId,
-        c: usize,
-        wb: [Option<TensorId>; 2],
-    ) -> Result<Vec<TensorId>> {
+    fn check_affine(&self, op: &str, x: TensorId, c: usize, wb: [Option<TensorId>; 2]) -> Result<Vec<TensorId>> {
         let mut ins = vec![x];
         for t in wb.into_iter().flatten() {
             ins.push(t);
             if self.shape(t).dims() != [c] {
-                return shape_err(
-                    op,
-                    format!(
-                        "affine parameters must be [{c}], got {}",
-                        self.describe(&ins)
-                    ),
-                );
+                return shape_err(op, format!("affine parameters must be [{c}], got {}", self.describe(&ins)));
             }
         }
         if wb[0].is_none() && wb[1].is_some() {
@@ -435,13 +350,7 @@ impl Graph {
         Ok(ins)
     }
 
-    pub fn layer_norm(
-        &mut self,
-        x: TensorId,
-        w: Option<TensorId>,
-        b: Option<TensorId>,
-        eps: f32,
-    ) -> Result<TensorId> {
+    pub fn layer_norm(&mut self, x: TensorId, w: Option<TensorId>, b: Option<TensorId>, eps: f32) -> Result<TensorId> {
         let s = self.shape(x).clone();
         let ins = self.check_affine("layer_norm", x, s.last(), [w, b])?;
         self.push(Op::LayerNorm { eps }, ins, s)
@@ -456,10 +365,7 @@ impl Graph {
     ) -> Result<TensorId> {
         let s = self.shape(x).clone();
         if s.rank() != 4 {
-            return shape_err(
-                "layer_norm2d",
-                format!("needs an NCHW map, got {}", self.describe(&[x])),
-            );
+            return shape_err("layer_norm2d", format!("needs an NCHW map, got {}", self.describe(&[x])));
         }
         let ins = self.check_affine("layer_norm2d", x, s.dims()[1], [w, b])?;
         self.push(Op::LayerNorm2d { eps }, ins, s)
@@ -503,23 +409,12 @@ impl Graph {
     ) -> Result<TensorId> {
         let mut ins = vec![q, k, v];
         ins.extend(mask);
-        let (sq, sk, sv) = (
-            self.shape(q).clone(),
-            self.shape(k).clone(),
-            self.shape(v).clone(),
-        );
-        if sq.rank() != 3
-            || sk.rank() != 3
-            || sk != sv
-            || sq.dims()[0] != sk.dims()[0]
-            || sq.dims()[2] != sk.dims()[2]
+        let (sq, sk, sv) = (self.shape(q).clone(), self.shape(k).clone(), self.shape(v).clone());
+        if sq.rank() != 3 || sk.rank() != 3 || sk != sv || sq.dims()[0] != sk.dims()[0] || sq.dims()[2] != sk.dims()[2]
         {
             return shape_err(
                 "attention",
-                format!(
-                    "q [B, Lq, D], k and v [B, Lk, D] needed, got {}",
-                    self.describe(&ins)
-                ),
+                format!("q [B, Lq, D], k and v [B, Lk, D] needed, got {}", self.describe(&ins)),
             );
         }
         let (b, lq, d, lk) = (sq.dims()[0], sq.dims()[1], sq.dims()[2], sk.dims()[1]);
@@ -529,10 +424,7 @@ impl Graph {
             if ms != [lq, lk] && ms != [b, lq, lk] {
                 return shape_err(
                     "attention",
-                    format!(
-                        "mask must be [{lq}, {lk}] or [{b}, {lq}, {lk}], got {}",
-                        self.describe(&ins)
-                    ),
+                    format!("mask must be [{lq}, {lk}] or [{b}, {lq}, {lk}], got {}", self.describe(&ins)),
                 );
             }
         }
@@ -548,11 +440,7 @@ impl Graph {
         scale: f32,
     ) -> Result<TensorId> {
         let ins = vec![q, k, v];
-        let (sq, sk, sv) = (
-            self.shape(q).clone(),
-            self.shape(k).clone(),
-            self.shape(v).clone(),
-        );
+        let (sq, sk, sv) = (self.shape(q).clone(), self.shape(k).clone(), self.shape(v).clone());
         let ok = sq.rank() == 3
             && sk.rank() == 4
             && sk == sv
@@ -562,10 +450,7 @@ impl Graph {
         if !ok {
             return shape_err(
                 "grouped_attention",
-                format!(
-                    "q [B, G, D], k and v [B, G, S, D] needed, got {}",
-                    self.describe(&ins)
-                ),
+                format!("q [B, G, D], k and v [B, G, S, D] needed, got {}", self.describe(&ins)),
             );
         }
         check_heads("grouped_attention", sq.dims()[2], heads)?;
@@ -577,33 +462,20 @@ impl Graph {
         if s.rank() != 4 || size.contains(&0) {
             return shape_err(
                 "upsample_nearest",
-                format!(
-                    "needs an NCHW map and a positive size, got {} to {size:?}",
-                    self.describe(&[x])
-                ),
+                format!("needs an NCHW map and a positive size, got {} to {size:?}", self.describe(&[x])),
             );
         }
-        self.push(
-            Op::UpsampleNearest { size },
-            vec![x],
-            Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]),
-        )
+        self.push(Op::UpsampleNearest { size }, vec![x], Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]))
     }
 
     pub fn reshape(&mut self, x: TensorId, shape: impl Into<Shape>) -> Result<TensorId> {
         let shape = shape.into();
         if shape.numel() != self.shape(x).numel() {
-            return shape_err(
-                "reshape",
-                format!("cannot view {} as {shape}", self.describe(&[x])),
-            );
+            return shape_err("reshape", format!("cannot view {} as {shape}", self.describe(&[x])));
         }
         // A reshaped weight is just another weight: no op, and weights keep their own buffers.
         if let TensorKind::Weight(w) = &self.info(x).kind {
-            let value = Tensor {
-                shape,
-                data: w.data.clone(),
-            };
+            let value = Tensor { shape, data: w.data.clone() };
             let name = format!("{}:reshaped", self.info(x).name);
             return self.weight(&name, value);
         }
@@ -613,27 +485,14 @@ impl Graph {
     pub fn permute(&mut self, x: TensorId, perm: &[usize]) -> Result<TensorId> {
         let s = self.shape(x).clone();
         let mut seen = vec![false; s.rank()];
-        if perm.len() != s.rank()
-            || perm
-                .iter()
-                .any(|&p| p >= s.rank() || std::mem::replace(&mut seen[p], true))
-        {
+        if perm.len() != s.rank() || perm.iter().any(|&p| p >= s.rank() || std::mem::replace(&mut seen[p], true)) {
             return shape_err(
                 "permute",
-                format!(
-                    "{perm:?} is not a permutation of the axes of {}",
-                    self.describe(&[x])
-                ),
+                format!("{perm:?} is not a permutation of the axes of {}", self.describe(&[x])),
             );
         }
         let out: Vec<usize> = perm.iter().map(|&p| s.dims()[p]).collect();
-        self.push(
-            Op::Permute {
-                perm: perm.to_vec(),
-            },
-            vec![x],
-            Shape::new(out),
-        )
+        self.push(Op::Permute { perm: perm.to_vec() }, vec![x], Shape::new(out))
     }
 
     pub fn concat(&mut self, xs: &[TensorId], axis: usize) -> Result<TensorId> {
@@ -643,43 +502,24 @@ impl Graph {
         };
         let mut out = first.dims().to_vec();
         if axis >= first.rank() {
-            return shape_err(
-                "concat",
-                format!("axis {axis} out of range for {}", self.describe(xs)),
-            );
+            return shape_err("concat", format!("axis {axis} out of range for {}", self.describe(xs)));
         }
         out[axis] = 0;
         for &x in xs {
             let s = self.shape(x);
-            let fits = s.rank() == first.rank()
-                && (0..s.rank()).all(|i| i == axis || s.dims()[i] == first.dims()[i]);
+            let fits = s.rank() == first.rank() && (0..s.rank()).all(|i| i == axis || s.dims()[i] == first.dims()[i]);
             if !fits {
-                return shape_err(
-                    "concat",
-                    format!("shapes differ off axis {axis}: {}", self.describe(xs)),
-                );
+                return shape_err("concat", format!("shapes differ off axis {axis}: {}", self.describe(xs)));
             }
             out[axis] += s.dims()[axis];
         }
         self.push(Op::Concat { axis }, xs.to_vec(), Shape::new(out))
     }
 
-    pub fn slice(
-        &mut self,
-        x: TensorId,
-        axis: usize,
-        start: usize,
-        end: usize,
-    ) -> Result<TensorId> {
+    pub fn slice(&mut self, x: TensorId, axis: usize, start: usize, end: usize) -> Result<TensorId> {
         let s = self.shape(x).clone();
         if axis >= s.rank() || start >= end || end > s.dims()[axis] {
-            return shape_err(
-                "slice",
-                format!(
-                    "[{start}, {end}) on axis {axis} does not fit {}",
-                    self.describe(&[x])
-                ),
-            );
+            return shape_err("slice", format!("[{start}, {end}) on axis {axis} does not fit {}", self.describe(&[x])));
         }
         let mut out = s.dims().to_vec();
         out[axis] = end - start;
@@ -689,10 +529,7 @@ impl Graph {
     pub fn mean(&mut self, x: TensorId, axis: usize) -> Result<TensorId> {
         let s = self.shape(x).clone();
         if axis >= s.rank() || s.rank() == 1 {
-            return shape_err(
-                "mean",
-                format!("axis {axis} cannot be reduced in {}", self.describe(&[x])),
-            );
+            return shape_err("mean", format!("axis {axis} cannot be reduced in {}", self.describe(&[x])));
         }
         let mut out = s.dims().to_vec();
         out.remove(axis);
@@ -702,18 +539,12 @@ impl Graph {
     pub fn sinusoidal(&mut self, t: TensorId, p: Sinusoidal) -> Result<TensorId> {
         let s = self.shape(t).clone();
         if s.rank() != 1 {
-            return shape_err(
-                "sinusoidal",
-                format!("needs timesteps [B], got {}", self.describe(&[t])),
-            );
+            return shape_err("sinusoidal", format!("needs timesteps [B], got {}", self.describe(&[t])));
         }
         if p.dim < 2 || p.dim % 2 != 0 || p.dim / 2 <= p.denominator_shift || p.max_period <= 0.0 {
             return unsupported(
                 "sinusoidal",
-                format!(
-                    "dim {} must be even and exceed 2 * shift {}, max_period positive",
-                    p.dim, p.denominator_shift
-                ),
+                format!("dim {} must be even and exceed 2 * shift {}, max_period positive", p.dim, p.denominator_shift),
             );
         }
         self.push(Op::Sinusoidal(p), vec![t], Shape::new([s.dims()[0], p.dim]))
@@ -728,13 +559,7 @@ fn check_heads(op: &str, d: usize, heads: usize) -> Result<()> {
         return shape_err(op, format!("width {d} is not divisible by {heads} heads"));
     }
     if d / heads > MAX_HEAD_DIM {
-        return unsupported(
-            op,
-            format!(
-                "head dim {} exceeds the supported {MAX_HEAD_DIM}",
-                d / heads
-            ),
-        );
+        return unsupported(op, format!("head dim {} exceeds the supported {MAX_HEAD_DIM}", d / heads));
     }
     Ok(())
 }

@@ -23,10 +23,7 @@ pub struct PlanLimits {
 impl Default for PlanLimits {
     fn default() -> Self {
         // The WebGPU defaults, which many real devices have.
-        PlanLimits {
-            max_binding_bytes: 128 << 20,
-            offset_alignment: 256,
-        }
+        PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256 }
     }
 }
 
@@ -70,9 +67,7 @@ fn align_up(x: u64, a: u64) -> u64 {
 pub fn storage_root(graph: &Graph, producer: &[Option<usize>], mut t: TensorId) -> TensorId {
     while let Some(n) = producer[t.0] {
         let node = &graph.nodes[n];
-        if node.op != Op::Reshape
-            || matches!(graph.tensors[node.inputs[0].0].kind, TensorKind::Weight(_))
-        {
+        if node.op != Op::Reshape || matches!(graph.tensors[node.inputs[0].0].kind, TensorKind::Weight(_)) {
             break;
         }
         t = node.inputs[0];
@@ -90,10 +85,7 @@ pub fn producers(graph: &Graph) -> Vec<Option<usize>> {
 
 pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
     if graph.outputs.is_empty() {
-        return Err(Error::Plan {
-            tensor: "<graph>".into(),
-            msg: "the graph has no outputs".into(),
-        });
+        return Err(Error::Plan { tensor: "<graph>".into(), msg: "the graph has no outputs".into() });
     }
     let producer = producers(graph);
 
@@ -207,11 +199,7 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
             slab_bytes.resize(slab + 1, 0);
         }
         slab_bytes[slab] = slab_bytes[slab].max(align_up(offset + bytes, 4));
-        placement[t] = Some(Placement {
-            slab,
-            offset,
-            bytes,
-        });
+        placement[t] = Some(Placement { slab, offset, bytes });
         placed.push(t);
     }
 
@@ -240,13 +228,5 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
     }
     let total_bytes = roots.iter().map(|&t| graph.tensors[t].shape.bytes()).sum();
     let arena_bytes = slab_bytes.iter().sum();
-    Ok(Plan {
-        order,
-        placement,
-        lifetime,
-        slab_bytes,
-        arena_bytes,
-        peak_live_bytes,
-        total_bytes,
-    })
+    Ok(Plan { order, placement, lifetime, slab_bytes, arena_bytes, peak_live_bytes, total_bytes })
 }

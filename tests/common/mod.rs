@@ -13,11 +13,7 @@ pub fn gpu() -> Option<&'static Gpu> {
     static GPU: OnceLock<Option<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| match Gpu::new(AdapterChoice::Auto) {
         Ok(gpu) => {
-            let _ = writeln!(
-                std::io::stderr(),
-                "GPU tests run on adapter: {}",
-                gpu.describe()
-            );
+            let _ = writeln!(std::io::stderr(), "GPU tests run on adapter: {}", gpu.describe());
             Some(gpu)
         }
         Err(e) if std::env::var("CI").as_deref() == Ok("true") => {

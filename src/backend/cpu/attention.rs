@@ -1,6 +1,8 @@
 //! Multi-head attention (dense, with an optional additive mask) and patch-grouped attention.
 
 use super::elementwise::softmax_row;
+use super::matmul::{gemm_into, View};
+use gemm::Parallelism;
 use rayon::prelude::*;
 
 pub struct AttentionShape {
@@ -14,35 +16,65 @@ pub struct AttentionShape {
 }
 
 /// q [B, Lq, D], k and v [B, Lk, D] -> out [B, Lq, D]; head h uses columns [h * dh, (h + 1) * dh).
-pub fn attention(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    mask: Option<&[f32]>,
-    s: &AttentionShape,
-    out: &mut [f32],
-) {
+/// Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by gemm, all through strides.
+pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
-    // One task per (batch, query row): each writes its own output row.
-    out.par_chunks_mut(s.d).enumerate().for_each(|(row, o)| {
-        let (b, i) = (row / s.lq, row % s.lq);
-        let qrow = &q[row * s.d..(row + 1) * s.d];
-        let mut scores = vec![0.0f32; s.lk];
-        let mut p = vec![0.0f32; s.lk];
-        for h in 0..s.heads {
-            let qh = &qrow[h * dh..(h + 1) * dh];
-            for (j, sc) in scores.iter_mut().enumerate() {
-                let kh = &k[(b * s.lk + j) * s.d + h * dh..][..dh];
-                let dot: f32 = qh.iter().zip(kh).map(|(a, b)| a * b).sum();
-                *sc =
-                    dot * s.scale + mask.map_or(0.0, |m| m[b * s.mask_batch_stride + i * s.lk + j]);
+    let batch = q.len() / (s.lq * s.d);
+    // Heads write interleaved columns of `out`, which cannot be split into disjoint slices: each (batch, head)
+    // computes into its own buffer, then the heads are scattered into place.
+    let heads: Vec<Vec<f32>> = (0..batch * s.heads)
+        .into_par_iter()
+        .map(|bh| {
+            let (b, h) = (bh / s.heads, bh % s.heads);
+            let qb = &q[b * s.lq * s.d + h * dh..];
+            let kb = &k[b * s.lk * s.d + h * dh..];
+            let vb = &v[b * s.lk * s.d + h * dh..];
+            let mut scores = vec![0.0f32; s.lq * s.lk];
+            let k_transposed = View { rs: 1, cs: s.d as isize };
+            gemm_into(
+                s.lq,
+                s.lk,
+                dh,
+                qb,
+                View::row_major(s.d),
+                kb,
+                k_transposed,
+                &mut scores,
+                false,
+                Parallelism::None,
+            );
+            let mut p = vec![0.0f32; s.lq * s.lk];
+            for i in 0..s.lq {
+                let row = &mut scores[i * s.lk..(i + 1) * s.lk];
+                match mask {
+                    Some(m) => {
+                        let mrow = &m[b * s.mask_batch_stride + i * s.lk..][..s.lk];
+                        row.iter_mut().zip(mrow).for_each(|(x, m)| *x = *x * s.scale + m);
+                    }
+                    None => row.iter_mut().for_each(|x| *x *= s.scale),
+                }
+                softmax_row(row, &mut p[i * s.lk..(i + 1) * s.lk]);
             }
-            softmax_row(&scores, &mut p);
-            let oh = &mut o[h * dh..(h + 1) * dh];
-            oh.fill(0.0);
-            for (j, &pj) in p.iter().enumerate() {
-                let vh = &v[(b * s.lk + j) * s.d + h * dh..][..dh];
-                oh.iter_mut().zip(vh).for_each(|(o, v)| *o += pj * v);
+            let mut o = vec![0.0f32; s.lq * dh];
+            gemm_into(
+                s.lq,
+                dh,
+                s.lk,
+                &p,
+                View::row_major(s.lk),
+                vb,
+                View::row_major(s.d),
+                &mut o,
+                false,
+                Parallelism::None,
+            );
+            o
+        })
+        .collect();
+    out.par_chunks_mut(s.lq * s.d).enumerate().for_each(|(b, ob)| {
+        for (h, o) in heads[b * s.heads..(b + 1) * s.heads].iter().enumerate() {
+            for i in 0..s.lq {
+                ob[i * s.d + h * dh..i * s.d + (h + 1) * dh].copy_from_slice(&o[i * dh..(i + 1) * dh]);
             }
         }
     });
@@ -68,20 +100,13 @@ pub fn grouped_attention(
         for h in 0..heads {
             let qh = &q[g * d + h * dh..][..dh];
             for (j, sc) in scores.iter_mut().enumerate() {
-                *sc = qh
-                    .iter()
-                    .zip(&kg[j * d + h * dh..][..dh])
-                    .map(|(a, b)| a * b)
-                    .sum::<f32>()
-                    * scale;
+                *sc = qh.iter().zip(&kg[j * d + h * dh..][..dh]).map(|(a, b)| a * b).sum::<f32>() * scale;
             }
             softmax_row(&scores, &mut p);
             let oh = &mut o[h * dh..(h + 1) * dh];
             oh.fill(0.0);
             for (j, &pj) in p.iter().enumerate() {
-                oh.iter_mut()
-                    .zip(&vg[j * d + h * dh..][..dh])
-                    .for_each(|(o, v)| *o += pj * v);
+                oh.iter_mut().zip(&vg[j * d + h * dh..][..dh]).for_each(|(o, v)| *o += pj * v);
             }
         }
     });

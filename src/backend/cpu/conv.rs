@@ -22,20 +22,14 @@ pub struct ConvShape {
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Start from the bias (or zero): both paths accumulate into `out`.
-    out.par_chunks_mut(plane)
-        .enumerate()
-        .for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
     if s.groups == s.c && s.o == s.c {
         return depthwise(x, w, s, out);
     }
     let (cg, og) = (s.c / s.groups, s.o / s.groups);
     let kdim = cg * s.kh * s.kw;
     let direct = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0];
-    let mut col = if direct {
-        Vec::new()
-    } else {
-        vec![0.0f32; kdim * plane]
-    };
+    let mut col = if direct { Vec::new() } else { vec![0.0f32; kdim * plane] };
     for n in 0..s.n {
         for g in 0..s.groups {
             let xg = &x[(n * s.c + g * cg) * s.h * s.w..];

@@ -12,8 +12,7 @@ pub fn erf(x: f32) -> f32 {
     let x = x as f64;
     let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
     let y = 1.0
-        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
-            + 0.254_829_592)
+        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t + 0.254_829_592)
             * t
             * (-x * x).exp();
     (if x >= 0.0 { y } else { -y }) as f32
@@ -34,52 +33,29 @@ pub fn activation(x: f32, act: Activation) -> f32 {
 }
 
 pub fn apply_activation(data: &mut [f32], act: Activation) {
-    data.par_chunks_mut(CHUNK)
-        .for_each(|c| c.iter_mut().for_each(|v| *v = activation(*v, act)));
+    data.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = activation(*v, act)));
 }
 
 pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .for_each(|(o, i)| {
-            o.iter_mut()
-                .zip(i)
-                .for_each(|(o, &i)| *o = activation(i, act));
-        });
+    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, i)| {
+        o.iter_mut().zip(i).for_each(|(o, &i)| *o = activation(i, act));
+    });
 }
 
 pub fn scale(x: &[f32], factor: f32, out: &mut [f32]) {
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .for_each(|(o, i)| {
-            o.iter_mut().zip(i).for_each(|(o, &i)| *o = i * factor);
-        });
+    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, i)| {
+        o.iter_mut().zip(i).for_each(|(o, &i)| *o = i * factor);
+    });
 }
 
 /// Strides of `s` seen through broadcasting into `out` (0 along broadcast dims), right-aligned.
 pub fn broadcast_strides(s: &Shape, out: &Shape) -> Vec<usize> {
     let st = s.strides();
     let off = out.rank() - s.rank();
-    (0..out.rank())
-        .map(|i| {
-            if i < off || s.dims()[i - off] == 1 {
-                0
-            } else {
-                st[i - off]
-            }
-        })
-        .collect()
+    (0..out.rank()).map(|i| if i < off || s.dims()[i - off] == 1 { 0 } else { st[i - off] }).collect()
 }
 
-pub fn binary(
-    a: &[f32],
-    sa: &Shape,
-    b: &[f32],
-    sb: &Shape,
-    so: &Shape,
-    f: fn(f32, f32) -> f32,
-    out: &mut [f32],
-) {
+pub fn binary(a: &[f32], sa: &Shape, b: &[f32], sb: &Shape, so: &Shape, f: fn(f32, f32) -> f32, out: &mut [f32]) {
     let (ta, tb) = (broadcast_strides(sa, so), broadcast_strides(sb, so));
     let dims = so.dims().to_vec();
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {
@@ -98,9 +74,7 @@ pub fn binary(
 }
 
 pub fn softmax(x: &[f32], n: usize, out: &mut [f32]) {
-    out.par_chunks_mut(n)
-        .zip(x.par_chunks(n))
-        .for_each(|(o, i)| softmax_row(i, o));
+    out.par_chunks_mut(n).zip(x.par_chunks(n)).for_each(|(o, i)| softmax_row(i, o));
 }
 
 pub fn softmax_row(x: &[f32], out: &mut [f32]) {

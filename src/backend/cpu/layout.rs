@@ -6,13 +6,7 @@ use rayon::prelude::*;
 
 /// out[idx] = src[src_offset + sum(idx_i * src_strides_i)] over the region `dims` (row-major in `out`).
 /// Permute, slice and each part of a concat are this one copy with different strides, as on the GPU.
-pub fn copy_strided(
-    src: &[f32],
-    dims: &[usize],
-    src_strides: &[usize],
-    src_offset: usize,
-    out: &mut [f32],
-) {
+pub fn copy_strided(src: &[f32], dims: &[usize], src_strides: &[usize], src_offset: usize, out: &mut [f32]) {
     out.par_chunks_mut(1 << 14).enumerate().for_each(|(c, o)| {
         for (j, o) in o.iter_mut().enumerate() {
             let mut rem = c * (1 << 14) + j;
@@ -45,9 +39,7 @@ pub fn mean(x: &[f32], axis: usize, inner: usize, out: &mut [f32]) {
     out.par_chunks_mut(inner).enumerate().for_each(|(o, dst)| {
         dst.fill(0.0);
         for a in 0..axis {
-            dst.iter_mut()
-                .zip(&x[(o * axis + a) * inner..][..inner])
-                .for_each(|(d, v)| *d += v);
+            dst.iter_mut().zip(&x[(o * axis + a) * inner..][..inner]).for_each(|(d, v)| *d += v);
         }
         dst.iter_mut().for_each(|d| *d /= axis as f32);
     });
@@ -56,15 +48,13 @@ pub fn mean(x: &[f32], axis: usize, inner: usize, out: &mut [f32]) {
 pub fn sinusoidal(t: &[f32], p: &Sinusoidal, out: &mut [f32]) {
     let half = p.dim / 2;
     let denom = (half - p.denominator_shift) as f32;
-    out.par_chunks_mut(p.dim)
-        .zip(t.par_iter())
-        .for_each(|(o, &t)| {
-            for i in 0..half {
-                let arg = p.scale * t * (-(p.max_period.ln()) * i as f32 / denom).exp();
-                let (s, c) = arg.sin_cos();
-                let (first, second) = if p.cos_first { (c, s) } else { (s, c) };
-                o[i] = first;
-                o[half + i] = second;
-            }
-        });
+    out.par_chunks_mut(p.dim).zip(t.par_iter()).for_each(|(o, &t)| {
+        for i in 0..half {
+            let arg = p.scale * t * (-(p.max_period.ln()) * i as f32 / denom).exp();
+            let (s, c) = arg.sin_cos();
+            let (first, second) = if p.cos_first { (c, s) } else { (s, c) };
+            o[i] = first;
+            o[half + i] = second;
+        }
+    });
 }

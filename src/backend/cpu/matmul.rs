@@ -25,16 +25,10 @@ pub struct View {
 
 impl View {
     pub fn row_major(cols: usize) -> View {
-        View {
-            rs: cols as isize,
-            cs: 1,
-        }
+        View { rs: cols as isize, cs: 1 }
     }
     pub fn transposed(cols_of_stored: usize) -> View {
-        View {
-            rs: 1,
-            cs: cols_of_stored as isize,
-        }
+        View { rs: 1, cs: cols_of_stored as isize }
     }
 }
 
@@ -94,18 +88,7 @@ pub fn linear(
     if let Some(b) = bias {
         out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
     }
-    gemm_into(
-        rows,
-        n,
-        k,
-        x,
-        View::row_major(k),
-        w,
-        View::transposed(k),
-        out,
-        bias.is_some(),
-        parallelism(rows, n, k),
-    );
+    gemm_into(rows, n, k, x, View::row_major(k), w, View::transposed(k), out, bias.is_some(), parallelism(rows, n, k));
     if let Some(act) = act {
         apply_activation(out, act);
     }
@@ -124,11 +107,7 @@ pub fn matmul(
     b_batched: bool,
     out: &mut [f32],
 ) {
-    let bv = if trans_b {
-        View::transposed(k)
-    } else {
-        View::row_major(n)
-    };
+    let bv = if trans_b { View::transposed(k) } else { View::row_major(n) };
     let b_step = if b_batched { k * n } else { 0 };
     if batch == 1 || m * n * k >= PARALLEL_MIN_MACS {
         for i in 0..batch {
@@ -149,18 +128,7 @@ pub fn matmul(
     } else {
         // Many small products (attention-sized): one per thread.
         out.par_chunks_mut(m * n).enumerate().for_each(|(i, c)| {
-            gemm_into(
-                m,
-                n,
-                k,
-                &a[i * m * k..],
-                View::row_major(k),
-                &b[i * b_step..],
-                bv,
-                c,
-                false,
-                Parallelism::None,
-            );
+            gemm_into(m, n, k, &a[i * m * k..], View::row_major(k), &b[i * b_step..], bv, c, false, Parallelism::None);
         });
     }
 }

@@ -32,13 +32,7 @@ type Values = Vec<Option<Arc<Vec<f32>>>>;
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
         // The CPU has no binding limit; the plan is used for order and lifetimes.
-        let plan = planner::plan(
-            &graph,
-            PlanLimits {
-                max_binding_bytes: u64::MAX / 2,
-                offset_alignment: 4,
-            },
-        )?;
+        let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
         let weights = graph
             .tensors
             .iter()
@@ -47,11 +41,7 @@ impl CpuExecutable {
                 _ => None,
             })
             .collect();
-        Ok(CpuExecutable {
-            graph,
-            plan,
-            weights,
-        })
+        Ok(CpuExecutable { graph, plan, weights })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -77,15 +67,10 @@ impl CpuExecutable {
         for (step, &n) in self.plan.order.iter().enumerate() {
             let node = &g.nodes[n];
             let out = if node.op == Op::Reshape {
-                values[node.inputs[0].0]
-                    .clone()
-                    .expect("reshape source computed")
+                values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
-                let ins: Vec<&[f32]> = node
-                    .inputs
-                    .iter()
-                    .map(|i| values[i.0].as_deref().expect("input computed").as_slice())
-                    .collect();
+                let ins: Vec<&[f32]> =
+                    node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
                 let mut out = vec![f32::NAN; g.shape(node.output).numel()];
                 run_node(g, node, &ins, &mut out);
                 Arc::new(out)
@@ -139,11 +124,7 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             let batch = sa.numel() / (m * k);
             matmul::matmul(ins[0], ins[1], batch, m, k, n, *trans_b, sb.rank() > 2, out)
         }
-        Op::Conv2d {
-            stride,
-            padding,
-            groups,
-        } => {
+        Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
             let s = conv::ConvShape {
                 n: xs[0],
@@ -161,24 +142,12 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             };
             conv::conv2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
         }
-        Op::LayerNorm { eps } => norm::layer_norm(
-            ins[0],
-            ins.get(1).copied(),
-            ins.get(2).copied(),
-            os.last(),
-            *eps,
-            out,
-        ),
+        Op::LayerNorm { eps } => {
+            norm::layer_norm(ins[0], ins.get(1).copied(), ins.get(2).copied(), os.last(), *eps, out)
+        }
         Op::LayerNorm2d { eps } => {
             let d = os.dims();
-            norm::layer_norm2d(
-                ins[0],
-                ins.get(1).copied(),
-                ins.get(2).copied(),
-                [d[0], d[1], d[2], d[3]],
-                *eps,
-                out,
-            )
+            norm::layer_norm2d(ins[0], ins.get(1).copied(), ins.get(2).copied(), [d[0], d[1], d[2], d[3]], *eps, out)
         }
         Op::Unary(act) => elementwise::unary(ins[0], *act, out),
         Op::Add => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a + b, out),
@@ -228,8 +197,7 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             for (i, part) in ins.iter().enumerate() {
                 let w = shape(i).dims()[*axis] * inner;
                 for o in 0..outer {
-                    out[o * row + col..o * row + col + w]
-                        .copy_from_slice(&part[o * w..(o + 1) * w]);
+                    out[o * row + col..o * row + col + w].copy_from_slice(&part[o * w..(o + 1) * w]);
                 }
                 col += w;
             }

@@ -2,63 +2,56 @@
 
 use rayon::prelude::*;
 
-pub fn layer_norm(
-    x: &[f32],
-    w: Option<&[f32]>,
-    b: Option<&[f32]>,
-    n: usize,
-    eps: f32,
-    out: &mut [f32],
-) {
-    out.par_chunks_mut(n)
-        .zip(x.par_chunks(n))
-        .for_each(|(o, x)| {
-            let mean = x.iter().sum::<f32>() / n as f32;
-            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+/// Sum with eight independent accumulators, so the compiler can vectorise it (one f32 accumulator is a chain).
+fn sum8(v: impl Iterator<Item = f32>) -> f32 {
+    let mut acc = [0.0f32; 8];
+    for (i, x) in v.enumerate() {
+        acc[i % 8] += x;
+    }
+    acc.iter().sum()
+}
+
+pub fn layer_norm(x: &[f32], w: Option<&[f32]>, b: Option<&[f32]>, n: usize, eps: f32, out: &mut [f32]) {
+    // Several rows per task, so that short rows do not cost a task each.
+    let rows = (4096 / n).max(1);
+    out.par_chunks_mut(n * rows).zip(x.par_chunks(n * rows)).for_each(|(o, x)| {
+        for (o, x) in o.chunks_mut(n).zip(x.chunks(n)) {
+            let mean = sum8(x.iter().copied()) / n as f32;
+            let var = sum8(x.iter().map(|v| (v - mean) * (v - mean))) / n as f32;
             let inv = 1.0 / (var + eps).sqrt();
-            for i in 0..n {
-                let y = (x[i] - mean) * inv;
-                o[i] = y * w.map_or(1.0, |w| w[i]) + b.map_or(0.0, |b| b[i]);
+            o.iter_mut().zip(x).for_each(|(o, v)| *o = (v - mean) * inv);
+            if let Some(w) = w {
+                o.iter_mut().zip(w).for_each(|(o, w)| *o *= w);
             }
-        });
+            if let Some(b) = b {
+                o.iter_mut().zip(b).for_each(|(o, b)| *o += b);
+            }
+        }
+    });
 }
 
 /// Over C of [N, C, H, W], per pixel (timm's LayerNorm2d).
-pub fn layer_norm2d(
-    x: &[f32],
-    w: Option<&[f32]>,
-    b: Option<&[f32]>,
-    dims: [usize; 4],
-    eps: f32,
-    out: &mut [f32],
-) {
+pub fn layer_norm2d(x: &[f32], w: Option<&[f32]>, b: Option<&[f32]>, dims: [usize; 4], eps: f32, out: &mut [f32]) {
     let [_, c, h, wd] = dims;
     let hw = h * wd;
-    out.par_chunks_mut(c * hw)
-        .zip(x.par_chunks(c * hw))
-        .for_each(|(o, x)| {
-            let mut mean = vec![0.0f32; hw];
-            let mut var = vec![0.0f32; hw];
-            for ch in 0..c {
-                mean.iter_mut()
-                    .zip(&x[ch * hw..(ch + 1) * hw])
-                    .for_each(|(m, v)| *m += v);
+    out.par_chunks_mut(c * hw).zip(x.par_chunks(c * hw)).for_each(|(o, x)| {
+        let mut mean = vec![0.0f32; hw];
+        let mut var = vec![0.0f32; hw];
+        for ch in 0..c {
+            mean.iter_mut().zip(&x[ch * hw..(ch + 1) * hw]).for_each(|(m, v)| *m += v);
+        }
+        mean.iter_mut().for_each(|m| *m /= c as f32);
+        for ch in 0..c {
+            for (p, v) in x[ch * hw..(ch + 1) * hw].iter().enumerate() {
+                var[p] += (v - mean[p]) * (v - mean[p]);
             }
-            mean.iter_mut().for_each(|m| *m /= c as f32);
-            for ch in 0..c {
-                for (p, v) in x[ch * hw..(ch + 1) * hw].iter().enumerate() {
-                    var[p] += (v - mean[p]) * (v - mean[p]);
-                }
+        }
+        let inv: Vec<f32> = var.iter().map(|v| 1.0 / (v / c as f32 + eps).sqrt()).collect();
+        for ch in 0..c {
+            let (g, bb) = (w.map_or(1.0, |w| w[ch]), b.map_or(0.0, |b| b[ch]));
+            for p in 0..hw {
+                o[ch * hw + p] = (x[ch * hw + p] - mean[p]) * inv[p] * g + bb;
             }
-            let inv: Vec<f32> = var
-                .iter()
-                .map(|v| 1.0 / (v / c as f32 + eps).sqrt())
-                .collect();
-            for ch in 0..c {
-                let (g, bb) = (w.map_or(1.0, |w| w[ch]), b.map_or(0.0, |b| b[ch]));
-                for p in 0..hw {
-                    o[ch * hw + p] = (x[ch * hw + p] - mean[p]) * inv[p] * g + bb;
-                }
-            }
-        });
+        }
+    });
 }

@@ -51,12 +51,7 @@ fn align(x: u64, a: u64) -> u64 {
     x.div_ceil(a) * a
 }
 
-fn storage_buffer(
-    device: &wgpu::Device,
-    label: &str,
-    size: u64,
-    usage: wgpu::BufferUsages,
-) -> wgpu::Buffer {
+fn storage_buffer(device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: size.max(16),
@@ -65,24 +60,12 @@ fn storage_buffer(
     })
 }
 
-fn buffer_with(
-    device: &wgpu::Device,
-    label: &str,
-    bytes: &[u8],
-    usage: wgpu::BufferUsages,
-) -> wgpu::Buffer {
+fn buffer_with(device: &wgpu::Device, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
     let size = align(bytes.len().max(16) as u64, 16);
-    let buffer = device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(label),
-        size,
-        usage,
-        mapped_at_creation: true,
-    });
+    let buffer =
+        device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: true });
     {
-        let mut view = buffer
-            .slice(..)
-            .get_mapped_range_mut()
-            .unwrap_or_else(|_| unreachable!("mapped at creation"));
+        let mut view = buffer.slice(..).get_mapped_range_mut().unwrap_or_else(|_| unreachable!("mapped at creation"));
         view.slice(..bytes.len()).copy_from_slice(bytes);
     }
     buffer.unmap();
@@ -109,17 +92,24 @@ impl GpuExecutable {
                     if t.shape.bytes() > limits.max_binding_bytes {
                         return Err(Error::Plan {
                             tensor: t.name.clone(),
-                            msg: format!("weight of {} bytes exceeds the device's max_storage_buffer_binding_size {}", t.shape.bytes(), limits.max_binding_bytes),
+                            msg: format!(
+                                "weight of {} bytes exceeds the device's max_storage_buffer_binding_size {}",
+                                t.shape.bytes(),
+                                limits.max_binding_bytes
+                            ),
                         });
                     }
-                    Some(buffer_with(device, &t.name, bytemuck::cast_slice(&w.data), wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST))
+                    Some(buffer_with(
+                        device,
+                        &t.name,
+                        bytemuck::cast_slice(&w.data),
+                        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                    ))
                 }
                 _ => None,
             });
         }
-        let arena_usage = wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_DST
-            | wgpu::BufferUsages::COPY_SRC;
+        let arena_usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC;
         let slabs: Vec<wgpu::Buffer> = plan
             .slab_bytes
             .iter()
@@ -143,12 +133,7 @@ impl GpuExecutable {
             uniform_offsets.push(uniform_bytes.len() as u64);
             uniform_bytes.extend_from_slice(bytemuck::cast_slice(&d.params));
         }
-        let uniforms = buffer_with(
-            device,
-            "params",
-            &uniform_bytes,
-            wgpu::BufferUsages::UNIFORM,
-        );
+        let uniforms = buffer_with(device, "params", &uniform_bytes, wgpu::BufferUsages::UNIFORM);
 
         // Pipelines come from the device's cache; bind groups are built here, once.
         let mut dispatches = Vec::with_capacity(descs.len());
@@ -182,12 +167,7 @@ impl GpuExecutable {
                 layout: &pipeline.get_bind_group_layout(0),
                 entries: &entries,
             });
-            dispatches.push(Dispatch {
-                node: *node,
-                pipeline,
-                bind_group,
-                workgroups: d.workgroups,
-            });
+            dispatches.push(Dispatch { node: *node, pipeline, bind_group, workgroups: d.workgroups });
         }
 
         // Staging for inputs and outputs, sized once.
@@ -197,42 +177,26 @@ impl GpuExecutable {
             input_offsets.push(at);
             at += align(graph.shape(i).bytes(), 16);
         }
-        let staging_in = storage_buffer(
-            device,
-            "inputs",
-            at,
-            wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-        );
+        let staging_in =
+            storage_buffer(device, "inputs", at, wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST);
         let mut output_offsets = Vec::new();
         let mut at = 0u64;
         for &o in &graph.outputs {
             output_offsets.push(at);
             at += align(graph.shape(o).bytes(), 16);
         }
-        let readback = storage_buffer(
-            device,
-            "outputs",
-            at,
-            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        );
+        let readback =
+            storage_buffer(device, "outputs", at, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
         let poison = options.poison.then(|| {
             let largest = plan.slab_bytes.iter().copied().max().unwrap_or(16);
             let nan = vec![f32::NAN; (align(largest, 16) / 4) as usize];
-            buffer_with(
-                device,
-                "poison",
-                bytemuck::cast_slice(&nan),
-                wgpu::BufferUsages::COPY_SRC,
-            )
+            buffer_with(device, "poison", bytemuck::cast_slice(&nan), wgpu::BufferUsages::COPY_SRC)
         });
 
         let oom = pollster::block_on(oom.pop());
         let err = pollster::block_on(scope.pop());
         if let Some(e) = err.or(oom) {
-            return Err(Error::Device(format!(
-                "{}: loading the graph failed: {e}",
-                gpu.info().name
-            )));
+            return Err(Error::Device(format!("{}: loading the graph failed: {e}", gpu.info().name)));
         }
         gpu.check_alive()?;
         Ok(GpuExecutable {
@@ -287,39 +251,24 @@ impl GpuExecutable {
 
     /// Replaces a weight's values on the device without reloading (same shape).
     pub fn set_weight(&mut self, name: &str, value: &Tensor) -> Result<()> {
-        let id = self
-            .graph
-            .tensors
-            .iter()
-            .position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
-        let id = id.ok_or_else(|| Error::Input {
-            name: name.into(),
-            msg: "no weight of this name in the graph".into(),
-        })?;
+        let id = self.graph.tensors.iter().position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
+        let id =
+            id.ok_or_else(|| Error::Input { name: name.into(), msg: "no weight of this name in the graph".into() })?;
         if value.shape != self.graph.tensors[id].shape {
             return Err(Error::Input {
                 name: name.into(),
-                msg: format!(
-                    "expected shape {}, got {}",
-                    self.graph.tensors[id].shape, value.shape
-                ),
+                msg: format!("expected shape {}, got {}", self.graph.tensors[id].shape, value.shape),
             });
         }
         let buffer = self.weights[id].as_ref().expect("weights have buffers");
-        self.gpu
-            .queue
-            .write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
+        self.gpu.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
         Ok(())
     }
 
     /// Writes the inputs to staging and records their copies into the arena, after the poison fill if any.
     fn record_prologue(&self, inputs: &[Tensor], encoder: &mut wgpu::CommandEncoder) {
         for (k, t) in inputs.iter().enumerate() {
-            self.gpu.queue.write_buffer(
-                &self.staging_in,
-                self.input_offsets[k],
-                bytemuck::cast_slice(&t.data),
-            );
+            self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
         }
         if let Some(poison) = &self.poison {
             for (slab, &bytes) in self.slabs.iter().zip(&self.plan.slab_bytes) {
@@ -341,15 +290,9 @@ impl GpuExecutable {
         }
     }
 
-    fn record_dispatches(
-        &self,
-        encoder: &mut wgpu::CommandEncoder,
-        which: impl Iterator<Item = usize>,
-    ) {
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("graph"),
-            timestamp_writes: None,
-        });
+    fn record_dispatches(&self, encoder: &mut wgpu::CommandEncoder, which: impl Iterator<Item = usize>) {
+        let mut pass =
+            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
         for i in which {
             let d = &self.dispatches[i];
             pass.set_pipeline(&d.pipeline);
@@ -370,33 +313,19 @@ impl GpuExecutable {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        let polled = self.gpu.device.poll(wgpu::PollType::Wait {
-            submission_index: Some(index),
-            timeout: None,
-        });
+        let polled = self.gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Device(format!("{}: {e}", self.gpu.info().name)));
         }
-        polled.map_err(|e| {
-            Error::Device(format!(
-                "{}: waiting for the GPU failed: {e}",
-                self.gpu.info().name
-            ))
-        })?;
+        polled.map_err(|e| Error::Device(format!("{}: waiting for the GPU failed: {e}", self.gpu.info().name)))?;
         self.gpu.check_alive()?;
         match rx.recv() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => return Err(Error::Device(format!("reading back results failed: {e}"))),
-            Err(_) => {
-                return Err(Error::Device(
-                    "the GPU never finished mapping the results".into(),
-                ))
-            }
+            Err(_) => return Err(Error::Device("the GPU never finished mapping the results".into())),
         }
         let data = {
-            let view = slice
-                .get_mapped_range()
-                .map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
+            let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
             bytemuck::cast_slice::<u8, f32>(&view).to_vec()
         };
         buffer.unmap();
@@ -439,16 +368,10 @@ impl GpuExecutable {
             self.record_dispatches(&mut encoder, first..next);
             encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, bytes);
             let got = self.submit_and_read(encoder, scope, &staging)?;
-            let want = reference[node.output.0]
-                .as_deref()
-                .expect("reference kept every tensor");
+            let want = reference[node.output.0].as_deref().expect("reference kept every tensor");
             let e = nmse(&got[..want.len()], want);
             if e > threshold {
-                return Err(Error::Divergence {
-                    op: node.name.clone(),
-                    nmse: e,
-                    threshold,
-                });
+                return Err(Error::Divergence { op: node.name.clone(), nmse: e, threshold });
             }
             report.push((node.name.clone(), e));
         }
@@ -462,19 +385,12 @@ impl Executable for GpuExecutable {
         self.gpu.check_alive()?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut encoder =
-            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
+        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
         self.record_prologue(inputs, &mut encoder);
         self.record_dispatches(&mut encoder, 0..self.dispatches.len());
         for (k, &o) in self.graph.outputs.iter().enumerate() {
             let (buffer, offset, bytes) = self.tensor_range(o);
-            encoder.copy_buffer_to_buffer(
-                buffer,
-                offset,
-                &self.readback,
-                self.output_offsets[k],
-                bytes,
-            );
+            encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, self.output_offsets[k], bytes);
         }
         let all = self.submit_and_read(encoder, scope, &self.readback)?;
         Ok(self
@@ -486,10 +402,7 @@ impl Executable for GpuExecutable {
                 let start = (self.output_offsets[k] / 4) as usize;
                 let shape = self.graph.shape(o).clone();
                 let n = shape.numel();
-                Tensor {
-                    shape,
-                    data: all[start..start + n].to_vec(),
-                }
+                Tensor { shape, data: all[start..start + n].to_vec() }
             })
             .collect())
     }

@@ -9,28 +9,16 @@ use crate::tensor::{Shape, MAX_RANK};
 /// Every kernel file, embedded at build time. common.wgsl is prepended to each of the others.
 pub const SHADER_FILES: [(&str, &str); 7] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
-    (
-        "elementwise.wgsl",
-        include_str!("../../../shaders/elementwise.wgsl"),
-    ),
+    ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
     ("norm.wgsl", include_str!("../../../shaders/norm.wgsl")),
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
     ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
-    (
-        "attention.wgsl",
-        include_str!("../../../shaders/attention.wgsl"),
-    ),
+    ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
 ];
 
 pub fn shader_source(file: &str) -> String {
-    let get = |name: &str| {
-        SHADER_FILES
-            .iter()
-            .find(|(f, _)| *f == name)
-            .map(|(_, s)| *s)
-            .expect("known shader file")
-    };
+    let get = |name: &str| SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s).expect("known shader file");
     format!("{}\n{}", get("common.wgsl"), get(file))
 }
 
@@ -105,20 +93,14 @@ pub fn fold(op: &str, units: usize, per_group: usize) -> Result<[u32; 3]> {
     }
     let y = groups.div_ceil(MAX_GROUPS);
     if y > MAX_GROUPS {
-        return unsupported(
-            op,
-            format!("{units} work items exceed {MAX_GROUPS} x {MAX_GROUPS} workgroups"),
-        );
+        return unsupported(op, format!("{units} work items exceed {MAX_GROUPS} x {MAX_GROUPS} workgroups"));
     }
     Ok([MAX_GROUPS as u32, y as u32, 1])
 }
 
 fn grid(op: &str, x: usize, y: usize, z: usize) -> Result<[u32; 3]> {
     if x > MAX_GROUPS || y > MAX_GROUPS || z > MAX_GROUPS {
-        return unsupported(
-            op,
-            format!("dispatch grid {x} x {y} x {z} exceeds {MAX_GROUPS} per dimension"),
-        );
+        return unsupported(op, format!("dispatch grid {x} x {y} x {z} exceeds {MAX_GROUPS} per dimension"));
     }
     Ok([x as u32, y as u32, z as u32])
 }
@@ -127,10 +109,7 @@ fn grid(op: &str, x: usize, y: usize, z: usize) -> Result<[u32; 3]> {
 fn check_u32(node: &Node, g: &Graph) -> Result<()> {
     for &t in node.inputs.iter().chain([&node.output]) {
         if g.shape(t).numel() > u32::MAX as usize {
-            return unsupported(
-                &node.name,
-                format!("tensor {} has more than 2^32 elements", g.info(t).name),
-            );
+            return unsupported(&node.name, format!("tensor {} has more than 2^32 elements", g.info(t).name));
         }
     }
     Ok(())
@@ -166,10 +145,7 @@ fn matmul_desc(
         .u(act)
         .done();
     Ok(DispatchDesc {
-        kernel: k(
-            "matmul.wgsl",
-            if vec4 { "matmul_vec4" } else { "matmul_scalar" },
-        ),
+        kernel: k("matmul.wgsl", if vec4 { "matmul_vec4" } else { "matmul_scalar" }),
         params,
         binds,
         workgroups: grid(name, n.div_ceil(64), m.div_ceil(64), batch)?,
@@ -217,12 +193,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
     let x = Bind::Tensor(node.inputs[0]);
     let out = Bind::Tensor(node.output);
     let one = |kernel: Kernel, params: Vec<u32>, binds: Vec<Bind>, workgroups: [u32; 3]| {
-        Ok(vec![DispatchDesc {
-            kernel,
-            params,
-            binds,
-            workgroups,
-        }])
+        Ok(vec![DispatchDesc { kernel, params, binds, workgroups }])
     };
     match &node.op {
         Op::Linear { act } => {
@@ -249,24 +220,9 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let batch = sa.numel() / (m * kd);
             let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out];
-            Ok(vec![matmul_desc(
-                name,
-                batch,
-                m,
-                n,
-                kd,
-                [m * kd, b_stride],
-                *trans_b,
-                0,
-                0,
-                binds,
-            )?])
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, binds)?])
         }
-        Op::Conv2d {
-            stride,
-            padding,
-            groups,
-        } => {
+        Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
             let od = os.dims();
             let has_bias = node.inputs.len() > 2;
@@ -323,12 +279,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .u((node.inputs.len() > 2) as usize)
                 .f(*eps)
                 .done();
-            one(
-                k("norm.wgsl", "layer_norm"),
-                params,
-                vec![x, opt(node, 1), opt(node, 2), out],
-                fold(name, rows, 1)?,
-            )
+            one(k("norm.wgsl", "layer_norm"), params, vec![x, opt(node, 1), opt(node, 2), out], fold(name, rows, 1)?)
         }
         Op::LayerNorm2d { eps } => {
             let d = os.dims();
@@ -388,20 +339,11 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
         Op::Softmax => {
             let n = os.last();
             let rows = os.numel() / n;
-            one(
-                k("norm.wgsl", "softmax"),
-                Params::default().u(rows).u(n).done(),
-                vec![x, out],
-                fold(name, rows, 1)?,
-            )
+            one(k("norm.wgsl", "softmax"), Params::default().u(rows).u(n).done(), vec![x, out], fold(name, rows, 1)?)
         }
         Op::Attention { heads, scale } => {
             let (sq, sk) = (shape(0).dims(), shape(1).dims());
-            let mask_batch_stride = if node.inputs.len() > 3 && shape(3).rank() == 3 {
-                sq[1] * sk[1]
-            } else {
-                0
-            };
+            let mask_batch_stride = if node.inputs.len() > 3 && shape(3).rank() == 3 { sq[1] * sk[1] } else { 0 };
             let params = Params::default()
                 .u(sq[1])
                 .u(sk[1])
@@ -411,75 +353,27 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .u((node.inputs.len() > 3) as usize)
                 .u(mask_batch_stride)
                 .done();
-            let binds = vec![
-                x,
-                Bind::Tensor(node.inputs[1]),
-                Bind::Tensor(node.inputs[2]),
-                opt(node, 3),
-                out,
-            ];
-            one(
-                k("attention.wgsl", "attention"),
-                params,
-                binds,
-                grid(name, sq[1].div_ceil(64), *heads, sq[0])?,
-            )
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), opt(node, 3), out];
+            one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(64), *heads, sq[0])?)
         }
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
             let n = sk[0] * sk[1] * heads;
-            let params = Params::default()
-                .u(n)
-                .u(*heads)
-                .u(sk[2])
-                .u(sk[3])
-                .u(sk[3] / heads)
-                .f(*scale)
-                .done();
-            let binds = vec![
-                x,
-                Bind::Tensor(node.inputs[1]),
-                Bind::Tensor(node.inputs[2]),
-                out,
-            ];
-            one(
-                k("attention.wgsl", "grouped_attention"),
-                params,
-                binds,
-                fold(name, n, 256)?,
-            )
+            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(sk[3] / heads).f(*scale).done();
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
+            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 256)?)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
             let n = os.numel();
-            let params = Params::default()
-                .u(n)
-                .u(xs[2])
-                .u(xs[3])
-                .u(size[0])
-                .u(size[1])
-                .done();
-            one(
-                k("layout.wgsl", "upsample_nearest"),
-                params,
-                vec![x, out],
-                fold(name, n, 256)?,
-            )
+            let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(size[0]).u(size[1]).done();
+            one(k("layout.wgsl", "upsample_nearest"), params, vec![x, out], fold(name, n, 256)?)
         }
         Op::Reshape => Ok(vec![]),
         Op::Permute { perm } => {
             let st = strides_of(shape(0));
             let src: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
-            Ok(vec![copy_desc(
-                name,
-                node.inputs[0],
-                node.output,
-                os.dims(),
-                &src,
-                0,
-                &strides_of(os),
-                0,
-            )?])
+            Ok(vec![copy_desc(name, node.inputs[0], node.output, os.dims(), &src, 0, &strides_of(os), 0)?])
         }
         Op::Slice { axis, start, .. } => {
             let st = strides_of(shape(0));
@@ -536,12 +430,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .f(-p.max_period.ln() / (half - p.denominator_shift) as f32)
                 .f(p.scale)
                 .done();
-            one(
-                k("elementwise.wgsl", "sinusoidal"),
-                params,
-                vec![x, out],
-                fold(name, b * half, 256)?,
-            )
+            one(k("elementwise.wgsl", "sinusoidal"), params, vec![x, out], fold(name, b * half, 256)?)
         }
     }
 }

@@ -57,12 +57,7 @@ pub fn required_limits(adapter: &str, offered: &wgpu::Limits) -> Result<wgpu::Li
     for (name, needed) in REQUIRED {
         let available = limit_value(offered, name);
         if available < needed {
-            return Err(Error::AdapterLimit {
-                adapter: adapter.to_string(),
-                limit: name,
-                needed,
-                available,
-            });
+            return Err(Error::AdapterLimit { adapter: adapter.to_string(), limit: name, needed, available });
         }
     }
     Ok(wgpu::Limits {
@@ -97,10 +92,7 @@ fn instance() -> wgpu::Instance {
 
 /// Every adapter wgpu can see, in the order `Auto` ranks them.
 pub fn adapters() -> Vec<wgpu::AdapterInfo> {
-    ranked_adapters(&instance())
-        .iter()
-        .map(|a| a.get_info())
-        .collect()
+    ranked_adapters(&instance()).iter().map(|a| a.get_info()).collect()
 }
 
 fn ranked_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
@@ -130,9 +122,7 @@ impl Gpu {
     /// Picks an adapter (`Auto` honours `IMITDIFF_ADAPTER`) and opens a device with the limits the kernels need.
     pub fn new(choice: AdapterChoice) -> Result<Gpu> {
         let choice = match (choice, std::env::var(ADAPTER_ENV)) {
-            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => {
-                AdapterChoice::Named(v.trim().to_string())
-            }
+            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => AdapterChoice::Named(v.trim().to_string()),
             (c, _) => c,
         };
         let instance = instance();
@@ -146,9 +136,7 @@ impl Gpu {
                 ranked
                     .into_iter()
                     .enumerate()
-                    .find(|(i, a)| {
-                        Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower)
-                    })
+                    .find(|(i, a)| Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower))
                     .map(|(_, a)| a)
             }
         };
@@ -164,18 +152,14 @@ impl Gpu {
     fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
-        let desc = wgpu::DeviceDescriptor {
-            label: Some("imitdiff"),
-            required_limits: limits.clone(),
-            ..Default::default()
-        };
+        let desc =
+            wgpu::DeviceDescriptor { label: Some("imitdiff"), required_limits: limits.clone(), ..Default::default() };
         let (device, queue) = pollster::block_on(adapter.request_device(&desc))
             .map_err(|e| Error::Device(format!("{}: request_device failed: {e}", info.name)))?;
         let failure = Arc::new(Mutex::new(None));
         let f = failure.clone();
         device.set_device_lost_callback(move |reason, msg| {
-            *f.lock().unwrap_or_else(|p| p.into_inner()) =
-                Some(format!("device lost ({reason:?}): {msg}"));
+            *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("device lost ({reason:?}): {msg}"));
         });
         // wgpu's default handler panics; errors are caught by error scopes instead, and anything that escapes
         // them is recorded here.
@@ -184,15 +168,7 @@ impl Gpu {
             *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("uncaptured error: {e}"));
         }));
         let features = adapter.features();
-        Ok(Gpu {
-            device,
-            queue,
-            info,
-            limits,
-            features,
-            failure,
-            pipelines: Default::default(),
-        })
+        Ok(Gpu { device, queue, info, limits, features, failure, pipelines: Default::default() })
     }
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
@@ -213,30 +189,20 @@ impl Gpu {
     pub fn describe(&self) -> String {
         format!(
             "{} ({:?}, {:?}, driver {} {})",
-            self.info.name,
-            self.info.backend,
-            self.info.device_type,
-            self.info.driver,
-            self.info.driver_info
+            self.info.name, self.info.backend, self.info.device_type, self.info.driver, self.info.driver_info
         )
     }
 
     pub fn plan_limits(&self) -> PlanLimits {
         PlanLimits {
-            max_binding_bytes: self
-                .limits
-                .max_storage_buffer_binding_size
-                .min(self.limits.max_buffer_size),
+            max_binding_bytes: self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size),
             offset_alignment: self.limits.min_storage_buffer_offset_alignment as u64,
         }
     }
 
     pub(crate) fn check_alive(&self) -> Result<()> {
         match &*self.failure.lock().unwrap_or_else(|p| p.into_inner()) {
-            Some(msg) => Err(Error::Device(format!(
-                "{}: {msg}; load the graph again",
-                self.info.name
-            ))),
+            Some(msg) => Err(Error::Device(format!("{}: {msg}; load the graph again", self.info.name))),
             None => Ok(()),
         }
     }
@@ -247,33 +213,25 @@ impl Gpu {
         cache
             .entry(kernel)
             .or_insert_with(|| {
-                let module = self
-                    .device
-                    .create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(kernel.file),
-                        source: wgpu::ShaderSource::Wgsl(
-                            kernels::shader_source(kernel.file).into(),
-                        ),
-                    });
-                self.device
-                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(kernel.entry),
-                        layout: None,
-                        module: &module,
-                        entry_point: Some(kernel.entry),
-                        compilation_options: Default::default(),
-                        cache: None,
-                    })
+                let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(kernel.file),
+                    source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file).into()),
+                });
+                self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(kernel.entry),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(kernel.entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
             })
             .clone()
     }
 
     /// Number of pipelines compiled on this device so far.
     pub fn pipeline_count(&self) -> usize {
-        self.pipelines
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .len()
+        self.pipelines.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
     /// Plans the graph for this device, uploads its weights and builds every pipeline and bind group.
