@@ -5,9 +5,13 @@
 
 struct UnaryParams {
     n: u32,        // elements
-    act: u32,      // activation code, 0 = scale
+    act: u32,      // activation code, 0 = scale, 6 = clamp
     factor: f32,   // scale factor for act 0
-    _pad: u32,
+    lo: f32,       // clamp bounds for act 6
+    hi: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> up: UnaryParams;
 @group(0) @binding(1) var<storage, read_write> ux: array<f32>; // [n]
@@ -18,15 +22,19 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32) {
     let i = (wid.y * nwg.x + wid.x) * WG + lid;
     if (i >= up.n) { return; }
-    uy[i] = activate(ux[i], up.act, up.factor);
+    if (up.act == 6u) {
+        uy[i] = clamp(ux[i], up.lo, up.hi);
+    } else {
+        uy[i] = activate(ux[i], up.act, up.factor);
+    }
 }
 
 // Shapes are padded on the left to rank 6; a stride of 0 broadcasts.
 struct BinaryParams {
     n: u32,        // elements of the output
-    op: u32,       // 0 add, 1 mul
-    _pad0: u32,
-    _pad1: u32,
+    op: u32,       // 0: alpha * a + beta * b, 1: a * b
+    alpha: f32,
+    beta: f32,
     dims: array<vec4<u32>, 2>,       // output dims [6] (+2 unused)
     a_strides: array<vec4<u32>, 2>,  // element strides of a in output coordinates [6]
     b_strides: array<vec4<u32>, 2>,  // element strides of b in output coordinates [6]
@@ -53,7 +61,7 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
     let a = ba[ia];
     let b = bb[ib];
-    bo[i] = select(a + b, a * b, bp.op == 1u);
+    bo[i] = select(bp.alpha * a + bp.beta * b, a * b, bp.op == 1u);
 }
 
 struct SinusoidalParams {

@@ -21,6 +21,10 @@ pub enum Error {
     Device(String),
     /// A run was given inputs that do not match the graph's declared inputs.
     Input { name: String, msg: String },
+    /// A weight file that is unreadable or does not match the model: every problem at once.
+    Weights { file: String, problems: Vec<String> },
+    /// A configuration value out of range, naming the field and what to change.
+    Config { field: String, msg: String },
     /// Debug mode: the first op whose GPU output departs from the CPU reference.
     Divergence { op: String, nmse: f64, threshold: f64 },
 }
@@ -43,6 +47,14 @@ impl fmt::Display for Error {
             }
             Error::Device(msg) => write!(f, "GPU device error: {msg}"),
             Error::Input { name, msg } => write!(f, "bad input `{name}`: {msg}"),
+            Error::Weights { file, problems } => {
+                write!(f, "weights `{file}` do not fit the model ({} problems):", problems.len())?;
+                for p in problems {
+                    write!(f, "\n  - {p}")?;
+                }
+                Ok(())
+            }
+            Error::Config { field, msg } => write!(f, "invalid config `{field}`: {msg}"),
             Error::Divergence { op, nmse, threshold } => write!(
                 f,
                 "op `{op}` is the first whose GPU output departs from the CPU reference: NMSE {nmse:.3e} > {threshold:.1e}"

@@ -5,8 +5,10 @@
 //! buffers ([`graph::planner`]), and two backends that execute the same graph ([`backend`]).
 
 pub mod backend;
+pub mod diffusion;
 pub mod error;
 pub mod graph;
+pub mod model;
 pub mod tensor;
 
 pub use backend::cpu::CpuExecutable;

@@ -186,6 +186,14 @@ fn norm_and_elementwise_family() {
             let g = b.weight(&[9, 1, 1], 1.0);
             b.g.mul(x, g)
         }),
+        case("axpby 0.7 a - 1.3 b, broadcast [3,8,5] and [8,1]", ARITH, |b| {
+            let (x, y) = (b.input(&[3, 8, 5], 1.0), b.input(&[8, 1], 1.0));
+            b.g.axpby(0.7, x, -1.3, y)
+        }),
+        case("clamp [2,999] to [-1, 1]", ARITH, |b| {
+            let x = b.input(&[2, 999], 2.0);
+            b.g.clamp(x, -1.0, 1.0)
+        }),
         case("scale [1001] x -0.37", ARITH, |b| {
             let x = b.input(&[1001], 1.0);
             b.g.scale(x, -0.37)

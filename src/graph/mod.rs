@@ -81,11 +81,21 @@ pub enum Op {
         eps: f32,
     },
     Unary(Activation),
-    /// Elementwise with numpy broadcasting.
-    Add,
+    /// alpha * a + beta * b, elementwise with numpy broadcasting. The samplers' update steps are this op with
+    /// per-step constants.
+    Add {
+        alpha: f32,
+        beta: f32,
+    },
+    /// a * b, elementwise with numpy broadcasting.
     Mul,
     /// x * factor.
     Scale(f32),
+    /// min(max(x, lo), hi).
+    Clamp {
+        lo: f32,
+        hi: f32,
+    },
     /// Over the last dim.
     Softmax,
     /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
@@ -134,9 +144,10 @@ impl Op {
             Op::LayerNorm { .. } => "layer_norm",
             Op::LayerNorm2d { .. } => "layer_norm2d",
             Op::Unary(_) => "unary",
-            Op::Add => "add",
+            Op::Add { .. } => "add",
             Op::Mul => "mul",
             Op::Scale(_) => "scale",
+            Op::Clamp { .. } => "clamp",
             Op::Softmax => "softmax",
             Op::Attention { .. } => "attention",
             Op::GroupedAttention { .. } => "grouped_attention",
@@ -384,7 +395,18 @@ impl Graph {
         }
     }
     pub fn add(&mut self, a: TensorId, b: TensorId) -> Result<TensorId> {
-        self.binary(Op::Add, a, b)
+        self.binary(Op::Add { alpha: 1.0, beta: 1.0 }, a, b)
+    }
+    /// alpha * a + beta * b.
+    pub fn axpby(&mut self, alpha: f32, a: TensorId, beta: f32, b: TensorId) -> Result<TensorId> {
+        self.binary(Op::Add { alpha, beta }, a, b)
+    }
+    pub fn clamp(&mut self, x: TensorId, lo: f32, hi: f32) -> Result<TensorId> {
+        if !(lo <= hi) {
+            return unsupported("clamp", format!("lo {lo} must not exceed hi {hi}"));
+        }
+        let s = self.shape(x).clone();
+        self.push(Op::Clamp { lo, hi }, vec![x], s)
     }
     pub fn mul(&mut self, a: TensorId, b: TensorId) -> Result<TensorId> {
         self.binary(Op::Mul, a, b)

@@ -42,9 +42,9 @@ pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
     });
 }
 
-pub fn scale(x: &[f32], factor: f32, out: &mut [f32]) {
+pub fn map(x: &[f32], f: impl Fn(f32) -> f32 + Sync, out: &mut [f32]) {
     out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, i)| {
-        o.iter_mut().zip(i).for_each(|(o, &i)| *o = i * factor);
+        o.iter_mut().zip(i).for_each(|(o, &i)| *o = f(i));
     });
 }
 
@@ -55,7 +55,15 @@ pub fn broadcast_strides(s: &Shape, out: &Shape) -> Vec<usize> {
     (0..out.rank()).map(|i| if i < off || s.dims()[i - off] == 1 { 0 } else { st[i - off] }).collect()
 }
 
-pub fn binary(a: &[f32], sa: &Shape, b: &[f32], sb: &Shape, so: &Shape, f: fn(f32, f32) -> f32, out: &mut [f32]) {
+pub fn binary(
+    a: &[f32],
+    sa: &Shape,
+    b: &[f32],
+    sb: &Shape,
+    so: &Shape,
+    f: impl Fn(f32, f32) -> f32 + Sync,
+    out: &mut [f32],
+) {
     let (ta, tb) = (broadcast_strides(sa, so), broadcast_strides(sb, so));
     let dims = so.dims().to_vec();
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {

@@ -150,9 +150,12 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             norm::layer_norm2d(ins[0], ins.get(1).copied(), ins.get(2).copied(), [d[0], d[1], d[2], d[3]], *eps, out)
         }
         Op::Unary(act) => elementwise::unary(ins[0], *act, out),
-        Op::Add => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a + b, out),
+        Op::Add { alpha, beta } => {
+            elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| alpha * a + beta * b, out)
+        }
         Op::Mul => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a * b, out),
-        Op::Scale(f) => elementwise::scale(ins[0], *f, out),
+        Op::Scale(f) => elementwise::map(ins[0], |x| x * f, out),
+        Op::Clamp { lo, hi } => elementwise::map(ins[0], |x| x.clamp(*lo, *hi), out),
         Op::Softmax => elementwise::softmax(ins[0], os.last(), out),
         Op::Attention { heads, scale } => {
             let (sq, sk) = (shape(0).dims(), shape(1).dims());

@@ -48,6 +48,9 @@ pub struct DispatchDesc {
     pub workgroups: [u32; 3],
 }
 
+/// Code of clamp in the unary kernel (after the `Activation` codes).
+const CLAMP: usize = 6;
+
 /// Most workgroups per dispatch dimension (WebGPU's default max_compute_workgroups_per_dimension).
 pub const MAX_GROUPS: usize = 65535;
 
@@ -301,30 +304,32 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
         }
         Op::Unary(act) => {
             let n = os.numel();
-            one(
-                k("elementwise.wgsl", "unary"),
-                Params::default().u(n).u(*act as usize).f(1.0).done(),
-                vec![x, out],
-                fold(name, n, 256)?,
-            )
+            let params = Params::default().u(n).u(*act as usize).f(1.0).f(0.0).f(0.0).done();
+            one(k("elementwise.wgsl", "unary"), params, vec![x, out], fold(name, n, 256)?)
         }
         Op::Scale(f) => {
             let n = os.numel();
-            one(
-                k("elementwise.wgsl", "unary"),
-                Params::default().u(n).u(0).f(*f).done(),
-                vec![x, out],
-                fold(name, n, 256)?,
-            )
+            let params = Params::default().u(n).u(0).f(*f).f(0.0).f(0.0).done();
+            one(k("elementwise.wgsl", "unary"), params, vec![x, out], fold(name, n, 256)?)
         }
-        Op::Add | Op::Mul => {
+        Op::Clamp { lo, hi } => {
+            let n = os.numel();
+            let params = Params::default().u(n).u(CLAMP).f(1.0).f(*lo).f(*hi).done();
+            one(k("elementwise.wgsl", "unary"), params, vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Add { .. } | Op::Mul => {
+            let (alpha, beta) = match node.op {
+                Op::Add { alpha, beta } => (alpha, beta),
+                _ => (1.0, 1.0),
+            };
             let n = os.numel();
             let sa = crate::backend::cpu::broadcast_strides(shape(0), os);
             let sb = crate::backend::cpu::broadcast_strides(shape(1), os);
             let params = Params::default()
                 .u(n)
                 .u((node.op == Op::Mul) as usize)
-                .pad()
+                .f(alpha)
+                .f(beta)
                 .six(os.dims(), 1)
                 .six(&sa, 0)
                 .six(&sb, 0)

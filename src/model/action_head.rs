@@ -1,0 +1,78 @@
+//! The action head of one control step as one graph: memory keys and values once, then the whole sampler loop.
+//!
+//! Graph inputs, in order: `f_sem` [B, cameras * tokens, feature_dim], `proprio` [B, proprio_dim] and `noise`
+//! [K, B, chunk_len, action_dim] (K = `sampler.noise_slices()`); output: the action chunk [B, chunk_len,
+//! action_dim], in the normalised action space the network was trained in.
+
+use crate::diffusion::Sampler;
+use crate::error::{Error, Result};
+use crate::graph::Graph;
+use crate::model::dit::{Dit, DitConfig};
+use crate::model::weights::WeightFile;
+
+pub struct ActionHead;
+
+impl ActionHead {
+    /// Builds the graph, checking the config, the sampler and every weight (under `prefix`) before anything runs.
+    pub fn build(
+        cfg: &DitConfig,
+        sampler: &Sampler,
+        batch: usize,
+        weights: &WeightFile,
+        prefix: &str,
+    ) -> Result<Graph> {
+        cfg.validate()?;
+        sampler.validate()?;
+        if sampler.needs_student() != cfg.student {
+            return Err(Error::Config {
+                field: "action_head.student".into(),
+                msg: format!(
+                    "sampler {} needs {} network, but the config says student = {}",
+                    sampler.name(),
+                    if sampler.needs_student() {
+                        "a CTM student (student = true)"
+                    } else {
+                        "a teacher (student = false)"
+                    },
+                    cfg.student
+                ),
+            });
+        }
+        if batch == 0 {
+            return Err(Error::Config { field: "batch".into(), msg: "must be at least 1".into() });
+        }
+        let mut g = Graph::new();
+        let f_sem = g.input("f_sem", [batch, cfg.cameras * cfg.tokens_per_camera, cfg.feature_dim])?;
+        let proprio = g.input("proprio", [batch, cfg.proprio_dim])?;
+        let noise = g.input("noise", [sampler.noise_slices(), batch, cfg.chunk_len, cfg.action_dim])?;
+        let mut reader = weights.reader(prefix);
+        let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
+        reader.finish()?;
+        let mem = dit.memory(&mut g, f_sem, proprio)?;
+        let actions = sampler.build(&mut g, noise, &mut |g, x, t, s| dit.eval(g, &mem, x, t, s))?;
+        g.output(actions);
+        Ok(g)
+    }
+
+    /// One evaluation of the raw network F(x, t[, s]), for parity tests: inputs `f_sem`, `proprio`, `x`.
+    pub fn build_single_eval(
+        cfg: &DitConfig,
+        batch: usize,
+        weights: &WeightFile,
+        prefix: &str,
+        t: f32,
+        s: Option<f32>,
+    ) -> Result<Graph> {
+        let mut g = Graph::new();
+        let f_sem = g.input("f_sem", [batch, cfg.cameras * cfg.tokens_per_camera, cfg.feature_dim])?;
+        let proprio = g.input("proprio", [batch, cfg.proprio_dim])?;
+        let x = g.input("x", [batch, cfg.chunk_len, cfg.action_dim])?;
+        let mut reader = weights.reader(prefix);
+        let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
+        reader.finish()?;
+        let mem = dit.memory(&mut g, f_sem, proprio)?;
+        let out = dit.eval(&mut g, &mem, x, t, s)?;
+        g.output(out);
+        Ok(g)
+    }
+}

@@ -1,0 +1,298 @@
+//! The action head's network: a transformer decoder in the paper's form (Sec. III-D). Queries are the embedded
+//! noisy action chunk plus a learned positional embedding; memory tokens are
+//! [F_sem of every camera (projected to the width, plus a learned per-camera embedding); one proprio token; a time
+//! token of t; for the CTM student, a token of s]. Each block is pre-LN: self-attention, cross-attention to the
+//! memory, MLP (erf GELU) — exactly torch.nn.TransformerDecoderLayer(batch_first, norm_first, activation="gelu"),
+//! whose key names the weights use (tools/action_head_ref.py is the PyTorch twin).
+//!
+//! The memory's cross-attention keys and values are computed once per control step ([`Dit::memory`]) and reused by
+//! every network evaluation; only the one or two time tokens are projected per evaluation.
+
+use crate::error::{Error, Result};
+use crate::graph::{Activation, Graph, Sinusoidal, TensorId};
+use crate::model::weights::WeightReader;
+use crate::tensor::Tensor;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DitConfig {
+    /// Model width D.
+    pub width: usize,
+    /// Number of decoder blocks.
+    pub depth: usize,
+    pub heads: usize,
+    /// MLP hidden width = mlp_ratio * D.
+    pub mlp_ratio: usize,
+    /// Actions per chunk T.
+    pub chunk_len: usize,
+    /// Action dimension A (Meta-World: 4).
+    pub action_dim: usize,
+    /// Memory layout: cameras x tokens per camera of F_sem, each of feature_dim.
+    pub cameras: usize,
+    pub tokens_per_camera: usize,
+    pub feature_dim: usize,
+    pub proprio_dim: usize,
+    /// Width of the sinusoidal features of the time input.
+    pub time_embed_dim: usize,
+    /// The time input is c_noise * time_input_scale (EDM / CTM: c_noise = ln(sigma) / 4, so 1000 gives sony/ctm's
+    /// 250 ln sigma; DDPM / DDIM: the integer timestep, scale 1).
+    pub time_input_scale: f32,
+    /// The CTM student also embeds the target time s.
+    pub student: bool,
+}
+
+impl DitConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &str, msg: String| Err(Error::Config { field: format!("action_head.{field}"), msg });
+        for (field, v) in [
+            ("width", self.width),
+            ("depth", self.depth),
+            ("heads", self.heads),
+            ("mlp_ratio", self.mlp_ratio),
+            ("chunk_len", self.chunk_len),
+            ("action_dim", self.action_dim),
+            ("cameras", self.cameras),
+            ("tokens_per_camera", self.tokens_per_camera),
+            ("feature_dim", self.feature_dim),
+            ("proprio_dim", self.proprio_dim),
+        ] {
+            if v == 0 {
+                return bad(field, "must be at least 1".into());
+            }
+        }
+        if self.width % self.heads != 0 {
+            return bad("heads", format!("width {} is not divisible by {} heads", self.width, self.heads));
+        }
+        if self.time_embed_dim < 2 || self.time_embed_dim % 2 != 0 {
+            return bad("time_embed_dim", format!("must be even and at least 2, got {}", self.time_embed_dim));
+        }
+        Ok(())
+    }
+
+    /// Memory tokens that do not change during sampling: every camera's F_sem and the proprio token.
+    pub fn static_tokens(&self) -> usize {
+        self.cameras * self.tokens_per_camera + 1
+    }
+}
+
+type Affine = (TensorId, TensorId);
+
+struct Block {
+    norm1: Affine,
+    norm2: Affine,
+    norm3: Affine,
+    sa: [Affine; 4], // q, k, v, out
+    ca: [Affine; 4],
+    linear1: Affine,
+    linear2: Affine,
+}
+
+pub struct Dit {
+    pub cfg: DitConfig,
+    input_emb: Affine,
+    pos_emb: TensorId,
+    cond_proj: Affine,
+    camera_emb: TensorId,
+    proprio: [Affine; 2],
+    t_embedder: [Affine; 2],
+    s_embedder: Option<[Affine; 2]>,
+    blocks: Vec<Block>,
+    ln_f: Affine,
+    head: Affine,
+    evals: usize,
+}
+
+/// Per-block cross-attention keys and values of the static memory tokens, [B, static_tokens, D] each.
+pub struct Memory {
+    kv: Vec<(TensorId, TensorId)>,
+    batch: usize,
+}
+
+fn linear_params(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize, inp: usize) -> Result<Affine> {
+    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[out, inp]))?;
+    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[out]))?;
+    Ok((w, b))
+}
+
+/// Splits torch's packed in_proj [3D, D] / [3D] into q, k and v linears (rows q | k | v).
+fn attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 4]> {
+    let w = r.take(&format!("{name}.in_proj_weight"), &[3 * d, d]);
+    let b = r.take(&format!("{name}.in_proj_bias"), &[3 * d]);
+    let mut parts = Vec::new();
+    for (i, which) in ["q", "k", "v"].iter().enumerate() {
+        let wi = Tensor::new([d, d], w.data[i * d * d..(i + 1) * d * d].to_vec())?;
+        let bi = Tensor::new([d], b.data[i * d..(i + 1) * d].to_vec())?;
+        parts.push((g.weight(&format!("{name}.{which}.weight"), wi)?, g.weight(&format!("{name}.{which}.bias"), bi)?));
+    }
+    let out = linear_params(g, r, &format!("{name}.out_proj"), d, d)?;
+    Ok([parts[0], parts[1], parts[2], out])
+}
+
+fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<Affine> {
+    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[d]))?;
+    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[d]))?;
+    Ok((w, b))
+}
+
+const LN_EPS: f32 = 1e-5;
+
+impl Dit {
+    /// Declares every weight in `g`, read (and checked) through `r`; call `r.finish()` afterwards to report all
+    /// problems at once.
+    pub fn declare(g: &mut Graph, cfg: &DitConfig, r: &mut WeightReader) -> Result<Dit> {
+        cfg.validate()?;
+        let d = cfg.width;
+        let input_emb = linear_params(g, r, "input_emb", d, cfg.action_dim)?;
+        let pos_emb = g.weight("pos_emb", r.take("pos_emb", &[1, cfg.chunk_len, d]))?;
+        let cond_proj = linear_params(g, r, "cond_proj", d, cfg.feature_dim)?;
+        let camera_emb = r.take("camera_emb", &[cfg.cameras, d]);
+        let camera_emb = g.weight("camera_emb", Tensor::new([cfg.cameras, 1, d], camera_emb.data)?)?;
+        let proprio =
+            [linear_params(g, r, "proprio_emb.0", d, cfg.proprio_dim)?, linear_params(g, r, "proprio_emb.2", d, d)?];
+        let t_embedder = [
+            linear_params(g, r, "t_embedder.mlp.0", d, cfg.time_embed_dim)?,
+            linear_params(g, r, "t_embedder.mlp.2", d, d)?,
+        ];
+        let s_embedder = if cfg.student {
+            Some([
+                linear_params(g, r, "s_embedder.mlp.0", d, cfg.time_embed_dim)?,
+                linear_params(g, r, "s_embedder.mlp.2", d, d)?,
+            ])
+        } else {
+            None
+        };
+        let mut blocks = Vec::new();
+        for i in 0..cfg.depth {
+            let p = format!("decoder.layers.{i}");
+            blocks.push(Block {
+                norm1: norm_params(g, r, &format!("{p}.norm1"), d)?,
+                norm2: norm_params(g, r, &format!("{p}.norm2"), d)?,
+                norm3: norm_params(g, r, &format!("{p}.norm3"), d)?,
+                sa: attention_params(g, r, &format!("{p}.self_attn"), d)?,
+                ca: attention_params(g, r, &format!("{p}.multihead_attn"), d)?,
+                linear1: linear_params(g, r, &format!("{p}.linear1"), cfg.mlp_ratio * d, d)?,
+                linear2: linear_params(g, r, &format!("{p}.linear2"), d, cfg.mlp_ratio * d)?,
+            });
+        }
+        let ln_f = norm_params(g, r, "ln_f", d)?;
+        let head = linear_params(g, r, "head", cfg.action_dim, d)?;
+        Ok(Dit {
+            cfg: cfg.clone(),
+            input_emb,
+            pos_emb,
+            cond_proj,
+            camera_emb,
+            proprio,
+            t_embedder,
+            s_embedder,
+            blocks,
+            ln_f,
+            head,
+            evals: 0,
+        })
+    }
+
+    /// The static memory tokens and their per-block keys and values. f_sem [B, cameras * tokens, feature_dim]
+    /// (camera-major), proprio [B, proprio_dim].
+    pub fn memory(&self, g: &mut Graph, f_sem: TensorId, proprio: TensorId) -> Result<Memory> {
+        let c = &self.cfg;
+        let fs = g.shape(f_sem).dims().to_vec();
+        let ps = g.shape(proprio).dims().to_vec();
+        let n = c.cameras * c.tokens_per_camera;
+        if fs.len() != 3 || fs[1] != n || fs[2] != c.feature_dim || ps != [fs[0], c.proprio_dim] {
+            return Err(Error::Shape {
+                op: "action_head.memory".into(),
+                msg: format!(
+                    "config expects f_sem [B, {n}, {}] ({} cameras x {} tokens) and proprio [B, {}], got {fs:?} and {ps:?}",
+                    c.feature_dim, c.cameras, c.tokens_per_camera, c.proprio_dim
+                ),
+            });
+        }
+        let (b, d) = (fs[0], c.width);
+        g.set_scope("action_head.memory");
+        let cond = g.linear(f_sem, self.cond_proj.0, Some(self.cond_proj.1), None)?;
+        let cond = g.reshape(cond, [b, c.cameras, c.tokens_per_camera, d])?;
+        let cond = g.add(cond, self.camera_emb)?;
+        let cond = g.reshape(cond, [b, n, d])?;
+        let p = g.linear(proprio, self.proprio[0].0, Some(self.proprio[0].1), Some(Activation::Mish))?;
+        let p = g.linear(p, self.proprio[1].0, Some(self.proprio[1].1), None)?;
+        let p = g.reshape(p, [b, 1, d])?;
+        let tokens = g.concat(&[cond, p], 1)?;
+        let mut kv = Vec::new();
+        for (i, blk) in self.blocks.iter().enumerate() {
+            g.set_scope(format!("action_head.memory.layers.{i}"));
+            let k = g.linear(tokens, blk.ca[1].0, Some(blk.ca[1].1), None)?;
+            let v = g.linear(tokens, blk.ca[2].0, Some(blk.ca[2].1), None)?;
+            kv.push((k, v));
+        }
+        Ok(Memory { kv, batch: b })
+    }
+
+    fn time_token(&self, g: &mut Graph, mlp: &[Affine; 2], value: f32, batch: usize, tag: &str) -> Result<TensorId> {
+        let t = g.weight(&format!("time.{tag}"), Tensor::new([batch], vec![value; batch])?)?;
+        let feats = Sinusoidal {
+            dim: self.cfg.time_embed_dim,
+            max_period: 10000.0,
+            cos_first: true,
+            denominator_shift: 0,
+            scale: self.cfg.time_input_scale,
+        };
+        let e = g.sinusoidal(t, feats)?;
+        let e = g.linear(e, mlp[0].0, Some(mlp[0].1), Some(Activation::Silu))?;
+        let e = g.linear(e, mlp[1].0, Some(mlp[1].1), None)?;
+        g.reshape(e, [batch, 1, self.cfg.width])
+    }
+
+    /// One evaluation of the raw network F(x, t[, s]): x [B, chunk_len, action_dim] -> same shape.
+    pub fn eval(&mut self, g: &mut Graph, mem: &Memory, x: TensorId, t: f32, s: Option<f32>) -> Result<TensorId> {
+        let c = self.cfg.clone();
+        let (b, d) = (mem.batch, c.width);
+        if g.shape(x).dims() != [b, c.chunk_len, c.action_dim] {
+            return Err(Error::Shape {
+                op: "action_head.eval".into(),
+                msg: format!("x must be [{b}, {}, {}], got {}", c.chunk_len, c.action_dim, g.shape(x)),
+            });
+        }
+        if s.is_some() != self.s_embedder.is_some() {
+            return Err(Error::Config {
+                field: "action_head.student".into(),
+                msg: "the CTM sampler needs a student network (with s_embedder) and the others a teacher".into(),
+            });
+        }
+        let e = self.evals;
+        self.evals += 1;
+        g.set_scope(format!("action_head.eval{e}"));
+        let mut time = vec![self.time_token(g, &self.t_embedder, t, b, &format!("eval{e}.t"))?];
+        if let (Some(s), Some(mlp)) = (s, &self.s_embedder) {
+            time.push(self.time_token(g, mlp, s, b, &format!("eval{e}.s"))?);
+        }
+        let time = if time.len() == 1 { time[0] } else { g.concat(&time, 1)? };
+        let scale = 1.0 / ((d / c.heads) as f32).sqrt();
+        let h = g.linear(x, self.input_emb.0, Some(self.input_emb.1), None)?;
+        let mut h = g.add(h, self.pos_emb)?;
+        for (i, blk) in self.blocks.iter().enumerate() {
+            g.set_scope(format!("action_head.eval{e}.layers.{i}"));
+            let lin = |g: &mut Graph, x, p: Affine, act| g.linear(x, p.0, Some(p.1), act);
+            let a = g.layer_norm(h, Some(blk.norm1.0), Some(blk.norm1.1), LN_EPS)?;
+            let (q, k, v) = (lin(g, a, blk.sa[0], None)?, lin(g, a, blk.sa[1], None)?, lin(g, a, blk.sa[2], None)?);
+            let sa = g.attention(q, k, v, None, c.heads, scale)?;
+            let sa = lin(g, sa, blk.sa[3], None)?;
+            h = g.add(h, sa)?;
+            let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
+            let q = lin(g, a, blk.ca[0], None)?;
+            let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
+            let (ks, vs) = mem.kv[i];
+            let (k, v) = (g.concat(&[ks, kt], 1)?, g.concat(&[vs, vt], 1)?);
+            let ca = g.attention(q, k, v, None, c.heads, scale)?;
+            let ca = lin(g, ca, blk.ca[3], None)?;
+            h = g.add(h, ca)?;
+            let a = g.layer_norm(h, Some(blk.norm3.0), Some(blk.norm3.1), LN_EPS)?;
+            let f = lin(g, a, blk.linear1, Some(Activation::GeluErf))?;
+            let f = lin(g, f, blk.linear2, None)?;
+            h = g.add(h, f)?;
+        }
+        g.set_scope(format!("action_head.eval{e}"));
+        let h = g.layer_norm(h, Some(self.ln_f.0), Some(self.ln_f.1), LN_EPS)?;
+        g.linear(h, self.head.0, Some(self.head.1), None)
+    }
+}

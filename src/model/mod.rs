@@ -1,0 +1,5 @@
+//! Model blocks as graph builders, and their weights.
+
+pub mod action_head;
+pub mod dit;
+pub mod weights;

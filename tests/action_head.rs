@@ -1,0 +1,172 @@
+//! The action head against PyTorch: tests/fixtures/action_head.safetensors (tools/gen_action_head_fixtures.py)
+//! holds three random-initialised networks in the PyTorch reference's key layout (tools/action_head_ref.py), one
+//! evaluation of each, and the final actions of every sampler with injected noise, computed with k-diffusion (EDM),
+//! diffusers (DDPM, DDIM) and the sony/ctm-style reference (CTM). Final actions must match within relative L2 1e-4
+//! on the CPU and 1e-3 on the GPU; schedules must match k-diffusion's and diffusers'.
+
+mod common;
+
+use imitdiff::diffusion::{schedules, EdmSolver, Sampler};
+use imitdiff::model::action_head::ActionHead;
+use imitdiff::model::dit::DitConfig;
+use imitdiff::model::weights::WeightFile;
+use imitdiff::tensor::{nmse, Tensor};
+use imitdiff::{CpuExecutable, Error, Executable, GpuOptions, Graph};
+use std::collections::HashMap;
+
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/action_head.safetensors");
+
+struct Fixture {
+    file: WeightFile,
+    nets: HashMap<String, DitConfig>,
+}
+
+fn fixture() -> Fixture {
+    let bytes = std::fs::read(FIXTURE).expect("run tools/gen_action_head_fixtures.py");
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let nets = meta.metadata().as_ref().unwrap()["networks"].clone();
+    // The Python reference's config JSON is the runtime's config format.
+    let nets: HashMap<String, DitConfig> = serde_json::from_str(&nets).unwrap();
+    Fixture { file: WeightFile::from_bytes(&bytes, FIXTURE).unwrap(), nets }
+}
+
+impl Fixture {
+    fn get(&self, name: &str) -> Tensor {
+        self.file.get(name).unwrap_or_else(|| panic!("fixture lacks {name}")).clone()
+    }
+}
+
+fn rel_l2(got: &[f32], want: &[f32]) -> f64 {
+    nmse(got, want).sqrt()
+}
+
+/// Runs `g` on the CPU and, when there is one, the GPU, and checks the output against `want`.
+fn check(name: &str, g: Graph, inputs: &[Tensor], want: &Tensor) {
+    let cpu = CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
+    assert_eq!(cpu[0].shape, want.shape, "{name}");
+    let e = rel_l2(&cpu[0].data, &want.data);
+    println!("{name:<20} cpu rel L2 {e:.2e}");
+    assert!(e <= 1e-4, "{name}: CPU relative L2 {e:.3e} against PyTorch");
+    if let Some(gpu) = common::gpu() {
+        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(inputs).unwrap();
+        let e = rel_l2(&got[0].data, &want.data);
+        println!("{name:<20} gpu rel L2 {e:.2e}");
+        assert!(e <= 1e-3, "{name}: GPU relative L2 {e:.3e} against PyTorch");
+    }
+}
+
+#[test]
+fn schedules_match_k_diffusion_and_diffusers() {
+    let fx = fixture();
+    let kd = fx.get("schedule.karras_18");
+    let ours = schedules::karras_sigmas(18, 0.002, 80.0, 7.0);
+    assert_eq!(kd.data.len(), ours.len());
+    for (a, b) in ours.iter().zip(&kd.data) {
+        assert!((a - *b as f64).abs() <= 1e-5 * b.abs() as f64 + 1e-9, "karras {a} vs k-diffusion {b}");
+    }
+    let betas = schedules::squaredcos_cap_v2_betas(100);
+    assert_eq!(betas, fx.get("schedule.betas").data, "betas differ from diffusers");
+    let ac = schedules::alphas_cumprod(&betas);
+    for (a, b) in ac.iter().zip(&fx.get("schedule.alphas_cumprod").data) {
+        assert!((a - b).abs() <= 1e-6 * b.abs(), "alphas_cumprod {a} vs diffusers {b}");
+    }
+    let as_f32 = |v: Vec<usize>| v.into_iter().map(|t| t as f32).collect::<Vec<_>>();
+    assert_eq!(as_f32(schedules::ddpm_timesteps(100, 100)), fx.get("schedule.ddpm_timesteps_100").data);
+    assert_eq!(as_f32(schedules::ddim_timesteps(100, 8)), fx.get("schedule.ddim_timesteps_8").data);
+    assert_eq!(as_f32(schedules::ddim_timesteps(100, 15)), fx.get("schedule.ddim_timesteps_15").data);
+}
+
+#[test]
+fn one_network_evaluation_matches_the_pytorch_reference() {
+    let fx = fixture();
+    let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), fx.get("inputs.x")];
+    let c = |s: f32| s.ln() / 4.0;
+    for (net, t, s) in [("edm", c(2.5), None), ("ctm", c(2.5), Some(c(0.3))), ("eps", 37.0, None)] {
+        let g = ActionHead::build_single_eval(&fx.nets[net], 2, &fx.file, &format!("{net}."), t, s).unwrap();
+        check(&format!("eval {net}"), g, &inputs, &fx.get(&format!("eval.{net}")));
+    }
+}
+
+fn cases() -> Vec<(&'static str, &'static str, Sampler)> {
+    let edm = |steps, solver, s_churn| match Sampler::edm_heun(steps) {
+        Sampler::Edm { sigma_min, sigma_max, rho, sigma_data, s_tmin, s_tmax, s_noise, .. } => {
+            Sampler::Edm { steps, sigma_min, sigma_max, rho, sigma_data, solver, s_churn, s_tmin, s_tmax, s_noise }
+        }
+        _ => unreachable!(),
+    };
+    vec![
+        ("edm_heun_18", "edm", edm(18, EdmSolver::Heun, 0.0)),
+        ("edm_euler_10", "edm", edm(10, EdmSolver::Euler, 0.0)),
+        ("edm_heun_6_churn", "edm", edm(6, EdmSolver::Heun, 10.0)),
+        ("ctm_1", "ctm", Sampler::ctm(1, 0.0)),
+        ("ctm_3_gamma", "ctm", Sampler::ctm(3, 0.5)),
+        ("ddpm_100", "eps", Sampler::ddpm(100)),
+        ("ddpm_10", "eps", Sampler::ddpm(10)),
+        ("ddim_8", "eps", Sampler::ddim(8)),
+    ]
+}
+
+#[test]
+fn every_sampler_trajectory_matches_its_reference() {
+    let fx = fixture();
+    for (case, net, sampler) in cases() {
+        let noise = fx.get(&format!("{case}.noise"));
+        assert_eq!(noise.shape.dims()[0], sampler.noise_slices(), "{case}: noise slices");
+        let g = ActionHead::build(&fx.nets[net], &sampler, 2, &fx.file, &format!("{net}.")).unwrap();
+        let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), noise];
+        check(case, g, &inputs, &fx.get(&format!("{case}.actions")));
+    }
+}
+
+#[test]
+fn memory_keys_and_values_are_computed_once_whatever_the_step_count() {
+    let fx = fixture();
+    let count = |g: &Graph| g.nodes.iter().filter(|n| n.name.starts_with("action_head.memory")).count();
+    let one = ActionHead::build(&fx.nets["edm"], &Sampler::edm_heun(1), 2, &fx.file, "edm.").unwrap();
+    let many = ActionHead::build(&fx.nets["edm"], &Sampler::edm_heun(18), 2, &fx.file, "edm.").unwrap();
+    assert_eq!(count(&one), count(&many));
+    let depth = fx.nets["edm"].depth;
+    let kv = many.nodes.iter().filter(|n| n.name.starts_with("action_head.memory.layers")).count();
+    assert_eq!(kv, 2 * depth, "one key and one value projection per layer");
+    assert!(many.nodes.iter().any(|n| n.name.starts_with("action_head.eval34/")), "35 evaluations were unrolled");
+    assert!(!many.nodes.iter().any(|n| n.name.starts_with("action_head.eval35/")));
+}
+
+#[test]
+fn bad_configs_and_samplers_are_refused_with_the_field_named() {
+    let fx = fixture();
+    let cfg = &fx.nets["edm"];
+    let field = |r: imitdiff::Result<Graph>| match r {
+        Err(Error::Config { field, msg }) => format!("{field}: {msg}"),
+        Err(e) => panic!("expected a config error, got {e}"),
+        Ok(_) => panic!("accepted"),
+    };
+    let zero = Sampler::Ddim { train_steps: 100, steps: 0, clip_sample: true };
+    assert!(field(ActionHead::build(cfg, &zero, 2, &fx.file, "edm.")).starts_with("sampler.steps"));
+    let mut inverted = Sampler::edm_heun(5);
+    if let Sampler::Edm { sigma_min, .. } = &mut inverted {
+        *sigma_min = 100.0;
+    }
+    assert!(field(ActionHead::build(cfg, &inverted, 2, &fx.file, "edm.")).contains("sigma_min"));
+    assert!(field(ActionHead::build(cfg, &Sampler::ctm(1, 1.5), 2, &fx.file, "ctm.")).contains("gamma"));
+    // CTM on a teacher network.
+    assert!(field(ActionHead::build(cfg, &Sampler::ctm(1, 0.0), 2, &fx.file, "edm.")).contains("student"));
+    // A memory layout that does not match the weights: every mismatched tensor is listed.
+    let mut three_cams = cfg.clone();
+    three_cams.cameras = 3;
+    three_cams.feature_dim = 40;
+    match ActionHead::build(&three_cams, &Sampler::edm_heun(2), 2, &fx.file, "edm.") {
+        Err(Error::Weights { problems, .. }) => {
+            let all = problems.join("\n");
+            assert!(all.contains("edm.camera_emb") && all.contains("edm.cond_proj.weight"), "{all}");
+        }
+        other => panic!("{:?}", other.map(|_| ())),
+    }
+    // Missing weights: the wrong prefix finds nothing, and says what it expected.
+    match ActionHead::build(cfg, &Sampler::edm_heun(2), 2, &fx.file, "nope.") {
+        Err(Error::Weights { problems, .. }) => {
+            assert!(problems.iter().any(|p| p.contains("missing `nope.head.weight`")))
+        }
+        other => panic!("{:?}", other.map(|_| ())),
+    }
+}
