@@ -170,3 +170,21 @@ fn bad_configs_and_samplers_are_refused_with_the_field_named() {
         other => panic!("{:?}", other.map(|_| ())),
     }
 }
+
+#[test]
+fn the_same_seed_gives_the_same_actions_on_every_backend() {
+    let fx = fixture();
+    let cfg = &fx.nets["eps"];
+    let sampler = Sampler::ddpm(10);
+    let g = ActionHead::build(cfg, &sampler, 2, &fx.file, "eps.").unwrap();
+    let draw = |seed| ActionHead::noise(cfg, &sampler, 2, &mut imitdiff::Rng::new(seed));
+    let inputs = |seed| vec![fx.get("inputs.f_sem"), fx.get("inputs.proprio"), draw(seed)];
+    let mut cpu = CpuExecutable::new(g.clone()).unwrap();
+    let a = cpu.run(&inputs(7)).unwrap();
+    assert_eq!(a, cpu.run(&inputs(7)).unwrap(), "same seed, same CPU actions");
+    assert!(rel_l2(&a[0].data, &cpu.run(&inputs(8)).unwrap()[0].data) > 1e-2, "another seed, other actions");
+    if let Some(gpu) = common::gpu() {
+        let b = gpu.load(g, GpuOptions::default()).unwrap().run(&inputs(7)).unwrap();
+        assert!(rel_l2(&b[0].data, &a[0].data) < 1e-4, "same seed on the GPU");
+    }
+}

@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::model::dit::{Dit, DitConfig};
 use crate::model::weights::WeightFile;
+use crate::tensor::{Rng, Tensor};
 
 pub struct ActionHead;
 
@@ -52,6 +53,11 @@ impl ActionHead {
         let actions = sampler.build(&mut g, noise, &mut |g, x, t, s| dit.eval(g, &mem, x, t, s))?;
         g.output(actions);
         Ok(g)
+    }
+
+    /// The `noise` input drawn from a seeded generator: the same seed gives the same actions on every backend.
+    pub fn noise(cfg: &DitConfig, sampler: &Sampler, batch: usize, rng: &mut Rng) -> Tensor {
+        Tensor::randn([sampler.noise_slices(), batch, cfg.chunk_len, cfg.action_dim], 1.0, rng)
     }
 
     /// One evaluation of the raw network F(x, t[, s]), for parity tests: inputs `f_sem`, `proprio`, `x`.

@@ -46,38 +46,47 @@ pub fn gemm_into(
     accumulate: bool,
     par: Parallelism,
 ) {
-    debug_assert!(c.len() >= m * n);
-    // SAFETY: the slices cover every element the strides address: a has m rows of k, b has k rows of n (as views),
-    // and c has m * n elements; the shapes were checked when the graph was built.
-    unsafe {
-        gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            av.cs,
-            av.rs,
-            b.as_ptr(),
-            bv.cs,
-            bv.rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
+    assert!(c.len() >= m * n);
+    // SAFETY: the slices cover every element the strides address (a: m rows of k, b: k rows of n as views, c: m * n);
+    // the shapes were checked when the graph was built.
+    unsafe { gemm_ptr(m, n, k, a.as_ptr(), av, b.as_ptr(), bv, c.as_mut_ptr(), n, accumulate, par) }
 }
 
-/// y [rows, N] = x [rows, K] W^T + b, then the activation.
+/// # Safety
+/// The pointers must address every element their views and `c_rs` reach for the given m, n, k.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_ptr(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: *const f32,
+    av: View,
+    b: *const f32,
+    bv: View,
+    c: *mut f32,
+    c_rs: usize,
+    accumulate: bool,
+    par: Parallelism,
+) {
+    gemm(m, n, k, c, 1, c_rs as isize, accumulate, a, av.cs, av.rs, b, bv.cs, bv.rs, 1.0, 1.0, false, false, false, par)
+}
+
+/// A pointer that may cross threads: each task writes its own columns of the output.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: tasks write disjoint column ranges, and the caller's &mut borrow outlives every task.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+/// Rows below which the output is split by columns across threads: with few rows (the action head's 16 queries)
+/// gemm's own threading splits too little work and loses to one thread per column block.
+const FEW_ROWS: usize = 64;
+
+/// y [rows, N] = x [rows, K] w + b, then the activation, with the weight already transposed to [K, N] row-major
+/// (the CPU backend does that once at load: gemm packs a row-major right-hand side several times faster).
 pub fn linear(
     x: &[f32],
-    w: &[f32],
+    w_kn: &[f32],
     bias: Option<&[f32]>,
     act: Option<Activation>,
     k: usize,
@@ -88,10 +97,59 @@ pub fn linear(
     if let Some(b) = bias {
         out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
     }
-    gemm_into(rows, n, k, x, View::row_major(k), w, View::transposed(k), out, bias.is_some(), parallelism(rows, n, k));
+    let threads = rayon::current_num_threads();
+    if rows < FEW_ROWS && threads > 1 && rows * n * k >= PARALLEL_MIN_MACS {
+        let blocks = (threads * 2).min(n.div_ceil(16));
+        let width = n.div_ceil(blocks).div_ceil(16) * 16;
+        let dst = SharedOut(out.as_mut_ptr());
+        (0..n.div_ceil(width)).into_par_iter().for_each(|j| {
+            let (j0, cols) = (j * width, width.min(n - j * width));
+            let dst = dst;
+            // SAFETY: block j owns columns [j0, j0 + cols) of every row; x, w and out hold rows x k, k x n, rows x n.
+            unsafe {
+                gemm_ptr(
+                    rows,
+                    cols,
+                    k,
+                    x.as_ptr(),
+                    View::row_major(k),
+                    w_kn.as_ptr().add(j0),
+                    View::row_major(n),
+                    dst.0.add(j0),
+                    n,
+                    bias.is_some(),
+                    Parallelism::None,
+                )
+            }
+        });
+    } else {
+        gemm_into(
+            rows,
+            n,
+            k,
+            x,
+            View::row_major(k),
+            w_kn,
+            View::row_major(n),
+            out,
+            bias.is_some(),
+            parallelism(rows, n, k),
+        );
+    }
     if let Some(act) = act {
         apply_activation(out, act);
     }
+}
+
+/// [rows, cols] -> [cols, rows].
+pub fn transpose(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; x.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = x[r * cols + c];
+        }
+    }
+    t
 }
 
 /// out [batch, M, N] = a [batch, M, K] b; b is [batch, K, N] (or [batch, N, K] when trans_b), or has no batch dim.

@@ -25,6 +25,10 @@ pub struct CpuExecutable {
     graph: Graph,
     plan: Plan,
     weights: Vec<Option<Arc<Vec<f32>>>>,
+    /// Linear weights transposed to [K, N] at load, by tensor id (see `matmul::linear`).
+    linear_weights: Vec<Option<Arc<Vec<f32>>>>,
+    /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run.
+    profile: bool,
 }
 
 type Values = Vec<Option<Arc<Vec<f32>>>>;
@@ -41,7 +45,15 @@ impl CpuExecutable {
                 _ => None,
             })
             .collect();
-        Ok(CpuExecutable { graph, plan, weights })
+        let mut linear_weights = vec![None; graph.tensors.len()];
+        for node in graph.nodes.iter().filter(|n| matches!(n.op, Op::Linear { .. })) {
+            if let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind {
+                let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
+                linear_weights[node.inputs[1].0].get_or_insert_with(|| Arc::new(matmul::transpose(&w.data, n, k)));
+            }
+        }
+        let profile = std::env::var("IMITDIFF_PROFILE").is_ok_and(|v| v != "0" && !v.is_empty());
+        Ok(CpuExecutable { graph, plan, weights, linear_weights, profile })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -64,18 +76,42 @@ impl CpuExecutable {
         for (&id, t) in g.inputs.iter().zip(inputs) {
             values[id.0] = Some(Arc::new(t.data.clone()));
         }
+        let mut profile: Vec<(&'static str, std::time::Duration, usize)> = Vec::new();
         for (step, &n) in self.plan.order.iter().enumerate() {
             let node = &g.nodes[n];
+            let started = self.profile.then(std::time::Instant::now);
             let out = if node.op == Op::Reshape {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
-                let ins: Vec<&[f32]> =
+                let mut ins: Vec<&[f32]> =
                     node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
+                // A linear layer takes its weight as [K, N]: prepared at load, or transposed here if computed.
+                let transposed;
+                if let Op::Linear { .. } = node.op {
+                    match &self.linear_weights[node.inputs[1].0] {
+                        Some(w) => ins[1] = w.as_slice(),
+                        None => {
+                            let d = g.shape(node.inputs[1]).dims();
+                            transposed = matmul::transpose(ins[1], d[0], d[1]);
+                            ins[1] = &transposed;
+                        }
+                    }
+                }
                 let mut out = vec![f32::NAN; g.shape(node.output).numel()];
                 run_node(g, node, &ins, &mut out);
                 Arc::new(out)
             };
             values[node.output.0] = Some(out);
+            if let Some(t) = started {
+                let kind = node.op.kind_name();
+                match profile.iter_mut().find(|p| p.0 == kind) {
+                    Some(p) => {
+                        p.1 += t.elapsed();
+                        p.2 += 1;
+                    }
+                    None => profile.push((kind, t.elapsed(), 1)),
+                }
+            }
             if !keep_all {
                 for &i in &node.inputs {
                     let dead = self.plan.lifetime[i.0].is_some_and(|(_, last)| last <= step);
@@ -83,6 +119,14 @@ impl CpuExecutable {
                         values[i.0] = None;
                     }
                 }
+            }
+        }
+        if self.profile {
+            profile.sort_by_key(|p| std::cmp::Reverse(p.1));
+            let total: f64 = profile.iter().map(|p| p.1.as_secs_f64()).sum();
+            eprintln!("cpu profile: {:.3} ms in {} ops", total * 1e3, self.plan.order.len());
+            for (kind, t, count) in &profile {
+                eprintln!("  {kind:<18} {:>10.3} ms  {count:>6} ops", t.as_secs_f64() * 1e3);
             }
         }
         Ok(values)
@@ -108,7 +152,7 @@ impl Executable for CpuExecutable {
     }
 }
 
-/// Executes one op. Shapes were validated when the graph was built.
+/// Executes one op. Shapes were validated when the graph was built. A linear layer's weight (ins[1]) is [K, N].
 pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
     let shape = |i: usize| -> &Shape { g.shape(node.inputs[i]) };
     let os = g.shape(node.output);
