@@ -81,12 +81,31 @@ unsafe impl Sync for SharedOut {}
 /// Rows below which the output is split by columns across threads: with few rows (the action head's 16 queries)
 /// gemm's own threading splits too little work and loses to one thread per column block.
 const FEW_ROWS: usize = 64;
+/// Output columns per weight block (see `block_columns`).
+const COL_BLOCK: usize = 256;
 
-/// y [rows, N] = x [rows, K] w + b, then the activation, with the weight already transposed to [K, N] row-major
-/// (the CPU backend does that once at load: gemm packs a row-major right-hand side several times faster).
+/// A linear weight [N, K] (PyTorch's layout) rearranged for `linear`: blocks of 256 output columns, each block
+/// [K, width] row-major and contiguous. Row-major lets gemm pack it fast; contiguous blocks keep a thread's part in
+/// few pages (a column slice of a wide [K, N] matrix was 4x slower to stream). The CPU backend does this once at
+/// load.
+pub fn block_columns(w_nk: &[f32], n: usize, k: usize) -> Vec<f32> {
+    let mut out = vec![0.0; n * k];
+    for j0 in (0..n).step_by(COL_BLOCK) {
+        let cols = COL_BLOCK.min(n - j0);
+        let block = &mut out[j0 * k..(j0 + cols) * k];
+        for c in 0..cols {
+            for kk in 0..k {
+                block[kk * cols + c] = w_nk[(j0 + c) * k + kk];
+            }
+        }
+    }
+    out
+}
+
+/// y [rows, N] = x [rows, K] W^T + b, then the activation; `w` is the weight as `block_columns` arranges it.
 pub fn linear(
     x: &[f32],
-    w_kn: &[f32],
+    w: &[f32],
     bias: Option<&[f32]>,
     act: Option<Activation>,
     k: usize,
@@ -97,59 +116,39 @@ pub fn linear(
     if let Some(b) = bias {
         out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
     }
-    let threads = rayon::current_num_threads();
-    if rows < FEW_ROWS && threads > 1 && rows * n * k >= PARALLEL_MIN_MACS {
-        let blocks = (threads * 2).min(n.div_ceil(16));
-        let width = n.div_ceil(blocks).div_ceil(16) * 16;
-        let dst = SharedOut(out.as_mut_ptr());
-        (0..n.div_ceil(width)).into_par_iter().for_each(|j| {
-            let (j0, cols) = (j * width, width.min(n - j * width));
-            let dst = dst;
-            // SAFETY: block j owns columns [j0, j0 + cols) of every row; x, w and out hold rows x k, k x n, rows x n.
-            unsafe {
-                gemm_ptr(
-                    rows,
-                    cols,
-                    k,
-                    x.as_ptr(),
-                    View::row_major(k),
-                    w_kn.as_ptr().add(j0),
-                    View::row_major(n),
-                    dst.0.add(j0),
-                    n,
-                    bias.is_some(),
-                    Parallelism::None,
-                )
-            }
-        });
+    let few = rows < FEW_ROWS && rayon::current_num_threads() > 1 && rows * n * k >= PARALLEL_MIN_MACS;
+    let dst = SharedOut(out.as_mut_ptr());
+    let block = |j: usize| {
+        let dst = dst;
+        let (j0, cols) = (j * COL_BLOCK, COL_BLOCK.min(n - j * COL_BLOCK));
+        let par = if few { Parallelism::None } else { parallelism(rows, cols, k) };
+        // SAFETY: block j owns columns [j0, j0 + cols) of every output row and its weight block holds k x cols;
+        // x, w and out hold rows x k, k x n and rows x n elements.
+        unsafe {
+            let w = w.as_ptr().add(j0 * k);
+            gemm_ptr(
+                rows,
+                cols,
+                k,
+                x.as_ptr(),
+                View::row_major(k),
+                w,
+                View::row_major(cols),
+                dst.0.add(j0),
+                n,
+                bias.is_some(),
+                par,
+            )
+        }
+    };
+    if few {
+        (0..n.div_ceil(COL_BLOCK)).into_par_iter().for_each(block);
     } else {
-        gemm_into(
-            rows,
-            n,
-            k,
-            x,
-            View::row_major(k),
-            w_kn,
-            View::row_major(n),
-            out,
-            bias.is_some(),
-            parallelism(rows, n, k),
-        );
+        (0..n.div_ceil(COL_BLOCK)).for_each(block);
     }
     if let Some(act) = act {
         apply_activation(out, act);
     }
-}
-
-/// [rows, cols] -> [cols, rows].
-pub fn transpose(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut t = vec![0.0; x.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            t[c * rows + r] = x[r * cols + c];
-        }
-    }
-    t
 }
 
 /// out [batch, M, N] = a [batch, M, K] b; b is [batch, K, N] (or [batch, N, K] when trans_b), or has no batch dim.

@@ -25,13 +25,20 @@ pub struct CpuExecutable {
     graph: Graph,
     plan: Plan,
     weights: Vec<Option<Arc<Vec<f32>>>>,
-    /// Linear weights transposed to [K, N] at load, by tensor id (see `matmul::linear`).
+    /// Linear weights arranged by `matmul::block_columns` at load, by tensor id.
     linear_weights: Vec<Option<Arc<Vec<f32>>>>,
-    /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run.
-    profile: bool,
+    /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
+    profile: Profile,
 }
 
 type Values = Vec<Option<Arc<Vec<f32>>>>;
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Profile {
+    Off,
+    ByKind,
+    ByShape,
+}
 
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
@@ -49,10 +56,14 @@ impl CpuExecutable {
         for node in graph.nodes.iter().filter(|n| matches!(n.op, Op::Linear { .. })) {
             if let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind {
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
-                linear_weights[node.inputs[1].0].get_or_insert_with(|| Arc::new(matmul::transpose(&w.data, n, k)));
+                linear_weights[node.inputs[1].0].get_or_insert_with(|| Arc::new(matmul::block_columns(&w.data, n, k)));
             }
         }
-        let profile = std::env::var("IMITDIFF_PROFILE").is_ok_and(|v| v != "0" && !v.is_empty());
+        let profile = match std::env::var("IMITDIFF_PROFILE").as_deref() {
+            Ok("shapes") => Profile::ByShape,
+            Ok("" | "0") | Err(_) => Profile::Off,
+            Ok(_) => Profile::ByKind,
+        };
         Ok(CpuExecutable { graph, plan, weights, linear_weights, profile })
     }
 
@@ -71,29 +82,35 @@ impl CpuExecutable {
 
     fn execute(&mut self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
         check_inputs(&self.graph, inputs)?;
+        // The whole run happens on a pool thread: parallel loops then start without a cross-thread hand-off, and
+        // a small op's single chunk runs inline. Called from outside the pool, every op paid ~50 us to wake it.
+        rayon::scope(|_| self.execute_in_pool(inputs, keep_all))
+    }
+
+    fn execute_in_pool(&self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
         let g = &self.graph;
         let mut values: Values = self.weights.clone();
         for (&id, t) in g.inputs.iter().zip(inputs) {
             values[id.0] = Some(Arc::new(t.data.clone()));
         }
-        let mut profile: Vec<(&'static str, std::time::Duration, usize)> = Vec::new();
+        let mut timings: Vec<(String, std::time::Duration, usize)> = Vec::new();
         for (step, &n) in self.plan.order.iter().enumerate() {
             let node = &g.nodes[n];
-            let started = self.profile.then(std::time::Instant::now);
+            let started = (self.profile != Profile::Off).then(std::time::Instant::now);
             let out = if node.op == Op::Reshape {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
                 let mut ins: Vec<&[f32]> =
                     node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
-                // A linear layer takes its weight as [K, N]: prepared at load, or transposed here if computed.
-                let transposed;
+                // A linear layer takes its weight as `block_columns` arranges it: at load, or here if it was computed.
+                let blocked;
                 if let Op::Linear { .. } = node.op {
                     match &self.linear_weights[node.inputs[1].0] {
                         Some(w) => ins[1] = w.as_slice(),
                         None => {
                             let d = g.shape(node.inputs[1]).dims();
-                            transposed = matmul::transpose(ins[1], d[0], d[1]);
-                            ins[1] = &transposed;
+                            blocked = matmul::block_columns(ins[1], d[0], d[1]);
+                            ins[1] = &blocked;
                         }
                     }
                 }
@@ -103,13 +120,19 @@ impl CpuExecutable {
             };
             values[node.output.0] = Some(out);
             if let Some(t) = started {
-                let kind = node.op.kind_name();
-                match profile.iter_mut().find(|p| p.0 == kind) {
+                let key = match self.profile {
+                    Profile::ByShape => {
+                        let shapes: Vec<String> = node.inputs.iter().map(|i| g.shape(*i).to_string()).collect();
+                        format!("{} {}", node.op.kind_name(), shapes.join(" "))
+                    }
+                    _ => node.op.kind_name().to_string(),
+                };
+                match timings.iter_mut().find(|p| p.0 == key) {
                     Some(p) => {
                         p.1 += t.elapsed();
                         p.2 += 1;
                     }
-                    None => profile.push((kind, t.elapsed(), 1)),
+                    None => timings.push((key, t.elapsed(), 1)),
                 }
             }
             if !keep_all {
@@ -121,11 +144,11 @@ impl CpuExecutable {
                 }
             }
         }
-        if self.profile {
-            profile.sort_by_key(|p| std::cmp::Reverse(p.1));
-            let total: f64 = profile.iter().map(|p| p.1.as_secs_f64()).sum();
+        if self.profile != Profile::Off {
+            timings.sort_by_key(|p| std::cmp::Reverse(p.1));
+            let total: f64 = timings.iter().map(|p| p.1.as_secs_f64()).sum();
             eprintln!("cpu profile: {:.3} ms in {} ops", total * 1e3, self.plan.order.len());
-            for (kind, t, count) in &profile {
+            for (kind, t, count) in &timings {
                 eprintln!("  {kind:<18} {:>10.3} ms  {count:>6} ops", t.as_secs_f64() * 1e3);
             }
         }
