@@ -120,7 +120,15 @@ fn benches(c: &mut Criterion) {
         let mut grp = c.benchmark_group("cpu/attention");
         grp.throughput(Throughput::Elements(flops));
         grp.bench_function(BenchmarkId::from_parameter(&id), |b| {
-            b.iter(|| attention::attention(&q.data, &k.data, &v.data, None, &shape, &mut out))
+            b.iter(|| {
+                attention::attention(
+                    &q.data,
+                    &[attention::KeySegment { k: &k.data, v: &v.data, len: lk }],
+                    None,
+                    &shape,
+                    &mut out,
+                )
+            })
         });
         grp.finish();
         let (g, inputs) = one_op(&[("q", &[1, lq, d]), ("k", &[1, lk, d]), ("v", &[1, lk, d])], |g, i| {

@@ -1,5 +1,6 @@
 // Fused multi-head attention with an online softmax (flash-attention style, one pass over the keys), and the
-// patch-grouped attention of the dual-resolution fusion.
+// patch-grouped attention of the dual-resolution fusion. The keys may come in two segments (k, v then k2, v2),
+// read as one concatenated sequence.
 //
 // Rows whose keys are all masked (-inf) produce zeros, as the CPU backend's softmax does.
 
@@ -9,13 +10,13 @@ const NEG_BIG: f32 = -3.4028235e38;
 
 struct AttentionParams {
     lq: u32,
-    lk: u32,
+    lk: u32,              // keys in all: lk1 in k / v, then lk - lk1 in k2 / v2
     d: u32,               // heads * head_dim
     head_dim: u32,
     scale: f32,
     has_mask: u32,
     mask_batch_stride: u32, // 0: one [lq, lk] mask for all batches
-    _pad: u32,
+    lk1: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read_write> q: array<f32>;    // [batch, lq, d]
@@ -23,6 +24,8 @@ struct AttentionParams {
 @group(0) @binding(3) var<storage, read_write> v: array<f32>;    // [batch, lk, d]
 @group(0) @binding(4) var<storage, read_write> mask: array<f32>; // [lq, lk] or [batch, lq, lk] (dummy if none)
 @group(0) @binding(5) var<storage, read_write> o: array<f32>;    // [batch, lq, d]
+@group(0) @binding(6) var<storage, read_write> k2: array<f32>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
+@group(0) @binding(7) var<storage, read_write> v2: array<f32>;   // [batch, lk - lk1, d]
 
 var<workgroup> tile_k: array<f32, 2048>; // [KEY_TILE][MAX_HEAD_DIM]
 var<workgroup> tile_v: array<f32, 2048>;
@@ -49,9 +52,16 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             let kk = e / p.head_dim;
             let j = e % p.head_dim;
             let key = t0 + kk;
-            let src = (batch * p.lk + key) * p.d + col0 + j;
-            tile_k[kk * MAX_HEAD_DIM + j] = select(0.0, k[src], key < p.lk);
-            tile_v[kk * MAX_HEAD_DIM + j] = select(0.0, v[src], key < p.lk);
+            var kv = vec2<f32>(0.0);
+            if (key < p.lk1) {
+                let src = (batch * p.lk1 + key) * p.d + col0 + j;
+                kv = vec2<f32>(k[src], v[src]);
+            } else if (key < p.lk) {
+                let src = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col0 + j;
+                kv = vec2<f32>(k2[src], v2[src]);
+            }
+            tile_k[kk * MAX_HEAD_DIM + j] = kv.x;
+            tile_v[kk * MAX_HEAD_DIM + j] = kv.y;
         }
         workgroupBarrier();
         if (live) {

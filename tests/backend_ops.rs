@@ -265,6 +265,12 @@ fn attention_family() {
             b.g.attention(q, k, v, None, 1, 0.2)
         }),
     ];
+    cases.push(case("attention over two key segments (70 + 2 keys), 4 heads", TRANSCENDENTAL, |b| {
+        let q = b.input(&[2, 19, 64], 1.0);
+        let (k, v) = (b.input(&[2, 70, 64], 1.0), b.input(&[2, 70, 64], 1.0));
+        let (k2, v2) = (b.weight(&[2, 2, 64], 1.0), b.weight(&[2, 2, 64], 1.0));
+        b.g.attention_split(q, (k, v), (k2, v2), 4, 0.25)
+    }));
     for (bsz, g, s, d, heads) in [(2, 12, 9, 32, 4), (1, 5, 16, 64, 1), (3, 7, 4, 12, 3)] {
         cases.push(case(
             &format!("grouped attention q[{bsz},{g},{d}] k[..,{s},{d}] {heads} heads"),
@@ -336,4 +342,24 @@ fn dispatch_beyond_65535_workgroups_folds_into_2d() {
     let out = exe.run(std::slice::from_ref(&input)).unwrap();
     let bad = out[0].data.iter().zip(&input.data).filter(|(o, i)| **o != 2.0 * **i).count();
     assert_eq!(bad, 0, "{bad} of {n} elements wrong");
+}
+
+#[test]
+fn split_attention_equals_attention_over_the_concatenation() {
+    let mut rng = Rng::new(5);
+    let mut g = Graph::new();
+    let q = g.input("q", [2, 9, 32]).unwrap();
+    let (k, v) = (g.input("k", [2, 30, 32]).unwrap(), g.input("v", [2, 30, 32]).unwrap());
+    let (k2, v2) = (g.input("k2", [2, 3, 32]).unwrap(), g.input("v2", [2, 3, 32]).unwrap());
+    let split = g.attention_split(q, (k, v), (k2, v2), 2, 0.3).unwrap();
+    let (kc, vc) = (g.concat(&[k, k2], 1).unwrap(), g.concat(&[v, v2], 1).unwrap());
+    let joined = g.attention(q, kc, vc, None, 2, 0.3).unwrap();
+    g.output(split);
+    g.output(joined);
+    let inputs: Vec<Tensor> = [[2, 9, 32], [2, 30, 32], [2, 30, 32], [2, 3, 32], [2, 3, 32]]
+        .iter()
+        .map(|d| Tensor::randn(*d, 1.0, &mut rng))
+        .collect();
+    let out = CpuExecutable::new(g).unwrap().run(&inputs).unwrap();
+    assert!(nmse(&out[0].data, &out[1].data) < 1e-12, "nmse {}", nmse(&out[0].data, &out[1].data));
 }

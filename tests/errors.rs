@@ -102,7 +102,7 @@ fn an_adapter_lacking_a_limit_is_refused_with_the_limit_named() {
         Err(Error::AdapterLimit { adapter, limit, needed, available }) => {
             assert_eq!(
                 (adapter.as_str(), limit, needed, available),
-                ("toy adapter", "max_storage_buffers_per_shader_stage", 5, 4)
+                ("toy adapter", "max_storage_buffers_per_shader_stage", 7, 4)
             );
         }
         other => panic!("{other:?}"),

@@ -4,7 +4,7 @@ pub mod cpu;
 pub mod gpu;
 
 use crate::error::{Error, Result};
-use crate::graph::Graph;
+use crate::graph::{Graph, TensorKind};
 use crate::tensor::Tensor;
 
 /// A graph loaded onto a backend, ready to run many times.
@@ -38,4 +38,36 @@ pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Constant folding, run by both backends at load: an op whose inputs are all weights is computed once, on the CPU,
+/// and becomes a weight. The action head's time embeddings and their key / value projections are such ops: they
+/// depend only on the sampler's fixed schedule, so no run ever computes them again.
+pub fn fold_constants(mut g: Graph) -> Graph {
+    let is_const = |g: &Graph, t: crate::graph::TensorId| matches!(g.info(t).kind, TensorKind::Weight(_));
+    let mut keep = Vec::with_capacity(g.nodes.len());
+    for i in 0..g.nodes.len() {
+        let node = &g.nodes[i];
+        if !node.inputs.iter().all(|&t| is_const(&g, t)) {
+            keep.push(true);
+            continue;
+        }
+        let ins: Vec<&[f32]> = node
+            .inputs
+            .iter()
+            .map(|&t| match &g.info(t).kind {
+                TensorKind::Weight(w) => w.data.as_slice(),
+                _ => unreachable!("checked above"),
+            })
+            .collect();
+        let shape = g.shape(node.output).clone();
+        let mut out = vec![f32::NAN; shape.numel()];
+        cpu::run_node(&g, node, &ins, &mut out);
+        let output = node.output;
+        g.tensors[output.0].kind = TensorKind::Weight(Tensor { shape, data: out });
+        keep.push(false);
+    }
+    let mut k = keep.into_iter();
+    g.nodes.retain(|_| k.next().unwrap_or(true));
+    g
 }

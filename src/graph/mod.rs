@@ -99,10 +99,12 @@ pub enum Op {
     /// Over the last dim.
     Softmax,
     /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
-    /// [Lq, Lk] or [B, Lq, Lk]; D = heads * head_dim.
+    /// [Lq, Lk] or [B, Lq, Lk]; D = heads * head_dim. With `split`, the keys come in two segments, inputs
+    /// q, k, v, k2, v2 (no mask): attention over their concatenation without materialising it.
     Attention {
         heads: usize,
         scale: f32,
+        split: bool,
     },
     /// Patch-grouped attention: query g of batch b attends only to its own group of S keys.
     /// q [B, G, D], k and v [B, G, S, D].
@@ -450,7 +452,32 @@ impl Graph {
                 );
             }
         }
-        self.push(Op::Attention { heads, scale }, ins, sq)
+        self.push(Op::Attention { heads, scale, split: false }, ins, sq)
+    }
+
+    /// Attention over the keys (k, v) followed by (k2, v2), as if they were concatenated along the tokens.
+    pub fn attention_split(
+        &mut self,
+        q: TensorId,
+        (k, v): (TensorId, TensorId),
+        (k2, v2): (TensorId, TensorId),
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let ins = vec![q, k, v, k2, v2];
+        let sq = self.shape(q).clone();
+        let fits = |t: TensorId, u: TensorId| {
+            let (a, b) = (self.shape(t), self.shape(u));
+            a == b && a.rank() == 3 && sq.rank() == 3 && a.dims()[0] == sq.dims()[0] && a.dims()[2] == sq.dims()[2]
+        };
+        if !fits(k, v) || !fits(k2, v2) {
+            return shape_err(
+                "attention",
+                format!("q [B, Lq, D] and two segments k, v [B, Lk_i, D] needed, got {}", self.describe(&ins)),
+            );
+        }
+        check_heads("attention", sq.dims()[2], heads)?;
+        self.push(Op::Attention { heads, scale, split: true }, ins, sq)
     }
 
     pub fn grouped_attention(

@@ -281,9 +281,8 @@ impl Dit {
             let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
             let q = lin(g, a, blk.ca[0], None)?;
             let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
-            let (ks, vs) = mem.kv[i];
-            let (k, v) = (g.concat(&[ks, kt], 1)?, g.concat(&[vs, vt], 1)?);
-            let ca = g.attention(q, k, v, None, c.heads, scale)?;
+            // Memory = [static tokens; time tokens]: two key segments, so the static ones are never copied.
+            let ca = g.attention_split(q, mem.kv[i], (kt, vt), c.heads, scale)?;
             let ca = lin(g, ca, blk.ca[3], None)?;
             h = g.add(h, ca)?;
             let a = g.layer_norm(h, Some(blk.norm3.0), Some(blk.norm3.1), LN_EPS)?;

@@ -1,8 +1,7 @@
 //! Multi-head attention (dense, with an optional additive mask) and patch-grouped attention.
 
 use super::elementwise::softmax_row;
-use super::matmul::{gemm_into, View};
-use gemm::Parallelism;
+use super::matmul::{gemm_view, View};
 use rayon::prelude::*;
 
 pub struct AttentionShape {
@@ -15,9 +14,18 @@ pub struct AttentionShape {
     pub mask_batch_stride: usize,
 }
 
-/// q [B, Lq, D], k and v [B, Lk, D] -> out [B, Lq, D]; head h uses columns [h * dh, (h + 1) * dh).
-/// Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by gemm, all through strides.
-pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
+/// One block of keys with its values, [B, len, D] each. Attention over several segments is attention over their
+/// concatenation, without building it (the action head's static memory plus its per-step time tokens).
+pub struct KeySegment<'a> {
+    pub k: &'a [f32],
+    pub v: &'a [f32],
+    pub len: usize,
+}
+
+/// q [B, Lq, D] over the keys of every segment (Lk in all) -> out [B, Lq, D]; head h uses columns
+/// [h * dh, (h + 1) * dh). Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by gemm, all
+/// through strides.
+pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
     let batch = q.len() / (s.lq * s.d);
     // Heads write interleaved columns of `out`, which cannot be split into disjoint slices: each (batch, head)
@@ -27,22 +35,27 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &Atte
         .map(|bh| {
             let (b, h) = (bh / s.heads, bh % s.heads);
             let qb = &q[b * s.lq * s.d + h * dh..];
-            let kb = &k[b * s.lk * s.d + h * dh..];
-            let vb = &v[b * s.lk * s.d + h * dh..];
             let mut scores = vec![0.0f32; s.lq * s.lk];
-            let k_transposed = View { rs: 1, cs: s.d as isize };
-            gemm_into(
-                s.lq,
-                s.lk,
-                dh,
-                qb,
-                View::row_major(s.d),
-                kb,
-                k_transposed,
-                &mut scores,
-                false,
-                Parallelism::None,
-            );
+            let mut col = 0;
+            for seg in segments {
+                let kb = &seg.k[b * seg.len * s.d + h * dh..];
+                let k_transposed = View { rs: 1, cs: s.d as isize };
+                // Columns [col, col + len) of the score rows.
+                let dst = View { rs: s.lk as isize, cs: 1 };
+                gemm_view(
+                    s.lq,
+                    seg.len,
+                    dh,
+                    qb,
+                    View::row_major(s.d),
+                    kb,
+                    k_transposed,
+                    &mut scores[col..],
+                    dst,
+                    false,
+                );
+                col += seg.len;
+            }
             let mut p = vec![0.0f32; s.lq * s.lk];
             for i in 0..s.lq {
                 let row = &mut scores[i * s.lk..(i + 1) * s.lk];
@@ -56,18 +69,24 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], mask: Option<&[f32]>, s: &Atte
                 softmax_row(row, &mut p[i * s.lk..(i + 1) * s.lk]);
             }
             let mut o = vec![0.0f32; s.lq * dh];
-            gemm_into(
-                s.lq,
-                dh,
-                s.lk,
-                &p,
-                View::row_major(s.lk),
-                vb,
-                View::row_major(s.d),
-                &mut o,
-                false,
-                Parallelism::None,
-            );
+            let mut col = 0;
+            for (i, seg) in segments.iter().enumerate() {
+                let vb = &seg.v[b * seg.len * s.d + h * dh..];
+                let pv = View { rs: s.lk as isize, cs: 1 };
+                gemm_view(
+                    s.lq,
+                    dh,
+                    seg.len,
+                    &p[col..],
+                    pv,
+                    vb,
+                    View::row_major(s.d),
+                    &mut o,
+                    View::row_major(dh),
+                    i > 0,
+                );
+                col += seg.len;
+            }
             o
         })
         .collect();

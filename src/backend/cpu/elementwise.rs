@@ -64,6 +64,19 @@ pub fn binary(
     f: impl Fn(f32, f32) -> f32 + Sync,
     out: &mut [f32],
 ) {
+    // Fast paths: equal shapes (residual adds, sampler updates), and b repeating over a's trailing dims (biases,
+    // positional and layer-scale parameters). Both skip the per-element index arithmetic.
+    let trailing = |s: &Shape| s.numel() > 0 && so.dims().ends_with(s.dims()) || s.dims().iter().all(|&d| d == 1);
+    if sa == so && trailing(sb) {
+        let period = sb.numel();
+        out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, a))| {
+            let start = c * CHUNK;
+            for (j, (o, &x)) in o.iter_mut().zip(a).enumerate() {
+                *o = f(x, b[(start + j) % period]);
+            }
+        });
+        return;
+    }
     let (ta, tb) = (broadcast_strides(sa, so), broadcast_strides(sb, so));
     let dims = so.dims().to_vec();
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {

@@ -52,6 +52,49 @@ pub fn gemm_into(
     unsafe { gemm_ptr(m, n, k, a.as_ptr(), av, b.as_ptr(), bv, c.as_mut_ptr(), n, accumulate, par) }
 }
 
+/// c = a b (+ c when `accumulate`) on one thread, every operand through a view: the attention kernels use it to
+/// write column ranges of a wider score matrix and read column ranges of it back.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_view(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    c: &mut [f32],
+    cv: View,
+    accumulate: bool,
+) {
+    let reach = |v: View, rows: usize, cols: usize| (rows - 1) * v.rs as usize + (cols - 1) * v.cs as usize + 1;
+    assert!(a.len() >= reach(av, m, k) && b.len() >= reach(bv, k, n) && c.len() >= reach(cv, m, n));
+    // SAFETY: the assertion above: every element the views address lies inside its slice.
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            cv.cs,
+            cv.rs,
+            accumulate,
+            a.as_ptr(),
+            av.cs,
+            av.rs,
+            b.as_ptr(),
+            bv.cs,
+            bv.rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        )
+    }
+}
+
 /// # Safety
 /// The pointers must address every element their views and `c_rs` reach for the given m, n, k.
 #[allow(clippy::too_many_arguments)]

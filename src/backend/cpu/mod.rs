@@ -42,6 +42,7 @@ enum Profile {
 
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
+        let graph = super::fold_constants(graph);
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
         let weights = graph
@@ -100,22 +101,17 @@ impl CpuExecutable {
             let out = if node.op == Op::Reshape {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
-                let mut ins: Vec<&[f32]> =
+                let ins: Vec<&[f32]> =
                     node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
-                // A linear layer takes its weight as `block_columns` arranges it: at load, or here if it was computed.
-                let blocked;
-                if let Op::Linear { .. } = node.op {
-                    match &self.linear_weights[node.inputs[1].0] {
-                        Some(w) => ins[1] = w.as_slice(),
-                        None => {
-                            let d = g.shape(node.inputs[1]).dims();
-                            blocked = matmul::block_columns(ins[1], d[0], d[1]);
-                            ins[1] = &blocked;
-                        }
-                    }
-                }
                 let mut out = vec![f32::NAN; g.shape(node.output).numel()];
-                run_node(g, node, &ins, &mut out);
+                match (&node.op, &self.linear_weights[node.inputs[1.min(node.inputs.len() - 1)].0]) {
+                    // A weight arranged at load; `run_node` arranges a computed one itself.
+                    (Op::Linear { act }, Some(w)) => {
+                        let d = g.shape(node.inputs[1]).dims();
+                        matmul::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
+                    }
+                    _ => run_node(g, node, &ins, &mut out),
+                }
                 Arc::new(out)
             };
             values[node.output.0] = Some(out);
@@ -175,14 +171,15 @@ impl Executable for CpuExecutable {
     }
 }
 
-/// Executes one op. Shapes were validated when the graph was built. A linear layer's weight (ins[1]) is [K, N].
+/// Executes one op on plain row-major tensors (PyTorch layouts). Shapes were validated when the graph was built. A linear layer's weight (ins[1]) is [K, N].
 pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
     let shape = |i: usize| -> &Shape { g.shape(node.inputs[i]) };
     let os = g.shape(node.output);
     match &node.op {
         Op::Linear { act } => {
             let ws = shape(1).dims();
-            matmul::linear(ins[0], ins[1], ins.get(2).copied(), *act, ws[1], ws[0], out)
+            let blocked = matmul::block_columns(ins[1], ws[0], ws[1]);
+            matmul::linear(ins[0], &blocked, ins.get(2).copied(), *act, ws[1], ws[0], out)
         }
         Op::MatMul { trans_b } => {
             let (sa, sb) = (shape(0), shape(1));
@@ -224,21 +221,17 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
         Op::Scale(f) => elementwise::map(ins[0], |x| x * f, out),
         Op::Clamp { lo, hi } => elementwise::map(ins[0], |x| x.clamp(*lo, *hi), out),
         Op::Softmax => elementwise::softmax(ins[0], os.last(), out),
-        Op::Attention { heads, scale } => {
-            let (sq, sk) = (shape(0).dims(), shape(1).dims());
-            let mask_batch_stride = match ins.get(3) {
-                Some(_) if shape(3).rank() == 3 => sq[1] * sk[1],
-                _ => 0,
-            };
-            let s = attention::AttentionShape {
-                lq: sq[1],
-                lk: sk[1],
-                d: sq[2],
-                heads: *heads,
-                scale: *scale,
-                mask_batch_stride,
-            };
-            attention::attention(ins[0], ins[1], ins[2], ins.get(3).copied(), &s, out)
+        Op::Attention { heads, scale, split } => {
+            use attention::KeySegment;
+            let seg = |i: usize| KeySegment { k: ins[i], v: ins[i + 1], len: shape(i).dims()[1] };
+            let (segments, mask) =
+                if *split { (vec![seg(1), seg(3)], None) } else { (vec![seg(1)], ins.get(3).copied()) };
+            let sq = shape(0).dims();
+            let lk = segments.iter().map(|s| s.len).sum::<usize>();
+            let mask_batch_stride = if mask.is_some() && shape(3).rank() == 3 { sq[1] * lk } else { 0 };
+            let s =
+                attention::AttentionShape { lq: sq[1], lk, d: sq[2], heads: *heads, scale: *scale, mask_batch_stride };
+            attention::attention(ins[0], &segments, mask, &s, out)
         }
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();

@@ -75,6 +75,7 @@ fn buffer_with(device: &wgpu::Device, label: &str, bytes: &[u8], usage: wgpu::Bu
 impl GpuExecutable {
     pub(super) fn new(gpu: &Gpu, graph: Graph, options: GpuOptions) -> Result<Self> {
         gpu.check_alive()?;
+        let graph = crate::backend::fold_constants(graph);
         let device = &gpu.device;
         let mut limits = gpu.plan_limits();
         if let Some(cap) = options.max_binding_bytes {

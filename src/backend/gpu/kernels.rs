@@ -346,19 +346,28 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let rows = os.numel() / n;
             one(k("norm.wgsl", "softmax"), Params::default().u(rows).u(n).done(), vec![x, out], fold(name, rows, 1)?)
         }
-        Op::Attention { heads, scale } => {
-            let (sq, sk) = (shape(0).dims(), shape(1).dims());
-            let mask_batch_stride = if node.inputs.len() > 3 && shape(3).rank() == 3 { sq[1] * sk[1] } else { 0 };
+        Op::Attention { heads, scale, split } => {
+            let sq = shape(0).dims();
+            let lk1 = shape(1).dims()[1];
+            let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
+            let has_mask = !split && node.inputs.len() > 3;
+            let mask_batch_stride = if has_mask && shape(3).rank() == 3 { sq[1] * lk } else { 0 };
             let params = Params::default()
                 .u(sq[1])
-                .u(sk[1])
+                .u(lk)
                 .u(sq[2])
                 .u(sq[2] / heads)
                 .f(*scale)
-                .u((node.inputs.len() > 3) as usize)
+                .u(has_mask as usize)
                 .u(mask_batch_stride)
+                .u(lk1)
                 .done();
-            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), opt(node, 3), out];
+            let (mask, k2, v2) = if *split {
+                (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
+            } else {
+                (opt(node, 3), Bind::Dummy, Bind::Dummy)
+            };
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
             one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(64), *heads, sq[0])?)
         }
         Op::GroupedAttention { heads, scale } => {

@@ -31,8 +31,8 @@ pub enum AdapterChoice {
 /// What the kernels need of a device. Everything else uses WebGPU's defaults, except the storage binding size and
 /// buffer size, where the adapter's own maximum is requested so that the planner can use all of it.
 pub const REQUIRED: [(&str, u64); 5] = [
-    // attention binds q, k, v, mask and out
-    ("max_storage_buffers_per_shader_stage", 5),
+    // attention binds q, k, v, mask, out and a second key / value segment
+    ("max_storage_buffers_per_shader_stage", 7),
     // attention's two key/value tiles of 16 x 128 floats; the matmul tiles are 8 KiB
     ("max_compute_workgroup_storage_size", 16384),
     ("max_compute_invocations_per_workgroup", 256),
