@@ -14,13 +14,13 @@ fn main() {
         let mut out = vec![0.0f32; 16 * n];
         rayon::scope(|_| {
             for rows in [1usize, 16] {
-                for hot in [false, true] {
+                for (hot, bias) in [(false, None), (false, Some(vec![0.1f32; n])), (true, None)] {
                     let (xs, o) = (&x[..rows * k], &mut out[..rows * n]);
                     let reps = 5;
                     let t = Instant::now();
                     for _ in 0..reps {
                         for i in 0..count {
-                            matmul::linear(xs, &ws[if hot { 0 } else { i }], None, None, k, n, o);
+                            matmul::linear(xs, &ws[if hot { 0 } else { i }], bias.as_deref(), None, k, n, o);
                         }
                     }
                     let s = t.elapsed().as_secs_f64() / (reps * count) as f64;
