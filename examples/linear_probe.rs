@@ -1,5 +1,7 @@
-//! Throughput of the CPU backend's linear layer with few rows, streaming many distinct weights (as a decoder does)
-//! or reusing one (hot in cache). Usage: cargo run --release --example linear_probe
+//! Throughput of the CPU backend's linear layer with few rows (the action head's 16 queries), streaming 48 distinct
+//! weights (as a decoder does), with and without bias, or reusing one (hot in cache). A probe for kernel work:
+//! compare with what `IMITDIFF_PROFILE=shapes` reports inside a real graph.
+//! Usage: cargo run --release --example linear_probe
 use imitdiff::backend::cpu::matmul;
 use std::time::Instant;
 fn main() {
@@ -26,7 +28,8 @@ fn main() {
                     let s = t.elapsed().as_secs_f64() / (reps * count) as f64;
                     let gflops = 2.0 * (rows * k * n) as f64 / s / 1e9;
                     println!(
-                        "{rows}x{k}x{n} hot={hot:<5}: {:.3} ms, {gflops:.1} GFLOP/s, {:.1} GB/s",
+                        "{rows}x{k}x{n} hot={hot:<5} bias={:<5}: {:.3} ms, {gflops:.1} GFLOP/s, {:.1} GB/s",
+                        bias.is_some(),
                         s * 1e3,
                         (k * n * 4) as f64 / s / 1e9
                     );
