@@ -82,21 +82,8 @@ fn benches(c: &mut Criterion) {
     ];
     for (name, xs, ws, s, p, groups) in convs {
         let (x, w) = (randn(&xs, &mut rng), randn(&ws, &mut rng));
-        let (ho, wo) = ((xs[2] + 2 * p - ws[2]) / s + 1, (xs[3] + 2 * p - ws[3]) / s + 1);
-        let shape = conv::ConvShape {
-            n: xs[0],
-            c: xs[1],
-            h: xs[2],
-            w: xs[3],
-            o: ws[0],
-            kh: ws[2],
-            kw: ws[3],
-            ho,
-            wo,
-            stride: [s, s],
-            padding: [p, p],
-            groups,
-        };
+        let shape = conv::ConvShape::new(&xs, &ws, [s, s], [p, p], groups);
+        let (ho, wo) = (shape.ho, shape.wo);
         let mut out = vec![0.0; xs[0] * ws[0] * ho * wo];
         let flops = 2 * (xs[0] * ws[0] * ho * wo * ws[1] * ws[2] * ws[3]) as u64;
         let mut grp = c.benchmark_group("cpu/conv2d");

@@ -19,6 +19,26 @@ pub struct ConvShape {
     pub groups: usize,
 }
 
+impl ConvShape {
+    /// The shape of a convolution of x [N, C, H, W] by w [O, C / groups, kh, kw] (shapes checked by the graph).
+    pub fn new(x: &[usize], w: &[usize], stride: [usize; 2], padding: [usize; 2], groups: usize) -> ConvShape {
+        ConvShape {
+            n: x[0],
+            c: x[1],
+            h: x[2],
+            w: x[3],
+            o: w[0],
+            kh: w[2],
+            kw: w[3],
+            ho: (x[2] + 2 * padding[0] - w[2]) / stride[0] + 1,
+            wo: (x[3] + 2 * padding[1] - w[3]) / stride[1] + 1,
+            stride,
+            padding,
+            groups,
+        }
+    }
+}
+
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Start from the bias (or zero): both paths accumulate into `out`.

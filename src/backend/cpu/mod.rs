@@ -190,20 +190,7 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
         }
         Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
-            let s = conv::ConvShape {
-                n: xs[0],
-                c: xs[1],
-                h: xs[2],
-                w: xs[3],
-                o: ws[0],
-                kh: ws[2],
-                kw: ws[3],
-                ho: os.dims()[2],
-                wo: os.dims()[3],
-                stride: *stride,
-                padding: *padding,
-                groups: *groups,
-            };
+            let s = conv::ConvShape::new(xs, ws, *stride, *padding, *groups);
             conv::conv2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
         }
         Op::LayerNorm { eps } => {

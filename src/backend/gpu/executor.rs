@@ -250,7 +250,8 @@ impl GpuExecutable {
         self.dispatches.len()
     }
 
-    /// Replaces a weight's values on the device without reloading (same shape).
+    /// Replaces a weight's values on the device without reloading (same shape). Ops whose inputs were all weights
+    /// were folded into constants at load and do not see the change: reload the graph to change those.
     pub fn set_weight(&mut self, name: &str, value: &Tensor) -> Result<()> {
         let id = self.graph.tensors.iter().position(|t| t.name == name && matches!(t.kind, TensorKind::Weight(_)));
         let id =
