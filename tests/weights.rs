@@ -7,10 +7,8 @@ use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 
 fn file(tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
-    let views: Vec<(String, TensorView)> = tensors
-        .iter()
-        .map(|(n, d, s, b)| (n.to_string(), TensorView::new(*d, s.clone(), b).unwrap()))
-        .collect();
+    let views: Vec<(String, TensorView)> =
+        tensors.iter().map(|(n, d, s, b)| (n.to_string(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
     safetensors::serialize(views, None).unwrap()
 }
 
@@ -73,9 +71,14 @@ fn a_corrupt_file_is_an_error_not_a_panic() {
     let mut bytes = file(&[("x", Dtype::F32, vec![4], vec![0; 16])]);
     bytes.truncate(bytes.len() - 5);
     assert!(matches!(WeightFile::from_bytes(&bytes, "test.safetensors"), Err(Error::Weights { .. })));
-    assert!(matches!(WeightFile::from_bytes(b"not a safetensors file", "test.safetensors"), Err(Error::Weights { .. })));
+    assert!(matches!(
+        WeightFile::from_bytes(b"not a safetensors file", "test.safetensors"),
+        Err(Error::Weights { .. })
+    ));
     match WeightFile::open("/nonexistent/model.safetensors") {
-        Err(Error::Weights { file, problems }) => assert!(file.contains("model.safetensors") && problems[0].contains("cannot read")),
+        Err(Error::Weights { file, problems }) => {
+            assert!(file.contains("model.safetensors") && problems[0].contains("cannot read"))
+        }
         other => panic!("{:?}", other.map(|_| ())),
     }
 }

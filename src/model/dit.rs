@@ -10,6 +10,7 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, Sinusoidal, TensorId};
+use crate::model::layers::{attention_params, linear_params, norm_params, self_attention, Affine};
 use crate::model::weights::WeightReader;
 use crate::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -75,8 +76,6 @@ impl DitConfig {
     }
 }
 
-type Affine = (TensorId, TensorId);
-
 struct Block {
     norm1: Affine,
     norm2: Affine,
@@ -106,32 +105,6 @@ pub struct Dit {
 pub struct Memory {
     kv: Vec<(TensorId, TensorId)>,
     batch: usize,
-}
-
-fn linear_params(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize, inp: usize) -> Result<Affine> {
-    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[out, inp]))?;
-    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[out]))?;
-    Ok((w, b))
-}
-
-/// Splits torch's packed in_proj [3D, D] / [3D] into q, k and v linears (rows q | k | v).
-fn attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 4]> {
-    let w = r.take(&format!("{name}.in_proj_weight"), &[3 * d, d]);
-    let b = r.take(&format!("{name}.in_proj_bias"), &[3 * d]);
-    let mut parts = Vec::new();
-    for (i, which) in ["q", "k", "v"].iter().enumerate() {
-        let wi = Tensor::new([d, d], w.data[i * d * d..(i + 1) * d * d].to_vec())?;
-        let bi = Tensor::new([d], b.data[i * d..(i + 1) * d].to_vec())?;
-        parts.push((g.weight(&format!("{name}.{which}.weight"), wi)?, g.weight(&format!("{name}.{which}.bias"), bi)?));
-    }
-    let out = linear_params(g, r, &format!("{name}.out_proj"), d, d)?;
-    Ok([parts[0], parts[1], parts[2], out])
-}
-
-fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<Affine> {
-    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[d]))?;
-    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[d]))?;
-    Ok((w, b))
 }
 
 const LN_EPS: f32 = 1e-5;
@@ -274,9 +247,7 @@ impl Dit {
             g.set_scope(format!("action_head.eval{e}.layers.{i}"));
             let lin = |g: &mut Graph, x, p: Affine, act| g.linear(x, p.0, Some(p.1), act);
             let a = g.layer_norm(h, Some(blk.norm1.0), Some(blk.norm1.1), LN_EPS)?;
-            let (q, k, v) = (lin(g, a, blk.sa[0], None)?, lin(g, a, blk.sa[1], None)?, lin(g, a, blk.sa[2], None)?);
-            let sa = g.attention(q, k, v, None, c.heads, scale)?;
-            let sa = lin(g, sa, blk.sa[3], None)?;
+            let sa = self_attention(g, a, &blk.sa, c.heads)?;
             h = g.add(h, sa)?;
             let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
             let q = lin(g, a, blk.ca[0], None)?;

@@ -2,4 +2,6 @@
 
 pub mod action_head;
 pub mod dit;
+pub mod layers;
+pub mod vit;
 pub mod weights;
