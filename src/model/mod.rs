@@ -1,7 +1,9 @@
 //! Model blocks as graph builders, and their weights.
 
 pub mod action_head;
+pub mod convnext;
 pub mod dit;
+pub mod fpn;
 pub mod layers;
 pub mod vit;
 pub mod weights;

@@ -87,6 +87,24 @@ impl WeightReader<'_> {
         Tensor::zeros(shape.to_vec())
     }
 
+    /// The first of several alternative names that exists (checkpoint layouts differ between library versions);
+    /// a problem names the first alternative when none exists.
+    pub fn take_either(&mut self, names: &[&str], shape: &[usize]) -> Tensor {
+        let found = names.iter().find(|n| self.file.tensors.contains_key(&format!("{}{n}", self.prefix)));
+        for n in names {
+            self.taken.insert(format!("{}{n}", self.prefix));
+        }
+        self.take(found.unwrap_or(&names[0]), shape)
+    }
+
+    /// Accepts every key under `prefix + sub` without reading it (parts of a checkpoint the model does not use,
+    /// such as a classifier head).
+    pub fn skip(&mut self, sub: &str) {
+        let start = format!("{}{sub}", self.prefix);
+        let keys: Vec<String> = self.file.keys().filter(|k| k.starts_with(&start)).map(str::to_string).collect();
+        self.taken.extend(keys);
+    }
+
     /// Fails with every problem found, plus every key under the prefix that no one took.
     pub fn finish(mut self) -> Result<()> {
         for key in self.file.keys() {

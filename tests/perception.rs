@@ -1,0 +1,145 @@
+//! The perception blocks against their reference implementations: tests/fixtures/perception.safetensors
+//! (tools/gen_perception_fixtures.py) holds random-initialised open_clip VisionTransformers, a timm ConvNeXt and a
+//! torchvision FeaturePyramidNetwork under their checkpoint keys, with inputs and outputs. Relative L2 at most 1e-4
+//! on the CPU and 1e-3 on the GPU.
+
+mod common;
+
+use imitdiff::model::convnext::{ConvNext, ConvNextConfig};
+use imitdiff::model::fpn::{Fpn, FpnConfig};
+use imitdiff::model::vit::{Vit, VitConfig};
+use imitdiff::model::weights::WeightFile;
+use imitdiff::tensor::nmse;
+use imitdiff::{CpuExecutable, Error, Executable, GpuOptions, Graph, Tensor};
+use std::collections::HashMap;
+
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/perception.safetensors");
+
+fn fixture_meta<T: serde::de::DeserializeOwned>(key: &str) -> (WeightFile, T) {
+    let bytes = std::fs::read(FIXTURE).expect("run tools/gen_perception_fixtures.py");
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let cfg = serde_json::from_str(&meta.metadata().as_ref().unwrap()[key]).unwrap();
+    (WeightFile::from_bytes(&bytes, FIXTURE).unwrap(), cfg)
+}
+
+fn fixture() -> (WeightFile, HashMap<String, VitConfig>) {
+    fixture_meta("vit")
+}
+
+/// Runs `g` on the CPU and the GPU (when there is one) and compares every output with `want`.
+fn check(name: &str, g: Graph, inputs: &[Tensor], want: &[&Tensor]) {
+    let cpu = CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
+    for (i, (c, w)) in cpu.iter().zip(want).enumerate() {
+        assert_eq!(c.shape, w.shape, "{name} output {i}");
+        let e = nmse(&c.data, &w.data).sqrt();
+        println!("{name} output {i}: cpu rel L2 {e:.2e}");
+        assert!(e <= 1e-4, "{name} output {i}: CPU relative L2 {e:.3e}");
+    }
+    if let Some(gpu) = common::gpu() {
+        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(inputs).unwrap();
+        for (i, (c, w)) in got.iter().zip(want).enumerate() {
+            let e = nmse(&c.data, &w.data).sqrt();
+            println!("{name} output {i}: gpu rel L2 {e:.2e}");
+            assert!(e <= 1e-3, "{name} output {i}: GPU relative L2 {e:.3e}");
+        }
+    }
+}
+
+fn build(file: &WeightFile, cfg: &VitConfig, name: &str, batch: usize) -> imitdiff::Result<Graph> {
+    let mut g = Graph::new();
+    let images = g.input("images", [batch, 3, cfg.image_size, cfg.image_size])?;
+    let mut r = file.reader(&format!("{name}.visual."));
+    let vit = Vit::declare(&mut g, cfg, &mut r)?;
+    r.finish()?;
+    let tokens = vit.tokens(&mut g, images)?;
+    g.output(tokens);
+    Ok(g)
+}
+
+#[test]
+fn patch_tokens_match_open_clip() {
+    let (file, configs) = fixture();
+    for name in ["quick", "gelu"] {
+        let cfg = &configs[name];
+        let g = build(&file, cfg, name, 3).unwrap();
+        let images = file.get(&format!("{name}.images")).unwrap().clone();
+        let want = file.get(&format!("{name}.tokens")).unwrap();
+        check(&format!("vit {name}"), g, &[images], &[want]);
+    }
+}
+
+#[test]
+fn a_config_that_does_not_fit_the_checkpoint_is_refused_with_every_culprit() {
+    let (file, configs) = fixture();
+    let mut cfg = configs["quick"].clone();
+    cfg.layers = 3;
+    cfg.mlp_ratio = 2.0;
+    match build(&file, &cfg, "quick", 1) {
+        Err(Error::Weights { problems, .. }) => {
+            let all = problems.join("\n");
+            assert!(all.contains("missing `quick.visual.transformer.resblocks.2.ln_1.weight`"), "{all}");
+            assert!(
+                all.contains(
+                    "`quick.visual.transformer.resblocks.0.mlp.c_fc.weight` has shape [256, 64], expected [128, 64]"
+                ),
+                "{all}"
+            );
+        }
+        other => panic!("{:?}", other.map(|_| ())),
+    }
+    let mut odd = configs["quick"].clone();
+    odd.patch_size = 7;
+    assert!(
+        matches!(build(&file, &odd, "quick", 1), Err(Error::Config { ref field, .. }) if field == "vit.patch_size")
+    );
+}
+
+fn convnext_graph(
+    file: &WeightFile,
+    cfg: &ConvNextConfig,
+    prefix: &str,
+    fpn: Option<(&FpnConfig, &str)>,
+) -> imitdiff::Result<Graph> {
+    let mut g = Graph::new();
+    let x = g.input("images", file.get("data.convnext_input").unwrap().shape.clone())?;
+    let mut r = file.reader(prefix);
+    let net = ConvNext::declare(&mut g, cfg, &mut r)?;
+    r.finish()?;
+    let maps = net.features(&mut g, x)?;
+    let outs = match fpn {
+        None => maps,
+        Some((fcfg, fprefix)) => {
+            let mut r = file.reader(fprefix);
+            let fpn = Fpn::declare(&mut g, fcfg, &mut r)?;
+            r.finish()?;
+            fpn.forward(&mut g, &maps)?
+        }
+    };
+    for o in outs {
+        g.output(o);
+    }
+    Ok(g)
+}
+
+#[test]
+fn convnext_stage_maps_match_timm_under_both_key_layouts() {
+    let (file, cfg): (WeightFile, ConvNextConfig) = fixture_meta("convnext");
+    let input = file.get("data.convnext_input").unwrap().clone();
+    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.convnext_out{i}")).unwrap()).collect();
+    for prefix in ["convnext.", "clip.visual.trunk."] {
+        let g = convnext_graph(&file, &cfg, prefix, None).unwrap();
+        check(&format!("convnext {prefix}"), g, std::slice::from_ref(&input), &want);
+    }
+}
+
+#[test]
+fn fpn_matches_torchvision_under_both_key_layouts() {
+    let (file, cfg): (WeightFile, ConvNextConfig) = fixture_meta("convnext");
+    let (_, fcfg): (WeightFile, FpnConfig) = fixture_meta("fpn");
+    let input = file.get("data.convnext_input").unwrap().clone();
+    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.fpn_out{i}")).unwrap()).collect();
+    for fprefix in ["fpn.", "fpn_v1."] {
+        let g = convnext_graph(&file, &cfg, "convnext.", Some((&fcfg, fprefix))).unwrap();
+        check(&format!("convnext + fpn {fprefix}"), g, std::slice::from_ref(&input), &want);
+    }
+}
