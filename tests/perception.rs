@@ -7,6 +7,7 @@ mod common;
 
 use imitdiff::model::convnext::{ConvNext, ConvNextConfig};
 use imitdiff::model::fpn::{Fpn, FpnConfig};
+use imitdiff::model::perception::{Perception, PerceptionConfig};
 use imitdiff::model::vit::{Vit, VitConfig};
 use imitdiff::model::weights::WeightFile;
 use imitdiff::tensor::nmse;
@@ -142,4 +143,50 @@ fn fpn_matches_torchvision_under_both_key_layouts() {
         let g = convnext_graph(&file, &cfg, "convnext.", Some((&fcfg, fprefix))).unwrap();
         check(&format!("convnext + fpn {fprefix}"), g, std::slice::from_ref(&input), &want);
     }
+}
+
+fn perception_graph(file: &WeightFile, cfg: &PerceptionConfig, cams: usize) -> imitdiff::Result<Graph> {
+    let mut g = Graph::new();
+    let s = cfg.vit.image_size;
+    let lr = g.input("lr_frames", [cams, 3, s, s])?;
+    let masks = g.input("masks", [cams, 3, s, s])?;
+    let hr = g.input("hr_frames", [cams, 3, cfg.hr_image_size, cfg.hr_image_size])?;
+    let mut r = file.reader("perception.");
+    let p = Perception::declare(&mut g, cfg, &mut r)?;
+    r.finish()?;
+    let f_sem = p.forward(&mut g, lr, masks, hr)?;
+    g.output(f_sem);
+    Ok(g)
+}
+
+#[test]
+fn f_sem_matches_the_pytorch_reference() {
+    let (file, cfg): (WeightFile, PerceptionConfig) = fixture_meta("perception");
+    let g = perception_graph(&file, &cfg, 2).unwrap();
+    let inputs: Vec<Tensor> =
+        ["lr", "masks", "hr"].iter().map(|n| file.get(&format!("data.perception_{n}")).unwrap().clone()).collect();
+    check("perception f_sem", g, &inputs, &[file.get("data.perception_f_sem").unwrap()]);
+}
+
+#[test]
+fn invalid_perception_configs_say_what_to_change() {
+    let field = |cfg: PerceptionConfig| match cfg.validate() {
+        Err(Error::Config { field, msg }) => format!("{field}: {msg}"),
+        other => panic!("{other:?}"),
+    };
+    for preset in [PerceptionConfig::real_world(), PerceptionConfig::real_world_fast(), PerceptionConfig::simulation()]
+    {
+        preset.validate().unwrap();
+    }
+    assert_eq!(PerceptionConfig::real_world().m(), 8);
+    assert_eq!(PerceptionConfig::real_world_fast().m(), 4);
+    let mut c = PerceptionConfig::real_world();
+    c.vit.patch_size = 15;
+    assert!(field(c).starts_with("vit.patch_size"));
+    let mut c = PerceptionConfig::real_world();
+    c.hr_image_size = 416; // 104 x 104 at level 0 does not split into 14 x 14
+    assert!(field(c).contains("integer M"));
+    let mut c = PerceptionConfig::real_world();
+    c.hr_level = 4;
+    assert!(field(c).contains("FPN level 4 does not exist"));
 }

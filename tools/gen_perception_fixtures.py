@@ -6,12 +6,14 @@
   maps of forward_intermediates;
 - a torchvision FeaturePyramidNetwork over those maps, under the current key layout (`fpn.`) and the pre-0.13 one
   (`fpn_v1.`), and its outputs.
+- the whole perception stack of tools/perception_ref.py (F_sem of 2 cameras) under `perception.`.
 tests/perception.rs checks the runtime against them. Seeded; versions pinned in tools/requirements.txt.
 Usage: python tools/gen_perception_fixtures.py [--out tests/fixtures/perception.safetensors]
 """
 import argparse
 import json
 import os
+import sys
 
 import open_clip
 import timm
@@ -22,9 +24,16 @@ from safetensors.torch import save_file
 from timm.models.convnext import ConvNeXt
 from torchvision.ops import FeaturePyramidNetwork
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import perception_ref  # noqa: E402
+
 torch.manual_seed(0)
 CONVNEXT = dict(depths=[1, 1, 2, 1], dims=[16, 24, 32, 40])
 FPN = dict(in_channels=[16, 24, 32, 40], out_channels=20)
+PERCEPTION = dict(vit=dict(image_size=32, patch_size=8, width=48, layers=2, heads=4, mlp_ratio=4.0, output_dim=16,
+                           act="quick_gelu"),
+                  convnext=dict(depths=[1, 1, 1, 1], dims=[16, 24, 32, 40]), hr_image_size=64, fpn_channels=20,
+                  hr_level=0, fusion_heads=4, injection_blocks=4, injection_heads=2, block_mlp_ratio=2)
 CONFIGS = {
     "quick": dict(image_size=32, patch_size=8, width=64, layers=2, heads=4, mlp_ratio=4.0, output_dim=32, act="quick_gelu"),
     "gelu": dict(image_size=48, patch_size=16, width=48, layers=3, heads=2, mlp_ratio=2.0, output_dim=16, act="gelu"),
@@ -78,11 +87,23 @@ with torch.no_grad():
     for i, f in enumerate(fused.values()):
         put(f"data.fpn_out{i}", f)
 
+with torch.no_grad():
+    per = perception_ref.Perception(PERCEPTION).eval()
+    redraw(per)
+    for k, v in per.state_dict().items():
+        put(f"perception.{k}", v)
+    lr, masks, hr = torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32), torch.randn(2, 3, 64, 64)
+    put("data.perception_lr", lr)
+    put("data.perception_masks", masks)
+    put("data.perception_hr", hr)
+    put("data.perception_f_sem", per(lr, masks, hr))
+
 parser = argparse.ArgumentParser()
 parser.add_argument("--out", default="tests/fixtures/perception.safetensors")
 path = parser.parse_args().out
 save_file(out, path, metadata={"generator": "tools/gen_perception_fixtures.py", "torch": torch.__version__,
                                "open_clip": open_clip.__version__, "timm": timm.__version__,
                                "torchvision": torchvision.__version__, "vit": json.dumps(CONFIGS),
-                               "convnext": json.dumps(CONVNEXT), "fpn": json.dumps(FPN)})
+                               "convnext": json.dumps(CONVNEXT), "fpn": json.dumps(FPN),
+                               "perception": json.dumps(PERCEPTION)})
 print(f"wrote {len(out)} tensors ({os.path.getsize(path) / 1e6:.2f} MB) to {path}")

@@ -5,5 +5,6 @@ pub mod convnext;
 pub mod dit;
 pub mod fpn;
 pub mod layers;
+pub mod perception;
 pub mod vit;
 pub mod weights;

@@ -70,7 +70,7 @@ pub struct WeightReader<'a> {
     problems: Vec<String>,
 }
 
-impl WeightReader<'_> {
+impl<'a> WeightReader<'a> {
     /// The tensor `prefix + name` with exactly `shape`; on a problem, records it and returns zeros so that the
     /// model can keep building and every other problem is found too.
     pub fn take(&mut self, name: &str, shape: &[usize]) -> Tensor {
@@ -105,6 +105,18 @@ impl WeightReader<'_> {
         self.taken.extend(keys);
     }
 
+    /// A reader for the keys under `prefix + sub` that reports into this one: a sub-model's tensors, its problems
+    /// and the keys it takes count here.
+    pub fn sub(&mut self, sub: &str) -> SubReader<'_, 'a> {
+        let inner = WeightReader {
+            file: self.file,
+            prefix: format!("{}{sub}", self.prefix),
+            taken: BTreeSet::new(),
+            problems: Vec::new(),
+        };
+        SubReader { parent: self, inner }
+    }
+
     /// Fails with every problem found, plus every key under the prefix that no one took.
     pub fn finish(mut self) -> Result<()> {
         for key in self.file.keys() {
@@ -117,5 +129,31 @@ impl WeightReader<'_> {
         } else {
             Err(Error::Weights { file: self.file.name.clone(), problems: self.problems })
         }
+    }
+}
+
+/// See [`WeightReader::sub`]; merges back into its parent when dropped.
+pub struct SubReader<'p, 'a> {
+    parent: &'p mut WeightReader<'a>,
+    inner: WeightReader<'a>,
+}
+
+impl<'a> std::ops::Deref for SubReader<'_, 'a> {
+    type Target = WeightReader<'a>;
+    fn deref(&self) -> &Self::Target {
+        &self.inner
+    }
+}
+
+impl std::ops::DerefMut for SubReader<'_, '_> {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.inner
+    }
+}
+
+impl Drop for SubReader<'_, '_> {
+    fn drop(&mut self) {
+        self.parent.taken.append(&mut self.inner.taken);
+        self.parent.problems.append(&mut self.inner.problems);
     }
 }
