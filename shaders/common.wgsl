@@ -27,10 +27,13 @@ fn activate(x: f32, act: u32, factor: f32) -> f32 {
     }
 }
 
-// Abramowitz & Stegun 7.1.26, absolute error below 1.5e-7 (WGSL has no erf; the CPU backend uses the same formula).
+// Abramowitz & Stegun 7.1.28, absolute error below 3e-7 (WGSL has no erf; the CPU backend uses the same formula).
 fn erf(x: f32) -> f32 {
-    let t = 1.0 / (1.0 + 0.3275911 * abs(x));
-    let poly = ((((1.061405429 * t - 1.453152027) * t + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t;
-    let y = 1.0 - poly * exp(-x * x);
+    let a = abs(x);
+    let p = 1.0 + a * (0.07052308 + a * (0.04228201 + a * (0.009270527 + a * (0.0001520143 + a * (0.0002765672 + a * 0.0000430638)))));
+    let p2 = p * p;
+    let p4 = p2 * p2;
+    let p8 = p4 * p4;
+    let y = 1.0 - 1.0 / (p8 * p8);
     return select(-y, y, x >= 0.0);
 }

@@ -6,18 +6,26 @@ use rayon::prelude::*;
 
 const CHUNK: usize = 1 << 14;
 
-/// erf by Abramowitz & Stegun 7.1.26 in f64 (absolute error below 1.5e-7); std has no stable erf, and the WGSL
-/// kernel uses the same formula.
+/// erf by Abramowitz & Stegun 7.1.28, 1 - 1 / (1 + a1 x + ... + a6 x^6)^16 (absolute error below 3e-7): no exp, so
+/// loops over it vectorise; std has no stable erf, and the WGSL kernel uses the same formula.
 pub fn erf(x: f32) -> f32 {
-    let x = x as f64;
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let y = 1.0
-        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t + 0.254_829_592)
-            * t
-            * (-x * x).exp();
-    (if x >= 0.0 { y } else { -y }) as f32
+    let a = x.abs();
+    let p = 1.0
+        + a * (0.070_523_08
+            + a * (0.042_282_01
+                + a * (0.009_270_527 + a * (0.000_152_014_3 + a * (0.000_276_567_2 + a * 0.000_043_063_8)))));
+    let p2 = p * p;
+    let p4 = p2 * p2;
+    let p8 = p4 * p4;
+    let y = 1.0 - 1.0 / (p8 * p8);
+    if x >= 0.0 {
+        y
+    } else {
+        -y
+    }
 }
 
+#[inline(always)]
 pub fn activation(x: f32, act: Activation) -> f32 {
     match act {
         Activation::GeluErf => 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2)),
@@ -32,14 +40,41 @@ pub fn activation(x: f32, act: Activation) -> f32 {
     }
 }
 
+/// Expands `$body` once per activation with `$f` bound to a closure for that activation alone, so that each loop is
+/// compiled (and vectorised) for one activation instead of matching per element.
+macro_rules! with_activation {
+    ($act:expr, |$f:ident| $body:expr) => {
+        match $act {
+            Activation::GeluErf => {
+                let $f = |x: f32| activation(x, Activation::GeluErf);
+                $body
+            }
+            Activation::GeluTanh => {
+                let $f = |x: f32| activation(x, Activation::GeluTanh);
+                $body
+            }
+            Activation::QuickGelu => {
+                let $f = |x: f32| activation(x, Activation::QuickGelu);
+                $body
+            }
+            Activation::Silu => {
+                let $f = |x: f32| activation(x, Activation::Silu);
+                $body
+            }
+            Activation::Mish => {
+                let $f = |x: f32| activation(x, Activation::Mish);
+                $body
+            }
+        }
+    };
+}
+
 pub fn apply_activation(data: &mut [f32], act: Activation) {
-    data.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = activation(*v, act)));
+    with_activation!(act, |f| data.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = f(*v))))
 }
 
 pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
-    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, i)| {
-        o.iter_mut().zip(i).for_each(|(o, &i)| *o = activation(i, act));
-    });
+    with_activation!(act, |f| map(x, f, out))
 }
 
 pub fn map(x: &[f32], f: impl Fn(f32) -> f32 + Sync, out: &mut [f32]) {
@@ -55,6 +90,22 @@ pub fn broadcast_strides(s: &Shape, out: &Shape) -> Vec<usize> {
     (0..out.rank()).map(|i| if i < off || s.dims()[i - off] == 1 { 0 } else { st[i - off] }).collect()
 }
 
+/// For b broadcast into `out`: Some(inner) when b's dims, right-aligned, are 1 except for one contiguous run equal
+/// to out's dims there; `inner` is the product of out's dims after the run.
+fn block_broadcast(b: &Shape, out: &Shape) -> Option<usize> {
+    let off = out.rank().checked_sub(b.rank())?;
+    let dims = |i: usize| if i < off { 1 } else { b.dims()[i - off] };
+    let real: Vec<usize> = (0..out.rank()).filter(|&i| dims(i) != 1).collect();
+    let (first, last) = match (real.first(), real.last()) {
+        (Some(&f), Some(&l)) => (f, l),
+        _ => return Some(out.numel()), // a scalar: b[0] everywhere
+    };
+    if (first..=last).any(|i| dims(i) != out.dims()[i]) {
+        return None;
+    }
+    Some(out.dims()[last + 1..].iter().product())
+}
+
 pub fn binary(
     a: &[f32],
     sa: &Shape,
@@ -64,18 +115,20 @@ pub fn binary(
     f: impl Fn(f32, f32) -> f32 + Sync,
     out: &mut [f32],
 ) {
-    // Fast paths: equal shapes (residual adds, sampler updates), and b repeating over a's trailing dims (biases,
-    // positional and layer-scale parameters). Both skip the per-element index arithmetic.
-    let trailing = |s: &Shape| s.numel() > 0 && so.dims().ends_with(s.dims()) || s.dims().iter().all(|&d| d == 1);
-    if sa == so && trailing(sb) {
-        let period = sb.numel();
-        out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, a))| {
-            let start = c * CHUNK;
-            for (j, (o, &x)) in o.iter_mut().zip(a).enumerate() {
-                *o = f(x, b[(start + j) % period]);
-            }
-        });
-        return;
+    // Fast path: a has the output's shape and b's dims (right-aligned) are 1s around one run that matches the
+    // output's dims there (equal shapes, biases [D], positional embeddings, per-channel [C, 1, 1] scales). Then b's
+    // index is (i / inner) % b.len(), with no per-dimension arithmetic.
+    if sa == so {
+        if let Some(inner) = block_broadcast(sb, so) {
+            let period = sb.numel();
+            out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, a))| {
+                let start = c * CHUNK;
+                for (j, (o, &x)) in o.iter_mut().zip(a).enumerate() {
+                    *o = f(x, b[((start + j) / inner) % period]);
+                }
+            });
+            return;
+        }
     }
     let (ta, tb) = (broadcast_strides(sa, so), broadcast_strides(sb, so));
     let dims = so.dims().to_vec();
