@@ -4,8 +4,8 @@
 //! - E_LR: the ViT on [frames; mask images] -> F_LR and F_mask_raw (patch tokens; the class token takes no part).
 //! - E_HR: ConvNeXt on the high-resolution frames -> stage maps -> FPN -> the fused map at `hr_level` (0 = the
 //!   finest, the paper's literal reading) -> 3x3 conv `hr_smooth` (the paper's anti-aliasing conv) -> 1x1 conv
-//!   `hr_proj` to the ViT width D = F_HR. Its (grid * M)^2 positions regroup so that low-res token (i, j) owns the
-//!   M x M high-res patches of its own image region.
+//!   `hr_proj` to the ViT width D = F_HR, its (grid * M)^2 positions regrouped so that low-res token (i, j) owns
+//!   the M x M high-res patches of its own image region.
 //! - Dual-resolution fusion `fusion`: a pre-LN block, patch-level cross-attention (each F_LR token queries only its
 //!   group) then an MLP, both residual -> F_DR.
 //! - Semantic injection: F_mask = `mask_proj`(F_mask_raw); `injection.{0..}` pre-LN cross-attention blocks with
@@ -195,7 +195,8 @@ impl Perception {
             Ok((w, b))
         };
         let hr_smooth = conv(g, r, "hr_smooth", [c, c, 3, 3])?;
-        let hr_proj = conv(g, r, "hr_proj", [d, c, 1, 1])?;
+        let (w, b) = conv(g, r, "hr_proj", [d, c, 1, 1])?;
+        let hr_proj = (g.reshape(w, [d, c])?, b);
         let fusion = CrossBlock::declare(g, r, "fusion", d, hidden)?;
         let mask_proj = linear_params(g, r, "mask_proj", d, d)?;
         let injection = (0..cfg.injection_blocks)
@@ -237,12 +238,14 @@ impl Perception {
         let fused = self.fpn.forward(g, &maps)?;
         g.set_scope("perception.hr");
         let x = g.conv2d(fused[c.hr_level], self.hr_smooth.0, Some(self.hr_smooth.1), [1, 1], [1, 1], 1)?;
-        let x = g.conv2d(x, self.hr_proj.0, Some(self.hr_proj.1), [1, 1], [0, 0], 1)?;
-        // [cams, D, grid*M, grid*M] -> [cams, grid, grid, M, M, D] -> [cams, grid^2, M^2, D].
-        let (d, grid, m) = (c.vit.width, c.vit.grid(), c.m());
-        let x = g.reshape(x, [cams, d, grid, m, grid, m])?;
+        // [cams, C, grid*M, grid*M] -> [cams, grid, grid, M, M, C] -> [cams, grid^2, M^2, C], then the 1x1 conv
+        // hr_proj as a linear over C: the same product as convolving first, with the regrouping done on C = 256
+        // channels instead of D = 768.
+        let (grid, m, ch) = (c.vit.grid(), c.m(), c.fpn_channels);
+        let x = g.reshape(x, [cams, ch, grid, m, grid, m])?;
         let x = g.permute(x, &[0, 2, 4, 3, 5, 1])?;
-        let f_hr = g.reshape(x, [cams, grid * grid, m * m, d])?;
+        let x = g.reshape(x, [cams, grid * grid, m * m, ch])?;
+        let f_hr = g.linear(x, self.hr_proj.0, Some(self.hr_proj.1), None)?;
 
         g.set_scope("perception.fusion");
         let f_dr = self.fusion.forward(g, f_lr, f_hr, c.fusion_heads)?;

@@ -5,17 +5,25 @@ use crate::graph::Sinusoidal;
 use rayon::prelude::*;
 
 /// out[idx] = src[src_offset + sum(idx_i * src_strides_i)] over the region `dims` (row-major in `out`).
-/// Permute, slice and each part of a concat are this one copy with different strides, as on the GPU.
+/// Permute, slice and each part of a concat are this one copy with different strides, as on the GPU. Rows of the
+/// last dim are copied whole: their start is unravelled once, and a contiguous row is one memcpy.
 pub fn copy_strided(src: &[f32], dims: &[usize], src_strides: &[usize], src_offset: usize, out: &mut [f32]) {
-    out.par_chunks_mut(1 << 14).enumerate().for_each(|(c, o)| {
-        for (j, o) in o.iter_mut().enumerate() {
-            let mut rem = c * (1 << 14) + j;
+    let rank = dims.len();
+    let (inner, step) = (dims[rank - 1], src_strides[rank - 1]);
+    let rows_per_task = (1usize << 14).div_ceil(inner).max(1);
+    out.par_chunks_mut(inner * rows_per_task).enumerate().for_each(|(c, o)| {
+        for (j, row) in o.chunks_mut(inner).enumerate() {
+            let mut rem = c * rows_per_task + j;
             let mut si = src_offset;
-            for d in (0..dims.len()).rev() {
+            for d in (0..rank - 1).rev() {
                 si += (rem % dims[d]) * src_strides[d];
                 rem /= dims[d];
             }
-            *o = src[si];
+            if step == 1 {
+                row.copy_from_slice(&src[si..si + inner]);
+            } else {
+                row.iter_mut().enumerate().for_each(|(k, o)| *o = src[si + k * step]);
+            }
         }
     });
 }

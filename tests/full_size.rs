@@ -1,0 +1,66 @@
+//! Opt-in: the full-size blocks of the paper's real-world preset against PyTorch — open_clip ViT-B/16 at 224 px
+//! and timm convnext_base at 448 px, random-initialised. Needs Python with torch, open_clip and timm
+//! (tools/requirements.txt), and writes a 0.7 GB fixture to a temporary directory, so it is ignored by default:
+//!
+//!     cargo test --release --test full_size -- --ignored
+//!
+//! Set IMITDIFF_PYTHON to choose the interpreter (default python3).
+
+mod common;
+
+use imitdiff::model::convnext::{ConvNext, ConvNextConfig};
+use imitdiff::model::vit::{Vit, VitActivation, VitConfig};
+use imitdiff::model::weights::WeightFile;
+use imitdiff::tensor::nmse;
+use imitdiff::{CpuExecutable, Executable, GpuOptions, Graph, Tensor};
+
+fn check(name: &str, g: Graph, input: &Tensor, want: &[&Tensor]) {
+    let got = CpuExecutable::new(g.clone()).unwrap().run(std::slice::from_ref(input)).unwrap();
+    for (i, (c, w)) in got.iter().zip(want).enumerate() {
+        let e = nmse(&c.data, &w.data).sqrt();
+        println!("{name} output {i}: cpu rel L2 {e:.2e}");
+        assert!(e <= 1e-4, "{name} output {i}: CPU relative L2 {e:.3e}");
+    }
+    if let Some(gpu) = common::gpu() {
+        let got = gpu.load(g, GpuOptions::default()).unwrap().run(std::slice::from_ref(input)).unwrap();
+        for (i, (c, w)) in got.iter().zip(want).enumerate() {
+            let e = nmse(&c.data, &w.data).sqrt();
+            println!("{name} output {i}: gpu rel L2 {e:.2e}");
+            assert!(e <= 1e-3, "{name} output {i}: GPU relative L2 {e:.3e}");
+        }
+    }
+}
+
+#[test]
+#[ignore = "needs PyTorch, open_clip and timm; run with --ignored"]
+fn full_size_vit_b16_and_convnext_base_match_pytorch() {
+    let dir = std::env::temp_dir().join(format!("imitdiff_full_size_{}", std::process::id()));
+    let python = std::env::var("IMITDIFF_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/gen_full_size_fixture.py");
+    let status = std::process::Command::new(&python).arg(script).arg(&dir).status().expect("run the fixture generator");
+    assert!(status.success(), "{python} {script} failed");
+    let path = dir.join("full_size.safetensors");
+    let file = WeightFile::open(&path).unwrap();
+
+    let cfg = VitConfig::vit_b16(224, VitActivation::QuickGelu);
+    let mut g = Graph::new();
+    let x = g.input("lr", [1, 3, 224, 224]).unwrap();
+    let mut r = file.reader("perception.vit.");
+    let vit = Vit::declare(&mut g, &cfg, &mut r).unwrap();
+    r.finish().unwrap();
+    let t = vit.tokens(&mut g, x).unwrap();
+    g.output(t);
+    check("ViT-B/16 224", g, file.get("data.lr").unwrap(), &[file.get("data.tokens").unwrap()]);
+
+    let mut g = Graph::new();
+    let x = g.input("hr", [1, 3, 448, 448]).unwrap();
+    let mut r = file.reader("perception.convnext.");
+    let net = ConvNext::declare(&mut g, &ConvNextConfig::base(), &mut r).unwrap();
+    r.finish().unwrap();
+    for m in net.features(&mut g, x).unwrap() {
+        g.output(m);
+    }
+    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.stage{i}")).unwrap()).collect();
+    check("ConvNeXt-Base 448", g, file.get("data.hr").unwrap(), &want);
+    let _ = std::fs::remove_dir_all(&dir);
+}
