@@ -190,3 +190,22 @@ fn invalid_perception_configs_say_what_to_change() {
     c.hr_level = 4;
     assert!(field(c).contains("FPN level 4 does not exist"));
 }
+
+#[test]
+fn positional_embeddings_resize_as_open_clip_does() {
+    let (file, _) = fixture();
+    let src = file.get("data.posemb_src").unwrap();
+    for grid in [8, 20] {
+        let got = imitdiff::model::vit::resize_pos_embed(src, 14, grid);
+        let want = file.get(&format!("data.posemb_to{grid}")).unwrap();
+        assert_eq!(got.shape, want.shape);
+        let e = nmse(&got.data, &want.data).sqrt();
+        assert!(e <= 1e-6, "14 -> {grid}: relative L2 {e:.3e} against open_clip's resize_pos_embed");
+    }
+    // The 32-px checkpoint (4 x 4 grid) loads into a 48-px ViT (6 x 6): resampled at load, no weight error.
+    let (file, configs) = fixture();
+    let mut bigger = configs["quick"].clone();
+    bigger.image_size = 48;
+    let g = build(&file, &bigger, "quick", 1).unwrap();
+    assert!(g.tensors.iter().any(|t| t.name == "positional_embedding" && t.shape.dims() == [37, 64]));
+}

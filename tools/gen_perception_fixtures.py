@@ -6,7 +6,8 @@
   maps of forward_intermediates;
 - a torchvision FeaturePyramidNetwork over those maps, under the current key layout (`fpn.`) and the pre-0.13 one
   (`fpn_v1.`), and its outputs.
-- the whole perception stack of tools/perception_ref.py (F_sem of 2 cameras) under `perception.`.
+- the whole perception stack of tools/perception_ref.py (F_sem of 2 cameras) under `perception.`;
+- a 14 x 14-grid positional embedding and open_clip's resize_pos_embed of it to 8 x 8 and 20 x 20.
 tests/perception.rs checks the runtime against them. Seeded; versions pinned in tools/requirements.txt.
 Usage: python tools/gen_perception_fixtures.py [--out tests/fixtures/perception.safetensors]
 """
@@ -97,6 +98,18 @@ with torch.no_grad():
     put("data.perception_masks", masks)
     put("data.perception_hr", hr)
     put("data.perception_f_sem", per(lr, masks, hr))
+
+with torch.no_grad():
+    from types import SimpleNamespace
+
+    from open_clip.model import resize_pos_embed
+
+    src = torch.randn(197, 48)
+    put("data.posemb_src", src)
+    for grid in (8, 20):
+        sd = {"visual.positional_embedding": src.clone()}
+        resize_pos_embed(sd, SimpleNamespace(visual=SimpleNamespace(grid_size=(grid, grid), positional_embedding=None)))
+        put(f"data.posemb_to{grid}", sd["visual.positional_embedding"])
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--out", default="tests/fixtures/perception.safetensors")

@@ -2,7 +2,8 @@
 //! names (`visual.*` in a CLIP checkpoint). Bias-free patch convolution, class token, learned positional embedding,
 //! ln_pre, pre-LN blocks with packed q|k|v attention and QuickGELU or GELU MLPs, ln_post; returns the patch tokens
 //! (post-ln_post, unprojected, as open_clip's `output_tokens=True`). The pooled projection `proj` is read and checked
-//! but not used: the policy works on tokens.
+//! but not used: the policy works on tokens. A positional embedding trained for another resolution (224-px CLIP
+//! weights in the 128-px simulation preset) is resampled at load exactly as open_clip's resize_pos_embed does.
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};
@@ -106,7 +107,21 @@ impl Vit {
         let (d, p, n) = (cfg.width, cfg.patch_size, cfg.grid() * cfg.grid());
         let conv1 = g.weight("conv1.weight", r.take("conv1.weight", &[d, 3, p, p]))?;
         let class_embedding = r.take("class_embedding", &[d]);
-        let positional_embedding = g.weight("positional_embedding", r.take("positional_embedding", &[n + 1, d]))?;
+        // A checkpoint trained at another resolution has another grid: resample it as open_clip does at load.
+        let pos = match r.peek("positional_embedding") {
+            Some(t) if t.shape.rank() == 2 && t.shape.dims()[1] == d && t.shape.dims()[0] != n + 1 => {
+                let old = t.shape.dims()[0] - 1;
+                let side = (old as f64).sqrt().round() as usize;
+                if side * side == old {
+                    r.take("positional_embedding", &[old + 1, d]);
+                    resize_pos_embed(t, side, cfg.grid())
+                } else {
+                    r.take("positional_embedding", &[n + 1, d])
+                }
+            }
+            _ => r.take("positional_embedding", &[n + 1, d]),
+        };
+        let positional_embedding = g.weight("positional_embedding", pos)?;
         let ln_pre = norm_params(g, r, "ln_pre", d)?;
         let mut blocks = Vec::new();
         for i in 0..cfg.layers {
@@ -163,4 +178,66 @@ impl Vit {
         let x = g.layer_norm(x, Some(self.ln_post.0), Some(self.ln_post.1), LN_EPS)?;
         g.slice(x, 1, 1, n + 1)
     }
+}
+
+/// open_clip's resize_pos_embed: the class token's row is kept, the grid rows [old x old, D] are resampled to
+/// [new x new, D] by torch's antialiased bicubic (F.interpolate(mode="bicubic", antialias=True,
+/// align_corners=False): Keys' cubic with a = -0.5, widened by the scale when shrinking, weights normalised).
+pub fn resize_pos_embed(pos: &Tensor, old: usize, new: usize) -> Tensor {
+    let d = pos.shape.dims()[1];
+    // Separable weights along one axis: (first input index, weights) per output index.
+    let weights = |inp: usize, out: usize| -> Vec<(usize, Vec<f64>)> {
+        let scale = inp as f64 / out as f64;
+        let (support, invscale) = if scale >= 1.0 { (2.0 * scale, 1.0 / scale) } else { (2.0, 1.0) };
+        let cubic = |x: f64| {
+            let (x, a) = (x.abs(), -0.5);
+            if x < 1.0 {
+                ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+            } else if x < 2.0 {
+                (((x - 5.0) * x + 8.0) * x - 4.0) * a
+            } else {
+                0.0
+            }
+        };
+        (0..out)
+            .map(|i| {
+                let center = scale * (i as f64 + 0.5);
+                let lo = ((center - support + 0.5) as i64).max(0) as usize;
+                let hi = ((center + support + 0.5) as i64).min(inp as i64) as usize;
+                let mut w: Vec<f64> = (lo..hi).map(|j| cubic((j as f64 - center + 0.5) * invscale)).collect();
+                let total: f64 = w.iter().sum();
+                if total != 0.0 {
+                    w.iter_mut().for_each(|v| *v /= total);
+                }
+                (lo, w)
+            })
+            .collect()
+    };
+    let wx = weights(old, new);
+    let grid = &pos.data[d..];
+    // Along the width, then the height, as torch's separable pass.
+    let mut rows = vec![0.0f64; old * new * d];
+    for y in 0..old {
+        for (x, (lo, w)) in wx.iter().enumerate() {
+            for (k, wk) in w.iter().enumerate() {
+                let src = &grid[(y * old + lo + k) * d..][..d];
+                let dst = &mut rows[(y * new + x) * d..][..d];
+                dst.iter_mut().zip(src).for_each(|(o, s)| *o += wk * *s as f64);
+            }
+        }
+    }
+    let mut data = pos.data[..d].to_vec();
+    data.resize(d + new * new * d, 0.0);
+    let mut out = vec![0.0f64; new * new * d];
+    for (y, (lo, w)) in wx.iter().enumerate() {
+        for x in 0..new {
+            for (k, wk) in w.iter().enumerate() {
+                let src = &rows[((lo + k) * new + x) * d..][..d];
+                let dst = &mut out[(y * new + x) * d..][..d];
+                dst.iter_mut().zip(src).for_each(|(o, s)| *o += wk * s);
+            }
+        }
+    }
+    data[d..].iter_mut().zip(&out).for_each(|(o, v)| *o = *v as f32);
+    Tensor { shape: crate::tensor::Shape::new([new * new + 1, d]), data }
 }

@@ -87,6 +87,12 @@ impl<'a> WeightReader<'a> {
         Tensor::zeros(shape.to_vec())
     }
 
+    /// The tensor `prefix + name` as the file has it, whatever its shape (for layouts that need adapting, such as a
+    /// positional embedding of another resolution); `take` must still be called to check and mark it.
+    pub fn peek(&self, name: &str) -> Option<&'a Tensor> {
+        self.file.get(&format!("{}{name}", self.prefix))
+    }
+
     /// The first of several alternative names that exists (checkpoint layouts differ between library versions);
     /// a problem names the first alternative when none exists.
     pub fn take_either(&mut self, names: &[&str], shape: &[usize]) -> Tensor {
