@@ -121,13 +121,12 @@ struct SharedOut(*mut f32);
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
 
-/// Rows below which the output is split by columns across threads: with few rows (the action head's 16 queries)
-/// gemm's own threading splits too little work and loses to one thread per column block.
+/// Rows below which the output is always split by column blocks across threads (the action head's 16 queries).
 const FEW_ROWS: usize = 64;
-/// Output columns per weight block (see `block_columns`).
-const COL_BLOCK: usize = 256;
+/// Output columns per weight block (see `block_columns`): narrow enough that a 768-wide layer splits over threads.
+const COL_BLOCK: usize = 128;
 
-/// A linear weight [N, K] (PyTorch's layout) rearranged for `linear`: blocks of 256 output columns, each block
+/// A linear weight [N, K] (PyTorch's layout) rearranged for `linear`: blocks of 128 output columns, each block
 /// [K, width] row-major and contiguous. Row-major lets gemm pack it fast; contiguous blocks keep a thread's part in
 /// few pages (a column slice of a wide [K, N] matrix was 4x slower to stream). The CPU backend does this once at
 /// load.
@@ -159,12 +158,18 @@ pub fn linear(
     if let Some(b) = bias {
         out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
     }
-    let few = rows < FEW_ROWS && rayon::current_num_threads() > 1 && rows * n * k >= PARALLEL_MIN_MACS;
+    // Column blocks on separate threads, each block's gemm single-threaded, when there are few rows (gemm's own
+    // threading splits too little) or blocks enough to keep every thread busy (measured faster than gemm's own
+    // threading for the ViT's 260-row layers too); otherwise one block at a time, gemm threading inside.
+    let threads = rayon::current_num_threads();
+    let by_blocks = (rows < FEW_ROWS || n.div_ceil(COL_BLOCK) >= 2 * threads)
+        && threads > 1
+        && rows * n * k >= PARALLEL_MIN_MACS;
     let dst = SharedOut(out.as_mut_ptr());
     let block = |j: usize| {
         let dst = dst;
         let (j0, cols) = (j * COL_BLOCK, COL_BLOCK.min(n - j * COL_BLOCK));
-        let par = if few { Parallelism::None } else { parallelism(rows, cols, k) };
+        let par = if by_blocks { Parallelism::None } else { parallelism(rows, cols, k) };
         // SAFETY: block j owns columns [j0, j0 + cols) of every output row and its weight block holds k x cols;
         // x, w and out hold rows x k, k x n and rows x n elements.
         unsafe {
@@ -184,7 +189,7 @@ pub fn linear(
             )
         }
     };
-    if few {
+    if by_blocks {
         (0..n.div_ceil(COL_BLOCK)).into_par_iter().for_each(block);
     } else {
         (0..n.div_ceil(COL_BLOCK)).for_each(block);
