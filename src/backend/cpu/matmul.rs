@@ -162,9 +162,8 @@ pub fn linear(
     // threading splits too little) or blocks enough to keep every thread busy (measured faster than gemm's own
     // threading for the ViT's 260-row layers too); otherwise one block at a time, gemm threading inside.
     let threads = rayon::current_num_threads();
-    let by_blocks = (rows < FEW_ROWS || n.div_ceil(COL_BLOCK) >= 2 * threads)
-        && threads > 1
-        && rows * n * k >= PARALLEL_MIN_MACS;
+    let by_blocks =
+        (rows < FEW_ROWS || n.div_ceil(COL_BLOCK) >= 2 * threads) && threads > 1 && rows * n * k >= PARALLEL_MIN_MACS;
     let dst = SharedOut(out.as_mut_ptr());
     let block = |j: usize| {
         let dst = dst;

@@ -104,8 +104,12 @@ impl CpuExecutable {
                 let ins: Vec<&[f32]> =
                     node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
                 let mut out = vec![f32::NAN; g.shape(node.output).numel()];
-                match (&node.op, &self.linear_weights[node.inputs[1.min(node.inputs.len() - 1)].0]) {
-                    // A weight arranged at load; `run_node` arranges a computed one itself.
+                // A linear weight arranged at load; `run_node` arranges a computed one itself.
+                let prepared = match node.op {
+                    Op::Linear { .. } => self.linear_weights[node.inputs[1].0].as_deref(),
+                    _ => None,
+                };
+                match (&node.op, prepared) {
                     (Op::Linear { act }, Some(w)) => {
                         let d = g.shape(node.inputs[1]).dims();
                         matmul::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
