@@ -40,21 +40,6 @@ fn rel_l2(got: &[f32], want: &[f32]) -> f64 {
     nmse(got, want).sqrt()
 }
 
-/// Runs `g` on the CPU and, when there is one, the GPU, and checks the output against `want`.
-fn check(name: &str, g: Graph, inputs: &[Tensor], want: &Tensor) {
-    let cpu = CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
-    assert_eq!(cpu[0].shape, want.shape, "{name}");
-    let e = rel_l2(&cpu[0].data, &want.data);
-    println!("{name:<20} cpu rel L2 {e:.2e}");
-    assert!(e <= 1e-4, "{name}: CPU relative L2 {e:.3e} against PyTorch");
-    if let Some(gpu) = common::gpu() {
-        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(inputs).unwrap();
-        let e = rel_l2(&got[0].data, &want.data);
-        println!("{name:<20} gpu rel L2 {e:.2e}");
-        assert!(e <= 1e-3, "{name}: GPU relative L2 {e:.3e} against PyTorch");
-    }
-}
-
 #[test]
 fn schedules_match_k_diffusion_and_diffusers() {
     let fx = fixture();
@@ -83,7 +68,14 @@ fn one_network_evaluation_matches_the_pytorch_reference() {
     let c = |s: f32| s.ln() / 4.0;
     for (net, t, s) in [("edm", c(2.5), None), ("ctm", c(2.5), Some(c(0.3))), ("eps", 37.0, None)] {
         let g = ActionHead::build_single_eval(&fx.nets[net], 2, &fx.file, &format!("{net}."), t, s).unwrap();
-        check(&format!("eval {net}"), g, &inputs, &fx.get(&format!("eval.{net}")));
+        common::check_against_reference(
+            &format!("eval {net}"),
+            g,
+            &inputs,
+            &[&fx.get(&format!("eval.{net}"))],
+            1e-4,
+            1e-3,
+        );
     }
 }
 
@@ -114,7 +106,7 @@ fn every_sampler_trajectory_matches_its_reference() {
         assert_eq!(noise.shape.dims()[0], sampler.noise_slices(), "{case}: noise slices");
         let g = ActionHead::build(&fx.nets[net], &sampler, 2, &fx.file, &format!("{net}.")).unwrap();
         let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), noise];
-        check(case, g, &inputs, &fx.get(&format!("{case}.actions")));
+        common::check_against_reference(case, g, &inputs, &[&fx.get(&format!("{case}.actions"))], 1e-4, 1e-3);
     }
 }
 

@@ -11,25 +11,7 @@ mod common;
 use imitdiff::model::convnext::{ConvNext, ConvNextConfig};
 use imitdiff::model::vit::{Vit, VitActivation, VitConfig};
 use imitdiff::model::weights::WeightFile;
-use imitdiff::tensor::nmse;
-use imitdiff::{CpuExecutable, Executable, GpuOptions, Graph, Tensor};
-
-fn check(name: &str, g: Graph, input: &Tensor, want: &[&Tensor]) {
-    let got = CpuExecutable::new(g.clone()).unwrap().run(std::slice::from_ref(input)).unwrap();
-    for (i, (c, w)) in got.iter().zip(want).enumerate() {
-        let e = nmse(&c.data, &w.data).sqrt();
-        println!("{name} output {i}: cpu rel L2 {e:.2e}");
-        assert!(e <= 1e-4, "{name} output {i}: CPU relative L2 {e:.3e}");
-    }
-    if let Some(gpu) = common::gpu() {
-        let got = gpu.load(g, GpuOptions::default()).unwrap().run(std::slice::from_ref(input)).unwrap();
-        for (i, (c, w)) in got.iter().zip(want).enumerate() {
-            let e = nmse(&c.data, &w.data).sqrt();
-            println!("{name} output {i}: gpu rel L2 {e:.2e}");
-            assert!(e <= 1e-3, "{name} output {i}: GPU relative L2 {e:.3e}");
-        }
-    }
-}
+use imitdiff::{Graph, Tensor};
 
 #[test]
 #[ignore = "needs PyTorch, open_clip and timm; run with --ignored"]
@@ -50,7 +32,8 @@ fn full_size_vit_b16_and_convnext_base_match_pytorch() {
     r.finish().unwrap();
     let t = vit.tokens(&mut g, x).unwrap();
     g.output(t);
-    check("ViT-B/16 224", g, file.get("data.lr").unwrap(), &[file.get("data.tokens").unwrap()]);
+    let lr = std::slice::from_ref(file.get("data.lr").unwrap());
+    common::check_against_reference("ViT-B/16 224", g, lr, &[file.get("data.tokens").unwrap()], 1e-4, 1e-3);
 
     let mut g = Graph::new();
     let x = g.input("hr", [1, 3, 448, 448]).unwrap();
@@ -61,6 +44,13 @@ fn full_size_vit_b16_and_convnext_base_match_pytorch() {
         g.output(m);
     }
     let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.stage{i}")).unwrap()).collect();
-    check("ConvNeXt-Base 448", g, file.get("data.hr").unwrap(), &want);
+    common::check_against_reference(
+        "ConvNeXt-Base 448",
+        g,
+        std::slice::from_ref(file.get("data.hr").unwrap()),
+        &want,
+        1e-4,
+        1e-3,
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

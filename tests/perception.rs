@@ -11,7 +11,7 @@ use imitdiff::model::perception::{Perception, PerceptionConfig};
 use imitdiff::model::vit::{Vit, VitConfig};
 use imitdiff::model::weights::WeightFile;
 use imitdiff::tensor::nmse;
-use imitdiff::{CpuExecutable, Error, Executable, GpuOptions, Graph, Tensor};
+use imitdiff::{Error, Graph, Tensor};
 use std::collections::HashMap;
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/perception.safetensors");
@@ -25,25 +25,6 @@ fn fixture_meta<T: serde::de::DeserializeOwned>(key: &str) -> (WeightFile, T) {
 
 fn fixture() -> (WeightFile, HashMap<String, VitConfig>) {
     fixture_meta("vit")
-}
-
-/// Runs `g` on the CPU and the GPU (when there is one) and compares every output with `want`.
-fn check(name: &str, g: Graph, inputs: &[Tensor], want: &[&Tensor]) {
-    let cpu = CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
-    for (i, (c, w)) in cpu.iter().zip(want).enumerate() {
-        assert_eq!(c.shape, w.shape, "{name} output {i}");
-        let e = nmse(&c.data, &w.data).sqrt();
-        println!("{name} output {i}: cpu rel L2 {e:.2e}");
-        assert!(e <= 1e-4, "{name} output {i}: CPU relative L2 {e:.3e}");
-    }
-    if let Some(gpu) = common::gpu() {
-        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(inputs).unwrap();
-        for (i, (c, w)) in got.iter().zip(want).enumerate() {
-            let e = nmse(&c.data, &w.data).sqrt();
-            println!("{name} output {i}: gpu rel L2 {e:.2e}");
-            assert!(e <= 1e-3, "{name} output {i}: GPU relative L2 {e:.3e}");
-        }
-    }
 }
 
 fn build(file: &WeightFile, cfg: &VitConfig, name: &str, batch: usize) -> imitdiff::Result<Graph> {
@@ -65,7 +46,7 @@ fn patch_tokens_match_open_clip() {
         let g = build(&file, cfg, name, 3).unwrap();
         let images = file.get(&format!("{name}.images")).unwrap().clone();
         let want = file.get(&format!("{name}.tokens")).unwrap();
-        check(&format!("vit {name}"), g, &[images], &[want]);
+        common::check_against_reference(&format!("vit {name}"), g, &[images], &[want], 1e-4, 1e-3);
     }
 }
 
@@ -129,7 +110,14 @@ fn convnext_stage_maps_match_timm_under_both_key_layouts() {
     let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.convnext_out{i}")).unwrap()).collect();
     for prefix in ["convnext.", "clip.visual.trunk."] {
         let g = convnext_graph(&file, &cfg, prefix, None).unwrap();
-        check(&format!("convnext {prefix}"), g, std::slice::from_ref(&input), &want);
+        common::check_against_reference(
+            &format!("convnext {prefix}"),
+            g,
+            std::slice::from_ref(&input),
+            &want,
+            1e-4,
+            1e-3,
+        );
     }
 }
 
@@ -141,7 +129,14 @@ fn fpn_matches_torchvision_under_both_key_layouts() {
     let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.fpn_out{i}")).unwrap()).collect();
     for fprefix in ["fpn.", "fpn_v1."] {
         let g = convnext_graph(&file, &cfg, "convnext.", Some((&fcfg, fprefix))).unwrap();
-        check(&format!("convnext + fpn {fprefix}"), g, std::slice::from_ref(&input), &want);
+        common::check_against_reference(
+            &format!("convnext + fpn {fprefix}"),
+            g,
+            std::slice::from_ref(&input),
+            &want,
+            1e-4,
+            1e-3,
+        );
     }
 }
 
@@ -165,7 +160,14 @@ fn f_sem_matches_the_pytorch_reference() {
     let g = perception_graph(&file, &cfg, 2).unwrap();
     let inputs: Vec<Tensor> =
         ["lr", "masks", "hr"].iter().map(|n| file.get(&format!("data.perception_{n}")).unwrap().clone()).collect();
-    check("perception f_sem", g, &inputs, &[file.get("data.perception_f_sem").unwrap()]);
+    common::check_against_reference(
+        "perception f_sem",
+        g,
+        &inputs,
+        &[file.get("data.perception_f_sem").unwrap()],
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]

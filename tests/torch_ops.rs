@@ -5,8 +5,8 @@
 mod common;
 
 use imitdiff::graph::{Activation, Graph, Sinusoidal, TensorId};
-use imitdiff::tensor::{nmse, Tensor};
-use imitdiff::{CpuExecutable, Executable, GpuOptions, Result};
+use imitdiff::tensor::Tensor;
+use imitdiff::Result;
 use safetensors::SafeTensors;
 
 struct Fixture {
@@ -44,17 +44,7 @@ fn check(
     let out = build(&mut g, &mut inp).unwrap();
     g.output(out);
     let want = fx.get(&format!("{case}.out"));
-    assert_eq!(g.shape(out), &want.shape, "{case}: output shape");
-    let cpu = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
-    let rel = nmse(&cpu[0].data, &want.data).sqrt();
-    println!("{case:<20} cpu rel L2 {rel:.2e}");
-    assert!(rel <= 1e-5, "{case}: CPU relative L2 {rel:.3e} against PyTorch");
-    if let Some(gpu) = common::gpu() {
-        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
-        let rel = nmse(&got[0].data, &want.data).sqrt();
-        println!("{case:<20} gpu rel L2 {rel:.2e}");
-        assert!(rel <= 1e-4, "{case}: GPU relative L2 {rel:.3e} against PyTorch");
-    }
+    common::check_against_reference(case, g, &inputs, &[&want], 1e-5, 1e-4);
 }
 
 #[test]

@@ -26,3 +26,32 @@ pub fn gpu() -> Option<&'static Gpu> {
     })
     .as_ref()
 }
+
+/// Runs `g` on the CPU backend and, when there is an adapter, on the GPU (arena poisoned with NaN), and checks every
+/// output against the reference implementation's: relative L2 at most `cpu_limit` and `gpu_limit`.
+pub fn check_against_reference(
+    name: &str,
+    g: imitdiff::Graph,
+    inputs: &[imitdiff::Tensor],
+    want: &[&imitdiff::Tensor],
+    cpu_limit: f64,
+    gpu_limit: f64,
+) {
+    use imitdiff::Executable;
+    let compare = |backend: &str, got: &[imitdiff::Tensor], limit: f64| {
+        assert_eq!(got.len(), want.len(), "{name}: output count");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert_eq!(g.shape, w.shape, "{name} output {i}: shape");
+            let e = imitdiff::tensor::nmse(&g.data, &w.data).sqrt();
+            println!("{name} output {i}: {backend} rel L2 {e:.2e}");
+            assert!(e <= limit, "{name} output {i}: {backend} relative L2 {e:.3e} > {limit:.0e} against the reference");
+        }
+    };
+    let cpu = imitdiff::CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
+    compare("cpu", &cpu, cpu_limit);
+    if let Some(gpu) = gpu() {
+        let options = imitdiff::GpuOptions { poison: true, ..Default::default() };
+        let got = gpu.load(g, options).unwrap().run(inputs).unwrap();
+        compare("gpu", &got, gpu_limit);
+    }
+}
