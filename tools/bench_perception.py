@@ -2,12 +2,13 @@
 """Perception time of one control step with two cameras (frames and mask images through the ViT, high-res frames
 through ConvNeXt + FPN, fusion and injection), on the runtime's CPU backend beside PyTorch CPU running the same
 model (tools/perception_ref.py) with the same random weights, in one run, for the paper's presets. Also prints the
-planner's peak of live activation bytes.
+planner's peak of live activation bytes, beside the growth of PyTorch's peak RSS during one forward.
 Usage: python tools/bench_perception.py [--presets simulation real_world] [--reps 3]
 """
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -37,6 +38,14 @@ def main():
         cfg = json.loads(subprocess.run([exe, "config", preset], capture_output=True, text=True, check=True).stdout)
         torch.manual_seed(0)
         model = perception_ref.Perception(cfg).eval()
+        c, s, hs = args.cameras, cfg["vit"]["image_size"], cfg["hr_image_size"]
+        lr, masks, hr = torch.randn(c, 3, s, s), torch.randn(c, 3, s, s), torch.randn(c, 3, hs, hs)
+        # PyTorch's activation peak, approximated by how much the process's peak RSS grows during its first forward,
+        # measured before anything else (saving the weights copies them) and only for the first preset of a run.
+        rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        with torch.inference_mode():
+            model(lr, masks, hr)
+        rss_growth = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - rss_before
         tmp = tempfile.mkdtemp(prefix="imitdiff_perception_")
         weights, config = os.path.join(tmp, "weights.safetensors"), os.path.join(tmp, "config.json")
         save_file({k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}, weights)
@@ -46,25 +55,24 @@ def main():
         ours = json.loads(subprocess.run([exe, "run", weights, config, str(args.cameras), str(args.reps)],
                                          capture_output=True, text=True, check=True).stdout)
         print(f"{preset}: timing torch ...", file=sys.stderr, flush=True)
-        c, s, hs = args.cameras, cfg["vit"]["image_size"], cfg["hr_image_size"]
-        lr, masks, hr = torch.randn(c, 3, s, s), torch.randn(c, 3, s, s), torch.randn(c, 3, hs, hs)
         with torch.inference_mode():
-            model(lr, masks, hr)
             times = []
             for _ in range(args.reps):
                 t0 = time.perf_counter()
                 model(lr, masks, hr)
                 times.append((time.perf_counter() - t0) * 1e3)
         theirs = statistics.median(times)
-        rows.append((preset, cfg, ours, theirs))
+        rows.append((preset, cfg, ours, theirs, rss_growth))
         for path in (weights, config):
             os.remove(path)
-    print("| preset | low-res / high-res | M | imitdiff CPU (ms) | PyTorch CPU (ms) | imitdiff / PyTorch | peak live activations |")
-    print("|---|---|---|---|---|---|---|")
-    for preset, cfg, ours, theirs in rows:
+    print("| preset | low-res / high-res | M | imitdiff CPU (ms) | PyTorch CPU (ms) | imitdiff / PyTorch "
+          "| planner's peak live activations | PyTorch peak-RSS growth in one forward |")
+    print("|---|---|---|---|---|---|---|---|")
+    for preset, cfg, ours, theirs, rss in rows:
         m = cfg["hr_image_size"] // (4 << cfg["hr_level"]) // (cfg["vit"]["image_size"] // cfg["vit"]["patch_size"])
         print(f"| {preset} | {cfg['vit']['image_size']} / {cfg['hr_image_size']} | {m} | {ours['median_ms']:.0f} | "
-              f"{theirs:.0f} | {ours['median_ms'] / theirs:.2f} | {ours['peak_live_bytes'] / 2**20:.0f} MiB |")
+              f"{theirs:.0f} | {ours['median_ms'] / theirs:.2f} | {ours['peak_live_bytes'] / 2**20:.0f} MiB | "
+              f"{rss / 2**20:.0f} MiB |")
     print(f"\n{args.cameras} cameras, batch of frames + masks through one ViT pass; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, f32, random weights.")
 
