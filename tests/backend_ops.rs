@@ -363,3 +363,33 @@ fn split_attention_equals_attention_over_the_concatenation() {
     let out = CpuExecutable::new(g).unwrap().run(&inputs).unwrap();
     assert!(nmse(&out[0].data, &out[1].data) < 1e-12, "nmse {}", nmse(&out[0].data, &out[1].data));
 }
+
+#[test]
+fn constant_subgraphs_are_folded_at_load_and_still_correct() {
+    // scale(w) depends only on a weight: folded at load; the output itself is such a constant, and x + it is not.
+    let mut rng = Rng::new(11);
+    let mut g = Graph::new();
+    let x = g.input("x", [3, 5]).unwrap();
+    let w = g.weight("w", Tensor::randn([3, 5], 1.0, &mut rng)).unwrap();
+    let c = g.scale(w, 2.0).unwrap();
+    let y = g.add(x, c).unwrap();
+    g.output(c);
+    g.output(y);
+    let xin = Tensor::randn([3, 5], 1.0, &mut rng);
+    let wv = match &g.info(w).kind {
+        imitdiff::graph::TensorKind::Weight(t) => t.data.clone(),
+        _ => unreachable!(),
+    };
+    let want_c: Vec<f32> = wv.iter().map(|v| 2.0 * v).collect();
+    let want_y: Vec<f32> = xin.data.iter().zip(&want_c).map(|(a, b)| a + b).collect();
+    let cpu = CpuExecutable::new(g.clone()).unwrap();
+    assert_eq!(cpu.graph().nodes.len(), 1, "only the add is left to run");
+    let mut cpu = cpu;
+    let out = cpu.run(std::slice::from_ref(&xin)).unwrap();
+    assert_eq!((out[0].data.clone(), out[1].data.clone()), (want_c.clone(), want_y.clone()));
+    if let Some(gpu) = common::gpu() {
+        let out = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&[xin]).unwrap();
+        assert_eq!(out[0].data, want_c);
+        assert!(nmse(&out[1].data, &want_y) < 1e-12);
+    }
+}

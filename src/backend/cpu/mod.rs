@@ -22,9 +22,9 @@ use crate::tensor::{Shape, Tensor};
 use std::sync::Arc;
 
 pub struct CpuExecutable {
+    /// Weights are read from the graph itself, never copied.
     graph: Graph,
     plan: Plan,
-    weights: Vec<Option<Arc<Vec<f32>>>>,
     /// Linear weights arranged by `matmul::block_columns` at load, by tensor id.
     linear_weights: Vec<Option<Arc<Vec<f32>>>>,
     /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
@@ -32,6 +32,14 @@ pub struct CpuExecutable {
 }
 
 type Values = Vec<Option<Arc<Vec<f32>>>>;
+
+/// A tensor's data during a run: a weight from the graph, anything else from the values computed so far.
+fn value<'a>(g: &'a Graph, values: &'a Values, t: crate::graph::TensorId) -> &'a [f32] {
+    match &g.info(t).kind {
+        TensorKind::Weight(w) => &w.data,
+        _ => values[t.0].as_deref().expect("computed before use (topological order)"),
+    }
+}
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Profile {
@@ -45,14 +53,6 @@ impl CpuExecutable {
         let graph = super::fold_constants(graph);
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
-        let weights = graph
-            .tensors
-            .iter()
-            .map(|t| match &t.kind {
-                TensorKind::Weight(w) => Some(Arc::new(w.data.clone())),
-                _ => None,
-            })
-            .collect();
         let mut linear_weights = vec![None; graph.tensors.len()];
         for node in graph.nodes.iter().filter(|n| matches!(n.op, Op::Linear { .. })) {
             if let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind {
@@ -65,7 +65,7 @@ impl CpuExecutable {
             Ok("" | "0") | Err(_) => Profile::Off,
             Ok(_) => Profile::ByKind,
         };
-        Ok(CpuExecutable { graph, plan, weights, linear_weights, profile })
+        Ok(CpuExecutable { graph, plan, linear_weights, profile })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -90,7 +90,7 @@ impl CpuExecutable {
 
     fn execute_in_pool(&self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
         let g = &self.graph;
-        let mut values: Values = self.weights.clone();
+        let mut values: Values = vec![None; g.tensors.len()];
         for (&id, t) in g.inputs.iter().zip(inputs) {
             values[id.0] = Some(Arc::new(t.data.clone()));
         }
@@ -101,8 +101,7 @@ impl CpuExecutable {
             let out = if node.op == Op::Reshape {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
-                let ins: Vec<&[f32]> =
-                    node.inputs.iter().map(|i| values[i.0].as_deref().expect("input computed").as_slice()).collect();
+                let ins: Vec<&[f32]> = node.inputs.iter().map(|&i| value(g, &values, i)).collect();
                 let mut out = vec![f32::NAN; g.shape(node.output).numel()];
                 // A linear weight arranged at load; `run_node` arranges a computed one itself.
                 let prepared = match node.op {
@@ -163,10 +162,7 @@ impl Executable for CpuExecutable {
             .graph
             .outputs
             .iter()
-            .map(|&o| Tensor {
-                shape: self.graph.shape(o).clone(),
-                data: values[o.0].as_deref().expect("output computed").clone(),
-            })
+            .map(|&o| Tensor { shape: self.graph.shape(o).clone(), data: value(&self.graph, &values, o).to_vec() })
             .collect())
     }
 

@@ -85,7 +85,7 @@ impl GpuExecutable {
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
 
-        // Weights: one buffer each, each within the binding limit.
+        // Weights: one buffer each, each within the binding limit (COPY_SRC: a folded constant can be an output).
         let mut weights = Vec::with_capacity(graph.tensors.len());
         for t in &graph.tensors {
             weights.push(match &t.kind {
@@ -104,7 +104,7 @@ impl GpuExecutable {
                         device,
                         &t.name,
                         bytemuck::cast_slice(&w.data),
-                        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
                     ))
                 }
                 _ => None,
