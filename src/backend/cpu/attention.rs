@@ -2,6 +2,7 @@
 
 use super::elementwise::softmax_row;
 use super::matmul::{gemm_view, View};
+use gemm::Parallelism;
 use rayon::prelude::*;
 
 pub struct AttentionShape {
@@ -53,6 +54,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
                     &mut scores[col..],
                     dst,
                     false,
+                    Parallelism::None,
                 );
                 col += seg.len;
             }
@@ -84,6 +86,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
                     &mut o,
                     View::row_major(dh),
                     i > 0,
+                    Parallelism::None,
                 );
                 col += seg.len;
             }

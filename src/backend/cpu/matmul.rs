@@ -46,14 +46,11 @@ pub fn gemm_into(
     accumulate: bool,
     par: Parallelism,
 ) {
-    assert!(c.len() >= m * n);
-    // SAFETY: the slices cover every element the strides address (a: m rows of k, b: k rows of n as views, c: m * n);
-    // the shapes were checked when the graph was built.
-    unsafe { gemm_ptr(m, n, k, a.as_ptr(), av, b.as_ptr(), bv, c.as_mut_ptr(), n, accumulate, par) }
+    gemm_view(m, n, k, a, av, b, bv, c, View::row_major(n), accumulate, par)
 }
 
-/// c = a b (+ c when `accumulate`) on one thread, every operand through a view: the attention kernels use it to
-/// write column ranges of a wider score matrix and read column ranges of it back.
+/// c = a b (+ c when `accumulate`), every operand through a view: the attention kernels use it to write column
+/// ranges of a wider score matrix and read column ranges of it back.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_view(
     m: usize,
@@ -66,6 +63,7 @@ pub fn gemm_view(
     c: &mut [f32],
     cv: View,
     accumulate: bool,
+    par: Parallelism,
 ) {
     let reach = |v: View, rows: usize, cols: usize| (rows - 1) * v.rs as usize + (cols - 1) * v.cs as usize + 1;
     assert!(a.len() >= reach(av, m, k) && b.len() >= reach(bv, k, n) && c.len() >= reach(cv, m, n));
@@ -90,7 +88,7 @@ pub fn gemm_view(
             false,
             false,
             false,
-            Parallelism::None,
+            par,
         )
     }
 }
