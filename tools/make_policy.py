@@ -54,7 +54,7 @@ PRESETS = {
                         fpn_channels=32, hr_level=0, fusion_heads=4, injection_blocks=4, injection_heads=4,
                         block_mlp_ratio=2),
         dit=dict(width=96, depth=3, heads=4, mlp_ratio=2, chunk_len=16, action_dim=4, time_embed_dim=128),
-        # Meta-World's hand workspace (mocap_low / mocap_high of the Sawyer envs) and gripper opening 0..1; actions
+        # Meta-World's bounds of the hand position (SawyerXYZEnv._HAND_SPACE) and its gripper opening 0..1; actions
         # are the env's [-1, 1] box.
         normalization={"state": {"min": [-0.525, 0.348, -0.0525, 0.0], "max": [0.525, 1.025, 0.7, 1.0]},
                        "action": {"min": [-1.0] * 4, "max": [1.0] * 4}}),
