@@ -25,6 +25,10 @@ pub enum Error {
     Weights { file: String, problems: Vec<String> },
     /// A configuration value out of range, naming the field and what to change.
     Config { field: String, msg: String },
+    /// A policy directory whose config cannot be used: every problem at once, each naming its field.
+    Policy { path: String, problems: Vec<String> },
+    /// A stage produced NaN or infinity (weights that overflow, for instance); no action is returned.
+    NonFinite { stage: String, index: usize, value: f32 },
     /// Debug mode: the first op whose GPU output departs from the CPU reference.
     Divergence { op: String, nmse: f64, threshold: f64 },
 }
@@ -55,6 +59,16 @@ impl fmt::Display for Error {
                 Ok(())
             }
             Error::Config { field, msg } => write!(f, "invalid config `{field}`: {msg}"),
+            Error::Policy { path, problems } => {
+                write!(f, "policy config `{path}` cannot be used ({} problems):", problems.len())?;
+                for p in problems {
+                    write!(f, "\n  - {p}")?;
+                }
+                Ok(())
+            }
+            Error::NonFinite { stage, index, value } => {
+                write!(f, "the {stage} stage produced {value} at element {index}; no actions were returned")
+            }
             Error::Divergence { op, nmse, threshold } => write!(
                 f,
                 "op `{op}` is the first whose GPU output departs from the CPU reference: NMSE {nmse:.3e} > {threshold:.1e}"

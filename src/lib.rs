@@ -9,6 +9,7 @@ pub mod diffusion;
 pub mod error;
 pub mod graph;
 pub mod model;
+pub mod policy;
 pub mod tensor;
 
 pub use backend::cpu::CpuExecutable;
@@ -16,6 +17,9 @@ pub use backend::gpu::{Gpu, GpuExecutable, GpuOptions};
 pub use backend::Executable;
 pub use error::{Error, Result};
 pub use graph::{Activation, Graph, Op, TensorId};
+/// The image crate of [`Observation`]'s frames and masks.
+pub use image;
+pub use policy::{ActionChunk, BackendChoice, CameraObservation, Masks, Observation, Policy, PolicyConfig};
 pub use tensor::{Rng, Shape, Tensor};
 /// The wgpu this crate was built with, for callers that pass limits or adapters in.
 pub use wgpu;

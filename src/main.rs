@@ -1,25 +1,42 @@
-//! The `imitdiff` command line. For now: `info` (adapters, the chosen one, its limits and features) and
-//! `selftest` (a small graph on the CPU and the chosen GPU, compared op by op).
+//! The `imitdiff` command line: `info`, `selftest`, `run`, `bench`, `demo` (see USAGE).
+
+mod cli;
 
 use imitdiff::backend::gpu::{adapters, AdapterChoice, ADAPTER_ENV};
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
 use std::process::ExitCode;
 
-const USAGE: &str = "usage: imitdiff <command>
+const USAGE: &str = "usage: imitdiff <command> [options]
 
 commands:
+  demo       the shipped policy on its sample observation: prints the action chunk and stage timings, writes a PNG
+             options: --policy DIR (weights/demo) --obs FILE.json (DIR/sample/observation.json) --out FILE.png
+                      (demo.png) --backend B --seed N
+  run        one observation in, the action chunk out as JSON
+             options: --policy DIR --backend B --seed N, and either --obs FILE.json or
+                      --image CAM=FILE (each camera) [--mask CAM=FILE ... | --mask-image CAM=FILE] --state V1,V2,...
+             (--mask: an 8-bit mask of one task object, repeat per object; --mask-image: a prepared RGB mask image)
+  bench      per-stage and per-sampler timings on each backend, as a table or (--json) one JSON object
+             options: --policy DIR --obs FILE.json --backend all|B[,B] (all) --iters N (10) --warmup N (2) --json
   info       list the GPU adapters, the one the runtime picks, and its limits
   selftest   run a small graph on the CPU and the GPU and compare every op (debug mode)
+
+backends (B): auto (the best GPU, else the CPU with a warning), cpu, gpu, gpu:NAME
 
 environment:
   IMITDIFF_ADAPTER   adapter to use: a substring of its name (e.g. llvmpipe, nvidia) or its index in `info`";
 
 fn main() -> ExitCode {
+    log::set_logger(&LOGGER).map(|()| log::set_max_level(log::LevelFilter::Warn)).ok();
     let args: Vec<String> = std::env::args().skip(1).collect();
+    let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json"]);
     let result = match args.first().map(String::as_str) {
         Some("info") => info(),
         Some("selftest") => selftest(),
+        Some("demo") => rest().and_then(cli::demo::run),
+        Some("run") => rest().and_then(cli::run::run),
+        Some("bench") => rest().and_then(cli::bench::run),
         Some("-h" | "--help" | "help") => {
             println!("{USAGE}");
             Ok(())
@@ -36,6 +53,23 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Warnings (such as the CPU fallback) to stderr.
+struct StderrLogger;
+static LOGGER: StderrLogger = StderrLogger;
+
+impl log::Log for StderrLogger {
+    fn enabled(&self, m: &log::Metadata) -> bool {
+        m.level() <= log::Level::Warn
+    }
+    fn log(&self, r: &log::Record) {
+        // wgpu logs its own warnings through the same facade; only the runtime's are for the user.
+        if self.enabled(r.metadata()) && r.target().starts_with("imitdiff") {
+            eprintln!("{}: {}", r.level().as_str().to_lowercase(), r.args());
+        }
+    }
+    fn flush(&self) {}
 }
 
 fn info() -> imitdiff::Result<()> {

@@ -40,9 +40,15 @@ pub enum Sampler {
         rho: f64,
         sigma_data: f64,
         solver: EdmSolver,
+        // Churn settings may be left out of a config: the defaults are the deterministic sampler (k-diffusion's).
+        #[serde(default)]
         s_churn: f64,
+        #[serde(default)]
         s_tmin: f64,
+        /// Infinite by default; JSON has no infinity, so it is left out of a config when infinite.
+        #[serde(default = "infinity", skip_serializing_if = "is_infinite")]
         s_tmax: f64,
+        #[serde(default = "one")]
         s_noise: f64,
     },
     Ctm {
@@ -64,6 +70,16 @@ pub enum Sampler {
         steps: usize,
         clip_sample: bool,
     },
+}
+
+fn infinity() -> f64 {
+    f64::INFINITY
+}
+fn is_infinite(v: &f64) -> bool {
+    v.is_infinite()
+}
+fn one() -> f64 {
+    1.0
 }
 
 impl Sampler {

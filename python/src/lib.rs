@@ -1,0 +1,269 @@
+//! The `imitdiff` Python module: a policy directory loaded onto the runtime, acting on numpy observations.
+//!
+//! ```python
+//! import imitdiff
+//! policy = imitdiff.Policy.load("weights/demo")            # backend="auto" | "cpu" | "gpu" | "gpu:NAME"
+//! chunk = policy.act(images={"front": front, "wrist": wrist},  # uint8 H x W x 3, any size
+//!                    masks={"front": [obj_mask], "wrist": []},  # per-object H x W masks, or an H x W x 3 image
+//!                    state=state)                                # float vector of state_dim
+//! chunk.shape == (chunk_len, action_dim); rows policy.execute[0]:policy.execute[1] are the ones to execute
+//! ```
+//! Every runtime error is raised as `imitdiff.ImitDiffError` with the runtime's message. `act` releases the GIL.
+
+use imitdiff::diffusion::Sampler;
+use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy};
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::create_exception;
+use pyo3::exceptions::PyException;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyTuple};
+use std::sync::Mutex;
+
+create_exception!(
+    imitdiff,
+    ImitDiffError,
+    PyException,
+    "An error of the imitdiff runtime; the message names the culprit."
+);
+
+fn err(e: impl std::fmt::Display) -> PyErr {
+    ImitDiffError::new_err(e.to_string())
+}
+
+/// A loaded policy. Not shared between threads at once: calls take turns.
+#[pyclass(name = "Policy", module = "imitdiff")]
+struct PyPolicy {
+    inner: Mutex<Policy>,
+}
+
+impl PyPolicy {
+    fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, Policy>> {
+        self.inner.lock().map_err(|_| err("the policy was poisoned by a panic in another thread"))
+    }
+}
+
+#[pymethods]
+impl PyPolicy {
+    /// Loads `path/config.json` and `path/model.safetensors`; every problem is reported at once.
+    #[staticmethod]
+    #[pyo3(signature = (path, backend = "auto"))]
+    fn load(py: Python<'_>, path: std::path::PathBuf, backend: &str) -> PyResult<PyPolicy> {
+        let backend: BackendChoice = backend.parse().map_err(err)?;
+        let policy = py.detach(|| Policy::load(&path, backend)).map_err(err)?;
+        Ok(PyPolicy { inner: Mutex::new(policy) })
+    }
+
+    /// One control step. `images` and `masks` are dicts by camera name (or lists in the config's camera order);
+    /// a camera's masks are a list of H x W object masks (uint8 or bool, non-zero = object), one K x H x W array,
+    /// an H x W x 3 uint8 mask image, or None. Returns the unnormalised chunk, float32 [chunk_len, action_dim].
+    #[pyo3(signature = (*, images, state, masks = None))]
+    fn act<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        state: Vec<f32>,
+        masks: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let names = self.lock()?.config().cameras.clone();
+        let frames = per_camera(images, &names, "images")?;
+        let masks = match masks {
+            Some(m) => per_camera(m, &names, "masks")?,
+            None => vec![None; names.len()],
+        };
+        let mut cameras = Vec::new();
+        for ((name, frame), mask) in names.iter().zip(frames).zip(masks) {
+            let frame = frame.ok_or_else(|| err(format!("images: no frame for camera `{name}`")))?;
+            cameras.push(CameraObservation {
+                frame: rgb(&frame, &format!("images[{name}]"))?,
+                masks: to_masks(mask, name)?,
+            });
+        }
+        let obs = Observation { cameras, state };
+        let chunk = py.detach(|| self.lock()?.act(&obs).map_err(err))?;
+        let array = PyArray1::from_vec(py, chunk.actions).reshape([chunk.chunk_len, chunk.action_dim])?;
+        Ok(array.into_any())
+    }
+
+    /// Forgets the observation history: the next `act` starts an episode.
+    fn reset(&self) -> PyResult<()> {
+        self.lock()?.reset();
+        Ok(())
+    }
+
+    /// Re-seeds the noise: the same seed and observations give the same actions.
+    fn set_seed(&self, seed: u64) -> PyResult<()> {
+        self.lock()?.set_seed(seed);
+        Ok(())
+    }
+
+    /// Switches the sampler: "ctm" (steps 1, gamma), "edm_heun", "edm_euler", "ddpm", "ddim"; the teacher
+    /// samplers need a teacher network in the weights.
+    #[pyo3(signature = (kind, steps = None, gamma = 0.0))]
+    fn set_sampler(&self, py: Python<'_>, kind: &str, steps: Option<usize>, gamma: f64) -> PyResult<()> {
+        let sampler = match kind {
+            "ctm" => Sampler::ctm(steps.unwrap_or(1), gamma),
+            "edm_heun" => Sampler::edm_heun(steps.unwrap_or(18)),
+            "edm_euler" => match Sampler::edm_heun(steps.unwrap_or(18)) {
+                Sampler::Edm {
+                    steps, sigma_min, sigma_max, rho, sigma_data, s_churn, s_tmin, s_tmax, s_noise, ..
+                } => {
+                    let solver = imitdiff::diffusion::EdmSolver::Euler;
+                    Sampler::Edm {
+                        steps,
+                        sigma_min,
+                        sigma_max,
+                        rho,
+                        sigma_data,
+                        solver,
+                        s_churn,
+                        s_tmin,
+                        s_tmax,
+                        s_noise,
+                    }
+                }
+                other => other,
+            },
+            "ddpm" => Sampler::ddpm(steps.unwrap_or(100)),
+            "ddim" => Sampler::ddim(steps.unwrap_or(8)),
+            _ => return Err(err(format!("sampler `{kind}` is not one of ctm, edm_heun, edm_euler, ddpm, ddim"))),
+        };
+        py.detach(|| self.lock()?.set_sampler(sampler).map_err(err))
+    }
+
+    /// `cpu` or `gpu (<adapter>)`.
+    #[getter]
+    fn backend(&self) -> PyResult<String> {
+        Ok(self.lock()?.backend_name())
+    }
+
+    #[getter]
+    fn cameras(&self) -> PyResult<Vec<String>> {
+        Ok(self.lock()?.config().cameras.clone())
+    }
+
+    /// The chunk rows meant to be executed, as (start, end).
+    #[getter]
+    fn execute(&self) -> PyResult<(usize, usize)> {
+        let p = self.lock()?;
+        let c = p.config();
+        Ok((c.obs_horizon - 1, c.obs_horizon - 1 + c.action_horizon))
+    }
+
+    #[getter]
+    fn sampler(&self) -> PyResult<String> {
+        Ok(self.lock()?.sampler().name().to_string())
+    }
+
+    /// Stage times of the last `act`, in milliseconds.
+    #[getter]
+    fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.lock()?.timings();
+        let d = PyDict::new(py);
+        d.set_item("preprocess", t.preprocess.as_secs_f64() * 1e3)?;
+        d.set_item("perception", t.perception.as_secs_f64() * 1e3)?;
+        d.set_item("action_head", t.action_head.as_secs_f64() * 1e3)?;
+        Ok(d)
+    }
+
+    /// The policy's config.json, as a dict.
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let text = serde_json::to_string(self.lock()?.config()).map_err(err)?;
+        py.import("json")?.call_method1("loads", (text,))
+    }
+
+    fn __repr__(&self) -> PyResult<String> {
+        let p = self.lock()?;
+        Ok(format!(
+            "Policy({:?}, backend={:?}, sampler={:?})",
+            p.dir().display().to_string(),
+            p.backend_name(),
+            p.sampler().name()
+        ))
+    }
+}
+
+/// A dict by camera name or a list in camera order, as one optional entry per camera.
+fn per_camera<'py>(v: &Bound<'py, PyAny>, names: &[String], what: &str) -> PyResult<Vec<Option<Bound<'py, PyAny>>>> {
+    if let Ok(d) = v.cast::<PyDict>() {
+        for key in d.keys() {
+            let key: String = key.extract()?;
+            if !names.contains(&key) {
+                return Err(err(format!("{what}: camera `{key}` is not one of the policy's {names:?}")));
+            }
+        }
+        return names.iter().map(|n| d.get_item(n)).collect();
+    }
+    if v.cast::<PyList>().is_ok() || v.cast::<PyTuple>().is_ok() {
+        let items: Vec<Bound<'py, PyAny>> = v.try_iter()?.collect::<PyResult<_>>()?;
+        if items.len() != names.len() {
+            return Err(err(format!("{what}: {} entries given, the policy has cameras {names:?}", items.len())));
+        }
+        return Ok(items.into_iter().map(Some).collect());
+    }
+    Err(err(format!("{what}: give a dict by camera name or a list in the order {names:?}")))
+}
+
+/// A uint8 (or bool) array of any shape, as its shape and values.
+fn bytes(v: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>)> {
+    if let Ok(a) = v.extract::<PyReadonlyArrayDyn<'_, u8>>() {
+        return Ok((a.shape().to_vec(), a.as_array().iter().copied().collect()));
+    }
+    if let Ok(a) = v.extract::<PyReadonlyArrayDyn<'_, bool>>() {
+        return Ok((a.shape().to_vec(), a.as_array().iter().map(|&b| b as u8).collect()));
+    }
+    let kind = v.getattr("dtype").map(|d| d.to_string()).unwrap_or_else(|_| v.get_type().to_string());
+    Err(err(format!("{what}: need a numpy uint8 array, got {kind}")))
+}
+
+fn rgb(v: &Bound<'_, PyAny>, what: &str) -> PyResult<RgbImage> {
+    let (shape, data) = bytes(v, what)?;
+    match shape[..] {
+        [h, w, 3] => RgbImage::from_raw(w as u32, h as u32, data).ok_or_else(|| err(format!("{what}: bad buffer"))),
+        _ => Err(err(format!("{what}: need shape (H, W, 3), got {shape:?}"))),
+    }
+}
+
+fn gray(shape: &[usize], data: Vec<u8>, what: &str) -> PyResult<GrayImage> {
+    GrayImage::from_raw(shape[1] as u32, shape[0] as u32, data).ok_or_else(|| err(format!("{what}: bad buffer")))
+}
+
+fn to_masks(v: Option<Bound<'_, PyAny>>, camera: &str) -> PyResult<Masks> {
+    let what = format!("masks[{camera}]");
+    let Some(v) = v.filter(|v| !v.is_none()) else { return Ok(Masks::Objects(Vec::new())) };
+    if v.cast::<PyList>().is_ok() || v.cast::<PyTuple>().is_ok() {
+        let mut objects = Vec::new();
+        for (k, m) in v.try_iter()?.enumerate() {
+            let w = format!("{what}[{k}]");
+            let (shape, data) = bytes(&m?, &w)?;
+            if shape.len() != 2 {
+                return Err(err(format!("{w}: need shape (H, W), got {shape:?}")));
+            }
+            objects.push(gray(&shape, data, &w)?);
+        }
+        return Ok(Masks::Objects(objects));
+    }
+    let (shape, data) = bytes(&v, &what)?;
+    match shape[..] {
+        [h, w, 3] => Ok(Masks::Image(RgbImage::from_raw(w as u32, h as u32, data).ok_or_else(|| err("bad buffer"))?)),
+        [_, _] => Ok(Masks::Objects(vec![gray(&shape, data, &what)?])),
+        [k, h, w] => {
+            let plane = h * w;
+            (0..k)
+                .map(|i| gray(&[h, w], data[i * plane..(i + 1) * plane].to_vec(), &what))
+                .collect::<PyResult<_>>()
+                .map(Masks::Objects)
+        }
+        _ => Err(err(format!("{what}: need (H, W), (K, H, W) or (H, W, 3), got {shape:?}"))),
+    }
+}
+
+#[pymodule]
+#[pyo3(name = "imitdiff")]
+fn imitdiff_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyPolicy>()?;
+    m.add("ImitDiffError", m.py().get_type::<ImitDiffError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,156 @@
+//! `imitdiff bench`: the policy's stages and the paper's samplers (DDPM 100, DDIM 8, EDM Heun 18, CTM 1) on each
+//! backend, as a table or (`--json`) one JSON object. Each figure is the median of `--iters` act() calls after
+//! `--warmup` more; progress goes to stderr.
+
+use crate::cli::args::Args;
+use crate::cli::demo::ms;
+use crate::cli::observation;
+use imitdiff::backend::gpu::AdapterChoice;
+use imitdiff::diffusion::Sampler;
+use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::{BackendChoice, CameraObservation, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Duration;
+
+pub fn run(mut args: Args) -> Result<()> {
+    let dir = PathBuf::from(args.get_or("policy", "weights/demo")?);
+    let obs_path = args.get("obs")?.map(PathBuf::from);
+    let backends = args.get_or("backend", "all")?;
+    let iters: usize = args.parsed("iters", 10)?;
+    let warmup: usize = args.parsed("warmup", 2)?;
+    let as_json = args.flag("json");
+    args.finish()?;
+    if iters == 0 {
+        return Err(crate::cli::args::usage("--iters must be at least 1".into()));
+    }
+    let backends: Vec<BackendChoice> = if backends == "all" {
+        let mut all = vec![BackendChoice::Cpu];
+        match Gpu::new(AdapterChoice::Auto) {
+            Ok(_) => all.push(BackendChoice::Gpu(AdapterChoice::Auto)),
+            Err(e) => eprintln!("no GPU backend: {e}"),
+        }
+        all
+    } else {
+        backends.split(',').map(str::parse).collect::<Result<_>>()?
+    };
+
+    let (mut stages, mut samplers) = (Vec::new(), Vec::new());
+    for backend in backends {
+        eprintln!("loading {} on {backend:?} ...", dir.display());
+        let mut policy = Policy::load(&dir, backend)?;
+        let name = policy.backend_name();
+        let obs = match &obs_path {
+            Some(p) => observation::read_json(p, policy.config())?.observation,
+            None if dir.join("sample/observation.json").exists() => {
+                observation::read_json(&dir.join("sample/observation.json"), policy.config())?.observation
+            }
+            None => synthetic(policy.config()),
+        };
+        let configured = policy.sampler().clone();
+        eprintln!("  [{name}] stages, sampler {} ...", configured.name());
+        let runs = measure(&mut policy, &obs, warmup, iters)?;
+        for (stage, pick) in [
+            ("preprocess", (|t| t.preprocess) as fn(&imitdiff::policy::StageTimings) -> Duration),
+            ("perception", |t| t.perception),
+            ("action_head", |t| t.action_head),
+            ("total", |t| t.total()),
+        ] {
+            stages.push(json!({"name": stage, "backend": name, "median_ms": median_ms(runs.iter().map(pick))}));
+        }
+        for sampler in [Sampler::ddpm(100), Sampler::ddim(8), Sampler::edm_heun(18), Sampler::ctm(1, 0.0)] {
+            let label = format!("{} ({} steps)", sampler.name(), steps(&sampler));
+            if let Err(e) = policy.set_sampler(sampler.clone()) {
+                eprintln!("  [{name}] {label}: skipped ({e})");
+                continue;
+            }
+            eprintln!("  [{name}] {label} ...");
+            let runs = measure(&mut policy, &obs, warmup, iters)?;
+            samplers.push(json!({
+                "name": sampler.name(), "backend": name, "steps": steps(&sampler), "nfe": sampler.nfe(),
+                "median_ms": median_ms(runs.iter().map(|t| t.action_head)),
+            }));
+        }
+    }
+    let report = json!({"policy": dir.display().to_string(), "iters": iters, "stages": stages, "samplers": samplers});
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&report).expect("a JSON value serialises"));
+    } else {
+        println!("{:<14} {:<44} {:>12}", "stage", "backend", "median ms");
+        for s in &stages {
+            println!(
+                "{:<14} {:<44} {:>12.3}",
+                s["name"].as_str().unwrap_or(""),
+                s["backend"].as_str().unwrap_or(""),
+                s["median_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+        println!("\n{:<14} {:<44} {:>6} {:>12}", "sampler", "backend", "NFE", "head ms");
+        for s in &samplers {
+            println!(
+                "{:<14} {:<44} {:>6} {:>12.3}",
+                format!("{} {}", s["name"].as_str().unwrap_or(""), s["steps"]),
+                s["backend"].as_str().unwrap_or(""),
+                s["nfe"],
+                s["median_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
+}
+
+fn steps(s: &Sampler) -> usize {
+    match *s {
+        Sampler::Edm { steps, .. }
+        | Sampler::Ctm { steps, .. }
+        | Sampler::Ddpm { steps, .. }
+        | Sampler::Ddim { steps, .. } => steps,
+    }
+}
+
+fn measure(
+    policy: &mut Policy,
+    obs: &Observation,
+    warmup: usize,
+    iters: usize,
+) -> Result<Vec<imitdiff::policy::StageTimings>> {
+    for _ in 0..warmup {
+        policy.act(obs)?;
+    }
+    (0..iters).map(|_| policy.act(obs).map(|_| policy.timings())).collect()
+}
+
+fn median_ms(times: impl Iterator<Item = Duration>) -> f64 {
+    let mut v: Vec<f64> = times.map(ms).collect();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    (v[(v.len() - 1) / 2] + v[v.len() / 2]) / 2.0
+}
+
+/// Random frames at the high resolution with one square object mask per camera, for policies without a sample.
+fn synthetic(cfg: &PolicyConfig) -> Observation {
+    let side = cfg.perception.hr_image_size as u32;
+    let mut rng = Rng::new(7);
+    let cameras = cfg
+        .cameras
+        .iter()
+        .map(|_| {
+            let frame = RgbImage::from_fn(side, side, |_, _| {
+                imitdiff::image::Rgb([0; 3].map(|_: u8| (rng.uniform() * 255.0) as u8))
+            });
+            let mask = GrayImage::from_fn(side, side, |x, y| {
+                imitdiff::image::Luma([if x > side / 3 && x < side / 2 && y > side / 3 && y < side / 2 {
+                    255
+                } else {
+                    0
+                }])
+            });
+            CameraObservation { frame, masks: Masks::Objects(vec![mask]) }
+        })
+        .collect();
+    let state =
+        cfg.normalization.state.min.iter().zip(&cfg.normalization.state.max).map(|(a, b)| (a + b) / 2.0).collect();
+    Observation { cameras, state }
+}

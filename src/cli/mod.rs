@@ -1,0 +1,7 @@
+//! The `imitdiff` command line's subcommands (the binary's own modules; the library knows nothing of them).
+
+pub mod args;
+pub mod bench;
+pub mod demo;
+pub mod observation;
+pub mod run;

@@ -1,0 +1,131 @@
+//! Observations from files: an observation JSON (as weights/demo/sample/observation.json) or `--image`, `--mask`,
+//! `--mask-image` and `--state` options. Paths in a JSON file are relative to the file.
+
+use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::{CameraObservation, Error, Masks, Observation, PolicyConfig, Result};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A 3x4 pinhole projection: [u w, v w, w] = P [x, y, z, 1] in the frame's pixels (origin top left).
+pub type Projection = [[f32; 4]; 3];
+
+#[derive(Deserialize)]
+struct ObservationFile {
+    state: Vec<f32>,
+    cameras: BTreeMap<String, CameraFile>,
+}
+
+#[derive(Deserialize, Default)]
+pub struct CameraFile {
+    pub frame: PathBuf,
+    #[serde(default)]
+    pub masks: Vec<PathBuf>,
+    #[serde(default)]
+    pub mask_image: Option<PathBuf>,
+    #[serde(default)]
+    pub projection: Option<Projection>,
+}
+
+pub struct LoadedObservation {
+    pub observation: Observation,
+    /// Per camera, in the policy's order.
+    pub projections: Vec<Option<Projection>>,
+}
+
+fn input_err(name: &str, msg: impl Into<String>) -> Error {
+    Error::Input { name: name.to_string(), msg: msg.into() }
+}
+
+pub fn read_json(path: &Path, cfg: &PolicyConfig) -> Result<LoadedObservation> {
+    let name = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| input_err(&name, format!("cannot read: {e}")))?;
+    let file: ObservationFile = serde_json::from_str(&text).map_err(|e| input_err(&name, e.to_string()))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let mut cameras = file.cameras;
+    for (k, cam) in cameras.iter_mut() {
+        let join = |p: &PathBuf| if p.is_absolute() { p.clone() } else { base.join(p) };
+        cam.frame = join(&cam.frame);
+        cam.masks = cam.masks.iter().map(join).collect();
+        cam.mask_image = cam.mask_image.as_ref().map(join);
+        if !cfg.cameras.contains(k) {
+            return Err(input_err(&name, format!("camera `{k}` is not one of the policy's {:?}", cfg.cameras)));
+        }
+    }
+    assemble(cfg, cameras, file.state, &name)
+}
+
+/// From `--image cam=path`, `--mask cam=path` (one per object, repeatable), `--mask-image cam=path` and
+/// `--state v1,v2,...`.
+pub fn from_options(
+    cfg: &PolicyConfig,
+    images: &[String],
+    masks: &[String],
+    mask_images: &[String],
+    state: &str,
+) -> Result<LoadedObservation> {
+    let mut cameras: BTreeMap<String, CameraFile> = BTreeMap::new();
+    let split = |opt: &str, v: &String| -> Result<(String, PathBuf)> {
+        let (cam, path) = v.split_once('=').ok_or_else(|| input_err(opt, format!("`{v}` is not CAMERA=FILE")))?;
+        if !cfg.cameras.iter().any(|c| c == cam) {
+            return Err(input_err(opt, format!("camera `{cam}` is not one of the policy's {:?}", cfg.cameras)));
+        }
+        Ok((cam.to_string(), PathBuf::from(path)))
+    };
+    for v in images {
+        let (cam, path) = split("--image", v)?;
+        cameras.entry(cam).or_default().frame = path;
+    }
+    for v in masks {
+        let (cam, path) = split("--mask", v)?;
+        cameras.entry(cam).or_default().masks.push(path);
+    }
+    for v in mask_images {
+        let (cam, path) = split("--mask-image", v)?;
+        cameras.entry(cam).or_default().mask_image = Some(path);
+    }
+    let state = state
+        .split(',')
+        .map(|s| s.trim().parse::<f32>().map_err(|_| input_err("--state", format!("`{s}` is not a number"))))
+        .collect::<Result<Vec<f32>>>()?;
+    assemble(cfg, cameras, state, "command line")
+}
+
+fn assemble(
+    cfg: &PolicyConfig,
+    mut files: BTreeMap<String, CameraFile>,
+    state: Vec<f32>,
+    origin: &str,
+) -> Result<LoadedObservation> {
+    let (mut cameras, mut projections) = (Vec::new(), Vec::new());
+    for name in &cfg.cameras {
+        let cam = files.remove(name).ok_or_else(|| input_err(origin, format!("no observation for camera `{name}`")))?;
+        if cam.frame.as_os_str().is_empty() {
+            return Err(input_err(origin, format!("camera `{name}` has masks but no frame")));
+        }
+        let frame = open_rgb(&cam.frame)?;
+        let masks = match (&cam.mask_image, cam.masks.is_empty()) {
+            (Some(_), false) => {
+                return Err(input_err(name, "give per-object masks or one mask image, not both"));
+            }
+            (Some(p), true) => Masks::Image(open_rgb(p)?),
+            (None, _) => Masks::Objects(cam.masks.iter().map(|p| open_gray(p)).collect::<Result<_>>()?),
+        };
+        cameras.push(CameraObservation { frame, masks });
+        projections.push(cam.projection);
+    }
+    Ok(LoadedObservation { observation: Observation { cameras, state }, projections })
+}
+
+fn open(path: &Path) -> Result<imitdiff::image::DynamicImage> {
+    imitdiff::image::open(path).map_err(|e| input_err(&path.display().to_string(), e.to_string()))
+}
+
+fn open_rgb(path: &Path) -> Result<RgbImage> {
+    Ok(open(path)?.to_rgb8())
+}
+
+/// A per-object mask: any non-zero pixel of its first channel is the object.
+fn open_gray(path: &Path) -> Result<GrayImage> {
+    Ok(open(path)?.to_luma8())
+}

@@ -1,0 +1,222 @@
+//! A policy directory's `config.json`: every architecture field, the cameras, the horizons, the sampler and the
+//! normalisation statistics. [`PolicyConfig::problems`] checks all of it, and how the parts fit together, before
+//! anything is built, so a user fixes a config in one go.
+
+use crate::diffusion::Sampler;
+use crate::model::dit::DitConfig;
+use crate::model::perception::PerceptionConfig;
+use serde::{Deserialize, Serialize};
+
+/// The `format` a config must declare; bumped when the directory layout changes incompatibly.
+pub const FORMAT: &str = "imitdiff-policy/1";
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    pub format: String,
+    /// False for randomly initialised weights (the demo policy until it is trained): outputs are then meaningless.
+    #[serde(default)]
+    pub trained: bool,
+    #[serde(default)]
+    pub description: String,
+    /// Camera names, in the order the network was trained on (the order of F_sem in the memory).
+    pub cameras: Vec<String>,
+    /// Length of one proprio state vector.
+    pub state_dim: usize,
+    /// Observations the network sees per control step (To): the current one and To - 1 earlier ones, stacked.
+    #[serde(default = "one")]
+    pub obs_horizon: usize,
+    /// Actions meant to be executed from each chunk (Ta): chunk rows To - 1 .. To - 1 + Ta, as Diffusion Policy.
+    pub action_horizon: usize,
+    #[serde(default)]
+    pub mask_style: MaskStyle,
+    /// Where the end effector is in the state and how actions move it; only the demo's path drawing uses it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub end_effector: Option<EndEffector>,
+    pub perception: PerceptionConfig,
+    /// The network the sampler runs (weights under `action_head.`); the optional EDM teacher under `teacher.` has
+    /// the same config with `student = false`.
+    pub action_head: DitConfig,
+    pub sampler: Sampler,
+    pub normalization: Normalization,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// How per-object binary masks become the 3-channel "RGB semantic mask" image the ViT encodes (Sec. III-B).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskStyle {
+    /// The frame with every pixel outside the task objects' masks set to black: the masks keep the objects'
+    /// appearance, in the same modality as the frame (the default).
+    #[default]
+    MaskedFrame,
+    /// Black background, object k painted in `PALETTE[k % 8]` (a later object covers an earlier one): identity
+    /// and shape without appearance.
+    ColorCoded,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EndEffector {
+    /// Indices of the end-effector position in the state vector.
+    pub state_position: Vec<usize>,
+    /// Indices of the position delta in an action.
+    pub action_delta: Vec<usize>,
+    /// Position change per unit of action (Meta-World: 0.01).
+    pub delta_scale: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalization {
+    pub state: Limits,
+    pub action: Limits,
+}
+
+/// Per-feature dataset limits; features are mapped to [-1, 1] as Diffusion Policy's LinearNormalizer ("limits")
+/// does: scale = 2 / (max - min), offset = -1 - scale * min, and a feature whose range is below 1e-4 is only
+/// shifted (scale 1, offset -min).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    pub min: Vec<f32>,
+    pub max: Vec<f32>,
+}
+
+impl Limits {
+    fn scale_offset(&self, i: usize) -> (f32, f32) {
+        let (lo, hi) = (self.min[i], self.max[i]);
+        if hi - lo < 1e-4 {
+            (1.0, -lo)
+        } else {
+            let scale = 2.0 / (hi - lo);
+            (scale, -1.0 - scale * lo)
+        }
+    }
+
+    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter().enumerate().map(|(i, &v)| v * self.scale_offset(i).0 + self.scale_offset(i).1).collect()
+    }
+
+    /// The inverse of `normalize`, feature `i % len` for element `i` (so a whole chunk unnormalises at once).
+    pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
+        let n = self.min.len();
+        x.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let (scale, offset) = self.scale_offset(i % n);
+                (v - offset) / scale
+            })
+            .collect()
+    }
+
+    fn problems(&self, field: &str, len: usize, out: &mut Vec<String>) {
+        if self.min.len() != len || self.max.len() != len {
+            out.push(format!(
+                "normalization.{field}: min and max need {len} values each, got {} and {}",
+                self.min.len(),
+                self.max.len()
+            ));
+            return;
+        }
+        for (i, (&lo, &hi)) in self.min.iter().zip(&self.max).enumerate() {
+            if !lo.is_finite() || !hi.is_finite() || lo > hi {
+                out.push(format!(
+                    "normalization.{field}: feature {i} has min {lo} and max {hi}; need finite min <= max"
+                ));
+            }
+        }
+    }
+}
+
+impl PolicyConfig {
+    pub fn from_json(text: &str) -> Result<PolicyConfig, String> {
+        serde_json::from_str(text).map_err(|e| e.to_string())
+    }
+
+    /// Memory groups the action head sees: every camera of every stacked observation.
+    pub fn memory_views(&self) -> usize {
+        self.obs_horizon * self.cameras.len()
+    }
+
+    /// Every problem of the config, each naming its field; empty when the config is usable.
+    pub fn problems(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if self.format != FORMAT {
+            out.push(format!("format: `{}` is not `{FORMAT}`, the only layout this runtime reads", self.format));
+        }
+        if self.cameras.is_empty() {
+            out.push("cameras: list at least one camera".into());
+        }
+        for (i, name) in self.cameras.iter().enumerate() {
+            if name.trim().is_empty() {
+                out.push(format!("cameras[{i}]: empty name"));
+            } else if self.cameras[..i].contains(name) {
+                out.push(format!("cameras[{i}]: `{name}` is listed twice"));
+            }
+        }
+        for (field, v) in
+            [("state_dim", self.state_dim), ("obs_horizon", self.obs_horizon), ("action_horizon", self.action_horizon)]
+        {
+            if v == 0 {
+                out.push(format!("{field}: must be at least 1"));
+            }
+        }
+        // Each part's own check reports its first problem; the checks of how they fit follow.
+        for check in [self.perception.validate(), self.action_head.validate(), self.sampler.validate()] {
+            if let Err(e) = check {
+                out.push(e.to_string());
+            }
+        }
+        let (p, h) = (&self.perception, &self.action_head);
+        let fit = [
+            ("cameras", h.cameras, self.memory_views(), "obs_horizon x the number of cameras"),
+            ("tokens_per_camera", h.tokens_per_camera, p.vit.grid() * p.vit.grid(), "the ViT's grid^2"),
+            ("feature_dim", h.feature_dim, p.vit.width, "the ViT's width"),
+            ("proprio_dim", h.proprio_dim, self.obs_horizon * self.state_dim, "obs_horizon x state_dim"),
+        ];
+        for (field, got, want, what) in fit {
+            if got != want {
+                out.push(format!(
+                    "action_head.{field}: is {got}, but the perception output needs {want} ({what}) — make them match"
+                ));
+            }
+        }
+        if h.student != self.sampler.needs_student() {
+            out.push(format!(
+                "action_head.student: is {}, but sampler `{}` needs {}",
+                h.student,
+                self.sampler.name(),
+                if self.sampler.needs_student() { "a CTM student (true)" } else { "a teacher network (false)" }
+            ));
+        }
+        if self.obs_horizon + self.action_horizon > h.chunk_len + 1 {
+            out.push(format!(
+                "action_horizon: rows obs_horizon - 1 .. obs_horizon - 1 + action_horizon = {}..{} do not fit a chunk of {}",
+                self.obs_horizon.saturating_sub(1),
+                self.obs_horizon.saturating_sub(1) + self.action_horizon,
+                h.chunk_len
+            ));
+        }
+        self.normalization.state.problems("state", self.state_dim, &mut out);
+        self.normalization.action.problems("action", h.action_dim, &mut out);
+        if let Some(ee) = &self.end_effector {
+            if ee.state_position.len() != ee.action_delta.len() || ee.state_position.is_empty() {
+                out.push("end_effector: state_position and action_delta need the same, non-zero, length".into());
+            }
+            if ee.state_position.iter().any(|&i| i >= self.state_dim) {
+                out.push(format!("end_effector.state_position: indices must be below state_dim {}", self.state_dim));
+            }
+            if ee.action_delta.iter().any(|&i| i >= h.action_dim) {
+                out.push(format!("end_effector.action_delta: indices must be below action_dim {}", h.action_dim));
+            }
+            if !ee.delta_scale.is_finite() {
+                out.push("end_effector.delta_scale: must be finite".into());
+            }
+        }
+        out
+    }
+}

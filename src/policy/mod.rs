@@ -1,0 +1,431 @@
+//! A policy: a directory (`config.json` + `model.safetensors`) loaded onto a backend, acting on observations.
+//!
+//! One control step ([`Policy::act`]):
+//! 1. preprocess (host): per camera, the RGB semantic-mask image, resizing to the low and high resolutions, CLIP
+//!    normalisation ([`preprocess`]); the state normalised to [-1, 1] with the dataset limits;
+//! 2. perception (one graph, all cameras batched) -> F_sem of the current observation;
+//! 3. the action head (one graph: memory K/V once, then the whole sampler loop) on the last `obs_horizon`
+//!    observations, stacked oldest first (an episode's first step repeats its first observation, as Diffusion
+//!    Policy pads) -> the normalised chunk, unnormalised with the action limits.
+//!
+//! The stages are two executables, so each is timed on its own ([`StageTimings`]) and the perception of an
+//! observation is computed once however many steps it stays in the history; the price on a GPU is one readback and
+//! upload of F_sem (cameras x tokens x width floats) per step.
+//!
+//! Weights: `perception.*` (src/model/perception.rs keys), `action_head.*` (the network the configured sampler
+//! runs) and optionally `teacher.*` (an EDM teacher beside a CTM student, same config with `student = false`),
+//! which [`Policy::set_sampler`] uses for the teacher samplers.
+
+pub mod config;
+pub mod preprocess;
+
+pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
+pub use preprocess::Masks;
+
+use crate::backend::cpu::CpuExecutable;
+use crate::backend::gpu::{AdapterChoice, Gpu, GpuOptions};
+use crate::backend::Executable;
+use crate::diffusion::Sampler;
+use crate::error::{Error, Result};
+use crate::graph::Graph;
+use crate::model::action_head::ActionHead;
+use crate::model::dit::DitConfig;
+use crate::model::perception::Perception;
+use crate::model::weights::WeightFile;
+use crate::tensor::{Rng, Tensor};
+use image::RgbImage;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Where a policy runs.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum BackendChoice {
+    /// The best GPU adapter (honouring `IMITDIFF_ADAPTER`), or the CPU backend, with a logged warning, when none
+    /// can be opened.
+    #[default]
+    Auto,
+    Cpu,
+    /// A GPU adapter; no fallback.
+    Gpu(AdapterChoice),
+}
+
+impl std::str::FromStr for BackendChoice {
+    type Err = Error;
+    /// `auto`, `cpu`, `gpu`, or `gpu:NAME` (a substring of the adapter's name or its index in `imitdiff info`).
+    fn from_str(s: &str) -> Result<BackendChoice> {
+        match s {
+            "auto" => Ok(BackendChoice::Auto),
+            "cpu" => Ok(BackendChoice::Cpu),
+            "gpu" => Ok(BackendChoice::Gpu(AdapterChoice::Auto)),
+            _ => match s.strip_prefix("gpu:") {
+                Some(name) if !name.is_empty() => Ok(BackendChoice::Gpu(AdapterChoice::Named(name.to_string()))),
+                _ => Err(Error::Config {
+                    field: "backend".into(),
+                    msg: format!("`{s}` is not one of auto, cpu, gpu, gpu:NAME"),
+                }),
+            },
+        }
+    }
+}
+
+/// One camera's part of an observation.
+#[derive(Clone, Debug)]
+pub struct CameraObservation {
+    /// The RGB frame, any size (resized to the policy's low and high resolutions).
+    pub frame: RgbImage,
+    pub masks: Masks,
+}
+
+/// What the robot sees at one control step.
+#[derive(Clone, Debug)]
+pub struct Observation {
+    /// One entry per camera, in the order of the config's `cameras`.
+    pub cameras: Vec<CameraObservation>,
+    /// Proprio state, `state_dim` values, in the units of the dataset (normalised by the policy).
+    pub state: Vec<f32>,
+}
+
+/// The predicted chunk, unnormalised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionChunk {
+    /// [chunk_len, action_dim], row-major.
+    pub actions: Vec<f32>,
+    pub chunk_len: usize,
+    pub action_dim: usize,
+    /// The rows meant to be executed before the next control step (Diffusion Policy's To - 1 .. To - 1 + Ta).
+    pub execute: std::ops::Range<usize>,
+}
+
+impl ActionChunk {
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.actions[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+    pub fn rows(&self) -> impl Iterator<Item = &[f32]> {
+        self.actions.chunks_exact(self.action_dim)
+    }
+    /// The rows of `execute`.
+    pub fn to_execute(&self) -> impl Iterator<Item = &[f32]> {
+        self.rows().skip(self.execute.start).take(self.execute.len())
+    }
+}
+
+/// Wall time of each stage of the last [`Policy::act`] (GPU stages include waiting for the device).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimings {
+    pub preprocess: Duration,
+    pub perception: Duration,
+    pub action_head: Duration,
+}
+
+impl StageTimings {
+    pub fn total(&self) -> Duration {
+        self.preprocess + self.perception + self.action_head
+    }
+}
+
+enum Engine {
+    Cpu,
+    Gpu(Gpu),
+}
+
+type Exe = Box<dyn Executable + Send>;
+
+/// One past observation as the action head sees it: F_sem [cams, N, D] and the normalised state.
+type Step = (Vec<f32>, Vec<f32>);
+
+pub struct Policy {
+    config: PolicyConfig,
+    dir: PathBuf,
+    weights: WeightFile,
+    engine: Engine,
+    perception: Exe,
+    action_head: Exe,
+    sampler: Sampler,
+    history: VecDeque<Step>,
+    rng: Rng,
+    timings: StageTimings,
+}
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+const PREFIXES: [&str; 3] = ["perception.", "action_head.", "teacher."];
+
+impl Policy {
+    /// Loads `dir/config.json` and `dir/model.safetensors` onto `backend`. The config, then every weight, is
+    /// checked before any graph is built; each check reports all of its problems in one error.
+    pub fn load(dir: impl AsRef<Path>, backend: BackendChoice) -> Result<Policy> {
+        let dir = dir.as_ref().to_path_buf();
+        let config_path = dir.join(CONFIG_FILE);
+        let text = std::fs::read_to_string(&config_path).map_err(|e| Error::Policy {
+            path: config_path.display().to_string(),
+            problems: vec![format!("cannot read: {e}")],
+        })?;
+        let config = PolicyConfig::from_json(&text)
+            .map_err(|e| Error::Policy { path: config_path.display().to_string(), problems: vec![e] })?;
+        let problems = config.problems();
+        if !problems.is_empty() {
+            return Err(Error::Policy { path: config_path.display().to_string(), problems });
+        }
+        let weights = WeightFile::open(dir.join(WEIGHTS_FILE))?;
+        let sampler = config.sampler.clone();
+        let (perception, action_head) = build_checked(&config, &weights, &sampler)?;
+        let engine = open_engine(backend)?;
+        let perception = load_exe(&engine, perception)?;
+        let action_head = load_exe(&engine, action_head)?;
+        Ok(Policy {
+            config,
+            dir,
+            weights,
+            engine,
+            perception,
+            action_head,
+            sampler,
+            history: VecDeque::new(),
+            rng: Rng::new(0),
+            timings: StageTimings::default(),
+        })
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+    pub fn sampler(&self) -> &Sampler {
+        &self.sampler
+    }
+    /// `cpu` or `gpu (<adapter name>)`.
+    pub fn backend_name(&self) -> String {
+        self.perception.backend_name()
+    }
+    /// Stage times of the last successful `act`.
+    pub fn timings(&self) -> StageTimings {
+        self.timings
+    }
+    /// Whether the weights hold an EDM teacher beside the configured network.
+    pub fn has_teacher(&self) -> bool {
+        self.weights.keys().any(|k| k.starts_with("teacher."))
+    }
+
+    /// Re-seeds the noise generator: the same seed and observations give the same actions, on every backend.
+    pub fn set_seed(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+    }
+
+    /// Forgets the observation history: the next `act` starts an episode.
+    pub fn reset(&mut self) {
+        self.history.clear();
+    }
+
+    /// Switches the sampler (and so the action-head graph). A CTM sampler runs the student; EDM, DDPM and DDIM run
+    /// the teacher, which is `action_head.*` when the config's network is one, else `teacher.*`.
+    pub fn set_sampler(&mut self, sampler: Sampler) -> Result<()> {
+        let graph = action_head_graph(&self.config, &self.weights, &sampler)?;
+        self.action_head = load_exe(&self.engine, graph)?;
+        self.sampler = sampler;
+        Ok(())
+    }
+
+    /// One control step with noise from the policy's seeded generator.
+    pub fn act(&mut self, obs: &Observation) -> Result<ActionChunk> {
+        let h = &self.config.action_head;
+        let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut self.rng);
+        self.act_with_noise(obs, &noise)
+    }
+
+    /// One control step with the caller's noise, [sampler.noise_slices(), 1, chunk_len, action_dim] (parity tests
+    /// inject the noise of a PyTorch run this way).
+    pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
+        let c = &self.config;
+        let t0 = Instant::now();
+        let (lr, masks, hr) = self.preprocess(obs)?;
+        let state = c.normalization.state.normalize(&obs.state);
+        let t1 = Instant::now();
+        let f_sem = self.perception.run(&[lr, masks, hr])?.remove(0);
+        check_finite("perception", &f_sem.data)?;
+        let t2 = Instant::now();
+
+        // The history takes the new step only once the whole step has succeeded.
+        let mut history = self.history.clone();
+        if history.is_empty() {
+            history.extend(std::iter::repeat_n((f_sem.data, state), c.obs_horizon));
+        } else {
+            history.push_back((f_sem.data, state));
+            history.pop_front();
+        }
+        let h = &c.action_head;
+        let memory: Vec<f32> = history.iter().flat_map(|(f, _)| f.iter().copied()).collect();
+        let proprio: Vec<f32> = history.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+        let inputs = [
+            Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory)?,
+            Tensor::new([1, h.proprio_dim], proprio)?,
+            noise.clone(),
+        ];
+        let out = self.action_head.run(&inputs)?.remove(0);
+        check_finite("action_head", &out.data)?;
+        let t3 = Instant::now();
+
+        self.history = history;
+        self.timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
+        let start = c.obs_horizon - 1;
+        Ok(ActionChunk {
+            actions: c.normalization.action.unnormalize(&out.data),
+            chunk_len: h.chunk_len,
+            action_dim: h.action_dim,
+            execute: start..start + c.action_horizon,
+        })
+    }
+
+    /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
+    /// high-res frames, each [cameras, 3, side, side], CLIP-normalised.
+    pub fn preprocess(&self, obs: &Observation) -> Result<(Tensor, Tensor, Tensor)> {
+        let c = &self.config;
+        if obs.cameras.len() != c.cameras.len() {
+            return Err(Error::Input {
+                name: "observation.cameras".into(),
+                msg: format!(
+                    "{} cameras given, the policy takes {} ({:?})",
+                    obs.cameras.len(),
+                    c.cameras.len(),
+                    c.cameras
+                ),
+            });
+        }
+        if obs.state.len() != c.state_dim {
+            return Err(Error::Input {
+                name: "observation.state".into(),
+                msg: format!("{} values given, the policy takes state_dim = {}", obs.state.len(), c.state_dim),
+            });
+        }
+        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input {
+                name: "observation.state".into(),
+                msg: format!("element {i} is {}", obs.state[i]),
+            });
+        }
+        let (lr, hr) = (c.perception.vit.image_size, c.perception.hr_image_size);
+        let cams = c.cameras.len();
+        let (mut lr_data, mut mask_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
+        for (name, cam) in c.cameras.iter().zip(&obs.cameras) {
+            preprocess::check_frame(name, &cam.frame)?;
+            let mask = preprocess::compose_mask(name, &cam.frame, &cam.masks, c.mask_style)?;
+            preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
+            preprocess::push_clip_tensor(&mask, lr, &mut mask_data);
+            preprocess::push_clip_tensor(&cam.frame, hr, &mut hr_data);
+        }
+        Ok((
+            Tensor::new([cams, 3, lr, lr], lr_data)?,
+            Tensor::new([cams, 3, lr, lr], mask_data)?,
+            Tensor::new([cams, 3, hr, hr], hr_data)?,
+        ))
+    }
+
+    /// Destroys the GPU device under the policy, as a driver reset would; for tests of device loss.
+    #[doc(hidden)]
+    pub fn simulate_device_loss(&self) {
+        if let Engine::Gpu(gpu) = &self.engine {
+            gpu.device.destroy();
+        }
+    }
+}
+
+fn check_finite(stage: &str, data: &[f32]) -> Result<()> {
+    match data.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::NonFinite { stage: stage.to_string(), index: i, value: data[i] }),
+    }
+}
+
+fn open_engine(backend: BackendChoice) -> Result<Engine> {
+    match backend {
+        BackendChoice::Cpu => Ok(Engine::Cpu),
+        BackendChoice::Gpu(choice) => Ok(Engine::Gpu(Gpu::new(choice)?)),
+        BackendChoice::Auto => match Gpu::new(AdapterChoice::Auto) {
+            Ok(gpu) => Ok(Engine::Gpu(gpu)),
+            Err(e) => {
+                log::warn!("{e}; running on the CPU backend");
+                Ok(Engine::Cpu)
+            }
+        },
+    }
+}
+
+fn load_exe(engine: &Engine, graph: Graph) -> Result<Exe> {
+    Ok(match engine {
+        Engine::Cpu => Box::new(CpuExecutable::new(graph)?),
+        Engine::Gpu(gpu) => Box::new(gpu.load(graph, GpuOptions::default())?),
+    })
+}
+
+fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph> {
+    let p = &config.perception;
+    let cams = config.cameras.len();
+    let mut g = Graph::new();
+    let lr = g.input("lr_frames", [cams, 3, p.vit.image_size, p.vit.image_size])?;
+    let masks = g.input("mask_images", [cams, 3, p.vit.image_size, p.vit.image_size])?;
+    let hr = g.input("hr_frames", [cams, 3, p.hr_image_size, p.hr_image_size])?;
+    let mut reader = weights.reader("perception.");
+    let model = Perception::declare(&mut g, p, &mut reader)?;
+    reader.finish()?;
+    let f_sem = model.forward(&mut g, lr, masks, hr)?;
+    g.output(f_sem);
+    Ok(g)
+}
+
+/// The network a sampler runs: its weight prefix and config.
+fn network_for(config: &PolicyConfig, weights: &WeightFile, sampler: &Sampler) -> Result<(&'static str, DitConfig)> {
+    let main = &config.action_head;
+    if sampler.needs_student() == main.student {
+        return Ok(("action_head.", main.clone()));
+    }
+    if !sampler.needs_student() && weights.keys().any(|k| k.starts_with("teacher.")) {
+        return Ok(("teacher.", DitConfig { student: false, ..main.clone() }));
+    }
+    Err(Error::Config {
+        field: "sampler".into(),
+        msg: format!(
+            "sampler `{}` needs {}, and {} has none",
+            sampler.name(),
+            if sampler.needs_student() { "a CTM student network" } else { "a teacher network (`teacher.*`)" },
+            weights.name
+        ),
+    })
+}
+
+fn action_head_graph(config: &PolicyConfig, weights: &WeightFile, sampler: &Sampler) -> Result<Graph> {
+    let (prefix, cfg) = network_for(config, weights, sampler)?;
+    ActionHead::build(&cfg, sampler, 1, weights, prefix)
+}
+
+/// Both graphs, or every weight problem of the directory at once: each network's missing, mis-shaped or
+/// unexpected tensors, and keys that belong to no network.
+fn build_checked(config: &PolicyConfig, weights: &WeightFile, sampler: &Sampler) -> Result<(Graph, Graph)> {
+    let mut problems = Vec::new();
+    let mut collect = |r: Result<Graph>| match r {
+        Ok(g) => Some(g),
+        Err(Error::Weights { problems: p, .. }) => {
+            problems.extend(p);
+            None
+        }
+        Err(e) => {
+            problems.push(e.to_string());
+            None
+        }
+    };
+    let perception = collect(perception_graph(config, weights));
+    let action_head = collect(action_head_graph(config, weights, sampler));
+    // A teacher beside the configured network is checked now, not when a benchmark first asks for it.
+    if config.action_head.student && weights.keys().any(|k| k.starts_with("teacher.")) {
+        let teacher = DitConfig { student: false, ..config.action_head.clone() };
+        collect(ActionHead::build_single_eval(&teacher, 1, weights, "teacher.", 1.0, None));
+    }
+    for key in weights.keys().filter(|k| !PREFIXES.iter().any(|p| k.starts_with(p))) {
+        problems.push(format!("unexpected `{key}`: keys start with one of {PREFIXES:?}"));
+    }
+    match (perception, action_head) {
+        (Some(p), Some(a)) if problems.is_empty() => Ok((p, a)),
+        _ => Err(Error::Weights { file: weights.name.clone(), problems }),
+    }
+}

@@ -1,0 +1,87 @@
+//! Host-side preprocessing of one camera: the RGB semantic-mask image, resizing to the low and high resolutions,
+//! and CLIP's per-channel normalisation, into the NCHW f32 layout the perception graph reads.
+//!
+//! Resizing is a separable triangle filter (antialiased bilinear: the image crate's `Triangle`, which matches
+//! `torch.nn.functional.interpolate(mode="bilinear", antialias=True)`) on f32 pixels, so nothing is rounded to
+//! 8 bits between the camera and the network. The frame is stretched to the square, not cropped: a robot camera's
+//! field of view is kept whole, and training (tools/) preprocesses the same way.
+
+use crate::error::{Error, Result};
+use crate::policy::config::MaskStyle;
+use image::imageops::{self, FilterType};
+use image::{GrayImage, Rgb32FImage, RgbImage};
+
+/// open_clip's OPENAI_DATASET_MEAN / STD.
+pub const CLIP_MEAN: [f32; 3] = [0.48145466, 0.4578275, 0.40821073];
+pub const CLIP_STD: [f32; 3] = [0.26862954, 0.26130258, 0.27577711];
+
+/// Object colours of [`MaskStyle::ColorCoded`], object k in `PALETTE[k % 8]`.
+pub const PALETTE: [[u8; 3]; 8] =
+    [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0], [255, 0, 255], [0, 255, 255], [255, 128, 0], [128, 0, 255]];
+
+/// The semantic masks of one camera's frame.
+#[derive(Clone, Debug)]
+pub enum Masks {
+    /// One binary mask per task object (non-zero = object), each the size of the frame; composed into the mask
+    /// image by the policy's [`MaskStyle`]. No masks at all gives a black mask image.
+    Objects(Vec<GrayImage>),
+    /// A mask image prepared upstream (for example by a segmentation pipeline that already colours its output),
+    /// the size of the frame; used as it is.
+    Image(RgbImage),
+}
+
+/// The RGB semantic-mask image of `frame`, at the frame's size.
+pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskStyle) -> Result<RgbImage> {
+    let size = frame.dimensions();
+    let bad = |what: String, got: (u32, u32)| Error::Input {
+        name: format!("{camera}.{what}"),
+        msg: format!("is {}x{}, but its frame is {}x{}: masks must be the frame's size", got.0, got.1, size.0, size.1),
+    };
+    match masks {
+        Masks::Image(img) if img.dimensions() != size => Err(bad("mask_image".into(), img.dimensions())),
+        Masks::Image(img) => Ok(img.clone()),
+        Masks::Objects(objects) => {
+            if let Some((k, m)) = objects.iter().enumerate().find(|(_, m)| m.dimensions() != size) {
+                return Err(bad(format!("masks[{k}]"), m.dimensions()));
+            }
+            let mut out = RgbImage::new(size.0, size.1);
+            for (k, m) in objects.iter().enumerate() {
+                for ((dst, src), &on) in out.pixels_mut().zip(frame.pixels()).zip(m.as_raw()) {
+                    if on != 0 {
+                        dst.0 = match style {
+                            MaskStyle::MaskedFrame => src.0,
+                            MaskStyle::ColorCoded => PALETTE[k % PALETTE.len()],
+                        };
+                    }
+                }
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// Checks that a frame has pixels at all.
+pub fn check_frame(camera: &str, frame: &RgbImage) -> Result<()> {
+    if frame.width() == 0 || frame.height() == 0 {
+        return Err(Error::Input {
+            name: format!("{camera}.frame"),
+            msg: format!("is empty ({}x{})", frame.width(), frame.height()),
+        });
+    }
+    Ok(())
+}
+
+/// Appends `img` resized to `side` x `side` and CLIP-normalised, as [3, side, side] f32, to `out`.
+pub fn push_clip_tensor(img: &RgbImage, side: usize, out: &mut Vec<f32>) {
+    let pixels: Rgb32FImage = image::DynamicImage::ImageRgb8(img.clone()).into_rgb32f();
+    let side32 = side as u32;
+    let resized = if pixels.dimensions() == (side32, side32) {
+        pixels
+    } else {
+        imageops::resize(&pixels, side32, side32, FilterType::Triangle)
+    };
+    let raw = resized.as_raw();
+    for c in 0..3 {
+        out.extend(raw.chunks_exact(3).map(|p| (p[c] - CLIP_MEAN[c]) / CLIP_STD[c]));
+    }
+}

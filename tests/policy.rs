@@ -1,0 +1,337 @@
+//! The policy end to end: tests/fixtures/tiny_policy against tools/make_policy.py's PyTorch run of the same
+//! directory (preprocessing, perception, observation stacking, CTM and EDM sampling, unnormalisation), on the CPU
+//! and the GPU; bad observations, configs and weight files; seeds; device loss.
+
+mod common;
+
+use imitdiff::diffusion::Sampler;
+use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::model::weights::WeightFile;
+use imitdiff::tensor::nmse;
+use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy, Tensor};
+use std::path::{Path, PathBuf};
+
+fn tiny_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_policy")
+}
+
+fn fixture() -> WeightFile {
+    WeightFile::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/policy_e2e.safetensors")).unwrap()
+}
+
+fn get<'a>(f: &'a WeightFile, key: &str) -> &'a Tensor {
+    f.get(key).unwrap_or_else(|| panic!("fixture lacks `{key}`"))
+}
+
+fn observation(f: &WeightFile, o: usize) -> Observation {
+    let cameras = ["left", "right"]
+        .iter()
+        .map(|cam| {
+            let frame = get(f, &format!("obs{o}.{cam}.frame"));
+            let (h, w) = (frame.shape.dims()[0] as u32, frame.shape.dims()[1] as u32);
+            let frame = RgbImage::from_raw(w, h, frame.data.iter().map(|&v| v as u8).collect()).unwrap();
+            let masks = (0..2)
+                .map(|k| {
+                    let m = get(f, &format!("obs{o}.{cam}.mask{k}"));
+                    GrayImage::from_raw(w, h, m.data.iter().map(|&v| (v * 255.0) as u8).collect()).unwrap()
+                })
+                .collect();
+            CameraObservation { frame, masks: Masks::Objects(masks) }
+        })
+        .collect();
+    Observation { cameras, state: get(f, &format!("obs{o}.state")).data.clone() }
+}
+
+fn rel_l2(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    nmse(got, want).sqrt()
+}
+
+fn backends() -> Vec<(BackendChoice, f64)> {
+    let mut all = vec![(BackendChoice::Cpu, 1e-4)];
+    if common::gpu().is_some() {
+        all.push((BackendChoice::Gpu(Default::default()), 1e-3));
+    }
+    all
+}
+
+#[test]
+fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
+    let f = fixture();
+    let policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
+    let (lr, masks, hr) = policy.preprocess(&observation(&f, 1)).unwrap();
+    for (name, got) in [("lr_frames", &lr), ("masks", &masks), ("hr_frames", &hr)] {
+        let want = get(&f, &format!("expected.{name}.obs1"));
+        assert_eq!(&got.shape, &want.shape, "{name}");
+        let e = rel_l2(&got.data, &want.data);
+        assert!(e < 1e-5, "{name}: relative L2 {e:.2e} against torch");
+    }
+    let dir = edited_policy("masked-frame", |c| c["mask_style"] = serde_json::json!("masked_frame"));
+    let (_, masks, _) = Policy::load(dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
+    let e = rel_l2(&masks.data, &get(&f, "expected.masks_masked_frame.obs1").data);
+    assert!(e < 1e-5, "masked_frame masks: relative L2 {e:.2e} against torch");
+}
+
+#[test]
+fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
+    let f = fixture();
+    let (obs0, obs1) = (observation(&f, 0), observation(&f, 1));
+    for (backend, limit) in backends() {
+        let mut policy = Policy::load(tiny_dir(), backend).unwrap();
+        let name = policy.backend_name();
+        let noise = get(&f, "noise.ctm");
+        let a0 = policy.act_with_noise(&obs0, noise).unwrap();
+        let a1 = policy.act_with_noise(&obs1, noise).unwrap();
+        for (act, got) in [("act0", &a0), ("act1", &a1)] {
+            let e = rel_l2(&got.actions, &get(&f, &format!("expected.ctm.{act}")).data);
+            println!("{name} ctm {act}: rel L2 {e:.2e}");
+            assert!(e <= limit, "{name} ctm {act}: relative L2 {e:.3e} > {limit:.0e}");
+        }
+        assert_eq!((a1.chunk_len, a1.action_dim, a1.execute.clone()), (8, 3, 1..5));
+
+        policy.set_sampler(Sampler::edm_heun(4)).unwrap();
+        policy.reset();
+        let noise = get(&f, "noise.edm");
+        policy.act_with_noise(&obs0, noise).unwrap();
+        let got = policy.act_with_noise(&obs1, noise).unwrap();
+        let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
+        println!("{name} edm act1: rel L2 {e:.2e}");
+        assert!(e <= limit, "{name} edm act1: relative L2 {e:.3e} > {limit:.0e}");
+    }
+}
+
+#[test]
+fn a_failed_step_changes_nothing() {
+    let f = fixture();
+    let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
+    let noise = get(&f, "noise.ctm");
+    policy.act_with_noise(&observation(&f, 0), noise).unwrap();
+    let mut bad = observation(&f, 1);
+    bad.state[2] = f32::NAN;
+    assert!(matches!(policy.act_with_noise(&bad, noise), Err(Error::Input { .. })));
+    // The history still holds only obs0, so the next step is the fixture's second one.
+    let got = policy.act_with_noise(&observation(&f, 1), noise).unwrap();
+    assert!(rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data) < 1e-4);
+}
+
+#[test]
+fn same_seed_same_actions_on_every_backend() {
+    let obs = observation(&fixture(), 0);
+    let mut runs = Vec::new();
+    for (backend, _) in backends() {
+        let mut policy = Policy::load(tiny_dir(), backend).unwrap();
+        policy.set_seed(42);
+        let first = policy.act(&obs).unwrap();
+        let second = policy.act(&obs).unwrap();
+        assert_ne!(first.actions, second.actions, "fresh noise each step");
+        policy.reset();
+        policy.set_seed(42);
+        assert_eq!(policy.act(&obs).unwrap(), first, "same seed, same episode start, same actions");
+        runs.push(first);
+    }
+    for r in &runs[1..] {
+        assert!(rel_l2(&r.actions, &runs[0].actions) < 1e-3, "backends agree for one seed");
+    }
+}
+
+fn input_error(policy: &mut Policy, obs: &Observation) -> String {
+    match policy.act(obs) {
+        Err(e @ Error::Input { .. }) => e.to_string(),
+        other => panic!("expected an input error, got {other:?}"),
+    }
+}
+
+#[test]
+fn bad_observations_get_typed_errors_naming_the_culprit() {
+    let f = fixture();
+    let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
+    let good = observation(&f, 0);
+
+    let mut obs = good.clone();
+    obs.cameras.pop();
+    assert!(input_error(&mut policy, &obs).contains("1 cameras given, the policy takes 2"));
+
+    let mut obs = good.clone();
+    obs.cameras[1].frame = RgbImage::new(0, 10);
+    assert!(input_error(&mut policy, &obs).contains("right.frame"));
+
+    let mut obs = good.clone();
+    obs.state[4] = f32::INFINITY;
+    assert!(input_error(&mut policy, &obs).contains("element 4 is inf"));
+
+    let mut obs = good.clone();
+    obs.state.push(0.0);
+    assert!(input_error(&mut policy, &obs).contains("state_dim = 5"));
+
+    let mut obs = good.clone();
+    obs.cameras[0].masks = Masks::Objects(vec![GrayImage::new(45, 37), GrayImage::new(44, 37)]);
+    let msg = input_error(&mut policy, &obs);
+    assert!(msg.contains("left.masks[1]") && msg.contains("44x37"), "{msg}");
+
+    let mut obs = good.clone();
+    obs.cameras[1].masks = Masks::Image(RgbImage::new(10, 10));
+    assert!(input_error(&mut policy, &obs).contains("right.mask_image"));
+
+    // A prepared mask image of the right size, and no masks at all, are fine.
+    let mut obs = good;
+    obs.cameras[0].masks = Masks::Image(RgbImage::new(45, 37));
+    obs.cameras[1].masks = Masks::Objects(Vec::new());
+    policy.act(&obs).unwrap();
+}
+
+/// A copy of the tiny policy in a scratch directory, its config edited by `edit`.
+fn edited_policy(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("imitdiff-test-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tiny_dir().join("config.json")).unwrap()).unwrap();
+    edit(&mut config);
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config).unwrap()).unwrap();
+    std::fs::copy(tiny_dir().join("model.safetensors"), dir.join("model.safetensors")).unwrap();
+    dir
+}
+
+fn load_error(dir: &Path) -> Error {
+    match Policy::load(dir, BackendChoice::Cpu) {
+        Err(e) => e,
+        Ok(_) => panic!("{} loaded", dir.display()),
+    }
+}
+
+#[test]
+fn a_wrong_config_lists_every_problem() {
+    let dir = edited_policy("config", |c| {
+        c["cameras"] = serde_json::json!(["left", "left", "right"]);
+        c["action_horizon"] = serde_json::json!(9);
+        c["normalization"]["action"]["max"] = serde_json::json!([1.0, -1.0]);
+        c["perception"]["hr_level"] = serde_json::json!(7);
+    });
+    let Error::Policy { problems, .. } = load_error(&dir) else { panic!("expected Error::Policy") };
+    let text = problems.join("\n");
+    for want in ["`left` is listed twice", "action_horizon", "normalization.action", "hr_level", "action_head.cameras"]
+    {
+        assert!(text.contains(want), "missing `{want}` in:\n{text}");
+    }
+
+    let dir = edited_policy("typo", |c| c["action_horizn"] = serde_json::json!(4));
+    assert!(load_error(&dir).to_string().contains("unknown field `action_horizn`"));
+    let dir = edited_policy("sampler", |c| c["sampler"]["steps"] = serde_json::json!(0));
+    assert!(load_error(&dir).to_string().contains("sampler.steps"));
+    let dir = edited_policy("student", |c| {
+        c["sampler"] = serde_json::json!({"kind": "ddim", "train_steps": 100, "steps": 8, "clip_sample": true})
+    });
+    assert!(load_error(&dir).to_string().contains("action_head.student"));
+    assert!(matches!(load_error(&tiny_dir().join("nonexistent")), Error::Policy { .. }));
+}
+
+#[test]
+fn mismatched_or_corrupt_weights_are_refused_with_every_culprit() {
+    use safetensors::tensor::{serialize, TensorView};
+    let weights = WeightFile::open(tiny_dir().join("model.safetensors")).unwrap();
+    // Drop one perception tensor and one teacher tensor, mis-shape a student one, add a stray key.
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for key in weights.keys() {
+        let t = weights.get(key).unwrap();
+        if key == "perception.vit.ln_pre.weight" || key == "teacher.head.bias" {
+            continue;
+        }
+        let shape = if key == "action_head.ln_f.weight" { vec![t.data.len() / 2] } else { t.shape.dims().to_vec() };
+        let n: usize = shape.iter().product();
+        owned.push((key.to_string(), shape, bytemuck::cast_slice(&t.data[..n]).to_vec()));
+    }
+    owned.push(("optimizer.step".into(), vec![1], bytemuck::cast_slice(&[1.0f32]).to_vec()));
+    let views: Vec<(String, TensorView)> = owned
+        .iter()
+        .map(|(k, s, b)| (k.clone(), TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+        .collect();
+    let dir = edited_policy("weights", |_| {});
+    std::fs::write(dir.join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
+    let Error::Weights { problems, .. } = load_error(&dir) else { panic!("expected Error::Weights") };
+    let text = problems.join("\n");
+    for want in ["perception.vit.ln_pre.weight", "teacher.head.bias", "action_head.ln_f.weight", "optimizer.step"] {
+        assert!(text.contains(want), "missing `{want}` in:\n{text}");
+    }
+
+    std::fs::write(dir.join("model.safetensors"), b"not a safetensors file").unwrap();
+    assert!(load_error(&dir).to_string().contains("not a valid safetensors file"));
+}
+
+#[test]
+fn a_teacher_sampler_without_a_teacher_is_refused() {
+    use safetensors::tensor::{serialize, TensorView};
+    let weights = WeightFile::open(tiny_dir().join("model.safetensors")).unwrap();
+    let kept: Vec<(String, &Tensor)> = weights
+        .keys()
+        .filter(|k| !k.starts_with("teacher."))
+        .map(|k| (k.to_string(), weights.get(k).unwrap()))
+        .collect();
+    let views: Vec<(String, TensorView)> = kept
+        .iter()
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                TensorView::new(safetensors::Dtype::F32, t.shape.dims().to_vec(), bytemuck::cast_slice(&t.data))
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let dir = edited_policy("no-teacher", |_| {});
+    std::fs::write(dir.join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
+    let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
+    assert!(!policy.has_teacher());
+    let e = policy.set_sampler(Sampler::ddim(8)).unwrap_err();
+    assert!(e.to_string().contains("teacher"), "{e}");
+    assert_eq!(policy.sampler().name(), "ctm", "the policy keeps its sampler");
+    policy.act(&observation(&fixture(), 0)).unwrap();
+}
+
+#[test]
+fn a_lost_device_is_an_error_and_the_policy_loads_again() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let obs = observation(&fixture(), 0);
+    let gpu = BackendChoice::Gpu(Default::default());
+    let mut policy = Policy::load(tiny_dir(), gpu.clone()).unwrap();
+    policy.act(&obs).unwrap();
+    policy.simulate_device_loss();
+    match policy.act(&obs) {
+        Err(Error::Device(msg)) => println!("after device loss: {msg}"),
+        other => panic!("expected a device error, got {other:?}"),
+    }
+    let mut policy = Policy::load(tiny_dir(), gpu).unwrap();
+    policy.act(&obs).unwrap();
+}
+
+#[test]
+fn the_shipped_demo_policy_loads_and_acts_on_its_sample() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo");
+    let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
+    assert!(policy.has_teacher());
+    let cfg = policy.config().clone();
+    assert!(!cfg.trained, "README says the shipped weights are untrained; change both together");
+    let sample: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sample/observation.json")).unwrap()).unwrap();
+    let cameras = cfg
+        .cameras
+        .iter()
+        .map(|name| {
+            let cam = &sample["cameras"][name];
+            let open =
+                |p: &serde_json::Value| imitdiff::image::open(dir.join("sample").join(p.as_str().unwrap())).unwrap();
+            let frame = open(&cam["frame"]).to_rgb8();
+            let masks = cam["masks"].as_array().unwrap().iter().map(|m| open(m).to_luma8()).collect();
+            CameraObservation { frame, masks: Masks::Objects(masks) }
+        })
+        .collect();
+    let state = sample["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    let chunk = policy.act(&Observation { cameras, state }).unwrap();
+    assert_eq!((chunk.chunk_len, chunk.action_dim), (cfg.action_head.chunk_len, cfg.action_head.action_dim));
+    assert!(chunk.actions.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn policy_is_send() {
+    fn send<T: Send>() {}
+    send::<Policy>();
+}
