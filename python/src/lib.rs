@@ -12,7 +12,7 @@
 
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
-use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy};
+use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy, Tensor};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
@@ -56,14 +56,17 @@ impl PyPolicy {
 
     /// One control step. `images` and `masks` are dicts by camera name (or lists in the config's camera order);
     /// a camera's masks are a list of H x W object masks (uint8 or bool, non-zero = object), one K x H x W array,
-    /// an H x W x 3 uint8 mask image, or None. Returns the unnormalised chunk, float32 [chunk_len, action_dim].
-    #[pyo3(signature = (*, images, state, masks = None))]
+    /// an H x W x 3 uint8 mask image, or None. `noise` (optional, float32 [K, 1, chunk_len, action_dim]) replaces
+    /// the seeded noise, to compare with a PyTorch run. Returns the unnormalised chunk, float32 [chunk_len,
+    /// action_dim].
+    #[pyo3(signature = (*, images, state, masks = None, noise = None))]
     fn act<'py>(
         &self,
         py: Python<'py>,
         images: &Bound<'py, PyAny>,
         state: Vec<f32>,
         masks: Option<&Bound<'py, PyAny>>,
+        noise: Option<PyReadonlyArrayDyn<'py, f32>>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let names = self.lock()?.config().cameras.clone();
         let frames = per_camera(images, &names, "images")?;
@@ -80,7 +83,18 @@ impl PyPolicy {
             });
         }
         let obs = Observation { cameras, state };
-        let chunk = py.detach(|| self.lock()?.act(&obs).map_err(err))?;
+        let noise = noise
+            .map(|n| Tensor::new(n.shape().to_vec(), n.as_array().iter().copied().collect()))
+            .transpose()
+            .map_err(err)?;
+        let chunk = py.detach(|| {
+            let mut policy = self.lock()?;
+            match &noise {
+                Some(n) => policy.act_with_noise(&obs, n),
+                None => policy.act(&obs),
+            }
+            .map_err(err)
+        })?;
         let array = PyArray1::from_vec(py, chunk.actions).reshape([chunk.chunk_len, chunk.action_dim])?;
         Ok(array.into_any())
     }

@@ -95,24 +95,35 @@ fn blend(px: &mut Rgb<u8>, colour: [u8; 3], alpha: f32) {
     }
 }
 
+/// Each object's mask tinted in its palette colour, with a solid outline (an object of the same colour as its tint
+/// still shows).
 fn tint_masks(view: &mut RgbImage, masks: &Masks) {
+    let (w, h) = view.dimensions();
+    let mut paint = |on: &dyn Fn(u32, u32) -> Option<[u8; 3]>| {
+        for y in 0..h {
+            for x in 0..w {
+                let Some(colour) = on(x, y) else { continue };
+                let edge = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)].iter().any(|&(dx, dy)| {
+                    let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                    nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 || on(nx as u32, ny as u32) != Some(colour)
+                });
+                let px = view.get_pixel_mut(x, y);
+                if edge {
+                    px.0 = colour;
+                } else {
+                    blend(px, colour, 0.35);
+                }
+            }
+        }
+    };
     match masks {
         Masks::Objects(objects) => {
             for (k, m) in objects.iter().enumerate() {
-                for (px, &on) in view.pixels_mut().zip(m.as_raw()) {
-                    if on != 0 {
-                        blend(px, PALETTE[k % PALETTE.len()], 0.45);
-                    }
-                }
+                let colour = PALETTE[k % PALETTE.len()];
+                paint(&|x, y| (m.get_pixel(x, y).0[0] != 0).then_some(colour));
             }
         }
-        Masks::Image(img) => {
-            for (px, m) in view.pixels_mut().zip(img.pixels()) {
-                if m.0 != [0, 0, 0] {
-                    blend(px, m.0, 0.45);
-                }
-            }
-        }
+        Masks::Image(img) => paint(&|x, y| Some(img.get_pixel(x, y).0).filter(|c| *c != [0, 0, 0])),
     }
 }
 

@@ -1,0 +1,124 @@
+"""The Python module against the Rust runtime: tests/fixtures/tiny_policy and tools/make_policy.py's PyTorch
+expectations, numpy in and out, errors raised with the runtime's message."""
+import os
+import pathlib
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+import imitdiff
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+TINY = ROOT / "tests" / "fixtures" / "tiny_policy"
+FIXTURE = load_file(str(ROOT / "tests" / "fixtures" / "policy_e2e.safetensors"))
+CAMERAS = ["left", "right"]
+
+
+def observation(o):
+    images = {c: FIXTURE[f"obs{o}.{c}.frame"].astype(np.uint8) for c in CAMERAS}
+    masks = {c: [FIXTURE[f"obs{o}.{c}.mask{k}"] > 0 for k in range(2)] for c in CAMERAS}
+    return dict(images=images, masks=masks, state=FIXTURE[f"obs{o}.state"])
+
+
+def rel_l2(a, b):
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def test_load_and_describe():
+    policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+    assert policy.backend.startswith("cpu")
+    assert policy.cameras == CAMERAS
+    assert policy.execute == (1, 5)
+    assert policy.sampler == "ctm"
+    assert policy.config["obs_horizon"] == 2
+    assert "Policy(" in repr(policy)
+
+
+def test_act_returns_a_float32_chunk_and_seeds_repeat():
+    policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+    policy.set_seed(3)
+    a = policy.act(**observation(0))
+    assert a.shape == (8, 3) and a.dtype == np.float32 and np.isfinite(a).all()
+    assert set(policy.timings) == {"preprocess", "perception", "action_head"}
+    b = policy.act(**observation(1))
+    assert not np.array_equal(a, b)
+    policy.reset()
+    policy.set_seed(3)
+    np.testing.assert_array_equal(policy.act(**observation(0)), a)
+
+
+def test_mask_forms_agree():
+    """Masks as a list, as a K x H x W stack, and (in camera order) as lists of cameras give the same actions."""
+    policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+    obs = observation(0)
+    results = []
+    for masks in (obs["masks"], {c: np.stack(m).astype(np.uint8) for c, m in obs["masks"].items()}):
+        policy.reset()
+        policy.set_seed(0)
+        results.append(policy.act(images=obs["images"], masks=masks, state=obs["state"]))
+    policy.reset()
+    policy.set_seed(0)
+    results.append(policy.act(images=[obs["images"][c] for c in CAMERAS], masks=[obs["masks"][c] for c in CAMERAS],
+                              state=list(obs["state"])))
+    for r in results[1:]:
+        np.testing.assert_array_equal(r, results[0])
+    policy.reset()
+    assert policy.act(images=obs["images"], state=obs["state"]).shape == (8, 3)  # no masks: black mask images
+
+
+def test_teacher_sampler_and_bad_sampler():
+    policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+    policy.set_sampler("edm_heun", steps=4)
+    assert policy.sampler == "edm_heun"
+    assert policy.act(**observation(0)).shape == (8, 3)
+    with pytest.raises(imitdiff.ImitDiffError, match="not one of"):
+        policy.set_sampler("euler_ancestral")
+
+
+def test_errors_carry_the_runtime_message():
+    with pytest.raises(imitdiff.ImitDiffError, match="cannot read"):
+        imitdiff.Policy.load(str(TINY / "missing"))
+    with pytest.raises(imitdiff.ImitDiffError, match="backend"):
+        imitdiff.Policy.load(str(TINY), backend="tpu")
+    policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+    obs = observation(0)
+    bad_state = obs["state"].copy()
+    bad_state[1] = np.nan
+    with pytest.raises(imitdiff.ImitDiffError, match="observation.state"):
+        policy.act(images=obs["images"], masks=obs["masks"], state=bad_state)
+    with pytest.raises(imitdiff.ImitDiffError, match="camera `top`"):
+        policy.act(images={**obs["images"], "top": obs["images"]["left"]}, state=obs["state"])
+    with pytest.raises(imitdiff.ImitDiffError, match="uint8"):
+        policy.act(images={c: f.astype(np.float32) for c, f in obs["images"].items()}, state=obs["state"])
+    with pytest.raises(imitdiff.ImitDiffError, match="frame's size"):
+        policy.act(images=obs["images"], masks={"left": [np.ones((5, 5), np.uint8)]}, state=obs["state"])
+
+
+def load(backend):
+    try:
+        return imitdiff.Policy.load(str(TINY), backend=backend)
+    except imitdiff.ImitDiffError as e:
+        if backend == "gpu" and "no GPU adapter" in str(e) and os.environ.get("CI") != "true":
+            pytest.skip(str(e))
+        raise
+
+
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_actions_match_pytorch_with_injected_noise(backend):
+    """tools/make_policy.py's PyTorch chunks for obs0 then obs1 (stacked), the same noise injected."""
+    policy = load(backend)
+    limit = 1e-4 if backend == "cpu" else 1e-3
+    for o in (0, 1):
+        got = policy.act(**observation(o), noise=FIXTURE["noise.ctm"])
+        assert rel_l2(got, FIXTURE[f"expected.ctm.act{o}"][0]) < limit
+    with pytest.raises(imitdiff.ImitDiffError, match="noise"):
+        policy.act(**observation(0), noise=np.zeros(5, np.float32))
+
+
+def test_backends_agree_for_one_seed():
+    gpu, cpu = load("gpu"), load("cpu")
+    for p in (gpu, cpu):
+        p.set_seed(11)
+    for o in (0, 1):
+        assert rel_l2(gpu.act(**observation(o)), cpu.act(**observation(o))) < 1e-3

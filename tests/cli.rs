@@ -1,0 +1,103 @@
+//! The `imitdiff` binary as a user runs it: demo, run (both input forms), bench --json, and its errors.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+fn imitdiff(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the binary runs");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+fn scratch(name: &str) -> String {
+    std::env::temp_dir().join(format!("imitdiff-cli-{}-{name}", std::process::id())).display().to_string()
+}
+
+#[test]
+fn demo_prints_the_chunk_and_writes_the_overlay_png() {
+    let png = scratch("demo.png");
+    let (ok, stdout, stderr) = imitdiff(&["demo", "--backend", "cpu", "--out", &png]);
+    assert!(ok, "{stdout}\n{stderr}");
+    for want in ["UNTRAINED", "action chunk (16 x 4", "timings: preprocess", "wrote"] {
+        assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
+    }
+    let img = imitdiff::image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (640, 240), "front and wrist side by side");
+    // The start of the predicted path is drawn in cyan on the front view.
+    assert!(img.pixels().any(|p| p.0 == [0, 220, 255]), "no path drawn");
+}
+
+#[test]
+fn run_prints_json_for_an_observation_file_and_for_options() {
+    let (ok, stdout, stderr) = imitdiff(&["run", "--backend", "cpu", "--obs", "weights/demo/sample/observation.json"]);
+    assert!(ok, "{stderr}");
+    let a: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(a["actions"].as_array().unwrap().len(), 16);
+    assert_eq!(a["execute"], serde_json::json!([0, 8]));
+
+    let s = "weights/demo/sample";
+    let (ok, stdout, stderr) = imitdiff(&[
+        "run",
+        "--backend",
+        "cpu",
+        "--image",
+        &format!("front={s}/front.png"),
+        "--mask",
+        &format!("front={s}/front_obj.png"),
+        "--mask",
+        &format!("front={s}/front_goal.png"),
+        "--image",
+        &format!("wrist={s}/wrist.png"),
+        "--mask",
+        &format!("wrist={s}/wrist_obj.png"),
+        "--state",
+        "-0.016589,0.686701,0.081139,0.989653",
+    ]);
+    assert!(ok, "{stderr}");
+    let b: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(a["actions"], b["actions"], "the same observation, however it is given, gives the same actions");
+}
+
+#[test]
+fn bench_json_has_stages_and_samplers() {
+    let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
+    let (ok, stdout, stderr) =
+        imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--iters", "1", "--warmup", "0", "--json"]);
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let names = |key: &str| -> Vec<String> {
+        r[key].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect()
+    };
+    assert_eq!(names("stages"), ["preprocess", "perception", "action_head", "total"]);
+    assert_eq!(names("samplers"), ["ddpm", "ddim", "edm_heun", "ctm"]);
+    for s in r["samplers"].as_array().unwrap() {
+        assert!(s["median_ms"].as_f64().unwrap() > 0.0 && s["backend"].as_str().unwrap().starts_with("cpu"));
+    }
+    assert_eq!(r["samplers"][2]["nfe"], 35, "EDM Heun 18 steps: 35 evaluations");
+}
+
+#[test]
+fn errors_name_the_culprit_and_fail() {
+    for (args, want) in [
+        (vec!["run", "--polcy", "x"], "unknown option --polcy"),
+        (vec!["run", "--policy", "nowhere", "--state", "1"], "nowhere/config.json"),
+        (vec!["run", "--backend", "tpu"], "backend"),
+        (vec!["demo", "--backend", "cpu", "--obs", "Cargo.toml"], "Cargo.toml"),
+        (vec!["run", "--backend", "cpu", "--image", "front=missing.png", "--state", "0,0,0,0"], "missing.png"),
+        (
+            vec!["run", "--backend", "cpu", "--image", "front=weights/demo/sample/front.png", "--state", "0,0,0,0"],
+            "no observation for camera `wrist`",
+        ),
+        (vec!["run", "--backend", "cpu", "--image", "top=a.png", "--state", "0"], "camera `top` is not one of"),
+    ] {
+        let (ok, _, stderr) = imitdiff(&args);
+        assert!(!ok && stderr.contains(want), "{args:?}: expected `{want}` in:\n{stderr}");
+    }
+    let (ok, _, stderr) = imitdiff(&["nonsense"]);
+    assert!(!ok && stderr.contains("usage"));
+}
