@@ -11,6 +11,7 @@ import argparse
 import importlib.metadata
 import json
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported; Mesa's software EGL is enough
 
@@ -20,40 +21,14 @@ import numpy as np  # noqa: E402
 from metaworld.policies import SawyerPickPlaceV3Policy  # noqa: E402
 from PIL import Image, ImageDraw  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from metaworld_env import CAMERAS, TASKS, fast_renderer, look_at, project, projection  # noqa: E402
+
 TASK = "pick-place-v3"
 W, H = 320, 240  # non-square on purpose: the runtime resizes each axis on its own
 # Meta-World's stock corner cameras render upside down in v3, so `corner` is re-aimed: from the front right of the
-# table, down at the object's area.
-FRONT_EYE, FRONT_TARGET = np.array([0.6, 1.1, 0.55]), np.array([0.0, 0.7, 0.12])
-CAMERAS = {"front": "corner", "wrist": "gripperPOV"}  # policy camera -> MuJoCo camera
-
-
-def look_at(model, cam, eye, target):
-    """Points a fixed camera (MuJoCo cameras look along their -z, y up) from eye at target, z up."""
-    z = eye - target
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x /= np.linalg.norm(x)
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.stack([x, np.cross(z, x), z], 1).flatten())
-    i = model.camera(cam).id
-    model.cam_pos[i], model.cam_quat[i] = eye, quat
-
-
-def projection(model, data, cam):
-    """P (3x4) with [u w, v w, w] = P [x, y, z, 1]: pixels of the rendered image, u right, v down, origin at the
-    top-left corner. MuJoCo's fovy is vertical; pixels are square."""
-    i = model.camera(cam).id
-    rot, pos = data.cam_xmat[i].reshape(3, 3), data.cam_xpos[i]  # columns: the camera's x, y, z in the world
-    f = H / 2 / np.tan(np.radians(model.cam_fovy[i]) / 2)
-    # camera coordinates c = R^T (p - pos); depth w = -c_z; u = W/2 + f c_x / w, v = H/2 - f c_y / w.
-    k = np.array([[f, 0, -W / 2], [0, -f, -H / 2], [0, 0, -1.0]])
-    return k @ np.hstack([rot.T, -rot.T @ pos[:, None]])
-
-
-def project(p, x):
-    u, v, w = p @ np.append(x, 1.0)
-    return np.array([u / w, v / w])
+# table, down at the object's area (the pick-place view of tools/metaworld_env.py).
+FRONT_EYE, FRONT_TARGET = np.array(TASKS["pick-place"].eye), np.array(TASKS["pick-place"].target)
 
 
 def main():
@@ -75,10 +50,7 @@ def main():
     look_at(model, "corner", FRONT_EYE, FRONT_TARGET)
     mujoco.mj_forward(model, data)  # camera poses follow the new model values only after a forward pass
 
-    model.vis.quality.offsamples = 0  # no multisampling: masks must be exact and rendering quick
-    renderer = mujoco.Renderer(model, H, W)
-    for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
-        renderer.scene.flags[flag] = 0
+    renderer = fast_renderer(model, H, W)  # no multisampling (exact masks), shadows or reflections
     obj_body, goal_site = model.body("obj").id, model.site("goal").id
     points = {"hand": obs[:3], "obj": data.body("obj").xpos.copy(), "goal": data.site("goal").xpos.copy()}
 
@@ -95,7 +67,7 @@ def main():
         geom = types == mujoco.mjtObj.mjOBJ_GEOM
         masks = {"obj": geom & (model.geom_bodyid[np.where(geom, ids, 0)] == obj_body),
                  "goal": (types == mujoco.mjtObj.mjOBJ_SITE) & (ids == goal_site)}
-        p = projection(model, data, cam)
+        p = projection(model, data, cam, W, H)
         # The check: each visible object's centre projects onto its own mask, near the mask's centroid.
         assert masks["obj"].any(), f"{name}: the object is not in view"
         for obj, mask in masks.items():
