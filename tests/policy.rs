@@ -7,6 +7,7 @@ mod common;
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::model::weights::WeightFile;
+use imitdiff::policy::preprocess::{CLIP_MEAN, CLIP_STD};
 use imitdiff::tensor::nmse;
 use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy, Tensor};
 use std::path::{Path, PathBuf};
@@ -70,6 +71,12 @@ fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
     let (_, masks, _) = Policy::load(dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
     let e = rel_l2(&masks.data, &get(&f, "expected.masks_masked_frame.obs1").data);
     assert!(e < 1e-5, "masked_frame masks: relative L2 {e:.2e} against torch");
+
+    // mask_style "none" (a policy trained without masks): whatever the masks, the mask image is black.
+    let dir = edited_policy("no-masks", |c| c["mask_style"] = serde_json::json!("none"));
+    let (_, masks, _) = Policy::load(dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
+    let black: Vec<f32> = (0..3).flat_map(|c| vec![-CLIP_MEAN[c] / CLIP_STD[c]; 32 * 32]).collect();
+    assert_eq!(masks.data, [black.clone(), black].concat());
 }
 
 #[test]
@@ -112,6 +119,17 @@ fn a_failed_step_changes_nothing() {
     // The history still holds only obs0, so the next step is the fixture's second one.
     let got = policy.act_with_noise(&observation(&f, 1), noise).unwrap();
     assert!(rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data) < 1e-4);
+
+    // Nor does a failure shift the seeded noise of the steps after it.
+    let run = |fail: bool| {
+        let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
+        policy.set_seed(5);
+        if fail {
+            policy.act(&bad).unwrap_err();
+        }
+        policy.act(&observation(&f, 0)).unwrap()
+    };
+    assert_eq!(run(true), run(false));
 }
 
 #[test]

@@ -56,6 +56,9 @@ pub enum MaskStyle {
     /// Black background, object k painted in `PALETTE[k % 8]` (a later object covers an earlier one): identity
     /// and shape without appearance.
     ColorCoded,
+    /// Always black: the same architecture trained and run without masks (the paper's ablation). Masks given to
+    /// such a policy are ignored.
+    None,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -228,11 +228,15 @@ impl Policy {
         Ok(())
     }
 
-    /// One control step with noise from the policy's seeded generator.
+    /// One control step with noise from the policy's seeded generator (which advances only when the step
+    /// succeeds, so a rejected observation does not shift the noise of the steps after it).
     pub fn act(&mut self, obs: &Observation) -> Result<ActionChunk> {
         let h = &self.config.action_head;
-        let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut self.rng);
-        self.act_with_noise(obs, &noise)
+        let mut rng = self.rng.clone();
+        let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut rng);
+        let chunk = self.act_with_noise(obs, &noise)?;
+        self.rng = rng;
+        Ok(chunk)
     }
 
     /// One control step with the caller's noise, [sampler.noise_slices(), 1, chunk_len, action_dim] (parity tests

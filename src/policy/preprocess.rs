@@ -37,6 +37,9 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
         name: format!("{camera}.{what}"),
         msg: format!("is {}x{}, but its frame is {}x{}: masks must be the frame's size", got.0, got.1, size.0, size.1),
     };
+    if style == MaskStyle::None {
+        return Ok(RgbImage::new(size.0, size.1));
+    }
     match masks {
         Masks::Image(img) if img.dimensions() != size => Err(bad("mask_image".into(), img.dimensions())),
         Masks::Image(img) => Ok(img.clone()),
@@ -50,7 +53,8 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
                     if on != 0 {
                         dst.0 = match style {
                             MaskStyle::MaskedFrame => src.0,
-                            MaskStyle::ColorCoded => PALETTE[k % PALETTE.len()],
+                            // ColorCoded (None returned above).
+                            _ => PALETTE[k % PALETTE.len()],
                         };
                     }
                 }
