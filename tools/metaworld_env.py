@@ -412,7 +412,7 @@ class ImitDiffEnv:
             yaw = rng.uniform(0, np.pi)
             m.body_pos[b], m.body_quat[b] = [xy[0], xy[1], half[2]], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
             shown += 1
-        # movable: free boxes and cylinders standing on the table, colliding with the robot and each other
+        # movable: free boxes standing on the table, colliding with the robot and each other
         for i, b in enumerate(self._pool):
             g, jnt = m.body_geomadr[b], m.body_jntadr[b]
             qadr, vadr = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
@@ -421,11 +421,11 @@ class ImitDiffEnv:
             for _ in range(3):
                 if shown >= n_total:
                     break
-                gtype = (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER)[rng.integers(2)]
-                size = np.array([rng.uniform(0.015, 0.04), rng.uniform(0.015, 0.04), rng.uniform(0.015, 0.05)])
-                if gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
-                    size[1] = 0
-                radius = np.hypot(size[0], size[1] or size[0])
+                # Boxes only: a cylinder gets a single contact with the table's box from MuJoCo's convex collider
+                # and sinks into it (measured); box-box contacts are exact. Cubes, blocks, posts and tiles.
+                gtype = mujoco.mjtGeom.mjGEOM_BOX
+                size = np.array([rng.uniform(0.015, 0.04), rng.uniform(0.015, 0.04), rng.uniform(0.01, 0.05)])
+                radius = np.hypot(size[0], size[1])  # of the footprint
                 xy = free_spot(lambda: np.array([rng.choice([-1, 1]) * rng.uniform(*TABLE_X),
                                                  rng.uniform(*TABLE_Y)]), radius)
                 if xy is not None:
