@@ -101,14 +101,15 @@ def preview(npz_path, png_path, n_episodes=3, n_frames=4, scale=2):
     """Rows: episodes; columns: n_frames evenly through the episode, front then wrist, masks outlined."""
     z = np.load(npz_path)
     ends = z["episode_ends"]
+    arrays = {key: z[key] for key in [*CAMERAS, *(f"masks_{c}" for c in CAMERAS)]}  # each z[key] decompresses
     rows = []
     for e in range(min(n_episodes, len(ends))):
         start = ends[e - 1] if e else 0
         tiles = []
         for cam in CAMERAS:
             for i in np.linspace(start, ends[e] - 1, n_frames).astype(int):
-                img = z[cam][i].copy()
-                for k, mask in enumerate(z[f"masks_{cam}"][i]):
+                img = arrays[cam][i].copy()
+                for k, mask in enumerate(arrays[f"masks_{cam}"][i]):
                     img[outline(mask)] = OUTLINE[k % len(OUTLINE)]
                 tiles.append(np.kron(img, np.ones((scale, scale, 1), np.uint8)))
             tiles.append(np.full((tiles[-1].shape[0], 6, 3), 255, np.uint8))  # gap between the cameras
