@@ -205,7 +205,7 @@ def make_env_class(task, variant):
 
 
 # ---- per-episode randomisation (levels) ----
-# Movable distractors go where no task object or expert path can be: |x| >= 0.22 (task objects and goals lie in
+# Movable distractors go where no task object or expert path can be: |x| >= 0.24 (task objects and goals lie in
 # |x| <= 0.1 and the 0.12-wide box/drawer in |x| <= 0.22 only behind y 0.7), inside the table's retaining walls.
 TABLE_X, TABLE_Y = (0.24, 0.55), (0.4, 0.93)
 
