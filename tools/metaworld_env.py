@@ -447,8 +447,8 @@ class ImitDiffEnv:
             for mat in ("table_wood", "basic_floor"):
                 m.mat_rgba[m.material(mat).id, :3] *= rng.uniform(0.75, 1.0, 3)
         elif self.level == "severe":  # strong new textures for table, floor, walls and sky; recoloured lights
-            for name in ("T_table", "T_floor", "T_wallmetal", None):
-                t = m.texture(name).id if name else int(np.flatnonzero(m.tex_type == mujoco.mjtTexture.mjTEXTURE_SKYBOX)[0])
+            sky = int(np.flatnonzero(m.tex_type == mujoco.mjtTexture.mjTEXTURE_SKYBOX)[0])  # it has no name
+            for t in (m.texture("T_table").id, m.texture("T_floor").id, m.texture("T_wallmetal").id, sky):
                 h, w, c = m.tex_height[t], m.tex_width[t], m.tex_nchannel[t]
                 img = random_pattern(rng, h, w)
                 if c == 4:
