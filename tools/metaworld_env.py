@@ -293,6 +293,10 @@ class ImitDiffEnv:
         self._occluders = [m.body(f"occluder{i}").id for i in range(N_OCCLUDER)]
         self._originals = {"mat_rgba": m.mat_rgba.copy(), "light_diffuse": m.light_diffuse.copy(),
                            "tex_data": m.tex_data.copy()}
+        # the distractors as compiled: restored before each reset (see reset)
+        self._pool_fields = {f: getattr(m, f).copy() for f in ("geom_type", "geom_size", "geom_rbound", "geom_aabb",
+                                                               "geom_rgba", "geom_group", "body_mass",
+                                                               "body_inertia", "body_pos", "body_quat")}
         self.expert = self.spec.expert()
         self._sim_obs = None
         self.steps = 0
@@ -308,6 +312,11 @@ class ImitDiffEnv:
         if seed is None:
             seed, self.next_seed = self.next_seed, self.next_seed + 1
         self.episode_seed = int(seed)
+        # Meta-World's reset simulates 50 steps with the distractors parked on the floor; MuJoCo solves all contacts
+        # together, so what the last episode left there (shapes, masses) would change the arm in the last bits.
+        # Back to the compiled model first: the same seed then gives the same episode in any env.
+        for f, v in self._pool_fields.items():
+            getattr(self.model, f)[:] = v
         self.env.seed(self.episode_seed)  # Meta-World draws object and goal placement from env.np_random
         self._sim_obs, _ = self.env.reset()
         self._distract(np.random.default_rng([self.episode_seed, LEVELS.index(self.level)]))
