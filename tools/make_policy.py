@@ -6,7 +6,8 @@ tools/action_head_ref.py) and writes a policy directory the runtime loads:
                            and action-head configs (the dicts the references take), the sampler, normalisation limits
   <dir>/model.safetensors  float32: `perception.*`, the CTM student `action_head.*`, the EDM teacher `teacher.*`
 
-Presets: `demo` (weights/demo/, the small configuration training starts from) and `tiny` (tests/fixtures/tiny_policy/,
+Presets: `demo` (runs/random-demo/: a random policy at 128 / 256 px, what weights/demo held before tools/train.py
+trained one; for benchmarks) and `tiny` (tests/fixtures/tiny_policy/,
 for fast tests). With the tiny preset it also writes tests/fixtures/policy_e2e.safetensors: two observations and
 the actions Policy::act must return for them, computed here step by step exactly as the runtime does (resize,
 CLIP normalise, mask image, perception, state limits, observation stacking, sampler with injected noise,
@@ -43,7 +44,7 @@ PRESETS = {
     # Sized to train on a 2-core CPU and to stay under 8 MB: the DiT is narrower and shallower (96 wide, 3 blocks,
     # MLP x2) and the ConvNeXt half as wide as first planned (128 / 4 x 4 at 256 px), or the file would be 15 MB.
     "demo": dict(
-        out="weights/demo", seed=1,
+        out="runs/random-demo", seed=1,
         description="Untrained demo policy (random weights, seed 1) in the shape of the Meta-World configuration: "
                     "front + wrist cameras at 128 px (ViT) and 256 px (ConvNeXt), hand xyz + gripper state",
         cameras=["front", "wrist"], state_dim=4, obs_horizon=1, action_horizon=8, mask_style="masked_frame",
@@ -163,6 +164,8 @@ def clip_normalise(x):
 
 def mask_image(frame, masks, style):
     """The RGB semantic-mask image at frame resolution, u8 [H, W, 3]."""
+    if style == "none":  # a policy trained without masks sees black
+        return np.zeros_like(frame)
     if style == "masked_frame":
         keep = np.zeros(frame.shape[:2], bool)
         for m in masks:

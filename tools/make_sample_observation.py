@@ -25,7 +25,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from metaworld_env import CAMERAS, TASKS, fast_renderer, look_at, project, projection  # noqa: E402
 
 TASK = "pick-place-v3"
-W, H = 320, 240  # non-square on purpose: the runtime resizes each axis on its own
 # Meta-World's stock corner cameras render upside down in v3, so `corner` is re-aimed: from the front right of the
 # table, down at the object's area (the pick-place view of tools/metaworld_env.py).
 FRONT_EYE, FRONT_TARGET = np.array(TASKS["pick-place"].eye), np.array(TASKS["pick-place"].target)
@@ -37,7 +36,11 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--step", type=int, default=25, help="expert steps before the observation")
     parser.add_argument("--check", help="also write frames with the projected hand and object drawn in, here")
+    # Square like the training renders (tools/metaworld_env.py): a camera of another aspect sees another field of
+    # view, which the runtime would stretch to the square. Any size works; the runtime resizes each axis.
+    parser.add_argument("--size", default="256x256", help="WIDTHxHEIGHT of the frames")
     args = parser.parse_args()
+    W, H = (int(v) for v in args.size.split("x"))
 
     mt = metaworld.MT1(TASK, seed=args.seed)
     env = mt.train_classes[TASK]()

@@ -1,0 +1,82 @@
+#!/usr/bin/env python3
+"""Agreement of the Rust runtime with the PyTorch model on recorded observations: the same policy directory, the
+same observations from the demonstrations, the same injected noise -> the relative L2 between the two action chunks,
+for the CTM student and the EDM teacher, on each backend. An evaluation through Rust is then an evaluation of the
+trained policy.
+
+Usage: python tools/check_agreement.py --policy runs/pick-place-masked_frame/policy --data data/metaworld/pick-place/clean.npz
+       [--samples 20] [--backends cpu,gpu]
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import action_head_ref as ref  # noqa: E402
+import imitdiff  # noqa: E402
+import make_policy as mp  # noqa: E402
+import perception_ref  # noqa: E402
+
+EDM = dict(kind="edm", steps=18, solver="heun")
+
+
+def load_torch(policy_dir):
+    cfg = json.load(open(os.path.join(policy_dir, "config.json")))
+    weights = load_file(os.path.join(policy_dir, "model.safetensors"))
+    nets = {"perception": perception_ref.Perception(cfg["perception"]),
+            "action_head": ref.ActionHead(cfg["action_head"]),
+            "teacher": ref.ActionHead(dict(cfg["action_head"], student=False))}
+    for name, net in nets.items():
+        net.load_state_dict({k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")})
+        net.eval()
+    return cfg, nets
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--samples", type=int, default=20)
+    ap.add_argument("--backends", default="cpu,gpu")
+    args = ap.parse_args()
+    cfg, nets = load_torch(args.policy)
+    data = np.load(args.data)
+    idx = np.linspace(0, len(data["state"]) - 1, args.samples).astype(int)
+    gen = torch.Generator().manual_seed(0)
+    head = cfg["action_head"]
+    s_scale, s_off = mp.limits(cfg["normalization"]["state"])
+    results = {}
+    for backend in args.backends.split(","):
+        policy = imitdiff.Policy.load(args.policy, backend=backend)
+        for sampler in ("ctm", "edm_heun"):
+            policy.set_sampler(sampler)
+            errs = []
+            for i in idx:
+                obs = {c: (data[c][i], list(data[f"masks_{c}"][i])) for c in cfg["cameras"]}
+                state = torch.from_numpy(data["state"][i].astype(np.float32))
+                noise = torch.randn((1, 1, head["chunk_len"], head["action_dim"]), generator=gen)
+                with torch.no_grad():
+                    f_sem = nets["perception"](*mp.preprocess(cfg, obs))
+                    spec = mp.CTM if sampler == "ctm" else dict(EDM, **{k: v for k, v in mp.EDM_HEUN_4.items()
+                                                                          if k not in ("steps",)})
+                    want, _ = mp.act(cfg, nets, [(f_sem, state * s_scale + s_off)], spec, noise)
+                policy.reset()
+                got = policy.act(images={c: obs[c][0] for c in cfg["cameras"]},
+                                 masks={c: obs[c][1] for c in cfg["cameras"]}, state=data["state"][i],
+                                 noise=noise.numpy())
+                errs.append(float(np.linalg.norm(got - want[0].numpy()) / np.linalg.norm(want[0].numpy())))
+            results[f"{policy.backend} {sampler}"] = dict(max=max(errs), median=float(np.median(errs)))
+            print(f"{policy.backend:<48} {sampler:<9} relative L2: median {np.median(errs):.2e}, max {max(errs):.2e}"
+                  f" over {len(errs)} observations")
+    worst = max(r["max"] for r in results.values())
+    print(f"worst {worst:.2e} ({'within' if worst <= 1e-3 else 'ABOVE'} the 1e-3 the issue asks)")
+    sys.exit(0 if worst <= 1e-3 else 1)
+
+
+if __name__ == "__main__":
+    main()

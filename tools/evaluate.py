@@ -1,0 +1,100 @@
+#!/usr/bin/env python3
+"""Closed-loop evaluation in Meta-World through the Rust runtime (the `imitdiff` Python module drives the
+simulated robot; PyTorch is not involved). For every task x distraction level x object variant, N episodes on seeds
+disjoint from the training demonstrations' (10_000 + episode); each control step executes the chunk's rows
+`policy.execute` before the next observation. Results are appended to a JSON-lines file, one line per cell, so a
+long evaluation can be resumed (finished cells are skipped) and several policies compared by tools/report.py.
+
+Usage: python tools/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
+       --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
+       [--backend auto|cpu|gpu] --results results/eval.jsonl
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import imitdiff  # noqa: E402  (bash python/test.sh builds and installs it)
+from metaworld_env import ImitDiffEnv  # noqa: E402
+
+SEED_BASE = 10_000
+
+
+def episode(env, policy, seed):
+    obs = env.reset(seed=seed)
+    policy.reset()
+    policy.set_seed(seed)
+    start, end = policy.execute
+    head_ms, steps = [], 0
+    while True:
+        chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
+        head_ms.append(policy.timings["action_head"])
+        for row in chunk[start:end]:
+            obs, success, done = env.step(row)
+            steps += 1
+            if done:
+                return bool(success), steps, head_ms
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--name", required=True, help="the model's name in the tables (e.g. masks, no-masks)")
+    ap.add_argument("--tasks", default="pick-place")
+    ap.add_argument("--levels", default="clean")
+    ap.add_argument("--variants", default="none")
+    ap.add_argument("--sampler", default="ctm", help="ctm, or a teacher sampler: edm_heun, ddim, ddpm")
+    ap.add_argument("--steps", type=int, help="sampler steps (default: the sampler's own)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--size", type=int, default=128, help="render size (the training data's)")
+    ap.add_argument("--results", default="results/eval.jsonl")
+    args = ap.parse_args()
+
+    policy = imitdiff.Policy.load(args.policy, backend=args.backend)
+    if args.sampler != policy.sampler or args.steps:
+        policy.set_sampler(args.sampler, steps=args.steps)
+    print(f"{args.policy}: {policy.backend}, sampler {policy.sampler}; trained: {policy.config['trained']}")
+    os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
+    done_cells = set()
+    if os.path.exists(args.results):
+        with open(args.results) as f:
+            for line in f:
+                r = json.loads(line)
+                done_cells.add((r["name"], r["sampler"], r["task"], r["level"], r["variant"]))
+    for task in args.tasks.split(","):
+        for level in args.levels.split(","):
+            for variant in args.variants.split(","):
+                key = (args.name, policy.sampler, task, level, variant)
+                if key in done_cells:
+                    print(f"skip {key}: already in {args.results}")
+                    continue
+                env = ImitDiffEnv(task, level=level, variant=None if variant == "none" else variant, seed=SEED_BASE,
+                                  size=args.size)
+                wins, lengths, head = 0, [], []
+                t0 = time.time()
+                bar = tqdm(range(args.episodes), desc=f"{args.name} {policy.sampler} {task} {level} {variant}")
+                for ep in bar:
+                    ok, steps, ms = episode(env, policy, SEED_BASE + ep)
+                    wins += ok
+                    lengths.append(steps)
+                    head.extend(ms)
+                    bar.set_postfix(success=f"{wins}/{ep + 1}")
+                env.close()
+                row = dict(name=args.name, policy=args.policy, sampler=policy.sampler, task=task, level=level,
+                           variant=variant, episodes=args.episodes, successes=wins,
+                           success_rate=wins / args.episodes, mean_steps=float(np.mean(lengths)),
+                           action_head_ms_median=float(np.median(head)), backend=policy.backend,
+                           seconds=time.time() - t0)
+                with open(args.results, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()

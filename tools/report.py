@@ -1,0 +1,83 @@
+#!/usr/bin/env python3
+"""Tables of closed-loop results (tools/evaluate.py's JSON lines) in the paper's layout, as Markdown and a PNG
+chart: success rate per task x distraction level for each model (masks on / off), the EDM teacher against the CTM
+student with the action-head time beside each, and the held-out object variants.
+
+Usage: python tools/report.py results/eval.jsonl [--out results/report]   -> report.md, report.png
+"""
+import argparse
+import collections
+import json
+import os
+
+
+def load(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def cell(r):
+    return f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})"
+
+
+def table(rows, row_key, col_key, title):
+    cols = sorted({col_key(r) for r in rows}, key=str)
+    groups = collections.OrderedDict()
+    for r in rows:
+        groups.setdefault(row_key(r), {})[col_key(r)] = r
+    out = [f"**{title}**", "", "| | " + " | ".join(map(str, cols)) + " |", "|---" * (len(cols) + 1) + "|"]
+    for k, by_col in groups.items():
+        out.append(f"| {k} | " + " | ".join(cell(by_col[c]) if c in by_col else "" for c in cols) + " |")
+    return "\n".join(out) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("results")
+    ap.add_argument("--out", default="results/report")
+    args = ap.parse_args()
+    rows = load(args.results)
+    order = {"clean": 0, "mild": 1, "severe": 2}
+    rows.sort(key=lambda r: (r["name"], r["sampler"], r["task"], order.get(r["level"], 9), r["variant"]))
+    md = []
+    base = [r for r in rows if r["variant"] == "none"]
+    ctm = [r for r in base if r["sampler"] == "ctm"]
+    if ctm:
+        md.append(table(ctm, lambda r: f"{r['name']} / {r['task']}", lambda r: r["level"],
+                        "Success by distraction level (CTM student)"))
+    by_sampler = [r for r in base if r["level"] == "clean"]
+    if len({r["sampler"] for r in by_sampler}) > 1:
+        md.append(table(by_sampler, lambda r: f"{r['name']} / {r['task']}", lambda r: r["sampler"],
+                        "EDM teacher against CTM student (clean)"))
+        md.append("| model / task | sampler | action head (median ms) | backend |\n|---|---|---|---|")
+        md.extend(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['action_head_ms_median']:.2f} | {r['backend']} |"
+                  for r in by_sampler)
+        md.append("")
+    zero = [r for r in rows if r["variant"] != "none"]
+    if zero:
+        md.append(table(zero, lambda r: f"{r['name']} / {r['task']} / {r['level']}", lambda r: r["variant"],
+                        "Held-out objects (zero-shot)"))
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out + ".md", "w") as f:
+        f.write("\n".join(md))
+    print("\n".join(md))
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    labels = [f"{r['name']}\n{r['task']}\n{r['sampler']} {r['level']}"
+              + ("" if r["variant"] == "none" else f" {r['variant']}") for r in rows]
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4))
+    ax.bar(range(len(rows)), [100 * r["success_rate"] for r in rows],
+           color=["tab:blue" if "no" not in r["name"] else "tab:orange" for r in rows])
+    ax.set_xticks(range(len(rows)), labels, fontsize=7)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.set_title("Closed-loop success in Meta-World through the Rust runtime")
+    fig.tight_layout()
+    fig.savefig(args.out + ".png", dpi=110)
+    print(f"wrote {args.out}.md and {args.out}.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,368 @@
+#!/usr/bin/env python3
+"""Trains an ImitDiff policy on Meta-World demonstrations (tools/collect_demos.py) and exports a policy directory
+the runtime loads. Two stages, each resumable from its checkpoint:
+
+1. teacher: perception (tools/perception_ref.py) and the EDM teacher decoder (tools/action_head_ref.py) end to end
+   with denoising score matching. The loss is the paper's d(x, y) = sqrt(||x - y||^2 + c^2) - c over a whole chunk,
+   taken in the network's output space (F against its EDM target (y - c_skip x) / c_out): for small errors that is
+   EDM's lambda-weighted MSE, lambda = 1 / c_out^2.
+2. student: the CTM student decoder distilled from the frozen teacher (perception frozen too), initialised from the
+   teacher's decoder (its s-embedder from the t-embedder), with L = alpha * L_CTM + beta * L_DSM as sony/ctm:
+   estimate = G_ema(G_theta(x_t, t, s), s, sigma_min), gradient flowing through the student's G (not detached);
+   target = G_ema(G_ema(x_u, u, s), s, sigma_min) with x_u from k teacher Heun steps t -> u; DSM on g_theta(x, s=t).
+
+Preprocessing, normalisation and the network conventions are exactly the runtime's (tools/make_policy.py's
+functions): frames stretched to the low / high resolution with antialiased bilinear, CLIP-normalised; mask images
+composed by the config's mask_style ("none" trains the no-mask ablation); state and actions mapped to [-1, 1] with the
+data set's limits. Configurations: `small` (trains on a 2-core CPU in under an hour) and `paper` (for a GPU).
+
+Usage: python tools/train.py --data data/metaworld --tasks pick-place --out runs/pick-place [--masks none]
+       [--teacher-steps N] [--student-steps N] [--device cpu|cuda]   (re-run the same command to resume)
+"""
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import action_head_ref as ref  # noqa: E402
+import make_policy as mp  # noqa: E402
+import perception_ref  # noqa: E402
+
+CONFIGS = {
+    # 2 cameras at 64 / 128 px, F_HR from FPN level 1 (M = 2; level 0 made a step 3x slower): about 1.1 s per
+    # teacher step of batch 32 on this 2-core CPU, so ~2,000 steps in 40 minutes.
+    "small": dict(
+        perception=dict(vit=dict(image_size=64, patch_size=8, width=64, layers=2, heads=4, mlp_ratio=2.0,
+                                 output_dim=64, act="quick_gelu"),
+                        convnext=dict(depths=[1, 1, 1, 1], dims=[16, 24, 32, 48]), hr_image_size=128,
+                        fpn_channels=16, hr_level=1, fusion_heads=4, injection_blocks=4, injection_heads=4,
+                        block_mlp_ratio=2),
+        dit=dict(width=64, depth=3, heads=4, mlp_ratio=2, chunk_len=16, action_dim=4, time_embed_dim=64),
+        batch=32, lr=3e-4),
+    # The paper's real-world sizes (ViT-B/16 224, ConvNeXt-Base 448, DiT 512 x 8): for users with a GPU.
+    "paper": dict(
+        perception=dict(vit=dict(image_size=224, patch_size=16, width=768, layers=12, heads=12, mlp_ratio=4.0,
+                                 output_dim=512, act="quick_gelu"),
+                        convnext=dict(depths=[3, 3, 27, 3], dims=[128, 256, 512, 1024]), hr_image_size=448,
+                        fpn_channels=256, hr_level=1, fusion_heads=12, injection_blocks=4, injection_heads=12,
+                        block_mlp_ratio=4),
+        dit=dict(width=512, depth=8, heads=8, mlp_ratio=4, chunk_len=16, action_dim=4, time_embed_dim=256),
+        batch=64, lr=1e-4),
+}
+CAMERAS = ["front", "wrist"]
+SIGMA_DATA, SIGMA_MIN, SIGMA_MAX, RHO = 0.5, 0.002, 80.0, 7.0
+
+
+# ---- data --------------------------------------------------------------------------------------------------------
+
+class Demos:
+    """Every (task, level) file of the data set in memory; a sample is one step with its action chunk (padded with
+    the episode's last action, as Diffusion Policy pads)."""
+
+    def __init__(self, root, tasks, level, chunk):
+        parts = [dict(np.load(os.path.join(root, t, f"{level}.npz"))) for t in tasks]
+        self.k = max(p["masks_front"].shape[1] for p in parts)
+        cat = lambda key: np.concatenate([p[key] for p in parts])
+        self.front, self.wrist = cat("front"), cat("wrist")
+        self.masks = {c: np.concatenate([self._pad(p[f"masks_{c}"]) for p in parts]) for c in CAMERAS}
+        self.state, self.action = cat("state").astype(np.float32), cat("action").astype(np.float32)
+        ends, offset = [], 0
+        for p in parts:
+            ends.extend(p["episode_ends"] + offset)
+            offset += len(p["state"])
+        starts = [0] + ends[:-1]
+        # Index of the last step of each step's episode, to pad chunks at the end.
+        self.last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(starts, ends)])
+        self.chunk = chunk
+        self.episodes = len(ends)
+
+    def _pad(self, m):
+        return np.concatenate([m, np.zeros((m.shape[0], self.k - m.shape[1]) + m.shape[2:], m.dtype)], 1)
+
+    def __len__(self):
+        return len(self.state)
+
+    def batch(self, idx):
+        steps = np.minimum(idx[:, None] + np.arange(self.chunk)[None], self.last[idx][:, None])
+        return ({c: getattr(self, c)[idx] for c in CAMERAS}, {c: self.masks[c][idx] for c in CAMERAS},
+                self.state[idx], self.action[steps])
+
+
+def preprocess(cfg, frames, masks):
+    """The runtime's preprocessing, batched: u8 [B, S, S, 3] frames and [B, K, S, S] masks per camera ->
+    low-res frames, mask images, high-res frames [B * cams, 3, side, side] (camera-major within a sample)."""
+    per = cfg["perception"]
+    lr, mk, hr = [], [], []
+    for c in cfg["cameras"]:
+        x = torch.from_numpy(frames[c]).float().div(255).permute(0, 3, 1, 2)
+        m = torch.from_numpy(masks[c]) != 0
+        if cfg["mask_style"] == "masked_frame":
+            img = x * m.any(1, keepdim=True)
+        elif cfg["mask_style"] == "none":
+            img = torch.zeros_like(x)
+        else:
+            raise ValueError(f"train.py composes masked_frame or none masks, not {cfg['mask_style']}")
+        rs = lambda t, s: t if t.shape[-1] == s else F.interpolate(t, size=(s, s), mode="bilinear",
+                                                                   align_corners=False, antialias=True)
+        norm = lambda t: (t - torch.tensor(mp.CLIP_MEAN)[:, None, None]) / torch.tensor(mp.CLIP_STD)[:, None, None]
+        lr.append(norm(rs(x, per["vit"]["image_size"])))
+        mk.append(norm(rs(img, per["vit"]["image_size"])))
+        hr.append(norm(rs(x, per["hr_image_size"])))
+    # [cams, B, ...] -> [B * cams, ...], so that F_sem reshapes to [B, cams * N, D] in the config's camera order.
+    stack = lambda xs: torch.stack(xs, 1).flatten(0, 1)
+    return stack(lr), stack(mk), stack(hr)
+
+
+def limits_of(x):
+    lo, hi = x.min(0), x.max(0)
+    return {"min": [float(v) for v in lo], "max": [float(v) for v in hi]}
+
+
+# ---- losses --------------------------------------------------------------------------------------------------------
+
+def pseudo_huber(x, y):
+    """The paper's d(x, y) = sqrt(||x - y||^2 + c^2) - c per sample over the whole chunk, c = 0.00054 sqrt(dim)
+    (the constant Consistency Policy derives for its chunks)."""
+    d = (x - y).flatten(1)
+    c = 0.00054 * math.sqrt(d.shape[1])
+    return (torch.sqrt(d.pow(2).sum(1) + c * c) - c).mean()
+
+
+def scalings(sigma):
+    s2 = sigma**2 + SIGMA_DATA**2
+    return SIGMA_DATA**2 / s2, sigma * SIGMA_DATA / s2.sqrt(), 1 / s2.sqrt()
+
+
+def bc(v):
+    return v.view(-1, 1, 1)
+
+
+def teacher_denoise(net, x, sigma, f_sem, proprio):
+    c_skip, c_out, c_in = scalings(sigma)
+    return bc(c_skip) * x + bc(c_out) * net(bc(c_in) * x, sigma.log() / 4, f_sem, proprio)
+
+
+def student_g(net, x, t, s, f_sem, proprio):
+    """G(x, t, s) = (s/t) x + (1 - s/t) g(x, t, s), g with the EDM inner scalings (the runtime's CTM)."""
+    c_skip, c_out, c_in = scalings(t)
+    g = bc(c_skip) * x + bc(c_out) * net(bc(c_in) * x, t.log() / 4, f_sem, proprio, s.log() / 4)
+    r = bc(s / t)
+    return r * x + (1 - r) * g
+
+
+def dsm_loss(f_out, x, y, sigma):
+    """d(F, F_target) with F_target = (y - c_skip x) / c_out, the EDM target of the raw network."""
+    c_skip, c_out, _ = scalings(sigma)
+    return pseudo_huber(f_out, (y - bc(c_skip) * x) / bc(c_out))
+
+
+def karras_grid(n):
+    ramp = torch.linspace(0, 1, n)
+    return (SIGMA_MAX ** (1 / RHO) + ramp * (SIGMA_MIN ** (1 / RHO) - SIGMA_MAX ** (1 / RHO))) ** RHO
+
+
+# ---- training ------------------------------------------------------------------------------------------------------
+
+def save_ckpt(path, **state):
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # a kill mid-save never leaves a broken checkpoint
+
+
+def run_stage(name, args, steps, step_fn, params, out_dir, extra_state):
+    """A resumable loop with a progress bar; checkpoints every `args.ckpt_every` steps and at the end."""
+    path = os.path.join(out_dir, f"{name}.pt")
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
+    start, history = 0, []
+    if os.path.exists(path):
+        ck = torch.load(path, weights_only=False)
+        for k, module in extra_state.items():
+            module.load_state_dict(ck[k])
+        opt.load_state_dict(ck["opt"])
+        start, history = ck["step"], ck["history"]
+        print(f"{name}: resumed at step {start}")
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=name, dynamic_ncols=True)
+    t0 = time.time()
+    for step in bar:
+        for g in opt.param_groups:  # cosine decay after a short warm-up
+            g["lr"] = args.lr * min(1.0, (step + 1) / 200) * 0.5 * (1 + math.cos(math.pi * step / steps))
+        loss, parts = step_fn(step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        history.append([step, float(loss)] + [float(p) for p in parts])
+        bar.set_postfix(loss=f"{np.mean([h[1] for h in history[-50:]]):.4f}")
+        if (step + 1) % args.ckpt_every == 0 or step + 1 == steps:
+            save_ckpt(path, step=step + 1, history=history, opt=opt.state_dict(),
+                      **{k: m.state_dict() for k, m in extra_state.items()})
+    print(f"{name}: {steps - start} steps in {time.time() - t0:.0f} s")
+    return history
+
+
+def plot(histories, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(histories), figsize=(5 * len(histories), 3.5))
+    for ax, (name, h) in zip(np.atleast_1d(axes), histories.items()):
+        h = np.array(h)
+        if len(h) == 0:
+            continue
+        k = max(1, len(h) // 100)
+        smooth = np.convolve(h[:, 1], np.ones(k) / k, mode="valid")
+        ax.plot(h[:, 0], h[:, 1], alpha=0.25, lw=0.5)
+        ax.plot(h[k - 1:, 0], smooth, lw=1.5)
+        ax.set_yscale("log")
+        ax.set_title(f"{name} loss")
+        ax.set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="data/metaworld")
+    ap.add_argument("--tasks", default="pick-place")
+    ap.add_argument("--level", default="clean")
+    ap.add_argument("--config", choices=CONFIGS, default="small")
+    ap.add_argument("--masks", choices=["masked_frame", "none"], default="masked_frame")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--teacher-steps", type=int, default=3000)
+    ap.add_argument("--student-steps", type=int, default=1000)
+    ap.add_argument("--batch", type=int)
+    ap.add_argument("--lr", type=float)
+    ap.add_argument("--heun-steps", type=int, default=4, help="max teacher Heun steps t -> u in the CTM loss")
+    ap.add_argument("--grid", type=int, default=40, help="Karras grid points of the CTM loss")
+    ap.add_argument("--ckpt-every", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    preset = CONFIGS[args.config]
+    args.batch = args.batch or preset["batch"]
+    args.lr = args.lr or preset["lr"]
+    os.makedirs(args.out, exist_ok=True)
+
+    tasks = args.tasks.split(",")
+    data = Demos(args.data, tasks, args.level, preset["dit"]["chunk_len"])
+    print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({args.level}), {data.k} masks per camera")
+    p = dict(description="", cameras=CAMERAS, state_dim=data.state.shape[1], obs_horizon=1, action_horizon=8,
+             mask_style=args.masks, end_effector={"state_position": [0, 1, 2], "action_delta": [0, 1, 2],
+                                                  "delta_scale": 0.01},
+             perception=preset["perception"], dit=preset["dit"],
+             normalization={"state": limits_of(data.state), "action": limits_of(data.action)})
+    cfg = mp.make_config(p)
+    s_scale, s_off = mp.limits(cfg["normalization"]["state"])
+    a_scale, a_off = mp.limits(cfg["normalization"]["action"])
+    gen = np.random.default_rng(args.seed)
+
+    perception = perception_ref.Perception(cfg["perception"])
+    teacher = ref.ActionHead(dict(cfg["action_head"], student=False))
+
+    def sample(with_grad_perception):
+        idx = gen.integers(0, len(data), args.batch)
+        frames, masks, state, action = data.batch(idx)
+        lr, mk, hr = preprocess(cfg, frames, masks)
+        with torch.set_grad_enabled(with_grad_perception):
+            f_sem = perception(lr, mk, hr)
+        f_sem = f_sem.reshape(args.batch, -1, f_sem.shape[-1])
+        proprio = torch.from_numpy(state) * s_scale + s_off
+        y = torch.from_numpy(action) * a_scale + a_off
+        return f_sem, proprio, y
+
+    def teacher_step(_):
+        f_sem, proprio, y = sample(True)
+        sigma = (torch.randn(args.batch) * 1.2 - 1.2).exp()  # EDM: ln sigma ~ N(-1.2, 1.2^2)
+        x = y + bc(sigma) * torch.randn_like(y)
+        c_skip, c_out, c_in = scalings(sigma)
+        f_out = teacher(bc(c_in) * x, sigma.log() / 4, f_sem, proprio)
+        return dsm_loss(f_out, x, y, sigma), []
+
+    modules = {"perception": perception, "teacher": teacher}
+    h_teacher = run_stage("teacher", args, args.teacher_steps, teacher_step,
+                          list(perception.parameters()) + list(teacher.parameters()), args.out, modules)
+
+    # ---- CTM distillation ----
+    perception.eval().requires_grad_(False)
+    teacher.eval().requires_grad_(False)
+    student = ref.ActionHead(dict(cfg["action_head"], student=True))
+    missing = student.load_state_dict(teacher.state_dict(), strict=False).missing_keys
+    student.s_embedder.load_state_dict(teacher.t_embedder.state_dict())
+    assert all(k.startswith("s_embedder.") for k in missing), missing
+    ema = copy.deepcopy(student).requires_grad_(False)
+    grid = karras_grid(args.grid)
+
+    def student_step(step):
+        with torch.no_grad():
+            # EMA of the student, sony/ctm's target network (decay 0.999), updated here because the last step's
+            # backward needed the EMA weights as they were.
+            for pe, ps in zip(ema.parameters(), student.parameters()):
+                pe.mul_(0.999).add_(ps, alpha=0.001)
+            f_sem, proprio, y = sample(False)
+        b = args.batch
+        n = torch.from_numpy(gen.integers(0, args.grid - 1, b))
+        k = torch.from_numpy(gen.integers(1, args.heun_steps + 1, b))
+        u_idx = torch.minimum(n + k, torch.tensor(args.grid - 1))
+        s_idx = torch.from_numpy(gen.integers(0, 1 << 30, b)) % (args.grid - u_idx) + u_idx
+        t, u, s = grid[n], grid[u_idx], grid[s_idx]
+        x_t = y + bc(t) * torch.randn_like(y)
+        with torch.no_grad():  # the teacher's Heun steps from t to u on the grid (k of them; fewer at the end)
+            x_u, cur = x_t.clone(), n.clone()
+            for _ in range(args.heun_steps):
+                active = cur < u_idx
+                if not active.any():
+                    break
+                nxt = torch.minimum(cur + 1, torch.tensor(args.grid - 1))
+                a, bnext = grid[cur], grid[nxt]
+                d = (x_u - teacher_denoise(teacher, x_u, a, f_sem, proprio)) / bc(a)
+                x_e = x_u + bc(bnext - a) * d
+                d2 = (x_e - teacher_denoise(teacher, x_e, bnext, f_sem, proprio)) / bc(bnext)
+                x_new = x_u + bc(bnext - a) * (d + d2) / 2
+                x_u = torch.where(bc(active.float()) > 0, x_new, x_u)
+                cur = torch.where(active, nxt, cur)
+            target = student_g(ema, student_g(ema, x_u, u, s, f_sem, proprio), s, torch.full_like(s, SIGMA_MIN),
+                               f_sem, proprio)
+        est = student_g(ema, student_g(student, x_t, t, s, f_sem, proprio), s, torch.full_like(s, SIGMA_MIN),
+                        f_sem, proprio)
+        l_ctm = pseudo_huber(est, target)
+        sigma = (torch.randn(b) * 1.2 - 1.2).exp()
+        x = y + bc(sigma) * torch.randn_like(y)
+        c_skip, c_out, c_in = scalings(sigma)
+        l_dsm = dsm_loss(student(bc(c_in) * x, sigma.log() / 4, f_sem, proprio, sigma.log() / 4), x, y, sigma)
+        return l_ctm + l_dsm, [l_ctm, l_dsm]
+
+    h_student = run_stage("student", args, args.student_steps, student_step, list(student.parameters()), args.out,
+                          {"student": student, "ema": ema})
+    plot({"teacher (DSM)": h_teacher, "student (CTM + DSM)": h_student}, os.path.join(args.out, "loss.png"))
+
+    # ---- export ----
+    cfg["trained"] = True
+    cfg["description"] = (f"ImitDiff {args.config} trained on Meta-World {','.join(tasks)} ({args.level}, "
+                          f"{data.episodes} demos), masks {args.masks}; teacher {args.teacher_steps} steps, "
+                          f"CTM student {args.student_steps} steps")
+    policy_dir = os.path.join(args.out, "policy")
+    os.makedirs(policy_dir, exist_ok=True)
+    with open(os.path.join(policy_dir, "config.json"), "w") as f:
+        json.dump(cfg, f, indent=2)
+        f.write("\n")
+    nets = {"perception": perception, "action_head": ema, "teacher": teacher}
+    save_file(mp.state_dict(nets), os.path.join(policy_dir, "model.safetensors"),
+              metadata=mp.metadata(generator="tools/train.py", args=vars(args)))
+    print(f"exported {policy_dir} ({os.path.getsize(os.path.join(policy_dir, 'model.safetensors')) / 1e6:.1f} MB)")
+
+
+if __name__ == "__main__":
+    main()
