@@ -23,11 +23,11 @@ fn demo_prints_the_chunk_and_writes_the_overlay_png() {
     let png = scratch("demo.png");
     let (ok, stdout, stderr) = imitdiff(&["demo", "--backend", "cpu", "--out", &png]);
     assert!(ok, "{stdout}\n{stderr}");
-    for want in ["UNTRAINED", "action chunk (16 x 4", "timings: preprocess", "wrote"] {
+    for want in ["trained on Meta-World", "action chunk (16 x 4", "timings: preprocess", "wrote"] {
         assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
     }
     let img = imitdiff::image::open(&png).unwrap().to_rgb8();
-    assert_eq!(img.dimensions(), (640, 240), "front and wrist side by side");
+    assert_eq!(img.dimensions(), (512, 256), "front and wrist side by side");
     // The start of the predicted path is drawn in cyan on the front view.
     assert!(img.pixels().any(|p| p.0 == [0, 220, 255]), "no path drawn");
 }

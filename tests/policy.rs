@@ -327,7 +327,7 @@ fn the_shipped_demo_policy_loads_and_acts_on_its_sample() {
     let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
     assert!(policy.has_teacher());
     let cfg = policy.config().clone();
-    assert!(!cfg.trained, "README says the shipped weights are untrained; change both together");
+    assert!(cfg.trained, "README gives the shipped policy's success table; change both together");
     let sample: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("sample/observation.json")).unwrap()).unwrap();
     let cameras = cfg
