@@ -118,26 +118,13 @@ impl PyPolicy {
         let sampler = match kind {
             "ctm" => Sampler::ctm(steps.unwrap_or(1), gamma),
             "edm_heun" => Sampler::edm_heun(steps.unwrap_or(18)),
-            "edm_euler" => match Sampler::edm_heun(steps.unwrap_or(18)) {
-                Sampler::Edm {
-                    steps, sigma_min, sigma_max, rho, sigma_data, s_churn, s_tmin, s_tmax, s_noise, ..
-                } => {
-                    let solver = imitdiff::diffusion::EdmSolver::Euler;
-                    Sampler::Edm {
-                        steps,
-                        sigma_min,
-                        sigma_max,
-                        rho,
-                        sigma_data,
-                        solver,
-                        s_churn,
-                        s_tmin,
-                        s_tmax,
-                        s_noise,
-                    }
+            "edm_euler" => {
+                let mut s = Sampler::edm_heun(steps.unwrap_or(18));
+                if let Sampler::Edm { solver, .. } = &mut s {
+                    *solver = imitdiff::diffusion::EdmSolver::Euler;
                 }
-                other => other,
-            },
+                s
+            }
             "ddpm" => Sampler::ddpm(steps.unwrap_or(100)),
             "ddim" => Sampler::ddim(steps.unwrap_or(8)),
             _ => return Err(err(format!("sampler `{kind}` is not one of ctm, edm_heun, edm_euler, ddpm, ddim"))),
@@ -159,9 +146,8 @@ impl PyPolicy {
     /// The chunk rows meant to be executed, as (start, end).
     #[getter]
     fn execute(&self) -> PyResult<(usize, usize)> {
-        let p = self.lock()?;
-        let c = p.config();
-        Ok((c.obs_horizon - 1, c.obs_horizon - 1 + c.action_horizon))
+        let rows = self.lock()?.config().execute_rows();
+        Ok((rows.start, rows.end))
     }
 
     #[getter]

@@ -140,6 +140,12 @@ impl PolicyConfig {
         serde_json::from_str(text).map_err(|e| e.to_string())
     }
 
+    /// The chunk rows meant to be executed: Diffusion Policy's To - 1 .. To - 1 + Ta.
+    pub fn execute_rows(&self) -> std::ops::Range<usize> {
+        let start = self.obs_horizon.saturating_sub(1);
+        start..start + self.action_horizon
+    }
+
     /// Memory groups the action head sees: every camera of every stacked observation.
     pub fn memory_views(&self) -> usize {
         self.obs_horizon * self.cameras.len()
@@ -196,12 +202,11 @@ impl PolicyConfig {
                 if self.sampler.needs_student() { "a CTM student (true)" } else { "a teacher network (false)" }
             ));
         }
-        if self.obs_horizon + self.action_horizon > h.chunk_len + 1 {
+        let rows = self.execute_rows();
+        if rows.end > h.chunk_len {
             out.push(format!(
                 "action_horizon: rows obs_horizon - 1 .. obs_horizon - 1 + action_horizon = {}..{} do not fit a chunk of {}",
-                self.obs_horizon.saturating_sub(1),
-                self.obs_horizon.saturating_sub(1) + self.action_horizon,
-                h.chunk_len
+                rows.start, rows.end, h.chunk_len
             ));
         }
         self.normalization.state.problems("state", self.state_dim, &mut out);

@@ -273,12 +273,11 @@ impl Policy {
 
         self.history = history;
         self.timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
-        let start = c.obs_horizon - 1;
         Ok(ActionChunk {
             actions: c.normalization.action.unnormalize(&out.data),
             chunk_len: h.chunk_len,
             action_dim: h.action_dim,
-            execute: start..start + c.action_horizon,
+            execute: c.execute_rows(),
         })
     }
 
