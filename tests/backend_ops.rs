@@ -271,6 +271,22 @@ fn attention_family() {
         let (k2, v2) = (b.weight(&[2, 2, 64], 1.0), b.weight(&[2, 2, 64], 1.0));
         b.g.attention_split(q, (k, v), (k2, v2), 4, 0.25)
     }));
+    // The CPU's few-query path (at most 16 queries, head widths of whole 16-lane registers, no mask): key counts
+    // that are not multiples of its 8-key blocks, one query, two segments.
+    cases.push(case("few-query attention [2,16,128] over 37 keys, 2 heads", TRANSCENDENTAL, |b| {
+        let (q, k, v) = (b.input(&[2, 16, 128], 1.0), b.input(&[2, 37, 128], 1.0), b.input(&[2, 37, 128], 1.0));
+        b.g.attention(q, k, v, None, 2, 1.0 / 8.0)
+    }));
+    cases.push(case("few-query attention [1,1,64] over 9 keys, 4 heads", TRANSCENDENTAL, |b| {
+        let (q, k, v) = (b.input(&[1, 1, 64], 1.0), b.input(&[1, 9, 64], 1.0), b.input(&[1, 9, 64], 1.0));
+        b.g.attention(q, k, v, None, 4, 0.25)
+    }));
+    cases.push(case("few-query attention [3,13,96] over 29 + 2 keys, 3 heads", TRANSCENDENTAL, |b| {
+        let q = b.input(&[3, 13, 96], 1.0);
+        let (k, v) = (b.input(&[3, 29, 96], 1.0), b.input(&[3, 29, 96], 1.0));
+        let (k2, v2) = (b.weight(&[3, 2, 96], 1.0), b.weight(&[3, 2, 96], 1.0));
+        b.g.attention_split(q, (k, v), (k2, v2), 3, 0.2)
+    }));
     for (bsz, g, s, d, heads) in [(2, 12, 9, 32, 4), (1, 5, 16, 64, 1), (3, 7, 4, 12, 3)] {
         cases.push(case(
             &format!("grouped attention q[{bsz},{g},{d}] k[..,{s},{d}] {heads} heads"),

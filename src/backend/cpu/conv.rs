@@ -116,38 +116,50 @@ fn im2col(x: &[f32], cg: usize, s: &ConvShape, col: &mut [f32]) {
     });
 }
 
-/// One plane per task; for each tap, a sweep over the output rows adds weight * the shifted input row over the
-/// columns where the tap lands inside the image (a vectorisable multiply-add when the stride is 1).
+/// Planes copied into a zero-bordered buffer, so that every tap is a plain multiply-add with no bounds logic; each
+/// output row is computed 16 columns at a time in an accumulator that stays in registers over all the taps (the
+/// ConvNeXt's 7x7 planes are 14 to 112 wide: a pass over the row per tap cost more in loads and stores than in
+/// arithmetic). The buffer is wide enough for the last 16 columns to read past the row; those lanes are dropped.
 fn depthwise(x: &[f32], w: &[f32], s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
-    out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
-        let c = i % s.c;
-        let src = &x[i * s.h * s.w..(i + 1) * s.h * s.w];
-        let k = &w[c * s.kh * s.kw..(c + 1) * s.kh * s.kw];
-        for ky in 0..s.kh {
-            for kx in 0..s.kw {
-                let wt = k[ky * s.kw + kx];
-                let (lo, hi) = valid_span(s.wo, s.stride[1], kx, s.padding[1], s.w);
-                if lo == hi {
-                    continue;
-                }
-                let ix0 = lo * s.stride[1] + kx - s.padding[1];
-                for oy in 0..s.ho {
-                    let iy = (oy * s.stride[0] + ky) as isize - s.padding[0] as isize;
-                    if iy < 0 || iy >= s.h as isize {
-                        continue;
-                    }
-                    let srow = &src[iy as usize * s.w..(iy as usize + 1) * s.w];
-                    let line = &mut dst[oy * s.wo + lo..oy * s.wo + hi];
+    // Planes per task: about 16K outputs, so that a 16 x 16 plane does not cost a task of its own.
+    let per_task = (1usize << 14).div_ceil(plane);
+    let ph = s.h + 2 * s.padding[0];
+    let pw = (s.w + 2 * s.padding[1]).max((s.wo - 1) * s.stride[1] + 16 + s.kw);
+    out.par_chunks_mut(plane * per_task).enumerate().for_each(|(t, planes)| {
+        let mut padded = vec![0.0f32; ph * pw];
+        for (j, dst) in planes.chunks_exact_mut(plane).enumerate() {
+            let i = t * per_task + j;
+            let (src, k) = (&x[i * s.h * s.w..(i + 1) * s.h * s.w], &w[(i % s.c) * s.kh * s.kw..][..s.kh * s.kw]);
+            for (y, row) in src.chunks_exact(s.w).enumerate() {
+                padded[(y + s.padding[0]) * pw + s.padding[1]..][..s.w].copy_from_slice(row);
+            }
+            depthwise_plane(&padded, pw, k, s, dst)
+        }
+    });
+}
+
+multiversion! {
+fn depthwise_plane(padded: &[f32], pw: usize, k: &[f32], s: &ConvShape, dst: &mut [f32]) {
+    for (oy, line) in dst.chunks_exact_mut(s.wo).enumerate() {
+        for c0 in (0..s.wo).step_by(16) {
+            let mut acc = [0.0f32; 16];
+            for ky in 0..s.kh {
+                let prow = &padded[(oy * s.stride[0] + ky) * pw..][..pw];
+                for kx in 0..s.kw {
+                    let wt = k[ky * s.kw + kx];
                     if s.stride[1] == 1 {
-                        line.iter_mut().zip(&srow[ix0..ix0 + (hi - lo)]).for_each(|(d, v)| *d += wt * v);
+                        let p: &[f32; 16] = prow[c0 + kx..c0 + kx + 16].try_into().expect("16 lanes");
+                        acc.iter_mut().zip(p).for_each(|(a, v)| *a += wt * v);
                     } else {
-                        for (j, d) in line.iter_mut().enumerate() {
-                            *d += wt * srow[ix0 + j * s.stride[1]];
+                        for (l, a) in acc.iter_mut().enumerate() {
+                            *a += wt * prow[(c0 + l) * s.stride[1] + kx];
                         }
                     }
                 }
             }
+            line[c0..].iter_mut().zip(acc).for_each(|(d, a)| *d += a);
         }
-    });
+    }
+}
 }

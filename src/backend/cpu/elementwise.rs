@@ -8,6 +8,7 @@ const CHUNK: usize = 1 << 14;
 
 /// erf by Abramowitz & Stegun 7.1.28, 1 - 1 / (1 + a1 x + ... + a6 x^6)^16 (absolute error below 3e-7): no exp, so
 /// loops over it vectorise; std has no stable erf, and the WGSL kernel uses the same formula.
+#[inline(always)]
 pub fn erf(x: f32) -> f32 {
     let a = x.abs();
     let p = 1.0
@@ -23,6 +24,26 @@ pub fn erf(x: f32) -> f32 {
     } else {
         -y
     }
+}
+
+/// e^x by range reduction (x = n ln 2 + r, |r| <= ln 2 / 2) and a degree-6 Taylor polynomial of e^r (truncation
+/// below 4e-8 relative), with 2^n built from its exponent bits; arguments clamp to [-87.3, 88.3], so e^x never
+/// overflows and is at least 2^-126. No calls and no branches, so loops over it vectorise; libm's expf, called per
+/// element, was most of the softmax time. NaN stays NaN.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 split in two, so that n * LN2_HI is exact for |n| <= 128.
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding then subtracting 1.5 * 2^23 rounds to the nearest integer (a plain add, where round() is a call).
+    const ROUND: f32 = 12_582_912.0;
+    let x = if x < -87.3 { -87.3 } else { x };
+    let x = if x > 88.3 { 88.3 } else { x };
+    let n = (x * LOG2_E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
 #[inline(always)]
@@ -70,11 +91,23 @@ macro_rules! with_activation {
 }
 
 pub fn apply_activation(data: &mut [f32], act: Activation) {
-    with_activation!(act, |f| data.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = f(*v))))
+    data.par_chunks_mut(CHUNK).for_each(|c| activate_in_place(c, act));
 }
 
 pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
-    with_activation!(act, |f| map(x, f, out))
+    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, x)| activate(x, o, act));
+}
+
+multiversion! {
+fn activate_in_place(data: &mut [f32], act: Activation) {
+    with_activation!(act, |f| data.iter_mut().for_each(|v| *v = f(*v)))
+}
+}
+
+multiversion! {
+fn activate(x: &[f32], out: &mut [f32], act: Activation) {
+    with_activation!(act, |f| out.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)))
+}
 }
 
 pub fn map(x: &[f32], f: impl Fn(f32) -> f32 + Sync, out: &mut [f32]) {
@@ -117,32 +150,54 @@ pub fn binary(
 ) {
     // Fast path: a has the output's shape and b's dims (right-aligned) are 1s around one run that matches the
     // output's dims there (equal shapes, biases [D], positional embeddings, per-channel [C, 1, 1] scales). Then b's
-    // index is (i / inner) % b.len(), with no per-dimension arithmetic.
+    // index is (i / inner) % b.len(): the output splits into runs that pair with a slice of b (inner = 1) or with
+    // one element of it, and each run is a plain loop that vectorises.
     if sa == so {
         if let Some(inner) = block_broadcast(sb, so) {
             let period = sb.numel();
             out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, a))| {
-                let start = c * CHUNK;
-                for (j, (o, &x)) in o.iter_mut().zip(a).enumerate() {
-                    *o = f(x, b[((start + j) / inner) % period]);
+                let mut i = 0;
+                while i < o.len() {
+                    let at = c * CHUNK + i;
+                    let (o, a) = (&mut o[i..], &a[i..]);
+                    let len = if inner == 1 {
+                        let bs = &b[at % period..];
+                        o.iter_mut().zip(a).zip(bs).for_each(|((o, &x), &y)| *o = f(x, y));
+                        bs.len().min(o.len())
+                    } else {
+                        let (y, len) = (b[(at / inner) % period], (inner - at % inner).min(o.len()));
+                        o[..len].iter_mut().zip(a).for_each(|(o, &x)| *o = f(x, y));
+                        len
+                    };
+                    i += len;
                 }
             });
             return;
         }
     }
+    // General broadcasting, row by row of the output's last dim: each row's starts are unravelled once, and
+    // along the row each operand either advances (stride 1) or repeats one element (stride 0).
     let (ta, tb) = (broadcast_strides(sa, so), broadcast_strides(sb, so));
     let dims = so.dims().to_vec();
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {
-        for (j, o) in o.iter_mut().enumerate() {
-            let mut rem = c * CHUNK + j;
+    let rank = dims.len();
+    let inner = dims[rank - 1];
+    let rows_per_task = CHUNK.div_ceil(inner).max(1);
+    out.par_chunks_mut(inner * rows_per_task).enumerate().for_each(|(c, o)| {
+        for (j, row) in o.chunks_mut(inner).enumerate() {
+            let mut rem = c * rows_per_task + j;
             let (mut ia, mut ib) = (0, 0);
-            for d in (0..dims.len()).rev() {
+            for d in (0..rank - 1).rev() {
                 let i = rem % dims[d];
                 rem /= dims[d];
                 ia += i * ta[d];
                 ib += i * tb[d];
             }
-            *o = f(a[ia], b[ib]);
+            match (ta[rank - 1], tb[rank - 1]) {
+                (1, 1) => row.iter_mut().zip(&a[ia..]).zip(&b[ib..]).for_each(|((o, &x), &y)| *o = f(x, y)),
+                (1, _) => row.iter_mut().zip(&a[ia..]).for_each(|(o, &x)| *o = f(x, b[ib])),
+                (_, 1) => row.iter_mut().zip(&b[ib..]).for_each(|(o, &y)| *o = f(a[ia], y)),
+                _ => row.iter_mut().for_each(|o| *o = f(a[ia], b[ib])),
+            }
         }
     });
 }
@@ -151,18 +206,60 @@ pub fn softmax(x: &[f32], n: usize, out: &mut [f32]) {
     out.par_chunks_mut(n).zip(x.par_chunks(n)).for_each(|(o, i)| softmax_row(i, o));
 }
 
+#[inline(always)]
 pub fn softmax_row(x: &[f32], out: &mut [f32]) {
-    let m = x.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    // Eight lanes for the max and the sum: a single accumulator is a dependency chain that cannot vectorise.
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    for (i, &v) in x.iter().enumerate() {
+        lanes[i % 8] = if v > lanes[i % 8] { v } else { lanes[i % 8] };
+    }
+    let m = lanes.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
     if m == f32::NEG_INFINITY {
         // Every entry masked: the row gets zeros (the fused attention kernels do the same).
         out.fill(0.0);
         return;
     }
-    let mut sum = 0.0;
-    for (o, &v) in out.iter_mut().zip(x) {
-        *o = (v - m).exp();
-        sum += *o;
+    out.iter_mut().zip(x).for_each(|(o, &v)| *o = if v == f32::NEG_INFINITY { 0.0 } else { exp(v - m) });
+    let mut sums = [0.0f32; 8];
+    for (i, &o) in out.iter().enumerate() {
+        sums[i % 8] += o;
     }
-    let inv = 1.0 / sum;
+    let inv = 1.0 / sums.iter().sum::<f32>();
     out.iter_mut().for_each(|o| *o *= inv);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_f64_over_the_softmax_range() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 + 175.0 * i as f32 / 200_000.0;
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 1e-6, "worst relative error {worst:e}");
+        assert!(exp(f32::NAN).is_nan());
+        assert!(exp(f32::NEG_INFINITY) >= 0.0 && exp(f32::NEG_INFINITY) < 1e-37);
+        assert!(exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn softmax_row_sums_to_one_skips_masked_and_propagates_nan() {
+        let x = [1.0, f32::NEG_INFINITY, -3.0, 0.5, 2.0, 7.0, -1.0, 0.0, 3.0];
+        let mut out = [f32::NAN; 9];
+        softmax_row(&x, &mut out);
+        assert!((out.iter().sum::<f32>() - 1.0).abs() < 1e-6 && out[1] == 0.0);
+        let m = x.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let z: f64 = x.iter().map(|&v| ((v - m) as f64).exp()).sum();
+        for (o, &v) in out.iter().zip(&x) {
+            assert!((*o as f64 - ((v - m) as f64).exp() / z).abs() < 1e-6);
+        }
+        let mut poisoned = x;
+        poisoned[3] = f32::NAN;
+        softmax_row(&poisoned, &mut out);
+        assert!(out.iter().all(|v| v.is_nan()));
+    }
 }

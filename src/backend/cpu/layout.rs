@@ -28,16 +28,15 @@ pub fn copy_strided(src: &[f32], dims: &[usize], src_strides: &[usize], src_offs
     });
 }
 
-/// [N, C, H, W] -> [N, C, OH, OW] with PyTorch's legacy nearest rule.
+/// [N, C, H, W] -> [N, C, OH, OW] with PyTorch's legacy nearest rule. The source column of each output column is
+/// tabulated once (two divisions per element were most of the time).
 pub fn upsample_nearest(x: &[f32], h: usize, w: usize, oh: usize, ow: usize, out: &mut [f32]) {
+    let sx: Vec<usize> = (0..ow).map(|xx| ((xx * w) / ow).min(w - 1)).collect();
     out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
         let src = &x[p * h * w..(p + 1) * h * w];
-        for y in 0..oh {
-            let sy = ((y * h) / oh).min(h - 1);
-            for xx in 0..ow {
-                let sx = ((xx * w) / ow).min(w - 1);
-                o[y * ow + xx] = src[sy * w + sx];
-            }
+        for (y, line) in o.chunks_exact_mut(ow).enumerate() {
+            let srow = &src[((y * h) / oh).min(h - 1) * w..][..w];
+            line.iter_mut().zip(&sx).for_each(|(d, &i)| *d = srow[i]);
         }
     });
 }

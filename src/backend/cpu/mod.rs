@@ -1,8 +1,47 @@
 //! The CPU backend: every op in plain Rust, multithreaded with rayon, f32. It is the reference that every GPU
 //! kernel is tested against, and the fallback on machines without an adapter.
 //!
-//! Each op writes into a freshly allocated output filled with NaN, so an element a kernel forgets to write shows
-//! up in every comparison. Tensors are dropped after their last reader, as the plan's lifetimes say.
+//! Tensors are freed after their last reader, as the plan's lifetimes say, and their buffers reused by later ops.
+//! In debug builds (the tests) every output starts as NaN, so an element a kernel forgets to write shows up in
+//! every comparison; release builds skip that pass over a reused buffer (the perception writes 1 GB a step).
+
+/// Defines `fn $name` whose body is compiled three times, for AVX-512, for AVX2 and for the baseline, the variant
+/// picked at run time: the crate is built for baseline x86-64, whose loops vectorise only 4 lanes wide. Closures
+/// in the body inherit the variant's features. Bodies use separate multiplies and adds (never fused), so every
+/// variant gives the same bits.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx512($($arg: $ty),*) {
+                    body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2($($arg: $ty),*) {
+                    body($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the feature was just detected.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the feature was just detected.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
 
 // The kernels are public so that benchmarks (and users) can time them without graph overhead.
 pub mod attention;
@@ -29,6 +68,42 @@ pub struct CpuExecutable {
     linear_weights: Vec<Option<Arc<Vec<f32>>>>,
     /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
     profile: Profile,
+    /// Buffers of earlier runs, reused for outputs.
+    pool: BufferPool,
+}
+
+/// Freed tensor buffers, handed out again for new outputs. A run allocates and frees in the same pattern every
+/// time, so from the second run on nothing is allocated: fresh large buffers were mapped and zeroed by the kernel
+/// page by page (the perception's 1 GB of intermediates a step), and that cost more than some of the ops.
+#[derive(Default)]
+struct BufferPool {
+    free: Vec<Vec<f32>>,
+}
+
+impl BufferPool {
+    /// A buffer of `n` elements: the smallest freed one that holds n and is not more than twice as large, or a new
+    /// one. New elements are NaN; a reused buffer keeps its old values, except in debug builds, which poison it.
+    fn take(&mut self, n: usize) -> Vec<f32> {
+        let fits = |b: &Vec<f32>| b.capacity() >= n && b.capacity() <= 2 * n.max(1024);
+        let best = self.free.iter().enumerate().filter(|(_, b)| fits(b)).min_by_key(|(_, b)| b.capacity());
+        let mut buf = match best.map(|(i, _)| i) {
+            Some(i) => self.free.swap_remove(i),
+            None => Vec::with_capacity(n),
+        };
+        if cfg!(debug_assertions) {
+            buf.clear();
+        }
+        buf.truncate(n);
+        buf.resize(n, f32::NAN);
+        buf
+    }
+
+    /// Takes the buffer back once no other tensor (a reshape) shares it.
+    fn give(&mut self, buf: Arc<Vec<f32>>) {
+        if let Ok(buf) = Arc::try_unwrap(buf) {
+            self.free.push(buf);
+        }
+    }
 }
 
 type Values = Vec<Option<Arc<Vec<f32>>>>;
@@ -65,7 +140,7 @@ impl CpuExecutable {
             Ok("" | "0") | Err(_) => Profile::Off,
             Ok(_) => Profile::ByKind,
         };
-        Ok(CpuExecutable { graph, plan, linear_weights, profile })
+        Ok(CpuExecutable { graph, plan, linear_weights, profile, pool: BufferPool::default() })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -85,14 +160,19 @@ impl CpuExecutable {
         check_inputs(&self.graph, inputs)?;
         // The whole run happens on a pool thread: parallel loops then start without a cross-thread hand-off, and
         // a small op's single chunk runs inline. Called from outside the pool, every op paid ~50 us to wake it.
-        rayon::scope(|_| self.execute_in_pool(inputs, keep_all))
+        let mut pool = std::mem::take(&mut self.pool);
+        let values = rayon::scope(|_| self.execute_in_pool(inputs, keep_all, &mut pool));
+        self.pool = pool;
+        values
     }
 
-    fn execute_in_pool(&self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
+    fn execute_in_pool(&self, inputs: &[Tensor], keep_all: bool, pool: &mut BufferPool) -> Result<Values> {
         let g = &self.graph;
         let mut values: Values = vec![None; g.tensors.len()];
         for (&id, t) in g.inputs.iter().zip(inputs) {
-            values[id.0] = Some(Arc::new(t.data.clone()));
+            let mut buf = pool.take(t.data.len());
+            buf.copy_from_slice(&t.data);
+            values[id.0] = Some(Arc::new(buf));
         }
         let mut timings: Vec<(String, std::time::Duration, usize)> = Vec::new();
         for (step, &n) in self.plan.order.iter().enumerate() {
@@ -102,7 +182,7 @@ impl CpuExecutable {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
                 let ins: Vec<&[f32]> = node.inputs.iter().map(|&i| value(g, &values, i)).collect();
-                let mut out = vec![f32::NAN; g.shape(node.output).numel()];
+                let mut out = pool.take(g.shape(node.output).numel());
                 // A linear weight arranged at load; `run_node` arranges a computed one itself.
                 let prepared = match node.op {
                     Op::Linear { .. } => self.linear_weights[node.inputs[1].0].as_deref(),
@@ -138,7 +218,9 @@ impl CpuExecutable {
                 for &i in &node.inputs {
                     let dead = self.plan.lifetime[i.0].is_some_and(|(_, last)| last <= step);
                     if dead && !g.outputs.contains(&i) {
-                        values[i.0] = None;
+                        if let Some(buf) = values[i.0].take() {
+                            pool.give(buf);
+                        }
                     }
                 }
             }
@@ -158,12 +240,14 @@ impl CpuExecutable {
 impl Executable for CpuExecutable {
     fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         let values = self.execute(inputs, false)?;
-        Ok(self
+        let outputs = self
             .graph
             .outputs
             .iter()
             .map(|&o| Tensor { shape: self.graph.shape(o).clone(), data: value(&self.graph, &values, o).to_vec() })
-            .collect())
+            .collect();
+        values.into_iter().flatten().for_each(|buf| self.pool.give(buf));
+        Ok(outputs)
     }
 
     fn backend_name(&self) -> String {

@@ -12,8 +12,9 @@ fn sum8(v: impl Iterator<Item = f32>) -> f32 {
 }
 
 pub fn layer_norm(x: &[f32], w: Option<&[f32]>, b: Option<&[f32]>, n: usize, eps: f32, out: &mut [f32]) {
-    // Several rows per task, so that short rows do not cost a task each.
-    let rows = (4096 / n).max(1);
+    // Several rows per task, so that short rows do not cost a task each, and a tensor as small as the action
+    // head's 16 x 512 stays on one thread (waking a second one costs 7-20 us here, more than the work).
+    let rows = ((1 << 14) / n).max(1);
     out.par_chunks_mut(n * rows).zip(x.par_chunks(n * rows)).for_each(|(o, x)| {
         for (o, x) in o.chunks_mut(n).zip(x.chunks(n)) {
             let mean = sum8(x.iter().copied()) / n as f32;
