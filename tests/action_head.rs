@@ -8,7 +8,7 @@ mod common;
 
 use imitdiff::diffusion::{schedules, EdmSolver, Sampler};
 use imitdiff::model::action_head::ActionHead;
-use imitdiff::model::dit::DitConfig;
+use imitdiff::model::dit::{DitConfig, MemoryForm};
 use imitdiff::model::weights::WeightFile;
 use imitdiff::tensor::{nmse, Tensor};
 use imitdiff::{CpuExecutable, Error, Executable, GpuOptions, Graph};
@@ -66,16 +66,18 @@ fn one_network_evaluation_matches_the_pytorch_reference() {
     let fx = fixture();
     let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), fx.get("inputs.x")];
     let c = |s: f32| s.ln() / 4.0;
-    for (net, t, s) in [("edm", c(2.5), None), ("ctm", c(2.5), Some(c(0.3))), ("eps", 37.0, None)] {
-        let g = ActionHead::build_single_eval(&fx.nets[net], 2, &fx.file, &format!("{net}."), t, s).unwrap();
-        common::check_against_reference(
-            &format!("eval {net}"),
-            g,
-            &inputs,
-            &[&fx.get(&format!("eval.{net}"))],
-            1e-4,
-            1e-3,
-        );
+    for form in [MemoryForm::Projected, MemoryForm::Absorbed] {
+        for (net, t, s) in [("edm", c(2.5), None), ("ctm", c(2.5), Some(c(0.3))), ("eps", 37.0, None)] {
+            let g = ActionHead::build_single_eval(&fx.nets[net], 2, &fx.file, &format!("{net}."), t, s, form).unwrap();
+            common::check_against_reference(
+                &format!("eval {net}, memory {form:?}"),
+                g,
+                &inputs,
+                &[&fx.get(&format!("eval.{net}"))],
+                1e-4,
+                1e-3,
+            );
+        }
     }
 }
 
@@ -104,9 +106,16 @@ fn every_sampler_trajectory_matches_its_reference() {
     for (case, net, sampler) in cases() {
         let noise = fx.get(&format!("{case}.noise"));
         assert_eq!(noise.shape.dims()[0], sampler.noise_slices(), "{case}: noise slices");
-        let g = ActionHead::build(&fx.nets[net], &sampler, 2, &fx.file, &format!("{net}.")).unwrap();
-        let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), noise];
-        common::check_against_reference(case, g, &inputs, &[&fx.get(&format!("{case}.actions"))], 1e-4, 1e-3);
+        // Few-step samplers in both memory forms (`build` picks one by cost; the other must agree too).
+        let forms: &[MemoryForm] =
+            if sampler.nfe() <= 3 { &[MemoryForm::Projected, MemoryForm::Absorbed] } else { &[MemoryForm::Projected] };
+        for &form in forms {
+            let g =
+                ActionHead::build_with_memory(&fx.nets[net], &sampler, 2, &fx.file, &format!("{net}."), form).unwrap();
+            let inputs = [fx.get("inputs.f_sem"), fx.get("inputs.proprio"), noise.clone()];
+            let name = format!("{case}, memory {form:?}");
+            common::check_against_reference(&name, g, &inputs, &[&fx.get(&format!("{case}.actions"))], 1e-4, 1e-3);
+        }
     }
 }
 
@@ -114,14 +123,42 @@ fn every_sampler_trajectory_matches_its_reference() {
 fn memory_keys_and_values_are_computed_once_whatever_the_step_count() {
     let fx = fixture();
     let count = |g: &Graph| g.nodes.iter().filter(|n| n.name.starts_with("action_head.memory")).count();
-    let one = ActionHead::build(&fx.nets["edm"], &Sampler::edm_heun(1), 2, &fx.file, "edm.").unwrap();
-    let many = ActionHead::build(&fx.nets["edm"], &Sampler::edm_heun(18), 2, &fx.file, "edm.").unwrap();
+    let cfg = &fx.nets["edm"];
+    let few = (1..).find(|&n| MemoryForm::cheaper(cfg, n) == MemoryForm::Projected).unwrap();
+    // The fewest Heun steps whose evaluations (2 steps - 1) take the projected form.
+    let one = ActionHead::build(cfg, &Sampler::edm_heun(few.div_ceil(2) + 1), 2, &fx.file, "edm.").unwrap();
+    let many = ActionHead::build(cfg, &Sampler::edm_heun(18), 2, &fx.file, "edm.").unwrap();
     assert_eq!(count(&one), count(&many));
     let depth = fx.nets["edm"].depth;
     let kv = many.nodes.iter().filter(|n| n.name.starts_with("action_head.memory.layers")).count();
     assert_eq!(kv, 2 * depth, "one key and one value projection per layer");
     assert!(many.nodes.iter().any(|n| n.name.starts_with("action_head.eval34/")), "35 evaluations were unrolled");
     assert!(!many.nodes.iter().any(|n| n.name.starts_with("action_head.eval35/")));
+    // The paper-sized head (2 x 196 F_sem tokens, width 512, 16 actions) attends in the tokens' own basis up to
+    // three evaluations (one-step CTM), and projects them for more.
+    let paper = DitConfig {
+        width: 512,
+        depth: 8,
+        heads: 8,
+        mlp_ratio: 4,
+        chunk_len: 16,
+        action_dim: 7,
+        cameras: 2,
+        tokens_per_camera: 196,
+        feature_dim: 768,
+        proprio_dim: 9,
+        time_embed_dim: 256,
+        time_input_scale: 1000.0,
+        student: true,
+    };
+    assert_eq!(MemoryForm::cheaper(&paper, 1), MemoryForm::Absorbed);
+    assert_eq!(MemoryForm::cheaper(&paper, 3), MemoryForm::Absorbed);
+    assert_eq!(MemoryForm::cheaper(&paper, 4), MemoryForm::Projected);
+    // The graph follows the choice: no projection at all in the absorbed form.
+    let ctm = &fx.nets["ctm"];
+    let single = ActionHead::build(ctm, &Sampler::ctm(1, 0.0), 2, &fx.file, "ctm.").unwrap();
+    let projects = single.nodes.iter().any(|n| n.name.starts_with("action_head.memory.layers"));
+    assert_eq!(projects, MemoryForm::cheaper(ctm, 1) == MemoryForm::Projected);
 }
 
 #[test]

@@ -7,7 +7,7 @@
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
-use crate::model::dit::{Dit, DitConfig};
+use crate::model::dit::{Dit, DitConfig, MemoryForm};
 use crate::model::weights::WeightFile;
 use crate::tensor::{Rng, Tensor};
 
@@ -15,12 +15,25 @@ pub struct ActionHead;
 
 impl ActionHead {
     /// Builds the graph, checking the config, the sampler and every weight (under `prefix`) before anything runs.
+    /// The memory takes the form with fewer operations for the sampler's evaluations ([`MemoryForm::cheaper`]).
     pub fn build(
         cfg: &DitConfig,
         sampler: &Sampler,
         batch: usize,
         weights: &WeightFile,
         prefix: &str,
+    ) -> Result<Graph> {
+        Self::build_with_memory(cfg, sampler, batch, weights, prefix, MemoryForm::cheaper(cfg, sampler.nfe()))
+    }
+
+    /// `build` with the memory in the given form (both give the same actions; tests check each).
+    pub fn build_with_memory(
+        cfg: &DitConfig,
+        sampler: &Sampler,
+        batch: usize,
+        weights: &WeightFile,
+        prefix: &str,
+        form: MemoryForm,
     ) -> Result<Graph> {
         cfg.validate()?;
         sampler.validate()?;
@@ -49,7 +62,7 @@ impl ActionHead {
         let mut reader = weights.reader(prefix);
         let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
         reader.finish()?;
-        let mem = dit.memory(&mut g, f_sem, proprio)?;
+        let mem = dit.memory(&mut g, f_sem, proprio, form)?;
         let actions = sampler.build(&mut g, noise, &mut |g, x, t, s| dit.eval(g, &mem, x, t, s))?;
         g.output(actions);
         Ok(g)
@@ -60,7 +73,9 @@ impl ActionHead {
         Tensor::randn([sampler.noise_slices(), batch, cfg.chunk_len, cfg.action_dim], 1.0, rng)
     }
 
-    /// One evaluation of the raw network F(x, t[, s]), for parity tests: inputs `f_sem`, `proprio`, `x`.
+    /// One evaluation of the raw network F(x, t[, s]) with the memory in the given form, for parity tests: inputs
+    /// `f_sem`, `proprio`, `x`.
+    #[allow(clippy::too_many_arguments)]
     pub fn build_single_eval(
         cfg: &DitConfig,
         batch: usize,
@@ -68,6 +83,7 @@ impl ActionHead {
         prefix: &str,
         t: f32,
         s: Option<f32>,
+        form: MemoryForm,
     ) -> Result<Graph> {
         let mut g = Graph::new();
         let f_sem = g.input("f_sem", [batch, cfg.cameras * cfg.tokens_per_camera, cfg.feature_dim])?;
@@ -76,7 +92,7 @@ impl ActionHead {
         let mut reader = weights.reader(prefix);
         let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
         reader.finish()?;
-        let mem = dit.memory(&mut g, f_sem, proprio)?;
+        let mem = dit.memory(&mut g, f_sem, proprio, form)?;
         let out = dit.eval(&mut g, &mem, x, t, s)?;
         g.output(out);
         Ok(g)

@@ -6,7 +6,9 @@
 //! whose key names the weights use (tools/action_head_ref.py is the PyTorch twin).
 //!
 //! The memory's cross-attention keys and values are computed once per control step ([`Dit::memory`]) and reused by
-//! every network evaluation; only the one or two time tokens are projected per evaluation.
+//! every network evaluation; only the one or two time tokens are projected per evaluation. For a sampler with
+//! very few evaluations (one-step CTM) projecting all the memory tokens costs more than attending to them in their
+//! own basis, and [`MemoryForm::cheaper`] picks that form instead.
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, Sinusoidal, TensorId};
@@ -101,9 +103,40 @@ pub struct Dit {
     evals: usize,
 }
 
-/// Per-block cross-attention keys and values of the static memory tokens, [B, static_tokens, D] each.
+/// How cross-attention reaches the memory tokens X [B, L, D].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MemoryForm {
+    /// Per-block keys X W_k^T + b_k and values X W_v^T + b_v of the static tokens, projected once per control step
+    /// and reused by every evaluation: 4 L D^2 multiply-adds per block, once.
+    Projected,
+    /// Nothing projected: scores_h = (q_h W_k,h) X^T (b_k shifts every score of a row alike, which the softmax
+    /// ignores) and out_h = (p_h X) W_v,h^T + b_v (p_h sums to one), with the time tokens in X: 4 T D^2 +
+    /// 4 H T D L multiply-adds per block and evaluation, for T queries and H heads.
+    Absorbed,
+}
+
+impl MemoryForm {
+    /// The form with fewer multiply-adds for `evaluations` network evaluations. For the paper-sized head (L = 393
+    /// static tokens, D = 512, T = 16, 8 heads) the absorbed form costs 0.29x the projection per evaluation, so it
+    /// wins up to three evaluations.
+    pub fn cheaper(cfg: &DitConfig, evaluations: usize) -> MemoryForm {
+        let (l, d, t, h) = (cfg.static_tokens(), cfg.width, cfg.chunk_len, cfg.heads);
+        let time_tokens = if cfg.student { 2 } else { 1 };
+        let projected = 4 * l * d * d;
+        let absorbed = 4 * t * d * d + 4 * h * t * d * (l + time_tokens);
+        if evaluations * absorbed < projected {
+            MemoryForm::Absorbed
+        } else {
+            MemoryForm::Projected
+        }
+    }
+}
+
+/// The static memory tokens [B, static_tokens, D] and, in the projected form, their per-block cross-attention
+/// keys and values, [B, static_tokens, D] each.
 pub struct Memory {
-    kv: Vec<(TensorId, TensorId)>,
+    tokens: TensorId,
+    kv: Option<Vec<(TensorId, TensorId)>>,
     batch: usize,
 }
 
@@ -165,9 +198,9 @@ impl Dit {
         })
     }
 
-    /// The static memory tokens and their per-block keys and values. f_sem [B, cameras * tokens, feature_dim]
-    /// (camera-major), proprio [B, proprio_dim].
-    pub fn memory(&self, g: &mut Graph, f_sem: TensorId, proprio: TensorId) -> Result<Memory> {
+    /// The static memory tokens and, in the projected form, their per-block keys and values. f_sem [B, cameras *
+    /// tokens, feature_dim] (camera-major), proprio [B, proprio_dim].
+    pub fn memory(&self, g: &mut Graph, f_sem: TensorId, proprio: TensorId, form: MemoryForm) -> Result<Memory> {
         let c = &self.cfg;
         let fs = g.shape(f_sem).dims().to_vec();
         let ps = g.shape(proprio).dims().to_vec();
@@ -191,14 +224,20 @@ impl Dit {
         let p = g.linear(p, self.proprio[1].0, Some(self.proprio[1].1), None)?;
         let p = g.reshape(p, [b, 1, d])?;
         let tokens = g.concat(&[cond, p], 1)?;
-        let mut kv = Vec::new();
-        for (i, blk) in self.blocks.iter().enumerate() {
-            g.set_scope(format!("action_head.memory.layers.{i}"));
-            let k = g.linear(tokens, blk.ca[1].0, Some(blk.ca[1].1), None)?;
-            let v = g.linear(tokens, blk.ca[2].0, Some(blk.ca[2].1), None)?;
-            kv.push((k, v));
-        }
-        Ok(Memory { kv, batch: b })
+        let kv = match form {
+            MemoryForm::Absorbed => None,
+            MemoryForm::Projected => {
+                let mut kv = Vec::new();
+                for (i, blk) in self.blocks.iter().enumerate() {
+                    g.set_scope(format!("action_head.memory.layers.{i}"));
+                    let k = g.linear(tokens, blk.ca[1].0, Some(blk.ca[1].1), None)?;
+                    let v = g.linear(tokens, blk.ca[2].0, Some(blk.ca[2].1), None)?;
+                    kv.push((k, v));
+                }
+                Some(kv)
+            }
+        };
+        Ok(Memory { tokens, kv, batch: b })
     }
 
     fn time_token(&self, g: &mut Graph, mlp: &[Affine; 2], value: f32, batch: usize, tag: &str) -> Result<TensorId> {
@@ -240,6 +279,15 @@ impl Dit {
             time.push(self.time_token(g, mlp, s, b, &format!("eval{e}.s"))?);
         }
         let time = if time.len() == 1 { time[0] } else { g.concat(&time, 1)? };
+        // The absorbed form attends to all the memory tokens at once, [static; time], and every block reads them
+        // both as they are and transposed (gemm runs this faster than the transposed view of X per block).
+        let all_tokens = match mem.kv {
+            None => {
+                let x = g.concat(&[mem.tokens, time], 1)?;
+                Some((x, g.permute(x, &[0, 2, 1])?))
+            }
+            Some(_) => None,
+        };
         let scale = 1.0 / ((d / c.heads) as f32).sqrt();
         let h = g.linear(x, self.input_emb.0, Some(self.input_emb.1), None)?;
         let mut h = g.add(h, self.pos_emb)?;
@@ -251,9 +299,15 @@ impl Dit {
             h = g.add(h, sa)?;
             let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
             let q = lin(g, a, blk.ca[0], None)?;
-            let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
-            // Memory = [static tokens; time tokens]: two key segments, so the static ones are never copied.
-            let ca = g.attention_split(q, mem.kv[i], (kt, vt), c.heads, scale)?;
+            let ca = match (&mem.kv, all_tokens) {
+                (Some(kv), _) => {
+                    let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
+                    // Memory = [static tokens; time tokens]: two key segments, so the static ones are never copied.
+                    g.attention_split(q, kv[i], (kt, vt), c.heads, scale)?
+                }
+                (None, Some((x, xt))) => absorbed_attention(g, q, (x, xt), blk.ca[1].0, blk.ca[2], c.heads, scale)?,
+                (None, None) => unreachable!("the absorbed form always has its tokens"),
+            };
             let ca = lin(g, ca, blk.ca[3], None)?;
             h = g.add(h, ca)?;
             let a = g.layer_norm(h, Some(blk.norm3.0), Some(blk.norm3.1), LN_EPS)?;
@@ -265,4 +319,49 @@ impl Dit {
         let h = g.layer_norm(h, Some(self.ln_f.0), Some(self.ln_f.1), LN_EPS)?;
         g.linear(h, self.head.0, Some(self.head.1), None)
     }
+}
+
+/// Multi-head attention of q [B, T, D] over the keys x W_k^T + b_k and values x W_v^T + b_v of x [B, L, D], without
+/// projecting x (see [`MemoryForm::Absorbed`]); `xt` is x transposed, [B, D, L]; `wk`, `wv.0` are [D, D] in
+/// PyTorch's [out, in] layout, so head h owns their rows [h dh, (h + 1) dh).
+fn absorbed_attention(
+    g: &mut Graph,
+    q: TensorId,
+    (x, xt): (TensorId, TensorId),
+    wk: TensorId,
+    wv: Affine,
+    heads: usize,
+    scale: f32,
+) -> Result<TensorId> {
+    let (b, t, d) = match *g.shape(q).dims() {
+        [b, t, d] => (b, t, d),
+        _ => unreachable!("queries are [B, T, D]"),
+    };
+    let dh = d / heads;
+    // q_h W_k,h for every head: [H, B T, dh] x [H, dh, D] -> [H, B T, D] -> [B, H T, D].
+    let qh = g.reshape(q, [b, t, heads, dh])?;
+    let qh = g.permute(qh, &[2, 0, 1, 3])?;
+    let qh = g.reshape(qh, [heads, b * t, dh])?;
+    let wk = g.reshape(wk, [heads, dh, d])?;
+    let qk = g.matmul(qh, wk, false)?;
+    let qk = g.reshape(qk, [heads, b, t, d])?;
+    let qk = g.permute(qk, &[1, 0, 2, 3])?;
+    let qk = g.reshape(qk, [b, heads * t, d])?;
+    // Scores over every token, softmax, and the weighted sum of the tokens themselves: [B, H T, D].
+    let scores = g.matmul(qk, xt, false)?;
+    let scores = g.scale(scores, scale)?;
+    let p = g.softmax(scores)?;
+    let u = g.matmul(p, x, false)?;
+    // (p_h X) W_v,h^T: [H, B T, D] x [H, D, dh] -> [H, B T, dh] -> [B, T, H dh], then b_v. (The weight's
+    // transpose is a constant, folded at load.)
+    let u = g.reshape(u, [b, heads, t, d])?;
+    let u = g.permute(u, &[1, 0, 2, 3])?;
+    let u = g.reshape(u, [heads, b * t, d])?;
+    let wv_h = g.reshape(wv.0, [heads, dh, d])?;
+    let wv_t = g.permute(wv_h, &[0, 2, 1])?;
+    let o = g.matmul(u, wv_t, false)?;
+    let o = g.reshape(o, [heads, b, t, dh])?;
+    let o = g.permute(o, &[1, 2, 0, 3])?;
+    let o = g.reshape(o, [b, t, d])?;
+    g.add(o, wv.1)
 }

@@ -29,7 +29,7 @@ use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::model::action_head::ActionHead;
-use crate::model::dit::DitConfig;
+use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
 use crate::tensor::{Rng, Tensor};
@@ -422,7 +422,7 @@ fn build_checked(config: &PolicyConfig, weights: &WeightFile, sampler: &Sampler)
     // A teacher beside the configured network is checked now, not when a benchmark first asks for it.
     if config.action_head.student && weights.keys().any(|k| k.starts_with("teacher.")) {
         let teacher = DitConfig { student: false, ..config.action_head.clone() };
-        collect(ActionHead::build_single_eval(&teacher, 1, weights, "teacher.", 1.0, None));
+        collect(ActionHead::build_single_eval(&teacher, 1, weights, "teacher.", 1.0, None, MemoryForm::Projected));
     }
     for key in weights.keys().filter(|k| !PREFIXES.iter().any(|p| k.starts_with(p))) {
         problems.push(format!("unexpected `{key}`: keys start with one of {PREFIXES:?}"));
