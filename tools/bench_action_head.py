@@ -6,7 +6,10 @@ PyTorch CPU eager running the same head with the same weights and steps (tools/a
 
 The head is the paper-sized decoder of ../shared/PLATFORM.md: 8 blocks, width 512, 8 heads, a 16 x 7 action chunk,
 memory of 2 cameras x 196 F_sem tokens (768-d) + proprio + time = 394 tokens. Weights are random (PyTorch's init).
-Usage: python tools/bench_action_head.py [--gpu] [--reps 5] [--out results.md]
+The two sides alternate, --rounds times (each round: every sampler on the runtime, then in PyTorch), and each
+ratio reported is the median of the rounds' ratios: this machine is shared, and its speed drifts by tens of percent
+within minutes, so only times taken side by side compare.
+Usage: python tools/bench_action_head.py [--gpu] [--reps 5] [--rounds 3] [--out results.md]
 """
 import argparse
 import json
@@ -60,6 +63,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--gpu", action="store_true", help="also time the GPU backend (slow on lavapipe)")
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", default=None, help="also write the table to this Markdown file")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count())
@@ -84,12 +88,22 @@ def main():
         rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
         return {r["sampler"].split("_")[0]: r for r in rows}, (rows[0]["backend"] if rows else backend)
 
-    cpu, cpu_name = rust("cpu", args.reps)
     gpu, gpu_name = rust("gpu", max(1, args.reps // 3)) if args.gpu else ({}, None)
-    theirs = {}
-    for kind, steps, _ in SAMPLERS:
-        print(f"timing torch eager {kind} ...", file=sys.stderr, flush=True)
-        theirs[kind] = torch_ms(kind, steps, nets, args.reps if kind != "ddpm" else max(1, args.reps // 2))
+    rounds = []
+    for r in range(args.rounds):
+        print(f"round {r + 1}/{args.rounds}", file=sys.stderr, flush=True)
+        cpu, cpu_name = rust("cpu", args.reps)
+        theirs = {}
+        for kind, steps, _ in SAMPLERS:
+            print(f"timing torch eager {kind} ...", file=sys.stderr, flush=True)
+            theirs[kind] = torch_ms(kind, steps, nets, args.reps if kind != "ddpm" else max(1, args.reps // 2))
+        rounds.append(({k: v["median_ms"] for k, v in cpu.items()}, theirs))
+    med = statistics.median
+    ours = {k: med(r[0][k] for r in rounds) for k, _, _ in SAMPLERS}
+    theirs = {k: med(r[1][k] for r in rounds) for k, _, _ in SAMPLERS}
+    speedup = {k: med(r[1][k] / r[0][k] for r in rounds) for k, _, _ in SAMPLERS}
+    ctm_ours = med(r[0]["edm"] / r[0]["ctm"] for r in rounds)
+    ctm_theirs = med(r[1]["edm"] / r[1]["ctm"] for r in rounds)
     head = "| sampler | steps | NFE | imitdiff CPU (ms) | PyTorch CPU eager (ms) | speed-up |"
     sep = "|---|---|---|---|---|---|"
     if gpu:
@@ -97,16 +111,15 @@ def main():
         sep += "---|"
     lines = [head, sep]
     for kind, steps, label in SAMPLERS:
-        c, t = cpu[kind]["median_ms"], theirs[kind]
-        row = f"| {label} | {steps} | {NFE[kind](steps)} | {c:.1f} | {t:.1f} | {t / c:.1f}x |"
+        row = f"| {label} | {steps} | {NFE[kind](steps)} | {ours[kind]:.1f} | {theirs[kind]:.1f} | {speedup[kind]:.1f}x |"
         if gpu:
             row += f" {gpu[kind]['median_ms']:.1f} |"
         lines.append(row)
-    ratio = cpu["edm"]["median_ms"] / cpu["ctm"]["median_ms"]
     lines.append("")
-    lines.append(f"CTM vs EDM teacher on the CPU backend: {ratio:.1f}x faster; "
-                 f"PyTorch eager: {theirs['edm'] / theirs['ctm']:.1f}x. Backend: {cpu_name}; torch {torch.__version__}, "
-                 f"{torch.get_num_threads()} threads, batch 1, f32.")
+    lines.append(f"CTM vs EDM teacher on the CPU backend: {ctm_ours:.1f}x faster; PyTorch eager: {ctm_theirs:.1f}x. "
+                 f"Backend: {cpu_name}; torch {torch.__version__}, {torch.get_num_threads()} threads, batch 1, f32; "
+                 f"medians over {args.rounds} rounds of {args.reps} runs each side (DDPM in PyTorch: "
+                 f"{max(1, args.reps // 2)}), each ratio the median of the rounds' ratios.")
     if gpu:
         lines.append(f"CTM vs EDM on the GPU backend: {gpu['edm']['median_ms'] / gpu['ctm']['median_ms']:.1f}x.")
     table = "\n".join(lines)
