@@ -106,6 +106,17 @@ fn matmul_family() {
             b.g.linear(x, w, Some(bias), act)
         }));
     }
+    // Weights only ever applied to 4-16 rows take the CPU's weight-streaming kernel (few_rows) where AVX-512 is.
+    cases.push(case("few-row linear x[1,16,45] w[67,45] act GeluErf", TRANSCENDENTAL, |b| {
+        let x = b.input(&[1, 16, 45], 1.0);
+        let (w, bias) = (b.weight(&[67, 45], 0.2), b.weight(&[67], 0.5));
+        b.g.linear(x, w, Some(bias), Some(Activation::GeluErf))
+    }));
+    cases.push(case("few-row linear no bias x[2,3,130] w[33,130]", ARITH, |b| {
+        let x = b.input(&[2, 3, 130], 1.0);
+        let w = b.weight(&[33, 130], 0.2);
+        b.g.linear(x, w, None, None)
+    }));
     cases.push(case("linear no bias x[1,7] w[130,7]", ARITH, |b| {
         let x = b.input(&[1, 7], 1.0);
         let w = b.weight(&[130, 7], 1.0);

@@ -342,14 +342,15 @@ fn absorbed_attention(
     let qh = g.reshape(q, [b, t, heads, dh])?;
     let qh = g.permute(qh, &[2, 0, 1, 3])?;
     let qh = g.reshape(qh, [heads, b * t, dh])?;
+    // The attention scale goes into the weight (a constant, folded at load) rather than over the scores.
     let wk = g.reshape(wk, [heads, dh, d])?;
+    let wk = g.scale(wk, scale)?;
     let qk = g.matmul(qh, wk, false)?;
     let qk = g.reshape(qk, [heads, b, t, d])?;
     let qk = g.permute(qk, &[1, 0, 2, 3])?;
     let qk = g.reshape(qk, [b, heads * t, d])?;
     // Scores over every token, softmax, and the weighted sum of the tokens themselves: [B, H T, D].
     let scores = g.matmul(qk, xt, false)?;
-    let scores = g.scale(scores, scale)?;
     let p = g.softmax(scores)?;
     let u = g.matmul(p, x, false)?;
     // (p_h X) W_v,h^T: [H, B T, D] x [H, D, dh] -> [H, B T, dh] -> [B, T, H dh], then b_v. (The weight's

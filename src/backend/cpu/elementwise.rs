@@ -203,7 +203,15 @@ pub fn binary(
 }
 
 pub fn softmax(x: &[f32], n: usize, out: &mut [f32]) {
-    out.par_chunks_mut(n).zip(x.par_chunks(n)).for_each(|(o, i)| softmax_row(i, o));
+    // Several rows per task, so that short rows do not cost a task each.
+    let rows = (CHUNK / n).max(1);
+    out.par_chunks_mut(n * rows).zip(x.par_chunks(n * rows)).for_each(|(o, x)| softmax_rows(x, n, o));
+}
+
+multiversion! {
+fn softmax_rows(x: &[f32], n: usize, out: &mut [f32]) {
+    out.chunks_mut(n).zip(x.chunks(n)).for_each(|(o, x)| softmax_row(x, o));
+}
 }
 
 #[inline(always)]

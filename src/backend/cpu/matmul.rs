@@ -1,6 +1,7 @@
 //! Linear layers and batched matmul on the `gemm` crate (runtime-dispatched AVX2 / AVX-512 / NEON kernels).
 
 use super::elementwise::apply_activation;
+use super::few_rows;
 use crate::graph::Activation;
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
@@ -196,6 +197,39 @@ pub fn linear(
     }
 }
 
+/// y [rows, N] = x [rows, K] W^T + b (no activation) by `few_rows::linear`, `w` as `few_rows::strip_columns`
+/// arranges it: strips split across threads, rows in passes of `few_rows::MAX_ROWS`.
+pub fn linear_streamed(x: &[f32], w: &[f32], bias: Option<&[f32]>, k: usize, n: usize, out: &mut [f32]) {
+    let rows = x.len() / k;
+    let strips = n.div_ceil(16);
+    assert!(few_rows::available(), "few_rows::linear needs AVX-512F");
+    assert!(w.len() == strips * 16 * k && out.len() == rows * n && bias.is_none_or(|b| b.len() == n));
+    let dst = SharedOut(out.as_mut_ptr());
+    for r0 in (0..rows).step_by(few_rows::MAX_ROWS) {
+        let packed = few_rows::pack_rows(x, k, r0);
+        let pass = (rows - r0).min(few_rows::MAX_ROWS);
+        let part = |range: std::ops::Range<usize>| {
+            let dst = dst;
+            // SAFETY: AVX-512F was checked; each part writes the columns of its own strips, and the assertion
+            // above bounds w, out and bias (`packed` holds k x MAX_ROWS).
+            unsafe {
+                let out = dst.0.add(r0 * n);
+                few_rows::linear(packed.as_ptr(), pass, k, w.as_ptr(), range, bias.map(|b| b.as_ptr()), out, n)
+            }
+        };
+        let threads = rayon::current_num_threads();
+        if threads > 1 && strips > 1 && pass * n * k >= PARALLEL_MIN_MACS {
+            let per = strips.div_ceil(threads);
+            (0..threads).into_par_iter().for_each(|t| part(t * per..((t + 1) * per).min(strips)));
+        } else {
+            part(0..strips);
+        }
+    }
+}
+
+/// Multiply-adds of one product of a batched matmul above which gemm's own threading beats one product per thread.
+const BATCH_PARALLEL_MAX_MACS: usize = 1 << 22;
+
 /// out [batch, M, N] = a [batch, M, K] b; b is [batch, K, N] (or [batch, N, K] when trans_b), or has no batch dim.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
@@ -211,7 +245,9 @@ pub fn matmul(
 ) {
     let bv = if trans_b { View::transposed(k) } else { View::row_major(n) };
     let b_step = if b_batched { k * n } else { 0 };
-    if batch == 1 || m * n * k >= PARALLEL_MIN_MACS {
+    // Products large enough to keep every thread busy on their own (or a single one) thread inside gemm; smaller
+    // ones (attention-sized, or the action head's per-head [16, 64] x [64, 512]) run one per thread.
+    if batch == 1 || m * n * k >= BATCH_PARALLEL_MAX_MACS {
         for i in 0..batch {
             let c = &mut out[i * m * n..(i + 1) * m * n];
             gemm_into(
@@ -228,7 +264,6 @@ pub fn matmul(
             );
         }
     } else {
-        // Many small products (attention-sized): one per thread.
         out.par_chunks_mut(m * n).enumerate().for_each(|(i, c)| {
             gemm_into(m, n, k, &a[i * m * k..], View::row_major(k), &b[i * b_step..], bv, c, false, Parallelism::None);
         });

@@ -47,6 +47,7 @@ macro_rules! multiversion {
 pub mod attention;
 pub mod conv;
 pub mod elementwise;
+pub mod few_rows;
 pub mod layout;
 pub mod matmul;
 pub mod norm;
@@ -64,13 +65,26 @@ pub struct CpuExecutable {
     /// Weights are read from the graph itself, never copied.
     graph: Graph,
     plan: Plan,
-    /// Linear weights arranged by `matmul::block_columns` at load, by tensor id.
-    linear_weights: Vec<Option<Arc<Vec<f32>>>>,
+    /// Linear weights arranged at load, by tensor id.
+    linear_weights: Vec<Option<PreparedWeight>>,
     /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
     profile: Profile,
     /// Buffers of earlier runs, reused for outputs.
     pool: BufferPool,
 }
+
+/// A linear weight rearranged for the kernel that will read it.
+#[derive(Clone)]
+enum PreparedWeight {
+    /// `matmul::block_columns`, for gemm.
+    Blocks(Arc<Vec<f32>>),
+    /// `few_rows::strip_columns`, for a weight only ever applied to a few rows (the action head's 16 queries).
+    Strips(Arc<Vec<f32>>),
+}
+
+/// Rows from which a weight-streaming pass (all rows at once, `few_rows`) beats gemm here; below, the 16-row pass
+/// would mostly compute padding.
+const STREAMED_MIN_ROWS: usize = 4;
 
 /// Freed tensor buffers, handed out again for new outputs. A run allocates and frees in the same pattern every
 /// time, so from the second run on nothing is allocated: fresh large buffers were mapped and zeroed by the kernel
@@ -128,13 +142,29 @@ impl CpuExecutable {
         let graph = super::fold_constants(graph);
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
-        let mut linear_weights = vec![None; graph.tensors.len()];
+        // The rows each linear weight is applied to, over all its uses: a weight only ever applied to a few rows
+        // is streamed by `few_rows`, any other goes to gemm.
+        let mut row_range: Vec<Option<(usize, usize)>> = vec![None; graph.tensors.len()];
         for node in graph.nodes.iter().filter(|n| matches!(n.op, Op::Linear { .. })) {
             if let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind {
-                let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
-                linear_weights[node.inputs[1].0].get_or_insert_with(|| Arc::new(matmul::block_columns(&w.data, n, k)));
+                let rows = graph.shape(node.inputs[0]).numel() / w.shape.dims()[1];
+                let r = row_range[node.inputs[1].0].get_or_insert((rows, rows));
+                *r = (r.0.min(rows), r.1.max(rows));
             }
         }
+        let streamed =
+            |(lo, hi): (usize, usize)| lo >= STREAMED_MIN_ROWS && hi <= few_rows::MAX_ROWS && few_rows::available();
+        let linear_weights = (0..graph.tensors.len())
+            .map(|i| {
+                let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
+                let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
+                Some(if streamed(range) {
+                    PreparedWeight::Strips(Arc::new(few_rows::strip_columns(&w.data, n, k)))
+                } else {
+                    PreparedWeight::Blocks(Arc::new(matmul::block_columns(&w.data, n, k)))
+                })
+            })
+            .collect();
         let profile = match std::env::var("IMITDIFF_PROFILE").as_deref() {
             Ok("shapes") => Profile::ByShape,
             Ok("" | "0") | Err(_) => Profile::Off,
@@ -185,13 +215,21 @@ impl CpuExecutable {
                 let mut out = pool.take(g.shape(node.output).numel());
                 // A linear weight arranged at load; `run_node` arranges a computed one itself.
                 let prepared = match node.op {
-                    Op::Linear { .. } => self.linear_weights[node.inputs[1].0].as_deref(),
+                    Op::Linear { .. } => self.linear_weights[node.inputs[1].0].as_ref(),
                     _ => None,
                 };
+                let dims = |i: usize| g.shape(node.inputs[i]).dims();
                 match (&node.op, prepared) {
-                    (Op::Linear { act }, Some(w)) => {
-                        let d = g.shape(node.inputs[1]).dims();
+                    (Op::Linear { act }, Some(PreparedWeight::Blocks(w))) => {
+                        let d = dims(1);
                         matmul::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
+                    }
+                    (Op::Linear { act }, Some(PreparedWeight::Strips(w))) => {
+                        let d = dims(1);
+                        matmul::linear_streamed(ins[0], w, ins.get(2).copied(), d[1], d[0], &mut out);
+                        if let Some(act) = act {
+                            elementwise::apply_activation(&mut out, *act);
+                        }
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
