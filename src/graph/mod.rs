@@ -541,6 +541,11 @@ impl Graph {
             );
         }
         let out: Vec<usize> = perm.iter().map(|&p| s.dims()[p]).collect();
+        // Moving only axes of size 1 leaves the data in place: a free view, not a copy.
+        let moved: Vec<usize> = perm.iter().copied().filter(|&p| s.dims()[p] != 1).collect();
+        if moved.windows(2).all(|w| w[0] < w[1]) {
+            return self.reshape(x, Shape::new(out));
+        }
         self.push(Op::Permute { perm: perm.to_vec() }, vec![x], Shape::new(out))
     }
 

@@ -150,7 +150,9 @@ fn depthwise_plane(padded: &[f32], pw: usize, k: &[f32], s: &ConvShape, dst: &mu
                     let wt = k[ky * s.kw + kx];
                     if s.stride[1] == 1 {
                         let p: &[f32; 16] = prow[c0 + kx..c0 + kx + 16].try_into().expect("16 lanes");
-                        acc.iter_mut().zip(p).for_each(|(a, v)| *a += wt * v);
+                        for l in 0..16 {
+                            acc[l] += wt * p[l];
+                        }
                     } else {
                         for (l, a) in acc.iter_mut().enumerate() {
                             *a += wt * prow[(c0 + l) * s.stride[1] + kx];
@@ -158,7 +160,9 @@ fn depthwise_plane(padded: &[f32], pw: usize, k: &[f32], s: &ConvShape, dst: &mu
                     }
                 }
             }
-            line[c0..].iter_mut().zip(acc).for_each(|(d, a)| *d += a);
+            for (d, a) in line[c0..].iter_mut().zip(acc) {
+                *d += a;
+            }
         }
     }
 }

@@ -36,14 +36,17 @@ pub fn exp(x: f32) -> f32 {
     // ln 2 split in two, so that n * LN2_HI is exact for |n| <= 128.
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    // Adding then subtracting 1.5 * 2^23 rounds to the nearest integer (a plain add, where round() is a call).
+    // Adding 1.5 * 2^23 rounds to the nearest integer n (a plain add, where round() is a call), and leaves n in the
+    // low mantissa bits: the integer comes out by subtracting bit patterns (`as i32` saturates, which is scalar).
     const ROUND: f32 = 12_582_912.0;
     let x = if x < -87.3 { -87.3 } else { x };
     let x = if x > 88.3 { 88.3 } else { x };
-    let n = (x * LOG2_E + ROUND) - ROUND;
+    let t = x * LOG2_E + ROUND;
+    let n = t - ROUND;
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    p * f32::from_bits((ni.wrapping_add(127) << 23) as u32)
 }
 
 #[inline(always)]
@@ -54,8 +57,10 @@ pub fn activation(x: f32, act: Activation) -> f32 {
             let c = (2.0 / std::f32::consts::PI).sqrt();
             0.5 * x * (1.0 + (c * (x + 0.044_715 * x * x * x)).tanh())
         }
-        Activation::QuickGelu => x / (1.0 + (-1.702 * x).exp()),
-        Activation::Silu => x / (1.0 + (-x).exp()),
+        // `exp` (not std's, a libm call per element) keeps these loops vectorised; its clamp only moves results
+        // that are already within an ulp of x or of 0.
+        Activation::QuickGelu => x / (1.0 + exp(-1.702 * x)),
+        Activation::Silu => x / (1.0 + exp(-x)),
         // softplus with PyTorch's threshold of 20.
         Activation::Mish => x * (if x > 20.0 { x } else { x.exp().ln_1p() }).tanh(),
     }
@@ -100,13 +105,21 @@ pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
 
 multiversion! {
 fn activate_in_place(data: &mut [f32], act: Activation) {
-    with_activation!(act, |f| data.iter_mut().for_each(|v| *v = f(*v)))
+    with_activation!(act, |f| {
+        for v in data.iter_mut() {
+            *v = f(*v);
+        }
+    })
 }
 }
 
 multiversion! {
 fn activate(x: &[f32], out: &mut [f32], act: Activation) {
-    with_activation!(act, |f| out.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)))
+    with_activation!(act, |f| {
+        for (o, &x) in out.iter_mut().zip(x) {
+            *o = f(x);
+        }
+    })
 }
 }
 
@@ -210,30 +223,43 @@ pub fn softmax(x: &[f32], n: usize, out: &mut [f32]) {
 
 multiversion! {
 fn softmax_rows(x: &[f32], n: usize, out: &mut [f32]) {
-    out.chunks_mut(n).zip(x.chunks(n)).for_each(|(o, x)| softmax_row(x, o));
+    for (o, x) in out.chunks_mut(n).zip(x.chunks(n)) {
+        softmax_row(x, o);
+    }
 }
 }
 
 #[inline(always)]
 pub fn softmax_row(x: &[f32], out: &mut [f32]) {
-    // Eight lanes for the max and the sum: a single accumulator is a dependency chain that cannot vectorise.
+    // Eight lanes for the max and the sum: a single accumulator is a dependency chain that cannot vectorise. Plain
+    // `for` loops: iterator adapters' folds were not inlined into the multiversioned callers (nor vectorised).
     let mut lanes = [f32::NEG_INFINITY; 8];
-    for (i, &v) in x.iter().enumerate() {
-        lanes[i % 8] = if v > lanes[i % 8] { v } else { lanes[i % 8] };
+    let (whole, rest) = x.split_at(x.len() / 8 * 8);
+    for chunk in whole.chunks_exact(8) {
+        for l in 0..8 {
+            lanes[l] = if chunk[l] > lanes[l] { chunk[l] } else { lanes[l] };
+        }
     }
-    let m = lanes.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    let m = lanes.iter().chain(rest).cloned().fold(f32::NEG_INFINITY, f32::max);
     if m == f32::NEG_INFINITY {
         // Every entry masked: the row gets zeros (the fused attention kernels do the same).
         out.fill(0.0);
         return;
     }
-    out.iter_mut().zip(x).for_each(|(o, &v)| *o = if v == f32::NEG_INFINITY { 0.0 } else { exp(v - m) });
-    let mut sums = [0.0f32; 8];
-    for (i, &o) in out.iter().enumerate() {
-        sums[i % 8] += o;
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = if v == f32::NEG_INFINITY { 0.0 } else { exp(v - m) };
     }
-    let inv = 1.0 / sums.iter().sum::<f32>();
-    out.iter_mut().for_each(|o| *o *= inv);
+    let mut sums = [0.0f32; 8];
+    let (whole, rest) = out.split_at(out.len() / 8 * 8);
+    for chunk in whole.chunks_exact(8) {
+        for l in 0..8 {
+            sums[l] += chunk[l];
+        }
+    }
+    let inv = 1.0 / (sums.iter().sum::<f32>() + rest.iter().sum::<f32>());
+    for o in out.iter_mut() {
+        *o *= inv;
+    }
 }
 
 #[cfg(test)]
