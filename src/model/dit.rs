@@ -107,16 +107,16 @@ pub struct Dit {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MemoryForm {
     /// Per-block keys X W_k^T + b_k and values X W_v^T + b_v of the static tokens, projected once per control step
-    /// and reused by every evaluation: 4 L D^2 multiply-adds per block, once.
+    /// and reused by every evaluation: 4 L D^2 flops per block, once.
     Projected,
     /// Nothing projected: scores_h = (q_h W_k,h) X^T (b_k shifts every score of a row alike, which the softmax
     /// ignores) and out_h = (p_h X) W_v,h^T + b_v (p_h sums to one), with the time tokens in X: 4 T D^2 +
-    /// 4 H T D L multiply-adds per block and evaluation, for T queries and H heads.
+    /// 4 H T D L flops per block and evaluation, for T queries and H heads.
     Absorbed,
 }
 
 impl MemoryForm {
-    /// The form with fewer multiply-adds for `evaluations` network evaluations. For the paper-sized head (L = 393
+    /// The form with fewer flops for `evaluations` network evaluations. For the paper-sized head (L = 393
     /// static tokens, D = 512, T = 16, 8 heads) the absorbed form costs 0.29x the projection per evaluation, so it
     /// wins up to three evaluations.
     pub fn cheaper(cfg: &DitConfig, evaluations: usize) -> MemoryForm {
