@@ -92,19 +92,16 @@ const STREAMED_MIN_ROWS: usize = 4;
 /// page by page (the perception's 1 GB of intermediates a step), and that cost more than some of the ops.
 #[derive(Default)]
 struct BufferPool {
-    free: Vec<Vec<f32>>,
+    /// Freed buffers by capacity.
+    free: std::collections::BTreeMap<usize, Vec<Vec<f32>>>,
 }
 
 impl BufferPool {
     /// A buffer of `n` elements: the smallest freed one that holds n and is not more than twice as large, or a new
     /// one. New elements are NaN; a reused buffer keeps its old values, except in debug builds, which poison it.
     fn take(&mut self, n: usize) -> Vec<f32> {
-        let fits = |b: &Vec<f32>| b.capacity() >= n && b.capacity() <= 2 * n.max(1024);
-        let best = self.free.iter().enumerate().filter(|(_, b)| fits(b)).min_by_key(|(_, b)| b.capacity());
-        let mut buf = match best.map(|(i, _)| i) {
-            Some(i) => self.free.swap_remove(i),
-            None => Vec::with_capacity(n),
-        };
+        let best = self.free.range_mut(n..=2 * n.max(1024)).find_map(|(_, bufs)| bufs.pop());
+        let mut buf = best.unwrap_or_else(|| Vec::with_capacity(n));
         if cfg!(debug_assertions) {
             buf.clear();
         }
@@ -116,7 +113,7 @@ impl BufferPool {
     /// Takes the buffer back once no other tensor (a reshape) shares it.
     fn give(&mut self, buf: Arc<Vec<f32>>) {
         if let Ok(buf) = Arc::try_unwrap(buf) {
-            self.free.push(buf);
+            self.free.entry(buf.capacity()).or_default().push(buf);
         }
     }
 }

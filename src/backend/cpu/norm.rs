@@ -3,32 +3,49 @@
 use rayon::prelude::*;
 
 /// Sum with eight independent accumulators, so the compiler can vectorise it (one f32 accumulator is a chain).
-fn sum8(v: impl Iterator<Item = f32>) -> f32 {
+#[inline(always)]
+fn sum8(v: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
-    for (i, x) in v.enumerate() {
-        acc[i % 8] += x;
+    let (whole, rest) = v.split_at(v.len() / 8 * 8);
+    for chunk in whole.chunks_exact(8) {
+        for l in 0..8 {
+            acc[l] += chunk[l];
+        }
     }
-    acc.iter().sum()
+    acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
 }
 
 pub fn layer_norm(x: &[f32], w: Option<&[f32]>, b: Option<&[f32]>, n: usize, eps: f32, out: &mut [f32]) {
     // Several rows per task, so that short rows do not cost a task each, and a tensor as small as the action
     // head's 16 x 512 stays on one thread (waking a second one costs 7-20 us here, more than the work).
     let rows = ((1 << 14) / n).max(1);
-    out.par_chunks_mut(n * rows).zip(x.par_chunks(n * rows)).for_each(|(o, x)| {
-        for (o, x) in o.chunks_mut(n).zip(x.chunks(n)) {
-            let mean = sum8(x.iter().copied()) / n as f32;
-            let var = sum8(x.iter().map(|v| (v - mean) * (v - mean))) / n as f32;
-            let inv = 1.0 / (var + eps).sqrt();
-            o.iter_mut().zip(x).for_each(|(o, v)| *o = (v - mean) * inv);
-            if let Some(w) = w {
-                o.iter_mut().zip(w).for_each(|(o, w)| *o *= w);
-            }
-            if let Some(b) = b {
-                o.iter_mut().zip(b).for_each(|(o, b)| *o += b);
+    out.par_chunks_mut(n * rows).zip(x.par_chunks(n * rows)).for_each(|(o, x)| layer_norm_rows(x, w, b, n, eps, o));
+}
+
+multiversion! {
+fn layer_norm_rows(x: &[f32], w: Option<&[f32]>, b: Option<&[f32]>, n: usize, eps: f32, out: &mut [f32]) {
+    for (o, x) in out.chunks_mut(n).zip(x.chunks(n)) {
+        let mean = sum8(x) / n as f32;
+        // The squared deviations go through `o` first, so both passes are plain vectorisable loops.
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = (v - mean) * (v - mean);
+        }
+        let inv = 1.0 / (sum8(o) / n as f32 + eps).sqrt();
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = (v - mean) * inv;
+        }
+        if let Some(w) = w {
+            for (o, &w) in o.iter_mut().zip(w) {
+                *o *= w;
             }
         }
-    });
+        if let Some(b) = b {
+            for (o, &b) in o.iter_mut().zip(b) {
+                *o += b;
+            }
+        }
+    }
+}
 }
 
 /// Over C of [N, C, H, W], per pixel (timm's LayerNorm2d).
