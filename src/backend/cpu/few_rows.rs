@@ -7,6 +7,11 @@
 //! The weight is arranged by `strip_columns` (16 output columns per strip, each strip [K, 16] contiguous, so a
 //! strip is read front to back), the rows by `pack_rows` ([K, 16]: the 16 rows' k-th inputs on one cache line).
 
+use super::elementwise::apply_activation;
+use super::matmul::{SharedOut, PARALLEL_MIN_MACS};
+use crate::graph::Activation;
+use rayon::prelude::*;
+
 /// Rows per pass: 16 accumulators, the weight vector and the broadcasts fit AVX-512's 32 registers.
 pub const MAX_ROWS: usize = 16;
 
@@ -35,7 +40,7 @@ pub fn strip_columns(w_nk: &[f32], n: usize, k: usize) -> Vec<f32> {
 }
 
 /// Rows [r0, r0 + MAX_ROWS) of x [rows, K] as [K, MAX_ROWS], missing rows zero.
-pub fn pack_rows(x: &[f32], k: usize, r0: usize) -> Vec<f32> {
+fn pack_rows(x: &[f32], k: usize, r0: usize) -> Vec<f32> {
     let rows = x.len() / k;
     let mut out = vec![0.0; k * MAX_ROWS];
     for r in r0..rows.min(r0 + MAX_ROWS) {
@@ -46,31 +51,47 @@ pub fn pack_rows(x: &[f32], k: usize, r0: usize) -> Vec<f32> {
     out
 }
 
-/// out[r, j] = bias[j] + sum_k xp[k, r] w[k, j] for r < rows (at most MAX_ROWS) and the columns of `strips`; `xp`
-/// from `pack_rows`, `w` from `strip_columns`, `out` with row stride n.
-///
-/// # Safety
-/// `available()` must be true; xp holds k x MAX_ROWS, w the strips of k x 16, out reaches (rows - 1) * n + n, and
-/// bias (when given) holds n.
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn linear(
-    xp: *const f32,
-    rows: usize,
+/// y [rows, N] = act(x [rows, K] W^T + b), `w` as `strip_columns` arranges it: strips split across threads, rows
+/// in passes of MAX_ROWS. Panics unless `available()`.
+pub fn linear(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    act: Option<Activation>,
     k: usize,
-    w: *const f32,
-    strips: std::ops::Range<usize>,
-    bias: Option<*const f32>,
-    out: *mut f32,
     n: usize,
+    out: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        avx512::strips(xp, rows, k, w, strips, bias, out, n)
+    let rows = x.len() / k;
+    let strips = n.div_ceil(16);
+    assert!(available(), "few_rows::linear needs AVX-512F");
+    assert!(w.len() == strips * 16 * k && out.len() == rows * n && bias.is_none_or(|b| b.len() == n));
+    let dst = SharedOut(out.as_mut_ptr());
+    for r0 in (0..rows).step_by(MAX_ROWS) {
+        let packed = pack_rows(x, k, r0);
+        let pass = (rows - r0).min(MAX_ROWS);
+        let part = |range: std::ops::Range<usize>| {
+            let dst = dst;
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX-512F was checked; each part writes the columns of its own strips, and the assertions
+            // above bound w, out and bias (`packed` holds k x MAX_ROWS).
+            unsafe {
+                let out = dst.0.add(r0 * n);
+                avx512::strips(packed.as_ptr(), pass, k, w.as_ptr(), range, bias.map(|b| b.as_ptr()), out, n)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (dst, range, pass, &packed);
+        };
+        let threads = rayon::current_num_threads();
+        if threads > 1 && strips > 1 && pass * n * k >= PARALLEL_MIN_MACS {
+            let per = strips.div_ceil(threads);
+            (0..threads).into_par_iter().for_each(|t| part(t * per..((t + 1) * per).min(strips)));
+        } else {
+            part(0..strips);
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (xp, rows, k, w, strips, bias, out, n);
-        unreachable!("available() is false off x86_64")
+    if let Some(act) = act {
+        apply_activation(out, act);
     }
 }
 
@@ -83,6 +104,12 @@ mod avx512 {
     /// tried, 1024 streamed fastest here).
     const PREFETCH_AHEAD: usize = 1024;
 
+    /// out[r, j] = bias[j] + sum_k xp[k, r] w[k, j] for r < rows (at most MAX_ROWS) and the columns of `strips`;
+    /// `xp` from `pack_rows`, `w` from `strip_columns`, `out` with row stride n.
+    ///
+    /// # Safety
+    /// AVX-512F must be available; xp holds k x MAX_ROWS, w the strips of k x 16, out reaches (rows - 1) * n + n,
+    /// and bias (when given) holds n.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn strips(
@@ -127,7 +154,6 @@ mod avx512 {
 
 #[cfg(test)]
 mod tests {
-    use crate::backend::cpu::matmul::linear_streamed;
     use crate::tensor::{Rng, Tensor};
 
     #[test]
@@ -142,7 +168,7 @@ mod tests {
             let w = Tensor::randn([n, k], 1.0, &mut rng).data;
             let b = bias.then(|| Tensor::randn([n], 1.0, &mut rng).data);
             let mut out = vec![f32::NAN; rows * n];
-            linear_streamed(&x, &super::strip_columns(&w, n, k), b.as_deref(), k, n, &mut out);
+            super::linear(&x, &super::strip_columns(&w, n, k), b.as_deref(), None, k, n, &mut out);
             for r in 0..rows {
                 for j in 0..n {
                     let want: f64 = b.as_ref().map_or(0.0, |b| b[j] as f64)

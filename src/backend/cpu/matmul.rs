@@ -1,13 +1,12 @@
 //! Linear layers and batched matmul on the `gemm` crate (runtime-dispatched AVX2 / AVX-512 / NEON kernels).
 
 use super::elementwise::apply_activation;
-use super::few_rows;
 use crate::graph::Activation;
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
 /// Below this many multiply-adds a single thread wins over the fork/join overhead.
-const PARALLEL_MIN_MACS: usize = 1 << 18;
+pub(super) const PARALLEL_MIN_MACS: usize = 1 << 18;
 
 fn parallelism(m: usize, n: usize, k: usize) -> Parallelism {
     if m * n * k >= PARALLEL_MIN_MACS {
@@ -115,7 +114,7 @@ unsafe fn gemm_ptr(
 
 /// A pointer that may cross threads: each task writes its own columns of the output.
 #[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
+pub(super) struct SharedOut(pub(super) *mut f32);
 // SAFETY: tasks write disjoint column ranges, and the caller's &mut borrow outlives every task.
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
@@ -194,36 +193,6 @@ pub fn linear(
     }
     if let Some(act) = act {
         apply_activation(out, act);
-    }
-}
-
-/// y [rows, N] = x [rows, K] W^T + b (no activation) by `few_rows::linear`, `w` as `few_rows::strip_columns`
-/// arranges it: strips split across threads, rows in passes of `few_rows::MAX_ROWS`.
-pub fn linear_streamed(x: &[f32], w: &[f32], bias: Option<&[f32]>, k: usize, n: usize, out: &mut [f32]) {
-    let rows = x.len() / k;
-    let strips = n.div_ceil(16);
-    assert!(few_rows::available(), "few_rows::linear needs AVX-512F");
-    assert!(w.len() == strips * 16 * k && out.len() == rows * n && bias.is_none_or(|b| b.len() == n));
-    let dst = SharedOut(out.as_mut_ptr());
-    for r0 in (0..rows).step_by(few_rows::MAX_ROWS) {
-        let packed = few_rows::pack_rows(x, k, r0);
-        let pass = (rows - r0).min(few_rows::MAX_ROWS);
-        let part = |range: std::ops::Range<usize>| {
-            let dst = dst;
-            // SAFETY: AVX-512F was checked; each part writes the columns of its own strips, and the assertion
-            // above bounds w, out and bias (`packed` holds k x MAX_ROWS).
-            unsafe {
-                let out = dst.0.add(r0 * n);
-                few_rows::linear(packed.as_ptr(), pass, k, w.as_ptr(), range, bias.map(|b| b.as_ptr()), out, n)
-            }
-        };
-        let threads = rayon::current_num_threads();
-        if threads > 1 && strips > 1 && pass * n * k >= PARALLEL_MIN_MACS {
-            let per = strips.div_ceil(threads);
-            (0..threads).into_par_iter().for_each(|t| part(t * per..((t + 1) * per).min(strips)));
-        } else {
-            part(0..strips);
-        }
     }
 }
 

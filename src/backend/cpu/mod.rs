@@ -224,10 +224,7 @@ impl CpuExecutable {
                     }
                     (Op::Linear { act }, Some(PreparedWeight::Strips(w))) => {
                         let d = dims(1);
-                        matmul::linear_streamed(ins[0], w, ins.get(2).copied(), d[1], d[0], &mut out);
-                        if let Some(act) = act {
-                            elementwise::apply_activation(&mut out, *act);
-                        }
+                        few_rows::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
