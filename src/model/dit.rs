@@ -140,6 +140,14 @@ pub struct Memory {
     batch: usize,
 }
 
+/// What one evaluation's cross-attention reads: the per-block keys and values, or (absorbed) all the tokens,
+/// [static; time], as they are and transposed.
+#[derive(Clone, Copy)]
+enum Cross<'a> {
+    Projected(&'a [(TensorId, TensorId)]),
+    Absorbed(TensorId, TensorId),
+}
+
 const LN_EPS: f32 = 1e-5;
 
 impl Dit {
@@ -281,12 +289,12 @@ impl Dit {
         let time = if time.len() == 1 { time[0] } else { g.concat(&time, 1)? };
         // The absorbed form attends to all the memory tokens at once, [static; time], and every block reads them
         // both as they are and transposed (gemm runs this faster than the transposed view of X per block).
-        let all_tokens = match mem.kv {
+        let cross = match &mem.kv {
+            Some(kv) => Cross::Projected(kv),
             None => {
                 let x = g.concat(&[mem.tokens, time], 1)?;
-                Some((x, g.permute(x, &[0, 2, 1])?))
+                Cross::Absorbed(x, g.permute(x, &[0, 2, 1])?)
             }
-            Some(_) => None,
         };
         let scale = 1.0 / ((d / c.heads) as f32).sqrt();
         let h = g.linear(x, self.input_emb.0, Some(self.input_emb.1), None)?;
@@ -299,14 +307,13 @@ impl Dit {
             h = g.add(h, sa)?;
             let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
             let q = lin(g, a, blk.ca[0], None)?;
-            let ca = match (&mem.kv, all_tokens) {
-                (Some(kv), _) => {
+            let ca = match cross {
+                Cross::Projected(kv) => {
                     let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
                     // Memory = [static tokens; time tokens]: two key segments, so the static ones are never copied.
                     g.attention_split(q, kv[i], (kt, vt), c.heads, scale)?
                 }
-                (None, Some((x, xt))) => absorbed_attention(g, q, (x, xt), blk.ca[1].0, blk.ca[2], c.heads, scale)?,
-                (None, None) => unreachable!("the absorbed form always has its tokens"),
+                Cross::Absorbed(x, xt) => absorbed_attention(g, q, (x, xt), blk.ca[1].0, blk.ca[2], c.heads, scale)?,
             };
             let ca = lin(g, ca, blk.ca[3], None)?;
             h = g.add(h, ca)?;
