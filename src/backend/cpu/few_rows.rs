@@ -1,7 +1,7 @@
 //! A linear layer for few rows (the action head's 16 queries), which streams each weight once, with software
 //! prefetch, while all the rows' accumulators stay in registers. For 16 rows gemm packs each weight block before it
-//! multiplies, and its reads of a weight that is not in cache ran at 7-9 GB/s here, where a plain stream runs at
-//! 15; the action head's evaluations are bound by those bytes (112 MB of weights per evaluation, paper-sized).
+//! multiplies, and its reads of a weight that is not in cache ran at 6.5-10.5 GB/s here, where this stream ran at
+//! 10-15; the action head's evaluations are bound by those bytes (112 MB of weights per evaluation, paper-sized).
 //! AVX-512F only (runtime-detected); elsewhere `matmul::linear` keeps to gemm.
 //!
 //! The weight is arranged by `strip_columns` (16 output columns per strip, each strip [K, 16] contiguous, so a
