@@ -39,8 +39,8 @@ import make_policy as mp  # noqa: E402
 import perception_ref  # noqa: E402
 
 CONFIGS = {
-    # 2 cameras at 64 / 128 px, F_HR from FPN level 1 (M = 2; level 0 made a step 3x slower): about 1.1 s per
-    # teacher step of batch 32 on this 2-core CPU, so ~2,000 steps in 40 minutes.
+    # 2 cameras at 64 / 128 px, F_HR from FPN level 1 (M = 2; level 0 made a step 3x slower): 1.6-1.9 teacher
+    # steps of batch 32 a second at --threads 1 on this 2-core CPU, with a second run beside it (~5,000 in 48 min).
     "small": dict(
         perception=dict(vit=dict(image_size=64, patch_size=8, width=64, layers=2, heads=4, mlp_ratio=2.0,
                                  output_dim=64, act="quick_gelu"),
@@ -66,11 +66,11 @@ SIGMA_DATA, SIGMA_MIN, SIGMA_MAX, RHO = 0.5, 0.002, 80.0, 7.0
 # ---- data --------------------------------------------------------------------------------------------------------
 
 class Demos:
-    """Every (task, level) file of the data set in memory; a sample is one step with its action chunk (padded with
-    the episode's last action, as Diffusion Policy pads)."""
+    """Every (task, level) file of the data set in memory, all in one pool; a sample is one step with its action
+    chunk (padded with the episode's last action, as Diffusion Policy pads)."""
 
-    def __init__(self, root, tasks, level, chunk):
-        parts = [dict(np.load(os.path.join(root, t, f"{level}.npz"))) for t in tasks]
+    def __init__(self, root, tasks, levels, chunk):
+        parts = [dict(np.load(os.path.join(root, t, f"{lv}.npz"))) for t in tasks for lv in levels]
         self.k = max(p["masks_front"].shape[1] for p in parts)
         cat = lambda key: np.concatenate([p[key] for p in parts])
         self.front, self.wrist = cat("front"), cat("wrist")
@@ -235,7 +235,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="data/metaworld")
     ap.add_argument("--tasks", default="pick-place")
-    ap.add_argument("--level", default="clean")
+    ap.add_argument("--levels", default="clean", help="distraction levels to train on, mixed: clean,severe")
     ap.add_argument("--config", choices=CONFIGS, default="small")
     ap.add_argument("--masks", choices=["masked_frame", "none"], default="masked_frame")
     ap.add_argument("--out", required=True)
@@ -257,8 +257,9 @@ def main():
     os.makedirs(args.out, exist_ok=True)
 
     tasks = args.tasks.split(",")
-    data = Demos(args.data, tasks, args.level, preset["dit"]["chunk_len"])
-    print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({args.level}), {data.k} masks per camera")
+    levels = args.levels.split(",")
+    data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"])
+    print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({levels}), {data.k} masks per camera")
     p = dict(description="", cameras=CAMERAS, state_dim=data.state.shape[1], obs_horizon=1, action_horizon=8,
              mask_style=args.masks, end_effector={"state_position": [0, 1, 2], "action_delta": [0, 1, 2],
                                                   "delta_scale": 0.01},
@@ -350,7 +351,7 @@ def main():
 
     # ---- export ----
     cfg["trained"] = True
-    cfg["description"] = (f"ImitDiff {args.config} trained on Meta-World {','.join(tasks)} ({args.level}, "
+    cfg["description"] = (f"ImitDiff {args.config} trained on Meta-World {','.join(tasks)} ({args.levels}, "
                           f"{data.episodes} demos), masks {args.masks}; teacher {args.teacher_steps} steps, "
                           f"CTM student {args.student_steps} steps")
     policy_dir = os.path.join(args.out, "policy")
