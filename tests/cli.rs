@@ -27,7 +27,10 @@ fn demo_prints_the_chunk_and_writes_the_overlay_png() {
         assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
     }
     let img = imitdiff::image::open(&png).unwrap().to_rgb8();
-    assert_eq!(img.dimensions(), (512, 256), "front and wrist side by side");
+    let frame = |cam: &str| imitdiff::image::open(format!("weights/demo/sample/{cam}.png")).unwrap().to_rgb8();
+    let (front, wrist) = (frame("front"), frame("wrist"));
+    let side_by_side = (front.width() + wrist.width(), front.height().max(wrist.height()));
+    assert_eq!(img.dimensions(), side_by_side, "front and wrist side by side");
     // The start of the predicted path is drawn in cyan on the front view.
     assert!(img.pixels().any(|p| p.0 == [0, 220, 255]), "no path drawn");
 }
@@ -40,24 +43,20 @@ fn run_prints_json_for_an_observation_file_and_for_options() {
     assert_eq!(a["actions"].as_array().unwrap().len(), 16);
     assert_eq!(a["execute"], serde_json::json!([0, 8]));
 
+    // The same observation as options, built from the JSON's file names and state.
     let s = "weights/demo/sample";
-    let (ok, stdout, stderr) = imitdiff(&[
-        "run",
-        "--backend",
-        "cpu",
-        "--image",
-        &format!("front={s}/front.png"),
-        "--mask",
-        &format!("front={s}/front_obj.png"),
-        "--mask",
-        &format!("front={s}/front_goal.png"),
-        "--image",
-        &format!("wrist={s}/wrist.png"),
-        "--mask",
-        &format!("wrist={s}/wrist_obj.png"),
-        "--state",
-        "-0.016589,0.686701,0.081139,0.989653",
-    ]);
+    let sample: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{s}/observation.json")).unwrap()).unwrap();
+    let mut args: Vec<String> = ["run", "--backend", "cpu"].map(String::from).to_vec();
+    for (cam, c) in sample["cameras"].as_object().unwrap() {
+        args.extend(["--image".into(), format!("{cam}={s}/{}", c["frame"].as_str().unwrap())]);
+        for m in c["masks"].as_array().unwrap() {
+            args.extend(["--mask".into(), format!("{cam}={s}/{}", m.as_str().unwrap())]);
+        }
+    }
+    let state: Vec<String> = sample["state"].as_array().unwrap().iter().map(|v| v.to_string()).collect();
+    args.extend(["--state".into(), state.join(",")]);
+    let (ok, stdout, stderr) = imitdiff(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(ok, "{stderr}");
     let b: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(a["actions"], b["actions"], "the same observation, however it is given, gives the same actions");

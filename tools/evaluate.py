@@ -86,7 +86,8 @@ def main():
                     head.extend(ms)
                     bar.set_postfix(success=f"{wins}/{ep + 1}")
                 env.close()
-                row = dict(name=args.name, policy=args.policy, sampler=policy.sampler, task=task, level=level,
+                row = dict(name=args.name, policy=args.policy, trained_as=policy.config.get("description", ""),
+                           sampler=policy.sampler, task=task, level=level,
                            variant=variant, episodes=args.episodes, successes=wins,
                            success_rate=wins / args.episodes, mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,

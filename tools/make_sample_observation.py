@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
-"""Renders one real observation from Meta-World v3 pick-place for the demo policy (weights/demo/sample/): a front
-(corner) frame and a wrist (gripperPOV) frame, ground-truth binary masks of the task objects from MuJoCo's
-segmentation rendering, the proprio state the policy sees (hand xyz + gripper opening, Meta-World's obs[:4]) and
-each camera's 3x4 projection matrix, taken a few steps into a scripted-expert episode so that the gripper is in
-view. It checks the projection against the segmentation: the object's centre must land on its own mask.
+"""Renders one real observation for the demo policy (weights/demo/sample/): a step of a scripted-expert episode in
+tools/metaworld_env.py's ImitDiffEnv, the scene the shipped policy was trained and evaluated on. Writes each camera's
+frame, the ground-truth masks of the task objects (one per object, in the task's mask order, empty where it is out
+of view), each camera's 3x4 projection matrix and the proprio state (hand xyz + gripper opening) as
+observation.json, the format `imitdiff run --obs` reads. It checks the projection against the segmentation: the
+hand's projection must land inside the front frame, and each visible body's origin on or near its own mask.
 Needs `pip install metaworld==3.1.1` (see tools/requirements.txt); renders offscreen through EGL.
-Usage: python tools/make_sample_observation.py [--out weights/demo/sample] [--seed 0] [--step 25] [--check DIR]
+Usage: python tools/make_sample_observation.py [--task button-press] [--level clean] [--seed 10000] [--step 20]
+       [--size 128] [--out weights/demo/sample]
 """
 import argparse
 import importlib.metadata
@@ -15,99 +17,66 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported; Mesa's software EGL is enough
 
-import metaworld  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from metaworld.policies import SawyerPickPlaceV3Policy  # noqa: E402
-from PIL import Image, ImageDraw  # noqa: E402
+from PIL import Image  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from metaworld_env import CAMERAS, TASKS, fast_renderer, look_at, project, projection  # noqa: E402
+from metaworld_env import CAMERAS, LEVELS, TASKS, ImitDiffEnv, project  # noqa: E402
 
-TASK = "pick-place-v3"
-# Meta-World's stock corner cameras render upside down in v3, so `corner` is re-aimed: from the front right of the
-# table, down at the object's area (the pick-place view of tools/metaworld_env.py).
-FRONT_EYE, FRONT_TARGET = np.array(TASKS["pick-place"].eye), np.array(TASKS["pick-place"].target)
+
+def check_projection(env, obs, camera):
+    """The projection matrix against the segmentation: a body's origin lands within 4 px of its mask's bounding
+    box (an origin need not lie on the body's own surface: a box's does not, seen from outside)."""
+    p, size = obs["projection"][camera], env.size
+    for (name, kind), mask in zip(env.spec.masks, obs["masks"][camera]):
+        if kind != "body" or not mask.any():
+            continue
+        u, v = project(p, env.env.data.body(name).xpos)
+        ys, xs = np.nonzero(mask)
+        near = xs.min() - 4 <= u <= xs.max() + 4 and ys.min() - 4 <= v <= ys.max() + 4
+        print(f"{camera}: {name} origin projects to ({u:.1f}, {v:.1f}); mask x {xs.min()}-{xs.max()}, "
+              f"y {ys.min()}-{ys.max()}, {mask.astype(bool).sum()} px")
+        if not near:
+            raise SystemExit(f"{camera}: the projected {name} origin misses its mask: the projection is wrong")
+    u, v = project(p, obs["state"][:3])
+    print(f"{camera}: hand projects to ({u:.1f}, {v:.1f})")
+    if camera == "front" and not (0 <= u < size and 0 <= v < size):
+        raise SystemExit("front: the hand projects outside the frame: the projection is wrong")
 
 
 def main():
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="button-press", choices=list(TASKS))
+    parser.add_argument("--level", default="clean", choices=LEVELS)
+    parser.add_argument("--seed", type=int, default=10_000, help="episode seed (10,000+: not a training seed)")
+    parser.add_argument("--step", type=int, default=20, help="expert steps before the observation")
+    parser.add_argument("--size", type=int, default=128, help="square frames, as the training data's")
     parser.add_argument("--out", default="weights/demo/sample")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--step", type=int, default=25, help="expert steps before the observation")
-    parser.add_argument("--check", help="also write frames with the projected hand and object drawn in, here")
-    # Square like the training renders (tools/metaworld_env.py): a camera of another aspect sees another field of
-    # view, which the runtime would stretch to the square. Any size works; the runtime resizes each axis.
-    parser.add_argument("--size", default="256x256", help="WIDTHxHEIGHT of the frames")
     args = parser.parse_args()
-    W, H = (int(v) for v in args.size.split("x"))
 
-    mt = metaworld.MT1(TASK, seed=args.seed)
-    env = mt.train_classes[TASK]()
-    env.set_task(mt.train_tasks[0])
-    obs, _ = env.reset(seed=args.seed)
-    expert = SawyerPickPlaceV3Policy()
+    env = ImitDiffEnv(args.task, args.level, seed=args.seed, size=args.size)
+    obs = env.reset(args.seed)
     for _ in range(args.step):
-        obs, *_ = env.step(expert.get_action(obs))
-    model, data = env.model, env.data
-    look_at(model, "corner", FRONT_EYE, FRONT_TARGET)
-    mujoco.mj_forward(model, data)  # camera poses follow the new model values only after a forward pass
-
-    renderer = fast_renderer(model, H, W)  # no multisampling (exact masks), shadows or reflections
-    obj_body, goal_site = model.body("obj").id, model.site("goal").id
-    points = {"hand": obs[:3], "obj": data.body("obj").xpos.copy(), "goal": data.site("goal").xpos.copy()}
-
+        obs, _, done = env.step(env.expert_action(obs))
+        if done:
+            raise SystemExit(f"the episode ended before step {args.step}; take an earlier --step")
     os.makedirs(args.out, exist_ok=True)
     cameras = {}
-    for name, cam in CAMERAS.items():
-        renderer.update_scene(data, camera=cam)
-        frame = renderer.render()
-        renderer.enable_segmentation_rendering()
-        renderer.update_scene(data, camera=cam)
-        seg = renderer.render()  # [H, W, 2]: (object id, object type), -1 on the background
-        renderer.disable_segmentation_rendering()
-        ids, types = seg[..., 0], seg[..., 1]
-        geom = types == mujoco.mjtObj.mjOBJ_GEOM
-        masks = {"obj": geom & (model.geom_bodyid[np.where(geom, ids, 0)] == obj_body),
-                 "goal": (types == mujoco.mjtObj.mjOBJ_SITE) & (ids == goal_site)}
-        p = projection(model, data, cam, W, H)
-        # The check: each visible object's centre projects onto its own mask, near the mask's centroid.
-        assert masks["obj"].any(), f"{name}: the object is not in view"
-        for obj, mask in masks.items():
-            if not mask.any():
-                continue
-            uv = project(p, points[obj])
-            inside = 0 <= uv[0] < W and 0 <= uv[1] < H and mask[int(uv[1]), int(uv[0])]
-            ys, xs = np.nonzero(mask)
-            print(f"{name} ({cam}) {obj}: centre projects to ({uv[0]:.1f}, {uv[1]:.1f}), mask centroid "
-                  f"({xs.mean() + 0.5:.1f}, {ys.mean() + 0.5:.1f}), {mask.sum()} px, on its mask: {bool(inside)}")
-            assert inside, f"{name}: the projected {obj} centre misses its mask"
-        u, v = project(p, points["hand"])
-        print(f"{name} ({cam}) hand: projects to ({u:.1f}, {v:.1f})")
-
-        Image.fromarray(frame).save(os.path.join(args.out, f"{name}.png"))
-        files, objects = [], []
-        for obj, m in masks.items():
-            if m.any():  # the goal is a small sphere, not seen from every camera
-                files.append(f"{name}_{obj}.png")
-                objects.append(obj)
-                Image.fromarray(m.astype(np.uint8) * 255).save(os.path.join(args.out, files[-1]))
-        cameras[name] = {"frame": f"{name}.png", "masks": files, "objects": objects, "mujoco_camera": cam,
-                         "projection": [[round(float(v), 6) for v in row] for row in p]}
-        if args.check:
-            os.makedirs(args.check, exist_ok=True)
-            img = Image.fromarray(frame)
-            draw = ImageDraw.Draw(img)
-            for label, x in points.items():
-                u, v = project(p, x)
-                draw.ellipse([u - 3, v - 3, u + 3, v + 3], outline=(255, 255, 0))
-                draw.text((u + 5, v - 5), label, fill=(255, 255, 0))
-            img.save(os.path.join(args.check, f"{name}_check.png"))
-
-    renderer.close()  # now: left to the garbage collector, it fails against a torn-down EGL display at exit
-    meta = {"source": f"metaworld {importlib.metadata.version('metaworld')} {TASK}, seed {args.seed}, step {args.step} of the "
-                      "scripted expert (SawyerPickPlaceV3Policy)",
-            "state": [round(float(v), 6) for v in obs[:4]],
+    for camera, mujoco_camera in CAMERAS.items():
+        check_projection(env, obs, camera)
+        Image.fromarray(obs[camera]).save(os.path.join(args.out, f"{camera}.png"))
+        files = []
+        for name, mask in zip(env.mask_names, obs["masks"][camera]):
+            files.append(f"{camera}_{name}.png")
+            Image.fromarray(mask).save(os.path.join(args.out, files[-1]))
+        cameras[camera] = {"frame": f"{camera}.png", "masks": files, "objects": env.mask_names,
+                           "mujoco_camera": mujoco_camera,
+                           "projection": [[round(float(v), 6) for v in row] for row in obs["projection"][camera]]}
+    env.close()
+    meta = {"source": f"metaworld {importlib.metadata.version('metaworld')} {env.spec.env} ({args.level}) through "
+                      f"tools/metaworld_env.py, seed {args.seed}, step {args.step} of the scripted expert "
+                      f"({env.spec.expert.__name__})",
+            "state": [round(float(v), 6) for v in obs["state"]],
             "cameras": cameras}
     with open(os.path.join(args.out, "observation.json"), "w") as f:
         json.dump(meta, f, indent=2)

@@ -45,18 +45,24 @@ def main():
     if ctm:
         md.append(table(ctm, lambda r: f"{r['name']} / {r['task']}", lambda r: r["level"],
                         "Success by distraction level (CTM student)"))
-    by_sampler = [r for r in base if r["level"] == "clean"]
-    if len({r["sampler"] for r in by_sampler}) > 1:
-        md.append(table(by_sampler, lambda r: f"{r['name']} / {r['task']}", lambda r: r["sampler"],
-                        "EDM teacher against CTM student (clean)"))
+    # Every level at which some model was run with more than one sampler.
+    levels = {lv for lv in order if len({r["sampler"] for r in base if r["level"] == lv}) > 1}
+    by_sampler = [r for r in base if r["level"] in levels]
+    if by_sampler:
+        md.append(table(by_sampler, lambda r: f"{r['name']} / {r['task']}", lambda r: f"{r['sampler']} {r['level']}",
+                        "EDM teacher against CTM student"))
         md.append("| model / task | sampler | action head (median ms) | backend |\n|---|---|---|---|")
         md.extend(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['action_head_ms_median']:.2f} | {r['backend']} |"
-                  for r in by_sampler)
+                  for r in by_sampler if r["level"] == min(levels, key=order.get))
         md.append("")
     zero = [r for r in rows if r["variant"] != "none"]
     if zero:
         md.append(table(zero, lambda r: f"{r['name']} / {r['task']} / {r['level']}", lambda r: r["variant"],
                         "Held-out objects (zero-shot)"))
+    # What each model is, as its policy's config describes it (rows from before evaluate.py recorded it: none).
+    models = {f"{r['name']} / {r['task']}": r["trained_as"] for r in rows if r.get("trained_as")}
+    if models:
+        md.append("**Models**\n\n" + "\n".join(f"- {k}: {v}" for k, v in models.items()) + "\n")
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out + ".md", "w") as f:
         f.write("\n".join(md))
