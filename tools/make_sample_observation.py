@@ -4,7 +4,7 @@ tools/metaworld_env.py's ImitDiffEnv, the scene the shipped policy was trained a
 frame, the ground-truth masks of the task objects (one per object, in the task's mask order, empty where it is out
 of view), each camera's 3x4 projection matrix and the proprio state (hand xyz + gripper opening) as
 observation.json, the format `imitdiff run --obs` reads. It checks the projection against the segmentation: the
-hand's projection must land inside the front frame, and each visible body's origin on or near its own mask.
+hand's projection must land inside the front frame, and each visible body's geoms on or near its own mask.
 Needs `pip install metaworld==3.1.1` (see tools/requirements.txt); renders offscreen through EGL.
 Usage: python tools/make_sample_observation.py [--task button-press] [--level clean] [--seed 10000] [--step 20]
        [--size 128] [--out weights/demo/sample]
@@ -25,19 +25,19 @@ from metaworld_env import CAMERAS, LEVELS, TASKS, ImitDiffEnv, project  # noqa: 
 
 
 def check_projection(env, obs, camera):
-    """The projection matrix against the segmentation: a body's origin lands within 4 px of its mask's bounding
-    box (an origin need not lie on the body's own surface: a box's does not, seen from outside)."""
-    p, size = obs["projection"][camera], env.size
+    """The projection matrix against the segmentation: for each visible body, the centre of one of its geoms lands
+    within 4 px of the mask's bounding box (a body's own origin need not lie on any of its geoms)."""
+    p, size, m, d = obs["projection"][camera], env.size, env.model, env.env.data
     for (name, kind), mask in zip(env.spec.masks, obs["masks"][camera]):
         if kind != "body" or not mask.any():
             continue
-        u, v = project(p, env.env.data.body(name).xpos)
         ys, xs = np.nonzero(mask)
-        near = xs.min() - 4 <= u <= xs.max() + 4 and ys.min() - 4 <= v <= ys.max() + 4
-        print(f"{camera}: {name} origin projects to ({u:.1f}, {v:.1f}); mask x {xs.min()}-{xs.max()}, "
-              f"y {ys.min()}-{ys.max()}, {mask.astype(bool).sum()} px")
+        uvs = [project(p, d.geom_xpos[g]) for g in np.nonzero(m.geom_bodyid == m.body(name).id)[0]]
+        near = [(u, v) for u, v in uvs if xs.min() - 4 <= u <= xs.max() + 4 and ys.min() - 4 <= v <= ys.max() + 4]
+        print(f"{camera}: {name} mask x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()} ({mask.astype(bool).sum()} "
+              f"px); {len(near)} of its {len(uvs)} geom centres project onto it")
         if not near:
-            raise SystemExit(f"{camera}: the projected {name} origin misses its mask: the projection is wrong")
+            raise SystemExit(f"{camera}: no geom centre of {name} projects onto its mask: the projection is wrong")
     u, v = project(p, obs["state"][:3])
     print(f"{camera}: hand projects to ({u:.1f}, {v:.1f})")
     if camera == "front" and not (0 <= u < size and 0 <= v < size):
