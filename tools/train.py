@@ -245,6 +245,10 @@ def main():
     ap.add_argument("--lr", type=float)
     ap.add_argument("--heun-steps", type=int, default=4, help="max teacher Heun steps t -> u in the CTM loss")
     ap.add_argument("--grid", type=int, default=40, help="Karras grid points of the CTM loss")
+    ap.add_argument("--s-min-share", type=float, default=0.5,
+                    help="share of CTM samples whose jump ends at sigma_min (0: s uniform on the grid after u)")
+    ap.add_argument("--export", choices=["student", "ema"], default="student",
+                    help="the student's weights to export: its own, or the EMA that serves as the CTM target")
     ap.add_argument("--ckpt-every", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
@@ -318,6 +322,9 @@ def main():
         k = torch.from_numpy(gen.integers(1, args.heun_steps + 1, b))
         u_idx = torch.minimum(n + k, torch.tensor(args.grid - 1))
         s_idx = torch.from_numpy(gen.integers(0, 1 << 30, b)) % (args.grid - u_idx) + u_idx
+        # A share of each batch jumps all the way to sigma_min, the jump one-step sampling takes: drawn uniformly,
+        # s is sigma_min for only 1 in (grid - u) samples, and 1,500 steps left one-step CTM at 0-4% success.
+        s_idx = torch.where(torch.from_numpy(gen.random(b) < args.s_min_share), args.grid - 1, s_idx)
         t, u, s = grid[n], grid[u_idx], grid[s_idx]
         x_t = y + bc(t) * torch.randn_like(y)
         with torch.no_grad():  # the teacher's Heun steps from t to u on the grid (k of them; fewer at the end)
@@ -353,13 +360,17 @@ def main():
     cfg["trained"] = True
     cfg["description"] = (f"ImitDiff {args.config} trained on Meta-World {','.join(tasks)} ({args.levels}, "
                           f"{data.episodes} demos), masks {args.masks}; teacher {args.teacher_steps} steps, "
-                          f"CTM student {args.student_steps} steps")
+                          f"CTM student {args.student_steps} steps ({args.export} weights)")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:
         json.dump(cfg, f, indent=2)
         f.write("\n")
-    nets = {"perception": perception, "action_head": ema, "teacher": teacher}
+    # The EMA (decay 0.999) is the CTM target network, as in sony/ctm; after a short run it still holds much of the
+    # teacher copy it started from (0.999^1500 = 22%), whose one-step jump is the blurry conditional mean, so the
+    # student's own weights are exported unless asked otherwise.
+    nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
+            "teacher": teacher}
     save_file(mp.state_dict(nets), os.path.join(policy_dir, "model.safetensors"),
               metadata=mp.metadata(generator="tools/train.py", args=vars(args)))
     print(f"exported {policy_dir} ({os.path.getsize(os.path.join(policy_dir, 'model.safetensors')) / 1e6:.1f} MB)")
