@@ -60,7 +60,7 @@ def main():
         md.append(table(zero, lambda r: f"{r['name']} / {r['task']} / {r['level']}", lambda r: r["variant"],
                         "Held-out objects (zero-shot)"))
     # What each model is, as its policy's config describes it (rows from before evaluate.py recorded it: none).
-    models = {f"{r['name']} / {r['task']}": r["trained_as"] for r in rows if r.get("trained_as")}
+    models = {f"{r['name']} / {r['task']} ({r['sampler']})": r["trained_as"] for r in rows if r.get("trained_as")}
     if models:
         md.append("**Models**\n\n" + "\n".join(f"- {k}: {v}" for k, v in models.items()) + "\n")
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

@@ -40,7 +40,7 @@ import perception_ref  # noqa: E402
 
 CONFIGS = {
     # 2 cameras at 64 / 128 px, F_HR from FPN level 1 (M = 2; level 0 made a step 3x slower): 1.6-1.9 teacher
-    # steps of batch 32 a second at --threads 1 on this 2-core CPU, with a second run beside it (~5,000 in 48 min).
+    # steps of batch 32 a second at --threads 1 on this 2-core CPU, with a second run beside it (5,000 took 51 min).
     "small": dict(
         perception=dict(vit=dict(image_size=64, patch_size=8, width=64, layers=2, heads=4, mlp_ratio=2.0,
                                  output_dim=64, act="quick_gelu"),
