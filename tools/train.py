@@ -323,7 +323,7 @@ def main():
         u_idx = torch.minimum(n + k, torch.tensor(args.grid - 1))
         s_idx = torch.from_numpy(gen.integers(0, 1 << 30, b)) % (args.grid - u_idx) + u_idx
         # A share of each batch jumps all the way to sigma_min, the jump one-step sampling takes: drawn uniformly,
-        # s is sigma_min for only 1 in (grid - u) samples, and 1,500 steps left one-step CTM at 0-4% success.
+        # s is sigma_min for only 1 in (grid - u) samples.
         s_idx = torch.where(torch.from_numpy(gen.random(b) < args.s_min_share), args.grid - 1, s_idx)
         t, u, s = grid[n], grid[u_idx], grid[s_idx]
         x_t = y + bc(t) * torch.randn_like(y)
