@@ -8,33 +8,17 @@ Usage: python tools/check_agreement.py --policy runs/pick-place-masked_frame/pol
        [--samples 20] [--backends cpu,gpu]
 """
 import argparse
-import json
 import os
 import sys
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
 import imitdiff  # noqa: E402
 import make_policy as mp  # noqa: E402
-import perception_ref  # noqa: E402
 
 EDM = dict(kind="edm", steps=18, solver="heun")
-
-
-def load_torch(policy_dir):
-    cfg = json.load(open(os.path.join(policy_dir, "config.json")))
-    weights = load_file(os.path.join(policy_dir, "model.safetensors"))
-    nets = {"perception": perception_ref.Perception(cfg["perception"]),
-            "action_head": ref.ActionHead(cfg["action_head"]),
-            "teacher": ref.ActionHead(dict(cfg["action_head"], student=False))}
-    for name, net in nets.items():
-        net.load_state_dict({k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")})
-        net.eval()
-    return cfg, nets
 
 
 def main():
@@ -44,8 +28,8 @@ def main():
     ap.add_argument("--samples", type=int, default=20)
     ap.add_argument("--backends", default="cpu,gpu")
     args = ap.parse_args()
-    cfg, nets = load_torch(args.policy)
-    data = np.load(args.data)
+    cfg, nets = mp.load_policy(args.policy)
+    data = dict(np.load(args.data))  # np.load is lazy: each data[key] would decompress the whole array again
     idx = np.linspace(0, len(data["state"]) - 1, args.samples).astype(int)
     gen = torch.Generator().manual_seed(0)
     head = cfg["action_head"]

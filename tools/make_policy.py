@@ -23,7 +23,7 @@ import sys
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import action_head_ref as ref  # noqa: E402
@@ -122,8 +122,22 @@ def build(cfg, seed):
 
 
 def state_dict(nets):
-    return {f"{name}.{k}": v.detach().float().contiguous().clone() for name, net in nets.items()
+    return {f"{name}.{k}": v.detach().cpu().float().contiguous().clone() for name, net in nets.items()
             for k, v in net.state_dict().items()}
+
+
+def load_policy(policy_dir):
+    """A policy directory -> (config, {"perception", "action_head", "teacher": PyTorch modules in eval mode})."""
+    with open(os.path.join(policy_dir, "config.json")) as f:
+        cfg = json.load(f)
+    weights = load_file(os.path.join(policy_dir, "model.safetensors"))
+    nets = {"perception": perception_ref.Perception(cfg["perception"]),
+            "action_head": ref.ActionHead(cfg["action_head"]),
+            "teacher": ref.ActionHead(dict(cfg["action_head"], student=False))}
+    for name, net in nets.items():
+        net.load_state_dict({k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")})
+        net.eval()
+    return cfg, nets
 
 
 def metadata(**kv):

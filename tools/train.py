@@ -9,7 +9,13 @@ the runtime loads. Two stages, each resumable from its checkpoint:
 2. student: the CTM student decoder distilled from the frozen teacher (perception frozen too), initialised from the
    teacher's decoder (its s-embedder from the t-embedder), with L = alpha * L_CTM + beta * L_DSM as sony/ctm:
    estimate = G_ema(G_theta(x_t, t, s), s, sigma_min), gradient flowing through the student's G (not detached);
-   target = G_ema(G_ema(x_u, u, s), s, sigma_min) with x_u from k teacher Heun steps t -> u; DSM on g_theta(x, s=t).
+   target = G_ema(G_ema(x_u, u, s), s, sigma_min) with x_u from the teacher's Heun steps t -> u; DSM on
+   g_theta(x, s=t). u is drawn between t and s (CTM's soft consistency matching): at u = s the target is the
+   teacher's own solve, so every jump gets an exact target from the first step instead of waiting for the EMA to
+   carry one back along the grid. The grid is the teacher's sampler's (Karras, 18 points) and the solver may walk
+   all of it: the action head is small enough that a whole solve costs less than the perception pass. Every
+   `--gap-every` steps the stage logs the one-step gap: the relative L2 between the student's G(x_T, sigma_max,
+   sigma_min) and the teacher's solve from the same noise, on a fixed batch (the jump the runtime's CTM takes).
 
 Preprocessing, normalisation and the network conventions are exactly the runtime's (tools/make_policy.py's
 functions): frames stretched to the low / high resolution with antialiased bilinear, CLIP-normalised; mask images
@@ -17,7 +23,9 @@ composed by the config's mask_style ("none" trains the no-mask ablation); state 
 data set's limits. Configurations: `small` (trains on a 2-core CPU in under an hour) and `paper` (for a GPU).
 
 Usage: python tools/train.py --data data/metaworld --tasks pick-place --out runs/pick-place [--masks none]
-       [--teacher-steps N] [--student-steps N] [--device cpu|cuda]   (re-run the same command to resume)
+       [--teacher-steps N] [--student-steps N]   (re-run the same command to resume)
+       python tools/train.py ... --teacher-from weights/demo --out runs/new-student   (distil only: the policy's
+       perception, teacher, config and normalisation are kept)
 """
 import argparse
 import copy
@@ -143,6 +151,10 @@ def scalings(sigma):
     return SIGMA_DATA**2 / s2, sigma * SIGMA_DATA / s2.sqrt(), 1 / s2.sqrt()
 
 
+def cfg_chunk(cfg):
+    return cfg["action_head"]["chunk_len"], cfg["action_head"]["action_dim"]
+
+
 def bc(v):
     return v.view(-1, 1, 1)
 
@@ -171,6 +183,24 @@ def karras_grid(n):
     return (SIGMA_MAX ** (1 / RHO) + ramp * (SIGMA_MIN ** (1 / RHO) - SIGMA_MAX ** (1 / RHO))) ** RHO
 
 
+@torch.no_grad()
+def teacher_solve(teacher, x, grid, start, stop, f_sem, proprio):
+    """The teacher's Heun steps along the grid from grid[start] to grid[stop], per sample (start <= stop), as
+    k-diffusion's sample_heun takes them; only the samples still on their way are evaluated."""
+    cur = start.clone()
+    while True:
+        i = (cur < stop).nonzero().squeeze(1)
+        if len(i) == 0:
+            return x
+        a, b = grid[cur[i]], grid[cur[i] + 1]
+        xi, fi, pi = x[i], f_sem[i], proprio[i]
+        d = (xi - teacher_denoise(teacher, xi, a, fi, pi)) / bc(a)
+        x_e = xi + bc(b - a) * d
+        d2 = (x_e - teacher_denoise(teacher, x_e, b, fi, pi)) / bc(b)
+        x = x.index_copy(0, i, xi + bc(b - a) * (d + d2) / 2)
+        cur = cur.index_add(0, i, torch.ones_like(i))
+
+
 # ---- training ------------------------------------------------------------------------------------------------------
 
 def save_ckpt(path, **state):
@@ -185,7 +215,7 @@ def run_stage(name, args, steps, step_fn, params, out_dir, extra_state):
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     start, history = 0, []
     if os.path.exists(path):
-        ck = torch.load(path, weights_only=False)
+        ck = torch.load(path, weights_only=False, map_location=args.device)
         for k, module in extra_state.items():
             module.load_state_dict(ck[k])
         opt.load_state_dict(ck["opt"])
@@ -210,15 +240,21 @@ def run_stage(name, args, steps, step_fn, params, out_dir, extra_state):
     return history
 
 
-def plot(histories, path):
+def plot(histories, gap, path):
+    """One log-scale loss panel per stage that ran here, and the student's one-step gap ([step, gap] rows)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(histories), figsize=(5 * len(histories), 3.5))
-    for ax, (name, h) in zip(np.atleast_1d(axes), histories.items()):
-        h = np.array(h)
-        if len(h) == 0:
-            continue
+    histories = {k: np.array(h) for k, h in histories.items() if len(h)}
+    fig, axes = plt.subplots(1, len(histories) + bool(gap), figsize=(5 * (len(histories) + bool(gap)), 3.5))
+    axes = np.atleast_1d(axes)
+    if gap:
+        g = np.array(gap)
+        axes[-1].plot(g[:, 0], g[:, 1], marker=".")
+        axes[-1].set_yscale("log")
+        axes[-1].set_title("one-step gap to the teacher's solve")
+        axes[-1].set_xlabel("student step")
+    for ax, (name, h) in zip(axes, histories.items()):
         k = max(1, len(h) // 100)
         smooth = np.convolve(h[:, 1], np.ones(k) / k, mode="valid")
         ax.plot(h[:, 0], h[:, 1], alpha=0.25, lw=0.5)
@@ -237,22 +273,35 @@ def main():
     ap.add_argument("--tasks", default="pick-place")
     ap.add_argument("--levels", default="clean", help="distraction levels to train on, mixed: clean,severe")
     ap.add_argument("--config", choices=CONFIGS, default="small")
-    ap.add_argument("--masks", choices=["masked_frame", "none"], default="masked_frame")
+    ap.add_argument("--masks", choices=["masked_frame", "none"],
+                    help="mask style: masked_frame (default), or none for the no-mask ablation")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--teacher-from", metavar="POLICY_DIR",
+                    help="skip the teacher stage: distil from this policy's perception and teacher, keeping its "
+                         "config, normalisation and mask style")
     ap.add_argument("--teacher-steps", type=int, default=3000)
     ap.add_argument("--student-steps", type=int, default=1000)
     ap.add_argument("--batch", type=int)
     ap.add_argument("--lr", type=float)
-    ap.add_argument("--heun-steps", type=int, default=4, help="max teacher Heun steps t -> u in the CTM loss")
-    ap.add_argument("--grid", type=int, default=40, help="Karras grid points of the CTM loss")
+    ap.add_argument("--grid", type=int, default=18,
+                    help="Karras grid points of the CTM loss (18: the teacher's EDM Heun 18 sampler's)")
+    ap.add_argument("--heun-steps", type=int, default=17,
+                    help="max teacher Heun steps t -> u in the CTM loss (grid - 1: a whole solve)")
     ap.add_argument("--s-min-share", type=float, default=0.5,
-                    help="share of CTM samples whose jump ends at sigma_min (0: s uniform on the grid after u)")
+                    help="share of CTM samples whose jump ends at sigma_min (0: s uniform on the grid after t)")
+    # 0.9: on button-press from the shipped teacher, 0.999 left the one-step gap at 0.34 after 250 steps, 0.9 and 0
+    # (the student itself, as Consistency Policy) at 0.22 and 0.21.
+    ap.add_argument("--ema", type=float, default=0.9, help="decay of the EMA, the CTM target network")
+    ap.add_argument("--gap-every", type=int, default=100, help="student steps between one-step gap checks")
     ap.add_argument("--export", choices=["student", "ema"], default="student",
                     help="the student's weights to export: its own, or the EMA that serves as the CTM target")
     ap.add_argument("--ckpt-every", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ...")
     args = ap.parse_args()
+    if not 1 <= args.heun_steps < args.grid:
+        ap.error(f"--heun-steps must lie in 1..{args.grid - 1} (--grid {args.grid})")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     preset = CONFIGS[args.config]
@@ -264,115 +313,144 @@ def main():
     levels = args.levels.split(",")
     data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"])
     print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({levels}), {data.k} masks per camera")
-    p = dict(description="", cameras=CAMERAS, state_dim=data.state.shape[1], obs_horizon=1, action_horizon=8,
-             mask_style=args.masks, end_effector={"state_position": [0, 1, 2], "action_delta": [0, 1, 2],
-                                                  "delta_scale": 0.01},
-             perception=preset["perception"], dit=preset["dit"],
-             normalization={"state": limits_of(data.state), "action": limits_of(data.action)})
-    cfg = mp.make_config(p)
+    if args.teacher_from:
+        cfg, nets = mp.load_policy(args.teacher_from)
+        perception, teacher = nets["perception"], nets["teacher"]
+        if args.masks and args.masks != cfg["mask_style"]:
+            sys.exit(f"--masks {args.masks}, but {args.teacher_from} was trained with {cfg['mask_style']}")
+        if cfg["state_dim"] != data.state.shape[1] or cfg["obs_horizon"] != 1:
+            sys.exit(f"{args.teacher_from}: state_dim {cfg['state_dim']} and obs_horizon {cfg['obs_horizon']}; "
+                     f"the data has state_dim {data.state.shape[1]} and train.py trains obs_horizon 1")
+        args.masks = cfg["mask_style"]
+        teacher_desc, trained_as = f"teacher of {args.teacher_from}", cfg["description"]
+    else:
+        args.masks = args.masks or "masked_frame"
+        p = dict(description="", cameras=CAMERAS, state_dim=data.state.shape[1], obs_horizon=1, action_horizon=8,
+                 mask_style=args.masks, end_effector={"state_position": [0, 1, 2], "action_delta": [0, 1, 2],
+                                                      "delta_scale": 0.01},
+                 perception=preset["perception"], dit=preset["dit"],
+                 normalization={"state": limits_of(data.state), "action": limits_of(data.action)})
+        cfg = mp.make_config(p)
+        perception = perception_ref.Perception(cfg["perception"])
+        teacher = ref.ActionHead(dict(cfg["action_head"], student=False))
+        teacher_desc, trained_as = f"teacher {args.teacher_steps} steps", None
+    dev = torch.device(args.device)
+    perception.to(dev)
+    teacher.to(dev)
     s_scale, s_off = mp.limits(cfg["normalization"]["state"])
     a_scale, a_off = mp.limits(cfg["normalization"]["action"])
     gen = np.random.default_rng(args.seed)
 
-    perception = perception_ref.Perception(cfg["perception"])
-    teacher = ref.ActionHead(dict(cfg["action_head"], student=False))
-
-    def sample(with_grad_perception):
-        idx = gen.integers(0, len(data), args.batch)
+    def sample(with_grad_perception, rng=gen, size=args.batch):
+        idx = rng.integers(0, len(data), size)
         frames, masks, state, action = data.batch(idx)
-        lr, mk, hr = preprocess(cfg, frames, masks)
+        lr, mk, hr = (t.to(dev) for t in preprocess(cfg, frames, masks))
         with torch.set_grad_enabled(with_grad_perception):
             f_sem = perception(lr, mk, hr)
-        f_sem = f_sem.reshape(args.batch, -1, f_sem.shape[-1])
+        f_sem = f_sem.reshape(size, -1, f_sem.shape[-1])
         proprio = torch.from_numpy(state) * s_scale + s_off
         y = torch.from_numpy(action) * a_scale + a_off
-        return f_sem, proprio, y
+        return f_sem, proprio.to(dev), y.to(dev)
 
     def teacher_step(_):
         f_sem, proprio, y = sample(True)
-        sigma = (torch.randn(args.batch) * 1.2 - 1.2).exp()  # EDM: ln sigma ~ N(-1.2, 1.2^2)
+        sigma = (torch.randn(args.batch, device=dev) * 1.2 - 1.2).exp()  # EDM: ln sigma ~ N(-1.2, 1.2^2)
         x = y + bc(sigma) * torch.randn_like(y)
         c_skip, c_out, c_in = scalings(sigma)
         f_out = teacher(bc(c_in) * x, sigma.log() / 4, f_sem, proprio)
         return dsm_loss(f_out, x, y, sigma), []
 
-    modules = {"perception": perception, "teacher": teacher}
-    h_teacher = run_stage("teacher", args, args.teacher_steps, teacher_step,
-                          list(perception.parameters()) + list(teacher.parameters()), args.out, modules)
+    h_teacher = []
+    if not args.teacher_from:
+        modules = {"perception": perception, "teacher": teacher}
+        h_teacher = run_stage("teacher", args, args.teacher_steps, teacher_step,
+                              list(perception.parameters()) + list(teacher.parameters()), args.out, modules)
 
     # ---- CTM distillation ----
     perception.eval().requires_grad_(False)
     teacher.eval().requires_grad_(False)
-    student = ref.ActionHead(dict(cfg["action_head"], student=True))
+    student = ref.ActionHead(dict(cfg["action_head"], student=True)).to(dev)
     missing = student.load_state_dict(teacher.state_dict(), strict=False).missing_keys
     student.s_embedder.load_state_dict(teacher.t_embedder.state_dict())
     assert all(k.startswith("s_embedder.") for k in missing), missing
     ema = copy.deepcopy(student).requires_grad_(False)
-    grid = karras_grid(args.grid)
+    grid = karras_grid(args.grid).to(dev)
+    G = args.grid
+
+    # The one-step gap on a fixed batch: the student's G(x_T, sigma_max, sigma_min) against the teacher's whole solve
+    # from the same x_T (the teacher's EDM Heun sampler when the grid is its 18 points).
+    with torch.no_grad():
+        gap_f, gap_p, _ = sample(False, np.random.default_rng(args.seed + 1), 64)
+        gap_x = grid[0] * torch.randn(64, *cfg_chunk(cfg), generator=torch.Generator().manual_seed(args.seed)).to(dev)
+        zeros = torch.zeros(64, dtype=torch.long, device=dev)
+        gap_target = teacher_solve(teacher, gap_x, grid, zeros, zeros + G - 1, gap_f, gap_p)
+    gap_path = os.path.join(args.out, "gap.json")
+    gaps = json.load(open(gap_path)) if os.path.exists(gap_path) else []
+
+    def one_step_gap(step):
+        with torch.no_grad():
+            est = student_g(student, gap_x, grid[zeros], grid[zeros + G - 1], gap_f, gap_p)
+            gap = float((est - gap_target).norm() / gap_target.norm())
+        gaps.append([step, gap])
+        with open(gap_path, "w") as f:
+            json.dump(gaps, f)
+        tqdm.write(f"student step {step}: one-step gap {gap:.4f}")
 
     def student_step(step):
+        if step % args.gap_every == 0:
+            one_step_gap(step)
         with torch.no_grad():
-            # EMA of the student, sony/ctm's target network (decay 0.999), updated here because the last step's
-            # backward needed the EMA weights as they were.
+            # EMA of the student, sony/ctm's target network, updated here because the last step's backward needed
+            # the EMA weights as they were.
             for pe, ps in zip(ema.parameters(), student.parameters()):
-                pe.mul_(0.999).add_(ps, alpha=0.001)
+                pe.mul_(args.ema).add_(ps, alpha=1 - args.ema)
             f_sem, proprio, y = sample(False)
         b = args.batch
-        n = torch.from_numpy(gen.integers(0, args.grid - 1, b))
-        k = torch.from_numpy(gen.integers(1, args.heun_steps + 1, b))
-        u_idx = torch.minimum(n + k, torch.tensor(args.grid - 1))
-        s_idx = torch.from_numpy(gen.integers(0, 1 << 30, b)) % (args.grid - u_idx) + u_idx
-        # A share of each batch jumps all the way to sigma_min, the jump one-step sampling takes: drawn uniformly,
-        # s is sigma_min for only 1 in (grid - u) samples.
-        s_idx = torch.where(torch.from_numpy(gen.random(b) < args.s_min_share), args.grid - 1, s_idx)
+        # Grid indices n < u <= s: t = grid[n] is any point but the last; s lies after it, at sigma_min for a share
+        # of the batch (the jump one-step sampling takes: drawn uniformly, s is sigma_min for 1 in G - 1 - n); u is
+        # uniform between them, at most --heun-steps teacher steps from t.
+        n = gen.integers(0, G - 1, b)
+        s_idx = np.where(gen.random(b) < args.s_min_share, G - 1, gen.integers(n + 1, G))
+        u_idx = np.minimum(gen.integers(n + 1, s_idx + 1), n + args.heun_steps)
+        n, u_idx, s_idx = (torch.from_numpy(v).to(dev) for v in (n, u_idx, s_idx))
         t, u, s = grid[n], grid[u_idx], grid[s_idx]
         x_t = y + bc(t) * torch.randn_like(y)
-        with torch.no_grad():  # the teacher's Heun steps from t to u on the grid (k of them; fewer at the end)
-            x_u, cur = x_t.clone(), n.clone()
-            for _ in range(args.heun_steps):
-                active = cur < u_idx
-                if not active.any():
-                    break
-                nxt = torch.minimum(cur + 1, torch.tensor(args.grid - 1))
-                a, bnext = grid[cur], grid[nxt]
-                d = (x_u - teacher_denoise(teacher, x_u, a, f_sem, proprio)) / bc(a)
-                x_e = x_u + bc(bnext - a) * d
-                d2 = (x_e - teacher_denoise(teacher, x_e, bnext, f_sem, proprio)) / bc(bnext)
-                x_new = x_u + bc(bnext - a) * (d + d2) / 2
-                x_u = torch.where(bc(active.float()) > 0, x_new, x_u)
-                cur = torch.where(active, nxt, cur)
-            target = student_g(ema, student_g(ema, x_u, u, s, f_sem, proprio), s, torch.full_like(s, SIGMA_MIN),
-                               f_sem, proprio)
-        est = student_g(ema, student_g(student, x_t, t, s, f_sem, proprio), s, torch.full_like(s, SIGMA_MIN),
-                        f_sem, proprio)
+        with torch.no_grad():
+            x_u = teacher_solve(teacher, x_t, grid, n, u_idx, f_sem, proprio)
+            to_min = torch.full_like(s, SIGMA_MIN)
+            target = student_g(ema, student_g(ema, x_u, u, s, f_sem, proprio), s, to_min, f_sem, proprio)
+        est = student_g(ema, student_g(student, x_t, t, s, f_sem, proprio), s, to_min, f_sem, proprio)
         l_ctm = pseudo_huber(est, target)
-        sigma = (torch.randn(b) * 1.2 - 1.2).exp()
+        sigma = (torch.randn(b, device=dev) * 1.2 - 1.2).exp()
         x = y + bc(sigma) * torch.randn_like(y)
         c_skip, c_out, c_in = scalings(sigma)
         l_dsm = dsm_loss(student(bc(c_in) * x, sigma.log() / 4, f_sem, proprio, sigma.log() / 4), x, y, sigma)
-        return l_ctm + l_dsm, [l_ctm, l_dsm]
+        return l_ctm + l_dsm, [l_ctm.detach(), l_dsm.detach()]
 
     h_student = run_stage("student", args, args.student_steps, student_step, list(student.parameters()), args.out,
                           {"student": student, "ema": ema})
-    plot({"teacher (DSM)": h_teacher, "student (CTM + DSM)": h_student}, os.path.join(args.out, "loss.png"))
+    if not gaps or gaps[-1][0] != args.student_steps:
+        one_step_gap(args.student_steps)
+    plot({"teacher (DSM)": h_teacher, "student (CTM + DSM)": h_student}, gaps, os.path.join(args.out, "loss.png"))
 
     # ---- export ----
     cfg["trained"] = True
-    cfg["description"] = (f"ImitDiff {args.config} trained on Meta-World {','.join(tasks)} ({args.levels}, "
-                          f"{data.episodes} demos), masks {args.masks}; teacher {args.teacher_steps} steps, "
+    size = "" if args.teacher_from else f" {args.config}"
+    cfg["description"] = (f"ImitDiff{size} trained on Meta-World {','.join(tasks)} ({args.levels}, "
+                          f"{data.episodes} demos), masks {args.masks}; {teacher_desc}, "
                           f"CTM student {args.student_steps} steps ({args.export} weights)")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:
         json.dump(cfg, f, indent=2)
         f.write("\n")
-    # The EMA (decay 0.999) is the CTM target network, as in sony/ctm; after a short run it still holds much of the
+    # The EMA is the CTM target network, as in sony/ctm; at decay 0.999 after a short run it still holds much of the
     # teacher copy it started from (0.999^1500 = 22%), whose one-step jump is the blurry conditional mean, so the
     # student's own weights are exported unless asked otherwise.
     nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
             "teacher": teacher}
     save_file(mp.state_dict(nets), os.path.join(policy_dir, "model.safetensors"),
-              metadata=mp.metadata(generator="tools/train.py", args=vars(args)))
+              metadata=mp.metadata(generator="tools/train.py", args=vars(args), teacher_policy=trained_as))
     print(f"exported {policy_dir} ({os.path.getsize(os.path.join(policy_dir, 'model.safetensors')) / 1e6:.1f} MB)")
 
 
