@@ -5,7 +5,7 @@ for the CTM student and the EDM teacher, on each backend. An evaluation through 
 trained policy.
 
 Usage: python tools/check_agreement.py --policy runs/pick-place-masked_frame/policy --data data/metaworld/pick-place/clean.npz
-       [--samples 20] [--backends cpu,gpu]
+       [--samples 20] [--backends cpu,gpu] [--samplers ctm,edm_heun]
 """
 import argparse
 import os
@@ -27,6 +27,7 @@ def main():
     ap.add_argument("--data", required=True)
     ap.add_argument("--samples", type=int, default=20)
     ap.add_argument("--backends", default="cpu,gpu")
+    ap.add_argument("--samplers", default="ctm,edm_heun", help="edm_heun on lavapipe takes minutes per observation")
     args = ap.parse_args()
     cfg, nets = mp.load_policy(args.policy)
     data = dict(np.load(args.data))  # np.load is lazy: each data[key] would decompress the whole array again
@@ -37,7 +38,7 @@ def main():
     results = {}
     for backend in args.backends.split(","):
         policy = imitdiff.Policy.load(args.policy, backend=backend)
-        for sampler in ("ctm", "edm_heun"):
+        for sampler in args.samplers.split(","):
             policy.set_sampler(sampler)
             errs = []
             for i in idx:

@@ -13,7 +13,7 @@ the runtime loads. Two stages, each resumable from its checkpoint:
    g_theta(x, s=t). u is drawn between t and s (CTM's soft consistency matching): at u = s the target is the
    teacher's own solve, so every jump gets an exact target from the first step instead of waiting for the EMA to
    carry one back along the grid. The grid is the teacher's sampler's (Karras, 18 points) and the solver may walk
-   all of it: the action head is small enough that a whole solve costs less than the perception pass. Every
+   all of it (a whole solve is 34 evaluations of the action head, which is small beside perception). Every
    `--gap-every` steps the stage logs the one-step gap: the relative L2 between the student's G(x_T, sigma_max,
    sigma_min) and the teacher's solve from the same noise, on a fixed batch (the jump the runtime's CTM takes).
 
@@ -391,7 +391,8 @@ def main():
         with torch.no_grad():
             est = student_g(student, gap_x, grid[zeros], grid[zeros + G - 1], gap_f, gap_p)
             gap = float((est - gap_target).norm() / gap_target.norm())
-        gaps.append([step, gap])
+        # A resumed run redoes the steps after its last checkpoint: their old entries go.
+        gaps[:] = [g for g in gaps if g[0] < step] + [[step, gap]]
         with open(gap_path, "w") as f:
             json.dump(gaps, f)
         tqdm.write(f"student step {step}: one-step gap {gap:.4f}")
