@@ -151,10 +151,6 @@ def scalings(sigma):
     return SIGMA_DATA**2 / s2, sigma * SIGMA_DATA / s2.sqrt(), 1 / s2.sqrt()
 
 
-def cfg_chunk(cfg):
-    return cfg["action_head"]["chunk_len"], cfg["action_head"]["action_dim"]
-
-
 def bc(v):
     return v.view(-1, 1, 1)
 
@@ -170,6 +166,12 @@ def student_g(net, x, t, s, f_sem, proprio):
     g = bc(c_skip) * x + bc(c_out) * net(bc(c_in) * x, t.log() / 4, f_sem, proprio, s.log() / 4)
     r = bc(s / t)
     return r * x + (1 - r) * g
+
+
+def edm_noised(y):
+    """DSM's input: y noised at sigma with EDM's ln sigma ~ N(-1.2, 1.2^2) -> (x, sigma, c_in)."""
+    sigma = (torch.randn(len(y), device=y.device) * 1.2 - 1.2).exp()
+    return y + bc(sigma) * torch.randn_like(y), sigma, scalings(sigma)[2]
 
 
 def dsm_loss(f_out, x, y, sigma):
@@ -354,9 +356,7 @@ def main():
 
     def teacher_step(_):
         f_sem, proprio, y = sample(True)
-        sigma = (torch.randn(args.batch, device=dev) * 1.2 - 1.2).exp()  # EDM: ln sigma ~ N(-1.2, 1.2^2)
-        x = y + bc(sigma) * torch.randn_like(y)
-        c_skip, c_out, c_in = scalings(sigma)
+        x, sigma, c_in = edm_noised(y)
         f_out = teacher(bc(c_in) * x, sigma.log() / 4, f_sem, proprio)
         return dsm_loss(f_out, x, y, sigma), []
 
@@ -381,7 +381,8 @@ def main():
     # from the same x_T (the teacher's EDM Heun sampler when the grid is its 18 points).
     with torch.no_grad():
         gap_f, gap_p, _ = sample(False, np.random.default_rng(args.seed + 1), 64)
-        gap_x = grid[0] * torch.randn(64, *cfg_chunk(cfg), generator=torch.Generator().manual_seed(args.seed)).to(dev)
+        chunk = (cfg["action_head"]["chunk_len"], cfg["action_head"]["action_dim"])
+        gap_x = grid[0] * torch.randn(64, *chunk, generator=torch.Generator().manual_seed(args.seed)).to(dev)
         zeros = torch.zeros(64, dtype=torch.long, device=dev)
         gap_target = teacher_solve(teacher, gap_x, grid, zeros, zeros + G - 1, gap_f, gap_p)
     gap_path = os.path.join(args.out, "gap.json")
@@ -422,9 +423,7 @@ def main():
             target = student_g(ema, student_g(ema, x_u, u, s, f_sem, proprio), s, to_min, f_sem, proprio)
         est = student_g(ema, student_g(student, x_t, t, s, f_sem, proprio), s, to_min, f_sem, proprio)
         l_ctm = pseudo_huber(est, target)
-        sigma = (torch.randn(b, device=dev) * 1.2 - 1.2).exp()
-        x = y + bc(sigma) * torch.randn_like(y)
-        c_skip, c_out, c_in = scalings(sigma)
+        x, sigma, c_in = edm_noised(y)
         l_dsm = dsm_loss(student(bc(c_in) * x, sigma.log() / 4, f_sem, proprio, sigma.log() / 4), x, y, sigma)
         return l_ctm + l_dsm, [l_ctm.detach(), l_dsm.detach()]
 
