@@ -25,7 +25,8 @@ data set's limits. Configurations: `small` (trains on a 2-core CPU in under an h
 Usage: python tools/train.py --data data/metaworld --tasks pick-place --out runs/pick-place [--masks none]
        [--teacher-steps N] [--student-steps N]   (re-run the same command to resume)
        python tools/train.py ... --teacher-from weights/demo --out runs/new-student   (distil only: the policy's
-       perception, teacher, config and normalisation are kept)
+       perception, teacher, config and normalisation are kept; --teacher-steps N trains its teacher N steps further
+       first, on a new warm-up and cosine schedule)
 """
 import argparse
 import copy
@@ -279,9 +280,10 @@ def main():
                     help="mask style: masked_frame (default), or none for the no-mask ablation")
     ap.add_argument("--out", required=True)
     ap.add_argument("--teacher-from", metavar="POLICY_DIR",
-                    help="skip the teacher stage: distil from this policy's perception and teacher, keeping its "
-                         "config, normalisation and mask style")
-    ap.add_argument("--teacher-steps", type=int, default=3000)
+                    help="start from this policy's perception and teacher, keeping its config, normalisation and "
+                         "mask style: distil only, or train the teacher further with --teacher-steps")
+    ap.add_argument("--teacher-steps", type=int,
+                    help="teacher DSM steps (default 3000; with --teacher-from, further steps, default 0)")
     ap.add_argument("--student-steps", type=int, default=1000)
     ap.add_argument("--batch", type=int)
     ap.add_argument("--lr", type=float)
@@ -302,6 +304,8 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ...")
     args = ap.parse_args()
+    if args.teacher_steps is None:
+        args.teacher_steps = 0 if args.teacher_from else 3000
     if not 1 <= args.heun_steps < args.grid:
         ap.error(f"--heun-steps must lie in 1..{args.grid - 1} (--grid {args.grid})")
     torch.set_num_threads(args.threads)
@@ -325,6 +329,10 @@ def main():
                      f"the data has state_dim {data.state.shape[1]} and train.py trains obs_horizon 1")
         args.masks = cfg["mask_style"]
         teacher_desc, trained_as = f"teacher of {args.teacher_from}", cfg["description"]
+        if args.teacher_steps:
+            perception.train().requires_grad_(True)
+            teacher.train().requires_grad_(True)
+            teacher_desc += f" trained {args.teacher_steps} steps further"
     else:
         args.masks = args.masks or "masked_frame"
         p = dict(description="", cameras=CAMERAS, state_dim=data.state.shape[1], obs_horizon=1, action_horizon=8,
@@ -361,7 +369,7 @@ def main():
         return dsm_loss(f_out, x, y, sigma), []
 
     h_teacher = []
-    if not args.teacher_from:
+    if args.teacher_steps:
         modules = {"perception": perception, "teacher": teacher}
         h_teacher = run_stage("teacher", args, args.teacher_steps, teacher_step,
                               list(perception.parameters()) + list(teacher.parameters()), args.out, modules)
@@ -435,20 +443,26 @@ def main():
 
     # ---- export ----
     cfg["trained"] = True
+    if args.student_steps:
+        # The EMA is the CTM target network, as in sony/ctm; at decay 0.999 after a short run it still holds much of
+        # the teacher copy it started from (0.999^1500 = 22%), whose one-step jump is the blurry conditional mean, so
+        # the student's own weights are exported unless asked otherwise.
+        nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
+                "teacher": teacher}
+        student_desc = f"CTM student {args.student_steps} steps ({args.export} weights)"
+    else:  # nothing distilled: a teacher-only policy that runs EDM Heun 18, not an untrained student
+        cfg["action_head"]["student"] = False
+        cfg["sampler"] = dict(mp.EDM_HEUN_4, steps=18)
+        nets = {"perception": perception, "action_head": teacher}
+        student_desc = "no CTM student"
     size = "" if args.teacher_from else f" {args.config}"
     cfg["description"] = (f"ImitDiff{size} trained on Meta-World {','.join(tasks)} ({args.levels}, "
-                          f"{data.episodes} demos), masks {args.masks}; {teacher_desc}, "
-                          f"CTM student {args.student_steps} steps ({args.export} weights)")
+                          f"{data.episodes} demos), masks {args.masks}; {teacher_desc}, {student_desc}")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:
         json.dump(cfg, f, indent=2)
         f.write("\n")
-    # The EMA is the CTM target network, as in sony/ctm; at decay 0.999 after a short run it still holds much of the
-    # teacher copy it started from (0.999^1500 = 22%), whose one-step jump is the blurry conditional mean, so the
-    # student's own weights are exported unless asked otherwise.
-    nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
-            "teacher": teacher}
     save_file(mp.state_dict(nets), os.path.join(policy_dir, "model.safetensors"),
               metadata=mp.metadata(generator="tools/train.py", args=vars(args), teacher_policy=trained_as))
     print(f"exported {policy_dir} ({os.path.getsize(os.path.join(policy_dir, 'model.safetensors')) / 1e6:.1f} MB)")
