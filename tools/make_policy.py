@@ -127,16 +127,20 @@ def state_dict(nets):
 
 
 def load_policy(policy_dir):
-    """A policy directory -> (config, {"perception", "action_head", "teacher": PyTorch modules in eval mode})."""
+    """A policy directory -> (config, {"perception", "action_head", "teacher": PyTorch modules in eval mode}).
+    A teacher-only policy (action_head.student false, no teacher.* weights) is its own teacher."""
     with open(os.path.join(policy_dir, "config.json")) as f:
         cfg = json.load(f)
     weights = load_file(os.path.join(policy_dir, "model.safetensors"))
     nets = {"perception": perception_ref.Perception(cfg["perception"]),
-            "action_head": ref.ActionHead(cfg["action_head"]),
-            "teacher": ref.ActionHead(dict(cfg["action_head"], student=False))}
+            "action_head": ref.ActionHead(cfg["action_head"])}
+    if any(k.startswith("teacher.") for k in weights):
+        nets["teacher"] = ref.ActionHead(dict(cfg["action_head"], student=False))
     for name, net in nets.items():
         net.load_state_dict({k[len(name) + 1:]: v for k, v in weights.items() if k.startswith(name + ".")})
         net.eval()
+    if not cfg["action_head"]["student"]:
+        nets.setdefault("teacher", nets["action_head"])
     return cfg, nets
 
 
