@@ -450,6 +450,9 @@ def main():
         nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
                 "teacher": teacher}
         student_desc = f"CTM student {args.student_steps} steps ({args.export} weights)"
+        cfg["action_head"]["student"] = True
+        if cfg["sampler"]["kind"] != "ctm":  # distilled from a teacher-only policy
+            cfg["sampler"] = mp.CTM
     else:  # nothing distilled: a teacher-only policy that runs EDM Heun 18, not an untrained student
         cfg["action_head"]["student"] = False
         cfg["sampler"] = dict(mp.EDM_HEUN_4, steps=18)
