@@ -46,6 +46,8 @@ def main():
     args = ap.parse_args()
     cfg, nets = mp.load_policy(args.policy)
     head = cfg["action_head"]
+    if "ctm" in args.samplers.split(",") and not head["student"]:
+        ap.error(f"{args.policy} is a teacher-only policy: it has no CTM student (use --samplers edm_heun)")
     root, name = os.path.split(args.data)
     data = train.Demos(os.path.dirname(root), [os.path.basename(root)], [name[:-len(".npz")]], head["chunk_len"])
     starts = np.flatnonzero(np.r_[True, np.diff(data.last) != 0])  # where each episode's steps begin
@@ -73,9 +75,10 @@ def main():
     print(file=sys.stderr)
     jerk = lambda c: rms(np.diff(c, 2, axis=-2))
     x_move = lambda c: c[..., 0].mean(-1)  # mean x-action over the executed steps
-    row = dict(policy=args.policy, data=args.data, observations=len(idx), episodes=int(first.sum()), noises=args.noises,
-               expert=dict(jerk=jerk(expert)))
-    print(f"{len(idx)} observations ({first.sum()} episodes) x {args.noises} noises, {executed} executed steps; expert jerk {jerk(expert):.3f}")
+    row = dict(policy=args.policy, data=args.data, observations=len(idx), episodes=int(first.sum()),
+               noises=args.noises, expert=dict(jerk=jerk(expert)))
+    print(f"{len(idx)} observations ({first.sum()} episodes) x {args.noises} noises, {executed} executed steps; "
+          f"expert jerk {jerk(expert):.3f}")
     print(f"{'sampler':<10} {'error':>7} {'mean':>7} {'spread':>7} {'jerk':>7} {'x corr':>7} {'first':>7}")
     for s, c in chunks.items():
         c = np.stack(c)  # [N, noises, H, A]
