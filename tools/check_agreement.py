@@ -18,8 +18,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import imitdiff  # noqa: E402
 import make_policy as mp  # noqa: E402
 
-EDM = dict(kind="edm", steps=18, solver="heun")
-
 
 def main():
     ap = argparse.ArgumentParser()
@@ -47,8 +45,7 @@ def main():
                 noise = torch.randn((1, 1, head["chunk_len"], head["action_dim"]), generator=gen)
                 with torch.no_grad():
                     f_sem = nets["perception"](*mp.preprocess(cfg, obs))
-                    spec = mp.CTM if sampler == "ctm" else dict(EDM, **{k: v for k, v in mp.EDM_HEUN_4.items()
-                                                                          if k not in ("steps",)})
+                    spec = mp.CTM if sampler == "ctm" else mp.EDM_HEUN_18
                     want, _ = mp.act(cfg, nets, [(f_sem, state * s_scale + s_off)], spec, noise)
                 policy.reset()
                 got = policy.act(images={c: obs[c][0] for c in cfg["cameras"]},

@@ -39,6 +39,7 @@ CTM = dict(kind="ctm", steps=1, gamma=0.0, sigma_min=0.002, sigma_max=80.0, rho=
 # infinite, which JSON cannot hold, so the churn fields are left out here).
 EDM_HEUN_4 = dict(kind="edm", steps=4, sigma_min=0.002, sigma_max=80.0, rho=7.0, sigma_data=0.5, solver="heun",
                   s_churn=0.0)
+EDM_HEUN_18 = dict(EDM_HEUN_4, steps=18)  # the teacher's own sampler (Rust Sampler::edm_heun(18))
 
 PRESETS = {
     # Sized to train on a 2-core CPU and to stay under 8 MB: the DiT is narrower and shallower (96 wide, 3 blocks,

@@ -50,8 +50,7 @@ def main():
         ap.error(f"{args.policy} is a teacher-only policy: it has no CTM student (use --samplers edm_heun)")
     root, name = os.path.split(args.data)
     data = train.Demos(os.path.dirname(root), [os.path.basename(root)], [name[:-len(".npz")]], head["chunk_len"])
-    starts = np.flatnonzero(np.r_[True, np.diff(data.last) != 0])  # where each episode's steps begin
-    offset = np.arange(len(data)) - np.repeat(starts, np.diff(np.r_[starts, len(data)]))
+    offset = np.arange(len(data)) - data.first  # step within its episode
     idx = np.flatnonzero(offset % args.every == 0)
     first = offset[idx] == 0
     frames, masks, state, expert = data.batch(idx)

@@ -90,8 +90,9 @@ class Demos:
             ends.extend(p["episode_ends"] + offset)
             offset += len(p["state"])
         starts = [0] + ends[:-1]
-        # Index of the last step of each step's episode, to pad chunks at the end.
+        # Index of the last (first) step of each step's episode, to pad chunks at the end (to probe by offset).
         self.last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(starts, ends)])
+        self.first = np.concatenate([np.full(e - s, s) for s, e in zip(starts, ends)])
         self.chunk = chunk
         self.episodes = len(ends)
 
@@ -455,7 +456,7 @@ def main():
             cfg["sampler"] = mp.CTM
     else:  # nothing distilled: a teacher-only policy that runs EDM Heun 18, not an untrained student
         cfg["action_head"]["student"] = False
-        cfg["sampler"] = dict(mp.EDM_HEUN_4, steps=18)
+        cfg["sampler"] = mp.EDM_HEUN_18
         nets = {"perception": perception, "action_head": teacher}
         student_desc = "no CTM student"
     size = "" if args.teacher_from else f" {args.config}"
