@@ -4,6 +4,10 @@ simulated robot; PyTorch is not involved). For every task x distraction level x 
 disjoint from the training demonstrations' (10_000 + episode); each control step executes the chunk's rows
 `policy.execute` before the next observation. Results are appended to a JSON-lines file, one line per cell, so a
 long evaluation can be resumed (finished cells are skipped) and several policies compared by tools/report.py.
+A row's `outcomes` holds one character per episode, in seed order ("1" success, "0" failure): the seeds fix each
+episode's scene, so two models' rows on one cell can be compared episode by episode. `closest_approach_m` holds,
+per episode, the least distance (m) of the hand to the task object: a failure that never came near the object is a
+localisation failure, one that did is a failure to finish the task.
 
 Usage: python tools/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
@@ -30,15 +34,17 @@ def episode(env, policy, seed):
     policy.reset()
     policy.set_seed(seed)
     start, end = policy.execute
-    head_ms, steps = [], 0
+    head_ms, steps, closest = [], 0, np.inf
     while True:
         chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
         head_ms.append(policy.timings["action_head"])
         for row in chunk[start:end]:
             obs, success, done = env.step(row)
             steps += 1
+            # Meta-World's observation starts with the hand's xyz, then the gripper, then the object's xyz.
+            closest = min(closest, float(np.linalg.norm(obs["sim"][0:3] - obs["sim"][4:7])))
             if done:
-                return bool(success), steps, head_ms
+                return bool(success), steps, head_ms, closest
 
 
 def main():
@@ -76,20 +82,23 @@ def main():
                     continue
                 env = ImitDiffEnv(task, level=level, variant=None if variant == "none" else variant, seed=SEED_BASE,
                                   size=args.size)
-                wins, lengths, head = 0, [], []
+                outcomes, lengths, head, closest = "", [], [], []
                 t0 = time.time()
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {policy.sampler} {task} {level} {variant}")
                 for ep in bar:
-                    ok, steps, ms = episode(env, policy, SEED_BASE + ep)
-                    wins += ok
+                    ok, steps, ms, near = episode(env, policy, SEED_BASE + ep)
+                    outcomes += "1" if ok else "0"
+                    closest.append(round(near, 4))
                     lengths.append(steps)
                     head.extend(ms)
-                    bar.set_postfix(success=f"{wins}/{ep + 1}")
+                    bar.set_postfix(success=f"{outcomes.count('1')}/{ep + 1}")
                 env.close()
                 row = dict(name=args.name, policy=args.policy, trained_as=policy.config.get("description", ""),
                            sampler=policy.sampler, task=task, level=level,
-                           variant=variant, episodes=args.episodes, successes=wins,
-                           success_rate=wins / args.episodes, mean_steps=float(np.mean(lengths)),
+                           variant=variant, episodes=args.episodes, successes=outcomes.count("1"),
+                           success_rate=outcomes.count("1") / args.episodes, outcomes=outcomes,
+                           closest_approach_m=closest,
+                           mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)
                 with open(args.results, "a") as f:

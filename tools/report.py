@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Tables of closed-loop results (tools/evaluate.py's JSON lines) in the paper's layout, as Markdown and a PNG
-chart: success rate per task x distraction level for each model (masks on / off), the EDM teacher against the CTM
-student with the action-head time beside each, and the held-out object variants.
+chart: success rate per task x distraction level for each model (masks on / off), each model beside its no-mask
+ablation (`X` against `no-X`), the EDM teacher against the CTM student with the action-head time beside each, how
+near the hand came to the object in successes and in failures, and the held-out object variants.
 
 Usage: python tools/report.py results/eval.jsonl [--out results/report]   -> report.md, report.png
 """
@@ -9,6 +10,8 @@ import argparse
 import collections
 import json
 import os
+
+import numpy as np
 
 
 def load(path):
@@ -31,6 +34,40 @@ def table(rows, row_key, col_key, title):
     return "\n".join(out) + "\n"
 
 
+def mask_pairs(rows):
+    """Each model `X` beside `no-X`, the same recipe trained and run without masks, cell by cell."""
+    by_key = {(r["name"], r["task"], r["sampler"], r["level"]): r for r in rows}
+    out = ["**Masks on against masks off (the same recipe)**", "",
+           "| model / task | sampler | level | masks | no masks | difference | seeds only one solved (masks / none) |",
+           "|---|---|---|---|---|---|---|"]
+    for (name, task, sampler, level), off in by_key.items():
+        on = by_key.get((name[len("no-"):], task, sampler, level)) if name.startswith("no-") else None
+        if on:
+            points = 100 * (on["success_rate"] - off["success_rate"])
+            # The same seeds are the same scenes: the episodes that split the two models (older rows lack outcomes).
+            split = ""
+            if "outcomes" in on and "outcomes" in off:
+                pairs = list(zip(on["outcomes"], off["outcomes"]))
+                split = f"{pairs.count(('1', '0'))} / {pairs.count(('0', '1'))}"
+            out.append(f"| {on['name']} / {task} | {sampler} | {level} | {cell(on)} | {cell(off)} | {points:+.0f} "
+                       f"| {split} |")
+    return "\n".join(out) + "\n" if len(out) > 4 else None
+
+
+def approaches(rows):
+    """How near the hand came to the task object, in successes and in failures (rows that recorded it)."""
+    rows = [r for r in rows if "closest_approach_m" in r]
+    if not rows:
+        return None
+    out = ["**Closest approach of the hand to the task object (median, cm)**", "",
+           "| model / task | sampler | level | successes | failures |", "|---|---|---|---|---|"]
+    for r in rows:
+        near = {k: [100 * d for o, d in zip(r["outcomes"], r["closest_approach_m"]) if o == k] for k in "10"}
+        med = {k: f"{np.median(v):.1f} ({len(v)})" if v else "" for k, v in near.items()}
+        out.append(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['level']} | {med['1']} | {med['0']} |")
+    return "\n".join(out) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("results")
@@ -45,6 +82,9 @@ def main():
     if ctm:
         md.append(table(ctm, lambda r: f"{r['name']} / {r['task']}", lambda r: r["level"],
                         "Success by distraction level (CTM student)"))
+    pairs = mask_pairs(base)
+    if pairs:
+        md.append(pairs)
     # Every level at which some model was run with more than one sampler.
     levels = {lv for lv in order if len({r["sampler"] for r in base if r["level"] == lv}) > 1}
     by_sampler = [r for r in base if r["level"] in levels]
@@ -55,6 +95,9 @@ def main():
         md.extend(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['action_head_ms_median']:.2f} | {r['backend']} |"
                   for r in by_sampler if r["level"] == min(levels, key=order.get))
         md.append("")
+    near = approaches(base)
+    if near:
+        md.append(near)
     zero = [r for r in rows if r["variant"] != "none"]
     if zero:
         md.append(table(zero, lambda r: f"{r['name']} / {r['task']} / {r['level']}", lambda r: r["variant"],
