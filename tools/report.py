@@ -59,7 +59,7 @@ def approaches(rows):
     rows = [r for r in rows if "closest_approach_m" in r]
     if not rows:
         return None
-    out = ["**Closest approach of the hand to the task object (median, cm)**", "",
+    out = ["**Closest approach of the hand to the task object: median cm (episodes)**", "",
            "| model / task | sampler | level | successes | failures |", "|---|---|---|---|---|"]
     for r in rows:
         near = {k: [100 * d for o, d in zip(r["outcomes"], r["closest_approach_m"]) if o == k] for k in "10"}
