@@ -6,8 +6,8 @@ disjoint from the training demonstrations' (10_000 + episode); each control step
 long evaluation can be resumed (finished cells are skipped) and several policies compared by tools/report.py.
 A row's `outcomes` holds one character per episode, in seed order ("1" success, "0" failure): the seeds fix each
 episode's scene, so two models' rows on one cell can be compared episode by episode. `closest_approach_m` holds,
-per episode, the least distance (m) of the hand to the task object: a failure that never came near the object is a
-localisation failure, one that did is a failure to finish the task.
+per episode, the least distance (m) of the hand to the task object, which tells the failures that never reached the
+object from the near misses.
 
 Usage: python tools/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
@@ -93,11 +93,11 @@ def main():
                     head.extend(ms)
                     bar.set_postfix(success=f"{outcomes.count('1')}/{ep + 1}")
                 env.close()
+                wins = outcomes.count("1")
                 row = dict(name=args.name, policy=args.policy, trained_as=policy.config.get("description", ""),
                            sampler=policy.sampler, task=task, level=level,
-                           variant=variant, episodes=args.episodes, successes=outcomes.count("1"),
-                           success_rate=outcomes.count("1") / args.episodes, outcomes=outcomes,
-                           closest_approach_m=closest,
+                           variant=variant, episodes=args.episodes, successes=wins,
+                           success_rate=wins / args.episodes, outcomes=outcomes, closest_approach_m=closest,
                            mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)

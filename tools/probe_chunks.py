@@ -27,7 +27,8 @@ import make_policy as mp  # noqa: E402
 import train  # noqa: E402
 
 SAMPLERS = {"ctm": lambda nets, f, p, noise: ref.sample_ctm(nets["action_head"], f, p, noise[None], 1),
-            "edm_heun": lambda nets, f, p, noise: ref.sample_edm(nets["teacher"], f, p, noise[None], 18)}
+            "edm_heun": lambda nets, f, p, noise: ref.sample_edm(nets["teacher"], f, p, noise[None],
+                                                                  mp.EDM_HEUN_18["steps"])}
 
 
 def rms(x):
