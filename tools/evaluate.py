@@ -7,11 +7,15 @@ long evaluation can be resumed (finished cells are skipped) and several policies
 A row's `outcomes` holds one character per episode, in seed order ("1" success, "0" failure): the seeds fix each
 episode's scene, so two models' rows on one cell can be compared episode by episode. `closest_approach_m` holds,
 per episode, the least distance (m) of the hand to the task object, which tells the failures that never reached the
-object from the near misses.
+object from the near misses, and `object_start_m` where the task object stood at the start (xyz), which tells the
+scenes a model fails in (report.py splits the successes by the object's distance from the table's midline).
+`--backfill-starts` adds `object_start_m` to older rows of --results by resetting the environment on their seeds:
+a reset places the scene from the seed alone, so this needs no policy (under a minute a row).
 
 Usage: python tools/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
        [--backend auto|cpu|gpu] --results results/eval.jsonl
+       python tools/evaluate.py --backfill-starts --results results/eval.jsonl
 """
 import argparse
 import json
@@ -29,8 +33,13 @@ from metaworld_env import ImitDiffEnv  # noqa: E402
 SEED_BASE = 10_000
 
 
+# Meta-World's observation starts with the hand's xyz, then the gripper, then the object's xyz.
+HAND, OBJECT = slice(0, 3), slice(4, 7)
+
+
 def episode(env, policy, seed):
     obs = env.reset(seed=seed)
+    start_xyz = [round(float(v), 4) for v in obs["sim"][OBJECT]]
     policy.reset()
     policy.set_seed(seed)
     start, end = policy.execute
@@ -41,16 +50,31 @@ def episode(env, policy, seed):
         for row in chunk[start:end]:
             obs, success, done = env.step(row)
             steps += 1
-            # Meta-World's observation starts with the hand's xyz, then the gripper, then the object's xyz.
-            closest = min(closest, float(np.linalg.norm(obs["sim"][0:3] - obs["sim"][4:7])))
+            closest = min(closest, float(np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT])))
             if done:
-                return bool(success), steps, head_ms, closest
+                return bool(success), steps, head_ms, closest, start_xyz
+
+
+def backfill_starts(path, size):
+    """Add `object_start_m` to the rows of `path` that lack it (rows from before evaluate.py recorded it)."""
+    with open(path) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    for r in tqdm([r for r in rows if "outcomes" in r and "object_start_m" not in r], desc="backfill starts"):
+        env = ImitDiffEnv(r["task"], level=r["level"], variant=None if r["variant"] == "none" else r["variant"],
+                          seed=SEED_BASE, size=size)
+        r["object_start_m"] = [[round(float(v), 4) for v in env.reset(seed=SEED_BASE + ep)["sim"][OBJECT]]
+                               for ep in range(r["episodes"])]
+        env.close()
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    os.replace(tmp, path)  # the results file is whole at every moment
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", required=True)
-    ap.add_argument("--name", required=True, help="the model's name in the tables (e.g. masks, no-masks)")
+    ap.add_argument("--policy")
+    ap.add_argument("--name", help="the model's name in the tables (e.g. masks, no-masks)")
     ap.add_argument("--tasks", default="pick-place")
     ap.add_argument("--levels", default="clean")
     ap.add_argument("--variants", default="none")
@@ -60,7 +84,14 @@ def main():
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--size", type=int, default=128, help="render size (the training data's)")
     ap.add_argument("--results", default="results/eval.jsonl")
+    ap.add_argument("--backfill-starts", action="store_true",
+                    help="add object_start_m to the rows of --results that lack it, then exit "
+                         "(not while an evaluation appends to the same file)")
     args = ap.parse_args()
+    if args.backfill_starts:
+        return backfill_starts(args.results, args.size)
+    if not (args.policy and args.name):
+        ap.error("--policy and --name are required (or --backfill-starts)")
 
     policy = imitdiff.Policy.load(args.policy, backend=args.backend)
     if args.sampler != policy.sampler or args.steps:
@@ -82,13 +113,14 @@ def main():
                     continue
                 env = ImitDiffEnv(task, level=level, variant=None if variant == "none" else variant, seed=SEED_BASE,
                                   size=args.size)
-                outcomes, lengths, head, closest = "", [], [], []
+                outcomes, lengths, head, closest, starts = "", [], [], [], []
                 t0 = time.time()
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {policy.sampler} {task} {level} {variant}")
                 for ep in bar:
-                    ok, steps, ms, near = episode(env, policy, SEED_BASE + ep)
+                    ok, steps, ms, near, start_xyz = episode(env, policy, SEED_BASE + ep)
                     outcomes += "1" if ok else "0"
                     closest.append(round(near, 4))
+                    starts.append(start_xyz)
                     lengths.append(steps)
                     head.extend(ms)
                     bar.set_postfix(success=f"{outcomes.count('1')}/{ep + 1}")
@@ -98,6 +130,7 @@ def main():
                            sampler=policy.sampler, task=task, level=level,
                            variant=variant, episodes=args.episodes, successes=wins,
                            success_rate=wins / args.episodes, outcomes=outcomes, closest_approach_m=closest,
+                           object_start_m=starts,
                            mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)

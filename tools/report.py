@@ -2,7 +2,8 @@
 """Tables of closed-loop results (tools/evaluate.py's JSON lines) in the paper's layout, as Markdown and a PNG
 chart: success rate per task x distraction level for each model (masks on / off), each model beside its no-mask
 ablation (`X` against `no-X`), the EDM teacher against the CTM student with the action-head time beside each, how
-near the hand came to the object in successes and in failures, and the held-out object variants.
+near the hand came to the object in successes and in failures, success by where the object started, and the
+held-out object variants.
 
 Usage: python tools/report.py results/eval.jsonl [--out results/report]   -> report.md, report.png
 """
@@ -68,6 +69,26 @@ def approaches(rows):
     return "\n".join(out) + "\n"
 
 
+OFFSET_SPLIT_M = 0.05  # half of Meta-World's +-10 cm lateral placement range (button-press, pick-place)
+
+
+def by_object_offset(rows):
+    """Successes split by the task object's lateral start offset |x| from the table's midline (rows that recorded
+    it): scenes nearer the edge of the placement range ask the policy to reach further sideways."""
+    rows = [r for r in rows if "object_start_m" in r]
+    if not rows:
+        return None
+    cm = f"{100 * OFFSET_SPLIT_M:.0f} cm"
+    out = ["**Success by where the task object started: lateral offset from the midline**", "",
+           f"| model / task | sampler | level | offset < {cm} | offset >= {cm} |", "|---|---|---|---|---|"]
+    for r in rows:
+        wide = [abs(xyz[0]) >= OFFSET_SPLIT_M for xyz in r["object_start_m"]]
+        split = {w: [o == "1" for o, wi in zip(r["outcomes"], wide) if wi == w] for w in (False, True)}
+        share = {w: f"{100 * np.mean(v):.0f}% ({sum(v)}/{len(v)})" if v else "" for w, v in split.items()}
+        out.append(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['level']} | {share[False]} | {share[True]} |")
+    return "\n".join(out) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("results")
@@ -98,6 +119,9 @@ def main():
     near = approaches(base)
     if near:
         md.append(near)
+    offsets = by_object_offset(base)
+    if offsets:
+        md.append(offsets)
     zero = [r for r in rows if r["variant"] != "none"]
     if zero:
         md.append(table(zero, lambda r: f"{r['name']} / {r['task']} / {r['level']}", lambda r: r["variant"],

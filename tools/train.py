@@ -235,7 +235,7 @@ def run_stage(name, args, steps, step_fn, params, out_dir, extra_state):
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
-        history.append([step, float(loss)] + [float(p) for p in parts])
+        history.append([step, loss.item()] + [float(p) for p in parts])
         bar.set_postfix(loss=f"{np.mean([h[1] for h in history[-50:]]):.4f}")
         if (step + 1) % args.ckpt_every == 0 or step + 1 == steps:
             save_ckpt(path, step=step + 1, history=history, opt=opt.state_dict(),
