@@ -8,6 +8,8 @@ teacher: many noises per observation, and per sampler
   jerk     RMS second difference along the chunk's steps: how rough one chunk is (the expert's beside it)
   x corr   correlation of the chunk's mean x-motion with the expert's (where the button is, for button-press), over
            all probed steps and over the first step of each episode (where the policy must find the object)
+  x bias   mean of the noise-averaged chunk's x-motion less the expert's: a steady sideways drift, small per step,
+           that adds up over a closed-loop episode (positive: towards +x)
 
 It runs the PyTorch model (make_policy.load_policy), not the runtime: check_agreement.py shows the two agree.
 Usage: python tools/probe_chunks.py --policy weights/demo --data data/heldout/button-press/clean.npz
@@ -79,16 +81,18 @@ def main():
                noises=args.noises, expert=dict(jerk=jerk(expert)))
     print(f"{len(idx)} observations ({first.sum()} episodes) x {args.noises} noises, {executed} executed steps; "
           f"expert jerk {jerk(expert):.3f}")
-    print(f"{'sampler':<10} {'error':>7} {'mean':>7} {'spread':>7} {'jerk':>7} {'x corr':>7} {'first':>7}")
+    print(f"{'sampler':<10} {'error':>7} {'mean':>7} {'spread':>7} {'jerk':>7} {'x corr':>7} {'first':>7}"
+          f" {'x bias':>7}")
     for s, c in chunks.items():
         c = np.stack(c)  # [N, noises, H, A]
         mean = c.mean(1)
         corr = lambda rows: float(np.corrcoef(x_move(mean[rows]), x_move(expert[rows]))[0, 1])
         fig = dict(error=rms(c - expert[:, None]), mean=rms(mean - expert), spread=rms(c.std(1)), jerk=jerk(c),
-                   x_corr=corr(slice(None)), x_corr_first=corr(first))
+                   x_corr=corr(slice(None)), x_corr_first=corr(first),
+                   x_bias=float(np.mean(x_move(mean) - x_move(expert))))
         row[s] = fig
         print(f"{s:<10} {fig['error']:7.3f} {fig['mean']:7.3f} {fig['spread']:7.3f} {fig['jerk']:7.3f}"
-              f" {fig['x_corr']:7.3f} {fig['x_corr_first']:7.3f}")
+              f" {fig['x_corr']:7.3f} {fig['x_corr_first']:7.3f} {fig['x_bias']:+7.3f}")
     if args.out:
         with open(args.out, "a") as f:
             f.write(json.dumps(row) + "\n")
