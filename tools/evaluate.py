@@ -37,9 +37,14 @@ SEED_BASE = 10_000
 HAND, OBJECT = slice(0, 3), slice(4, 7)
 
 
+def object_start(obs):
+    """Where the task object stands in a freshly reset scene (xyz, m; rounded for the results file)."""
+    return [round(float(v), 4) for v in obs["sim"][OBJECT]]
+
+
 def episode(env, policy, seed):
     obs = env.reset(seed=seed)
-    start_xyz = [round(float(v), 4) for v in obs["sim"][OBJECT]]
+    start_xyz = object_start(obs)
     policy.reset()
     policy.set_seed(seed)
     start, end = policy.execute
@@ -62,8 +67,7 @@ def backfill_starts(path, size):
     for r in tqdm([r for r in rows if "outcomes" in r and "object_start_m" not in r], desc="backfill starts"):
         env = ImitDiffEnv(r["task"], level=r["level"], variant=None if r["variant"] == "none" else r["variant"],
                           seed=SEED_BASE, size=size)
-        r["object_start_m"] = [[round(float(v), 4) for v in env.reset(seed=SEED_BASE + ep)["sim"][OBJECT]]
-                               for ep in range(r["episodes"])]
+        r["object_start_m"] = [object_start(env.reset(seed=SEED_BASE + ep)) for ep in range(r["episodes"])]
         env.close()
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
