@@ -69,7 +69,7 @@ def approaches(rows):
     return "\n".join(out) + "\n"
 
 
-OFFSET_SPLIT_M = 0.05  # half of Meta-World's +-10 cm lateral placement range (button-press, pick-place)
+OFFSET_SPLIT_M = 0.05  # half of Meta-World's +-10 cm lateral placement range (button-press, pick-place, drawer-open)
 
 
 def by_object_offset(rows):
