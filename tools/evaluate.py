@@ -100,7 +100,9 @@ def main():
     policy = imitdiff.Policy.load(args.policy, backend=args.backend)
     if args.sampler != policy.sampler or args.steps:
         policy.set_sampler(args.sampler, steps=args.steps)
-    print(f"{args.policy}: {policy.backend}, sampler {policy.sampler}; trained: {policy.config['trained']}")
+    # --steps labels the sampler ("ctm-2": two-step CTM), so its rows stand apart from the default's.
+    sampler = f"{policy.sampler}-{args.steps}" if args.steps else policy.sampler
+    print(f"{args.policy}: {policy.backend}, sampler {sampler}; trained: {policy.config['trained']}")
     os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
     done_cells = set()
     if os.path.exists(args.results):
@@ -111,7 +113,7 @@ def main():
     for task in args.tasks.split(","):
         for level in args.levels.split(","):
             for variant in args.variants.split(","):
-                key = (args.name, policy.sampler, task, level, variant)
+                key = (args.name, sampler, task, level, variant)
                 if key in done_cells:
                     print(f"skip {key}: already in {args.results}")
                     continue
@@ -119,7 +121,7 @@ def main():
                                   size=args.size)
                 outcomes, lengths, head, closest, starts = "", [], [], [], []
                 t0 = time.time()
-                bar = tqdm(range(args.episodes), desc=f"{args.name} {policy.sampler} {task} {level} {variant}")
+                bar = tqdm(range(args.episodes), desc=f"{args.name} {sampler} {task} {level} {variant}")
                 for ep in bar:
                     ok, steps, ms, near, start_xyz = episode(env, policy, SEED_BASE + ep)
                     outcomes += "1" if ok else "0"
@@ -131,7 +133,7 @@ def main():
                 env.close()
                 wins = outcomes.count("1")
                 row = dict(name=args.name, policy=args.policy, trained_as=policy.config.get("description", ""),
-                           sampler=policy.sampler, task=task, level=level,
+                           sampler=sampler, task=task, level=level,
                            variant=variant, episodes=args.episodes, successes=wins,
                            success_rate=wins / args.episodes, outcomes=outcomes, closest_approach_m=closest,
                            object_start_m=starts,
