@@ -61,14 +61,19 @@ def episode(env, policy, seed):
 
 
 def backfill_starts(path, size):
-    """Add `object_start_m` to the rows of `path` that lack it (rows from before evaluate.py recorded it)."""
+    """Add `object_start_m` to the rows of `path` that lack it (rows from before evaluate.py recorded it, or from
+    before metaworld_env.py read drawer-open's drawer after its reset: remove the field from such rows first)."""
     with open(path) as f:
         rows = [json.loads(line) for line in f if line.strip()]
+    starts = {}  # rows of one cell share its scenes: each cell is reset once
     for r in tqdm([r for r in rows if "outcomes" in r and "object_start_m" not in r], desc="backfill starts"):
-        env = ImitDiffEnv(r["task"], level=r["level"], variant=None if r["variant"] == "none" else r["variant"],
-                          seed=SEED_BASE, size=size)
-        r["object_start_m"] = [object_start(env.reset(seed=SEED_BASE + ep)) for ep in range(r["episodes"])]
-        env.close()
+        cell = (r["task"], r["level"], r["variant"], r["episodes"])
+        if cell not in starts:
+            env = ImitDiffEnv(r["task"], level=r["level"], variant=None if r["variant"] == "none" else r["variant"],
+                              seed=SEED_BASE, size=size)
+            starts[cell] = [object_start(env.reset(seed=SEED_BASE + ep)) for ep in range(r["episodes"])]
+            env.close()
+        r["object_start_m"] = starts[cell]
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)

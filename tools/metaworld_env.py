@@ -321,6 +321,12 @@ class ImitDiffEnv:
         self._sim_obs, _ = self.env.reset()
         self._distract(np.random.default_rng([self.episode_seed, LEVELS.index(self.level)]))
         mujoco.mj_forward(self.model, self.env.data)
+        # Meta-World's reset_model moves some objects after its last forward pass (drawer-open's drawer), so its
+        # observation shows them where they stood before: read the scene again (current and stacked frame alike).
+        u = self.env.unwrapped
+        fresh = u._get_curr_obs_combined_no_goal()
+        self._sim_obs[:18] = self._sim_obs[18:36] = fresh
+        u._prev_obs = fresh.copy()
         self.expert = self.spec.expert()
         self.steps = 0
         return self._observe()
