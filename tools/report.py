@@ -113,8 +113,12 @@ def main():
         md.append(table(by_sampler, lambda r: f"{r['name']} / {r['task']}", lambda r: f"{r['sampler']} {r['level']}",
                         "EDM teacher against CTM student"))
         md.append("| model / task | sampler | action head (median ms) | backend |\n|---|---|---|---|")
+        # One row per model and sampler, from its first level (the head's time does not depend on the scene).
+        first = {}
+        for r in by_sampler:
+            first.setdefault((r["name"], r["task"], r["sampler"]), r)
         md.extend(f"| {r['name']} / {r['task']} | {r['sampler']} | {r['action_head_ms_median']:.2f} | {r['backend']} |"
-                  for r in by_sampler if r["level"] == min(levels, key=order.get))
+                  for r in first.values())
         md.append("")
     near = approaches(base)
     if near:
