@@ -42,7 +42,17 @@ def object_start(obs):
     return [round(float(v), 4) for v in obs["sim"][OBJECT]]
 
 
-def episode(env, policy, seed):
+def load_policy(path, backend, sampler, steps=None):
+    """The policy set to `sampler`, and the sampler's label in results rows: --steps labels it ("ctm-2": two-step
+    CTM), so its rows stand apart from the default's."""
+    policy = imitdiff.Policy.load(path, backend=backend)
+    if sampler != policy.sampler or steps:
+        policy.set_sampler(sampler, steps=steps)
+    return policy, f"{policy.sampler}-{steps}" if steps else policy.sampler
+
+
+def episode(env, policy, seed, on_step=None):
+    """One closed-loop episode; `on_step(obs)` (optional) sees every observation after a step."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
@@ -56,6 +66,8 @@ def episode(env, policy, seed):
             obs, success, done = env.step(row)
             steps += 1
             closest = min(closest, float(np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT])))
+            if on_step:
+                on_step(obs)
             if done:
                 return bool(success), steps, head_ms, closest, start_xyz
 
@@ -102,11 +114,7 @@ def main():
     if not (args.policy and args.name):
         ap.error("--policy and --name are required (or --backfill-starts)")
 
-    policy = imitdiff.Policy.load(args.policy, backend=args.backend)
-    if args.sampler != policy.sampler or args.steps:
-        policy.set_sampler(args.sampler, steps=args.steps)
-    # --steps labels the sampler ("ctm-2": two-step CTM), so its rows stand apart from the default's.
-    sampler = f"{policy.sampler}-{args.steps}" if args.steps else policy.sampler
+    policy, sampler = load_policy(args.policy, args.backend, args.sampler, args.steps)
     print(f"{args.policy}: {policy.backend}, sampler {sampler}; trained: {policy.config['trained']}")
     os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
     done_cells = set()

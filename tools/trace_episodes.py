@@ -17,8 +17,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import imitdiff  # noqa: E402
-from evaluate import HAND, OBJECT, SEED_BASE  # noqa: E402
+from evaluate import HAND, OBJECT, SEED_BASE, episode, load_policy  # noqa: E402
 from metaworld_env import ImitDiffEnv  # noqa: E402
 
 
@@ -35,29 +34,23 @@ def main():
     ap.add_argument("--size", type=int, default=128)
     args = ap.parse_args()
 
-    policy = imitdiff.Policy.load(args.policy, backend=args.backend)
-    if args.sampler != policy.sampler or args.steps:
-        policy.set_sampler(args.sampler, steps=args.steps)
+    policy, _ = load_policy(args.policy, args.backend, args.sampler, args.steps)
     env = ImitDiffEnv(args.task, level=args.level, variant=None if args.variant == "none" else args.variant,
                       seed=SEED_BASE, size=args.size)
-    start, end = policy.execute
     for seed in (int(s) for s in args.seeds.split(",")):
-        obs = env.reset(seed=seed)
-        policy.reset()
-        policy.set_seed(seed)
-        object_start = obs["sim"][OBJECT].copy()
-        steps, near_at, done = 0, None, False
-        while not done:
-            chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
-            for row in chunk[start:end]:
-                obs, success, done = env.step(row)
-                steps += 1
-                if near_at is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
-                    near_at = steps
-                if done:
-                    break
-        moved = np.linalg.norm(obs["sim"][OBJECT] - object_start)
-        gap = np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT])
+        trace = {"steps": 0, "near_at": None, "last": None}
+
+        def on_step(obs):
+            trace["steps"] += 1
+            trace["last"] = obs["sim"]
+            if trace["near_at"] is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
+                trace["near_at"] = trace["steps"]
+
+        success, steps, _, _, start_xyz = episode(env, policy, seed, on_step)
+        last = trace["last"]
+        moved = np.linalg.norm(last[OBJECT] - np.array(start_xyz))
+        gap = np.linalg.norm(last[HAND] - last[OBJECT])
+        near_at = trace["near_at"]
         print(f"seed {seed}: {'success' if success else 'failure'} after {steps} steps; hand within 3 cm from step "
               f"{near_at if near_at else '(never)'}; object moved {100 * moved:.1f} cm; hand {100 * gap:.1f} cm "
               f"from it at the end", flush=True)
