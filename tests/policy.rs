@@ -322,30 +322,34 @@ fn a_lost_device_is_an_error_and_the_policy_loads_again() {
 }
 
 #[test]
-fn the_shipped_demo_policy_loads_and_acts_on_its_sample() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo");
-    let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
-    assert!(policy.has_teacher());
-    let cfg = policy.config().clone();
-    assert!(cfg.trained, "README gives the shipped policy's success table; change both together");
-    let sample: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("sample/observation.json")).unwrap()).unwrap();
-    let cameras = cfg
-        .cameras
-        .iter()
-        .map(|name| {
-            let cam = &sample["cameras"][name];
-            let open =
-                |p: &serde_json::Value| imitdiff::image::open(dir.join("sample").join(p.as_str().unwrap())).unwrap();
-            let frame = open(&cam["frame"]).to_rgb8();
-            let masks = cam["masks"].as_array().unwrap().iter().map(|m| open(m).to_luma8()).collect();
-            CameraObservation { frame, masks: Masks::Objects(masks) }
-        })
-        .collect();
-    let state = sample["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
-    let chunk = policy.act(&Observation { cameras, state }).unwrap();
-    assert_eq!((chunk.chunk_len, chunk.action_dim), (cfg.action_head.chunk_len, cfg.action_head.action_dim));
-    assert!(chunk.actions.iter().all(|v| v.is_finite()));
+fn the_shipped_policies_load_and_act_on_their_samples() {
+    // weights/demo (button-press, what `imitdiff demo` runs) and weights/drawer-open; the README gives both tables.
+    for name in ["demo", "drawer-open"] {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights").join(name);
+        let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
+        assert!(policy.has_teacher(), "{name}");
+        let cfg = policy.config().clone();
+        assert!(cfg.trained, "{name}: README gives the shipped policy's success table; change both together");
+        let sample: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("sample/observation.json")).unwrap()).unwrap();
+        let cameras = cfg
+            .cameras
+            .iter()
+            .map(|camera| {
+                let cam = &sample["cameras"][camera];
+                let open = |p: &serde_json::Value| {
+                    imitdiff::image::open(dir.join("sample").join(p.as_str().unwrap())).unwrap()
+                };
+                let frame = open(&cam["frame"]).to_rgb8();
+                let masks = cam["masks"].as_array().unwrap().iter().map(|m| open(m).to_luma8()).collect();
+                CameraObservation { frame, masks: Masks::Objects(masks) }
+            })
+            .collect();
+        let state = sample["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+        let chunk = policy.act(&Observation { cameras, state }).unwrap();
+        assert_eq!((chunk.chunk_len, chunk.action_dim), (cfg.action_head.chunk_len, cfg.action_head.action_dim));
+        assert!(chunk.actions.iter().all(|v| v.is_finite()), "{name}");
+    }
 }
 
 #[test]
