@@ -6,8 +6,16 @@ object moved from its start (a drawer opened, a button pressed, a puck carried),
 object at the end. A failure with the object unmoved and the hand beside it stalled in the last approach; one with
 the object moved lost it on the way.
 
+`--probe N` then asks, at each failure's last observation, what the policy and (for a student) its teacher would
+command there: N chunks each, on noise seeds 0..N-1, and the hand motion their executed rows add up to, along the
+hand-to-object direction and across it. A stalled student whose teacher would move on tells a distillation error
+from a scene neither can read; a mean move much shorter than the moves themselves tells samples that disagree.
+`--takeover STEP` replays each seed with the policy until environment step STEP and its teacher from there: where
+the teacher still succeeds, the student had not yet spoilt the episode by then.
+
 Usage: python tools/trace_episodes.py --policy runs/do-masks-ctm-3k/policy --task drawer-open --level severe
-       --seeds 10010,10024 [--sampler ctm|edm_heun] [--steps N] [--variant none|shape|size|color]
+       --seeds 10010,10024 [--sampler ctm|edm_heun] [--steps N] [--variant none|shape|size|color] [--probe 16]
+       [--takeover 60]
 """
 
 import argparse
@@ -32,9 +40,19 @@ def main():
     ap.add_argument("--steps", type=int)
     ap.add_argument("--backend", default="cpu")
     ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--probe", type=int, default=0, metavar="N",
+                    help="at each failure's last observation, N chunks from the policy and its teacher")
+    ap.add_argument("--takeover", type=int, metavar="STEP", help="the teacher acts from environment step STEP on")
     args = ap.parse_args()
 
-    policy, _ = load_policy(args.policy, args.backend, args.sampler, args.steps)
+    policy, label = load_policy(args.policy, args.backend, args.sampler, args.steps)
+    probed = {label: policy}
+    if (args.probe or args.takeover is not None) and policy.sampler == "ctm":
+        probed["teacher (edm_heun)"] = load_policy(args.policy, args.backend, "edm_heun")[0]
+    elif args.takeover is not None:
+        sys.exit("--takeover hands a student's episode to its teacher: give a student and --sampler ctm")
+    if args.takeover is not None:
+        policy = Takeover(policy, probed["teacher (edm_heun)"], args.takeover)
     env = ImitDiffEnv(args.task, level=args.level, variant=None if args.variant == "none" else args.variant,
                       seed=SEED_BASE, size=args.size)
     for seed in (int(s) for s in args.seeds.split(",")):
@@ -42,19 +60,68 @@ def main():
 
         def on_step(obs):
             trace["steps"] += 1
-            trace["last"] = obs["sim"]
+            trace["last"] = obs
             if trace["near_at"] is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
                 trace["near_at"] = trace["steps"]
 
         success, steps, _, _, start_xyz = episode(env, policy, seed, on_step)
-        last = trace["last"]
+        last = trace["last"]["sim"]
         moved = np.linalg.norm(last[OBJECT] - np.array(start_xyz))
         gap = np.linalg.norm(last[HAND] - last[OBJECT])
         near_at = trace["near_at"]
         print(f"seed {seed}: {'success' if success else 'failure'} after {steps} steps; hand within 3 cm from step "
               f"{near_at if near_at else '(never)'}; object moved {100 * moved:.1f} cm; hand {100 * gap:.1f} cm "
               f"from it at the end", flush=True)
+        if args.probe and not success:
+            probe(probed, trace["last"], args.probe)
     env.close()
+
+
+class Takeover:
+    """A policy for evaluate.episode: `first` until environment step `step`, then `then`, each on the episode's
+    seed (so up to the switch the episode is `first`'s own)."""
+
+    def __init__(self, first, then, step):
+        self.first, self.then, self.step, self.taken = first, then, step, 0
+        self.cameras, self.execute = first.cameras, first.execute
+
+    def reset(self):
+        self.taken = 0
+        self.first.reset()
+        self.then.reset()
+
+    def set_seed(self, seed):
+        self.first.set_seed(seed)
+        self.then.set_seed(seed)
+
+    def act(self, **obs):
+        acting = self.first if self.taken < self.step else self.then
+        self.taken += self.execute[1] - self.execute[0]
+        chunk = acting.act(**obs)
+        self.timings = acting.timings
+        return chunk
+
+
+def probe(policies, obs, n):
+    """What each policy commands at `obs`: the hand motion (cm) of the executed rows of n chunks on noise seeds 0..n-1,
+    along the hand-to-object direction and across it."""
+    to_object = obs["sim"][OBJECT] - obs["sim"][HAND]
+    unit = to_object / np.linalg.norm(to_object)
+    for name, policy in policies.items():
+        start, end = policy.execute
+        scale = 100 * policy.config["end_effector"]["delta_scale"]
+        moves = []
+        for k in range(n):
+            policy.reset()
+            policy.set_seed(k)
+            chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
+            moves.append(scale * np.asarray(chunk)[start:end, :3].sum(0))
+        moves = np.array(moves)
+        along = moves @ unit
+        across = np.linalg.norm(moves - np.outer(along, unit), axis=1)
+        print(f"  {name}: toward the object {along.mean():+.2f} cm (sd {along.std():.2f}, least {along.min():+.2f}), "
+              f"across {across.mean():.2f} cm; mean move {np.linalg.norm(moves.mean(0)):.2f} cm, moves "
+              f"{np.linalg.norm(moves, axis=1).mean():.2f} cm", flush=True)
 
 
 if __name__ == "__main__":
