@@ -51,6 +51,11 @@ def load_policy(path, backend, sampler, steps=None):
     return policy, f"{policy.sampler}-{steps}" if steps else policy.sampler
 
 
+def act(policy, obs):
+    """The policy's chunk for an ImitDiffEnv observation."""
+    return policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
+
+
 def episode(env, policy, seed, on_step=None):
     """One closed-loop episode; `on_step(obs)` (optional) sees every observation after a step."""
     obs = env.reset(seed=seed)
@@ -60,7 +65,7 @@ def episode(env, policy, seed, on_step=None):
     start, end = policy.execute
     head_ms, steps, closest = [], 0, np.inf
     while True:
-        chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
+        chunk = act(policy, obs)
         head_ms.append(policy.timings["action_head"])
         for row in chunk[start:end]:
             obs, success, done = env.step(row)

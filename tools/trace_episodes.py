@@ -25,7 +25,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from evaluate import HAND, OBJECT, SEED_BASE, episode, load_policy  # noqa: E402
+from evaluate import HAND, OBJECT, SEED_BASE, act, episode, load_policy  # noqa: E402
 from metaworld_env import ImitDiffEnv  # noqa: E402
 
 
@@ -114,8 +114,7 @@ def probe(policies, obs, n):
         for k in range(n):
             policy.reset()
             policy.set_seed(k)
-            chunk = policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
-            moves.append(scale * np.asarray(chunk)[start:end, :3].sum(0))
+            moves.append(scale * np.asarray(act(policy, obs))[start:end, :3].sum(0))
         moves = np.array(moves)
         along = moves @ unit
         across = np.linalg.norm(moves - np.outer(along, unit), axis=1)
