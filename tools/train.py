@@ -27,6 +27,9 @@ Usage: python tools/train.py --data data/metaworld --tasks pick-place --out runs
        python tools/train.py ... --teacher-from weights/demo --out runs/new-student   (distil only: the policy's
        perception, teacher, config and normalisation are kept; --teacher-steps N trains its teacher N steps further
        first, on a new warm-up and cosine schedule)
+       python tools/train.py ... --teacher-from runs/s/policy --student-from-policy --rollouts a.npz,b.npz --lr 1e-4
+       --out runs/s-tuned   (fine-tunes that policy's student on the demonstrations and tools/collect_rollouts.py's
+       on-policy states, their labels its teacher's chunks)
 """
 import argparse
 import copy
@@ -75,26 +78,37 @@ SIGMA_DATA, SIGMA_MIN, SIGMA_MAX, RHO = 0.5, 0.002, 80.0, 7.0
 # ---- data --------------------------------------------------------------------------------------------------------
 
 class Demos:
-    """Every (task, level) file of the data set in memory, all in one pool; a sample is one step with its action
-    chunk (padded with the episode's last action, as Diffusion Policy pads)."""
+    """Every (task, level) file of the data set in memory, all in one pool, with any on-policy files
+    (tools/collect_rollouts.py); a sample is one step with its action chunk: a demonstration's following actions
+    (padded with the episode's last action, as Diffusion Policy pads), a rollout's teacher chunk."""
 
-    def __init__(self, root, tasks, levels, chunk):
+    def __init__(self, root, tasks, levels, chunk, rollouts=()):
         parts = [dict(np.load(os.path.join(root, t, f"{lv}.npz"))) for t in tasks for lv in levels]
+        parts += [dict(np.load(path)) for path in rollouts]
         self.k = max(p["masks_front"].shape[1] for p in parts)
         cat = lambda key: np.concatenate([p[key] for p in parts])
         self.front, self.wrist = cat("front"), cat("wrist")
         self.masks = {c: np.concatenate([self._pad(p[f"masks_{c}"]) for p in parts]) for c in CAMERAS}
         self.state, self.action = cat("state").astype(np.float32), cat("action").astype(np.float32)
+        self.chunks = np.concatenate([p["chunk"] if "chunk" in p else self._following(p, chunk) for p in parts])
+        assert self.chunks.shape[1] == chunk, f"rollout chunks of {self.chunks.shape[1]} steps, the model's {chunk}"
         ends, offset = [], 0
         for p in parts:
             ends.extend(p["episode_ends"] + offset)
             offset += len(p["state"])
         starts = [0] + ends[:-1]
-        # Index of the last (first) step of each step's episode, to pad chunks at the end (to probe by offset).
-        self.last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(starts, ends)])
+        # Index of the first step of each step's episode (to probe by offset).
         self.first = np.concatenate([np.full(e - s, s) for s, e in zip(starts, ends)])
-        self.chunk = chunk
         self.episodes = len(ends)
+        self.rollout_episodes = sum(len(p["episode_ends"]) for p in parts if "chunk" in p)
+
+    @staticmethod
+    def _following(part, chunk):
+        """[N, chunk, A]: each step's action and the next, the episode's last action repeated past its end."""
+        ends = part["episode_ends"]
+        last = np.repeat(ends - 1, np.diff(ends, prepend=0))
+        steps = np.minimum(np.arange(len(last))[:, None] + np.arange(chunk)[None], last[:, None])
+        return part["action"][steps].astype(np.float32)
 
     def _pad(self, m):
         return np.concatenate([m, np.zeros((m.shape[0], self.k - m.shape[1]) + m.shape[2:], m.dtype)], 1)
@@ -103,9 +117,8 @@ class Demos:
         return len(self.state)
 
     def batch(self, idx):
-        steps = np.minimum(idx[:, None] + np.arange(self.chunk)[None], self.last[idx][:, None])
         return ({c: getattr(self, c)[idx] for c in CAMERAS}, {c: self.masks[c][idx] for c in CAMERAS},
-                self.state[idx], self.action[steps])
+                self.state[idx], self.chunks[idx])
 
 
 def preprocess(cfg, frames, masks):
@@ -286,6 +299,12 @@ def main():
     ap.add_argument("--teacher-steps", type=int,
                     help="teacher DSM steps (default 3000; with --teacher-from, further steps, default 0)")
     ap.add_argument("--student-steps", type=int, default=1000)
+    ap.add_argument("--rollouts", metavar="NPZ,...",
+                    help="on-policy files (tools/collect_rollouts.py: states a student reached, labelled by its "
+                         "teacher) pooled with the demonstrations in the student stage's batches")
+    ap.add_argument("--student-from-policy", action="store_true",
+                    help="start the student from --teacher-from's own CTM student instead of a copy of its teacher "
+                         "(to fine-tune it, on --rollouts for instance; a lower --lr suits)")
     ap.add_argument("--batch", type=int)
     ap.add_argument("--lr", type=float)
     ap.add_argument("--grid", type=int, default=18,
@@ -307,6 +326,10 @@ def main():
     args = ap.parse_args()
     if args.teacher_steps is None:
         args.teacher_steps = 0 if args.teacher_from else 3000
+    if args.student_from_policy and not args.teacher_from:
+        ap.error("--student-from-policy needs --teacher-from, the policy whose student it fine-tunes")
+    if args.rollouts and args.teacher_steps:
+        ap.error("--rollouts feed the student stage only: the teacher never sees them (it labelled them)")
     if not 1 <= args.heun_steps < args.grid:
         ap.error(f"--heun-steps must lie in 1..{args.grid - 1} (--grid {args.grid})")
     torch.set_num_threads(args.threads)
@@ -318,11 +341,15 @@ def main():
 
     tasks = args.tasks.split(",")
     levels = args.levels.split(",")
-    data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"])
-    print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({levels}), {data.k} masks per camera")
+    rollouts = args.rollouts.split(",") if args.rollouts else []
+    data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"], rollouts)
+    print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({levels}; {data.rollout_episodes} of them "
+          f"rollouts), {data.k} masks per camera")
     if args.teacher_from:
         cfg, nets = mp.load_policy(args.teacher_from)
         perception, teacher = nets["perception"], nets["teacher"]
+        if args.student_from_policy and not cfg["action_head"]["student"]:
+            sys.exit(f"--student-from-policy: {args.teacher_from} has no CTM student")
         if args.masks and args.masks != cfg["mask_style"]:
             sys.exit(f"--masks {args.masks}, but {args.teacher_from} was trained with {cfg['mask_style']}")
         if cfg["state_dim"] != data.state.shape[1] or cfg["obs_horizon"] != 1:
@@ -379,9 +406,12 @@ def main():
     perception.eval().requires_grad_(False)
     teacher.eval().requires_grad_(False)
     student = ref.ActionHead(dict(cfg["action_head"], student=True)).to(dev)
-    missing = student.load_state_dict(teacher.state_dict(), strict=False).missing_keys
-    student.s_embedder.load_state_dict(teacher.t_embedder.state_dict())
-    assert all(k.startswith("s_embedder.") for k in missing), missing
+    if args.student_from_policy:
+        student.load_state_dict(nets["action_head"].state_dict())
+    else:
+        missing = student.load_state_dict(teacher.state_dict(), strict=False).missing_keys
+        student.s_embedder.load_state_dict(teacher.t_embedder.state_dict())
+        assert all(k.startswith("s_embedder.") for k in missing), missing
     ema = copy.deepcopy(student).requires_grad_(False)
     grid = karras_grid(args.grid).to(dev)
     G = args.grid
@@ -451,6 +481,10 @@ def main():
         nets = {"perception": perception, "action_head": student if args.export == "student" else ema,
                 "teacher": teacher}
         student_desc = f"CTM student {args.student_steps} steps ({args.export} weights)"
+        if args.student_from_policy:
+            student_desc = f"its CTM student fine-tuned {args.student_steps} steps ({args.export} weights)"
+        if rollouts:
+            student_desc += f" with {data.rollout_episodes} rollouts pooled in"
         cfg["action_head"]["student"] = True
         if cfg["sampler"]["kind"] != "ctm":  # distilled from a teacher-only policy
             cfg["sampler"] = mp.CTM
@@ -461,7 +495,7 @@ def main():
         student_desc = "no CTM student"
     size = "" if args.teacher_from else f" {args.config}"
     cfg["description"] = (f"ImitDiff{size} trained on Meta-World {','.join(tasks)} ({args.levels}, "
-                          f"{data.episodes} demos), masks {args.masks}; {teacher_desc}, {student_desc}")
+                          f"{data.episodes - data.rollout_episodes} demos), masks {args.masks}; {teacher_desc}, {student_desc}")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:

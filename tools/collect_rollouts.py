@@ -1,0 +1,111 @@
+#!/usr/bin/env python3
+"""On-policy data for distillation: a CTM student drives the robot (through the Rust runtime, as
+tools/evaluate.py runs it) and its EDM teacher labels every state the student visits with a chunk of its own.
+
+Distilled on the demonstrations alone, a student is taught the teacher only where the expert went; its small errors
+carry it off those states during the approach, where nothing taught it, and errors compound (tools/trace_episodes.py
+--takeover measured it). Pooled with the demonstrations (tools/train.py --rollouts), these files teach it the
+teacher on the states it reaches itself, as DAgger does with an expert. The labels are the teacher's samples, not
+the scripted expert's actions: the student learns nothing its teacher does not know, so it stays a distillation.
+
+Writes tools/collect_demos.py's format (every episode kept, failures too), with two changes:
+  action    float32 [N, 4]      what the student executed at that step
+  chunk     float32 [N, L, 4]   the teacher's chunk at that step's observation (its EDM Heun sampler, noise seeded
+                                by the episode, clipped to [-1, 1] as the env clips): the label train.py uses
+                                instead of the chunk of following actions
+  successes int64 [E]           1 where the student's episode succeeded
+and a JSON sidecar beside it.
+
+Usage: python tools/collect_rollouts.py --policy runs/do-masks-ctm-6k/policy --task drawer-open --level severe
+       --episodes 50 [--seed 0] --out data/rollouts/drawer-open/severe_0.npz
+       (seeds seed .. seed + episodes - 1; the evaluation's are 10000 + episode: keep them apart)
+"""
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from collect_demos import save_npz  # noqa: E402
+from evaluate import SEED_BASE, act, load_policy  # noqa: E402
+from metaworld_env import CAMERAS, ImitDiffEnv  # noqa: E402
+
+
+def rollout(env, student, teacher, seed, keys):
+    """One student episode on `seed`, every observation recorded with the teacher's chunk: (success, arrays)."""
+    data = {k: [] for k in keys}
+    obs = env.reset(seed=seed)
+    for p in (student, teacher):
+        p.reset()
+        p.set_seed(seed)
+    start, end = student.execute
+    while True:
+        chunk = act(student, obs)
+        for row in np.asarray(chunk)[start:end]:
+            for cam in CAMERAS:
+                data[cam].append(obs[cam])
+                data[f"masks_{cam}"].append(np.stack(obs["masks"][cam]))
+            data["state"].append(obs["state"])
+            data["action"].append(np.clip(row, -1.0, 1.0).astype(np.float32))
+            data["chunk"].append(np.clip(np.asarray(act(teacher, obs)), -1.0, 1.0).astype(np.float32))
+            obs, success, done = env.step(row)
+            if done:
+                return success, {k: np.stack(v) for k, v in data.items()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True, help="a policy directory with a CTM student and its teacher")
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--level", default="severe")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0, help="first reset seed")
+    ap.add_argument("--backend", default="cpu")
+    ap.add_argument("--size", type=int, default=128, help="render size (the training data's)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    if args.seed < SEED_BASE <= args.seed + args.episodes - 1 or SEED_BASE <= args.seed < SEED_BASE + 10_000:
+        sys.exit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap the evaluation's ({SEED_BASE}+)")
+    student, _ = load_policy(args.policy, args.backend, "ctm")
+    teacher, _ = load_policy(args.policy, args.backend, "edm_heun")
+    env = ImitDiffEnv(args.task, level=args.level, seed=args.seed, size=args.size)
+    keys = ["front", "wrist", "masks_front", "masks_wrist", "state", "action", "chunk"]
+    data = {k: [] for k in keys}
+    ends, seeds, successes, distractors = [], [], [], []
+    t0 = time.perf_counter()
+    bar = tqdm(range(args.seed, args.seed + args.episodes), unit="episode", desc=f"{args.task} {args.level}")
+    for seed in bar:
+        success, episode = rollout(env, student, teacher, seed, keys)
+        for k in keys:
+            data[k].append(episode[k])
+        ends.append((ends[-1] if ends else 0) + env.steps)
+        seeds.append(seed)
+        successes.append(int(success))
+        distractors.append(env.distractors)
+        bar.set_postfix(success=f"{sum(successes)}/{len(successes)}", steps=ends[-1])
+    mask_names = env.mask_names
+    env.close()
+    data.update(episode_ends=np.array(ends, np.int64), seeds=np.array(seeds, np.int64),
+                successes=np.array(successes, np.int64), distractors=np.array(distractors, np.int64))
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    save_npz(args.out, data)
+    meta = {"task": args.task, "level": args.level, "policy": args.policy,
+            "student": student.config.get("description", ""), "labels": "teacher edm_heun chunk at every step",
+            "seeds": [args.seed, args.seed + args.episodes - 1], "size": args.size, "cameras": CAMERAS,
+            "mask_objects": mask_names, "episodes": args.episodes, "successes": sum(successes), "frames": ends[-1],
+            "collection_seconds": round(time.perf_counter() - t0, 1), "bytes": os.path.getsize(args.out),
+            "collected": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    with open(args.out[:-4] + ".json", "w") as f:
+        json.dump(meta, f, indent=2)
+        f.write("\n")
+    print(f"{args.out}: {args.episodes} episodes ({sum(successes)} successes), {ends[-1]} frames, "
+          f"{meta['bytes'] / 2**20:.1f} MiB, {meta['collection_seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
