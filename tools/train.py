@@ -84,14 +84,16 @@ class Demos:
 
     def __init__(self, root, tasks, levels, chunk, rollouts=()):
         parts = [dict(np.load(os.path.join(root, t, f"{lv}.npz"))) for t in tasks for lv in levels]
-        parts += [dict(np.load(path)) for path in rollouts]
+        for path in rollouts:
+            parts.append(dict(np.load(path)))
+            if parts[-1]["chunk"].shape[1] != chunk:
+                raise ValueError(f"{path}: chunks of {parts[-1]['chunk'].shape[1]} steps, the model's are {chunk}")
         self.k = max(p["masks_front"].shape[1] for p in parts)
         cat = lambda key: np.concatenate([p[key] for p in parts])
         self.front, self.wrist = cat("front"), cat("wrist")
         self.masks = {c: np.concatenate([self._pad(p[f"masks_{c}"]) for p in parts]) for c in CAMERAS}
         self.state, self.action = cat("state").astype(np.float32), cat("action").astype(np.float32)
         self.chunks = np.concatenate([p["chunk"] if "chunk" in p else self._following(p, chunk) for p in parts])
-        assert self.chunks.shape[1] == chunk, f"rollout chunks of {self.chunks.shape[1]} steps, the model's {chunk}"
         ends, offset = [], 0
         for p in parts:
             ends.extend(p["episode_ends"] + offset)
@@ -495,7 +497,8 @@ def main():
         student_desc = "no CTM student"
     size = "" if args.teacher_from else f" {args.config}"
     cfg["description"] = (f"ImitDiff{size} trained on Meta-World {','.join(tasks)} ({args.levels}, "
-                          f"{data.episodes - data.rollout_episodes} demos), masks {args.masks}; {teacher_desc}, {student_desc}")
+                          f"{data.episodes - data.rollout_episodes} demos), masks {args.masks}; {teacher_desc}, "
+                          f"{student_desc}")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:
