@@ -31,6 +31,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from metaworld_env import CAMERAS, LEVELS, TASKS, VARIANTS, ImitDiffEnv  # noqa: E402
 
 OUTLINE = [(255, 255, 0), (0, 255, 255), (255, 0, 255)]  # mask k's outline colour in the previews
+STEP_KEYS = ["front", "wrist", "masks_front", "masks_wrist", "state", "action"]  # the per-step arrays of a file
+
+
+def record_step(episode, obs, action):
+    """Appends one step (its cameras, masks and state, and the action taken on it) to an episode's STEP_KEYS lists."""
+    for cam in CAMERAS:
+        episode[cam].append(obs[cam])
+        episode[f"masks_{cam}"].append(np.stack(obs["masks"][cam]))
+    episode["state"].append(obs["state"])
+    episode["action"].append(action)
 
 
 def save_npz(path, arrays):
@@ -49,31 +59,26 @@ def save_npz(path, arrays):
 def collect(task, level, variant, episodes, size, seed, pbar):
     """Runs the expert from seed upwards until `episodes` successes; returns the arrays and the attempt count."""
     env = ImitDiffEnv(task, level, variant, seed=seed, size=size)
-    keys = ["front", "wrist", "masks_front", "masks_wrist", "state", "action"]
-    data = {k: [] for k in keys}
+    data = {k: [] for k in STEP_KEYS}
     ends, seeds, lengths, distractors, attempts, sim_time = [], [], [], [], 0, 0.0
     projection_front = None
     while len(ends) < episodes:
         if attempts >= 2 * episodes + 10:  # the expert should not fail this often: stop instead of looping on
             raise RuntimeError(f"{task} {level} {variant}: {len(ends)} successes in {attempts} attempts")
         attempts += 1
-        ep = {k: [] for k in keys}
+        ep = {k: [] for k in STEP_KEYS}
         obs, done, success = env.reset(), False, False
         t0 = time.perf_counter()
         while not done:
             action = env.expert_action(obs)
-            for cam in CAMERAS:
-                ep[cam].append(obs[cam])
-                ep[f"masks_{cam}"].append(np.stack(obs["masks"][cam]))
-            ep["state"].append(obs["state"])
-            ep["action"].append(action)
+            record_step(ep, obs, action)
             projection_front = obs["projection"]["front"]
             obs, success, done = env.step(action)
         sim_time += time.perf_counter() - t0
         pbar.set_postfix(task=task, level=level, attempts=attempts, last=env.steps)
         if not success:
             continue
-        for k in keys:
+        for k in STEP_KEYS:
             data[k].append(np.stack(ep[k]))
         lengths.append(env.steps)
         ends.append((ends[-1] if ends else 0) + env.steps)

@@ -31,31 +31,27 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from collect_demos import save_npz  # noqa: E402
-from evaluate import SEED_BASE, act, load_policy  # noqa: E402
+from collect_demos import STEP_KEYS, record_step, save_npz  # noqa: E402
+from evaluate import SEED_BASE, act, episode, load_policy  # noqa: E402
 from metaworld_env import CAMERAS, ImitDiffEnv  # noqa: E402
 
 
-def rollout(env, student, teacher, seed, keys):
-    """One student episode on `seed`, every observation recorded with the teacher's chunk: (success, arrays)."""
-    data = {k: [] for k in keys}
-    obs = env.reset(seed=seed)
-    for p in (student, teacher):
-        p.reset()
-        p.set_seed(seed)
-    start, end = student.execute
-    while True:
-        chunk = act(student, obs)
-        for row in np.asarray(chunk)[start:end]:
-            for cam in CAMERAS:
-                data[cam].append(obs[cam])
-                data[f"masks_{cam}"].append(np.stack(obs["masks"][cam]))
-            data["state"].append(obs["state"])
-            data["action"].append(np.clip(row, -1.0, 1.0).astype(np.float32))
-            data["chunk"].append(np.clip(np.asarray(act(teacher, obs)), -1.0, 1.0).astype(np.float32))
-            obs, success, done = env.step(row)
-            if done:
-                return success, {k: np.stack(v) for k, v in data.items()}
+KEYS = STEP_KEYS + ["chunk"]
+
+
+def rollout(env, student, teacher, seed):
+    """One student episode on `seed` (evaluate.py's loop), every observation recorded with the teacher's chunk:
+    (success, arrays)."""
+    data = {k: [] for k in KEYS}
+    teacher.reset()
+    teacher.set_seed(seed)
+
+    def on_step(obs, row, _next_obs):
+        record_step(data, obs, np.clip(row, -1.0, 1.0).astype(np.float32))
+        data["chunk"].append(np.clip(np.asarray(act(teacher, obs)), -1.0, 1.0).astype(np.float32))
+
+    success = episode(env, student, seed, on_step)[0]
+    return success, {k: np.stack(v) for k, v in data.items()}
 
 
 def main():
@@ -74,15 +70,14 @@ def main():
     student, _ = load_policy(args.policy, args.backend, "ctm")
     teacher, _ = load_policy(args.policy, args.backend, "edm_heun")
     env = ImitDiffEnv(args.task, level=args.level, seed=args.seed, size=args.size)
-    keys = ["front", "wrist", "masks_front", "masks_wrist", "state", "action", "chunk"]
-    data = {k: [] for k in keys}
+    data = {k: [] for k in KEYS}
     ends, seeds, successes, distractors = [], [], [], []
     t0 = time.perf_counter()
     bar = tqdm(range(args.seed, args.seed + args.episodes), unit="episode", desc=f"{args.task} {args.level}")
     for seed in bar:
-        success, episode = rollout(env, student, teacher, seed, keys)
-        for k in keys:
-            data[k].append(episode[k])
+        success, arrays = rollout(env, student, teacher, seed)
+        for k in KEYS:
+            data[k].append(arrays[k])
         ends.append((ends[-1] if ends else 0) + env.steps)
         seeds.append(seed)
         successes.append(int(success))

@@ -57,7 +57,8 @@ def act(policy, obs):
 
 
 def episode(env, policy, seed, on_step=None):
-    """One closed-loop episode; `on_step(obs)` (optional) sees every observation after a step."""
+    """One closed-loop episode; `on_step(obs, row, next_obs)` (optional) sees every step: the observation, the
+    chunk row executed on it and the observation after it."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
@@ -68,11 +69,12 @@ def episode(env, policy, seed, on_step=None):
         chunk = act(policy, obs)
         head_ms.append(policy.timings["action_head"])
         for row in chunk[start:end]:
-            obs, success, done = env.step(row)
+            next_obs, success, done = env.step(row)
             steps += 1
-            closest = min(closest, float(np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT])))
+            closest = min(closest, float(np.linalg.norm(next_obs["sim"][HAND] - next_obs["sim"][OBJECT])))
             if on_step:
-                on_step(obs)
+                on_step(obs, row, next_obs)
+            obs = next_obs
             if done:
                 return bool(success), steps, head_ms, closest, start_xyz
 

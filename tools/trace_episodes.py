@@ -58,7 +58,7 @@ def main():
     for seed in (int(s) for s in args.seeds.split(",")):
         trace = {"steps": 0, "near_at": None, "last": None}
 
-        def on_step(obs):
+        def on_step(_obs, _row, obs):
             trace["steps"] += 1
             trace["last"] = obs
             if trace["near_at"] is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
