@@ -5,7 +5,9 @@
 // Rows whose keys are all masked (-inf) produce zeros, as the CPU backend's softmax does.
 
 const MAX_HEAD_DIM: u32 = 128u; // src/graph/mod.rs MAX_HEAD_DIM
-const KEY_TILE: u32 = 16u;
+const BLOCK_Q: u32 = 8u;        // queries of one head per workgroup
+const BLOCK_K: u32 = 16u;       // keys per tile
+const COLS: u32 = 16u;          // threads that share one query's output row
 const NEG_BIG: f32 = -3.4028235e38;
 
 struct AttentionParams {
@@ -27,78 +29,118 @@ struct AttentionParams {
 @group(0) @binding(6) var<storage, read_write> k2: array<f32>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
 @group(0) @binding(7) var<storage, read_write> v2: array<f32>;   // [batch, lk - lk1, d]
 
-var<workgroup> tile_k: array<f32, 2048>; // [KEY_TILE][MAX_HEAD_DIM]
-var<workgroup> tile_v: array<f32, 2048>;
+// Rows of the tiles are head_dim + 1 floats apart, so the threads of a score (one query, BLOCK_K keys) read
+// different banks.
+var<workgroup> tile_q: array<f32, 1032>;   // [BLOCK_Q][MAX_HEAD_DIM + 1], pre-scaled
+var<workgroup> tile_kv: array<f32, 2064>;  // [BLOCK_K][MAX_HEAD_DIM + 1]: a tile's keys, then its values
+var<workgroup> weights: array<f32, 128>;   // [BLOCK_Q][BLOCK_K]: scores, then softmax weights
+var<workgroup> row_max: array<f32, 8>;     // running max of each query's scores
+var<workgroup> row_sum: array<f32, 8>;     // running sum of its weights
+var<workgroup> row_rescale: array<f32, 8>; // this tile's correction of the accumulators
 
-// Dispatch (ceil(lq / 64), heads, batch): 64 threads, one query row each, share tiles of 16 keys of one head.
-@compute @workgroup_size(64)
+// Element j of key (or value) `key` of this head: the two key segments read as one sequence.
+fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
+    if (key < p.lk1) {
+        let i = (batch * p.lk1 + key) * p.d + col;
+        return select(k[i], v[i], values);
+    }
+    if (key < p.lk) {
+        let i = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
+        return select(k2[i], v2[i], values);
+    }
+    return 0.0;
+}
+
+// FlashAttention-2's split for one workgroup: BLOCK_Q queries of one head against tiles of BLOCK_K keys, with the
+// online softmax. The head dim is spread over threads instead of held in per-thread arrays sized to the maximum:
+// a score is one thread's dot product over the tiles in workgroup memory (BLOCK_Q x BLOCK_K = 128 threads), and
+// each query's output row is split over COLS threads, each accumulating at most MAX_HEAD_DIM / COLS = 8 columns.
+// Per tile: load the keys; scores; softmax bookkeeping (one thread per query) while the values load over the keys;
+// accumulate. Dispatch (ceil(lq / BLOCK_Q), heads, batch).
+@compute @workgroup_size(128)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let head = wid.y;
     let batch = wid.z;
-    let row = wid.x * 64u + lid;
-    let live = row < p.lq;
-    let col0 = head * p.head_dim;
-    var qv: array<f32, MAX_HEAD_DIM>;
-    var acc: array<f32, MAX_HEAD_DIM>;
-    for (var j = 0u; j < p.head_dim; j++) {
-        qv[j] = select(0.0, q[(batch * p.lq + row) * p.d + col0 + j], live) * p.scale;
-        acc[j] = 0.0;
+    let q0 = wid.x * BLOCK_Q;
+    let hd = p.head_dim;
+    let ld = hd + 1u;
+    let col0 = head * hd;
+    for (var e = lid; e < BLOCK_Q * hd; e += 128u) {
+        let row = q0 + e / hd;
+        let x = select(0.0, q[(batch * p.lq + row) * p.d + col0 + e % hd], row < p.lq);
+        tile_q[(e / hd) * ld + e % hd] = x * p.scale;
     }
-    var m = NEG_BIG;
-    var l = 0.0;
-    for (var t0 = 0u; t0 < p.lk; t0 += KEY_TILE) {
-        // Cooperative load of KEY_TILE keys and values of this head.
-        for (var e = lid; e < KEY_TILE * p.head_dim; e += 64u) {
-            let kk = e / p.head_dim;
-            let j = e % p.head_dim;
-            let key = t0 + kk;
-            var kv = vec2<f32>(0.0);
-            if (key < p.lk1) {
-                let src = (batch * p.lk1 + key) * p.d + col0 + j;
-                kv = vec2<f32>(k[src], v[src]);
-            } else if (key < p.lk) {
-                let src = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col0 + j;
-                kv = vec2<f32>(k2[src], v2[src]);
-            }
-            tile_k[kk * MAX_HEAD_DIM + j] = kv.x;
-            tile_v[kk * MAX_HEAD_DIM + j] = kv.y;
+    if (lid < BLOCK_Q) {
+        row_max[lid] = NEG_BIG;
+        row_sum[lid] = 0.0;
+    }
+    // Thread roles: score (sq, sk) of the tile; output row `oq`, columns oc, oc + COLS, ...
+    let sq = lid / BLOCK_K;
+    let sk = lid % BLOCK_K;
+    let oq = lid / COLS;
+    let oc = lid % COLS;
+    var acc: array<f32, 8>;
+    for (var j = 0u; j < 8u; j++) { acc[j] = 0.0; }
+    for (var t0 = 0u; t0 < p.lk; t0 += BLOCK_K) {
+        for (var e = lid; e < BLOCK_K * hd; e += 128u) {
+            tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, false);
         }
         workgroupBarrier();
-        if (live) {
-            var s: array<f32, KEY_TILE>;
-            var tile_max = NEG_BIG;
-            let n_keys = min(KEY_TILE, p.lk - t0);
-            for (var kk = 0u; kk < n_keys; kk++) {
-                var dot = 0.0;
-                for (var j = 0u; j < p.head_dim; j++) { dot += qv[j] * tile_k[kk * MAX_HEAD_DIM + j]; }
-                if (p.has_mask == 1u) {
-                    dot += mask[batch * p.mask_batch_stride + row * p.lk + t0 + kk];
-                }
-                dot = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
-                s[kk] = dot;
-                tile_max = max(tile_max, dot);
+        let key = t0 + sk;
+        var s = NEG_BIG;
+        if (key < p.lk) {
+            var dot = 0.0;
+            for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[sk * ld + j]; }
+            let row = min(q0 + sq, p.lq - 1u);
+            if (p.has_mask == 1u) { dot += mask[batch * p.mask_batch_stride + row * p.lk + key]; }
+            s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
+        }
+        weights[lid] = s;
+        workgroupBarrier();
+        for (var e = lid; e < BLOCK_K * hd; e += 128u) {
+            tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, true);
+        }
+        if (lid < BLOCK_Q) {
+            let m_old = row_max[lid];
+            var m_new = m_old;
+            for (var kk = 0u; kk < BLOCK_K; kk++) { m_new = max(m_new, weights[lid * BLOCK_K + kk]); }
+            var sum = 0.0;
+            for (var kk = 0u; kk < BLOCK_K; kk++) {
+                let sc = weights[lid * BLOCK_K + kk];
+                let w = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
+                weights[lid * BLOCK_K + kk] = w;
+                sum += w;
             }
-            let m_new = max(m, tile_max);
-            let correction = exp(m - m_new);
-            l *= correction;
-            for (var j = 0u; j < p.head_dim; j++) { acc[j] *= correction; }
-            for (var kk = 0u; kk < n_keys; kk++) {
-                let w = select(exp(s[kk] - m_new), 0.0, s[kk] <= NEG_BIG);
-                l += w;
-                for (var j = 0u; j < p.head_dim; j++) { acc[j] += w * tile_v[kk * MAX_HEAD_DIM + j]; }
+            let correction = exp(m_old - m_new);
+            row_rescale[lid] = correction;
+            row_sum[lid] = row_sum[lid] * correction + sum;
+            row_max[lid] = m_new;
+        }
+        workgroupBarrier();
+        let correction = row_rescale[oq];
+        for (var j = 0u; j < 8u; j++) {
+            let c = oc + j * COLS;
+            if (c < hd) {
+                var a = acc[j] * correction;
+                for (var kk = 0u; kk < BLOCK_K; kk++) { a += weights[oq * BLOCK_K + kk] * tile_kv[kk * ld + c]; }
+                acc[j] = a;
             }
-            m = m_new;
         }
         workgroupBarrier();
     }
-    if (live) {
+    let row = q0 + oq;
+    if (row < p.lq) {
+        let l = row_sum[oq];
         let inv = select(1.0 / l, 0.0, l == 0.0);
-        for (var j = 0u; j < p.head_dim; j++) { o[(batch * p.lq + row) * p.d + col0 + j] = acc[j] * inv; }
+        for (var j = 0u; j < 8u; j++) {
+            let c = oc + j * COLS;
+            if (c < hd) { o[(batch * p.lq + row) * p.d + col0 + c] = acc[j] * inv; }
+        }
     }
 }
 
 struct GroupedParams {
-    n: u32,          // threads = batch * groups * heads
+    n: u32,          // workgroups = batch * groups * heads
     heads: u32,
     keys: u32,       // S = M * M keys per group
     d: u32,
@@ -113,30 +155,67 @@ struct GroupedParams {
 @group(0) @binding(3) var<storage, read_write> gv: array<f32>; // [batch * groups, keys, d]
 @group(0) @binding(4) var<storage, read_write> go: array<f32>; // [batch * groups, d]
 
-// One thread per (query, head), online softmax over the group's own keys. 1-D dispatch, folded past 65535.
-@compute @workgroup_size(256)
+const GROUP_WG: u32 = 64u;
+var<workgroup> g_query: array<f32, 128>;   // [MAX_HEAD_DIM], pre-scaled
+var<workgroup> g_weight: array<f32, 64>;   // one chunk of GROUP_WG keys: scores, then weights
+var<workgroup> g_stats: array<f32, 2>;     // running max, this chunk's correction
+
+// One workgroup of 64 threads per (query, head), over the query's own group of keys in chunks of 64: a thread
+// scores one key of the chunk, one thread does the online softmax's bookkeeping, then each thread accumulates
+// its columns (c and c + 64) of the output. 1-D dispatch, folded past 65535.
+@compute @workgroup_size(64)
 fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                      @builtin(local_invocation_index) lid: u32) {
-    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    let i = wid.y * nwg.x + wid.x;
+    // i is the same for the whole workgroup, so returning keeps the barriers below in uniform control flow.
     if (i >= gp.n) { return; }
     let head = i % gp.heads;
     let g = i / gp.heads;
-    let col0 = head * gp.head_dim;
-    var acc: array<f32, MAX_HEAD_DIM>;
-    for (var j = 0u; j < gp.head_dim; j++) { acc[j] = 0.0; }
-    var m = NEG_BIG;
+    let hd = gp.head_dim;
+    let col0 = head * hd;
+    for (var j = lid; j < hd; j += GROUP_WG) { g_query[j] = gq[g * gp.d + col0 + j] * gp.scale; }
+    if (lid == 0u) { g_stats[0] = NEG_BIG; }
+    var acc0 = 0.0;
+    var acc1 = 0.0;
     var l = 0.0;
-    for (var s = 0u; s < gp.keys; s++) {
-        let kbase = (g * gp.keys + s) * gp.d + col0;
-        var dot = 0.0;
-        for (var j = 0u; j < gp.head_dim; j++) { dot += gq[g * gp.d + col0 + j] * gk[kbase + j]; }
-        dot *= gp.scale;
-        let m_new = max(m, dot);
-        let correction = exp(m - m_new);
-        let w = exp(dot - m_new);
-        l = l * correction + w;
-        for (var j = 0u; j < gp.head_dim; j++) { acc[j] = acc[j] * correction + w * gv[kbase + j]; }
-        m = m_new;
+    workgroupBarrier();
+    for (var s0 = 0u; s0 < gp.keys; s0 += GROUP_WG) {
+        let s = s0 + lid;
+        var score = NEG_BIG;
+        if (s < gp.keys) {
+            let kbase = (g * gp.keys + s) * gp.d + col0;
+            var dot = 0.0;
+            for (var j = 0u; j < hd; j++) { dot += g_query[j] * gk[kbase + j]; }
+            score = dot;
+        }
+        g_weight[lid] = score;
+        workgroupBarrier();
+        if (lid == 0u) {
+            let m_old = g_stats[0];
+            var m_new = m_old;
+            for (var kk = 0u; kk < GROUP_WG; kk++) { m_new = max(m_new, g_weight[kk]); }
+            for (var kk = 0u; kk < GROUP_WG; kk++) {
+                let sc = g_weight[kk];
+                g_weight[kk] = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
+            }
+            g_stats[0] = m_new;
+            g_stats[1] = exp(m_old - m_new);
+        }
+        workgroupBarrier();
+        let correction = g_stats[1];
+        acc0 *= correction;
+        acc1 *= correction;
+        l *= correction;
+        let n_keys = min(GROUP_WG, gp.keys - s0);
+        for (var kk = 0u; kk < n_keys; kk++) {
+            let w = g_weight[kk];
+            let vbase = (g * gp.keys + s0 + kk) * gp.d + col0;
+            l += w;
+            if (lid < hd) { acc0 += w * gv[vbase + lid]; }
+            if (lid + GROUP_WG < hd) { acc1 += w * gv[vbase + lid + GROUP_WG]; }
+        }
+        workgroupBarrier();
     }
-    for (var j = 0u; j < gp.head_dim; j++) { go[g * gp.d + col0 + j] = acc[j] / l; }
+    if (lid < hd) { go[g * gp.d + col0 + lid] = acc0 / l; }
+    if (lid + GROUP_WG < hd) { go[g * gp.d + col0 + lid + GROUP_WG] = acc1 / l; }
 }

@@ -1,6 +1,6 @@
-// Direct NCHW conv2d with stride, padding and groups: one thread per output element, the window read straight
-// from the input. It covers the patchify (16x16/16), the ConvNeXt stem (4x4/4), the downsamples (2x2/2), the 7x7
-// depthwise and the 3x3 convs; 1x1 stride-1 convolutions go through matmul.wgsl instead.
+// NCHW convolutions that are not GEMMs: the depthwise kernel (ConvNeXt's 7x7), tiled through workgroup memory,
+// and a direct kernel for whatever else (grouped convolutions, a depthwise window too large for the tile). Dense
+// convolutions go through matmul.wgsl: 1x1 as a matmul, the rest as an implicit GEMM (conv2d_gemm).
 
 struct ConvParams {
     n: u32,          // output elements = batch * o * oh * ow
@@ -26,6 +26,7 @@ struct ConvParams {
 @group(0) @binding(3) var<storage, read_write> bias: array<f32>; // [o] (a dummy when has_bias is 0)
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;    // [batch, o, oh, ow]
 
+// Direct: one thread per output element, the window read straight from the input.
 @compute @workgroup_size(256)
 fn conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
@@ -52,4 +53,44 @@ fn conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         }
     }
     y[i] = s;
+}
+
+const DW_TILE: u32 = 16u;   // outputs per side of a workgroup's tile
+const DW_IN: u32 = 48u;     // largest input tile side, (DW_TILE - 1) * stride + kernel (kernels.rs checks it)
+var<workgroup> dw_in: array<f32, 2304>; // [in_h][in_w] of one channel, zero outside the padding
+
+// Depthwise (groups = channels = outputs): a 16 x 16 workgroup computes a 16 x 16 output tile of one channel
+// plane. The input window under the tile is loaded once into workgroup memory (22 x 22 for a 7x7 kernel at stride
+// 1, instead of 49 global reads per output) and each thread sums its window from there.
+// Dispatch: (ceil(ow / 16), ceil(oh / 16), batch * channels).
+@compute @workgroup_size(16, 16)
+fn depthwise_conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32) {
+    let plane = wid.z; // batch * c + channel
+    let ch = plane % p.c;
+    let oy0 = wid.y * DW_TILE;
+    let ox0 = wid.x * DW_TILE;
+    let in_h = (DW_TILE - 1u) * p.stride_h + p.kh;
+    let in_w = (DW_TILE - 1u) * p.stride_w + p.kw;
+    for (var e = lid; e < in_h * in_w; e += 256u) {
+        // Unsigned arithmetic: a position in the padding wraps around and fails `< h` / `< w`.
+        let iy = oy0 * p.stride_h + e / in_w - p.pad_h;
+        let ix = ox0 * p.stride_w + e % in_w - p.pad_w;
+        var v = 0.0;
+        if (iy < p.h && ix < p.w) { v = x[(plane * p.h + iy) * p.w + ix]; }
+        dw_in[e] = v;
+    }
+    workgroupBarrier();
+    let oy = oy0 + lid3.y;
+    let ox = ox0 + lid3.x;
+    if (oy >= p.oh || ox >= p.ow) { return; }
+    var s = select(0.0, bias[ch], p.has_bias == 1u);
+    let w_base = ch * p.kh * p.kw;
+    for (var ky = 0u; ky < p.kh; ky++) {
+        let in_row = (lid3.y * p.stride_h + ky) * in_w + lid3.x * p.stride_w;
+        for (var kx = 0u; kx < p.kw; kx++) {
+            s += dw_in[in_row + kx] * wt[w_base + ky * p.kw + kx];
+        }
+    }
+    y[(plane * p.oh + oy) * p.ow + ox] = s;
 }

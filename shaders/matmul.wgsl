@@ -36,21 +36,41 @@ struct MatmulParams {
 
 var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE] : A[m0 + r, k0 + kk] at kk * 64 + r
 var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE] : B'[k0 + kk, n0 + c] at kk * 64 + c
-var<private> acc: array<f32, 16>;
+// The thread's 4 x 4 block of C, one vec4 per row: named registers, so no compiler has to unroll a loop or
+// promote an indexed array to keep them out of memory.
+var<private> acc0: vec4<f32>;
+var<private> acc1: vec4<f32>;
+var<private> acc2: vec4<f32>;
+var<private> acc3: vec4<f32>;
 
-// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile.
+fn clear_acc() {
+    acc0 = vec4<f32>(0.0);
+    acc1 = vec4<f32>(0.0);
+    acc2 = vec4<f32>(0.0);
+    acc3 = vec4<f32>(0.0);
+}
+
+fn acc_row(i: u32) -> vec4<f32> {
+    switch i {
+        case 0u: { return acc0; }
+        case 1u: { return acc1; }
+        case 2u: { return acc2; }
+        default: { return acc3; }
+    }
+}
+
+// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile: per k, four values of A and four
+// of B from workgroup memory feed 16 FMAs.
 fn multiply_tiles(tx: u32, ty: u32) {
     for (var kk = 0u; kk < TILE_K; kk++) {
         let ra = vec4<f32>(tile_a[kk * TILE + ty * 4u], tile_a[kk * TILE + ty * 4u + 1u],
                            tile_a[kk * TILE + ty * 4u + 2u], tile_a[kk * TILE + ty * 4u + 3u]);
         let rb = vec4<f32>(tile_b[kk * TILE + tx * 4u], tile_b[kk * TILE + tx * 4u + 1u],
                            tile_b[kk * TILE + tx * 4u + 2u], tile_b[kk * TILE + tx * 4u + 3u]);
-        for (var i = 0u; i < 4u; i++) {
-            acc[i * 4u + 0u] += ra[i] * rb.x;
-            acc[i * 4u + 1u] += ra[i] * rb.y;
-            acc[i * 4u + 2u] += ra[i] * rb.z;
-            acc[i * 4u + 3u] += ra[i] * rb.w;
-        }
+        acc0 += ra.x * rb;
+        acc1 += ra.y * rb;
+        acc2 += ra.z * rb;
+        acc3 += ra.w * rb;
     }
 }
 
@@ -58,10 +78,11 @@ fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + ty * 4u + i;
         if (row >= p.m) { continue; }
+        let r = acc_row(i);
         for (var j = 0u; j < 4u; j++) {
             let col = n0 + tx * 4u + j;
             if (col >= p.n) { continue; }
-            var v = acc[i * 4u + j];
+            var v = r[j];
             if (p.bias_mode == 1u) { v += bias[col]; }
             if (p.bias_mode == 2u) { v += bias[row]; }
             if (p.act != 0u) { v = activate(v, p.act, 1.0); }
@@ -77,7 +98,7 @@ fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocatio
     let n0 = wid.x * TILE;
     let a_base = wid.z * p.a_batch_stride;
     let b_base = wid.z * p.b_batch_stride;
-    for (var i = 0u; i < 16u; i++) { acc[i] = 0.0; }
+    clear_acc();
     // Loader coordinates: a 64-row x 16-k tile is 256 runs of 4 along k; a 16-k x 64-col tile is 256 runs of 4
     // along n.
     let lr = lid / 4u;
@@ -112,7 +133,7 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     let n0 = wid.x * TILE;
     let a_base = wid.z * p.a_batch_stride;
     let b_base = wid.z * p.b_batch_stride;
-    for (var i = 0u; i < 16u; i++) { acc[i] = 0.0; }
+    clear_acc();
     let lr = lid / 4u;
     let lk = (lid % 4u) * 4u;
     let bk = lid / 16u;
@@ -141,4 +162,82 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
         workgroupBarrier();
     }
     store_tile(wid.z, m0, n0, lid3.x, lid3.y);
+}
+
+// Implicit-GEMM convolution (groups = 1, NCHW): out[b] [O, OH*OW] = W [O, C*KH*KW] . im2col(x[b]) [C*KH*KW, OH*OW],
+// through the same 64 x 64 tiles and 4 x 4 register blocks as the matmul above. The im2col matrix is never
+// stored: each B tile is gathered from the input, k decoded into (channel, ky, kx) and the column into (oy, ox),
+// zero outside the padding. Covers the patchify, the ConvNeXt stem and downsamples and the 3x3 convolutions.
+// Dispatch: (ceil(OH*OW / 64), ceil(O / 64), batch).
+struct ConvGemmParams {
+    o: u32,
+    pixels: u32,     // oh * ow
+    kdim: u32,       // c * kh * kw
+    c: u32,
+    h: u32,
+    w: u32,
+    ow: u32,
+    kh: u32,
+    kw: u32,
+    stride_h: u32,
+    stride_w: u32,
+    pad_h: u32,
+    pad_w: u32,
+    has_bias: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+@group(0) @binding(0) var<uniform> cg: ConvGemmParams;
+
+@compute @workgroup_size(16, 16)
+fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE;
+    let n0 = wid.x * TILE;
+    let x_base = wid.z * cg.c * cg.h * cg.w;
+    clear_acc();
+    let lr = lid / 4u;
+    let lk = (lid % 4u) * 4u;
+    let bk = lid / 16u;
+    let bc = (lid % 16u) * 4u;
+    let window = cg.kh * cg.kw;
+    for (var k0 = 0u; k0 < cg.kdim; k0 += TILE_K) {
+        for (var j = 0u; j < 4u; j++) {
+            let k = k0 + lk + j;
+            let row = m0 + lr;
+            var wv = 0.0;
+            if (row < cg.o && k < cg.kdim) { wv = a[row * cg.kdim + k]; }
+            tile_a[(lk + j) * TILE + lr] = wv;
+        }
+        let kb = k0 + bk;
+        let ci = kb / window;
+        let ky = (kb % window) / cg.kw;
+        let kx = kb % cg.kw;
+        for (var j = 0u; j < 4u; j++) {
+            let col = n0 + bc + j;
+            // Unsigned arithmetic: a position in the top or left padding wraps around and fails `< h` / `< w`.
+            let iy = (col / cg.ow) * cg.stride_h + ky - cg.pad_h;
+            let ix = (col % cg.ow) * cg.stride_w + kx - cg.pad_w;
+            var xv = 0.0;
+            if (kb < cg.kdim && col < cg.pixels && iy < cg.h && ix < cg.w) {
+                xv = b[x_base + (ci * cg.h + iy) * cg.w + ix];
+            }
+            tile_b[bk * TILE + bc + j] = xv;
+        }
+        workgroupBarrier();
+        multiply_tiles(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let row = m0 + lid3.y * 4u + i;
+        if (row >= cg.o) { continue; }
+        let r = acc_row(i);
+        for (var j = 0u; j < 4u; j++) {
+            let col = n0 + lid3.x * 4u + j;
+            if (col >= cg.pixels) { continue; }
+            var v = r[j];
+            if (cg.has_bias == 1u) { v += bias[row]; }
+            c[(wid.z * cg.o + row) * cg.pixels + col] = v;
+        }
+    }
 }

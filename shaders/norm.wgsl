@@ -13,9 +13,9 @@ struct LayerNormParams {
     has_w: u32,
     has_b: u32,
     eps: f32,
+    lanes: u32,    // threads per row, a power of two <= 256 chosen from n by the host; 256 / lanes rows a group
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> lp: LayerNormParams;
 @group(0) @binding(1) var<storage, read_write> lx: array<f32>; // [rows, n]
@@ -23,30 +23,37 @@ struct LayerNormParams {
 @group(0) @binding(3) var<storage, read_write> lb: array<f32>; // [n] (unused unless has_b)
 @group(0) @binding(4) var<storage, read_write> ly: array<f32>; // [rows, n]
 
-// One workgroup per row.
+// `lanes` threads per row, so that a short row (ConvNeXt's 16-channel pixels, the head's 96-wide tokens) does not
+// hold a 256-thread workgroup and its eight barriers to itself: each thread folds every lanes-th element with
+// Welford, then the row's lanes merge pairwise (Chan) in log2(lanes) steps. Dispatch: ceil(rows / (256 / lanes))
+// workgroups, folded past 65535.
 @compute @workgroup_size(256)
 fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32) {
-    let row = wid.y * nwg.x + wid.x;
-    // rows is uniform across the workgroup, so this early return keeps barriers in uniform control flow.
-    if (row >= lp.rows) { return; }
+    let lanes = lp.lanes;
+    let lane = lid % lanes;
+    let row = (wid.y * nwg.x + wid.x) * (WG / lanes) + lid / lanes;
+    // No early return: every thread reaches the barriers below (lanes is uniform, so is the loop around them).
+    let live = row < lp.rows;
     let base = row * lp.n;
     var count = 0.0;
     var mean = 0.0;
     var m2 = 0.0;
-    for (var i = lid; i < lp.n; i += WG) {
-        let v = lx[base + i];
-        count += 1.0;
-        let delta = v - mean;
-        mean += delta / count;
-        m2 += delta * (v - mean);
+    if (live) {
+        for (var i = lane; i < lp.n; i += lanes) {
+            let v = lx[base + i];
+            count += 1.0;
+            let delta = v - mean;
+            mean += delta / count;
+            m2 += delta * (v - mean);
+        }
     }
     red_count[lid] = count;
     red_mean[lid] = mean;
     red_m2[lid] = m2;
     workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if (lid < stride) {
+    for (var stride = lanes / 2u; stride > 0u; stride /= 2u) {
+        if (lane < stride) {
             let nb = red_count[lid + stride];
             let na = red_count[lid];
             let total = na + nb;
@@ -59,9 +66,11 @@ fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
         }
         workgroupBarrier();
     }
-    let mu = red_mean[0];
-    let inv = inverseSqrt(red_m2[0] / f32(lp.n) + lp.eps);
-    for (var i = lid; i < lp.n; i += WG) {
+    if (!live) { return; }
+    let head = lid - lane;
+    let mu = red_mean[head];
+    let inv = inverseSqrt(red_m2[head] / f32(lp.n) + lp.eps);
+    for (var i = lane; i < lp.n; i += lanes) {
         var y = (lx[base + i] - mu) * inv;
         if (lp.has_w == 1u) { y *= lw[i]; }
         if (lp.has_b == 1u) { y += lb[i]; }

@@ -142,8 +142,17 @@ fn matmul_family() {
 #[test]
 fn conv_family() {
     // (name, x, w, stride, padding, groups, bias)
-    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 9] = [
+    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 15] = [
         ("patchify 16x16/16", [2, 3, 48, 40], [16, 3, 16, 16], 16, 0, 1, false),
+        // The implicit GEMM past one 64 x 64 tile in both directions, K not a multiple of its 16-deep steps.
+        ("3x3 pad 1, 70 outputs over 380 pixels", [2, 7, 20, 19], [70, 7, 3, 3], 1, 1, 1, true),
+        // The depthwise tile: several 16 x 16 tiles with ragged edges, a stride, the largest window it holds
+        // (15 + 33 = 48) and one past it (the direct kernel), and a channel multiplier (the direct kernel).
+        ("depthwise 7x7 over 3 x 3 tiles", [1, 5, 37, 35], [5, 1, 7, 7], 1, 3, 5, true),
+        ("depthwise 3x3 stride 2", [2, 3, 21, 18], [3, 1, 3, 3], 2, 1, 3, false),
+        ("depthwise 33x33 (largest tiled window)", [1, 2, 40, 20], [2, 1, 33, 33], 1, 16, 2, true),
+        ("depthwise 35x35 (direct)", [1, 2, 20, 20], [2, 1, 35, 35], 1, 17, 2, true),
+        ("depthwise multiplier 2 (direct)", [1, 3, 9, 9], [6, 1, 3, 3], 1, 1, 3, true),
         ("stem 4x4/4", [1, 3, 36, 28], [12, 3, 4, 4], 4, 0, 1, true),
         ("downsample 2x2/2 odd", [2, 12, 9, 9], [20, 12, 2, 2], 2, 0, 1, true),
         ("depthwise 7x7", [2, 10, 13, 11], [10, 1, 7, 7], 1, 3, 10, true),
@@ -173,6 +182,21 @@ fn norm_and_elementwise_family() {
         case("layer_norm [5,7,129] affine", ARITH, |b| {
             let x = b.input(&[5, 7, 129], 2.0);
             let (w, bb) = (b.weight(&[129], 1.0), b.weight(&[129], 1.0));
+            b.g.layer_norm(x, Some(w), Some(bb), 1e-5)
+        }),
+        // Rows shorter than a workgroup share it: 2 threads a row (128 rows a group), 1, and 256 threads a row.
+        case("layer_norm [301,16] affine", ARITH, |b| {
+            let x = b.input(&[301, 16], 2.0);
+            let (w, bb) = (b.weight(&[16], 1.0), b.weight(&[16], 1.0));
+            b.g.layer_norm(x, Some(w), Some(bb), 1e-6)
+        }),
+        case("layer_norm [9,3] plain", ARITH, |b| {
+            let x = b.input(&[9, 3], 1.0);
+            b.g.layer_norm(x, None, None, 1e-5)
+        }),
+        case("layer_norm [3,2100] affine", ARITH, |b| {
+            let x = b.input(&[3, 2100], 1.0);
+            let (w, bb) = (b.weight(&[2100], 1.0), b.weight(&[2100], 1.0));
             b.g.layer_norm(x, Some(w), Some(bb), 1e-5)
         }),
         case("layer_norm [33,1000] plain eps 1e-6", ARITH, |b| {
@@ -298,7 +322,10 @@ fn attention_family() {
         let (k2, v2) = (b.weight(&[3, 2, 96], 1.0), b.weight(&[3, 2, 96], 1.0));
         b.g.attention_split(q, (k, v), (k2, v2), 3, 0.2)
     }));
-    for (bsz, g, s, d, heads) in [(2, 12, 9, 32, 4), (1, 5, 16, 64, 1), (3, 7, 4, 12, 3)] {
+    // Key counts past one 64-key chunk (70, 130) and head dims past one 64-thread workgroup (128).
+    for (bsz, g, s, d, heads) in
+        [(2, 12, 9, 32, 4), (1, 5, 16, 64, 1), (3, 7, 4, 12, 3), (1, 3, 70, 128, 1), (2, 4, 130, 96, 2)]
+    {
         cases.push(case(
             &format!("grouped attention q[{bsz},{g},{d}] k[..,{s},{d}] {heads} heads"),
             TRANSCENDENTAL,

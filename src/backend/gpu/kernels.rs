@@ -48,6 +48,10 @@ pub struct DispatchDesc {
     pub workgroups: [u32; 3],
 }
 
+/// conv.wgsl's depthwise tile: outputs per side, and the largest input window side it holds.
+const DW_TILE: usize = 16;
+const DW_IN: usize = 48;
+
 /// Code of clamp in the unary kernel (after the `Activation` codes).
 const CLAMP: usize = 6;
 
@@ -155,6 +159,11 @@ fn matmul_desc(
     })
 }
 
+/// Threads that share one row of a row reduction: about eight elements each, a power of two from 1 to 256.
+fn row_lanes(n: usize) -> usize {
+    n.div_ceil(8).next_power_of_two().clamp(1, 256)
+}
+
 /// Contiguous strides of a shape padded for `six`.
 fn strides_of(s: &Shape) -> Vec<usize> {
     s.strides()
@@ -246,6 +255,29 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                     binds,
                 )?]);
             }
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
+            if *groups == 1 {
+                let params = Params::default()
+                    .u(ws[0])
+                    .u(od[2] * od[3])
+                    .u(ws[1] * ws[2] * ws[3])
+                    .u(xs[1])
+                    .u(xs[2])
+                    .u(xs[3])
+                    .u(od[3])
+                    .u(ws[2])
+                    .u(ws[3])
+                    .u(stride[0])
+                    .u(stride[1])
+                    .u(padding[0])
+                    .u(padding[1])
+                    .u(has_bias as usize)
+                    .done();
+                // The weight is A ([O, C*KH*KW]), the input the gathered B.
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                let workgroups = grid(name, (od[2] * od[3]).div_ceil(64), ws[0].div_ceil(64), xs[0])?;
+                return one(k("matmul.wgsl", "conv2d_gemm"), params, binds, workgroups);
+            }
             let n = os.numel();
             let params = Params::default()
                 .u(n)
@@ -265,24 +297,28 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .u(ws[0] / groups)
                 .u(has_bias as usize)
                 .done();
-            one(
-                k("conv.wgsl", "conv2d"),
-                params,
-                vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out],
-                fold(name, n, 256)?,
-            )
+            let depthwise = *groups == xs[1] && ws[0] == xs[1];
+            let fits = |s: usize, k: usize| (DW_TILE - 1) * s + k <= DW_IN;
+            if depthwise && fits(stride[0], ws[2]) && fits(stride[1], ws[3]) {
+                let workgroups = grid(name, od[3].div_ceil(DW_TILE), od[2].div_ceil(DW_TILE), xs[0] * xs[1])?;
+                return one(k("conv.wgsl", "depthwise_conv2d"), params, binds, workgroups);
+            }
+            one(k("conv.wgsl", "conv2d"), params, binds, fold(name, n, 256)?)
         }
         Op::LayerNorm { eps } => {
             let n = os.last();
             let rows = os.numel() / n;
+            let lanes = row_lanes(n);
             let params = Params::default()
                 .u(rows)
                 .u(n)
                 .u((node.inputs.len() > 1) as usize)
                 .u((node.inputs.len() > 2) as usize)
                 .f(*eps)
+                .u(lanes)
                 .done();
-            one(k("norm.wgsl", "layer_norm"), params, vec![x, opt(node, 1), opt(node, 2), out], fold(name, rows, 1)?)
+            let binds = vec![x, opt(node, 1), opt(node, 2), out];
+            one(k("norm.wgsl", "layer_norm"), params, binds, fold(name, rows, 256 / lanes)?)
         }
         Op::LayerNorm2d { eps } => {
             let d = os.dims();
@@ -368,14 +404,14 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 (opt(node, 3), Bind::Dummy, Bind::Dummy)
             };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
-            one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(64), *heads, sq[0])?)
+            one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(8), *heads, sq[0])?)
         }
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
             let n = sk[0] * sk[1] * heads;
             let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(sk[3] / heads).f(*scale).done();
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
-            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 256)?)
+            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 1)?)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
