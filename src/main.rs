@@ -2,7 +2,7 @@
 
 mod cli;
 
-use imitdiff::backend::gpu::{adapters, AdapterChoice, ADAPTER_ENV};
+use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, ADAPTER_ENV};
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
 use std::process::ExitCode;
@@ -19,10 +19,12 @@ commands:
              (--mask: an 8-bit mask of one task object, repeat per object; --mask-image: a prepared RGB mask image)
   bench      per-stage and per-sampler timings on each backend, as a table or (--json) one JSON object
              options: --policy DIR --obs FILE.json --backend all|B[,B] (all) --iters N (10) --warmup N (2) --json
-  info       list the GPU adapters, the one the runtime picks, and its limits
+             --profile: instead, one control step's device time per kernel on each GPU backend
+  info       list the GPU adapters, what `auto` and `gpu` pick and why, and the limits requested
   selftest   run a small graph on the CPU and the GPU and compare every op (debug mode)
 
-backends (B): auto (the best GPU, else the CPU with a warning), cpu, gpu, gpu:NAME
+backends (B): auto (the best hardware GPU, else the CPU; never a software adapter unless IMITDIFF_ADAPTER names it),
+              cpu, gpu (the best adapter, software ones included), gpu:NAME
 
 environment:
   IMITDIFF_ADAPTER   adapter to use: a substring of its name (e.g. llvmpipe, nvidia) or its index in `info`";
@@ -30,7 +32,7 @@ environment:
 fn main() -> ExitCode {
     log::set_logger(&LOGGER).map(|()| log::set_max_level(log::LevelFilter::Warn)).ok();
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json"]);
+    let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json", "profile"]);
     let result = match args.first().map(String::as_str) {
         Some("info") => info(),
         Some("selftest") => selftest(),
@@ -81,9 +83,14 @@ fn info() -> imitdiff::Result<()> {
     if let Ok(v) = std::env::var(ADAPTER_ENV) {
         println!("{ADAPTER_ENV}={v}");
     }
+    match Gpu::auto() {
+        Ok(AutoChoice::Gpu(gpu)) => println!("auto: gpu, {}", gpu.describe()),
+        Ok(AutoChoice::Cpu { reason }) => println!("auto: cpu ({reason})"),
+        Err(e) => println!("auto: fails ({e})"),
+    }
     match Gpu::new(AdapterChoice::Auto) {
         Ok(gpu) => {
-            println!("chosen: {}", gpu.describe());
+            println!("gpu: {}", gpu.describe());
             let l = gpu.limits();
             println!("limits requested:");
             println!("  max_storage_buffer_binding_size     {}", l.max_storage_buffer_binding_size);
@@ -94,7 +101,7 @@ fn info() -> imitdiff::Result<()> {
             println!("  min_storage_buffer_offset_alignment {}", l.min_storage_buffer_offset_alignment);
             println!("adapter features: {:?}", gpu.adapter_features());
         }
-        Err(e) => println!("chosen: none ({e}); the CPU backend will be used"),
+        Err(e) => println!("gpu: none ({e})"),
     }
     println!("cpu backend: {} threads", rayon::current_num_threads());
     Ok(())

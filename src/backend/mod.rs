@@ -14,6 +14,11 @@ pub trait Executable {
     fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>>;
     /// Name of the backend, for logs and benchmark tables.
     fn backend_name(&self) -> String;
+    /// Every dispatch of one run with its device time, where the backend can time them (the GPU backend); `None`
+    /// elsewhere (the CPU backend reports per-op times through `IMITDIFF_PROFILE`).
+    fn profile(&mut self, _inputs: &[Tensor]) -> Result<Option<Vec<gpu::DispatchTime>>> {
+        Ok(None)
+    }
 }
 
 /// Checks run inputs against the graph's declared inputs: count, shapes, and NaN (which would silently poison every

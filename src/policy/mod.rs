@@ -23,7 +23,7 @@ pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
 pub use preprocess::Masks;
 
 use crate::backend::cpu::CpuExecutable;
-use crate::backend::gpu::{AdapterChoice, Gpu, GpuOptions};
+use crate::backend::gpu::{AdapterChoice, AutoChoice, DispatchTime, Gpu, GpuOptions};
 use crate::backend::Executable;
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
@@ -41,12 +41,13 @@ use std::time::{Duration, Instant};
 /// Where a policy runs.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub enum BackendChoice {
-    /// The best GPU adapter (honouring `IMITDIFF_ADAPTER`), or the CPU backend, with a logged warning, when none
-    /// can be opened.
+    /// The adapter `IMITDIFF_ADAPTER` names, else the best hardware GPU that opens, else the CPU backend (with a
+    /// logged note saying why). Never a software adapter such as lavapipe unless one is named.
     #[default]
     Auto,
     Cpu,
-    /// A GPU adapter; no fallback.
+    /// A GPU adapter, software ones included (`gpu` takes the best available, lavapipe where it is the only one);
+    /// no fallback.
     Gpu(AdapterChoice),
 }
 
@@ -259,26 +260,50 @@ impl Policy {
             history.push_back((f_sem.data, state));
             history.pop_front();
         }
-        let h = &c.action_head;
-        let memory: Vec<f32> = history.iter().flat_map(|(f, _)| f.iter().copied()).collect();
-        let proprio: Vec<f32> = history.iter().flat_map(|(_, s)| s.iter().copied()).collect();
-        let inputs = [
-            Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory)?,
-            Tensor::new([1, h.proprio_dim], proprio)?,
-            noise.clone(),
-        ];
+        let inputs = self.action_head_inputs(&history, noise)?;
         let out = self.action_head.run(&inputs)?.remove(0);
         check_finite("action_head", &out.data)?;
         let t3 = Instant::now();
 
         self.history = history;
         self.timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
+        let h = &c.action_head;
         Ok(ActionChunk {
             actions: c.normalization.action.unnormalize(&out.data),
             chunk_len: h.chunk_len,
             action_dim: h.action_dim,
             execute: c.execute_rows(),
         })
+    }
+
+    /// The action head's inputs: F_sem and states of the history, oldest first, and the noise.
+    fn action_head_inputs(&self, history: &VecDeque<Step>, noise: &Tensor) -> Result<[Tensor; 3]> {
+        let h = &self.config.action_head;
+        let memory: Vec<f32> = history.iter().flat_map(|(f, _)| f.iter().copied()).collect();
+        let proprio: Vec<f32> = history.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+        Ok([
+            Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory)?,
+            Tensor::new([1, h.proprio_dim], proprio)?,
+            noise.clone(),
+        ])
+    }
+
+    /// Where one control step's time goes on the GPU backend: every dispatch of perception, then of the action
+    /// head (on a history of this observation alone), with its device time. `None` on the CPU backend. The
+    /// policy's history and noise generator are left as they were.
+    pub fn profile(&mut self, obs: &Observation) -> Result<Option<[Vec<DispatchTime>; 2]>> {
+        let (lr, masks, hr) = self.preprocess(obs)?;
+        let state = self.config.normalization.state.normalize(&obs.state);
+        let inputs = [lr, masks, hr];
+        let Some(perception) = self.perception.profile(&inputs)? else { return Ok(None) };
+        let f_sem = self.perception.run(&inputs)?.remove(0);
+        check_finite("perception", &f_sem.data)?;
+        let history: VecDeque<Step> = std::iter::repeat_n((f_sem.data, state), self.config.obs_horizon).collect();
+        let h = &self.config.action_head;
+        let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
+        let inputs = self.action_head_inputs(&history, &noise)?;
+        let head = self.action_head.profile(&inputs)?.unwrap_or_default();
+        Ok(Some([perception, head]))
     }
 
     /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
@@ -345,10 +370,10 @@ fn open_engine(backend: BackendChoice) -> Result<Engine> {
     match backend {
         BackendChoice::Cpu => Ok(Engine::Cpu),
         BackendChoice::Gpu(choice) => Ok(Engine::Gpu(Gpu::new(choice)?)),
-        BackendChoice::Auto => match Gpu::new(AdapterChoice::Auto) {
-            Ok(gpu) => Ok(Engine::Gpu(gpu)),
-            Err(e) => {
-                log::warn!("{e}; running on the CPU backend");
+        BackendChoice::Auto => match Gpu::auto()? {
+            AutoChoice::Gpu(gpu) => Ok(Engine::Gpu(gpu)),
+            AutoChoice::Cpu { reason } => {
+                log::info!("{reason}; running on the CPU backend");
                 Ok(Engine::Cpu)
             }
         },

@@ -23,8 +23,19 @@ pub struct GpuOptions {
     pub max_binding_bytes: Option<u64>,
 }
 
+/// One dispatch's time on the device, from [`GpuExecutable::profile`].
+#[derive(Clone, Debug)]
+pub struct DispatchTime {
+    /// The op's name in the graph.
+    pub op: String,
+    /// The kernel's entry point (for example `matmul_vec4`).
+    pub kernel: &'static str,
+    pub seconds: f64,
+}
+
 struct Dispatch {
     node: usize,
+    kernel: &'static str,
     pipeline: wgpu::ComputePipeline,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
@@ -168,7 +179,13 @@ impl GpuExecutable {
                 layout: &pipeline.get_bind_group_layout(0),
                 entries: &entries,
             });
-            dispatches.push(Dispatch { node: *node, pipeline, bind_group, workgroups: d.workgroups });
+            dispatches.push(Dispatch {
+                node: *node,
+                kernel: d.kernel.entry,
+                pipeline,
+                bind_group,
+                workgroups: d.workgroups,
+            });
         }
 
         // Staging for inputs and outputs, sized once.
@@ -309,6 +326,15 @@ impl GpuExecutable {
         scope: wgpu::ErrorScopeGuard,
         buffer: &wgpu::Buffer,
     ) -> Result<Vec<f32>> {
+        Ok(bytemuck::cast_slice::<u8, f32>(&self.submit_and_read_bytes(encoder, scope, buffer)?).to_vec())
+    }
+
+    fn submit_and_read_bytes(
+        &self,
+        encoder: wgpu::CommandEncoder,
+        scope: wgpu::ErrorScopeGuard,
+        buffer: &wgpu::Buffer,
+    ) -> Result<Vec<u8>> {
         let index = self.gpu.queue.submit([encoder.finish()]);
         let slice = buffer.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -328,10 +354,97 @@ impl GpuExecutable {
         }
         let data = {
             let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
-            bytemuck::cast_slice::<u8, f32>(&view).to_vec()
+            view.to_vec()
         };
         buffer.unmap();
         Ok(data)
+    }
+
+    /// Where a run's time goes on this adapter: every dispatch of one run, with its op, kernel and device time.
+    /// With TIMESTAMP_QUERY each dispatch gets its own compute pass between two timestamps, all in one submission;
+    /// without it, each is submitted and waited for alone and timed on the host (which adds the submission's own
+    /// cost: compare kernels with it, not the sum with a run).
+    pub fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
+        check_inputs(&self.graph, inputs)?;
+        self.gpu.check_alive()?;
+        let device = &self.gpu.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut encoder = device.create_command_encoder(&Default::default());
+        self.record_prologue(inputs, &mut encoder);
+        let index = self.gpu.queue.submit([encoder.finish()]);
+        let _ = device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Device(e.to_string()));
+        }
+        let time = |i: usize, seconds: f64| {
+            let d = &self.dispatches[i];
+            DispatchTime { op: self.graph.nodes[d.node].name.clone(), kernel: d.kernel, seconds }
+        };
+        let mut times = Vec::with_capacity(self.dispatches.len());
+        if !self.gpu.has_timestamps() {
+            for i in 0..self.dispatches.len() {
+                let start = std::time::Instant::now();
+                let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+                let mut encoder = device.create_command_encoder(&Default::default());
+                self.record_dispatches(&mut encoder, i..i + 1);
+                let index = self.gpu.queue.submit([encoder.finish()]);
+                let polled = device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
+                if let Some(e) = pollster::block_on(scope.pop()) {
+                    return Err(Error::Device(e.to_string()));
+                }
+                polled.map_err(|e| Error::Device(format!("waiting for the GPU failed: {e}")))?;
+                times.push(time(i, start.elapsed().as_secs_f64()));
+            }
+            return Ok(times);
+        }
+        // wgpu caps a query set at 4096 queries: 2048 dispatches a batch.
+        let period_ns = self.gpu.queue.get_timestamp_period() as f64;
+        for batch in (0..self.dispatches.len()).collect::<Vec<_>>().chunks(2048) {
+            let count = 2 * batch.len() as u32;
+            let queries = device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("profile"),
+                ty: wgpu::QueryType::Timestamp,
+                count,
+            });
+            let bytes = 8 * count as u64;
+            let resolve = storage_buffer(
+                device,
+                "timestamps",
+                bytes,
+                wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            );
+            let readback = storage_buffer(
+                device,
+                "timestamps",
+                bytes,
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            );
+            let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+            let mut encoder = device.create_command_encoder(&Default::default());
+            for (j, &i) in batch.iter().enumerate() {
+                let d = &self.dispatches[i];
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(d.kernel),
+                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                        query_set: &queries,
+                        beginning_of_pass_write_index: Some(2 * j as u32),
+                        end_of_pass_write_index: Some(2 * j as u32 + 1),
+                    }),
+                });
+                pass.set_pipeline(&d.pipeline);
+                pass.set_bind_group(0, &d.bind_group, &[]);
+                pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+            }
+            encoder.resolve_query_set(&queries, 0..count, &resolve, 0);
+            encoder.copy_buffer_to_buffer(&resolve, 0, &readback, 0, bytes);
+            let raw = self.submit_and_read_bytes(encoder, scope, &readback)?;
+            let ticks: &[u64] = bytemuck::cast_slice(&raw[..bytes as usize]);
+            for (j, &i) in batch.iter().enumerate() {
+                let elapsed = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period_ns * 1e-9;
+                times.push(time(i, elapsed));
+            }
+        }
+        Ok(times)
     }
 
     /// Debug mode: runs the graph one op at a time, reads back every op's output and compares it with the CPU
@@ -411,5 +524,9 @@ impl Executable for GpuExecutable {
 
     fn backend_name(&self) -> String {
         format!("gpu ({})", self.gpu.info().name)
+    }
+
+    fn profile(&mut self, inputs: &[Tensor]) -> Result<Option<Vec<DispatchTime>>> {
+        GpuExecutable::profile(self, inputs).map(Some)
     }
 }

@@ -4,7 +4,7 @@
 mod executor;
 mod kernels;
 
-pub use executor::{GpuExecutable, GpuOptions};
+pub use executor::{DispatchTime, GpuExecutable, GpuOptions};
 pub use kernels::SHADER_FILES;
 
 use crate::error::{Error, Result};
@@ -21,7 +21,8 @@ pub const ADAPTER_ENV: &str = "IMITDIFF_ADAPTER";
 /// Which adapter to use.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub enum AdapterChoice {
-    /// The best one: discrete, then integrated, then virtual, then software; `IMITDIFF_ADAPTER` overrides this.
+    /// The best one, software adapters included: discrete, then integrated, then virtual, then software;
+    /// `IMITDIFF_ADAPTER` overrides this. (`BackendChoice::Auto` uses [`Gpu::auto`], which skips software ones.)
     #[default]
     Auto,
     /// The first adapter whose name contains this (case-insensitive), or whose index this is.
@@ -104,6 +105,23 @@ fn ranked_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
     all
 }
 
+/// Whether an adapter is a software rasteriser running on the CPU (lavapipe, SwiftShader, WARP): correct, and the
+/// way CI runs the kernels, but slower than the CPU backend on the same cores, so `Auto` never picks one.
+pub fn is_software(info: &wgpu::AdapterInfo) -> bool {
+    info.device_type == wgpu::DeviceType::Cpu
+}
+
+/// The adapter named by `IMITDIFF_ADAPTER`, if the variable is set and not blank.
+fn adapter_from_env() -> Option<String> {
+    std::env::var(ADAPTER_ENV).ok().map(|v| v.trim().to_string()).filter(|v| !v.is_empty())
+}
+
+/// What `Auto` settled on: a real GPU, or the CPU backend and why.
+pub enum AutoChoice {
+    Gpu(Gpu),
+    Cpu { reason: String },
+}
+
 /// A GPU device, shared by every graph loaded on it.
 #[derive(Clone)]
 pub struct Gpu {
@@ -112,6 +130,8 @@ pub struct Gpu {
     info: wgpu::AdapterInfo,
     limits: wgpu::Limits,
     features: wgpu::Features,
+    /// The optional features the device was opened with.
+    enabled: wgpu::Features,
     /// Set by the device-lost callback or an uncaptured error; every later call reports it.
     pub(crate) failure: Arc<Mutex<Option<String>>>,
     /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once.
@@ -121,8 +141,8 @@ pub struct Gpu {
 impl Gpu {
     /// Picks an adapter (`Auto` honours `IMITDIFF_ADAPTER`) and opens a device with the limits the kernels need.
     pub fn new(choice: AdapterChoice) -> Result<Gpu> {
-        let choice = match (choice, std::env::var(ADAPTER_ENV)) {
-            (AdapterChoice::Auto, Ok(v)) if !v.trim().is_empty() => AdapterChoice::Named(v.trim().to_string()),
+        let choice = match (choice, adapter_from_env()) {
+            (AdapterChoice::Auto, Some(v)) => AdapterChoice::Named(v),
             (c, _) => c,
         };
         let instance = instance();
@@ -149,11 +169,47 @@ impl Gpu {
         Self::open(adapter)
     }
 
+    /// What `BackendChoice::Auto` runs on: the adapter `IMITDIFF_ADAPTER` names (software or not; an error if it
+    /// cannot be opened, since it was asked for), else the best real GPU that opens (discrete, integrated,
+    /// virtual), else the CPU backend with the reason.
+    pub fn auto() -> Result<AutoChoice> {
+        if let Some(name) = adapter_from_env() {
+            return Gpu::new(AdapterChoice::Named(name)).map(AutoChoice::Gpu);
+        }
+        let (mut software, mut failed) = (Vec::new(), Vec::new());
+        for adapter in ranked_adapters(&instance()) {
+            let info = adapter.get_info();
+            if is_software(&info) {
+                software.push(format!("{} ({:?})", info.name, info.backend));
+                continue;
+            }
+            match Self::open(adapter) {
+                Ok(gpu) => return Ok(AutoChoice::Gpu(gpu)),
+                Err(e) => failed.push(e.to_string()),
+            }
+        }
+        let mut why = failed;
+        if !software.is_empty() {
+            why.push(format!(
+                "software adapters are not chosen automatically: {} (`--backend gpu` or {ADAPTER_ENV}=NAME uses one)",
+                software.join(", ")
+            ));
+        }
+        let reason = if why.is_empty() { "wgpu found no GPU adapter".to_string() } else { why.join("; ") };
+        Ok(AutoChoice::Cpu { reason })
+    }
+
     fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
-        let desc =
-            wgpu::DeviceDescriptor { label: Some("imitdiff"), required_limits: limits.clone(), ..Default::default() };
+        // Optional features, requested where offered: timestamps for `GpuExecutable::profile`.
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("imitdiff"),
+            required_limits: limits.clone(),
+            required_features: features,
+            ..Default::default()
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&desc))
             .map_err(|e| Error::Device(format!("{}: request_device failed: {e}", info.name)))?;
         let failure = Arc::new(Mutex::new(None));
@@ -168,7 +224,8 @@ impl Gpu {
             *f.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("uncaptured error: {e}"));
         }));
         let features = adapter.features();
-        Ok(Gpu { device, queue, info, limits, features, failure, pipelines: Default::default() })
+        let enabled = device.features();
+        Ok(Gpu { device, queue, info, limits, features, enabled, failure, pipelines: Default::default() })
     }
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
@@ -183,6 +240,11 @@ impl Gpu {
     /// What the adapter offers; the runtime requires none of these (f16 and subgroups are later, optional tiers).
     pub fn adapter_features(&self) -> wgpu::Features {
         self.features
+    }
+
+    /// Whether the device can time dispatches with timestamp queries.
+    pub fn has_timestamps(&self) -> bool {
+        self.enabled.contains(wgpu::Features::TIMESTAMP_QUERY)
     }
 
     /// One line naming the adapter, for logs and test output.
