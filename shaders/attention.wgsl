@@ -79,8 +79,15 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let sk = lid % BLOCK_K;
     let oq = lid / COLS;
     let oc = lid % COLS;
-    var acc: array<f32, 8>;
-    for (var j = 0u; j < 8u; j++) { acc[j] = 0.0; }
+    // The thread's (at most 8) output columns oc, oc + 16, ..., as named registers.
+    var a0 = 0.0;
+    var a1 = 0.0;
+    var a2 = 0.0;
+    var a3 = 0.0;
+    var a4 = 0.0;
+    var a5 = 0.0;
+    var a6 = 0.0;
+    var a7 = 0.0;
     for (var t0 = 0u; t0 < p.lk; t0 += BLOCK_K) {
         for (var e = lid; e < BLOCK_K * hd; e += 128u) {
             tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, false);
@@ -118,25 +125,42 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         }
         workgroupBarrier();
         let correction = row_rescale[oq];
-        for (var j = 0u; j < 8u; j++) {
-            let c = oc + j * COLS;
-            if (c < hd) {
-                var a = acc[j] * correction;
-                for (var kk = 0u; kk < BLOCK_K; kk++) { a += weights[oq * BLOCK_K + kk] * tile_kv[kk * ld + c]; }
-                acc[j] = a;
-            }
-        }
+        a0 = accumulate(a0, correction, oq, oc, hd, ld);
+        a1 = accumulate(a1, correction, oq, oc + COLS, hd, ld);
+        a2 = accumulate(a2, correction, oq, oc + 2u * COLS, hd, ld);
+        a3 = accumulate(a3, correction, oq, oc + 3u * COLS, hd, ld);
+        a4 = accumulate(a4, correction, oq, oc + 4u * COLS, hd, ld);
+        a5 = accumulate(a5, correction, oq, oc + 5u * COLS, hd, ld);
+        a6 = accumulate(a6, correction, oq, oc + 6u * COLS, hd, ld);
+        a7 = accumulate(a7, correction, oq, oc + 7u * COLS, hd, ld);
         workgroupBarrier();
     }
     let row = q0 + oq;
     if (row < p.lq) {
         let l = row_sum[oq];
         let inv = select(1.0 / l, 0.0, l == 0.0);
-        for (var j = 0u; j < 8u; j++) {
-            let c = oc + j * COLS;
-            if (c < hd) { o[(batch * p.lq + row) * p.d + col0 + c] = acc[j] * inv; }
-        }
+        let out = (batch * p.lq + row) * p.d + col0 + oc;
+        store_column(out, 0u, a0 * inv, oc, hd);
+        store_column(out, 1u, a1 * inv, oc, hd);
+        store_column(out, 2u, a2 * inv, oc, hd);
+        store_column(out, 3u, a3 * inv, oc, hd);
+        store_column(out, 4u, a4 * inv, oc, hd);
+        store_column(out, 5u, a5 * inv, oc, hd);
+        store_column(out, 6u, a6 * inv, oc, hd);
+        store_column(out, 7u, a7 * inv, oc, hd);
     }
+}
+
+// One output column c of query oq: the old sum rescaled, plus this tile's weights times its values.
+fn accumulate(a: f32, correction: f32, oq: u32, c: u32, hd: u32, ld: u32) -> f32 {
+    if (c >= hd) { return 0.0; }
+    var acc = a * correction;
+    for (var kk = 0u; kk < BLOCK_K; kk++) { acc += weights[oq * BLOCK_K + kk] * tile_kv[kk * ld + c]; }
+    return acc;
+}
+
+fn store_column(out: u32, j: u32, value: f32, oc: u32, hd: u32) {
+    if (oc + j * COLS < hd) { o[out + j * COLS] = value; }
 }
 
 struct GroupedParams {
