@@ -19,7 +19,8 @@ commands:
              (--mask: an 8-bit mask of one task object, repeat per object; --mask-image: a prepared RGB mask image)
   bench      per-stage and per-sampler timings on each backend, as a table or (--json) one JSON object
              options: --policy DIR --obs FILE.json --backend all|B[,B] (all) --iters N (10) --warmup N (2) --json
-             --profile: instead, one control step's device time per kernel on each GPU backend
+             --profile: instead, one control step's time per kernel and stage on each backend
+             --kernels: instead, per kernel and shape: GFLOP/s, GB/s and their share of the device's probed peaks
   info       list the GPU adapters, what `auto` and `gpu` pick and why, and the limits requested
   selftest   run a small graph on the CPU and the GPU and compare every op (debug mode)
 
@@ -32,7 +33,7 @@ environment:
 fn main() -> ExitCode {
     log::set_logger(&LOGGER).map(|()| log::set_max_level(log::LevelFilter::Warn)).ok();
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json", "profile"]);
+    let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json", "profile", "kernels"]);
     let result = match args.first().map(String::as_str) {
         Some("info") => info(),
         Some("selftest") => selftest(),

@@ -81,6 +81,27 @@ fn bench_json_has_stages_and_samplers() {
 }
 
 #[test]
+fn bench_profile_and_kernels_report_every_stage() {
+    let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
+    let (ok, stdout, stderr) = imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--profile", "--json"]);
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let rows = r["profile"][0]["rows"].as_array().unwrap();
+    for stage in ["perception", "action_head"] {
+        let share: f64 = rows.iter().filter(|x| x["stage"] == stage).map(|x| x["share"].as_f64().unwrap()).sum();
+        assert!((share - 1.0).abs() < 1e-6, "{stage}: shares add to {share}");
+    }
+    let (ok, stdout, stderr) = imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--kernels", "--json"]);
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let k = &r["kernels"][0];
+    assert!(k["peaks"]["gflops"].as_f64().unwrap() > 0.0 && k["peaks"]["gbps"].as_f64().unwrap() > 0.0);
+    let linear = k["rows"].as_array().unwrap().iter().find(|x| x["kernel"] == "linear").expect("a linear row");
+    assert!(linear["gflops"].as_f64().unwrap() > 0.0 && linear["of_peak_flops"].as_f64().unwrap() > 0.0);
+    assert!(linear["shapes"].as_str().unwrap().starts_with('['));
+}
+
+#[test]
 fn errors_name_the_culprit_and_fail() {
     for (args, want) in [
         (vec!["run", "--polcy", "x"], "unknown option --polcy"),

@@ -4,7 +4,7 @@ pub mod cpu;
 pub mod gpu;
 
 use crate::error::{Error, Result};
-use crate::graph::{Graph, TensorKind};
+use crate::graph::{Graph, OpCost, TensorKind};
 use crate::tensor::Tensor;
 
 /// A graph loaded onto a backend, ready to run many times.
@@ -14,10 +14,37 @@ pub trait Executable {
     fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>>;
     /// Name of the backend, for logs and benchmark tables.
     fn backend_name(&self) -> String;
-    /// Every dispatch of one run with its device time, where the backend can time them (the GPU backend); `None`
-    /// elsewhere (the CPU backend reports per-op times through `IMITDIFF_PROFILE`).
-    fn profile(&mut self, _inputs: &[Tensor]) -> Result<Option<Vec<gpu::DispatchTime>>> {
-        Ok(None)
+    /// Runs once and times every dispatch (GPU) or op (CPU), in execution order.
+    fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>>;
+}
+
+/// A device's peak rates as its probes achieve them (`cpu::probe`, `gpu::probe`): the roofline's denominators.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Peaks {
+    /// f32 FMA throughput, GFLOP/s (an FMA counts two).
+    pub gflops: f64,
+    /// Streaming copy, GB/s of bytes read plus bytes written.
+    pub gbps: f64,
+}
+
+/// One dispatch's (GPU) or op's (CPU) time in a profiled run, with what it computed.
+#[derive(Clone, Debug)]
+pub struct DispatchTime {
+    /// The op's name in the graph.
+    pub op: String,
+    /// The kernel: its WGSL entry point (for example `matmul_vec4`) on the GPU, the op kind on the CPU.
+    pub kernel: &'static str,
+    /// The op's input shapes, for example `[1, 16, 64] [64, 64] [64]`.
+    pub shapes: String,
+    pub cost: OpCost,
+    pub seconds: f64,
+}
+
+impl DispatchTime {
+    pub(crate) fn of(g: &Graph, node: usize, kernel: &'static str, seconds: f64) -> DispatchTime {
+        let n = &g.nodes[node];
+        let shapes: Vec<String> = n.inputs.iter().map(|&t| g.shape(t).to_string()).collect();
+        DispatchTime { op: n.name.clone(), kernel, shapes: shapes.join(" "), cost: g.cost(n), seconds }
     }
 }
 

@@ -21,6 +21,7 @@ pub fn run(mut args: Args) -> Result<()> {
     let warmup: usize = args.parsed("warmup", 2)?;
     let as_json = args.flag("json");
     let profile = args.flag("profile");
+    let kernels = args.flag("kernels");
     args.finish()?;
     if iters == 0 {
         return Err(crate::cli::args::usage("--iters must be at least 1".into()));
@@ -36,8 +37,9 @@ pub fn run(mut args: Args) -> Result<()> {
         backends.split(',').map(str::parse).collect::<Result<_>>()?
     };
 
-    if profile {
-        return run_profile(&dir, obs_path.as_deref(), backends, as_json);
+    if profile || kernels {
+        let obs_for = |policy: &Policy| observation_for(policy, &dir, obs_path.as_deref());
+        return crate::cli::profile::run(&dir, &obs_for, backends, kernels, as_json);
     }
     let (mut stages, mut samplers) = (Vec::new(), Vec::new());
     for backend in backends {
@@ -97,7 +99,7 @@ pub fn run(mut args: Args) -> Result<()> {
     Ok(())
 }
 
-fn observation_for(policy: &Policy, dir: &Path, obs_path: Option<&Path>) -> Result<Observation> {
+pub fn observation_for(policy: &Policy, dir: &Path, obs_path: Option<&Path>) -> Result<Observation> {
     Ok(match obs_path {
         Some(p) => observation::read_json(p, policy.config())?.observation,
         None if dir.join("sample/observation.json").exists() => {
@@ -105,58 +107,6 @@ fn observation_for(policy: &Policy, dir: &Path, obs_path: Option<&Path>) -> Resu
         }
         None => synthetic(policy.config()),
     })
-}
-
-/// `bench --profile`: one control step's dispatches on each GPU backend, totalled per kernel and stage.
-fn run_profile(dir: &Path, obs_path: Option<&Path>, backends: Vec<BackendChoice>, as_json: bool) -> Result<()> {
-    let mut rows = Vec::new();
-    for backend in backends.into_iter().filter(|b| *b != BackendChoice::Cpu) {
-        eprintln!("loading {} on {backend:?} ...", dir.display());
-        let mut policy = Policy::load(dir, backend)?;
-        let name = policy.backend_name();
-        let obs = observation_for(&policy, dir, obs_path)?;
-        policy.act(&obs)?; // warm-up: first-use costs stay out of the profile
-        let Some(stages) = policy.profile(&obs)? else {
-            eprintln!("  [{name}] no device timings on this backend");
-            continue;
-        };
-        for (stage, times) in ["perception", "action_head"].into_iter().zip(stages) {
-            let mut per_kernel: Vec<(&str, usize, f64)> = Vec::new();
-            for t in &times {
-                match per_kernel.iter_mut().find(|(k, _, _)| *k == t.kernel) {
-                    Some(row) => {
-                        row.1 += 1;
-                        row.2 += t.seconds;
-                    }
-                    None => per_kernel.push((t.kernel, 1, t.seconds)),
-                }
-            }
-            per_kernel.sort_by(|a, b| b.2.total_cmp(&a.2));
-            let total: f64 = per_kernel.iter().map(|r| r.2).sum();
-            for (kernel, count, seconds) in per_kernel {
-                rows.push(json!({
-                    "backend": name, "stage": stage, "kernel": kernel, "dispatches": count,
-                    "ms": seconds * 1e3, "share": seconds / total.max(f64::MIN_POSITIVE),
-                }));
-            }
-        }
-    }
-    if as_json {
-        println!("{}", serde_json::to_string_pretty(&json!({"profile": rows})).expect("a JSON value serialises"));
-        return Ok(());
-    }
-    println!("{:<12} {:<24} {:>10} {:>12} {:>7}", "stage", "kernel", "dispatches", "device ms", "share");
-    for r in &rows {
-        println!(
-            "{:<12} {:<24} {:>10} {:>12.3} {:>6.1}%",
-            r["stage"].as_str().unwrap_or(""),
-            r["kernel"].as_str().unwrap_or(""),
-            r["dispatches"],
-            r["ms"].as_f64().unwrap_or(f64::NAN),
-            100.0 * r["share"].as_f64().unwrap_or(f64::NAN)
-        );
-    }
-    Ok(())
 }
 
 fn steps(s: &Sampler) -> usize {

@@ -4,4 +4,5 @@ pub mod args;
 pub mod bench;
 pub mod demo;
 pub mod observation;
+pub mod profile;
 pub mod run;

@@ -164,6 +164,44 @@ impl Op {
     }
 }
 
+/// What one op costs, for roofline figures: floating-point operations (a multiply-add counts two) and the bytes
+/// of its inputs and output (a lower bound of its memory traffic).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OpCost {
+    pub flops: u64,
+    pub bytes: u64,
+}
+
+impl Graph {
+    /// The cost of `node`: multiply-adds of the matrix ops counted exactly, about one operation per element
+    /// elsewhere (those ops are bound by memory, where the bytes are what counts).
+    pub fn cost(&self, node: &Node) -> OpCost {
+        let numel = |t: TensorId| self.shape(t).numel() as u64;
+        let out = numel(node.output);
+        let bytes = 4 * (node.inputs.iter().map(|&t| numel(t)).sum::<u64>() + out);
+        let dims = |i: usize| self.shape(node.inputs[i]).dims().to_vec();
+        let flops = match &node.op {
+            Op::Linear { .. } => 2 * out * dims(1)[1] as u64,
+            Op::MatMul { .. } => 2 * out * *dims(0).last().unwrap_or(&1) as u64,
+            Op::Conv2d { .. } => {
+                let w = dims(1);
+                2 * out * (w[1] * w[2] * w[3]) as u64
+            }
+            // QK^T and PV, 2 flops each per query, key and channel.
+            Op::Attention { split, .. } => {
+                let keys =
+                    self.shape(node.inputs[1]).dim(-2) + if *split { self.shape(node.inputs[3]).dim(-2) } else { 0 };
+                4 * out * keys as u64
+            }
+            Op::GroupedAttention { .. } => 4 * out * dims(1)[2] as u64,
+            Op::LayerNorm { .. } | Op::LayerNorm2d { .. } | Op::Softmax => 5 * out,
+            Op::Reshape => 0,
+            _ => out,
+        };
+        OpCost { flops, bytes: if node.op == Op::Reshape { 0 } else { bytes } }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Node {
     /// `scope/kind#index`, the name debug mode and errors report.

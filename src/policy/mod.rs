@@ -23,8 +23,8 @@ pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
 pub use preprocess::Masks;
 
 use crate::backend::cpu::CpuExecutable;
-use crate::backend::gpu::{AdapterChoice, AutoChoice, DispatchTime, Gpu, GpuOptions};
-use crate::backend::Executable;
+use crate::backend::gpu::{AdapterChoice, AutoChoice, Gpu, GpuOptions};
+use crate::backend::{DispatchTime, Executable};
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -197,6 +197,13 @@ impl Policy {
     pub fn sampler(&self) -> &Sampler {
         &self.sampler
     }
+    /// The GPU device the policy runs on; `None` on the CPU backend.
+    pub fn gpu(&self) -> Option<&Gpu> {
+        match &self.engine {
+            Engine::Gpu(gpu) => Some(gpu),
+            Engine::Cpu => None,
+        }
+    }
     /// `cpu` or `gpu (<adapter name>)`.
     pub fn backend_name(&self) -> String {
         self.perception.backend_name()
@@ -288,22 +295,22 @@ impl Policy {
         ])
     }
 
-    /// Where one control step's time goes on the GPU backend: every dispatch of perception, then of the action
-    /// head (on a history of this observation alone), with its device time. `None` on the CPU backend. The
-    /// policy's history and noise generator are left as they were.
-    pub fn profile(&mut self, obs: &Observation) -> Result<Option<[Vec<DispatchTime>; 2]>> {
+    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of perception, then of the action head
+    /// (on a history of this observation alone), with its time. The policy's history and noise generator are left
+    /// as they were.
+    pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 2]> {
         let (lr, masks, hr) = self.preprocess(obs)?;
         let state = self.config.normalization.state.normalize(&obs.state);
         let inputs = [lr, masks, hr];
-        let Some(perception) = self.perception.profile(&inputs)? else { return Ok(None) };
+        let perception = self.perception.profile(&inputs)?;
         let f_sem = self.perception.run(&inputs)?.remove(0);
         check_finite("perception", &f_sem.data)?;
         let history: VecDeque<Step> = std::iter::repeat_n((f_sem.data, state), self.config.obs_horizon).collect();
         let h = &self.config.action_head;
         let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
         let inputs = self.action_head_inputs(&history, &noise)?;
-        let head = self.action_head.profile(&inputs)?.unwrap_or_default();
-        Ok(Some([perception, head]))
+        let head = self.action_head.profile(&inputs)?;
+        Ok([perception, head])
     }
 
     /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and

@@ -52,10 +52,11 @@ pub mod few_rows;
 pub mod layout;
 pub mod matmul;
 pub mod norm;
+pub mod probe;
 
 pub use elementwise::{activation, broadcast_strides, erf};
 
-use super::{check_inputs, Executable};
+use super::{check_inputs, DispatchTime, Executable};
 use crate::error::Result;
 use crate::graph::planner::{self, Plan, PlanLimits};
 use crate::graph::{Graph, Node, Op, TensorKind};
@@ -185,16 +186,32 @@ impl CpuExecutable {
     }
 
     fn execute(&mut self, inputs: &[Tensor], keep_all: bool) -> Result<Values> {
+        self.execute_timed(inputs, keep_all, None)
+    }
+
+    fn execute_timed(
+        &mut self,
+        inputs: &[Tensor],
+        keep_all: bool,
+        times: Option<&mut Vec<(usize, f64)>>,
+    ) -> Result<Values> {
         check_inputs(&self.graph, inputs)?;
         // The whole run happens on a pool thread: parallel loops then start without a cross-thread hand-off, and
         // a small op's single chunk runs inline. Called from outside the pool, every op paid ~50 us to wake it.
         let mut pool = std::mem::take(&mut self.pool);
-        let values = rayon::scope(|_| self.execute_in_pool(inputs, keep_all, &mut pool));
+        let values = rayon::scope(|_| self.execute_in_pool(inputs, keep_all, &mut pool, times));
         self.pool = pool;
         values
     }
 
-    fn execute_in_pool(&self, inputs: &[Tensor], keep_all: bool, pool: &mut BufferPool) -> Result<Values> {
+    /// Runs the graph; with `times`, also records each op's wall time (node index, seconds).
+    fn execute_in_pool(
+        &self,
+        inputs: &[Tensor],
+        keep_all: bool,
+        pool: &mut BufferPool,
+        mut times: Option<&mut Vec<(usize, f64)>>,
+    ) -> Result<Values> {
         let g = &self.graph;
         let mut values: Values = vec![None; g.tensors.len()];
         for (&id, t) in g.inputs.iter().zip(inputs) {
@@ -205,7 +222,7 @@ impl CpuExecutable {
         let mut timings: Vec<(String, std::time::Duration, usize)> = Vec::new();
         for (step, &n) in self.plan.order.iter().enumerate() {
             let node = &g.nodes[n];
-            let started = (self.profile != Profile::Off).then(std::time::Instant::now);
+            let started = (self.profile != Profile::Off || times.is_some()).then(std::time::Instant::now);
             let out = if node.op == Op::Reshape {
                 values[node.inputs[0].0].clone().expect("reshape source computed")
             } else {
@@ -231,7 +248,10 @@ impl CpuExecutable {
                 Arc::new(out)
             };
             values[node.output.0] = Some(out);
-            if let Some(t) = started {
+            if let (Some(t), Some(times)) = (started, times.as_deref_mut()) {
+                times.push((n, t.elapsed().as_secs_f64()));
+            }
+            if let Some(t) = started.filter(|_| self.profile != Profile::Off) {
                 let key = match self.profile {
                     Profile::ByShape => {
                         let shapes: Vec<String> = node.inputs.iter().map(|i| g.shape(*i).to_string()).collect();
@@ -285,6 +305,14 @@ impl Executable for CpuExecutable {
 
     fn backend_name(&self) -> String {
         format!("cpu ({} threads)", rayon::current_num_threads())
+    }
+
+    fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
+        let mut times = Vec::new();
+        let values = self.execute_timed(inputs, false, Some(&mut times))?;
+        values.into_iter().flatten().for_each(|buf| self.pool.give(buf));
+        let g = &self.graph;
+        Ok(times.into_iter().map(|(n, s)| DispatchTime::of(g, n, g.nodes[n].op.kind_name(), s)).collect())
     }
 }
 

@@ -6,7 +6,7 @@
 use super::kernels::{self, Bind, DispatchDesc};
 use super::Gpu;
 use crate::backend::cpu::CpuExecutable;
-use crate::backend::{check_inputs, Executable};
+use crate::backend::{check_inputs, DispatchTime, Executable};
 use crate::error::{Error, Result};
 use crate::graph::planner::{self, Plan};
 use crate::graph::{Graph, TensorId, TensorKind};
@@ -21,16 +21,6 @@ pub struct GpuOptions {
     /// Cap on the bytes one binding (and so one arena slab) may cover, below the device's own limit: lets tests
     /// exercise multi-slab plans, and users leave headroom on shared devices.
     pub max_binding_bytes: Option<u64>,
-}
-
-/// One dispatch's time on the device, from [`GpuExecutable::profile`].
-#[derive(Clone, Debug)]
-pub struct DispatchTime {
-    /// The op's name in the graph.
-    pub op: String,
-    /// The kernel's entry point (for example `matmul_vec4`).
-    pub kernel: &'static str,
-    pub seconds: f64,
 }
 
 struct Dispatch {
@@ -376,9 +366,15 @@ impl GpuExecutable {
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Device(e.to_string()));
         }
+        // An op of several dispatches (a concatenation) carries its cost on the first.
         let time = |i: usize, seconds: f64| {
             let d = &self.dispatches[i];
-            DispatchTime { op: self.graph.nodes[d.node].name.clone(), kernel: d.kernel, seconds }
+            let first = i == 0 || self.dispatches[i - 1].node != d.node;
+            let mut t = DispatchTime::of(&self.graph, d.node, d.kernel, seconds);
+            if !first {
+                t.cost = Default::default();
+            }
+            t
         };
         let mut times = Vec::with_capacity(self.dispatches.len());
         if !self.gpu.has_timestamps() {
@@ -526,7 +522,7 @@ impl Executable for GpuExecutable {
         format!("gpu ({})", self.gpu.info().name)
     }
 
-    fn profile(&mut self, inputs: &[Tensor]) -> Result<Option<Vec<DispatchTime>>> {
-        GpuExecutable::profile(self, inputs).map(Some)
+    fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
+        GpuExecutable::profile(self, inputs)
     }
 }

@@ -7,7 +7,7 @@ use crate::graph::{Graph, Node, Op, TensorId};
 use crate::tensor::{Shape, MAX_RANK};
 
 /// Every kernel file, embedded at build time. common.wgsl is prepended to each of the others.
-pub const SHADER_FILES: [(&str, &str); 7] = [
+pub const SHADER_FILES: [(&str, &str); 8] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
@@ -15,6 +15,7 @@ pub const SHADER_FILES: [(&str, &str); 7] = [
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
     ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
     ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
+    ("probe.wgsl", include_str!("../../../shaders/probe.wgsl")),
 ];
 
 pub fn shader_source(file: &str) -> String {
@@ -28,7 +29,7 @@ pub struct Kernel {
     pub entry: &'static str,
 }
 
-const fn k(file: &'static str, entry: &'static str) -> Kernel {
+pub(crate) const fn k(file: &'static str, entry: &'static str) -> Kernel {
     Kernel { file, entry }
 }
 

@@ -3,8 +3,9 @@
 
 mod executor;
 mod kernels;
+pub mod probe;
 
-pub use executor::{DispatchTime, GpuExecutable, GpuOptions};
+pub use executor::{GpuExecutable, GpuOptions};
 pub use kernels::SHADER_FILES;
 
 use crate::error::{Error, Result};

@@ -1,0 +1,150 @@
+//! `imitdiff bench --profile` and `bench --kernels`: where one control step's time goes on each backend. With
+//! --profile, device time per kernel and stage; with --kernels, per kernel and input shapes, with the achieved
+//! GFLOP/s and GB/s and their fractions of the device's own peaks as its probes measure them (the roofline).
+//! Each figure is the median over three profiled control steps after one warm-up step.
+
+use imitdiff::backend::{cpu, gpu, DispatchTime, Peaks};
+use imitdiff::{BackendChoice, Observation, Policy, Result};
+use serde_json::{json, Value};
+use std::path::Path;
+
+const STAGES: [&str; 2] = ["perception", "action_head"];
+const RUNS: usize = 3;
+/// Rows of the printed roofline table per stage (the JSON has them all).
+const SHOWN: usize = 20;
+
+pub fn run(
+    dir: &Path,
+    observation_for: &dyn Fn(&Policy) -> Result<Observation>,
+    backends: Vec<BackendChoice>,
+    roofline: bool,
+    as_json: bool,
+) -> Result<()> {
+    let mut reports = Vec::new();
+    for backend in backends {
+        eprintln!("loading {} on {backend:?} ...", dir.display());
+        let mut policy = Policy::load(dir, backend)?;
+        let name = policy.backend_name();
+        let obs = observation_for(&policy)?;
+        policy.act(&obs)?; // first-use costs stay out of the profile
+        eprintln!("  [{name}] profiling {RUNS} control steps ...");
+        let runs = (0..RUNS).map(|_| policy.profile(&obs)).collect::<Result<Vec<_>>>()?;
+        let peaks = match (roofline, policy.gpu()) {
+            (false, _) => None,
+            (true, Some(g)) => Some(gpu::probe::peaks(g)?),
+            (true, None) => Some(cpu::probe::peaks()),
+        };
+        if let Some(p) = peaks {
+            eprintln!("  [{name}] probed peaks: {:.1} GFLOP/s f32 FMA, {:.1} GB/s streaming", p.gflops, p.gbps);
+        }
+        let mut rows = Vec::new();
+        for (s, stage) in STAGES.iter().enumerate() {
+            let times = medians(runs.iter().map(|r| r[s].as_slice()));
+            rows.extend(grouped(stage, &times, peaks));
+        }
+        let peaks = peaks.map(|p| json!({"gflops": p.gflops, "gbps": p.gbps}));
+        reports.push(json!({"backend": name, "peaks": peaks, "rows": rows}));
+    }
+    if as_json {
+        let key = if roofline { "kernels" } else { "profile" };
+        println!("{}", serde_json::to_string_pretty(&json!({ key: reports })).expect("a JSON value serialises"));
+        return Ok(());
+    }
+    for r in &reports {
+        println!("{}", r["backend"].as_str().unwrap_or(""));
+        print_table(r["rows"].as_array().map_or(&[][..], |v| v), roofline);
+    }
+    Ok(())
+}
+
+/// Each dispatch's median time over the runs (a run's dispatches come in the same order every time).
+fn medians<'a>(runs: impl Iterator<Item = &'a [DispatchTime]>) -> Vec<DispatchTime> {
+    let runs: Vec<&[DispatchTime]> = runs.collect();
+    let mut out = runs[0].to_vec();
+    for (i, t) in out.iter_mut().enumerate() {
+        let mut v: Vec<f64> = runs.iter().map(|r| r[i].seconds).collect();
+        v.sort_by(f64::total_cmp);
+        t.seconds = v[v.len() / 2];
+    }
+    out
+}
+
+/// Rows per kernel (profile) or per kernel and shapes (roofline), slowest first.
+fn grouped(stage: &str, times: &[DispatchTime], peaks: Option<Peaks>) -> Vec<Value> {
+    let mut groups: Vec<(String, &'static str, String, usize, f64, u64, u64)> = Vec::new();
+    for t in times {
+        let shapes = if peaks.is_some() { t.shapes.clone() } else { String::new() };
+        match groups.iter_mut().find(|g| g.1 == t.kernel && g.2 == shapes) {
+            Some(g) => {
+                g.3 += 1;
+                g.4 += t.seconds;
+                g.5 += t.cost.flops;
+                g.6 += t.cost.bytes;
+            }
+            None => groups.push((stage.to_string(), t.kernel, shapes, 1, t.seconds, t.cost.flops, t.cost.bytes)),
+        }
+    }
+    groups.sort_by(|a, b| b.4.total_cmp(&a.4));
+    let total: f64 = groups.iter().map(|g| g.4).sum();
+    groups
+        .into_iter()
+        .map(|(stage, kernel, shapes, count, seconds, flops, bytes)| {
+            let mut row = json!({
+                "stage": stage, "kernel": kernel, "dispatches": count, "ms": seconds * 1e3,
+                "share": seconds / total.max(f64::MIN_POSITIVE),
+            });
+            if let Some(p) = peaks {
+                let (gflops, gbps) = (flops as f64 / seconds * 1e-9, bytes as f64 / seconds * 1e-9);
+                row["shapes"] = json!(shapes);
+                row["gflops"] = json!(gflops);
+                row["gbps"] = json!(gbps);
+                row["of_peak_flops"] = json!(gflops / p.gflops);
+                row["of_peak_bandwidth"] = json!(gbps / p.gbps);
+            }
+            row
+        })
+        .collect()
+}
+
+fn print_table(rows: &[Value], roofline: bool) {
+    let f = |r: &Value, k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+    let s = |r: &Value, k: &str| r[k].as_str().unwrap_or("").to_string();
+    if !roofline {
+        println!("{:<12} {:<24} {:>10} {:>12} {:>7}", "stage", "kernel", "dispatches", "ms", "share");
+        for r in rows {
+            println!(
+                "{:<12} {:<24} {:>10} {:>12.3} {:>6.1}%",
+                s(r, "stage"),
+                s(r, "kernel"),
+                r["dispatches"].as_u64().unwrap_or(0),
+                f(r, "ms"),
+                100.0 * f(r, "share")
+            );
+        }
+        return;
+    }
+    println!(
+        "{:<12} {:<20} {:<40} {:>4} {:>10} {:>9} {:>8} {:>7} {:>7}",
+        "stage", "kernel", "input shapes", "n", "ms", "GFLOP/s", "GB/s", "%FMA", "%BW"
+    );
+    for stage in STAGES {
+        let of_stage: Vec<&Value> = rows.iter().filter(|r| r["stage"] == stage).collect();
+        for r in of_stage.iter().take(SHOWN) {
+            println!(
+                "{:<12} {:<20} {:<40} {:>4} {:>10.3} {:>9.2} {:>8.2} {:>6.1}% {:>6.1}%",
+                stage,
+                s(r, "kernel"),
+                s(r, "shapes"),
+                r["dispatches"].as_u64().unwrap_or(0),
+                f(r, "ms"),
+                f(r, "gflops"),
+                f(r, "gbps"),
+                100.0 * f(r, "of_peak_flops"),
+                100.0 * f(r, "of_peak_bandwidth")
+            );
+        }
+        if of_stage.len() > SHOWN {
+            println!("{stage:<12} ... {} more (--json lists them all)", of_stage.len() - SHOWN);
+        }
+    }
+}
