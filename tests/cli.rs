@@ -78,6 +78,7 @@ fn bench_json_has_stages_and_samplers() {
         assert!(s["median_ms"].as_f64().unwrap() > 0.0 && s["backend"].as_str().unwrap().starts_with("cpu"));
     }
     assert_eq!(r["samplers"][2]["nfe"], 35, "EDM Heun 18 steps: 35 evaluations");
+    assert_eq!(r["control_step"][0]["submissions"], 0, "the CPU backend submits nothing");
 }
 
 #[test]

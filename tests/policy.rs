@@ -110,15 +110,25 @@ fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
 #[test]
 fn a_failed_step_changes_nothing() {
     let f = fixture();
-    let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
     let noise = get(&f, "noise.ctm");
-    policy.act_with_noise(&observation(&f, 0), noise).unwrap();
     let mut bad = observation(&f, 1);
     bad.state[2] = f32::NAN;
-    assert!(matches!(policy.act_with_noise(&bad, noise), Err(Error::Input { .. })));
-    // The history still holds only obs0, so the next step is the fixture's second one.
-    let got = policy.act_with_noise(&observation(&f, 1), noise).unwrap();
-    assert!(rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data) < 1e-4);
+    // Infinite noise passes the input checks and makes the chunk non-finite: on a GPU the step fails after its
+    // F_sem was written into the ring.
+    let mut inf_noise = noise.clone();
+    inf_noise.data[0] = f32::INFINITY;
+    for (backend, limit) in backends() {
+        let mut policy = Policy::load(tiny_dir(), backend).unwrap();
+        policy.act_with_noise(&observation(&f, 0), noise).unwrap();
+        assert!(matches!(policy.act_with_noise(&bad, noise), Err(Error::Input { .. })));
+        let failed = policy.act_with_noise(&observation(&f, 1), &inf_noise);
+        assert!(matches!(failed, Err(Error::NonFinite { .. })), "{failed:?}");
+        // The history still holds only obs0, so the next step is the fixture's second one.
+        let got = policy.act_with_noise(&observation(&f, 1), noise).unwrap();
+        let e = rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data);
+        assert!(e < limit, "{}: rel L2 {e:.2e}", policy.backend_name());
+    }
+    let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
 
     // Nor does a failure shift the seeded noise of the steps after it.
     let run = |fail: bool| {
@@ -130,6 +140,31 @@ fn a_failed_step_changes_nothing() {
         policy.act(&observation(&f, 0)).unwrap()
     };
     assert_eq!(run(true), run(false));
+}
+
+#[test]
+fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let f = fixture();
+    let mut policy = Policy::load(tiny_dir(), BackendChoice::Gpu(Default::default())).unwrap();
+    let obs = observation(&f, 0);
+    let chunk = policy.act(&obs).unwrap();
+    let s = policy.step_stats();
+    assert_eq!(s.submissions, 1);
+    assert!(s.dispatches > 50, "{s:?}");
+    // Up: the frames and mask images at both resolutions, the stacked state and the noise; down: the chunk and at
+    // most the four timestamps of its two passes.
+    let c = policy.config();
+    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
+    let h = &c.action_head;
+    let up = 4 * (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim);
+    assert_eq!(s.uploaded_bytes, up as u64);
+    let down = 4 * chunk.actions.len() as u64;
+    assert!(s.read_back_bytes == down || s.read_back_bytes == down + 32, "{s:?}");
+    let cpu = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
+    assert_eq!(cpu.step_stats().submissions, 0);
 }
 
 #[test]

@@ -58,16 +58,21 @@ pub fn check_inputs(graph: &Graph, inputs: &[Tensor]) -> Result<()> {
         });
     }
     for (&id, t) in graph.inputs.iter().zip(inputs) {
-        let info = graph.info(id);
-        if t.shape != info.shape || t.data.len() != info.shape.numel() {
-            return Err(Error::Input {
-                name: info.name.clone(),
-                msg: format!("expected shape {}, got {} with {} values", info.shape, t.shape, t.data.len()),
-            });
-        }
-        if let Some(i) = t.data.iter().position(|v| v.is_nan()) {
-            return Err(Error::Input { name: info.name.clone(), msg: format!("element {i} is {}", t.data[i]) });
-        }
+        check_input(graph.info(id), t)?;
+    }
+    Ok(())
+}
+
+/// One input against its declaration: shape, and no NaN.
+pub(crate) fn check_input(info: &crate::graph::TensorInfo, t: &Tensor) -> Result<()> {
+    if t.shape != info.shape || t.data.len() != info.shape.numel() {
+        return Err(Error::Input {
+            name: info.name.clone(),
+            msg: format!("expected shape {}, got {} with {} values", info.shape, t.shape, t.data.len()),
+        });
+    }
+    if let Some(i) = t.data.iter().position(|v| v.is_nan()) {
+        return Err(Error::Input { name: info.name.clone(), msg: format!("element {i} is {}", t.data[i]) });
     }
     Ok(())
 }

@@ -41,7 +41,7 @@ pub fn run(mut args: Args) -> Result<()> {
         let obs_for = |policy: &Policy| observation_for(policy, &dir, obs_path.as_deref());
         return crate::cli::profile::run(&dir, &obs_for, backends, kernels, as_json);
     }
-    let (mut stages, mut samplers) = (Vec::new(), Vec::new());
+    let (mut stages, mut samplers, mut steps_moved) = (Vec::new(), Vec::new(), Vec::new());
     for backend in backends {
         eprintln!("loading {} on {backend:?} ...", dir.display());
         let mut policy = Policy::load(&dir, backend)?;
@@ -58,6 +58,11 @@ pub fn run(mut args: Args) -> Result<()> {
         ] {
             stages.push(json!({"name": stage, "backend": name, "median_ms": median_ms(runs.iter().map(pick))}));
         }
+        let s = policy.step_stats();
+        steps_moved.push(json!({
+            "backend": name, "submissions": s.submissions, "dispatches": s.dispatches,
+            "uploaded_bytes": s.uploaded_bytes, "read_back_bytes": s.read_back_bytes,
+        }));
         for sampler in [Sampler::ddpm(100), Sampler::ddim(8), Sampler::edm_heun(18), Sampler::ctm(1, 0.0)] {
             let label = format!("{} ({} steps)", sampler.name(), steps(&sampler));
             if let Err(e) = policy.set_sampler(sampler.clone()) {
@@ -72,7 +77,10 @@ pub fn run(mut args: Args) -> Result<()> {
             }));
         }
     }
-    let report = json!({"policy": dir.display().to_string(), "iters": iters, "stages": stages, "samplers": samplers});
+    let report = json!({
+        "policy": dir.display().to_string(), "iters": iters, "stages": stages, "samplers": samplers,
+        "control_step": steps_moved,
+    });
     if as_json {
         println!("{}", serde_json::to_string_pretty(&report).expect("a JSON value serialises"));
     } else {
@@ -85,13 +93,27 @@ pub fn run(mut args: Args) -> Result<()> {
                 s["median_ms"].as_f64().unwrap_or(f64::NAN)
             );
         }
+        println!(
+            "\n{:<44} {:>11} {:>10} {:>12} {:>12}",
+            "one control step", "submissions", "dispatches", "uploaded", "read back"
+        );
+        for s in &steps_moved {
+            println!(
+                "{:<44} {:>11} {:>10} {:>10} B {:>10} B",
+                s["backend"].as_str().unwrap_or(""),
+                s["submissions"].as_u64().unwrap_or(0),
+                s["dispatches"].as_u64().unwrap_or(0),
+                s["uploaded_bytes"].as_u64().unwrap_or(0),
+                s["read_back_bytes"].as_u64().unwrap_or(0)
+            );
+        }
         println!("\n{:<14} {:<44} {:>6} {:>12}", "sampler", "backend", "NFE", "head ms");
         for s in &samplers {
             println!(
                 "{:<14} {:<44} {:>6} {:>12.3}",
                 format!("{} {}", s["name"].as_str().unwrap_or(""), s["steps"]),
                 s["backend"].as_str().unwrap_or(""),
-                s["nfe"],
+                s["nfe"].as_u64().unwrap_or(0),
                 s["median_ms"].as_f64().unwrap_or(f64::NAN)
             );
         }

@@ -23,7 +23,7 @@ pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
 pub use preprocess::Masks;
 
 use crate::backend::cpu::CpuExecutable;
-use crate::backend::gpu::{AdapterChoice, AutoChoice, Gpu, GpuOptions};
+use crate::backend::gpu::{AdapterChoice, AutoChoice, FeatureRing, Gpu, GpuExecutable, GpuOptions, StepStats};
 use crate::backend::{DispatchTime, Executable};
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
@@ -111,7 +111,9 @@ impl ActionChunk {
     }
 }
 
-/// Wall time of each stage of the last [`Policy::act`] (GPU stages include waiting for the device).
+/// Wall time of each stage of the last [`Policy::act`]. On a GPU, where both stages are one submission,
+/// `perception` is its device time (from timestamp queries; zero on an adapter without them) and `action_head` the
+/// rest of the step: the action head, the transfers and the wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StageTimings {
     pub preprocess: Duration,
@@ -125,27 +127,37 @@ impl StageTimings {
     }
 }
 
+/// The stages on their backend. On the GPU a control step is one submission ([`FeatureRing::step`]): F_sem stays
+/// on the device, in the ring, and only the chunk comes back.
 enum Engine {
-    Cpu,
-    Gpu(Gpu),
+    Cpu { perception: CpuExecutable, action_head: CpuExecutable },
+    Gpu { gpu: Gpu, perception: GpuExecutable, action_head: GpuExecutable, ring: FeatureRing },
 }
 
-type Exe = Box<dyn Executable + Send>;
+/// One past observation as the action head sees it: its F_sem [cams, N, D] and its normalised state.
+#[derive(Clone)]
+struct Step {
+    features: Features,
+    state: Vec<f32>,
+}
 
-/// One past observation as the action head sees it: F_sem [cams, N, D] and the normalised state.
-type Step = (Vec<f32>, Vec<f32>);
+/// Where an observation's F_sem is: on the host (CPU backend) or in a slot of the GPU's ring.
+#[derive(Clone)]
+enum Features {
+    Host(Vec<f32>),
+    Ring(usize),
+}
 
 pub struct Policy {
     config: PolicyConfig,
     dir: PathBuf,
     weights: WeightFile,
     engine: Engine,
-    perception: Exe,
-    action_head: Exe,
     sampler: Sampler,
     history: VecDeque<Step>,
     rng: Rng,
     timings: StageTimings,
+    stats: StepStats,
 }
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -171,20 +183,17 @@ impl Policy {
         let weights = WeightFile::open(dir.join(WEIGHTS_FILE))?;
         let sampler = config.sampler.clone();
         let (perception, action_head) = build_checked(&config, &weights, &sampler)?;
-        let engine = open_engine(backend)?;
-        let perception = load_exe(&engine, perception)?;
-        let action_head = load_exe(&engine, action_head)?;
+        let engine = open_engine(&config, backend, perception, action_head)?;
         Ok(Policy {
             config,
             dir,
             weights,
             engine,
-            perception,
-            action_head,
             sampler,
             history: VecDeque::new(),
             rng: Rng::new(0),
             timings: StageTimings::default(),
+            stats: StepStats::default(),
         })
     }
 
@@ -200,17 +209,25 @@ impl Policy {
     /// The GPU device the policy runs on; `None` on the CPU backend.
     pub fn gpu(&self) -> Option<&Gpu> {
         match &self.engine {
-            Engine::Gpu(gpu) => Some(gpu),
-            Engine::Cpu => None,
+            Engine::Gpu { gpu, .. } => Some(gpu),
+            Engine::Cpu { .. } => None,
         }
     }
     /// `cpu` or `gpu (<adapter name>)`.
     pub fn backend_name(&self) -> String {
-        self.perception.backend_name()
+        match &self.engine {
+            Engine::Cpu { perception, .. } => perception.backend_name(),
+            Engine::Gpu { perception, .. } => perception.backend_name(),
+        }
     }
     /// Stage times of the last successful `act`.
     pub fn timings(&self) -> StageTimings {
         self.timings
+    }
+    /// Submissions, dispatches and bytes between host and device of the last successful `act` (zeros on the CPU
+    /// backend).
+    pub fn step_stats(&self) -> StepStats {
+        self.stats
     }
     /// Whether the weights hold an EDM teacher beside the configured network.
     pub fn has_teacher(&self) -> bool {
@@ -231,7 +248,10 @@ impl Policy {
     /// the teacher, which is `action_head.*` when the config's network is one, else `teacher.*`.
     pub fn set_sampler(&mut self, sampler: Sampler) -> Result<()> {
         let graph = action_head_graph(&self.config, &self.weights, &sampler)?;
-        self.action_head = load_exe(&self.engine, graph)?;
+        match &mut self.engine {
+            Engine::Cpu { action_head, .. } => *action_head = CpuExecutable::new(graph)?,
+            Engine::Gpu { gpu, action_head, .. } => *action_head = gpu.load(graph, GpuOptions::default())?,
+        }
         self.sampler = sampler;
         Ok(())
     }
@@ -250,49 +270,81 @@ impl Policy {
     /// One control step with the caller's noise, [sampler.noise_slices(), 1, chunk_len, action_dim] (parity tests
     /// inject the noise of a PyTorch run this way).
     pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
-        let c = &self.config;
+        let horizon = self.config.obs_horizon;
         let t0 = Instant::now();
         let (lr, masks, hr) = self.preprocess(obs)?;
-        let state = c.normalization.state.normalize(&obs.state);
+        let state = self.config.normalization.state.normalize(&obs.state);
         let t1 = Instant::now();
-        let f_sem = self.perception.run(&[lr, masks, hr])?.remove(0);
-        check_finite("perception", &f_sem.data)?;
-        let t2 = Instant::now();
-
+        // The states of the history this step will have, oldest first (an episode's first step repeats its own).
+        let states: Vec<&[f32]> = match self.history.len() {
+            0 => vec![&state; horizon],
+            n => self.history.iter().skip(n + 1 - horizon).map(|s| &s.state[..]).chain([&state[..]]).collect(),
+        };
+        let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
+        let perception_inputs = [lr, masks, hr];
+        let (out, features, timings, stats) = match &mut self.engine {
+            Engine::Cpu { perception, action_head } => {
+                let f_sem = perception.run(&perception_inputs)?.remove(0);
+                check_finite("perception", &f_sem.data)?;
+                let t2 = Instant::now();
+                let features: Vec<&[f32]> = match self.history.len() {
+                    0 => vec![&f_sem.data; horizon],
+                    n => self
+                        .history
+                        .iter()
+                        .skip(n + 1 - horizon)
+                        .map(|s| match &s.features {
+                            Features::Host(f) => &f[..],
+                            Features::Ring(_) => unreachable!("the CPU backend keeps F_sem on the host"),
+                        })
+                        .chain([&f_sem.data[..]])
+                        .collect(),
+                };
+                let h = &self.config.action_head;
+                let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], features.concat())?;
+                let out = action_head.run(&[memory, proprio, noise.clone()])?.remove(0);
+                check_finite("action_head", &out.data)?;
+                let t3 = Instant::now();
+                let timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
+                (out.data, Features::Host(f_sem.data), timings, StepStats::default())
+            }
+            Engine::Gpu { perception, action_head, ring, .. } => {
+                let slots: Vec<usize> = self
+                    .history
+                    .iter()
+                    .map(|s| match s.features {
+                        Features::Ring(i) => i,
+                        Features::Host(_) => unreachable!("the GPU backend keeps F_sem on the device"),
+                    })
+                    .collect();
+                let step =
+                    ring.step(perception, action_head, &perception_inputs, &slots, horizon, &[proprio, noise.clone()])?;
+                // Perception's F_sem is not read back: a non-finite value there shows in the chunk.
+                check_finite("perception and action_head (one GPU submission)", &step.chunk)?;
+                let wall = t1.elapsed();
+                let perception = step.device_times.map_or(Duration::ZERO, |(p, _)| p.min(wall));
+                let timings = StageTimings { preprocess: t1 - t0, perception, action_head: wall - perception };
+                (step.chunk, Features::Ring(step.slot), timings, step.stats)
+            }
+        };
         // The history takes the new step only once the whole step has succeeded.
-        let mut history = self.history.clone();
-        if history.is_empty() {
-            history.extend(std::iter::repeat_n((f_sem.data, state), c.obs_horizon));
+        let new = Step { features, state };
+        if self.history.is_empty() {
+            self.history.extend(std::iter::repeat_n(new, horizon));
         } else {
-            history.push_back((f_sem.data, state));
-            history.pop_front();
+            self.history.push_back(new);
+            self.history.pop_front();
         }
-        let inputs = self.action_head_inputs(&history, noise)?;
-        let out = self.action_head.run(&inputs)?.remove(0);
-        check_finite("action_head", &out.data)?;
-        let t3 = Instant::now();
-
-        self.history = history;
-        self.timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
+        self.timings = timings;
+        self.stats = stats;
+        let c = &self.config;
         let h = &c.action_head;
         Ok(ActionChunk {
-            actions: c.normalization.action.unnormalize(&out.data),
+            actions: c.normalization.action.unnormalize(&out),
             chunk_len: h.chunk_len,
             action_dim: h.action_dim,
             execute: c.execute_rows(),
         })
-    }
-
-    /// The action head's inputs: F_sem and states of the history, oldest first, and the noise.
-    fn action_head_inputs(&self, history: &VecDeque<Step>, noise: &Tensor) -> Result<[Tensor; 3]> {
-        let h = &self.config.action_head;
-        let memory: Vec<f32> = history.iter().flat_map(|(f, _)| f.iter().copied()).collect();
-        let proprio: Vec<f32> = history.iter().flat_map(|(_, s)| s.iter().copied()).collect();
-        Ok([
-            Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory)?,
-            Tensor::new([1, h.proprio_dim], proprio)?,
-            noise.clone(),
-        ])
     }
 
     /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of perception, then of the action head
@@ -301,16 +353,21 @@ impl Policy {
     pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 2]> {
         let (lr, masks, hr) = self.preprocess(obs)?;
         let state = self.config.normalization.state.normalize(&obs.state);
-        let inputs = [lr, masks, hr];
-        let perception = self.perception.profile(&inputs)?;
-        let f_sem = self.perception.run(&inputs)?.remove(0);
-        check_finite("perception", &f_sem.data)?;
-        let history: VecDeque<Step> = std::iter::repeat_n((f_sem.data, state), self.config.obs_horizon).collect();
+        let horizon = self.config.obs_horizon;
         let h = &self.config.action_head;
+        let proprio = Tensor::new([1, h.proprio_dim], state.repeat(horizon))?;
         let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
-        let inputs = self.action_head_inputs(&history, &noise)?;
-        let head = self.action_head.profile(&inputs)?;
-        Ok([perception, head])
+        let inputs = [lr, masks, hr];
+        let (perception, action_head): (&mut dyn Executable, &mut dyn Executable) = match &mut self.engine {
+            Engine::Cpu { perception, action_head } => (perception, action_head),
+            Engine::Gpu { perception, action_head, .. } => (perception, action_head),
+        };
+        let times = perception.profile(&inputs)?;
+        let f_sem = perception.run(&inputs)?.remove(0);
+        check_finite("perception", &f_sem.data)?;
+        let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], f_sem.data.repeat(horizon))?;
+        let head = action_head.profile(&[memory, proprio, noise])?;
+        Ok([times, head])
     }
 
     /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
@@ -360,7 +417,7 @@ impl Policy {
     /// Destroys the GPU device under the policy, as a driver reset would; for tests of device loss.
     #[doc(hidden)]
     pub fn simulate_device_loss(&self) {
-        if let Engine::Gpu(gpu) = &self.engine {
+        if let Engine::Gpu { gpu, .. } = &self.engine {
             gpu.device.destroy();
         }
     }
@@ -373,25 +430,31 @@ fn check_finite(stage: &str, data: &[f32]) -> Result<()> {
     }
 }
 
-fn open_engine(backend: BackendChoice) -> Result<Engine> {
-    match backend {
-        BackendChoice::Cpu => Ok(Engine::Cpu),
-        BackendChoice::Gpu(choice) => Ok(Engine::Gpu(Gpu::new(choice)?)),
+fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
+    let gpu = match backend {
+        BackendChoice::Cpu => None,
+        BackendChoice::Gpu(choice) => Some(Gpu::new(choice)?),
         BackendChoice::Auto => match Gpu::auto()? {
-            AutoChoice::Gpu(gpu) => Ok(Engine::Gpu(gpu)),
+            AutoChoice::Gpu(gpu) => Some(gpu),
             AutoChoice::Cpu { reason } => {
                 log::info!("{reason}; running on the CPU backend");
-                Ok(Engine::Cpu)
+                None
             }
         },
-    }
-}
-
-fn load_exe(engine: &Engine, graph: Graph) -> Result<Exe> {
-    Ok(match engine {
-        Engine::Cpu => Box::new(CpuExecutable::new(graph)?),
-        Engine::Gpu(gpu) => Box::new(gpu.load(graph, GpuOptions::default())?),
-    })
+    };
+    let Some(gpu) = gpu else {
+        return Ok(Engine::Cpu {
+            perception: CpuExecutable::new(perception)?,
+            action_head: CpuExecutable::new(action_head)?,
+        });
+    };
+    let perception = gpu.load(perception, GpuOptions::default())?;
+    let action_head = gpu.load(action_head, GpuOptions::default())?;
+    let h = &config.action_head;
+    let slot_bytes = perception.graph().shape(perception.graph().outputs[0]).bytes();
+    let chunk_bytes = 4 * (h.chunk_len * h.action_dim) as u64;
+    let ring = FeatureRing::new(&gpu, slot_bytes, config.obs_horizon, chunk_bytes)?;
+    Ok(Engine::Gpu { gpu, perception, action_head, ring })
 }
 
 fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph> {

@@ -23,6 +23,14 @@ pub struct GpuOptions {
     pub max_binding_bytes: Option<u64>,
 }
 
+/// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
+pub enum Input<'a> {
+    /// Host data, written through the staging buffer.
+    Host(&'a Tensor),
+    /// Ranges of device buffers (buffer, byte offset, bytes), copied one after another into the input.
+    Device(Vec<(&'a wgpu::Buffer, u64, u64)>),
+}
+
 struct Dispatch {
     node: usize,
     kernel: &'static str,
@@ -46,6 +54,10 @@ pub struct GpuExecutable {
     // Kept alive for the bind groups.
     _uniforms: wgpu::Buffer,
     _dummy: wgpu::Buffer,
+}
+
+fn host_inputs(inputs: &[Tensor]) -> Vec<Input<'_>> {
+    inputs.iter().map(Input::Host).collect()
 }
 
 fn align(x: u64, a: u64) -> u64 {
@@ -274,34 +286,90 @@ impl GpuExecutable {
         Ok(())
     }
 
-    /// Writes the inputs to staging and records their copies into the arena, after the poison fill if any.
-    fn record_prologue(&self, inputs: &[Tensor], encoder: &mut wgpu::CommandEncoder) {
-        for (k, t) in inputs.iter().enumerate() {
-            self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
+    /// Records one run into `encoder` without submitting it, so that graphs chain on the device: host inputs go
+    /// through staging, device inputs are copied from their buffers, and every dispatch goes into one compute pass
+    /// (between two timestamps, when given). Read outputs with [`Self::output_range`].
+    pub fn record(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        inputs: &[Input<'_>],
+        timestamps: Option<wgpu::ComputePassTimestampWrites<'_>>,
+    ) -> Result<()> {
+        self.record_inputs(encoder, inputs)?;
+        self.record_pass(encoder, 0..self.dispatches.len(), timestamps);
+        Ok(())
+    }
+
+    /// Checks the inputs, writes the host ones to staging and records every input's copy into the arena, after
+    /// the poison fill if any.
+    fn record_inputs(&self, encoder: &mut wgpu::CommandEncoder, inputs: &[Input<'_>]) -> Result<()> {
+        self.gpu.check_alive()?;
+        if inputs.len() != self.graph.inputs.len() {
+            return Err(Error::Input {
+                name: "<inputs>".into(),
+                msg: format!("the graph takes {} inputs but {} were given", self.graph.inputs.len(), inputs.len()),
+            });
+        }
+        for (k, (input, &id)) in inputs.iter().zip(&self.graph.inputs).enumerate() {
+            let info = self.graph.info(id);
+            match input {
+                Input::Host(t) => {
+                    crate::backend::check_input(info, t)?;
+                    self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
+                }
+                Input::Device(ranges) => {
+                    let bytes: u64 = ranges.iter().map(|r| r.2).sum();
+                    if bytes != info.shape.bytes() {
+                        return Err(Error::Input {
+                            name: info.name.clone(),
+                            msg: format!("{bytes} bytes on the device for a tensor of shape {}", info.shape),
+                        });
+                    }
+                }
+            }
         }
         if let Some(poison) = &self.poison {
             for (slab, &bytes) in self.slabs.iter().zip(&self.plan.slab_bytes) {
                 encoder.copy_buffer_to_buffer(poison, 0, slab, 0, align(bytes, 4));
             }
         }
-        for (k, &id) in self.graph.inputs.iter().enumerate() {
-            let p = self.plan.placement[id.0];
+        for (k, (input, &id)) in inputs.iter().zip(&self.graph.inputs).enumerate() {
             // An input nobody reads has no placement.
-            if let Some(p) = p {
-                encoder.copy_buffer_to_buffer(
-                    &self.staging_in,
-                    self.input_offsets[k],
-                    &self.slabs[p.slab],
-                    p.offset,
-                    p.bytes,
-                );
+            let Some(p) = self.plan.placement[id.0] else { continue };
+            let slab = &self.slabs[p.slab];
+            match input {
+                Input::Host(_) => {
+                    encoder.copy_buffer_to_buffer(&self.staging_in, self.input_offsets[k], slab, p.offset, p.bytes)
+                }
+                Input::Device(ranges) => {
+                    let mut at = p.offset;
+                    for &(buffer, offset, bytes) in ranges {
+                        encoder.copy_buffer_to_buffer(buffer, offset, slab, at, bytes);
+                        at += bytes;
+                    }
+                }
             }
         }
+        Ok(())
+    }
+
+    /// Buffer, byte offset and bytes of output `k`, valid once a recorded run has executed.
+    pub fn output_range(&self, k: usize) -> (&wgpu::Buffer, u64, u64) {
+        self.tensor_range(self.graph.outputs[k])
     }
 
     fn record_dispatches(&self, encoder: &mut wgpu::CommandEncoder, which: impl Iterator<Item = usize>) {
+        self.record_pass(encoder, which, None)
+    }
+
+    fn record_pass(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        which: impl Iterator<Item = usize>,
+        timestamp_writes: Option<wgpu::ComputePassTimestampWrites<'_>>,
+    ) {
         let mut pass =
-            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes: None });
+            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("graph"), timestamp_writes });
         for i in which {
             let d = &self.dispatches[i];
             pass.set_pipeline(&d.pipeline);
@@ -325,29 +393,7 @@ impl GpuExecutable {
         scope: wgpu::ErrorScopeGuard,
         buffer: &wgpu::Buffer,
     ) -> Result<Vec<u8>> {
-        let index = self.gpu.queue.submit([encoder.finish()]);
-        let slice = buffer.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        let polled = self.gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
-        if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(Error::Device(format!("{}: {e}", self.gpu.info().name)));
-        }
-        polled.map_err(|e| Error::Device(format!("{}: waiting for the GPU failed: {e}", self.gpu.info().name)))?;
-        self.gpu.check_alive()?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(Error::Device(format!("reading back results failed: {e}"))),
-            Err(_) => return Err(Error::Device("the GPU never finished mapping the results".into())),
-        }
-        let data = {
-            let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
-            view.to_vec()
-        };
-        buffer.unmap();
-        Ok(data)
+        submit_and_read(&self.gpu, encoder, scope, buffer)
     }
 
     /// Where a run's time goes on this adapter: every dispatch of one run, with its op, kernel and device time.
@@ -355,12 +401,10 @@ impl GpuExecutable {
     /// without it, each is submitted and waited for alone and timed on the host (which adds the submission's own
     /// cost: compare kernels with it, not the sum with a run).
     pub fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
-        check_inputs(&self.graph, inputs)?;
-        self.gpu.check_alive()?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut encoder = device.create_command_encoder(&Default::default());
-        self.record_prologue(inputs, &mut encoder);
+        self.record_inputs(&mut encoder, &host_inputs(inputs))?;
         let index = self.gpu.queue.submit([encoder.finish()]);
         let _ = device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
         if let Some(e) = pollster::block_on(scope.pop()) {
@@ -451,7 +495,7 @@ impl GpuExecutable {
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut encoder = device.create_command_encoder(&Default::default());
-        self.record_prologue(inputs, &mut encoder);
+        self.record_inputs(&mut encoder, &host_inputs(inputs))?;
         self.gpu.queue.submit([encoder.finish()]);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Device(e.to_string()));
@@ -492,13 +536,10 @@ impl GpuExecutable {
 
 impl Executable for GpuExecutable {
     fn run(&mut self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
-        check_inputs(&self.graph, inputs)?;
-        self.gpu.check_alive()?;
         let device = &self.gpu.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("run") });
-        self.record_prologue(inputs, &mut encoder);
-        self.record_dispatches(&mut encoder, 0..self.dispatches.len());
+        self.record(&mut encoder, &host_inputs(inputs), None)?;
         for (k, &o) in self.graph.outputs.iter().enumerate() {
             let (buffer, offset, bytes) = self.tensor_range(o);
             encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, self.output_offsets[k], bytes);
@@ -525,4 +566,36 @@ impl Executable for GpuExecutable {
     fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
         GpuExecutable::profile(self, inputs)
     }
+}
+
+/// Submits `encoder`, waits for it, checks `scope` and the device, and returns the bytes of the mappable `buffer`.
+pub(super) fn submit_and_read(
+    gpu: &Gpu,
+    encoder: wgpu::CommandEncoder,
+    scope: wgpu::ErrorScopeGuard,
+    buffer: &wgpu::Buffer,
+) -> Result<Vec<u8>> {
+    let index = gpu.queue.submit([encoder.finish()]);
+    let slice = buffer.slice(..);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    let polled = gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None });
+    if let Some(e) = pollster::block_on(scope.pop()) {
+        return Err(Error::Device(format!("{}: {e}", gpu.info().name)));
+    }
+    polled.map_err(|e| Error::Device(format!("{}: waiting for the GPU failed: {e}", gpu.info().name)))?;
+    gpu.check_alive()?;
+    match rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => return Err(Error::Device(format!("reading back results failed: {e}"))),
+        Err(_) => return Err(Error::Device("the GPU never finished mapping the results".into())),
+    }
+    let data = {
+        let view = slice.get_mapped_range().map_err(|e| Error::Device(format!("mapping results failed: {e}")))?;
+        view.to_vec()
+    };
+    buffer.unmap();
+    Ok(data)
 }

@@ -4,9 +4,11 @@
 mod executor;
 mod kernels;
 pub mod probe;
+mod step;
 
-pub use executor::{GpuExecutable, GpuOptions};
+pub use executor::{GpuExecutable, GpuOptions, Input};
 pub use kernels::SHADER_FILES;
+pub use step::{FeatureRing, StepOutput, StepStats};
 
 use crate::error::{Error, Result};
 use crate::graph::planner::PlanLimits;

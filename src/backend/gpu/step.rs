@@ -1,0 +1,155 @@
+//! One control step of a policy on the GPU as one submission: perception of the new observation, its F_sem kept on
+//! the device in a ring of observations, the action head over the last `horizon` of them, and only the action
+//! chunk read back. The host uploads the preprocessed frames, the state and the noise, and reads the chunk: F_sem
+//! never crosses the bus.
+
+use super::executor::{submit_and_read, GpuExecutable, Input};
+use super::Gpu;
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+use std::time::Duration;
+
+/// F_sem of the last observations, one slot each, on the device. It has one slot more than the horizon, so the
+/// step being computed writes a slot no history entry uses, and a failed step leaves the history intact.
+pub struct FeatureRing {
+    gpu: Gpu,
+    buffer: wgpu::Buffer,
+    slot_bytes: u64,
+    slots: usize,
+    chunk_bytes: u64,
+    /// The chunk, then (with timestamps) the four pass timestamps.
+    readback: wgpu::Buffer,
+    timestamps: Option<(wgpu::QuerySet, wgpu::Buffer)>,
+}
+
+/// What a step moved and ran.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepStats {
+    pub submissions: usize,
+    pub dispatches: usize,
+    /// Host to device: the preprocessed frames, mask images, state and noise.
+    pub uploaded_bytes: u64,
+    /// Device to host: the chunk (and the timestamps).
+    pub read_back_bytes: u64,
+}
+
+pub struct StepOutput {
+    /// The action head's output, normalised.
+    pub chunk: Vec<f32>,
+    /// The slot that now holds this observation's F_sem.
+    pub slot: usize,
+    /// Device time of perception and of the action head, where the adapter has timestamp queries.
+    pub device_times: Option<(Duration, Duration)>,
+    pub stats: StepStats,
+}
+
+const TIMESTAMP_BYTES: u64 = 4 * 8;
+
+impl FeatureRing {
+    /// A ring for F_sem of `slot_bytes` and `horizon` observations, and the readback of a `chunk_bytes` chunk.
+    pub fn new(gpu: &Gpu, slot_bytes: u64, horizon: usize, chunk_bytes: u64) -> Result<FeatureRing> {
+        let slots = horizon + 1;
+        let size = slot_bytes.checked_mul(slots as u64).filter(|&b| b <= gpu.limits().max_buffer_size);
+        let size = size.ok_or_else(|| {
+            Error::Device(format!("{}: {slots} observations of F_sem exceed max_buffer_size", gpu.info().name))
+        })?;
+        let usage = wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("F_sem ring"),
+            size: size.max(16),
+            usage,
+            mapped_at_creation: false,
+        });
+        let timestamps = gpu.has_timestamps().then(|| {
+            let set = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("step timestamps"),
+                ty: wgpu::QueryType::Timestamp,
+                count: 4,
+            });
+            let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("step timestamps"),
+                size: TIMESTAMP_BYTES,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            });
+            (set, resolve)
+        });
+        let readback = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("chunk"),
+            size: chunk_bytes.div_ceil(8) * 8 + TIMESTAMP_BYTES,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(FeatureRing { gpu: gpu.clone(), buffer, slot_bytes, slots, chunk_bytes, readback, timestamps })
+    }
+
+    /// One control step. `history` holds the slots of the previous observations, oldest first (empty at an
+    /// episode's first step, when the new observation stands for all of them, as Diffusion Policy pads);
+    /// `perception_inputs` are the perception graph's, `head_inputs` the action head's after its memory (the
+    /// state history and the noise).
+    pub fn step(
+        &self,
+        perception: &GpuExecutable,
+        head: &GpuExecutable,
+        perception_inputs: &[Tensor],
+        history: &[usize],
+        horizon: usize,
+        head_inputs: &[Tensor],
+    ) -> Result<StepOutput> {
+        let gpu = &self.gpu;
+        let slot = (0..self.slots).find(|s| !history.contains(s)).expect("one slot more than the horizon");
+        let order: Vec<usize> = match history.len() {
+            0 => vec![slot; horizon],
+            _ => history.iter().skip(history.len() + 1 - horizon).copied().chain([slot]).collect(),
+        };
+        let (f_sem, f_offset, f_bytes) = perception.output_range(0);
+        if f_bytes != self.slot_bytes {
+            return Err(Error::Device(format!(
+                "F_sem of {f_bytes} bytes for a ring of {} byte slots",
+                self.slot_bytes
+            )));
+        }
+        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
+        let pass_times = |first: u32| {
+            self.timestamps.as_ref().map(|(set, _)| wgpu::ComputePassTimestampWrites {
+                query_set: set,
+                beginning_of_pass_write_index: Some(first),
+                end_of_pass_write_index: Some(first + 1),
+            })
+        };
+        let host: Vec<Input> = perception_inputs.iter().map(Input::Host).collect();
+        perception.record(&mut encoder, &host, pass_times(0))?;
+        encoder.copy_buffer_to_buffer(f_sem, f_offset, &self.buffer, slot as u64 * self.slot_bytes, f_bytes);
+        let memory = order.iter().map(|&s| (&self.buffer, s as u64 * self.slot_bytes, self.slot_bytes)).collect();
+        let mut inputs = vec![Input::Device(memory)];
+        inputs.extend(head_inputs.iter().map(Input::Host));
+        head.record(&mut encoder, &inputs, pass_times(2))?;
+        let (chunk, c_offset, c_bytes) = head.output_range(0);
+        if c_bytes != self.chunk_bytes {
+            return Err(Error::Device(format!("a chunk of {c_bytes} bytes for a readback of {}", self.chunk_bytes)));
+        }
+        encoder.copy_buffer_to_buffer(chunk, c_offset, &self.readback, 0, c_bytes);
+        let stamps_at = c_bytes.div_ceil(8) * 8;
+        if let Some((set, resolve)) = &self.timestamps {
+            encoder.resolve_query_set(set, 0..4, resolve, 0);
+            encoder.copy_buffer_to_buffer(resolve, 0, &self.readback, stamps_at, TIMESTAMP_BYTES);
+        }
+        let bytes = submit_and_read(gpu, encoder, scope, &self.readback)?;
+        let chunk: Vec<f32> = bytemuck::cast_slice(&bytes[..c_bytes as usize]).to_vec();
+        let device_times = self.timestamps.as_ref().map(|_| {
+            let t: &[u64] = bytemuck::cast_slice(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
+            let ns = gpu.queue.get_timestamp_period() as f64;
+            let span = |a: u64, b: u64| Duration::from_secs_f64(b.saturating_sub(a) as f64 * ns * 1e-9);
+            (span(t[0], t[1]), span(t[2], t[3]))
+        });
+        let uploaded: u64 = perception_inputs.iter().chain(head_inputs).map(|t| 4 * t.data.len() as u64).sum();
+        let stats = StepStats {
+            submissions: 1,
+            dispatches: perception.dispatch_count() + head.dispatch_count(),
+            uploaded_bytes: uploaded,
+            read_back_bytes: c_bytes + if self.timestamps.is_some() { TIMESTAMP_BYTES } else { 0 },
+        };
+        Ok(StepOutput { chunk, slot, device_times, stats })
+    }
+}
