@@ -150,8 +150,8 @@ def sample_ctm(net, f_sem, proprio, noise, steps, gamma=0.0, sigma_min=0.002, si
         t, tn = levels[i], levels[i + 1]
         s = (1 - gamma**2) ** 0.5 * (tn - sigma_min) + sigma_min
         c_skip, c_out, c_in, c_noise = edm_scalings(t, sigma_data)
-        tt = torch.full((b,), float(c_noise))
-        ss = torch.full((b,), float(torch.log(s) / 4))
+        tt = torch.full((b,), float(c_noise), device=x.device)
+        ss = torch.full((b,), float(torch.log(s) / 4), device=x.device)
         f = net(x * float(c_in), tt, f_sem, proprio, ss)
         r = float(s / t)
         x_hat = r * x + (1 - r) * (float(c_skip) * x + float(c_out) * f)
@@ -183,6 +183,6 @@ def sample_diffusers(kind, net, f_sem, proprio, noise, steps):
     b = x.shape[0]
     with injected(ddpm_module, "randn_tensor", list(noise[1:])):
         for t in sched.timesteps:
-            eps = net(x, torch.full((b,), float(t)), f_sem, proprio)
+            eps = net(x, torch.full((b,), float(t), device=x.device), f_sem, proprio)
             x = sched.step(eps, t, x, **({} if kind == "ddpm" else {"eta": 0.0})).prev_sample
     return x

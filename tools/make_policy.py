@@ -6,13 +6,13 @@ tools/action_head_ref.py) and writes a policy directory the runtime loads:
                            and action-head configs (the dicts the references take), the sampler, normalisation limits
   <dir>/model.safetensors  float32: `perception.*`, the CTM student `action_head.*`, the EDM teacher `teacher.*`
 
-Presets: `demo` (runs/random-demo/: a random policy at 128 / 256 px, what weights/demo held before tools/train.py
-trained one; for benchmarks) and `tiny` (tests/fixtures/tiny_policy/,
-for fast tests). With the tiny preset it also writes tests/fixtures/policy_e2e.safetensors: two observations and
+Presets: `demo` (runs/random-demo/: a random policy at 128 / 256 px, the shipped policy's shape before
+tools/train.py trained it; for benchmarks), `simulation` and `real_world` (runs/random-<preset>/: the paper's two
+presets at full size, for the GPU benchmarks) and `tiny` (tests/fixtures/tiny_policy/, for fast tests). With the tiny preset it also writes tests/fixtures/policy_e2e.safetensors: two observations and
 the actions Policy::act must return for them, computed here step by step exactly as the runtime does (resize,
 CLIP normalise, mask image, perception, state limits, observation stacking, sampler with injected noise,
 unnormalise), with the intermediate tensors so that a mismatch can be localised.
-Usage: python tools/make_policy.py --preset demo|tiny [--out DIR] [--fixture tests/fixtures/policy_e2e.safetensors]
+Usage: python tools/make_policy.py --preset demo|simulation|real_world|tiny [--out DIR] [--fixture tests/fixtures/policy_e2e.safetensors]
 """
 import argparse
 import json
@@ -60,6 +60,23 @@ PRESETS = {
         # are the env's [-1, 1] box.
         normalization={"state": {"min": [-0.525, 0.348, -0.0525, 0.0], "max": [0.525, 1.025, 0.7, 1.0]},
                        "action": {"min": [-1.0] * 4, "max": [1.0] * 4}}),
+    # The paper's two perception presets (ViT-B/16 and ConvNeXt-Base + FPN 256, as PerceptionConfig::simulation and
+    # ::real_world in src/model/perception.rs) with the paper-sized head of tools/bench_action_head.py: random
+    # policies of about 1 GB for the GPU benchmarks (tools/gpu_check.sh), not for training.
+    **{name: dict(
+        out=f"runs/random-{name}", seed=3,
+        description=f"Untrained policy of the paper's {name} preset (random weights, seed 3) for benchmarks: 2 "
+                    f"cameras, ViT-B/16 at {lr} px, ConvNeXt-Base at {hr} px, DiT 512 wide x 8 blocks",
+        cameras=["front", "wrist"], state_dim=9, obs_horizon=1, action_horizon=8, mask_style="masked_frame",
+        end_effector=None,
+        perception=dict(vit=dict(image_size=lr, patch_size=16, width=768, layers=12, heads=12, mlp_ratio=4.0,
+                                 output_dim=512, act="quick_gelu"),
+                        convnext=dict(depths=[3, 3, 27, 3], dims=[128, 256, 512, 1024]), hr_image_size=hr,
+                        fpn_channels=256, hr_level=0, fusion_heads=12, injection_blocks=4, injection_heads=12,
+                        block_mlp_ratio=4),
+        dit=dict(width=512, depth=8, heads=8, mlp_ratio=4, chunk_len=16, action_dim=7, time_embed_dim=256),
+        normalization={"state": {"min": [-1.0] * 9, "max": [1.0] * 9}, "action": {"min": [-1.0] * 7, "max": [1.0] * 7}})
+       for name, lr, hr in [("simulation", 128, 256), ("real_world", 224, 448)]},
     "tiny": dict(
         out="tests/fixtures/tiny_policy", seed=2,
         description="Tiny random policy for tests: 2 cameras, obs_horizon 2, colour-coded masks, one constant state "

@@ -1,0 +1,123 @@
+#!/usr/bin/env bash
+# The prepared device check: everything the GPU path should be measured by on a machine with a real GPU, in one
+# call of at most about 8 minutes, written to one JSON file. Such a machine (an NVIDIA GPU with Vulkan, PyTorch with
+# CUDA) has no Rust toolchain and no network, so the check runs binaries and wheels prepared here:
+#
+#   tools/gpu_check.sh prepare   # here: release binary, GPU test binaries and Python wheels into .gpu-check/,
+#                                # the Vulkan loader's packages into .gl/ (both ignored by git)
+#   tools/gpu_check.sh run       # there, from the repository root, carrying .gpu-check and .gl: writes
+#                                # $OUT/gpu_check.json (the whole record) and $OUT/gpu_check.log
+#
+# `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on
+# the adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy
+# of the paper's real-world preset (tools/make_policy.py), `imitdiff bench --json` on it beside PyTorch CUDA eager on
+# the same weights and samplers (tools/bench_policy_torch.py), its roofline (`bench --kernels --json`: every kernel
+# against the adapter's probed peaks) and profile; the roofline and bench of the shipped demo policy; the same
+# bench pair at the simulation preset. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds
+# (480), and a failed step is recorded, not fatal.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+root=$PWD
+kit=.gpu-check
+wheels="open_clip_torch==4.3.0 ftfy==6.3.1 wcwidth==0.2.13 diffusers==0.36.0 importlib_metadata==8.7.0
+        k-diffusion==0.1.1.post1 torchsde==0.2.6 trampoline==0.1.2"
+
+prepare() {
+    set -e
+    for p in /$kit/ /.gl/; do grep -qxF "$p" .git/info/exclude 2>/dev/null || echo "$p" >>.git/info/exclude; done
+    rm -rf "$kit" && mkdir -p "$kit/bin" "$kit/wheels"
+    cargo build --release --quiet
+    cp target/release/imitdiff "$kit/bin/"
+    cargo test --release --no-run --message-format=json --test backend_ops --test perception --test action_head \
+        --test policy 2>/dev/null | python3 -c '
+import json, shutil, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["kind"] == ["test"]:
+        shutil.copy(m["executable"], sys.argv[1] + "/" + m["target"]["name"])' "$kit/bin"
+    strip "$kit"/bin/* 2>/dev/null || true
+    # The tests find their fixtures under the directory they were built in.
+    echo "$root" >"$kit/built_at"
+    # Pure-Python wheels the references need beyond what that machine has (PyTorch, timm, torchvision, numpy).
+    # shellcheck disable=SC2086
+    python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation py \
+        --platform any -d "$kit/wheels" $wheels
+    # The Vulkan loader (the NVIDIA driver there brings its own ICD).
+    mkdir -p .gl /tmp/amd64/partial
+    local o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
+    # shellcheck disable=SC2086
+    apt-get $o update -qq && (cd .gl && apt-get $o download -qq libvulkan1)
+    du -sh "$kit" .gl
+    echo 'prepared: run `bash tools/gpu_check.sh run` on the device, carrying .gpu-check and .gl (timeout 540 s)'
+}
+
+run() {
+    local out=${OUT:-/tmp/gpu-check}
+    mkdir -p "$out"
+    exec > >(tee "$out/gpu_check.log") 2>&1
+    local work=/tmp/gpu-check-work
+    mkdir -p "$work"
+    # Each step has its own timeout, and none starts past the budget, so the call ends inside the device's limit;
+    # the record is rewritten after every step, so a call cut short still returns what it measured.
+    local budget=${GPU_CHECK_BUDGET:-480}
+    step() { # name, timeout in seconds, command...
+        local name=$1 limit=$2
+        shift 2
+        echo "== $name"
+        local start=$SECONDS rc
+        if ((SECONDS + 10 > budget)); then
+            rc=skipped
+        else
+            ((limit > budget - SECONDS)) && limit=$((budget - SECONDS))
+            timeout "$limit" "$@" >"$work/$name.out" 2>"$work/$name.err"
+            rc=$?
+            tail -n 15 "$work/$name.err"
+        fi
+        echo "{\"step\": \"$name\", \"rc\": \"$rc\", \"seconds\": $((SECONDS - start))}" >>"$work/steps.jsonl"
+        echo "   rc $rc in $((SECONDS - start)) s"
+        python3 tools/gpu_check_record.py "$work" "$out/gpu_check.json"
+    }
+    [ -x "$kit/bin/imitdiff" ] || { echo "no $kit/bin/imitdiff: run 'tools/gpu_check.sh prepare' here first"; exit 2; }
+    for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done
+    ldconfig
+    local icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+    if [ -e "$icd" ] && ! ls /usr/share/vulkan/icd.d/nvidia* /etc/vulkan/icd.d/nvidia* >/dev/null 2>&1; then
+        export VK_DRIVER_FILES=$icd
+    fi
+    local built
+    built=$(cat "$kit/built_at")
+    if [ ! -e "$built/tests/fixtures" ]; then mkdir -p "$(dirname "$built")" && ln -sfn "$root" "$built"; fi
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "$kit"/wheels/*.whl
+    export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 CI=true XDG_RUNTIME_DIR=/tmp/xdg
+    export IMITDIFF_ADAPTER=${IMITDIFF_ADAPTER:-nvidia}
+    mkdir -p -m 700 "$XDG_RUNTIME_DIR"
+    nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv >"$work/nvidia_smi.out" 2>&1
+    cat "$work/nvidia_smi.out"
+    local bin=$kit/bin
+    rm -f "$work/steps.jsonl"
+    step info 30 "$bin/imitdiff" info
+    cat "$work/info.out"
+    for t in backend_ops perception action_head policy; do
+        step "test_$t" 90 "$bin/$t" --test-threads 1
+        grep -E '^test result|FAILED|panicked' "$work/test_$t.out"
+    done
+    # The headline first: the real-world preset on the runtime and in PyTorch CUDA eager, then the rest.
+    step make_real_world 90 python3 tools/make_policy.py --preset real_world --out "$work/real_world"
+    local run="--policy $work/real_world --backend gpu"
+    step bench_real_world 90 "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
+    step torch_real_world 90 python3 tools/bench_policy_torch.py "$work/real_world" --device cuda --iters 10
+    step kernels_real_world 60 "$bin/imitdiff" bench --kernels --json $run
+    step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
+    step kernels_demo 60 "$bin/imitdiff" bench --kernels --json --policy weights/demo --backend gpu
+    step bench_demo 60 "$bin/imitdiff" bench --json --policy weights/demo --backend gpu --iters 10 --warmup 3
+    step make_simulation 90 python3 tools/make_policy.py --preset simulation --out "$work/simulation"
+    step bench_simulation 90 "$bin/imitdiff" bench --json --policy "$work/simulation" --backend gpu --iters 10 --warmup 3
+    step torch_simulation 90 python3 tools/bench_policy_torch.py "$work/simulation" --device cuda --iters 10
+    python3 tools/gpu_check_record.py "$work" "$out/gpu_check.json" --summary
+}
+
+case "${1:-}" in
+    prepare) prepare ;;
+    run) run ;;
+    *) echo "usage: tools/gpu_check.sh prepare|run" >&2; exit 2 ;;
+esac
