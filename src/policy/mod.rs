@@ -8,9 +8,10 @@
 //!    observations, stacked oldest first (an episode's first step repeats its first observation, as Diffusion
 //!    Policy pads) -> the normalised chunk, unnormalised with the action limits.
 //!
-//! The stages are two executables, so each is timed on its own ([`StageTimings`]) and the perception of an
-//! observation is computed once however many steps it stays in the history; the price on a GPU is one readback and
-//! upload of F_sem (cameras x tokens x width floats) per step.
+//! The stages are two graphs, so the perception of an observation is computed once however many steps it stays in
+//! the history. On the CPU backend they run one after the other, F_sem kept on the host. On a GPU a control step is
+//! one submission: perception, its F_sem copied into a ring of the last observations on the device, the action head
+//! reading its memory from the ring, and only the chunk read back ([`FeatureRing`]).
 //!
 //! Weights: `perception.*` (src/model/perception.rs keys), `action_head.*` (the network the configured sampler
 //! runs) and optionally `teacher.*` (an EDM teacher beside a CTM student, same config with `student = false`),
@@ -129,23 +130,29 @@ impl StageTimings {
 
 /// The stages on their backend. On the GPU a control step is one submission ([`FeatureRing::step`]): F_sem stays
 /// on the device, in the ring, and only the chunk comes back.
+/// Each keeps the F_sem of the history's observations, oldest first: on the host, or as slots of the GPU's ring.
 enum Engine {
-    Cpu { perception: CpuExecutable, action_head: CpuExecutable },
-    Gpu { gpu: Gpu, perception: GpuExecutable, action_head: GpuExecutable, ring: FeatureRing },
+    Cpu { perception: CpuExecutable, action_head: CpuExecutable, features: VecDeque<Vec<f32>> },
+    Gpu { gpu: Gpu, perception: GpuExecutable, action_head: GpuExecutable, ring: FeatureRing, slots: VecDeque<usize> },
 }
 
-/// One past observation as the action head sees it: its F_sem [cams, N, D] and its normalised state.
-#[derive(Clone)]
-struct Step {
-    features: Features,
-    state: Vec<f32>,
+/// The history's entries one step sees, oldest first, once `new` joins it: an episode's first step (an empty
+/// history) repeats `new`, as Diffusion Policy pads.
+fn window<'a, T>(history: &'a VecDeque<T>, new: &'a T, horizon: usize) -> Vec<&'a T> {
+    match history.len() {
+        0 => vec![new; horizon],
+        n => history.iter().skip(n + 1 - horizon).chain([new]).collect(),
+    }
 }
 
-/// Where an observation's F_sem is: on the host (CPU backend) or in a slot of the GPU's ring.
-#[derive(Clone)]
-enum Features {
-    Host(Vec<f32>),
-    Ring(usize),
+/// Adds `new` to the history once its step has succeeded.
+fn advance<T: Clone>(history: &mut VecDeque<T>, new: T, horizon: usize) {
+    if history.is_empty() {
+        history.extend(std::iter::repeat_n(new, horizon));
+    } else {
+        history.push_back(new);
+        history.pop_front();
+    }
 }
 
 pub struct Policy {
@@ -154,7 +161,8 @@ pub struct Policy {
     weights: WeightFile,
     engine: Engine,
     sampler: Sampler,
-    history: VecDeque<Step>,
+    /// The normalised states of the last `obs_horizon` observations (their F_sem is the engine's).
+    states: VecDeque<Vec<f32>>,
     rng: Rng,
     timings: StageTimings,
     stats: StepStats,
@@ -190,7 +198,7 @@ impl Policy {
             weights,
             engine,
             sampler,
-            history: VecDeque::new(),
+            states: VecDeque::new(),
             rng: Rng::new(0),
             timings: StageTimings::default(),
             stats: StepStats::default(),
@@ -241,7 +249,11 @@ impl Policy {
 
     /// Forgets the observation history: the next `act` starts an episode.
     pub fn reset(&mut self) {
-        self.history.clear();
+        self.states.clear();
+        match &mut self.engine {
+            Engine::Cpu { features, .. } => features.clear(),
+            Engine::Gpu { slots, .. } => slots.clear(),
+        }
     }
 
     /// Switches the sampler (and so the action-head graph). A CTM sampler runs the student; EDM, DDPM and DDIM run
@@ -275,66 +287,39 @@ impl Policy {
         let (lr, masks, hr) = self.preprocess(obs)?;
         let state = self.config.normalization.state.normalize(&obs.state);
         let t1 = Instant::now();
-        // The states of the history this step will have, oldest first (an episode's first step repeats its own).
-        let states: Vec<&[f32]> = match self.history.len() {
-            0 => vec![&state; horizon],
-            n => self.history.iter().skip(n + 1 - horizon).map(|s| &s.state[..]).chain([&state[..]]).collect(),
-        };
+        let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
         let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
         let perception_inputs = [lr, masks, hr];
-        let (out, features, timings, stats) = match &mut self.engine {
-            Engine::Cpu { perception, action_head } => {
-                let f_sem = perception.run(&perception_inputs)?.remove(0);
-                check_finite("perception", &f_sem.data)?;
+        let (out, timings, stats) = match &mut self.engine {
+            Engine::Cpu { perception, action_head, features } => {
+                let f_sem = perception.run(&perception_inputs)?.remove(0).data;
+                check_finite("perception", &f_sem)?;
                 let t2 = Instant::now();
-                let features: Vec<&[f32]> = match self.history.len() {
-                    0 => vec![&f_sem.data; horizon],
-                    n => self
-                        .history
-                        .iter()
-                        .skip(n + 1 - horizon)
-                        .map(|s| match &s.features {
-                            Features::Host(f) => &f[..],
-                            Features::Ring(_) => unreachable!("the CPU backend keeps F_sem on the host"),
-                        })
-                        .chain([&f_sem.data[..]])
-                        .collect(),
-                };
+                let memory: Vec<&[f32]> = window(features, &f_sem, horizon).into_iter().map(|f| &f[..]).collect();
                 let h = &self.config.action_head;
-                let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], features.concat())?;
+                let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory.concat())?;
                 let out = action_head.run(&[memory, proprio, noise.clone()])?.remove(0);
                 check_finite("action_head", &out.data)?;
                 let t3 = Instant::now();
+                advance(features, f_sem, horizon);
                 let timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
-                (out.data, Features::Host(f_sem.data), timings, StepStats::default())
+                (out.data, timings, StepStats::default())
             }
-            Engine::Gpu { perception, action_head, ring, .. } => {
-                let slots: Vec<usize> = self
-                    .history
-                    .iter()
-                    .map(|s| match s.features {
-                        Features::Ring(i) => i,
-                        Features::Host(_) => unreachable!("the GPU backend keeps F_sem on the device"),
-                    })
-                    .collect();
-                let step =
-                    ring.step(perception, action_head, &perception_inputs, &slots, horizon, &[proprio, noise.clone()])?;
+            Engine::Gpu { perception, action_head, ring, slots, .. } => {
+                let history: Vec<usize> = slots.iter().copied().collect();
+                let head_inputs = [proprio, noise.clone()];
+                let step = ring.step(perception, action_head, &perception_inputs, &history, horizon, &head_inputs)?;
                 // Perception's F_sem is not read back: a non-finite value there shows in the chunk.
                 check_finite("perception and action_head (one GPU submission)", &step.chunk)?;
+                advance(slots, step.slot, horizon);
                 let wall = t1.elapsed();
                 let perception = step.device_times.map_or(Duration::ZERO, |(p, _)| p.min(wall));
                 let timings = StageTimings { preprocess: t1 - t0, perception, action_head: wall - perception };
-                (step.chunk, Features::Ring(step.slot), timings, step.stats)
+                (step.chunk, timings, step.stats)
             }
         };
-        // The history takes the new step only once the whole step has succeeded.
-        let new = Step { features, state };
-        if self.history.is_empty() {
-            self.history.extend(std::iter::repeat_n(new, horizon));
-        } else {
-            self.history.push_back(new);
-            self.history.pop_front();
-        }
+        // Nothing below can fail: the history takes the new step only once the whole step has succeeded.
+        advance(&mut self.states, state, horizon);
         self.timings = timings;
         self.stats = stats;
         let c = &self.config;
@@ -359,7 +344,7 @@ impl Policy {
         let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
         let inputs = [lr, masks, hr];
         let (perception, action_head): (&mut dyn Executable, &mut dyn Executable) = match &mut self.engine {
-            Engine::Cpu { perception, action_head } => (perception, action_head),
+            Engine::Cpu { perception, action_head, .. } => (perception, action_head),
             Engine::Gpu { perception, action_head, .. } => (perception, action_head),
         };
         let times = perception.profile(&inputs)?;
@@ -443,10 +428,8 @@ fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph,
         },
     };
     let Some(gpu) = gpu else {
-        return Ok(Engine::Cpu {
-            perception: CpuExecutable::new(perception)?,
-            action_head: CpuExecutable::new(action_head)?,
-        });
+        let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
+        return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new() });
     };
     let perception = gpu.load(perception, GpuOptions::default())?;
     let action_head = gpu.load(action_head, GpuOptions::default())?;
@@ -454,7 +437,7 @@ fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph,
     let slot_bytes = perception.graph().shape(perception.graph().outputs[0]).bytes();
     let chunk_bytes = 4 * (h.chunk_len * h.action_dim) as u64;
     let ring = FeatureRing::new(&gpu, slot_bytes, config.obs_horizon, chunk_bytes)?;
-    Ok(Engine::Gpu { gpu, perception, action_head, ring })
+    Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new() })
 }
 
 fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph> {
