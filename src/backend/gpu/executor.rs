@@ -384,7 +384,7 @@ impl GpuExecutable {
         scope: wgpu::ErrorScopeGuard,
         buffer: &wgpu::Buffer,
     ) -> Result<Vec<f32>> {
-        Ok(bytemuck::cast_slice::<u8, f32>(&self.submit_and_read_bytes(encoder, scope, buffer)?).to_vec())
+        Ok(decode(&self.submit_and_read_bytes(encoder, scope, buffer)?))
     }
 
     fn submit_and_read_bytes(
@@ -478,7 +478,7 @@ impl GpuExecutable {
             encoder.resolve_query_set(&queries, 0..count, &resolve, 0);
             encoder.copy_buffer_to_buffer(&resolve, 0, &readback, 0, bytes);
             let raw = self.submit_and_read_bytes(encoder, scope, &readback)?;
-            let ticks: &[u64] = bytemuck::cast_slice(&raw[..bytes as usize]);
+            let ticks: Vec<u64> = decode(&raw[..bytes as usize]);
             for (j, &i) in batch.iter().enumerate() {
                 let elapsed = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period_ns * 1e-9;
                 times.push(time(i, elapsed));
@@ -598,4 +598,9 @@ pub(super) fn submit_and_read(
     };
     buffer.unmap();
     Ok(data)
+}
+
+/// Values from bytes read back (a copy: a `Vec<u8>` need not be aligned for `T`).
+pub(super) fn decode<T: bytemuck::Pod>(bytes: &[u8]) -> Vec<T> {
+    bytes.chunks_exact(std::mem::size_of::<T>()).map(bytemuck::pod_read_unaligned).collect()
 }

@@ -3,7 +3,7 @@
 //! chunk read back. The host uploads the preprocessed frames, the state and the noise, and reads the chunk: F_sem
 //! never crosses the bus.
 
-use super::executor::{submit_and_read, GpuExecutable, Input};
+use super::executor::{decode, submit_and_read, GpuExecutable, Input};
 use super::Gpu;
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
@@ -136,9 +136,9 @@ impl FeatureRing {
             encoder.copy_buffer_to_buffer(resolve, 0, &self.readback, stamps_at, TIMESTAMP_BYTES);
         }
         let bytes = submit_and_read(gpu, encoder, scope, &self.readback)?;
-        let chunk: Vec<f32> = bytemuck::cast_slice(&bytes[..c_bytes as usize]).to_vec();
+        let chunk: Vec<f32> = decode(&bytes[..c_bytes as usize]);
         let device_times = self.timestamps.as_ref().map(|_| {
-            let t: &[u64] = bytemuck::cast_slice(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
+            let t: Vec<u64> = decode(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
             let ns = gpu.queue.get_timestamp_period() as f64;
             let span = |a: u64, b: u64| Duration::from_secs_f64(b.saturating_sub(a) as f64 * ns * 1e-9);
             (span(t[0], t[1]), span(t[2], t[3]))
