@@ -121,6 +121,7 @@ pub fn run(mut args: Args) -> Result<()> {
     Ok(())
 }
 
+/// The observation a benchmark runs on: `--obs`, else the policy's sample, else a synthetic one of its shapes.
 pub fn observation_for(policy: &Policy, dir: &Path, obs_path: Option<&Path>) -> Result<Observation> {
     Ok(match obs_path {
         Some(p) => observation::read_json(p, policy.config())?.observation,
