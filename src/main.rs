@@ -33,6 +33,11 @@ environment:
 fn main() -> ExitCode {
     log::set_logger(&LOGGER).map(|()| log::set_max_level(log::LevelFilter::Warn)).ok();
     let args: Vec<String> = std::env::args().skip(1).collect();
+    // `imitdiff bench --help` and the like: the usage, not an option missing its value.
+    if args.iter().skip(1).any(|a| a == "--help" || a == "-h") {
+        println!("{USAGE}");
+        return ExitCode::SUCCESS;
+    }
     let rest = || cli::args::Args::parse(args.get(1..).unwrap_or_default(), &["json", "profile", "kernels"]);
     let result = match args.first().map(String::as_str) {
         Some("info") => info(),

@@ -103,6 +103,13 @@ fn bench_profile_and_kernels_report_every_stage() {
 }
 
 #[test]
+fn help_after_a_command_prints_the_usage() {
+    let (ok, stdout, stderr) = imitdiff(&["bench", "--help"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("usage: imitdiff") && stdout.contains("--kernels"), "{stdout}");
+}
+
+#[test]
 fn errors_name_the_culprit_and_fail() {
     for (args, want) in [
         (vec!["run", "--polcy", "x"], "unknown option --polcy"),
