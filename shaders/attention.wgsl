@@ -40,13 +40,16 @@ var<workgroup> row_rescale: array<f32, 8>; // this tile's correction of the accu
 
 // Element j of key (or value) `key` of this head: the two key segments read as one sequence.
 fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
+    // Branches, not select(): select reads both of its operands, so every tile load would read keys and values.
     if (key < p.lk1) {
         let i = (batch * p.lk1 + key) * p.d + col;
-        return select(k[i], v[i], values);
+        if (values) { return v[i]; }
+        return k[i];
     }
     if (key < p.lk) {
         let i = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
-        return select(k2[i], v2[i], values);
+        if (values) { return v2[i]; }
+        return k2[i];
     }
     return 0.0;
 }

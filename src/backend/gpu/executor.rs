@@ -462,18 +462,12 @@ impl GpuExecutable {
             let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
             let mut encoder = device.create_command_encoder(&Default::default());
             for (j, &i) in batch.iter().enumerate() {
-                let d = &self.dispatches[i];
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some(d.kernel),
-                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
-                        query_set: &queries,
-                        beginning_of_pass_write_index: Some(2 * j as u32),
-                        end_of_pass_write_index: Some(2 * j as u32 + 1),
-                    }),
-                });
-                pass.set_pipeline(&d.pipeline);
-                pass.set_bind_group(0, &d.bind_group, &[]);
-                pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+                let stamps = wgpu::ComputePassTimestampWrites {
+                    query_set: &queries,
+                    beginning_of_pass_write_index: Some(2 * j as u32),
+                    end_of_pass_write_index: Some(2 * j as u32 + 1),
+                };
+                self.record_pass(&mut encoder, i..i + 1, Some(stamps));
             }
             encoder.resolve_query_set(&queries, 0..count, &resolve, 0);
             encoder.copy_buffer_to_buffer(&resolve, 0, &readback, 0, bytes);
