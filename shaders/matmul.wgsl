@@ -169,13 +169,14 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
 // stored: each B tile is gathered from the input, k decoded into (channel, ky, kx) and the column into (oy, ox),
 // zero outside the padding. Covers the patchify, the ConvNeXt stem and downsamples and the 3x3 convolutions.
 // Dispatch: (ceil(OH*OW / 64), ceil(O / 64), batch).
-struct ConvGemmParams {
-    o: u32,
-    pixels: u32,     // oh * ow
-    kdim: u32,       // c * kh * kw
-    c: u32,
+// The same parameters as conv.wgsl's kernels (one layout for every convolution; groups = 1 here, so cg = c).
+struct ConvParams {
+    n: u32,          // output elements = batch * o * oh * ow
+    c: u32,          // input channels
     h: u32,
     w: u32,
+    o: u32,          // output channels
+    oh: u32,
     ow: u32,
     kh: u32,
     kw: u32,
@@ -183,44 +184,46 @@ struct ConvGemmParams {
     stride_w: u32,
     pad_h: u32,
     pad_w: u32,
+    cg: u32,         // input channels per group
+    og: u32,         // output channels per group
     has_bias: u32,
-    _pad0: u32,
-    _pad1: u32,
 }
-@group(0) @binding(0) var<uniform> cg: ConvGemmParams;
+@group(0) @binding(0) var<uniform> cv: ConvParams;
 
 @compute @workgroup_size(16, 16)
 fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
     let n0 = wid.x * TILE;
-    let x_base = wid.z * cg.c * cg.h * cg.w;
+    let x_base = wid.z * cv.c * cv.h * cv.w;
+    let pixels = cv.oh * cv.ow;
+    let kdim = cv.c * cv.kh * cv.kw;
     clear_acc();
     let lr = lid / 4u;
     let lk = (lid % 4u) * 4u;
     let bk = lid / 16u;
     let bc = (lid % 16u) * 4u;
-    let window = cg.kh * cg.kw;
-    for (var k0 = 0u; k0 < cg.kdim; k0 += TILE_K) {
+    let window = cv.kh * cv.kw;
+    for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
         for (var j = 0u; j < 4u; j++) {
             let k = k0 + lk + j;
             let row = m0 + lr;
             var wv = 0.0;
-            if (row < cg.o && k < cg.kdim) { wv = a[row * cg.kdim + k]; }
+            if (row < cv.o && k < kdim) { wv = a[row * kdim + k]; }
             tile_a[(lk + j) * TILE + lr] = wv;
         }
         let kb = k0 + bk;
         let ci = kb / window;
-        let ky = (kb % window) / cg.kw;
-        let kx = kb % cg.kw;
+        let ky = (kb % window) / cv.kw;
+        let kx = kb % cv.kw;
         for (var j = 0u; j < 4u; j++) {
             let col = n0 + bc + j;
             // Unsigned arithmetic: a position in the top or left padding wraps around and fails `< h` / `< w`.
-            let iy = (col / cg.ow) * cg.stride_h + ky - cg.pad_h;
-            let ix = (col % cg.ow) * cg.stride_w + kx - cg.pad_w;
+            let iy = (col / cv.ow) * cv.stride_h + ky - cv.pad_h;
+            let ix = (col % cv.ow) * cv.stride_w + kx - cv.pad_w;
             var xv = 0.0;
-            if (kb < cg.kdim && col < cg.pixels && iy < cg.h && ix < cg.w) {
-                xv = b[x_base + (ci * cg.h + iy) * cg.w + ix];
+            if (kb < kdim && col < pixels && iy < cv.h && ix < cv.w) {
+                xv = b[x_base + (ci * cv.h + iy) * cv.w + ix];
             }
             tile_b[bk * TILE + bc + j] = xv;
         }
@@ -230,14 +233,14 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     }
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + lid3.y * 4u + i;
-        if (row >= cg.o) { continue; }
+        if (row >= cv.o) { continue; }
         let r = acc_row(i);
         for (var j = 0u; j < 4u; j++) {
             let col = n0 + lid3.x * 4u + j;
-            if (col >= cg.pixels) { continue; }
+            if (col >= pixels) { continue; }
             var v = r[j];
-            if (cg.has_bias == 1u) { v += bias[row]; }
-            c[(wid.z * cg.o + row) * cg.pixels + col] = v;
+            if (cv.has_bias == 1u) { v += bias[row]; }
+            c[(wid.z * cv.o + row) * pixels + col] = v;
         }
     }
 }

@@ -256,29 +256,6 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                     binds,
                 )?]);
             }
-            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
-            if *groups == 1 {
-                let params = Params::default()
-                    .u(ws[0])
-                    .u(od[2] * od[3])
-                    .u(ws[1] * ws[2] * ws[3])
-                    .u(xs[1])
-                    .u(xs[2])
-                    .u(xs[3])
-                    .u(od[3])
-                    .u(ws[2])
-                    .u(ws[3])
-                    .u(stride[0])
-                    .u(stride[1])
-                    .u(padding[0])
-                    .u(padding[1])
-                    .u(has_bias as usize)
-                    .done();
-                // The weight is A ([O, C*KH*KW]), the input the gathered B.
-                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
-                let workgroups = grid(name, (od[2] * od[3]).div_ceil(64), ws[0].div_ceil(64), xs[0])?;
-                return one(k("matmul.wgsl", "conv2d_gemm"), params, binds, workgroups);
-            }
             let n = os.numel();
             let params = Params::default()
                 .u(n)
@@ -298,6 +275,13 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .u(ws[0] / groups)
                 .u(has_bias as usize)
                 .done();
+            if *groups == 1 {
+                // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B.
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                let workgroups = grid(name, (od[2] * od[3]).div_ceil(64), ws[0].div_ceil(64), xs[0])?;
+                return one(k("matmul.wgsl", "conv2d_gemm"), params, binds, workgroups);
+            }
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             let depthwise = *groups == xs[1] && ws[0] == xs[1];
             let fits = |s: usize, k: usize| (DW_TILE - 1) * s + k <= DW_IN;
             if depthwise && fits(stride[0], ws[2]) && fits(stride[1], ws[3]) {
