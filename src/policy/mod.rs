@@ -306,12 +306,13 @@ impl Policy {
                 (out.data, timings, StepStats::default())
             }
             Engine::Gpu { perception, action_head, ring, slots, .. } => {
-                let history: Vec<usize> = slots.iter().copied().collect();
+                let slot = ring.free_slot(slots.make_contiguous());
+                let memory: Vec<usize> = window(slots, &slot, horizon).into_iter().copied().collect();
                 let head_inputs = [proprio, noise.clone()];
-                let step = ring.step(perception, action_head, &perception_inputs, &history, horizon, &head_inputs)?;
+                let step = ring.step(perception, action_head, &perception_inputs, slot, &memory, &head_inputs)?;
                 // Perception's F_sem is not read back: a non-finite value there shows in the chunk.
                 check_finite("perception and action_head (one GPU submission)", &step.chunk)?;
-                advance(slots, step.slot, horizon);
+                advance(slots, slot, horizon);
                 let wall = t1.elapsed();
                 let perception = step.device_times.map_or(Duration::ZERO, |(p, _)| p.min(wall));
                 let timings = StageTimings { preprocess: t1 - t0, perception, action_head: wall - perception };

@@ -36,8 +36,6 @@ pub struct StepStats {
 pub struct StepOutput {
     /// The action head's output, normalised.
     pub chunk: Vec<f32>,
-    /// The slot that now holds this observation's F_sem.
-    pub slot: usize,
     /// Device time of perception and of the action head, where the adapter has timestamp queries.
     pub device_times: Option<(Duration, Duration)>,
     pub stats: StepStats,
@@ -83,8 +81,14 @@ impl FeatureRing {
         Ok(FeatureRing { gpu: gpu.clone(), buffer, slot_bytes, slots, chunk_bytes, readback, timestamps })
     }
 
-    /// One control step. `history` holds the slots of the previous observations, oldest first (empty at an
-    /// episode's first step, when the new observation stands for all of them, as Diffusion Policy pads);
+    /// The slot a step may write: one no history entry uses (`history` holds the slots of the observations the
+    /// policy keeps).
+    pub fn free_slot(&self, history: &[usize]) -> usize {
+        (0..self.slots).find(|s| !history.contains(s)).expect("one slot more than the horizon")
+    }
+
+    /// One control step: perception writes the new observation's F_sem into `slot` (from [`Self::free_slot`]),
+    /// and the action head reads its memory from the slots of `memory`, oldest first, the new one included;
     /// `perception_inputs` are the perception graph's, `head_inputs` the action head's after its memory (the
     /// state history and the noise).
     pub fn step(
@@ -92,16 +96,11 @@ impl FeatureRing {
         perception: &GpuExecutable,
         head: &GpuExecutable,
         perception_inputs: &[Tensor],
-        history: &[usize],
-        horizon: usize,
+        slot: usize,
+        memory: &[usize],
         head_inputs: &[Tensor],
     ) -> Result<StepOutput> {
         let gpu = &self.gpu;
-        let slot = (0..self.slots).find(|s| !history.contains(s)).expect("one slot more than the horizon");
-        let order: Vec<usize> = match history.len() {
-            0 => vec![slot; horizon],
-            _ => history.iter().skip(history.len() + 1 - horizon).copied().chain([slot]).collect(),
-        };
         let (f_sem, f_offset, f_bytes) = perception.output_range(0);
         if f_bytes != self.slot_bytes {
             return Err(Error::Device(format!(
@@ -121,7 +120,7 @@ impl FeatureRing {
         let host: Vec<Input> = perception_inputs.iter().map(Input::Host).collect();
         perception.record(&mut encoder, &host, pass_times(0))?;
         encoder.copy_buffer_to_buffer(f_sem, f_offset, &self.buffer, slot as u64 * self.slot_bytes, f_bytes);
-        let memory = order.iter().map(|&s| (&self.buffer, s as u64 * self.slot_bytes, self.slot_bytes)).collect();
+        let memory = memory.iter().map(|&s| (&self.buffer, s as u64 * self.slot_bytes, self.slot_bytes)).collect();
         let mut inputs = vec![Input::Device(memory)];
         inputs.extend(head_inputs.iter().map(Input::Host));
         head.record(&mut encoder, &inputs, pass_times(2))?;
@@ -150,6 +149,6 @@ impl FeatureRing {
             uploaded_bytes: uploaded,
             read_back_bytes: c_bytes + if self.timestamps.is_some() { TIMESTAMP_BYTES } else { 0 },
         };
-        Ok(StepOutput { chunk, slot, device_times, stats })
+        Ok(StepOutput { chunk, device_times, stats })
     }
 }
