@@ -4,7 +4,7 @@
 //! CPU numbers time the kernel functions directly. GPU numbers time a whole run of a one-op graph (input upload,
 //! dispatch, readback), on whatever adapter `IMITDIFF_ADAPTER` / auto-selection picks; on lavapipe they say little
 //! about a real GPU. Run: `cargo bench --bench kernels` (add a filter such as `cpu/matmul` to pick some).
-//! tools/bench_torch.py times the same shapes in PyTorch.
+//! tools/bench/bench_torch.py times the same shapes in PyTorch.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use imitdiff::backend::cpu::{attention, conv, matmul, norm};

@@ -1,6 +1,6 @@
 //! Times the action head, one control step per run, for each sampler on one backend, and prints one JSON line per
-//! sampler. tools/bench_action_head.py writes the weights (random, from the PyTorch reference), runs this, and times
-//! PyTorch eager on the same weights and steps in the same run.
+//! sampler. tools/bench/bench_action_head.py writes the weights (random, from the PyTorch reference), runs this, and
+//! times PyTorch eager on the same weights and steps in the same run.
 //! Usage: cargo run --release --example action_head_bench -- WEIGHTS CONFIG_JSON cpu|gpu REPS SAMPLER...
 //! where SAMPLER is ddpm:100, ddim:8, edm:18 or ctm:1, and CONFIG_JSON holds {"teacher": DitConfig, "eps": ...,
 //! "student": ...} (the networks each sampler runs).

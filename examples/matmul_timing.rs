@@ -1,4 +1,4 @@
-//! Median time of the CPU backend's f32 matmul at one shape, printed as one JSON line. tools/compare_matmul.py
+//! Median time of the CPU backend's f32 matmul at one shape, printed as one JSON line. tools/bench/compare_matmul.py
 //! runs it alternately with PyTorch so that both are measured side by side in one run.
 //! Usage: cargo run --release --example matmul_timing -- [M K N] [seconds]
 

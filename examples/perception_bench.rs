@@ -1,5 +1,5 @@
 //! Times the perception stack (F_sem of every camera, one control step) on the CPU backend and prints one JSON line.
-//! tools/bench_perception.py drives it beside PyTorch with the same weights.
+//! tools/bench/bench_perception.py drives it beside PyTorch with the same weights.
 //! Usage: perception_bench config real_world|real_world_fast|simulation   (prints the preset as JSON)
 //!        perception_bench run WEIGHTS CONFIG_JSON CAMERAS REPS
 

@@ -1,7 +1,8 @@
-//! The action head against PyTorch: tests/fixtures/action_head.safetensors (tools/gen_action_head_fixtures.py)
-//! holds three random-initialised networks in the PyTorch reference's key layout (tools/action_head_ref.py), one
-//! evaluation of each, and the final actions of every sampler with injected noise, computed with k-diffusion (EDM),
-//! diffusers (DDPM, DDIM) and the sony/ctm-style reference (CTM). Final actions must match within relative L2 1e-4
+//! The action head against PyTorch: tests/fixtures/action_head.safetensors
+//! (tools/fixtures/gen_action_head_fixtures.py) holds three random-initialised networks in the PyTorch reference's
+//! key layout (tools/reference/action_head_ref.py), one evaluation of each, and the final actions of every sampler
+//! with injected noise, computed with k-diffusion (EDM), diffusers (DDPM, DDIM) and the sony/ctm-style reference
+//! (CTM). Final actions must match within relative L2 1e-4
 //! on the CPU and 1e-3 on the GPU; schedules must match k-diffusion's and diffusers'.
 
 mod common;
@@ -22,7 +23,7 @@ struct Fixture {
 }
 
 fn fixture() -> Fixture {
-    let bytes = std::fs::read(FIXTURE).expect("run tools/gen_action_head_fixtures.py");
+    let bytes = std::fs::read(FIXTURE).expect("run tools/fixtures/gen_action_head_fixtures.py");
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let nets = meta.metadata().as_ref().unwrap()["networks"].clone();
     // The Python reference's config JSON is the runtime's config format.

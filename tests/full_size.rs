@@ -18,7 +18,7 @@ use imitdiff::{Graph, Tensor};
 fn full_size_vit_b16_and_convnext_base_match_pytorch() {
     let dir = std::env::temp_dir().join(format!("imitdiff_full_size_{}", std::process::id()));
     let python = std::env::var("IMITDIFF_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/gen_full_size_fixture.py");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/fixtures/gen_full_size_fixture.py");
     let status = std::process::Command::new(&python).arg(script).arg(&dir).status().expect("run the fixture generator");
     assert!(status.success(), "{python} {script} failed");
     let path = dir.join("full_size.safetensors");

@@ -1,7 +1,7 @@
 //! The perception blocks against their reference implementations: tests/fixtures/perception.safetensors
-//! (tools/gen_perception_fixtures.py) holds random-initialised open_clip VisionTransformers, a timm ConvNeXt and a
-//! torchvision FeaturePyramidNetwork under their checkpoint keys, with inputs and outputs. Relative L2 at most 1e-4
-//! on the CPU and 1e-3 on the GPU.
+//! (tools/fixtures/gen_perception_fixtures.py) holds random-initialised open_clip VisionTransformers, a timm ConvNeXt
+//! and a torchvision FeaturePyramidNetwork under their checkpoint keys, with inputs and outputs. Relative L2 at most
+//! 1e-4 on the CPU and 1e-3 on the GPU.
 
 mod common;
 
@@ -17,7 +17,7 @@ use std::collections::HashMap;
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/perception.safetensors");
 
 fn fixture_meta<T: serde::de::DeserializeOwned>(key: &str) -> (WeightFile, T) {
-    let bytes = std::fs::read(FIXTURE).expect("run tools/gen_perception_fixtures.py");
+    let bytes = std::fs::read(FIXTURE).expect("run tools/fixtures/gen_perception_fixtures.py");
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let cfg = serde_json::from_str(&meta.metadata().as_ref().unwrap()[key]).unwrap();
     (WeightFile::from_bytes(&bytes, FIXTURE).unwrap(), cfg)

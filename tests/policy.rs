@@ -1,4 +1,4 @@
-//! The policy end to end: tests/fixtures/tiny_policy against tools/make_policy.py's PyTorch run of the same
+//! The policy end to end: tests/fixtures/tiny_policy against tools/reference/make_policy.py's PyTorch run of the same
 //! directory (preprocessing, perception, observation stacking, CTM and EDM sampling, unnormalisation), on the CPU
 //! and the GPU; bad observations, configs and weight files; seeds; device loss.
 

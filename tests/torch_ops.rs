@@ -1,6 +1,6 @@
 //! The CPU backend (and the GPU through it) against PyTorch: tests/fixtures/ops.safetensors holds inputs and
-//! torch.nn.functional's outputs, written by tools/gen_op_fixtures.py. Relative L2 error at most 1e-5 on the CPU
-//! and 1e-4 on the GPU.
+//! torch.nn.functional's outputs, written by tools/fixtures/gen_op_fixtures.py. Relative L2 error at most 1e-5 on the
+//! CPU and 1e-4 on the GPU.
 
 mod common;
 
@@ -16,7 +16,9 @@ struct Fixture {
 impl Fixture {
     fn load() -> Fixture {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/ops.safetensors");
-        Fixture { bytes: std::fs::read(path).expect("tests/fixtures/ops.safetensors (run tools/gen_op_fixtures.py)") }
+        Fixture {
+            bytes: std::fs::read(path).expect("tests/fixtures/ops.safetensors (run tools/fixtures/gen_op_fixtures.py)"),
+        }
     }
     fn get(&self, name: &str) -> Tensor {
         let st = SafeTensors::deserialize(&self.bytes).unwrap();

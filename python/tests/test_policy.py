@@ -1,4 +1,4 @@
-"""The Python module against the Rust runtime: tests/fixtures/tiny_policy and tools/make_policy.py's PyTorch
+"""The Python module against the Rust runtime: tests/fixtures/tiny_policy and tools/reference/make_policy.py's PyTorch
 expectations, numpy in and out, errors raised with the runtime's message."""
 import os
 import pathlib
@@ -106,7 +106,7 @@ def load(backend):
 
 @pytest.mark.parametrize("backend", ["cpu", "gpu"])
 def test_actions_match_pytorch_with_injected_noise(backend):
-    """tools/make_policy.py's PyTorch chunks for obs0 then obs1 (stacked), the same noise injected."""
+    """tools/reference/make_policy.py's PyTorch chunks for obs0 then obs1 (stacked), the same noise injected."""
     policy = load(backend)
     limit = 1e-4 if backend == "cpu" else 1e-3
     for o in (0, 1):

@@ -1,6 +1,6 @@
 """Replays chosen evaluation episodes and says how each ended: the failures of a results row, told apart.
 
-For each seed, through the Rust runtime as tools/evaluate.py runs it (same seeds, same noise, so the outcome is the
+For each seed, through the Rust runtime as tools/eval/evaluate.py runs it (same seeds, same noise, so the outcome is the
 row's): the success, the steps, the first step at which the hand came within 3 cm of the task object, how far the
 object moved from its start (a drawer opened, a button pressed, a puck carried), and the hand's distance from the
 object at the end. A failure with the object unmoved and the hand beside it stalled in the last approach; one with
@@ -13,7 +13,7 @@ from a scene neither can read; a mean move much shorter than the moves themselve
 `--takeover STEP` replays each seed with the policy until environment step STEP and its teacher from there: where
 the teacher still succeeds, the student had not yet spoilt the episode by then.
 
-Usage: python tools/trace_episodes.py --policy runs/do-masks-ctm-3k/policy --task drawer-open --level severe
+Usage: python tools/eval/trace_episodes.py --policy runs/do-masks-ctm-3k/policy --task drawer-open --level severe
        --seeds 10010,10024 [--sampler ctm|edm_heun] [--steps N] [--variant none|shape|size|color] [--probe 16]
        [--takeover 60]
 """
@@ -24,9 +24,10 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from evaluate import HAND, OBJECT, SEED_BASE, act, episode, load_policy  # noqa: E402
-from metaworld_env import ImitDiffEnv  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.eval.evaluate import HAND, OBJECT, SEED_BASE, act, episode, load_policy  # noqa: E402
+from tools.sim.metaworld_env import ImitDiffEnv  # noqa: E402
 
 
 def main():

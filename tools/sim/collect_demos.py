@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Scripted-expert demonstrations in Meta-World v3 through ImitDiffEnv (tools/metaworld_env.py), kept only when the
+"""Scripted-expert demonstrations in Meta-World v3 through ImitDiffEnv (tools/sim/metaworld_env.py), kept only when the
 episode succeeds. One compressed file per task and level, <out>/<task>/<level>[_<variant>].npz:
   front, wrist               uint8 [N, S, S, 3]
   masks_front, masks_wrist   uint8 [N, K, S, S], 0/255, K task objects in the order of the sidecar's mask_objects
@@ -11,7 +11,7 @@ episode succeeds. One compressed file per task and level, <out>/<task>/<level>[_
   projection_front           float32 [3, 4]   the fixed front camera's projection (the wrist's moves: not stored)
 and a JSON sidecar <level>.json with what made it. Also writes <out>/preview_<task>_<level>.png: frames of both
 cameras with the masks outlined. Files that exist are skipped unless --force.
-Usage: python tools/collect_demos.py --tasks pick-place,drawer-open,button-press --levels clean --episodes 100
+Usage: python tools/sim/collect_demos.py --tasks pick-place,drawer-open,button-press --levels clean --episodes 100
        [--size 128] [--out data/metaworld] [--variant shape|size|color] [--seed 0] [--force]
 """
 import argparse
@@ -27,8 +27,9 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from metaworld_env import CAMERAS, LEVELS, TASKS, VARIANTS, ImitDiffEnv  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.sim.metaworld_env import CAMERAS, LEVELS, TASKS, VARIANTS, ImitDiffEnv  # noqa: E402
 
 OUTLINE = [(255, 255, 0), (0, 255, 255), (255, 0, 255)]  # mask k's outline colour in the previews
 STEP_KEYS = ["front", "wrist", "masks_front", "masks_wrist", "state", "action"]  # the per-step arrays of a file

@@ -12,7 +12,7 @@ teacher: many noises per observation, and per sampler
            that adds up over a closed-loop episode (positive: towards +x)
 
 It runs the PyTorch model (make_policy.load_policy), not the runtime: check_agreement.py shows the two agree.
-Usage: python tools/probe_chunks.py --policy weights/demo --data data/heldout/button-press/clean.npz
+Usage: python tools/eval/probe_chunks.py --policy weights/demo --data data/heldout/button-press/clean.npz
        [--noises 16] [--every 10] [--out results/probe.json]
 """
 import argparse
@@ -23,10 +23,11 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
-import make_policy as mp  # noqa: E402
-import train  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import action_head_ref as ref  # noqa: E402
+from tools.reference import make_policy as mp  # noqa: E402
+from tools.train import train  # noqa: E402
 
 SAMPLERS = {"ctm": lambda nets, f, p, noise: ref.sample_ctm(nets["action_head"], f, p, noise[None], 1),
             "edm_heun": lambda nets, f, p, noise: ref.sample_edm(nets["teacher"], f, p, noise[None],

@@ -4,8 +4,8 @@ same observations from the demonstrations, the same injected noise -> the relati
 for the CTM student and the EDM teacher, on each backend. An evaluation through Rust is then an evaluation of the
 trained policy.
 
-Usage: python tools/check_agreement.py --policy runs/pick-place-masked_frame/policy --data data/metaworld/pick-place/clean.npz
-       [--samples 20] [--backends cpu,gpu] [--samplers ctm,edm_heun]
+Usage: python tools/eval/check_agreement.py --policy runs/pick-place-masked_frame/policy
+       --data data/metaworld/pick-place/clean.npz [--samples 20] [--backends cpu,gpu] [--samplers ctm,edm_heun]
 """
 import argparse
 import os
@@ -14,9 +14,10 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 import imitdiff  # noqa: E402
-import make_policy as mp  # noqa: E402
+from tools.reference import make_policy as mp  # noqa: E402
 
 
 def main():

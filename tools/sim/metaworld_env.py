@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """ImitDiffEnv: Meta-World v3 tasks as the ImitDiff policy sees them, for collecting demonstrations
-(tools/collect_demos.py) and for closed-loop evaluation.
+(tools/sim/collect_demos.py) and for closed-loop evaluation.
 
 obs = {"front", "wrist": uint8 [S, S, 3] (square renders), "masks": {"front", "wrist": [uint8 [S, S] 0/255, one per
 task object, fixed order: TASKS[task].masks]}, "state": float32 [4] (hand xyz + gripper opening, Meta-World's
@@ -12,7 +12,7 @@ from the task objects' path, table and floor tinted a little; `severe`: 4-8 dist
 visual-only occluders on the table between the front camera and the task objects, the rest movable; table, floor,
 walls and sky re-textured with random strong patterns and the lights recoloured. Distractors are never in the
 masks. Variants (held-out objects for zero-shot tests, built into the model): see VARIANTS.
-Usage: python tools/metaworld_env.py [--task pick-place] [--level severe] [--variant shape] [--seed 0]
+Usage: python tools/sim/metaworld_env.py [--task pick-place] [--level severe] [--variant shape] [--seed 0]
        (one expert episode; prints success, steps and fps)
 """
 import argparse
@@ -43,7 +43,7 @@ class Task:
     target: tuple
 
 
-# pick-place keeps the view of tools/make_sample_observation.py (from the far front right of the table); the drawer
+# pick-place keeps the view of tools/sim/make_sample_observation.py (from the far front right of the table); the drawer
 # handle and the button face the robot, so for those the camera looks from the robot's right instead.
 TASKS = {
     "pick-place": Task("pick-place-v3", policies.SawyerPickPlaceV3Policy, 150, (("obj", "body"), ("goal", "site")),

@@ -1,18 +1,20 @@
 #!/usr/bin/env python3
-"""Builds a random-initialised (seeded) ImitDiff policy from the PyTorch references (tools/perception_ref.py,
-tools/action_head_ref.py) and writes a policy directory the runtime loads:
+"""Builds a random-initialised (seeded) ImitDiff policy from the PyTorch references (tools/reference/perception_ref.py,
+tools/reference/action_head_ref.py) and writes a policy directory the runtime loads:
 
   <dir>/config.json        format "imitdiff-policy/1": cameras, state / observation / action layout, the perception
                            and action-head configs (the dicts the references take), the sampler, normalisation limits
   <dir>/model.safetensors  float32: `perception.*`, the CTM student `action_head.*`, the EDM teacher `teacher.*`
 
 Presets: `demo` (runs/random-demo/: a random policy at 128 / 256 px, the shipped policy's shape before
-tools/train.py trained it; for benchmarks), `simulation` and `real_world` (runs/random-<preset>/: the paper's two
-presets at full size, for the GPU benchmarks) and `tiny` (tests/fixtures/tiny_policy/, for fast tests). With the tiny preset it also writes tests/fixtures/policy_e2e.safetensors: two observations and
-the actions Policy::act must return for them, computed here step by step exactly as the runtime does (resize,
-CLIP normalise, mask image, perception, state limits, observation stacking, sampler with injected noise,
-unnormalise), with the intermediate tensors so that a mismatch can be localised.
-Usage: python tools/make_policy.py --preset demo|simulation|real_world|tiny [--out DIR] [--fixture tests/fixtures/policy_e2e.safetensors]
+tools/train/train.py trained it; for benchmarks), `simulation` and `real_world` (runs/random-<preset>/: the paper's two
+presets at full size, for the GPU benchmarks) and `tiny` (tests/fixtures/tiny_policy/, for fast tests). With the tiny
+preset it also writes tests/fixtures/policy_e2e.safetensors: two observations and the actions Policy::act must return
+for them, computed here step by step exactly as the runtime does (resize, CLIP normalise, mask image, perception, state
+limits, observation stacking, sampler with injected noise, unnormalise), with the intermediate tensors so that a
+mismatch can be localised.
+Usage: python tools/reference/make_policy.py --preset demo|simulation|real_world|tiny [--out DIR]
+       [--fixture tests/fixtures/policy_e2e.safetensors]
 """
 import argparse
 import json
@@ -25,9 +27,10 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
-import perception_ref  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import action_head_ref as ref  # noqa: E402
+from tools.reference import perception_ref  # noqa: E402
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -61,8 +64,8 @@ PRESETS = {
         normalization={"state": {"min": [-0.525, 0.348, -0.0525, 0.0], "max": [0.525, 1.025, 0.7, 1.0]},
                        "action": {"min": [-1.0] * 4, "max": [1.0] * 4}}),
     # The paper's two perception presets (ViT-B/16 and ConvNeXt-Base + FPN 256, as PerceptionConfig::simulation and
-    # ::real_world in src/model/perception.rs) with the paper-sized head of tools/bench_action_head.py: random
-    # policies of about 1 GB for the GPU benchmarks (tools/gpu_check.sh), not for training.
+    # ::real_world in src/model/perception.rs) with the paper-sized head of tools/bench/bench_action_head.py: random
+    # policies of about 1 GB for the GPU benchmarks (tools/bench/gpu_check.sh), not for training.
     **{name: dict(
         out=f"runs/random-{name}", seed=3,
         description=f"Untrained policy of the paper's {name} preset (random weights, seed 3) for benchmarks: 2 "
@@ -309,7 +312,7 @@ def make_fixture(cfg, nets, path, seed=3):
     out = {k: v.float().contiguous() for k, v in out.items()}
     for k, v in out.items():
         assert torch.isfinite(v).all(), k
-    save_file(out, path, metadata=metadata(generator="tools/make_policy.py --preset tiny", ctm_sampler=CTM,
+    save_file(out, path, metadata=metadata(generator="tools/reference/make_policy.py --preset tiny", ctm_sampler=CTM,
                                            edm_sampler=EDM_HEUN_4, resize_max_abs_diff_torch_vs_triangle=diff))
     print(f"wrote {len(out)} tensors ({os.path.getsize(path) / 1e3:.1f} kB) to {path}")
     for k in ("expected.f_sem.obs1", "expected.ctm.act0", "expected.ctm.act1", "expected.edm.act1"):
@@ -332,8 +335,8 @@ def main():
         json.dump(cfg, f, indent=2)
         f.write("\n")
     path = os.path.join(out, "model.safetensors")
-    save_file(state_dict(nets), path, metadata=metadata(generator=f"tools/make_policy.py --preset {args.preset}",
-                                                        seed=p["seed"]))
+    generator = f"tools/reference/make_policy.py --preset {args.preset}"
+    save_file(state_dict(nets), path, metadata=metadata(generator=generator, seed=p["seed"]))
     print(f"wrote {out}/config.json and {path} ({os.path.getsize(path) / 1e6:.2f} MB)")
     if args.preset == "tiny":
         make_fixture(cfg, nets, args.fixture)

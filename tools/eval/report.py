@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
-"""Tables of closed-loop results (tools/evaluate.py's JSON lines) in the paper's layout, as Markdown and a PNG
+"""Tables of closed-loop results (tools/eval/evaluate.py's JSON lines) in the paper's layout, as Markdown and a PNG
 chart: success rate per task x distraction level for each model (masks on / off), each model beside its no-mask
 ablation (`X` against `no-X`), the EDM teacher against the CTM student with the action-head time beside each, how
 near the hand came to the object in successes and in failures, success by where the object started, and the
 held-out object variants.
 
-Usage: python tools/report.py results/eval.jsonl [--out results/report]   -> report.md, report.png
+Usage: python tools/eval/report.py results/eval.jsonl [--out results/report]   -> report.md, report.png
 """
 import argparse
 import collections

@@ -2,14 +2,14 @@
 """The action-head table of the paper ("Benchmarking of Perception Stack and Action Head"), measured in one run:
 for DDPM (100 steps), DDIM (8), EDM Heun (18 steps, 35 evaluations) and CTM (1 step), the network evaluations and
 the time of one control step's action head on the runtime's CPU backend (and, with --gpu, its GPU backend), beside
-PyTorch CPU eager running the same head with the same weights and steps (tools/action_head_ref.py).
+PyTorch CPU eager running the same head with the same weights and steps (tools/reference/action_head_ref.py).
 
 The head is the paper-sized decoder of ../shared/PLATFORM.md: 8 blocks, width 512, 8 heads, a 16 x 7 action chunk,
 memory of 2 cameras x 196 F_sem tokens (768-d) + proprio + time = 394 tokens. Weights are random (PyTorch's init).
 The two sides alternate, --rounds times (each round: every sampler on the runtime, then in PyTorch), and each
 ratio reported is the median of the rounds' ratios: this machine is shared, and its speed drifts by tens of percent
 within minutes, so only times taken side by side compare.
-Usage: python tools/bench_action_head.py [--gpu] [--reps 5] [--rounds 3] [--out results.md]
+Usage: python tools/bench/bench_action_head.py [--gpu] [--reps 5] [--rounds 3] [--out results.md]
 """
 import argparse
 import json
@@ -23,10 +23,10 @@ import time
 import torch
 from safetensors.torch import save_file
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import action_head_ref as ref  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASE = dict(width=512, depth=8, heads=8, mlp_ratio=4, chunk_len=16, action_dim=7, cameras=2, tokens_per_camera=196,
             feature_dim=768, proprio_dim=9, time_embed_dim=256)
 NETS = {"teacher": dict(BASE, time_input_scale=1000.0, student=False),

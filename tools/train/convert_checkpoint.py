@@ -9,8 +9,8 @@ pretrained weights can run them:
 Inputs may be .safetensors or PyTorch .pt/.bin files (a dict, or a dict with "state_dict"); f16 / bf16 tensors are
 kept as they are (the runtime upcasts them). The other perception weights (FPN, fusion, injection) come from
 training; pass --merge to add them (and anything else) from an existing weight file.
-Usage: python tools/convert_checkpoint.py --clip CLIP.pt --convnext CONVNEXT.safetensors [--merge trained.safetensors]
-       --out model.safetensors
+Usage: python tools/train/convert_checkpoint.py --clip CLIP.pt --convnext CONVNEXT.safetensors
+       [--merge trained.safetensors] --out model.safetensors
 """
 import argparse
 import re
@@ -60,7 +60,7 @@ def main():
         for k, v in convnext(load(args.convnext)).items():
             out[f"{args.prefix}convnext.{k}"] = v
     out = {k: v.contiguous() for k, v in out.items()}
-    save_file(out, args.out, metadata={"converted_by": "tools/convert_checkpoint.py"})
+    save_file(out, args.out, metadata={"converted_by": "tools/train/convert_checkpoint.py"})
     print(f"wrote {len(out)} tensors to {args.out}")
 
 

@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
 """On-policy data for distillation: a CTM student drives the robot (through the Rust runtime, as
-tools/evaluate.py runs it) and its EDM teacher labels every state the student visits with a chunk of its own.
+tools/eval/evaluate.py runs it) and its EDM teacher labels every state the student visits with a chunk of its own.
 
 Distilled on the demonstrations alone, a student is taught the teacher only where the expert went; its small errors
-carry it off those states during the approach, where nothing taught it, and errors compound (tools/trace_episodes.py
---takeover measured it). Pooled with the demonstrations (tools/train.py --rollouts), these files teach it the
-teacher on the states it reaches itself, as DAgger does with an expert. The labels are the teacher's samples, not
-the scripted expert's actions: the student learns nothing its teacher does not know, so it stays a distillation.
+carry it off those states during the approach, where nothing taught it, and errors compound
+(tools/eval/trace_episodes.py --takeover measured it). Pooled with the demonstrations (tools/train/train.py --rollouts),
+these files teach it the teacher on the states it reaches itself, as DAgger does with an expert. The labels are the
+teacher's samples, not the scripted expert's actions: the student learns nothing its teacher does not know, so it stays
+a distillation.
 
-Writes tools/collect_demos.py's format (every episode kept, failures too), with two changes:
+Writes tools/sim/collect_demos.py's format (every episode kept, failures too), with two changes:
   action    float32 [N, 4]      what the student executed at that step
   chunk     float32 [N, L, 4]   the teacher's chunk at that step's observation (its EDM Heun sampler, noise seeded
                                 by the episode, clipped to [-1, 1] as the env clips): the label train.py uses
@@ -16,7 +17,7 @@ Writes tools/collect_demos.py's format (every episode kept, failures too), with 
   successes int64 [E]           1 where the student's episode succeeded
 and a JSON sidecar beside it.
 
-Usage: python tools/collect_rollouts.py --policy runs/do-masks-ctm-6k/policy --task drawer-open --level severe
+Usage: python tools/sim/collect_rollouts.py --policy runs/do-masks-ctm-6k/policy --task drawer-open --level severe
        --episodes 50 [--seed 0] --out data/rollouts/drawer-open/severe_0.npz
        (seeds seed .. seed + episodes - 1; the evaluation's are 10000 + episode: keep them apart)
 """
@@ -30,10 +31,11 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from collect_demos import STEP_KEYS, record_step, save_npz  # noqa: E402
-from evaluate import SEED_BASE, act, episode, load_policy  # noqa: E402
-from metaworld_env import CAMERAS, ImitDiffEnv  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.sim.collect_demos import STEP_KEYS, record_step, save_npz  # noqa: E402
+from tools.eval.evaluate import SEED_BASE, act, episode, load_policy  # noqa: E402
+from tools.sim.metaworld_env import CAMERAS, ImitDiffEnv  # noqa: E402
 
 
 KEYS = STEP_KEYS + ["chunk"]

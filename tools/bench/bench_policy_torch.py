@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """PyTorch eager time of one control step of a policy directory, on CUDA or the CPU: the reference models
-(tools/perception_ref.py, tools/action_head_ref.py) with the directory's own weights, on inputs of its shapes. The
-same stages and samplers as `imitdiff bench --json` (perception of one observation, all cameras, frames and mask
-images together; the action head with CTM 1, EDM Heun 18, DDIM 8 and DDPM 100), so the two compare row by row.
+(tools/reference/perception_ref.py, tools/reference/action_head_ref.py) with the directory's own weights, on inputs of
+its shapes. The same stages and samplers as `imitdiff bench --json` (perception of one observation, all cameras, frames
+and mask images together; the action head with CTM 1, EDM Heun 18, DDIM 8 and DDPM 100), so the two compare row by row.
 Times are medians of --iters runs after --warmup, each synchronised with the device.
-Usage: python tools/bench_policy_torch.py POLICY_DIR [--device cuda] [--iters 10] [--warmup 3] [--out FILE.json]
+Usage: python tools/bench/bench_policy_torch.py POLICY_DIR [--device cuda] [--iters 10] [--warmup 3] [--out FILE.json]
 """
 import argparse
 import json
@@ -15,9 +15,10 @@ import time
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
-from make_policy import load_policy  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import action_head_ref as ref  # noqa: E402
+from tools.reference.make_policy import load_policy  # noqa: E402
 
 SAMPLERS = [("ctm", 1), ("edm", 18), ("ddim", 8), ("ddpm", 100)]
 

@@ -3,20 +3,20 @@
 # call of at most about 8 minutes, written to one JSON file. Such a machine (an NVIDIA GPU with Vulkan, PyTorch with
 # CUDA) has no Rust toolchain and no network, so the check runs binaries and wheels prepared here:
 #
-#   tools/gpu_check.sh prepare   # here: release binary, GPU test binaries and Python wheels into .gpu-check/,
+#   tools/bench/gpu_check.sh prepare   # here: release binary, GPU test binaries and Python wheels into .gpu-check/,
 #                                # the Vulkan loader's packages into .gl/ (both ignored by git)
-#   tools/gpu_check.sh run       # there, from the repository root, carrying .gpu-check and .gl: writes
+#   tools/bench/gpu_check.sh run       # there, from the repository root, carrying .gpu-check and .gl: writes
 #                                # $OUT/gpu_check.json (the whole record) and $OUT/gpu_check.log
 #
-# `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on
-# the adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy
-# of the paper's real-world preset (tools/make_policy.py), `imitdiff bench --json` on it beside PyTorch CUDA eager on
-# the same weights and samplers (tools/bench_policy_torch.py), its roofline (`bench --kernels --json`: every kernel
-# against the adapter's probed peaks) and profile; the roofline and bench of the shipped demo policy; the same
-# bench pair at the simulation preset. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds
-# (480), and a failed step is recorded, not fatal.
+# `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on the
+# adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
+# paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it beside PyTorch CUDA eager on
+# the same weights and samplers (tools/bench/bench_policy_torch.py), its roofline (`bench --kernels --json`: every
+# kernel against the adapter's probed peaks) and profile; the roofline and bench of the shipped demo policy; the same
+# bench pair at the simulation preset. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480),
+# and a failed step is recorded, not fatal.
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 root=$PWD
 kit=.gpu-check
 wheels="open_clip_torch==4.3.0 ftfy==6.3.1 wcwidth==0.2.13 diffusers==0.36.0 importlib_metadata==8.7.0
@@ -48,7 +48,7 @@ for line in sys.stdin:
     # shellcheck disable=SC2086
     apt-get $o update -qq && (cd .gl && apt-get $o download -qq libvulkan1)
     du -sh "$kit" .gl
-    echo 'prepared: run `bash tools/gpu_check.sh run` on the device, carrying .gpu-check and .gl (timeout 540 s)'
+    echo 'prepared: run `bash tools/bench/gpu_check.sh run` on the device, carrying .gpu-check and .gl (timeout 540 s)'
 }
 
 run() {
@@ -75,9 +75,12 @@ run() {
         fi
         echo "{\"step\": \"$name\", \"rc\": \"$rc\", \"seconds\": $((SECONDS - start))}" >>"$work/steps.jsonl"
         echo "   rc $rc in $((SECONDS - start)) s"
-        python3 tools/gpu_check_record.py "$work" "$out/gpu_check.json"
+        python3 tools/bench/gpu_check_record.py "$work" "$out/gpu_check.json"
     }
-    [ -x "$kit/bin/imitdiff" ] || { echo "no $kit/bin/imitdiff: run 'tools/gpu_check.sh prepare' here first"; exit 2; }
+    [ -x "$kit/bin/imitdiff" ] || {
+        echo "no $kit/bin/imitdiff: run 'tools/bench/gpu_check.sh prepare' here first"
+        exit 2
+    }
     for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done
     ldconfig
     local icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
@@ -102,22 +105,22 @@ run() {
         grep -E '^test result|FAILED|panicked' "$work/test_$t.out"
     done
     # The headline first: the real-world preset on the runtime and in PyTorch CUDA eager, then the rest.
-    step make_real_world 90 python3 tools/make_policy.py --preset real_world --out "$work/real_world"
+    step make_real_world 90 python3 tools/reference/make_policy.py --preset real_world --out "$work/real_world"
     local run="--policy $work/real_world --backend gpu"
     step bench_real_world 90 "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
-    step torch_real_world 90 python3 tools/bench_policy_torch.py "$work/real_world" --device cuda --iters 10
+    step torch_real_world 90 python3 tools/bench/bench_policy_torch.py "$work/real_world" --device cuda --iters 10
     step kernels_real_world 60 "$bin/imitdiff" bench --kernels --json $run
     step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
     step kernels_demo 60 "$bin/imitdiff" bench --kernels --json --policy weights/demo --backend gpu
     step bench_demo 60 "$bin/imitdiff" bench --json --policy weights/demo --backend gpu --iters 10 --warmup 3
-    step make_simulation 90 python3 tools/make_policy.py --preset simulation --out "$work/simulation"
+    step make_simulation 90 python3 tools/reference/make_policy.py --preset simulation --out "$work/simulation"
     step bench_simulation 90 "$bin/imitdiff" bench --json --policy "$work/simulation" --backend gpu --iters 10 --warmup 3
-    step torch_simulation 90 python3 tools/bench_policy_torch.py "$work/simulation" --device cuda --iters 10
-    python3 tools/gpu_check_record.py "$work" "$out/gpu_check.json" --summary
+    step torch_simulation 90 python3 tools/bench/bench_policy_torch.py "$work/simulation" --device cuda --iters 10
+    python3 tools/bench/gpu_check_record.py "$work" "$out/gpu_check.json" --summary
 }
 
 case "${1:-}" in
     prepare) prepare ;;
     run) run ;;
-    *) echo "usage: tools/gpu_check.sh prepare|run" >&2; exit 2 ;;
+    *) echo "usage: tools/bench/gpu_check.sh prepare|run" >&2; exit 2 ;;
 esac

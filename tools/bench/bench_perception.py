@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""Perception time of one control step with two cameras (frames and mask images through the ViT, high-res frames
-through ConvNeXt + FPN, fusion and injection), on the runtime's CPU backend beside PyTorch CPU running the same
-model (tools/perception_ref.py) with the same random weights, in one run, for the paper's presets. Also prints the
+"""Perception time of one control step with two cameras (frames and mask images through the ViT, high-res frames through
+ConvNeXt + FPN, fusion and injection), on the runtime's CPU backend beside PyTorch CPU running the same model
+(tools/reference/perception_ref.py) with the same random weights, in one run, for the paper's presets. Also prints the
 planner's peak of live activation bytes, beside the growth of PyTorch's peak RSS during one forward.
 The two sides alternate, --rounds times (each round: the runtime's median of --reps, then PyTorch's), and the ratio
 reported is the median of the rounds' ratios: this machine is shared, and its speed drifts by tens of percent
 within minutes, so only times taken side by side compare.
-Usage: python tools/bench_perception.py [--presets simulation real_world] [--reps 3] [--rounds 3]
+Usage: python tools/bench/bench_perception.py [--presets simulation real_world] [--reps 3] [--rounds 3]
 """
 import argparse
 import json
@@ -21,10 +21,10 @@ import time
 import torch
 from safetensors.torch import save_file
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import perception_ref  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import perception_ref  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def main():

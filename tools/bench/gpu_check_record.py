@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Gathers tools/gpu_check.sh's step outputs into one JSON record (rewritten after every step).
-Usage: python tools/gpu_check_record.py WORK_DIR OUT.json [--summary]"""
+"""Gathers tools/bench/gpu_check.sh's step outputs into one JSON record (rewritten after every step).
+Usage: python tools/bench/gpu_check_record.py WORK_DIR OUT.json [--summary]"""
 import glob
 import json
 import os

@@ -3,7 +3,7 @@
 simulated robot; PyTorch is not involved). For every task x distraction level x object variant, N episodes on seeds
 disjoint from the training demonstrations' (10_000 + episode); each control step executes the chunk's rows
 `policy.execute` before the next observation. Results are appended to a JSON-lines file, one line per cell, so a
-long evaluation can be resumed (finished cells are skipped) and several policies compared by tools/report.py.
+long evaluation can be resumed (finished cells are skipped) and several policies compared by tools/eval/report.py.
 A row's `outcomes` holds one character per episode, in seed order ("1" success, "0" failure): the seeds fix each
 episode's scene, so two models' rows on one cell can be compared episode by episode. `closest_approach_m` holds,
 per episode, the least distance (m) of the hand to the task object, which tells the failures that never reached the
@@ -12,10 +12,10 @@ scenes a model fails in (report.py splits the successes by the object's distance
 `--backfill-starts` adds `object_start_m` to older rows of --results by resetting the environment on their seeds:
 a reset places the scene from the seed alone, so this needs no policy (under a minute a row).
 
-Usage: python tools/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
+Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
        [--backend auto|cpu|gpu] --results results/eval.jsonl
-       python tools/evaluate.py --backfill-starts --results results/eval.jsonl
+       python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
 import argparse
 import json
@@ -26,9 +26,10 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 import imitdiff  # noqa: E402  (bash python/test.sh builds and installs it)
-from metaworld_env import ImitDiffEnv  # noqa: E402
+from tools.sim.metaworld_env import ImitDiffEnv  # noqa: E402
 
 SEED_BASE = 10_000
 

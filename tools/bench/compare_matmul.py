@@ -3,7 +3,7 @@
 alternating rounds in one run on the same machine, so that machine noise hits both alike.
 
 Prints each round and the ratio of the medians (runtime / PyTorch throughput).
-Usage: python tools/compare_matmul.py [--size 1024] [--rounds 5] [--seconds 2]
+Usage: python tools/bench/compare_matmul.py [--size 1024] [--rounds 5] [--seconds 2]
 """
 import argparse
 import json
@@ -14,7 +14,7 @@ import time
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 
 
 def torch_gflops(n, seconds):

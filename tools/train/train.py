@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
-"""Trains an ImitDiff policy on Meta-World demonstrations (tools/collect_demos.py) and exports a policy directory
+"""Trains an ImitDiff policy on Meta-World demonstrations (tools/sim/collect_demos.py) and exports a policy directory
 the runtime loads. Two stages, each resumable from its checkpoint:
 
-1. teacher: perception (tools/perception_ref.py) and the EDM teacher decoder (tools/action_head_ref.py) end to end
-   with denoising score matching. The loss is the paper's d(x, y) = sqrt(||x - y||^2 + c^2) - c over a whole chunk,
-   taken in the network's output space (F against its EDM target (y - c_skip x) / c_out): for small errors that is
-   EDM's lambda-weighted MSE, lambda = 1 / c_out^2.
+1. teacher: perception (tools/reference/perception_ref.py) and the EDM teacher decoder
+   (tools/reference/action_head_ref.py) end to end with denoising score matching. The loss is the paper's d(x, y) =
+   sqrt(||x - y||^2 + c^2) - c over a whole chunk, taken in the network's output space (F against its EDM target (y -
+   c_skip x) / c_out): for small errors that is EDM's lambda-weighted MSE, lambda = 1 / c_out^2.
 2. student: the CTM student decoder distilled from the frozen teacher (perception frozen too), initialised from the
    teacher's decoder (its s-embedder from the t-embedder), with L = alpha * L_CTM + beta * L_DSM as sony/ctm:
    estimate = G_ema(G_theta(x_t, t, s), s, sigma_min), gradient flowing through the student's G (not detached);
@@ -17,19 +17,19 @@ the runtime loads. Two stages, each resumable from its checkpoint:
    `--gap-every` steps the stage logs the one-step gap: the relative L2 between the student's G(x_T, sigma_max,
    sigma_min) and the teacher's solve from the same noise, on a fixed batch (the jump the runtime's CTM takes).
 
-Preprocessing, normalisation and the network conventions are exactly the runtime's (tools/make_policy.py's
+Preprocessing, normalisation and the network conventions are exactly the runtime's (tools/reference/make_policy.py's
 functions): frames stretched to the low / high resolution with antialiased bilinear, CLIP-normalised; mask images
 composed by the config's mask_style ("none" trains the no-mask ablation); state and actions mapped to [-1, 1] with the
 data set's limits. Configurations: `small` (trains on a 2-core CPU in under an hour) and `paper` (for a GPU).
 
-Usage: python tools/train.py --data data/metaworld --tasks pick-place --out runs/pick-place [--masks none]
+Usage: python tools/train/train.py --data data/metaworld --tasks pick-place --out runs/pick-place [--masks none]
        [--teacher-steps N] [--student-steps N]   (re-run the same command to resume)
-       python tools/train.py ... --teacher-from weights/demo --out runs/new-student   (distil only: the policy's
+       python tools/train/train.py ... --teacher-from weights/demo --out runs/new-student   (distil only: the policy's
        perception, teacher, config and normalisation are kept; --teacher-steps N trains its teacher N steps further
        first, on a new warm-up and cosine schedule)
-       python tools/train.py ... --teacher-from runs/s/policy --student-from-policy --rollouts a.npz,b.npz --lr 1e-4
-       --out runs/s-tuned   (fine-tunes that policy's student on the demonstrations and tools/collect_rollouts.py's
-       on-policy states, their labels its teacher's chunks)
+       python tools/train/train.py ... --teacher-from runs/s/policy --student-from-policy --rollouts a.npz,b.npz
+       --lr 1e-4 --out runs/s-tuned   (fine-tunes that policy's student on the demonstrations and
+       tools/sim/collect_rollouts.py's on-policy states, their labels its teacher's chunks)
 """
 import argparse
 import copy
@@ -45,10 +45,11 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import action_head_ref as ref  # noqa: E402
-import make_policy as mp  # noqa: E402
-import perception_ref  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.reference import action_head_ref as ref  # noqa: E402
+from tools.reference import make_policy as mp  # noqa: E402
+from tools.reference import perception_ref  # noqa: E402
 
 CONFIGS = {
     # 2 cameras at 64 / 128 px, F_HR from FPN level 1 (M = 2; level 0 made a step 3x slower): 1.6-1.9 teacher
@@ -79,7 +80,7 @@ SIGMA_DATA, SIGMA_MIN, SIGMA_MAX, RHO = 0.5, 0.002, 80.0, 7.0
 
 class Demos:
     """Every (task, level) file of the data set in memory, all in one pool, with any on-policy files
-    (tools/collect_rollouts.py); a sample is one step with its action chunk: a demonstration's following actions
+    (tools/sim/collect_rollouts.py); a sample is one step with its action chunk: a demonstration's following actions
     (padded with the episode's last action, as Diffusion Policy pads), a rollout's teacher chunk."""
 
     def __init__(self, root, tasks, levels, chunk, rollouts=()):
@@ -302,7 +303,7 @@ def main():
                     help="teacher DSM steps (default 3000; with --teacher-from, further steps, default 0)")
     ap.add_argument("--student-steps", type=int, default=1000)
     ap.add_argument("--rollouts", metavar="NPZ,...",
-                    help="on-policy files (tools/collect_rollouts.py: states a student reached, labelled by its "
+                    help="on-policy files (tools/sim/collect_rollouts.py: states a student reached, labelled by its "
                          "teacher) pooled with the demonstrations in the student stage's batches")
     ap.add_argument("--student-from-policy", action="store_true",
                     help="start the student from --teacher-from's own CTM student instead of a copy of its teacher "
@@ -505,7 +506,7 @@ def main():
         json.dump(cfg, f, indent=2)
         f.write("\n")
     save_file(mp.state_dict(nets), os.path.join(policy_dir, "model.safetensors"),
-              metadata=mp.metadata(generator="tools/train.py", args=vars(args), teacher_policy=trained_as))
+              metadata=mp.metadata(generator="tools/train/train.py", args=vars(args), teacher_policy=trained_as))
     print(f"exported {policy_dir} ({os.path.getsize(os.path.join(policy_dir, 'model.safetensors')) / 1e6:.1f} MB)")
 
 

@@ -3,7 +3,7 @@
 
 Same shapes, float32, the same number of threads as the Rust side uses (all cores by default), median of
 repeated runs after warm-up. Prints a table, or JSON with --json.
-Usage: python tools/bench_torch.py [--threads N] [--only matmul] [--json]
+Usage: python tools/bench/bench_torch.py [--threads N] [--only matmul] [--json]
 """
 import argparse
 import json

@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
 """Renders one real observation for the demo policy (weights/demo/sample/): a step of a scripted-expert episode in
-tools/metaworld_env.py's ImitDiffEnv, the scene the shipped policy was trained and evaluated on. Writes each camera's
-frame, the ground-truth masks of the task objects (one per object, in the task's mask order, empty where it is out
-of view), each camera's 3x4 projection matrix and the proprio state (hand xyz + gripper opening) as
-observation.json, the format `imitdiff run --obs` reads. It checks the projection against the segmentation: the
-hand's projection must land inside the front frame, and each visible body's geoms on or near its own mask.
+tools/sim/metaworld_env.py's ImitDiffEnv, the scene the shipped policy was trained and evaluated on. Writes each
+camera's frame, the ground-truth masks of the task objects (one per object, in the task's mask order, empty where it is
+out of view), each camera's 3x4 projection matrix and the proprio state (hand xyz + gripper opening) as
+observation.json, the format `imitdiff run --obs` reads. It checks the projection against the segmentation: the hand's
+projection must land inside the front frame, and each visible body's geoms on or near its own mask.
 Needs `pip install metaworld==3.1.1` (see tools/requirements.txt); renders offscreen through EGL.
-Usage: python tools/make_sample_observation.py [--task button-press] [--level clean] [--seed 10000] [--step 20]
+Usage: python tools/sim/make_sample_observation.py [--task button-press] [--level clean] [--seed 10000] [--step 20]
        [--size 128] [--out weights/demo/sample]
 """
 import argparse
@@ -20,8 +20,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported; Mesa's s
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from metaworld_env import CAMERAS, LEVELS, TASKS, ImitDiffEnv, project  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
+from tools.sim.metaworld_env import CAMERAS, LEVELS, TASKS, ImitDiffEnv, project  # noqa: E402
 
 
 def check_projection(env, obs, camera):
@@ -74,7 +75,7 @@ def main():
                            "projection": [[round(float(v), 6) for v in row] for row in obs["projection"][camera]]}
     env.close()
     meta = {"source": f"metaworld {importlib.metadata.version('metaworld')} {env.spec.env} ({args.level}) through "
-                      f"tools/metaworld_env.py, seed {args.seed}, step {args.step} of the scripted expert "
+                      f"tools/sim/metaworld_env.py, seed {args.seed}, step {args.step} of the scripted expert "
                       f"({env.spec.expert.__name__})",
             "state": [round(float(v), 6) for v in obs["state"]],
             "cameras": cameras}
