@@ -1,4 +1,5 @@
-//! The `imitdiff` binary as a user runs it: demo, run (both input forms), bench --json, and its errors.
+//! The `imitdiff` binary as a user runs it: demo (from anywhere), run (both input forms), bench --json, help,
+//! completions, and its errors.
 
 mod common;
 
@@ -6,9 +7,16 @@ use std::path::Path;
 use std::process::Command;
 
 fn imitdiff(args: &[&str]) -> (bool, String, String) {
+    imitdiff_in(Path::new(env!("CARGO_MANIFEST_DIR")), args)
+}
+
+/// The binary started in `dir`, with no IMITDIFF_POLICY and no XDG_RUNTIME_DIR (as on a bare server).
+fn imitdiff_in(dir: &Path, args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
         .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .current_dir(dir)
+        .env_remove("IMITDIFF_POLICY")
+        .env_remove("XDG_RUNTIME_DIR")
         .output()
         .expect("the binary runs");
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
@@ -29,10 +37,27 @@ fn demo_prints_the_chunk_and_writes_the_overlay_png() {
     let img = imitdiff::image::open(&png).unwrap().to_rgb8();
     let frame = |cam: &str| imitdiff::image::open(format!("weights/demo/sample/{cam}.png")).unwrap().to_rgb8();
     let (front, wrist) = (frame("front"), frame("wrist"));
-    let side_by_side = (front.width() + wrist.width(), front.height().max(wrist.height()));
-    assert_eq!(img.dimensions(), side_by_side, "front and wrist side by side");
-    // The start of the predicted path is drawn in cyan on the front view.
-    assert!(img.pixels().any(|p| p.0 == [0, 220, 255]), "no path drawn");
+    // Views upscaled to at least 384 px, side by side, with room for the words.
+    assert!(img.height() > 384 && img.width() >= 2 * 384, "{:?}", img.dimensions());
+    assert!(front.height() < 384 && wrist.height() < 384);
+    let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
+    // The start of the predicted path in cyan, the first object's outline in its palette colour, and text.
+    assert!(has([0, 220, 255]), "no path drawn");
+    assert!(has(imitdiff::policy::preprocess::PALETTE[0]), "no mask outline drawn");
+    assert!(has([235, 235, 235]), "no text written");
+}
+
+#[test]
+fn demo_finds_the_shipped_policy_from_any_directory_and_the_loader_stays_quiet() {
+    let dir = std::env::temp_dir().join(format!("imitdiff-cli-{}-elsewhere", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ok, stdout, stderr) = imitdiff_in(&dir, &["demo", "--backend", "cpu", "--out", "here.png"]);
+    assert!(ok, "{stdout}\n{stderr}");
+    assert!(dir.join("here.png").is_file());
+    // `info` opens every adapter, so the Vulkan loader speaks here if it speaks at all.
+    let (ok, _, stderr) = imitdiff_in(&dir, &["info"]);
+    assert!(ok && !stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -103,17 +128,23 @@ fn bench_profile_and_kernels_report_every_stage() {
 }
 
 #[test]
-fn help_after_a_command_prints_the_usage() {
-    let (ok, stdout, stderr) = imitdiff(&["bench", "--help"]);
-    assert!(ok, "{stderr}");
-    assert!(stdout.contains("usage: imitdiff") && stdout.contains("--kernels"), "{stdout}");
+fn every_command_has_its_own_help_and_completions_exist() {
+    for (cmd, option) in [("demo", "--out"), ("run", "--mask-image"), ("bench", "--kernels"), ("info", "")] {
+        let (ok, stdout, stderr) = imitdiff(&[cmd, "--help"]);
+        assert!(ok, "{stderr}");
+        assert!(stdout.contains(&format!("Usage: imitdiff {cmd}")) && stdout.contains(option), "{stdout}");
+    }
+    let (ok, stdout, _) = imitdiff(&["completions", "bash"]);
+    assert!(ok && stdout.contains("_imitdiff") && stdout.contains("--policy"));
 }
 
 #[test]
 fn errors_name_the_culprit_and_fail() {
     for (args, want) in [
-        (vec!["run", "--polcy", "x"], "unknown option --polcy"),
-        (vec!["run", "--policy", "nowhere", "--state", "1"], "nowhere/config.json"),
+        (vec!["run", "--polcy", "x"], "a similar argument exists: '--policy'"),
+        (vec!["run", "--obs", "a.json", "--state", "1"], "cannot be used with"),
+        (vec!["bench", "--iters", "0"], "--iters"),
+        (vec!["run", "--policy", "nowhere", "--image", "front=f.png", "--state", "1"], "nowhere/config.json"),
         (vec!["run", "--backend", "tpu"], "backend"),
         (vec!["demo", "--backend", "cpu", "--obs", "Cargo.toml"], "Cargo.toml"),
         (vec!["run", "--backend", "cpu", "--image", "front=missing.png", "--state", "0,0,0,0"], "missing.png"),
@@ -126,6 +157,6 @@ fn errors_name_the_culprit_and_fail() {
         let (ok, _, stderr) = imitdiff(&args);
         assert!(!ok && stderr.contains(want), "{args:?}: expected `{want}` in:\n{stderr}");
     }
-    let (ok, _, stderr) = imitdiff(&["nonsense"]);
-    assert!(!ok && stderr.contains("usage"));
+    let (ok, _, stderr) = imitdiff(&["bnech"]);
+    assert!(!ok && stderr.contains("unrecognized subcommand") && stderr.contains("'bench'"), "{stderr}");
 }

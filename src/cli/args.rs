@@ -1,83 +1,162 @@
-//! A small command-line parser: `--key value` options (repeatable), `--flag` switches, nothing positional.
+//! The command line's grammar (clap derive): every subcommand, its options, their types and defaults. Each command's
+//! `--help` is generated from the doc comments here.
 
-use imitdiff::{Error, Result};
+use clap::{Args, Parser, Subcommand};
+use imitdiff::BackendChoice;
+use std::path::{Path, PathBuf};
 
-pub struct Args {
-    pairs: Vec<(String, Option<String>)>,
-    used: Vec<bool>,
+const BACKENDS: &str =
+    "Backends: auto (the best hardware GPU, else the CPU; never a software adapter such as lavapipe \
+                        unless IMITDIFF_ADAPTER names it), cpu, gpu (the best adapter, software ones included), \
+                        gpu:NAME (a substring of an adapter's name, or its index in `imitdiff info`).";
+
+#[derive(Parser)]
+#[command(
+    name = "imitdiff",
+    version,
+    about = "Run the ImitDiff visuomotor diffusion policy on any GPU (wgpu/WGSL) or on the CPU",
+    after_help = "Environment:\n  IMITDIFF_POLICY   the policy directory when --policy is not given\n  \
+                  IMITDIFF_ADAPTER  the GPU adapter to use: a substring of its name (llvmpipe, nvidia) or its index"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
 }
 
-impl Args {
-    /// `flags` are the options that take no value.
-    pub fn parse(raw: &[String], flags: &[&str]) -> Result<Args> {
-        let mut pairs = Vec::new();
-        let mut it = raw.iter();
-        while let Some(a) = it.next() {
-            let Some(key) = a.strip_prefix("--") else {
-                return Err(usage(format!("unexpected argument `{a}` (options start with --)")));
-            };
-            if flags.contains(&key) {
-                pairs.push((key.to_string(), None));
-            } else {
-                let value = it.next().ok_or_else(|| usage(format!("--{key} needs a value")))?;
-                pairs.push((key.to_string(), Some(value.clone())));
-            }
-        }
-        let used = vec![false; pairs.len()];
-        Ok(Args { pairs, used })
-    }
-
-    /// Every value given for `key`, in order.
-    pub fn all(&mut self, key: &str) -> Vec<String> {
-        let mut out = Vec::new();
-        for (i, (k, v)) in self.pairs.iter().enumerate() {
-            if k == key {
-                self.used[i] = true;
-                out.extend(v.clone());
-            }
-        }
-        out
-    }
-
-    pub fn get(&mut self, key: &str) -> Result<Option<String>> {
-        let mut all = self.all(key);
-        if all.len() > 1 {
-            return Err(usage(format!("--{key} given {} times", all.len())));
-        }
-        Ok(all.pop())
-    }
-
-    pub fn get_or(&mut self, key: &str, default: &str) -> Result<String> {
-        Ok(self.get(key)?.unwrap_or_else(|| default.to_string()))
-    }
-
-    pub fn parsed<T: std::str::FromStr>(&mut self, key: &str, default: T) -> Result<T> {
-        match self.get(key)? {
-            None => Ok(default),
-            Some(v) => v.parse().map_err(|_| usage(format!("--{key}: cannot parse `{v}`"))),
-        }
-    }
-
-    pub fn flag(&mut self, key: &str) -> bool {
-        let mut found = false;
-        for (i, (k, v)) in self.pairs.iter().enumerate() {
-            if k == key && v.is_none() {
-                self.used[i] = true;
-                found = true;
-            }
-        }
-        found
-    }
-
-    /// Fails on any option the command did not ask for (a typo must not be silently ignored).
-    pub fn finish(self) -> Result<()> {
-        match self.pairs.iter().zip(&self.used).find(|(_, &u)| !u) {
-            Some(((k, _), _)) => Err(usage(format!("unknown option --{k}"))),
-            None => Ok(()),
-        }
-    }
+#[derive(Subcommand)]
+pub enum Command {
+    /// The shipped policy on its sample observation: prints the action chunk and the stage timings, writes a picture.
+    Demo(DemoArgs),
+    /// One observation in, the action chunk out as JSON on stdout.
+    Run(RunArgs),
+    /// Per-stage and per-sampler timings on each backend, as a table or (--json) one JSON object.
+    Bench(BenchArgs),
+    /// List the GPU adapters, what `auto` and `gpu` pick and why, and the limits requested.
+    Info,
+    /// Run a small graph on the CPU and the GPU and compare every op.
+    Selftest,
+    /// Print a shell completion script (for example `imitdiff completions bash > ~/.local/share/bash-completion/completions/imitdiff`).
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
 }
 
-pub fn usage(msg: String) -> Error {
-    Error::Config { field: "command line".into(), msg }
+/// Options every command that loads a policy shares.
+#[derive(Args)]
+pub struct PolicyArgs {
+    /// Policy directory (config.json + model.safetensors); defaults to the shipped demo policy.
+    #[arg(long, value_name = "DIR", env = "IMITDIFF_POLICY")]
+    pub policy: Option<PathBuf>,
+    /// Where the policy runs.
+    #[arg(long, value_name = "BACKEND", default_value = "auto", value_parser = parse_backend, long_help = BACKENDS)]
+    pub backend: BackendChoice,
+    /// Seed of the sampler's noise (the same seed gives the same chunk on the same backend).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Args)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub policy: PolicyArgs,
+    /// Observation JSON (as weights/demo/sample/observation.json); defaults to the policy's sample.
+    #[arg(long, value_name = "FILE.json")]
+    pub obs: Option<PathBuf>,
+    /// The picture to write: the views with their masks, the predicted path and the timings.
+    #[arg(long, value_name = "FILE.png", default_value = "demo.png")]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+#[command(after_help = "Give either --obs, or --image for every camera (with --mask or --mask-image) and --state.")]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub policy: PolicyArgs,
+    /// Observation JSON (as weights/demo/sample/observation.json; paths in it are relative to the file).
+    #[arg(long, value_name = "FILE.json", conflicts_with_all = ["image", "mask", "mask_image", "state"])]
+    pub obs: Option<PathBuf>,
+    /// A camera's frame (PNG), once per camera.
+    #[arg(long, value_name = "CAMERA=FILE", required_unless_present = "obs")]
+    pub image: Vec<String>,
+    /// One task object's mask (any non-zero pixel is the object); repeat per object, in the policy's order.
+    #[arg(long, value_name = "CAMERA=FILE")]
+    pub mask: Vec<String>,
+    /// A prepared RGB mask image (objects in the palette's colours) instead of per-object masks.
+    #[arg(long, value_name = "CAMERA=FILE")]
+    pub mask_image: Vec<String>,
+    /// The proprioceptive state, comma-separated.
+    #[arg(long, value_name = "V1,V2,...", required_unless_present = "obs", allow_hyphen_values = true)]
+    pub state: Option<String>,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Policy directory; defaults to the shipped demo policy.
+    #[arg(long, value_name = "DIR", env = "IMITDIFF_POLICY")]
+    pub policy: Option<PathBuf>,
+    /// Observation JSON; defaults to the policy's sample, else random frames of its sizes.
+    #[arg(long, value_name = "FILE.json")]
+    pub obs: Option<PathBuf>,
+    /// `all` (the CPU and the best GPU adapter, software ones included), or backends separated by commas: auto,
+    /// cpu, gpu, gpu:NAME (see `imitdiff run --help`).
+    #[arg(long, value_name = "all|BACKEND[,BACKEND]", default_value = "all", value_parser = parse_backends)]
+    pub backend: Backends,
+    /// Timed control steps per figure (the median is reported).
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub iters: u64,
+    /// Untimed control steps before the timed ones.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: u64,
+    /// One JSON object on stdout instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    /// One control step's device time per kernel and stage on each backend, instead of the stage timings.
+    #[arg(long, conflicts_with = "kernels")]
+    pub profile: bool,
+    /// Per kernel and shape: GFLOP/s, GB/s and their share of the device's probed peaks (the roofline).
+    #[arg(long)]
+    pub kernels: bool,
+}
+
+#[derive(Clone)]
+pub enum Backends {
+    All,
+    These(Vec<BackendChoice>),
+}
+
+fn parse_backend(s: &str) -> Result<BackendChoice, String> {
+    s.parse().map_err(|e: imitdiff::Error| e.to_string())
+}
+
+fn parse_backends(s: &str) -> Result<Backends, String> {
+    if s == "all" {
+        return Ok(Backends::All);
+    }
+    s.split(',').map(parse_backend).collect::<Result<_, _>>().map(Backends::These)
+}
+
+/// The policy directory a command runs: `--policy` (or IMITDIFF_POLICY), else the shipped demo policy wherever this
+/// binary can find it: under the working directory, in the checkout this binary was built in (`cargo run`,
+/// `cargo install --path .`), or beside the binary in a checkout's target/.
+pub fn policy_dir(given: Option<&Path>) -> imitdiff::Result<PathBuf> {
+    if let Some(dir) = given {
+        return Ok(dir.to_path_buf());
+    }
+    let mut tried = vec![PathBuf::from("weights/demo"), Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo")];
+    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+        tried.extend(exe_dir.ancestors().take(4).map(|d| d.join("weights/demo")));
+    }
+    if let Some(found) = tried.iter().find(|d| d.join("config.json").is_file()) {
+        return Ok(found.clone());
+    }
+    let list: Vec<String> = tried.iter().map(|d| d.display().to_string()).collect();
+    Err(imitdiff::Error::Config {
+        field: "--policy".into(),
+        msg: format!(
+            "no policy given and the shipped demo policy is not in any of {}; pass --policy DIR or set \
+             IMITDIFF_POLICY=DIR (the demo policy is weights/demo in the imitdiff checkout)",
+            list.join(", ")
+        ),
+    })
 }

@@ -2,7 +2,7 @@
 //! backend, as a table or (`--json`) one JSON object. Each figure is the median of `--iters` act() calls after
 //! `--warmup` more; progress goes to stderr.
 
-use crate::cli::args::Args;
+use crate::cli::args::{policy_dir, Backends, BenchArgs};
 use crate::cli::demo::ms;
 use crate::cli::observation;
 use imitdiff::backend::gpu::AdapterChoice;
@@ -10,36 +10,28 @@ use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::{BackendChoice, CameraObservation, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng};
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
-pub fn run(mut args: Args) -> Result<()> {
-    let dir = PathBuf::from(args.get_or("policy", "weights/demo")?);
-    let obs_path = args.get("obs")?.map(PathBuf::from);
-    let backends = args.get_or("backend", "all")?;
-    let iters: usize = args.parsed("iters", 10)?;
-    let warmup: usize = args.parsed("warmup", 2)?;
-    let as_json = args.flag("json");
-    let profile = args.flag("profile");
-    let kernels = args.flag("kernels");
-    args.finish()?;
-    if iters == 0 {
-        return Err(crate::cli::args::usage("--iters must be at least 1".into()));
-    }
-    let backends: Vec<BackendChoice> = if backends == "all" {
-        let mut all = vec![BackendChoice::Cpu];
-        match Gpu::new(AdapterChoice::Auto) {
-            Ok(_) => all.push(BackendChoice::Gpu(AdapterChoice::Auto)),
-            Err(e) => eprintln!("no GPU backend: {e}"),
+pub fn run(args: BenchArgs) -> Result<()> {
+    let dir = policy_dir(args.policy.as_deref())?;
+    let obs_path = args.obs;
+    let (iters, warmup, as_json) = (args.iters as usize, args.warmup as usize, args.json);
+    let backends: Vec<BackendChoice> = match args.backend {
+        Backends::All => {
+            let mut all = vec![BackendChoice::Cpu];
+            match Gpu::new(AdapterChoice::Auto) {
+                Ok(_) => all.push(BackendChoice::Gpu(AdapterChoice::Auto)),
+                Err(e) => eprintln!("no GPU backend: {e}"),
+            }
+            all
         }
-        all
-    } else {
-        backends.split(',').map(str::parse).collect::<Result<_>>()?
+        Backends::These(list) => list,
     };
 
-    if profile || kernels {
+    if args.profile || args.kernels {
         let obs_for = |policy: &Policy| observation_for(policy, &dir, obs_path.as_deref());
-        return crate::cli::profile::run(&dir, &obs_for, backends, kernels, as_json);
+        return crate::cli::profile::run(&dir, &obs_for, backends, args.kernels, as_json);
     }
     let (mut stages, mut samplers, mut steps_moved) = (Vec::new(), Vec::new(), Vec::new());
     for backend in backends {

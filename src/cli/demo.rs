@@ -1,24 +1,20 @@
 //! `imitdiff demo`: the shipped policy on its shipped sample observation. Prints the chunk and the stage timings
-//! and writes a PNG: every camera side by side, the task-object masks tinted over the frames, and the end-effector
-//! path the chunk predicts projected into each view (bright: the rows to execute; dim: the rest).
+//! and writes a picture: every camera side by side and upscaled, the task objects' masks tinted and named, the
+//! end-effector path the chunk predicts projected into each view (bright: the rows to execute; dim: the rest), and
+//! the backend, sampler and stage timings written on it.
 
-use crate::cli::args::Args;
-use crate::cli::observation::{self, Projection};
-use imitdiff::image::{Rgb, RgbImage};
+use crate::cli::args::{policy_dir, DemoArgs};
+use crate::cli::observation::{self, LoadedObservation, Projection};
+use crate::cli::picture::{self, Colour, BACKGROUND, DIM_TEXT, TEXT};
+use imitdiff::image::{imageops, RgbImage};
 use imitdiff::policy::preprocess::PALETTE;
 use imitdiff::policy::EndEffector;
-use imitdiff::{ActionChunk, BackendChoice, Masks, Observation, Policy, Result};
-use std::path::PathBuf;
+use imitdiff::{ActionChunk, Masks, Policy, Result};
 
-pub fn run(mut args: Args) -> Result<()> {
-    let dir = PathBuf::from(args.get_or("policy", "weights/demo")?);
-    let obs_path = args.get("obs")?.map(PathBuf::from).unwrap_or(dir.join("sample/observation.json"));
-    let out = PathBuf::from(args.get_or("out", "demo.png")?);
-    let backend: BackendChoice = args.get_or("backend", "auto")?.parse()?;
-    let seed: u64 = args.parsed("seed", 0)?;
-    args.finish()?;
-
-    let mut policy = Policy::load(&dir, backend)?;
+pub fn run(args: DemoArgs) -> Result<()> {
+    let dir = policy_dir(args.policy.policy.as_deref())?;
+    let obs_path = args.obs.unwrap_or_else(|| dir.join("sample/observation.json"));
+    let mut policy = Policy::load(&dir, args.policy.backend)?;
     let cfg = policy.config().clone();
     println!("policy   {} ({})", dir.display(), cfg.description);
     println!("backend  {}", policy.backend_name());
@@ -27,7 +23,7 @@ pub fn run(mut args: Args) -> Result<()> {
         println!("note     these weights are UNTRAINED (random initialisation): the actions below are not a skill");
     }
     let loaded = observation::read_json(&obs_path, &cfg)?;
-    policy.set_seed(seed);
+    policy.set_seed(args.policy.seed);
     let chunk = policy.act(&loaded.observation)?;
     println!(
         "\naction chunk ({} x {}; rows {}..{} are executed):",
@@ -39,16 +35,35 @@ pub fn run(mut args: Args) -> Result<()> {
         println!("  {mark} {i:>3}  {}", vals.join("  "));
     }
     let t = policy.timings();
-    println!(
-        "\ntimings: preprocess {:.2} ms, perception {:.2} ms, action head {:.2} ms, total {:.2} ms",
+    let timings = format!(
+        "preprocess {:.2} ms, perception {:.2} ms, action head {:.2} ms, total {:.2} ms",
         ms(t.preprocess),
         ms(t.perception),
         ms(t.action_head),
         ms(t.total())
     );
+    println!("\ntimings: {timings}");
 
-    let image = render(&loaded.observation, &loaded.projections, &chunk, cfg.end_effector.as_ref());
-    image.save(&out).map_err(|e| imitdiff::Error::Input { name: out.display().to_string(), msg: e.to_string() })?;
+    let caption = Caption {
+        title: format!(
+            "imitdiff demo: {}",
+            dir.file_name().map_or(dir.display().to_string(), |n| n.to_string_lossy().into())
+        ),
+        description: cfg.description.clone(),
+        run: format!(
+            "{} | {} ({} evaluation{}) | seed {}",
+            policy.backend_name(),
+            policy.sampler().name(),
+            policy.sampler().nfe(),
+            if policy.sampler().nfe() == 1 { "" } else { "s" },
+            args.policy.seed
+        ),
+        timings,
+        cameras: cfg.cameras.clone(),
+    };
+    let image = render(&loaded, &chunk, cfg.end_effector.as_ref(), &caption);
+    let out = &args.out;
+    image.save(out).map_err(|e| imitdiff::Error::Input { name: out.display().to_string(), msg: e.to_string() })?;
     println!("wrote {} ({}x{})", out.display(), image.width(), image.height());
     Ok(())
 }
@@ -70,48 +85,160 @@ pub fn path(state: &[f32], chunk: &ActionChunk, ee: &EndEffector) -> Vec<Vec<f32
     out
 }
 
-fn render(obs: &Observation, proj: &[Option<Projection>], chunk: &ActionChunk, ee: Option<&EndEffector>) -> RgbImage {
-    let height = obs.cameras.iter().map(|c| c.frame.height()).max().unwrap_or(1);
-    let width: u32 = obs.cameras.iter().map(|c| c.frame.width()).sum();
-    let mut canvas = RgbImage::new(width.max(1), height);
-    let mut x0 = 0;
-    for (cam, p) in obs.cameras.iter().zip(proj) {
-        let mut view = cam.frame.clone();
-        tint_masks(&mut view, &cam.masks);
-        if let (Some(p), Some(ee)) = (p, ee) {
-            if ee.state_position.len() == 3 {
-                draw_path(&mut view, p, &path(&obs.state, chunk, ee), chunk);
+/// The words on the picture.
+struct Caption {
+    title: String,
+    description: String,
+    run: String,
+    timings: String,
+    /// In the observation's order.
+    cameras: Vec<String>,
+}
+
+const MARGIN: u32 = 16;
+/// Views are upscaled by a whole factor to at least this height (a 128-px camera becomes 384 px).
+const VIEW_HEIGHT: u32 = 384;
+const EXECUTED: Colour = [255, 230, 0];
+const REST: Colour = [150, 140, 60];
+const START: Colour = [0, 220, 255];
+
+fn render(loaded: &LoadedObservation, chunk: &ActionChunk, ee: Option<&EndEffector>, caption: &Caption) -> RgbImage {
+    let obs = &loaded.observation;
+    let frame_h = obs.cameras.iter().map(|c| c.frame.height()).max().unwrap_or(1).max(1);
+    let scale = (VIEW_HEIGHT / frame_h).max(1);
+    let views: Vec<RgbImage> = obs
+        .cameras
+        .iter()
+        .zip(&loaded.projections)
+        .map(|(cam, proj)| {
+            let (w, h) = cam.frame.dimensions();
+            let mut view = imageops::resize(&cam.frame, w * scale, h * scale, imageops::FilterType::Triangle);
+            tint_masks(&mut view, &cam.masks, scale);
+            if let (Some(p), Some(ee)) = (proj, ee) {
+                if ee.state_position.len() == 3 {
+                    draw_path(&mut view, p, scale as f32, &path(&obs.state, chunk, ee), chunk);
+                }
             }
+            view
+        })
+        .collect();
+    let width = (MARGIN + views.iter().map(|v| v.width() + MARGIN).sum::<u32>()).max(640);
+    let chars = |scale: u32| ((width - 2 * MARGIN) / (8 * scale)) as usize;
+    let mut description = picture::wrap(&caption.description, chars(1));
+    description.truncate(3);
+
+    // Top to bottom: title, description, run line; camera names over the views; the legend; the timings.
+    let header = MARGIN + 16 + 8 + description.len() as u32 * 10 + 4 + 16 + 12;
+    let views_h = 16 + 6 + views.iter().map(RgbImage::height).max().unwrap_or(0);
+    let legend = legend_entries(loaded, chunk, ee.is_some());
+    let legend_rows = legend_layout(&legend, width).last().map_or(0, |&(_, row)| row + 1);
+    let timings = picture::wrap(&format!("timings: {}", caption.timings), chars(2));
+    let height = header + views_h + 12 + legend_rows * 24 + 8 + timings.len() as u32 * 20 + MARGIN;
+    let mut img = RgbImage::from_pixel(width, height, imitdiff::image::Rgb(BACKGROUND));
+
+    let (m, mut y) = (MARGIN as i64, MARGIN as i64);
+    picture::text(&mut img, m, y, &caption.title, 2, TEXT);
+    y += 24;
+    for line in &description {
+        picture::text(&mut img, m, y, line, 1, DIM_TEXT);
+        y += 10;
+    }
+    y += 4;
+    picture::text(&mut img, m, y, &caption.run, 2, TEXT);
+    y = header as i64;
+    let mut x = m;
+    for (view, name) in views.iter().zip(&caption.cameras) {
+        picture::text(&mut img, x, y, name, 2, DIM_TEXT);
+        imageops::replace(&mut img, view, x, y + 22);
+        x += (view.width() + MARGIN) as i64;
+    }
+    y += views_h as i64 + 12;
+    for ((label, colour, style), (lx, row)) in legend.iter().zip(legend_layout(&legend, width)) {
+        let ly = y + row as i64 * 24;
+        match style {
+            Swatch::Block => picture::rect(&mut img, lx as i64, ly, 16, 16, *colour),
+            Swatch::Line => picture::rect(&mut img, lx as i64, ly + 6, 24, 4, *colour),
+            Swatch::Disc => picture::disc(&mut img, (lx as f32 + 8.0, ly as f32 + 8.0), 6.0, *colour),
         }
-        imitdiff::image::imageops::replace(&mut canvas, &view, x0 as i64, 0);
-        x0 += view.width();
+        picture::text(&mut img, lx as i64 + 32, ly, label, 2, TEXT);
     }
-    canvas
+    y += legend_rows as i64 * 24 + 8;
+    for line in &timings {
+        picture::text(&mut img, m, y, line, 2, TEXT);
+        y += 20;
+    }
+    img
 }
 
-fn blend(px: &mut Rgb<u8>, colour: [u8; 3], alpha: f32) {
-    for c in 0..3 {
-        px.0[c] = (px.0[c] as f32 * (1.0 - alpha) + colour[c] as f32 * alpha).round() as u8;
-    }
+enum Swatch {
+    Block,
+    Line,
+    Disc,
 }
 
-/// Each object's mask tinted in its palette colour, with a solid outline (an object of the same colour as its tint
-/// still shows).
-fn tint_masks(view: &mut RgbImage, masks: &Masks) {
+/// The legend: each task object in its tint (named where the observation file names it), then the path's parts.
+fn legend_entries(loaded: &LoadedObservation, chunk: &ActionChunk, has_path: bool) -> Vec<(String, Colour, Swatch)> {
+    let mut out = Vec::new();
+    let objects = loaded
+        .observation
+        .cameras
+        .iter()
+        .map(|c| match &c.masks {
+            Masks::Objects(m) => m.len(),
+            Masks::Image(_) => 0,
+        })
+        .max()
+        .unwrap_or(0);
+    let names = loaded.object_names.iter().find(|n| !n.is_empty());
+    for k in 0..objects {
+        let name = names.and_then(|n| n.get(k)).cloned().unwrap_or_else(|| format!("object {k}"));
+        out.push((name, PALETTE[k % PALETTE.len()], Swatch::Block));
+    }
+    if loaded.observation.cameras.iter().any(|c| matches!(c.masks, Masks::Image(_))) {
+        out.push(("mask image".into(), PALETTE[0], Swatch::Block));
+    }
+    if has_path {
+        out.push(("end effector now".into(), START, Swatch::Disc));
+        out.push((format!("executed: rows {}..{}", chunk.execute.start, chunk.execute.end), EXECUTED, Swatch::Line));
+        out.push(("rest of the chunk".into(), REST, Swatch::Line));
+    }
+    out
+}
+
+/// Where each legend entry goes: (x, row), flowing left to right and wrapping at the picture's width.
+fn legend_layout(entries: &[(String, Colour, Swatch)], width: u32) -> Vec<(u32, u32)> {
+    let (mut x, mut row, mut out) = (MARGIN, 0, Vec::new());
+    for (label, _, _) in entries {
+        let w = 32 + picture::text_width(label, 2) + 24;
+        if x > MARGIN && x + w > width - MARGIN {
+            x = MARGIN;
+            row += 1;
+        }
+        out.push((x, row));
+        x += w;
+    }
+    out
+}
+
+/// Each object's mask tinted in its palette colour with a solid 2-px outline (so an object the colour of its tint
+/// still shows), on a view upscaled `scale` times from the mask's resolution.
+fn tint_masks(view: &mut RgbImage, masks: &Masks, scale: u32) {
     let (w, h) = view.dimensions();
-    let mut paint = |on: &dyn Fn(u32, u32) -> Option<[u8; 3]>| {
+    let mut paint = |on: &dyn Fn(u32, u32) -> Option<Colour>| {
+        let at = |x: i64, y: i64| -> Option<Colour> {
+            (x >= 0 && y >= 0 && x < w as i64 && y < h as i64).then(|| on(x as u32 / scale, y as u32 / scale)).flatten()
+        };
         for y in 0..h {
             for x in 0..w {
-                let Some(colour) = on(x, y) else { continue };
-                let edge = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)].iter().any(|&(dx, dy)| {
-                    let (nx, ny) = (x as i64 + dx, y as i64 + dy);
-                    nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 || on(nx as u32, ny as u32) != Some(colour)
-                });
+                let Some(colour) = at(x as i64, y as i64) else { continue };
+                let edge = [(-2i64, 0i64), (2, 0), (0, -2), (0, 2)]
+                    .iter()
+                    .any(|&(dx, dy)| at(x as i64 + dx, y as i64 + dy) != Some(colour));
                 let px = view.get_pixel_mut(x, y);
                 if edge {
                     px.0 = colour;
                 } else {
-                    blend(px, colour, 0.35);
+                    picture::blend(px, colour, 0.35);
                 }
             }
         }
@@ -120,10 +247,14 @@ fn tint_masks(view: &mut RgbImage, masks: &Masks) {
         Masks::Objects(objects) => {
             for (k, m) in objects.iter().enumerate() {
                 let colour = PALETTE[k % PALETTE.len()];
-                paint(&|x, y| (m.get_pixel(x, y).0[0] != 0).then_some(colour));
+                let (mw, mh) = m.dimensions();
+                paint(&|x, y| (x < mw && y < mh && m.get_pixel(x, y).0[0] != 0).then_some(colour));
             }
         }
-        Masks::Image(img) => paint(&|x, y| Some(img.get_pixel(x, y).0).filter(|c| *c != [0, 0, 0])),
+        Masks::Image(img) => {
+            let (mw, mh) = img.dimensions();
+            paint(&|x, y| (x < mw && y < mh).then(|| img.get_pixel(x, y).0).filter(|c| *c != [0, 0, 0]))
+        }
     }
 }
 
@@ -133,36 +264,22 @@ fn project(p: &Projection, x: &[f32]) -> Option<(f32, f32)> {
     (w > 1e-6).then(|| (h(&p[0]) / w, h(&p[1]) / w))
 }
 
-fn draw_path(view: &mut RgbImage, p: &Projection, points: &[Vec<f32>], chunk: &ActionChunk) {
-    let pixels: Vec<Option<(f32, f32)>> = points.iter().map(|x| project(p, x)).collect();
-    for (i, seg) in pixels.windows(2).enumerate() {
-        if let [Some(a), Some(b)] = seg {
-            // Segment i ends at the position after row i.
-            let colour = if chunk.execute.contains(&i) { [255, 230, 0] } else { [150, 140, 60] };
-            draw_line(view, *a, *b, colour);
+fn draw_path(view: &mut RgbImage, p: &Projection, scale: f32, points: &[Vec<f32>], chunk: &ActionChunk) {
+    // Pixel centres: source pixel u covers [u, u + 1) and lands on [u s, (u + 1) s).
+    let pixels: Vec<Option<(f32, f32)>> =
+        points.iter().map(|x| project(p, x).map(|(u, v)| (u * scale, v * scale))).collect();
+    // The dim rest first, so the executed part is drawn over it where they cross.
+    for executed in [false, true] {
+        for (i, seg) in pixels.windows(2).enumerate() {
+            if let [Some(a), Some(b)] = seg {
+                // Segment i ends at the position after row i.
+                if chunk.execute.contains(&i) == executed {
+                    picture::line(view, *a, *b, 2.0, if executed { EXECUTED } else { REST });
+                }
+            }
         }
     }
     if let Some(Some(start)) = pixels.first() {
-        draw_disc(view, *start, 3.0, [0, 220, 255]);
-    }
-}
-
-fn draw_line(view: &mut RgbImage, a: (f32, f32), b: (f32, f32), colour: [u8; 3]) {
-    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 10_000);
-    for s in 0..=steps {
-        let t = s as f32 / steps as f32;
-        draw_disc(view, (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t), 1.2, colour);
-    }
-}
-
-fn draw_disc(view: &mut RgbImage, c: (f32, f32), r: f32, colour: [u8; 3]) {
-    let (w, h) = (view.width() as i64, view.height() as i64);
-    for y in (c.1 - r).floor() as i64..=(c.1 + r).ceil() as i64 {
-        for x in (c.0 - r).floor() as i64..=(c.0 + r).ceil() as i64 {
-            let d = ((x as f32 - c.0).powi(2) + (y as f32 - c.1).powi(2)).sqrt();
-            if d <= r && (0..w).contains(&x) && (0..h).contains(&y) {
-                view.put_pixel(x as u32, y as u32, Rgb(colour));
-            }
-        }
+        picture::disc(view, *start, 6.0, START);
     }
 }

@@ -3,6 +3,8 @@
 pub mod args;
 pub mod bench;
 pub mod demo;
+pub mod info;
 pub mod observation;
+pub mod picture;
 pub mod profile;
 pub mod run;

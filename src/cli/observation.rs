@@ -25,12 +25,17 @@ pub struct CameraFile {
     pub mask_image: Option<PathBuf>,
     #[serde(default)]
     pub projection: Option<Projection>,
+    /// The task objects' names, in the order of `masks` (for pictures only).
+    #[serde(default)]
+    pub objects: Vec<String>,
 }
 
 pub struct LoadedObservation {
     pub observation: Observation,
     /// Per camera, in the policy's order.
     pub projections: Vec<Option<Projection>>,
+    /// Per camera, the task objects' names where the file gives them.
+    pub object_names: Vec<Vec<String>>,
 }
 
 fn input_err(name: &str, msg: impl Into<String>) -> Error {
@@ -97,7 +102,7 @@ fn assemble(
     state: Vec<f32>,
     origin: &str,
 ) -> Result<LoadedObservation> {
-    let (mut cameras, mut projections) = (Vec::new(), Vec::new());
+    let (mut cameras, mut projections, mut object_names) = (Vec::new(), Vec::new(), Vec::new());
     for name in &cfg.cameras {
         let cam = files.remove(name).ok_or_else(|| input_err(origin, format!("no observation for camera `{name}`")))?;
         if cam.frame.as_os_str().is_empty() {
@@ -113,8 +118,9 @@ fn assemble(
         };
         cameras.push(CameraObservation { frame, masks });
         projections.push(cam.projection);
+        object_names.push(cam.objects);
     }
-    Ok(LoadedObservation { observation: Observation { cameras, state }, projections })
+    Ok(LoadedObservation { observation: Observation { cameras, state }, projections, object_names })
 }
 
 fn open(path: &Path) -> Result<imitdiff::image::DynamicImage> {

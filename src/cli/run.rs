@@ -1,30 +1,25 @@
 //! `imitdiff run`: one observation from files in, the action chunk out as JSON on stdout.
 
-use crate::cli::args::Args;
+use crate::cli::args::{policy_dir, RunArgs};
 use crate::cli::demo::ms;
 use crate::cli::observation;
-use imitdiff::{BackendChoice, Policy, Result};
+use imitdiff::{Policy, Result};
 use serde_json::json;
-use std::path::PathBuf;
 
-pub fn run(mut args: Args) -> Result<()> {
-    let dir = PathBuf::from(args.get_or("policy", "weights/demo")?);
-    let backend: BackendChoice = args.get_or("backend", "auto")?.parse()?;
-    let seed: u64 = args.parsed("seed", 0)?;
-    let obs_file = args.get("obs")?;
-    let (images, masks, mask_images) = (args.all("image"), args.all("mask"), args.all("mask-image"));
-    let state = args.get("state")?;
-    args.finish()?;
-
-    let mut policy = Policy::load(&dir, backend)?;
-    let loaded = match (obs_file, state) {
-        (Some(f), None) if images.is_empty() => observation::read_json(&PathBuf::from(f), policy.config())?,
-        (None, Some(state)) => observation::from_options(policy.config(), &images, &masks, &mask_images, &state)?,
-        _ => {
-            return Err(crate::cli::args::usage(
-                "give either --obs FILE.json, or --image CAM=FILE for every camera (with --mask / --mask-image) and --state".into(),
-            ))
-        }
+pub fn run(args: RunArgs) -> Result<()> {
+    let dir = policy_dir(args.policy.policy.as_deref())?;
+    let seed = args.policy.seed;
+    let mut policy = Policy::load(&dir, args.policy.backend)?;
+    // clap has checked that exactly one of the two ways was taken.
+    let loaded = match (&args.obs, &args.state) {
+        (Some(f), _) => observation::read_json(f, policy.config())?,
+        (None, state) => observation::from_options(
+            policy.config(),
+            &args.image,
+            &args.mask,
+            &args.mask_image,
+            state.as_deref().unwrap_or_default(),
+        )?,
     };
     policy.set_seed(seed);
     let chunk = policy.act(&loaded.observation)?;

@@ -1,0 +1,67 @@
+//! `imitdiff info` (the adapters and what each backend choice takes) and `imitdiff selftest`.
+
+use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, ADAPTER_ENV};
+use imitdiff::graph::{Activation, Graph};
+use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
+
+pub fn info() -> imitdiff::Result<()> {
+    let all = adapters();
+    println!("adapters ({}):", all.len());
+    for (i, a) in all.iter().enumerate() {
+        println!("  [{i}] {} ({:?}, {:?}, driver {} {})", a.name, a.backend, a.device_type, a.driver, a.driver_info);
+    }
+    if let Ok(v) = std::env::var(ADAPTER_ENV) {
+        println!("{ADAPTER_ENV}={v}");
+    }
+    match Gpu::auto() {
+        Ok(AutoChoice::Gpu(gpu)) => println!("auto: gpu, {}", gpu.describe()),
+        Ok(AutoChoice::Cpu { reason }) => println!("auto: cpu ({reason})"),
+        Err(e) => println!("auto: fails ({e})"),
+    }
+    match Gpu::new(AdapterChoice::Auto) {
+        Ok(gpu) => {
+            println!("gpu: {}", gpu.describe());
+            let l = gpu.limits();
+            println!("limits requested:");
+            println!("  max_storage_buffer_binding_size     {}", l.max_storage_buffer_binding_size);
+            println!("  max_buffer_size                     {}", l.max_buffer_size);
+            println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
+            println!("  max_compute_workgroup_storage_size  {}", l.max_compute_workgroup_storage_size);
+            println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+            println!("  min_storage_buffer_offset_alignment {}", l.min_storage_buffer_offset_alignment);
+            println!("adapter features: {:?}", gpu.adapter_features());
+        }
+        Err(e) => println!("gpu: none ({e})"),
+    }
+    println!("cpu backend: {} threads", rayon::current_num_threads());
+    Ok(())
+}
+
+pub fn selftest() -> imitdiff::Result<()> {
+    let mut rng = Rng::new(0);
+    let mut g = Graph::new();
+    g.set_scope("selftest");
+    let x = g.input("x", [2, 3, 32, 32])?;
+    let w = g.weight("patch.weight", Tensor::randn([48, 3, 8, 8], 0.1, &mut rng))?;
+    let p = g.conv2d(x, w, None, [8, 8], [0, 0], 1)?;
+    let t = g.reshape(p, [2, 48, 16])?;
+    let t = g.permute(t, &[0, 2, 1])?;
+    let t = g.layer_norm(t, None, None, 1e-5)?;
+    let fc = g.weight("fc.weight", Tensor::randn([96, 48], 0.1, &mut rng))?;
+    let h = g.linear(t, fc, None, Some(Activation::GeluErf))?;
+    let q = g.slice(h, 2, 0, 48)?;
+    let a = g.attention(q, t, t, None, 4, 0.25)?;
+    let y = g.add(a, t)?;
+    g.output(y);
+    let input = Tensor::randn([2, 3, 32, 32], 1.0, &mut rng);
+    let cpu = CpuExecutable::new(g.clone())?.run(std::slice::from_ref(&input))?;
+    println!("cpu: ok ({} outputs)", cpu.len());
+    let gpu = Gpu::new(AdapterChoice::Auto)?;
+    println!("gpu: {}", gpu.describe());
+    let mut exe = gpu.load(g, GpuOptions { poison: true, ..Default::default() })?;
+    for (op, nmse) in exe.run_debug(&[input], 1e-6)? {
+        println!("  {op:<32} nmse {nmse:.2e}");
+    }
+    println!("selftest passed");
+    Ok(())
+}
