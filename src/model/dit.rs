@@ -3,7 +3,7 @@
 //! [F_sem of every camera (projected to the width, plus a learned per-camera embedding); one proprio token; a time
 //! token of t; for the CTM student, a token of s]. Each block is pre-LN: self-attention, cross-attention to the
 //! memory, MLP (erf GELU) — exactly torch.nn.TransformerDecoderLayer(batch_first, norm_first, activation="gelu"),
-//! whose key names the weights use (tools/action_head_ref.py is the PyTorch twin).
+//! whose key names the weights use (tools/reference/action_head_ref.py is the PyTorch twin).
 //!
 //! The memory's cross-attention keys and values are computed once per control step ([`Dit::memory`]) and reused by
 //! every network evaluation; only the one or two time tokens are projected per evaluation. For a sampler with

@@ -12,7 +12,7 @@
 //!   F_DR as queries and F_mask as keys / values (plus an MLP each) -> F_sem.
 //!
 //! The fusion and injection blocks share one layout, `CrossBlock`: norm_q, norm_kv, attn (torch's
-//! MultiheadAttention, packed in_proj), norm_mlp, mlp.0 / mlp.2 (GELU). tools/perception_ref.py is the PyTorch twin.
+//! MultiheadAttention, packed in_proj), norm_mlp, mlp.0 / mlp.2 (GELU). tools/reference/perception_ref.py is the PyTorch twin.
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};

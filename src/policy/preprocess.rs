@@ -4,7 +4,7 @@
 //! Resizing is a separable triangle filter (antialiased bilinear: the image crate's `Triangle`, which matches
 //! `torch.nn.functional.interpolate(mode="bilinear", antialias=True)`) on f32 pixels, so nothing is rounded to
 //! 8 bits between the camera and the network. The frame is stretched to the square, not cropped: a robot camera's
-//! field of view is kept whole, and training (tools/) preprocesses the same way.
+//! field of view is kept whole, and training (tools/train/) preprocesses the same way.
 
 use crate::error::{Error, Result};
 use crate::policy::config::MaskStyle;
