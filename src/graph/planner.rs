@@ -161,30 +161,26 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
         }
     }
     roots.sort_by_key(|&t| (std::cmp::Reverse(graph.tensors[t].shape.bytes()), t));
+    let steps = end + 1;
     let mut placement: Vec<Option<Placement>> = vec![None; nt];
-    let mut placed: Vec<usize> = Vec::new();
+    let mut slabs: Vec<LiveBlocks> = Vec::new();
     let mut slab_bytes: Vec<u64> = Vec::new();
+    let mut busy = Vec::new();
     for &t in &roots {
         let bytes = graph.tensors[t].shape.bytes();
         let size = align_up(bytes, align);
         let (a0, a1) = lifetime[t].unwrap();
         let mut slab = 0;
         let offset = loop {
+            if slabs.len() <= slab {
+                slabs.push(LiveBlocks::new(steps));
+            }
             // Blocks in this slab that are live at the same time, by offset.
-            let mut busy: Vec<(u64, u64)> = placed
-                .iter()
-                .filter(|&&p| {
-                    let (b0, b1) = lifetime[p].unwrap();
-                    placement[p].unwrap().slab == slab && a0 <= b1 && b0 <= a1
-                })
-                .map(|&p| {
-                    let pl = placement[p].unwrap();
-                    (pl.offset, pl.offset + align_up(pl.bytes, align))
-                })
-                .collect();
-            busy.sort();
+            busy.clear();
+            slabs[slab].overlapping(a0, a1, &mut busy);
+            busy.sort_unstable();
             let mut candidate = 0u64;
-            for (s, e) in busy {
+            for &(s, e) in &busy {
                 if candidate + size <= s {
                     break;
                 }
@@ -200,7 +196,7 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
         }
         slab_bytes[slab] = slab_bytes[slab].max(align_up(offset + bytes, 4));
         placement[t] = Some(Placement { slab, offset, bytes });
-        placed.push(t);
+        slabs[slab].insert(a0, a1, (offset, offset + size));
     }
 
     // Views take their root's placement.
@@ -214,19 +210,74 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
         }
     }
 
-    let mut peak_live_bytes = 0;
-    for step in 0..=end {
-        let live: u64 = roots
-            .iter()
-            .filter(|&&t| {
-                let (a, b) = lifetime[t].unwrap();
-                a <= step && step <= b
-            })
-            .map(|&t| graph.tensors[t].shape.bytes())
-            .sum();
-        peak_live_bytes = peak_live_bytes.max(live);
+    // Bytes live at each step, by a sweep over the lifetimes' ends.
+    let mut delta = vec![0i128; end + 2];
+    for &t in &roots {
+        let (a, b) = lifetime[t].unwrap();
+        delta[a] += graph.tensors[t].shape.bytes() as i128;
+        delta[b + 1] -= graph.tensors[t].shape.bytes() as i128;
+    }
+    let (mut live, mut peak_live_bytes) = (0i128, 0u64);
+    for d in &delta[..=end] {
+        live += d;
+        peak_live_bytes = peak_live_bytes.max(live as u64);
     }
     let total_bytes = roots.iter().map(|&t| graph.tensors[t].shape.bytes()).sum();
     let arena_bytes = slab_bytes.iter().sum();
     Ok(Plan { order, placement, lifetime, slab_bytes, arena_bytes, peak_live_bytes, total_bytes })
+}
+
+/// The placed blocks of one slab, indexed by lifetime: a segment tree over the steps in which each block's
+/// lifetime is stored at the O(log steps) nodes that tile it, so finding the blocks live during a lifetime costs
+/// O((k + 1) log steps) for k of them instead of a scan of every block placed (which made load time quadratic in
+/// a sampler's steps).
+struct LiveBlocks {
+    steps: usize,
+    /// Per node, the byte ranges of the blocks whose lifetime covers the node's whole range.
+    here: Vec<Vec<(u64, u64)>>,
+    /// Per node, whether it or a descendant holds a block (so a query skips empty subtrees).
+    any: Vec<bool>,
+}
+
+impl LiveBlocks {
+    fn new(steps: usize) -> LiveBlocks {
+        let nodes = 4 * steps.max(1);
+        LiveBlocks { steps: steps.max(1), here: vec![Vec::new(); nodes], any: vec![false; nodes] }
+    }
+
+    fn insert(&mut self, a: usize, b: usize, range: (u64, u64)) {
+        self.insert_at(1, 0, self.steps - 1, a, b, range);
+    }
+
+    fn insert_at(&mut self, node: usize, lo: usize, hi: usize, a: usize, b: usize, range: (u64, u64)) {
+        if b < lo || hi < a {
+            return;
+        }
+        self.any[node] = true;
+        if a <= lo && hi <= b {
+            self.here[node].push(range);
+            return;
+        }
+        let mid = (lo + hi) / 2;
+        self.insert_at(2 * node, lo, mid, a, b, range);
+        self.insert_at(2 * node + 1, mid + 1, hi, a, b, range);
+    }
+
+    /// Appends the byte range of every block live at some step of [a, b] (a block may appear more than once).
+    fn overlapping(&self, a: usize, b: usize, out: &mut Vec<(u64, u64)>) {
+        self.collect(1, 0, self.steps - 1, a, b, out);
+    }
+
+    fn collect(&self, node: usize, lo: usize, hi: usize, a: usize, b: usize, out: &mut Vec<(u64, u64)>) {
+        if b < lo || hi < a || !self.any[node] {
+            return;
+        }
+        // Blocks stored here cover [lo, hi], which meets [a, b].
+        out.extend_from_slice(&self.here[node]);
+        if lo < hi {
+            let mid = (lo + hi) / 2;
+            self.collect(2 * node, lo, mid, a, b, out);
+            self.collect(2 * node + 1, mid + 1, hi, a, b, out);
+        }
+    }
 }
