@@ -30,9 +30,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let lr = g.input("lr_frames", [cams, 3, s, s])?;
             let masks = g.input("masks", [cams, 3, s, s])?;
             let hr = g.input("hr_frames", [cams, 3, cfg.hr_image_size, cfg.hr_image_size])?;
-            let mut r = file.reader("");
-            let p = Perception::declare(&mut g, &cfg, &mut r)?;
-            r.finish()?;
+            let p = file.read("", |r| Perception::declare(&mut g, &cfg, r))?;
             let out = p.forward(&mut g, lr, masks, hr)?;
             g.output(out);
             let mut exe = CpuExecutable::new(g)?;

@@ -5,6 +5,7 @@
 //! buffers ([`graph::planner`]), and two backends that execute the same graph ([`backend`]).
 
 pub mod backend;
+pub mod budget;
 pub mod diffusion;
 pub mod error;
 pub mod graph;
@@ -15,6 +16,7 @@ pub mod tensor;
 pub use backend::cpu::CpuExecutable;
 pub use backend::gpu::{Gpu, GpuExecutable, GpuOptions};
 pub use backend::Executable;
+pub use budget::Budget;
 pub use error::{Error, Result};
 pub use graph::{Activation, Graph, Op, TensorId};
 /// The image crate of [`Observation`]'s frames and masks.

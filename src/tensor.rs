@@ -7,6 +7,9 @@ use std::fmt;
 /// [batch, grid_h, M, grid_w, M, channels] view used to gather patch groups); ops check it when the graph is built.
 pub const MAX_RANK: usize = 6;
 
+/// Most elements one tensor may hold: the kernels index elements with 32-bit integers.
+pub const MAX_ELEMENTS: usize = u32::MAX as usize;
+
 #[derive(Clone, PartialEq, Eq, Hash, Default)]
 pub struct Shape(Vec<usize>);
 

@@ -27,30 +27,20 @@ fn full_size_vit_b16_and_convnext_base_match_pytorch() {
     let cfg = VitConfig::vit_b16(224, VitActivation::QuickGelu);
     let mut g = Graph::new();
     let x = g.input("lr", [1, 3, 224, 224]).unwrap();
-    let mut r = file.reader("perception.vit.");
-    let vit = Vit::declare(&mut g, &cfg, &mut r).unwrap();
-    r.finish().unwrap();
+    let vit = file.read("perception.vit.", |r| Vit::declare(&mut g, &cfg, r)).unwrap();
     let t = vit.tokens(&mut g, x).unwrap();
     g.output(t);
-    let lr = std::slice::from_ref(file.get("data.lr").unwrap());
-    common::check_against_reference("ViT-B/16 224", g, lr, &[file.get("data.tokens").unwrap()], 1e-4, 1e-3);
+    let lr = [file.get("data.lr").unwrap()];
+    common::check_against_reference("ViT-B/16 224", g, &lr, &[&file.get("data.tokens").unwrap()], 1e-4, 1e-3);
 
     let mut g = Graph::new();
     let x = g.input("hr", [1, 3, 448, 448]).unwrap();
-    let mut r = file.reader("perception.convnext.");
-    let net = ConvNext::declare(&mut g, &ConvNextConfig::base(), &mut r).unwrap();
-    r.finish().unwrap();
+    let net = file.read("perception.convnext.", |r| ConvNext::declare(&mut g, &ConvNextConfig::base(), r)).unwrap();
     for m in net.features(&mut g, x).unwrap() {
         g.output(m);
     }
-    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.stage{i}")).unwrap()).collect();
-    common::check_against_reference(
-        "ConvNeXt-Base 448",
-        g,
-        std::slice::from_ref(file.get("data.hr").unwrap()),
-        &want,
-        1e-4,
-        1e-3,
-    );
+    let want: Vec<Tensor> = (0..4).map(|i| file.get(&format!("data.stage{i}")).unwrap()).collect();
+    let want: Vec<&Tensor> = want.iter().collect();
+    common::check_against_reference("ConvNeXt-Base 448", g, &[file.get("data.hr").unwrap()], &want, 1e-4, 1e-3);
     let _ = std::fs::remove_dir_all(&dir);
 }

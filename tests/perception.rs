@@ -30,9 +30,7 @@ fn fixture() -> (WeightFile, HashMap<String, VitConfig>) {
 fn build(file: &WeightFile, cfg: &VitConfig, name: &str, batch: usize) -> imitdiff::Result<Graph> {
     let mut g = Graph::new();
     let images = g.input("images", [batch, 3, cfg.image_size, cfg.image_size])?;
-    let mut r = file.reader(&format!("{name}.visual."));
-    let vit = Vit::declare(&mut g, cfg, &mut r)?;
-    r.finish()?;
+    let vit = file.read(&format!("{name}.visual."), |r| Vit::declare(&mut g, cfg, r))?;
     let tokens = vit.tokens(&mut g, images)?;
     g.output(tokens);
     Ok(g)
@@ -46,7 +44,7 @@ fn patch_tokens_match_open_clip() {
         let g = build(&file, cfg, name, 3).unwrap();
         let images = file.get(&format!("{name}.images")).unwrap().clone();
         let want = file.get(&format!("{name}.tokens")).unwrap();
-        common::check_against_reference(&format!("vit {name}"), g, &[images], &[want], 1e-4, 1e-3);
+        common::check_against_reference(&format!("vit {name}"), g, &[images], &[&want], 1e-4, 1e-3);
     }
 }
 
@@ -84,16 +82,12 @@ fn convnext_graph(
 ) -> imitdiff::Result<Graph> {
     let mut g = Graph::new();
     let x = g.input("images", file.get("data.convnext_input").unwrap().shape.clone())?;
-    let mut r = file.reader(prefix);
-    let net = ConvNext::declare(&mut g, cfg, &mut r)?;
-    r.finish()?;
+    let net = file.read(prefix, |r| ConvNext::declare(&mut g, cfg, r))?;
     let maps = net.features(&mut g, x)?;
     let outs = match fpn {
         None => maps,
         Some((fcfg, fprefix)) => {
-            let mut r = file.reader(fprefix);
-            let fpn = Fpn::declare(&mut g, fcfg, &mut r)?;
-            r.finish()?;
+            let fpn = file.read(fprefix, |r| Fpn::declare(&mut g, fcfg, r))?;
             fpn.forward(&mut g, &maps)?
         }
     };
@@ -107,7 +101,8 @@ fn convnext_graph(
 fn convnext_stage_maps_match_timm_under_both_key_layouts() {
     let (file, cfg): (WeightFile, ConvNextConfig) = fixture_meta("convnext");
     let input = file.get("data.convnext_input").unwrap().clone();
-    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.convnext_out{i}")).unwrap()).collect();
+    let want: Vec<Tensor> = (0..4).map(|i| file.get(&format!("data.convnext_out{i}")).unwrap()).collect();
+    let want: Vec<&Tensor> = want.iter().collect();
     for prefix in ["convnext.", "clip.visual.trunk."] {
         let g = convnext_graph(&file, &cfg, prefix, None).unwrap();
         common::check_against_reference(
@@ -126,7 +121,8 @@ fn fpn_matches_torchvision_under_both_key_layouts() {
     let (file, cfg): (WeightFile, ConvNextConfig) = fixture_meta("convnext");
     let (_, fcfg): (WeightFile, FpnConfig) = fixture_meta("fpn");
     let input = file.get("data.convnext_input").unwrap().clone();
-    let want: Vec<&Tensor> = (0..4).map(|i| file.get(&format!("data.fpn_out{i}")).unwrap()).collect();
+    let want: Vec<Tensor> = (0..4).map(|i| file.get(&format!("data.fpn_out{i}")).unwrap()).collect();
+    let want: Vec<&Tensor> = want.iter().collect();
     for fprefix in ["fpn.", "fpn_v1."] {
         let g = convnext_graph(&file, &cfg, "convnext.", Some((&fcfg, fprefix))).unwrap();
         common::check_against_reference(
@@ -146,9 +142,7 @@ fn perception_graph(file: &WeightFile, cfg: &PerceptionConfig, cams: usize) -> i
     let lr = g.input("lr_frames", [cams, 3, s, s])?;
     let masks = g.input("masks", [cams, 3, s, s])?;
     let hr = g.input("hr_frames", [cams, 3, cfg.hr_image_size, cfg.hr_image_size])?;
-    let mut r = file.reader("perception.");
-    let p = Perception::declare(&mut g, cfg, &mut r)?;
-    r.finish()?;
+    let p = file.read("perception.", |r| Perception::declare(&mut g, cfg, r))?;
     let f_sem = p.forward(&mut g, lr, masks, hr)?;
     g.output(f_sem);
     Ok(g)
@@ -164,7 +158,7 @@ fn f_sem_matches_the_pytorch_reference() {
         "perception f_sem",
         g,
         &inputs,
-        &[file.get("data.perception_f_sem").unwrap()],
+        &[&file.get("data.perception_f_sem").unwrap()],
         1e-4,
         1e-3,
     );
@@ -198,7 +192,7 @@ fn positional_embeddings_resize_as_open_clip_does() {
     let (file, _) = fixture();
     let src = file.get("data.posemb_src").unwrap();
     for grid in [8, 20] {
-        let got = imitdiff::model::vit::resize_pos_embed(src, 14, grid);
+        let got = imitdiff::model::vit::resize_pos_embed(&src, 14, grid);
         let want = file.get(&format!("data.posemb_to{grid}")).unwrap();
         assert_eq!(got.shape, want.shape);
         let e = nmse(&got.data, &want.data).sqrt();

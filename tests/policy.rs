@@ -20,7 +20,7 @@ fn fixture() -> WeightFile {
     WeightFile::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/policy_e2e.safetensors")).unwrap()
 }
 
-fn get<'a>(f: &'a WeightFile, key: &str) -> &'a Tensor {
+fn get(f: &WeightFile, key: &str) -> Tensor {
     f.get(key).unwrap_or_else(|| panic!("fixture lacks `{key}`"))
 }
 
@@ -86,7 +86,7 @@ fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
     for (backend, limit) in backends() {
         let mut policy = Policy::load(tiny_dir(), backend).unwrap();
         let name = policy.backend_name();
-        let noise = get(&f, "noise.ctm");
+        let noise = &get(&f, "noise.ctm");
         let a0 = policy.act_with_noise(&obs0, noise).unwrap();
         let a1 = policy.act_with_noise(&obs1, noise).unwrap();
         for (act, got) in [("act0", &a0), ("act1", &a1)] {
@@ -98,7 +98,7 @@ fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
 
         policy.set_sampler(Sampler::edm_heun(4)).unwrap();
         policy.reset();
-        let noise = get(&f, "noise.edm");
+        let noise = &get(&f, "noise.edm");
         policy.act_with_noise(&obs0, noise).unwrap();
         let got = policy.act_with_noise(&obs1, noise).unwrap();
         let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
@@ -110,7 +110,7 @@ fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
 #[test]
 fn a_failed_step_changes_nothing() {
     let f = fixture();
-    let noise = get(&f, "noise.ctm");
+    let noise = &get(&f, "noise.ctm");
     let mut bad = observation(&f, 1);
     bad.state[2] = f32::NAN;
     // Infinite noise passes the input checks and makes the chunk non-finite: on a GPU the step fails after its
@@ -128,8 +128,6 @@ fn a_failed_step_changes_nothing() {
         let e = rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data);
         assert!(e < limit, "{}: rel L2 {e:.2e}", policy.backend_name());
     }
-    let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
-
     // Nor does a failure shift the seeded noise of the steps after it.
     let run = |fail: bool| {
         let mut policy = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
@@ -313,7 +311,7 @@ fn mismatched_or_corrupt_weights_are_refused_with_every_culprit() {
 fn a_teacher_sampler_without_a_teacher_is_refused() {
     use safetensors::tensor::{serialize, TensorView};
     let weights = WeightFile::open(tiny_dir().join("model.safetensors")).unwrap();
-    let kept: Vec<(String, &Tensor)> = weights
+    let kept: Vec<(String, Tensor)> = weights
         .keys()
         .filter(|k| !k.starts_with("teacher."))
         .map(|k| (k.to_string(), weights.get(k).unwrap()))

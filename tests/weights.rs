@@ -34,11 +34,13 @@ fn half_precision_checkpoints_are_upcast() {
         ("a.f32", Dtype::F32, vec![4], f32b),
     ]);
     let wf = WeightFile::from_bytes(&bytes, "test.safetensors").unwrap();
-    let mut r = wf.reader("a.");
-    assert_eq!(r.take("f16", &[2, 2]).data, vals);
-    assert_eq!(r.take("bf16", &[4]).data, [1.5, -2.25, 0.0, 65536.0]); // bf16 rounds 65504 up
-    assert_eq!(r.take("f32", &[4]).data, vals);
-    r.finish().unwrap();
+    wf.read("a.", |r| {
+        assert_eq!(r.take("f16", &[2, 2])?.data, vals);
+        assert_eq!(r.take("bf16", &[4])?.data, [1.5, -2.25, 0.0, 65536.0]); // bf16 rounds 65504 up
+        assert_eq!(r.take("f32", &[4])?.data, vals);
+        Ok(())
+    })
+    .unwrap();
 }
 
 #[test]
@@ -51,12 +53,13 @@ fn every_problem_is_listed_at_once() {
         ("other.ignored", Dtype::F32, vec![1], vec![0; 4]),
     ]);
     let wf = WeightFile::from_bytes(&bytes, "test.safetensors").unwrap();
-    let mut r = wf.reader("m.");
-    r.take("good", &[2]);
-    r.take("wrong_shape", &[2, 2]);
-    r.take("ints", &[2]);
-    r.take("missing", &[5]);
-    let p = problems(r.finish());
+    let p = problems(wf.read("m.", |r| {
+        r.take("good", &[2])?;
+        r.take("wrong_shape", &[2, 2])?;
+        r.take("ints", &[2])?;
+        r.take("missing", &[5])?;
+        Ok(())
+    }));
     let all = p.join("\n");
     assert_eq!(p.len(), 4, "{all}");
     assert!(all.contains("`m.wrong_shape` has shape [3], expected [2, 2]"), "{all}");

@@ -8,7 +8,7 @@
 pub mod planner;
 
 use crate::error::{shape_err, unsupported, Result};
-use crate::tensor::{Shape, Tensor, MAX_RANK};
+use crate::tensor::{Shape, Tensor, MAX_ELEMENTS, MAX_RANK};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct TensorId(pub usize);
@@ -264,10 +264,14 @@ impl Graph {
         if shape.rank() > MAX_RANK {
             return unsupported(op, format!("rank {} exceeds the maximum {MAX_RANK} (shape {shape})", shape.rank()));
         }
-        if shape.numel() == 0 {
-            return shape_err(op, format!("shape {shape} is empty"));
+        match crate::budget::checked_numel(shape.dims()) {
+            Some(0) => shape_err(op, format!("shape {shape} is empty")),
+            Some(n) if n <= MAX_ELEMENTS => Ok(()),
+            _ => unsupported(
+                op,
+                format!("shape {shape} has more than {MAX_ELEMENTS} elements, the most one tensor may hold"),
+            ),
         }
-        Ok(())
     }
 
     pub fn input(&mut self, name: &str, shape: impl Into<Shape>) -> Result<TensorId> {

@@ -59,9 +59,7 @@ impl ActionHead {
         let f_sem = g.input("f_sem", [batch, cfg.cameras * cfg.tokens_per_camera, cfg.feature_dim])?;
         let proprio = g.input("proprio", [batch, cfg.proprio_dim])?;
         let noise = g.input("noise", [sampler.noise_slices(), batch, cfg.chunk_len, cfg.action_dim])?;
-        let mut reader = weights.reader(prefix);
-        let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
-        reader.finish()?;
+        let mut dit = weights.read(prefix, |r| Dit::declare(&mut g, cfg, r))?;
         let mem = dit.memory(&mut g, f_sem, proprio, form)?;
         let actions = sampler.build(&mut g, noise, &mut |g, x, t, s| dit.eval(g, &mem, x, t, s))?;
         g.output(actions);
@@ -89,9 +87,7 @@ impl ActionHead {
         let f_sem = g.input("f_sem", [batch, cfg.cameras * cfg.tokens_per_camera, cfg.feature_dim])?;
         let proprio = g.input("proprio", [batch, cfg.proprio_dim])?;
         let x = g.input("x", [batch, cfg.chunk_len, cfg.action_dim])?;
-        let mut reader = weights.reader(prefix);
-        let mut dit = Dit::declare(&mut g, cfg, &mut reader)?;
-        reader.finish()?;
+        let mut dit = weights.read(prefix, |r| Dit::declare(&mut g, cfg, r))?;
         let mem = dit.memory(&mut g, f_sem, proprio, form)?;
         let out = dit.eval(&mut g, &mem, x, t, s)?;
         g.output(out);

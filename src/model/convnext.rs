@@ -13,6 +13,7 @@ use crate::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ConvNextConfig {
     pub depths: Vec<usize>,
     pub dims: Vec<usize>,
@@ -25,11 +26,15 @@ impl ConvNextConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        if self.depths.is_empty() || self.depths.len() != self.dims.len() || self.dims.contains(&0) {
+        if self.depths.is_empty()
+            || self.depths.len() > 16
+            || self.depths.len() != self.dims.len()
+            || self.dims.contains(&0)
+        {
             return Err(Error::Config {
                 field: "convnext.dims".into(),
                 msg: format!(
-                    "need one positive width per stage, got depths {:?} and dims {:?}",
+                    "need one positive width per stage (1 to 16 stages), got depths {:?} and dims {:?}",
                     self.depths, self.dims
                 ),
             });
@@ -37,7 +42,7 @@ impl ConvNextConfig {
         Ok(())
     }
 
-    /// Total downsampling of the last stage.
+    /// Total downsampling of the last stage (`validate` bounds the stages, so this does not overflow).
     pub fn stride(&self) -> usize {
         4 << (self.dims.len() - 1)
     }
@@ -66,7 +71,7 @@ pub struct ConvNext {
 const LN_EPS: f32 = 1e-6;
 
 fn param(g: &mut Graph, r: &mut WeightReader, name: &str, shape: &[usize]) -> Result<TensorId> {
-    g.weight(name, r.take(name, shape))
+    g.weight(name, r.take(name, shape)?)
 }
 
 fn conv(g: &mut Graph, r: &mut WeightReader, name: &str, w: [usize; 4]) -> Result<Affine> {
@@ -79,7 +84,7 @@ fn norm(g: &mut Graph, r: &mut WeightReader, name: &str, c: usize) -> Result<Aff
 
 /// A Linear [out, inp] as the weight of a 1x1 convolution.
 fn linear_as_conv(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize, inp: usize) -> Result<Affine> {
-    let w = r.take(&format!("{name}.weight"), &[out, inp]);
+    let w = r.take(&format!("{name}.weight"), &[out, inp])?;
     let w = g.weight(&format!("{name}.weight"), Tensor::new([out, inp, 1, 1], w.data)?)?;
     Ok((w, param(g, r, &format!("{name}.bias"), &[out])?))
 }
@@ -104,7 +109,7 @@ impl ConvNext {
             let mut blocks = Vec::new();
             for j in 0..depth {
                 let b = format!("{s}.blocks.{j}");
-                let gamma = r.take(&format!("{b}.gamma"), &[c]);
+                let gamma = r.take(&format!("{b}.gamma"), &[c])?;
                 blocks.push(Block {
                     conv_dw: conv(g, r, &format!("{b}.conv_dw"), [c, 1, 7, 7])?,
                     norm: norm(g, r, &format!("{b}.norm"), c)?,

@@ -18,6 +18,7 @@ use crate::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DitConfig {
     /// Model width D.
     pub width: usize,
@@ -120,11 +121,13 @@ impl MemoryForm {
     /// static tokens, D = 512, T = 16, 8 heads) the absorbed form costs 0.29x the projection per evaluation, so it
     /// wins up to three evaluations.
     pub fn cheaper(cfg: &DitConfig, evaluations: usize) -> MemoryForm {
-        let (l, d, t, h) = (cfg.static_tokens(), cfg.width, cfg.chunk_len, cfg.heads);
-        let time_tokens = if cfg.student { 2 } else { 1 };
-        let projected = 4 * l * d * d;
-        let absorbed = 4 * t * d * d + 4 * h * t * d * (l + time_tokens);
-        if evaluations * absorbed < projected {
+        // Flop estimates in f64: sizes from a config must not overflow here, before the budget checks them.
+        let f = |v: usize| v as f64;
+        let (l, d, t, h) = (f(cfg.static_tokens()), f(cfg.width), f(cfg.chunk_len), f(cfg.heads));
+        let time_tokens = if cfg.student { 2.0 } else { 1.0 };
+        let projected = 4.0 * l * d * d;
+        let absorbed = 4.0 * t * d * d + 4.0 * h * t * d * (l + time_tokens);
+        if f(evaluations) * absorbed < projected {
             MemoryForm::Absorbed
         } else {
             MemoryForm::Projected
@@ -151,15 +154,15 @@ enum Cross<'a> {
 const LN_EPS: f32 = 1e-5;
 
 impl Dit {
-    /// Declares every weight in `g`, read (and checked) through `r`; call `r.finish()` afterwards to report all
-    /// problems at once.
+    /// Declares every weight in `g`, read (and checked) through `r` (from [`crate::model::weights::WeightFile::read`], which reports
+    /// every problem at once).
     pub fn declare(g: &mut Graph, cfg: &DitConfig, r: &mut WeightReader) -> Result<Dit> {
         cfg.validate()?;
         let d = cfg.width;
         let input_emb = linear_params(g, r, "input_emb", d, cfg.action_dim)?;
-        let pos_emb = g.weight("pos_emb", r.take("pos_emb", &[1, cfg.chunk_len, d]))?;
+        let pos_emb = g.weight("pos_emb", r.take("pos_emb", &[1, cfg.chunk_len, d])?)?;
         let cond_proj = linear_params(g, r, "cond_proj", d, cfg.feature_dim)?;
-        let camera_emb = r.take("camera_emb", &[cfg.cameras, d]);
+        let camera_emb = r.take("camera_emb", &[cfg.cameras, d])?;
         let camera_emb = g.weight("camera_emb", Tensor::new([cfg.cameras, 1, d], camera_emb.data)?)?;
         let proprio =
             [linear_params(g, r, "proprio_emb.0", d, cfg.proprio_dim)?, linear_params(g, r, "proprio_emb.2", d, d)?];

@@ -24,7 +24,7 @@ pub struct Fpn {
 fn conv(g: &mut Graph, r: &mut WeightReader, block: &str, i: usize, shape: [usize; 4]) -> Result<Affine> {
     let mut take = |what: &str, s: &[usize]| {
         let (new, old) = (format!("{block}.{i}.0.{what}"), format!("{block}.{i}.{what}"));
-        let t = r.take_either(&[new.as_str(), old.as_str()], s);
+        let t = r.take_either(&[new.as_str(), old.as_str()], s)?;
         g.weight(&new, t)
     };
     Ok((take("weight", &shape)?, take("bias", &[shape[0]])?))

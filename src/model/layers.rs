@@ -9,15 +9,15 @@ use crate::tensor::Tensor;
 pub type Affine = (TensorId, TensorId);
 
 pub fn linear_params(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize, inp: usize) -> Result<Affine> {
-    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[out, inp]))?;
-    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[out]))?;
+    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[out, inp])?)?;
+    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[out])?)?;
     Ok((w, b))
 }
 
 /// Splits torch's packed in_proj [3D, D] / [3D] into q, k and v linears (rows q | k | v).
 pub fn attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 4]> {
-    let w = r.take(&format!("{name}.in_proj_weight"), &[3 * d, d]);
-    let b = r.take(&format!("{name}.in_proj_bias"), &[3 * d]);
+    let w = r.take(&format!("{name}.in_proj_weight"), &[3 * d, d])?;
+    let b = r.take(&format!("{name}.in_proj_bias"), &[3 * d])?;
     let mut parts = Vec::new();
     for (i, which) in ["q", "k", "v"].iter().enumerate() {
         let wi = Tensor::new([d, d], w.data[i * d * d..(i + 1) * d * d].to_vec())?;
@@ -29,8 +29,8 @@ pub fn attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usiz
 }
 
 pub fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<Affine> {
-    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[d]))?;
-    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[d]))?;
+    let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[d])?)?;
+    let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[d])?)?;
     Ok((w, b))
 }
 

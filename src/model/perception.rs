@@ -24,6 +24,7 @@ use crate::model::weights::WeightReader;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PerceptionConfig {
     pub vit: VitConfig,
     pub convnext: ConvNextConfig,
@@ -80,10 +81,10 @@ impl PerceptionConfig {
             );
         }
         let stride = self.convnext.stride();
-        if self.hr_image_size % stride != 0 {
+        if self.hr_image_size == 0 || self.hr_image_size % stride != 0 {
             return bad(
                 "hr_image_size",
-                format!("{} must be a multiple of the ConvNeXt's stride {stride}", self.hr_image_size),
+                format!("{} must be a positive multiple of the ConvNeXt's stride {stride}", self.hr_image_size),
             );
         }
         let (side, grid) = (self.hr_side(), self.vit.grid());
@@ -190,8 +191,8 @@ impl Perception {
         let fpn_cfg = FpnConfig { in_channels: cfg.convnext.dims.clone(), out_channels: c };
         let fpn = Fpn::declare(g, &fpn_cfg, &mut r.sub("fpn."))?;
         let conv = |g: &mut Graph, r: &mut WeightReader, name: &str, shape: [usize; 4]| -> Result<Affine> {
-            let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &shape))?;
-            let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[shape[0]]))?;
+            let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &shape)?)?;
+            let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[shape[0]])?)?;
             Ok((w, b))
         };
         let hr_smooth = conv(g, r, "hr_smooth", [c, c, 3, 3])?;

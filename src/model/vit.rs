@@ -22,6 +22,7 @@ pub enum VitActivation {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VitConfig {
     pub image_size: usize,
     pub patch_size: usize,
@@ -67,6 +68,13 @@ impl VitConfig {
         if self.layers == 0 || !(self.mlp_ratio > 0.0) || self.output_dim == 0 {
             return bad("layers", "layers, mlp_ratio and output_dim must be positive".into());
         }
+        let hidden = self.width as f64 * self.mlp_ratio;
+        if !(1.0..=crate::tensor::MAX_ELEMENTS as f64).contains(&hidden) {
+            return bad(
+                "mlp_ratio",
+                format!("gives an MLP width of {hidden}; need 1 to {}", crate::tensor::MAX_ELEMENTS),
+            );
+        }
         Ok(())
     }
 
@@ -105,21 +113,20 @@ impl Vit {
     pub fn declare(g: &mut Graph, cfg: &VitConfig, r: &mut WeightReader) -> Result<Vit> {
         cfg.validate()?;
         let (d, p, n) = (cfg.width, cfg.patch_size, cfg.grid() * cfg.grid());
-        let conv1 = g.weight("conv1.weight", r.take("conv1.weight", &[d, 3, p, p]))?;
-        let class_embedding = r.take("class_embedding", &[d]);
+        let conv1 = g.weight("conv1.weight", r.take("conv1.weight", &[d, 3, p, p])?)?;
+        let class_embedding = r.take("class_embedding", &[d])?;
         // A checkpoint trained at another resolution has another grid: resample it as open_clip does at load.
-        let pos = match r.peek("positional_embedding") {
-            Some(t) if t.shape.rank() == 2 && t.shape.dims()[1] == d && t.shape.dims()[0] != n + 1 => {
-                let old = t.shape.dims()[0] - 1;
+        let pos = match r.shape("positional_embedding") {
+            Some(&[rows, cols]) if cols == d && rows != n + 1 && rows > 0 => {
+                let old = rows - 1;
                 let side = (old as f64).sqrt().round() as usize;
                 if side * side == old {
-                    r.take("positional_embedding", &[old + 1, d]);
-                    resize_pos_embed(t, side, cfg.grid())
+                    resize_pos_embed(&r.take("positional_embedding", &[rows, d])?, side, cfg.grid())
                 } else {
-                    r.take("positional_embedding", &[n + 1, d])
+                    r.take("positional_embedding", &[n + 1, d])?
                 }
             }
-            _ => r.take("positional_embedding", &[n + 1, d]),
+            _ => r.take("positional_embedding", &[n + 1, d])?,
         };
         let positional_embedding = g.weight("positional_embedding", pos)?;
         let ln_pre = norm_params(g, r, "ln_pre", d)?;
@@ -135,7 +142,7 @@ impl Vit {
             });
         }
         let ln_post = norm_params(g, r, "ln_post", d)?;
-        r.take("proj", &[d, cfg.output_dim]);
+        r.take("proj", &[d, cfg.output_dim])?;
         Ok(Vit { cfg: cfg.clone(), conv1, class_embedding, positional_embedding, ln_pre, blocks, ln_post })
     }
 

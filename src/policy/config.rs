@@ -2,6 +2,7 @@
 //! normalisation statistics. [`PolicyConfig::problems`] checks all of it, and how the parts fit together, before
 //! anything is built, so a user fixes a config in one go.
 
+use crate::budget::Budget;
 use crate::diffusion::Sampler;
 use crate::model::dit::DitConfig;
 use crate::model::perception::PerceptionConfig;
@@ -126,9 +127,10 @@ impl Limits {
             return;
         }
         for (i, (&lo, &hi)) in self.min.iter().zip(&self.max).enumerate() {
-            if !lo.is_finite() || !hi.is_finite() || lo > hi {
+            // The range itself must be finite too: min -3e38 and max 3e38 are each finite, their difference not.
+            if !lo.is_finite() || !hi.is_finite() || lo > hi || !(hi - lo).is_finite() {
                 out.push(format!(
-                    "normalization.{field}: feature {i} has min {lo} and max {hi}; need finite min <= max"
+                    "normalization.{field}: feature {i} has min {lo} and max {hi}; need finite min <= max with a finite range"
                 ));
             }
         }
@@ -136,8 +138,23 @@ impl Limits {
 }
 
 impl PolicyConfig {
+    /// Parses a config; an error names the field's path (`perception.vit.width`) and, for an unknown field, the
+    /// nearest valid name.
     pub fn from_json(text: &str) -> Result<PolicyConfig, String> {
-        serde_json::from_str(text).map_err(|e| e.to_string())
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let msg = match suggest(&inner.to_string()) {
+                Some(hint) => format!("{inner} ({hint})"),
+                None => inner.to_string(),
+            };
+            if path == "." {
+                msg
+            } else {
+                format!("{path}: {msg}")
+            }
+        })
     }
 
     /// The chunk rows meant to be executed: Diffusion Policy's To - 1 .. To - 1 + Ta.
@@ -151,6 +168,62 @@ impl PolicyConfig {
         self.obs_horizon * self.cameras.len()
     }
 
+    /// Every field past the budget, each naming the field and the limit; checked before `problems`' derived sizes
+    /// and before anything is built.
+    pub fn budget_problems(&self, b: &Budget) -> Vec<String> {
+        let mut out = Vec::new();
+        let (p, h) = (&self.perception, &self.action_head);
+        let mut layers = vec![
+            ("perception.vit.layers", p.vit.layers),
+            ("perception.injection_blocks", p.injection_blocks),
+            ("perception.convnext.depths (stages)", p.convnext.depths.len()),
+            ("action_head.depth", h.depth),
+            ("obs_horizon", self.obs_horizon),
+        ];
+        layers.extend(p.convnext.depths.iter().map(|&d| ("perception.convnext.depths", d)));
+        for (field, n) in layers {
+            if n > b.max_layers {
+                out.push(format!("{field}: {n} is more than max_layers {} (Budget)", b.max_layers));
+            }
+        }
+        let steps = match self.sampler {
+            Sampler::Edm { steps, .. } | Sampler::Ctm { steps, .. } => vec![("steps", steps)],
+            Sampler::Ddpm { steps, train_steps, .. } | Sampler::Ddim { steps, train_steps, .. } => {
+                vec![("steps", steps), ("train_steps", train_steps)]
+            }
+        };
+        for (field, n) in steps {
+            if n > b.max_sampler_steps {
+                out.push(format!(
+                    "sampler.{field}: {n} is more than max_sampler_steps {} (Budget)",
+                    b.max_sampler_steps
+                ));
+            }
+        }
+        for (field, side) in
+            [("perception.vit.image_size", p.vit.image_size), ("perception.hr_image_size", p.hr_image_size)]
+        {
+            let pixels = (side as u64).checked_mul(side as u64);
+            if pixels.is_none_or(|px| px > b.max_frame_pixels) {
+                out.push(format!(
+                    "{field}: {side} x {side} is more than max_frame_pixels {} (Budget)",
+                    b.max_frame_pixels
+                ));
+            }
+        }
+        for (field, n) in [
+            ("state_dim", self.state_dim),
+            ("action_horizon", self.action_horizon),
+            ("action_head.chunk_len", h.chunk_len),
+            ("action_head.action_dim", h.action_dim),
+        ] {
+            if n as u64 > b.max_tensor_elements {
+                out.push(format!("{field}: {n} is more than max_tensor_elements {} (Budget)", b.max_tensor_elements));
+            }
+        }
+        out
+    }
+
     /// Every problem of the config, each naming its field; empty when the config is usable.
     pub fn problems(&self) -> Vec<String> {
         let mut out = Vec::new();
@@ -160,10 +233,11 @@ impl PolicyConfig {
         if self.cameras.is_empty() {
             out.push("cameras: list at least one camera".into());
         }
+        let mut seen = std::collections::HashSet::new();
         for (i, name) in self.cameras.iter().enumerate() {
             if name.trim().is_empty() {
                 out.push(format!("cameras[{i}]: empty name"));
-            } else if self.cameras[..i].contains(name) {
+            } else if !seen.insert(name) {
                 out.push(format!("cameras[{i}]: `{name}` is listed twice"));
             }
         }
@@ -174,19 +248,35 @@ impl PolicyConfig {
                 out.push(format!("{field}: must be at least 1"));
             }
         }
-        // Each part's own check reports its first problem; the checks of how they fit follow.
-        for check in [self.perception.validate(), self.action_head.validate(), self.sampler.validate()] {
-            if let Err(e) = check {
-                out.push(e.to_string());
-            }
+        // Each part's own check reports its first problem; the checks of how they fit follow, once the parts are
+        // sound (a part's derived sizes, such as the ViT's grid, are meaningless before).
+        let horizons_sound = self.state_dim > 0 && self.obs_horizon > 0 && self.action_horizon > 0;
+        let parts = [self.perception.validate(), self.action_head.validate(), self.sampler.validate()];
+        let perception_sound = parts[0].is_ok();
+        out.extend(parts.into_iter().filter_map(|c| c.err().map(|e| e.to_string())));
+        if !horizons_sound {
+            return out;
         }
         let (p, h) = (&self.perception, &self.action_head);
-        let fit = [
-            ("cameras", h.cameras, self.memory_views(), "obs_horizon x the number of cameras"),
-            ("tokens_per_camera", h.tokens_per_camera, p.vit.grid() * p.vit.grid(), "the ViT's grid^2"),
+        // Sizes from user data are multiplied checked: a product past usize is a problem, not a wrapped number.
+        let (Some(views), Some(proprio), Some(rows_end)) = (
+            self.obs_horizon.checked_mul(self.cameras.len()),
+            self.obs_horizon.checked_mul(self.state_dim),
+            self.obs_horizon.checked_add(self.action_horizon),
+        ) else {
+            out.push("obs_horizon, action_horizon: so large that the policy's sizes overflow".into());
+            return out;
+        };
+        let mut fit = vec![
+            ("cameras", h.cameras, views, "obs_horizon x the number of cameras"),
             ("feature_dim", h.feature_dim, p.vit.width, "the ViT's width"),
-            ("proprio_dim", h.proprio_dim, self.obs_horizon * self.state_dim, "obs_horizon x state_dim"),
+            ("proprio_dim", h.proprio_dim, proprio, "obs_horizon x state_dim"),
         ];
+        // The ViT's grid means something only once its sizes are sound (a patch size of 0 divides by zero).
+        if perception_sound {
+            let grid = p.vit.grid();
+            fit.push(("tokens_per_camera", h.tokens_per_camera, grid * grid, "the ViT's grid^2"));
+        }
         for (field, got, want, what) in fit {
             if got != want {
                 out.push(format!(
@@ -194,19 +284,20 @@ impl PolicyConfig {
                 ));
             }
         }
+        if rows_end - 1 > h.chunk_len {
+            out.push(format!(
+                "action_horizon: rows obs_horizon - 1 .. obs_horizon - 1 + action_horizon = {}..{} do not fit a chunk of {}",
+                self.obs_horizon - 1,
+                rows_end - 1,
+                h.chunk_len
+            ));
+        }
         if h.student != self.sampler.needs_student() {
             out.push(format!(
                 "action_head.student: is {}, but sampler `{}` needs {}",
                 h.student,
                 self.sampler.name(),
                 if self.sampler.needs_student() { "a CTM student (true)" } else { "a teacher network (false)" }
-            ));
-        }
-        let rows = self.execute_rows();
-        if rows.end > h.chunk_len {
-            out.push(format!(
-                "action_horizon: rows obs_horizon - 1 .. obs_horizon - 1 + action_horizon = {}..{} do not fit a chunk of {}",
-                rows.start, rows.end, h.chunk_len
             ));
         }
         self.normalization.state.problems("state", self.state_dim, &mut out);
@@ -227,4 +318,30 @@ impl PolicyConfig {
         }
         out
     }
+}
+
+/// For serde's "unknown field `x`, expected one of `a`, `b`" (or "expected `a` or `b`"): "did you mean `a`?" with
+/// the expected name nearest to `x` by edit distance, when it is near enough to be a typo.
+fn suggest(msg: &str) -> Option<String> {
+    let rest = msg.strip_prefix("unknown field `")?;
+    let (unknown, expected) = rest.split_once('`')?;
+    let names: Vec<&str> = expected.split('`').skip(1).step_by(2).collect();
+    let (best, distance) = names.iter().map(|n| (*n, edit_distance(unknown, n))).min_by_key(|&(_, d)| d)?;
+    (distance <= unknown.len().max(best.len()) / 3 + 1).then(|| format!("did you mean `{best}`?"))
+}
+
+/// Levenshtein distance (insertions, deletions and substitutions cost 1).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let here = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != cb)).min(row[j] + 1).min(here + 1);
+            prev = here;
+        }
+    }
+    row[b.len()]
 }

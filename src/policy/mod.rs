@@ -26,6 +26,7 @@ pub use preprocess::Masks;
 use crate::backend::cpu::CpuExecutable;
 use crate::backend::gpu::{AdapterChoice, AutoChoice, FeatureRing, Gpu, GpuExecutable, GpuOptions, StepStats};
 use crate::backend::{DispatchTime, Executable};
+use crate::budget::{read_capped, Budget};
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -161,6 +162,7 @@ pub struct Policy {
     weights: WeightFile,
     engine: Engine,
     sampler: Sampler,
+    budget: Budget,
     /// The normalised states of the last `obs_horizon` observations (their F_sem is the engine's).
     states: VecDeque<Vec<f32>>,
     rng: Rng,
@@ -168,29 +170,42 @@ pub struct Policy {
     stats: StepStats,
 }
 
+/// Largest magnitude a normalised state feature may have: the network was trained on [-1, 1], and a state ten
+/// thousand ranges away from its limits is a unit or sensor error, not an observation.
+pub const MAX_NORMALIZED_STATE: f32 = 1e4;
+
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 const PREFIXES: [&str; 3] = ["perception.", "action_head.", "teacher."];
 
 impl Policy {
-    /// Loads `dir/config.json` and `dir/model.safetensors` onto `backend`. The config, then every weight, is
-    /// checked before any graph is built; each check reports all of its problems in one error.
+    /// Loads `dir/config.json` and `dir/model.safetensors` onto `backend`, within the default [`Budget`]. The
+    /// config, then every weight, is checked before any graph is built; each check reports all of its problems in
+    /// one error.
     pub fn load(dir: impl AsRef<Path>, backend: BackendChoice) -> Result<Policy> {
+        Self::load_with(dir, backend, Budget::default())
+    }
+
+    /// [`Policy::load`] within `budget`: every size the config, the weights and later the observations ask for is
+    /// checked against it before it is allocated.
+    pub fn load_with(dir: impl AsRef<Path>, backend: BackendChoice, budget: Budget) -> Result<Policy> {
         let dir = dir.as_ref().to_path_buf();
         let config_path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&config_path).map_err(|e| Error::Policy {
-            path: config_path.display().to_string(),
-            problems: vec![format!("cannot read: {e}")],
-        })?;
-        let config = PolicyConfig::from_json(&text)
-            .map_err(|e| Error::Policy { path: config_path.display().to_string(), problems: vec![e] })?;
-        let problems = config.problems();
+        let policy_err = |problems: Vec<String>| Error::Policy { path: config_path.display().to_string(), problems };
+        let bytes = read_capped(&config_path, budget.max_config_bytes).map_err(|e| policy_err(vec![e]))?;
+        let text = String::from_utf8(bytes).map_err(|e| policy_err(vec![format!("is not UTF-8: {e}")]))?;
+        let config = PolicyConfig::from_json(&text).map_err(|e| policy_err(vec![e]))?;
+        let problems = config.budget_problems(&budget);
+        let problems = if problems.is_empty() { config.problems() } else { problems };
         if !problems.is_empty() {
-            return Err(Error::Policy { path: config_path.display().to_string(), problems });
+            return Err(policy_err(problems));
         }
-        let weights = WeightFile::open(dir.join(WEIGHTS_FILE))?;
+        let weights = WeightFile::open_with(dir.join(WEIGHTS_FILE), &budget)?;
         let sampler = config.sampler.clone();
         let (perception, action_head) = build_checked(&config, &weights, &sampler)?;
+        for (name, graph) in [("perception", &perception), ("action_head", &action_head)] {
+            check_activations(name, graph, &budget)?;
+        }
         let engine = open_engine(&config, backend, perception, action_head)?;
         Ok(Policy {
             config,
@@ -198,6 +213,7 @@ impl Policy {
             weights,
             engine,
             sampler,
+            budget,
             states: VecDeque::new(),
             rng: Rng::new(0),
             timings: StageTimings::default(),
@@ -259,7 +275,13 @@ impl Policy {
     /// Switches the sampler (and so the action-head graph). A CTM sampler runs the student; EDM, DDPM and DDIM run
     /// the teacher, which is `action_head.*` when the config's network is one, else `teacher.*`.
     pub fn set_sampler(&mut self, sampler: Sampler) -> Result<()> {
+        sampler.validate()?;
+        let probe = PolicyConfig { sampler: sampler.clone(), ..self.config.clone() };
+        if let Some(problem) = probe.budget_problems(&self.budget).into_iter().next() {
+            return Err(Error::Config { field: "sampler".into(), msg: problem });
+        }
         let graph = action_head_graph(&self.config, &self.weights, &sampler)?;
+        check_activations("action_head", &graph, &self.budget)?;
         match &mut self.engine {
             Engine::Cpu { action_head, .. } => *action_head = CpuExecutable::new(graph)?,
             Engine::Gpu { gpu, action_head, .. } => *action_head = gpu.load(graph, GpuOptions::default())?,
@@ -285,7 +307,7 @@ impl Policy {
         let horizon = self.config.obs_horizon;
         let t0 = Instant::now();
         let (lr, masks, hr) = self.preprocess(obs)?;
-        let state = self.config.normalization.state.normalize(&obs.state);
+        let state = self.normalized_state(obs)?;
         let t1 = Instant::now();
         let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
         let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
@@ -319,18 +341,16 @@ impl Policy {
                 (step.chunk, timings, step.stats)
             }
         };
+        // A finite network output can still overflow when unnormalised (an output of 1e35 times a range of 2).
+        let actions = self.config.normalization.action.unnormalize(&out);
+        check_finite("unnormalised actions", &actions)?;
         // Nothing below can fail: the history takes the new step only once the whole step has succeeded.
         advance(&mut self.states, state, horizon);
         self.timings = timings;
         self.stats = stats;
         let c = &self.config;
         let h = &c.action_head;
-        Ok(ActionChunk {
-            actions: c.normalization.action.unnormalize(&out),
-            chunk_len: h.chunk_len,
-            action_dim: h.action_dim,
-            execute: c.execute_rows(),
-        })
+        Ok(ActionChunk { actions, chunk_len: h.chunk_len, action_dim: h.action_dim, execute: c.execute_rows() })
     }
 
     /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of perception, then of the action head
@@ -338,7 +358,7 @@ impl Policy {
     /// as they were.
     pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 2]> {
         let (lr, masks, hr) = self.preprocess(obs)?;
-        let state = self.config.normalization.state.normalize(&obs.state);
+        let state = self.normalized_state(obs)?;
         let horizon = self.config.obs_horizon;
         let h = &self.config.action_head;
         let proprio = Tensor::new([1, h.proprio_dim], state.repeat(horizon))?;
@@ -354,6 +374,25 @@ impl Policy {
         let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], f_sem.data.repeat(horizon))?;
         let head = action_head.profile(&[memory, proprio, noise])?;
         Ok([times, head])
+    }
+
+    /// The state mapped to [-1, 1] by the policy's limits. A state that lands past [`MAX_NORMALIZED_STATE`]
+    /// there (1e38 against a range of 1) is refused as the input it is, instead of surfacing as the network's NaN.
+    fn normalized_state(&self, obs: &Observation) -> Result<Vec<f32>> {
+        let state = self.config.normalization.state.normalize(&obs.state);
+        match state.iter().position(|v| !(v.abs() <= MAX_NORMALIZED_STATE)) {
+            None => Ok(state),
+            Some(i) => Err(Error::Input {
+                name: "observation.state".into(),
+                msg: format!(
+                    "element {i} is {}, which the policy's limits [{}, {}] map to {}",
+                    obs.state[i],
+                    self.config.normalization.state.min[i],
+                    self.config.normalization.state.max[i],
+                    state[i]
+                ),
+            }),
+        }
     }
 
     /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
@@ -387,7 +426,19 @@ impl Policy {
         let cams = c.cameras.len();
         let (mut lr_data, mut mask_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
         for (name, cam) in c.cameras.iter().zip(&obs.cameras) {
-            preprocess::check_frame(name, &cam.frame)?;
+            preprocess::check_frame(name, &cam.frame, &self.budget)?;
+            if let Masks::Objects(objects) = &cam.masks {
+                if objects.len() > self.budget.max_masks {
+                    return Err(Error::Input {
+                        name: format!("{name}.masks"),
+                        msg: format!(
+                            "{} masks given, more than max_masks {} (Budget)",
+                            objects.len(),
+                            self.budget.max_masks
+                        ),
+                    });
+                }
+            }
             let mask = preprocess::compose_mask(name, &cam.frame, &cam.masks, c.mask_style)?;
             preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
             preprocess::push_clip_tensor(&mask, lr, &mut mask_data);
@@ -407,6 +458,22 @@ impl Policy {
             gpu.device.destroy();
         }
     }
+}
+
+/// The graph's intermediates, after the planner's reuse, against `budget.max_activation_bytes`.
+fn check_activations(name: &str, graph: &Graph, budget: &Budget) -> Result<()> {
+    let limits = crate::graph::planner::PlanLimits { max_binding_bytes: u64::MAX, offset_alignment: 4 };
+    let plan = crate::graph::planner::plan(graph, limits)?;
+    if plan.arena_bytes > budget.max_activation_bytes {
+        return Err(Error::Config {
+            field: name.into(),
+            msg: format!(
+                "one run needs {} bytes of activations, more than max_activation_bytes {} (Budget)",
+                plan.arena_bytes, budget.max_activation_bytes
+            ),
+        });
+    }
+    Ok(())
 }
 
 fn check_finite(stage: &str, data: &[f32]) -> Result<()> {
@@ -448,9 +515,7 @@ fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph
     let lr = g.input("lr_frames", [cams, 3, p.vit.image_size, p.vit.image_size])?;
     let masks = g.input("mask_images", [cams, 3, p.vit.image_size, p.vit.image_size])?;
     let hr = g.input("hr_frames", [cams, 3, p.hr_image_size, p.hr_image_size])?;
-    let mut reader = weights.reader("perception.");
-    let model = Perception::declare(&mut g, p, &mut reader)?;
-    reader.finish()?;
+    let model = weights.read("perception.", |r| Perception::declare(&mut g, p, r))?;
     let f_sem = model.forward(&mut g, lr, masks, hr)?;
     g.output(f_sem);
     Ok(g)
@@ -484,24 +549,23 @@ fn action_head_graph(config: &PolicyConfig, weights: &WeightFile, sampler: &Samp
 /// Both graphs, or every weight problem of the directory at once: each network's missing, mis-shaped or
 /// unexpected tensors, and keys that belong to no network.
 fn build_checked(config: &PolicyConfig, weights: &WeightFile, sampler: &Sampler) -> Result<(Graph, Graph)> {
+    // Weight problems of every network are gathered into one error; any other error (a size past the budget, a
+    // config the builders refuse) is the config's and is returned as it is.
     let mut problems = Vec::new();
     let mut collect = |r: Result<Graph>| match r {
-        Ok(g) => Some(g),
+        Ok(g) => Ok(Some(g)),
         Err(Error::Weights { problems: p, .. }) => {
             problems.extend(p);
-            None
+            Ok(None)
         }
-        Err(e) => {
-            problems.push(e.to_string());
-            None
-        }
+        Err(e) => Err(e),
     };
-    let perception = collect(perception_graph(config, weights));
-    let action_head = collect(action_head_graph(config, weights, sampler));
+    let perception = collect(perception_graph(config, weights))?;
+    let action_head = collect(action_head_graph(config, weights, sampler))?;
     // A teacher beside the configured network is checked now, not when a benchmark first asks for it.
     if config.action_head.student && weights.keys().any(|k| k.starts_with("teacher.")) {
         let teacher = DitConfig { student: false, ..config.action_head.clone() };
-        collect(ActionHead::build_single_eval(&teacher, 1, weights, "teacher.", 1.0, None, MemoryForm::Projected));
+        collect(ActionHead::build_single_eval(&teacher, 1, weights, "teacher.", 1.0, None, MemoryForm::Projected))?;
     }
     for key in weights.keys().filter(|k| !PREFIXES.iter().any(|p| k.starts_with(p))) {
         problems.push(format!("unexpected `{key}`: keys start with one of {PREFIXES:?}"));

@@ -6,6 +6,7 @@
 //! 8 bits between the camera and the network. The frame is stretched to the square, not cropped: a robot camera's
 //! field of view is kept whole, and training (tools/train/) preprocesses the same way.
 
+use crate::budget::Budget;
 use crate::error::{Error, Result};
 use crate::policy::config::MaskStyle;
 use image::imageops::{self, FilterType};
@@ -64,15 +65,40 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
     }
 }
 
-/// Checks that a frame has pixels at all.
-pub fn check_frame(camera: &str, frame: &RgbImage) -> Result<()> {
-    if frame.width() == 0 || frame.height() == 0 {
-        return Err(Error::Input {
-            name: format!("{camera}.frame"),
-            msg: format!("is empty ({}x{})", frame.width(), frame.height()),
-        });
-    }
-    Ok(())
+/// Checks that a frame has pixels at all, and not more than the budget allows.
+pub fn check_frame(camera: &str, frame: &RgbImage, budget: &Budget) -> Result<()> {
+    let (w, h) = frame.dimensions();
+    let msg = if w == 0 || h == 0 {
+        format!("is empty ({w}x{h})")
+    } else if w as u64 * h as u64 > budget.max_frame_pixels {
+        format!("is {w}x{h}, more than max_frame_pixels {} (Budget)", budget.max_frame_pixels)
+    } else {
+        return Ok(());
+    };
+    Err(Error::Input { name: format!("{camera}.frame"), msg })
+}
+
+/// One task object's mask from a decoded image of any kind the image crate reads (8- or 16-bit, grey, RGB, RGBA,
+/// palette, float): a pixel is the object when any of its colour channels is non-zero and it is not fully
+/// transparent; an image whose colour is black everywhere but which has an alpha channel is an alpha mask, and
+/// then a pixel is the object when its alpha is non-zero. The CLI and the Python module read masks by this rule.
+pub fn object_mask(img: &image::DynamicImage) -> GrayImage {
+    let (w, h) = (img.width(), img.height());
+    let rgba = img.to_rgba32f();
+    let coloured = |p: &image::Rgba<f32>| p.0[..3].iter().any(|&c| c != 0.0);
+    let alpha_only = img.color().has_alpha() && !rgba.pixels().any(coloured);
+    let on: Vec<u8> = rgba
+        .pixels()
+        .map(|p| {
+            let object = if alpha_only { p.0[3] != 0.0 } else { coloured(p) && p.0[3] != 0.0 };
+            if object {
+                255
+            } else {
+                0
+            }
+        })
+        .collect();
+    GrayImage::from_raw(w, h, on).expect("one byte per pixel")
 }
 
 /// Appends `img` resized to `side` x `side` and CLIP-normalised, as [3, side, side] f32, to `out`.
