@@ -8,7 +8,9 @@
 //!                    state=state)                                # float vector of state_dim
 //! chunk.shape == (chunk_len, action_dim); rows policy.execute[0]:policy.execute[1] are the ones to execute
 //! ```
-//! Every runtime error is raised as `imitdiff.ImitDiffError` with the runtime's message. `act` releases the GIL.
+//! Every runtime error is raised as `imitdiff.ImitDiffError` with the runtime's message. Every call waits for the
+//! policy with the GIL released; `act` runs on a worker thread and checks for signals every 50 ms, so Ctrl-C raises
+//! `KeyboardInterrupt` at once (the interrupted step finishes in the background, and the policy stays usable).
 
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
@@ -18,7 +20,7 @@ use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 create_exception!(
     imitdiff,
@@ -34,13 +36,46 @@ fn err(e: impl std::fmt::Display) -> PyErr {
 /// A loaded policy. Not shared between threads at once: calls take turns.
 #[pyclass(name = "Policy", module = "imitdiff")]
 struct PyPolicy {
-    inner: Mutex<Policy>,
+    inner: Arc<Mutex<Policy>>,
+}
+
+/// Runs `f` on the policy; a panic inside it (a bug, never user data) becomes an error and resets the
+/// observation history, so the policy stays usable.
+fn locked<T>(inner: &Mutex<Policy>, f: impl FnOnce(&mut Policy) -> imitdiff::Result<T>) -> PyResult<T> {
+    // The guard is held across catch_unwind, so the mutex is never poisoned; into_inner covers it anyway.
+    let mut policy = inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&mut policy))) {
+        Ok(r) => r.map_err(err),
+        Err(panic) => {
+            policy.reset();
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(err(format!("internal error (please report it): {what}; the observation history was reset")))
+        }
+    }
 }
 
 impl PyPolicy {
-    fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, Policy>> {
-        self.inner.lock().map_err(|_| err("the policy was poisoned by a panic in another thread"))
+    /// `f` on the policy, waiting for it (and running) with the GIL released.
+    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut Policy) -> imitdiff::Result<T> + Send) -> PyResult<T> {
+        py.detach(|| locked(&self.inner, f))
     }
+}
+
+/// A path given as str, bytes or os.PathLike.
+fn path_arg(v: &Bound<'_, PyAny>) -> PyResult<std::path::PathBuf> {
+    if let Ok(b) = v.cast::<pyo3::types::PyBytes>() {
+        #[cfg(unix)]
+        return Ok(std::os::unix::ffi::OsStrExt::from_bytes(b.as_bytes()).into());
+        #[cfg(not(unix))]
+        return String::from_utf8(b.as_bytes().to_vec()).map(Into::into).map_err(err);
+    }
+    v.extract::<std::path::PathBuf>().map_err(|_| {
+        pyo3::exceptions::PyTypeError::new_err(format!("path: need str, bytes or os.PathLike, got {}", v.get_type()))
+    })
 }
 
 #[pymethods]
@@ -48,10 +83,12 @@ impl PyPolicy {
     /// Loads `path/config.json` and `path/model.safetensors`; every problem is reported at once.
     #[staticmethod]
     #[pyo3(signature = (path, backend = "auto"))]
-    fn load(py: Python<'_>, path: std::path::PathBuf, backend: &str) -> PyResult<PyPolicy> {
+    fn load(py: Python<'_>, path: &Bound<'_, PyAny>, backend: &str) -> PyResult<PyPolicy> {
+        let path = path_arg(path)?;
         let backend: BackendChoice = backend.parse().map_err(err)?;
-        let policy = py.detach(|| Policy::load(&path, backend)).map_err(err)?;
-        Ok(PyPolicy { inner: Mutex::new(policy) })
+        let load = || std::panic::catch_unwind(|| Policy::load(&path, backend));
+        let policy = py.detach(load).map_err(|_| err("internal error (please report it) while loading"))?;
+        Ok(PyPolicy { inner: Arc::new(Mutex::new(policy.map_err(err)?)) })
     }
 
     /// One control step. `images` and `masks` are dicts by camera name (or lists in the config's camera order);
@@ -68,7 +105,7 @@ impl PyPolicy {
         masks: Option<&Bound<'py, PyAny>>,
         noise: Option<PyReadonlyArrayDyn<'py, f32>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let names = self.lock()?.config().cameras.clone();
+        let names = self.with(py, |p| Ok(p.config().cameras.clone()))?;
         let frames = per_camera(images, &names, "images")?;
         let masks = match masks {
             Some(m) => per_camera(m, &names, "masks")?,
@@ -87,28 +124,46 @@ impl PyPolicy {
             .map(|n| Tensor::new(n.shape().to_vec(), n.as_array().iter().copied().collect()))
             .transpose()
             .map_err(err)?;
-        let chunk = py.detach(|| {
-            let mut policy = self.lock()?;
-            match &noise {
-                Some(n) => policy.act_with_noise(&obs, n),
-                None => policy.act(&obs),
+        // The step runs on a worker so that this thread can look for Ctrl-C while it waits.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let inner = self.inner.clone();
+        std::thread::Builder::new()
+            .name("imitdiff-act".into())
+            .spawn(move || {
+                let r = locked(&inner, |p| match &noise {
+                    Some(n) => p.act_with_noise(&obs, n),
+                    None => p.act(&obs),
+                });
+                let _ = tx.send(r);
+            })
+            .map_err(|e| err(format!("cannot start the step's thread: {e}")))?;
+        let chunk = loop {
+            match py.detach(|| rx.recv_timeout(std::time::Duration::from_millis(50))) {
+                Ok(r) => break r?,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => py.check_signals()?,
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    return Err(err("the step's thread ended without a result"))
+                }
             }
-            .map_err(err)
-        })?;
+        };
         let array = PyArray1::from_vec(py, chunk.actions).reshape([chunk.chunk_len, chunk.action_dim])?;
         Ok(array.into_any())
     }
 
     /// Forgets the observation history: the next `act` starts an episode.
-    fn reset(&self) -> PyResult<()> {
-        self.lock()?.reset();
-        Ok(())
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        self.with(py, |p| {
+            p.reset();
+            Ok(())
+        })
     }
 
     /// Re-seeds the noise: the same seed and observations give the same actions.
-    fn set_seed(&self, seed: u64) -> PyResult<()> {
-        self.lock()?.set_seed(seed);
-        Ok(())
+    fn set_seed(&self, py: Python<'_>, seed: u64) -> PyResult<()> {
+        self.with(py, |p| {
+            p.set_seed(seed);
+            Ok(())
+        })
     }
 
     /// Switches the sampler: "ctm" (steps 1, gamma), "edm_heun", "edm_euler", "ddpm", "ddim"; the teacher
@@ -129,36 +184,36 @@ impl PyPolicy {
             "ddim" => Sampler::ddim(steps.unwrap_or(8)),
             _ => return Err(err(format!("sampler `{kind}` is not one of ctm, edm_heun, edm_euler, ddpm, ddim"))),
         };
-        py.detach(|| self.lock()?.set_sampler(sampler).map_err(err))
+        self.with(py, |p| p.set_sampler(sampler))
     }
 
     /// `cpu` or `gpu (<adapter>)`.
     #[getter]
-    fn backend(&self) -> PyResult<String> {
-        Ok(self.lock()?.backend_name())
+    fn backend(&self, py: Python<'_>) -> PyResult<String> {
+        self.with(py, |p| Ok(p.backend_name()))
     }
 
     #[getter]
-    fn cameras(&self) -> PyResult<Vec<String>> {
-        Ok(self.lock()?.config().cameras.clone())
+    fn cameras(&self, py: Python<'_>) -> PyResult<Vec<String>> {
+        self.with(py, |p| Ok(p.config().cameras.clone()))
     }
 
     /// The chunk rows meant to be executed, as (start, end).
     #[getter]
-    fn execute(&self) -> PyResult<(usize, usize)> {
-        let rows = self.lock()?.config().execute_rows();
+    fn execute(&self, py: Python<'_>) -> PyResult<(usize, usize)> {
+        let rows = self.with(py, |p| Ok(p.config().execute_rows()))?;
         Ok((rows.start, rows.end))
     }
 
     #[getter]
-    fn sampler(&self) -> PyResult<String> {
-        Ok(self.lock()?.sampler().name().to_string())
+    fn sampler(&self, py: Python<'_>) -> PyResult<String> {
+        self.with(py, |p| Ok(p.sampler().name().to_string()))
     }
 
     /// Stage times of the last `act`, in milliseconds.
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let t = self.lock()?.timings();
+        let t = self.with(py, |p| Ok(p.timings()))?;
         let d = PyDict::new(py);
         d.set_item("preprocess", t.preprocess.as_secs_f64() * 1e3)?;
         d.set_item("perception", t.perception.as_secs_f64() * 1e3)?;
@@ -169,18 +224,19 @@ impl PyPolicy {
     /// The policy's config.json, as a dict.
     #[getter]
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let text = serde_json::to_string(self.lock()?.config()).map_err(err)?;
+        let text = self.with(py, |p| Ok(serde_json::to_string(p.config()).expect("a config serialises")))?;
         py.import("json")?.call_method1("loads", (text,))
     }
 
-    fn __repr__(&self) -> PyResult<String> {
-        let p = self.lock()?;
-        Ok(format!(
-            "Policy({:?}, backend={:?}, sampler={:?})",
-            p.dir().display().to_string(),
-            p.backend_name(),
-            p.sampler().name()
-        ))
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        self.with(py, |p| {
+            Ok(format!(
+                "Policy({:?}, backend={:?}, sampler={:?})",
+                p.dir().display().to_string(),
+                p.backend_name(),
+                p.sampler().name()
+            ))
+        })
     }
 }
 
@@ -205,16 +261,44 @@ fn per_camera<'py>(v: &Bound<'py, PyAny>, names: &[String], what: &str) -> PyRes
     Err(err(format!("{what}: give a dict by camera name or a list in the order {names:?}")))
 }
 
+/// Pixels one frame or mask may have (the runtime's default budget), checked from the shape before any copy.
+fn check_pixels(shape: &[usize], what: &str) -> PyResult<()> {
+    let max = imitdiff::Budget::default().max_frame_pixels;
+    let pixels = shape.iter().take(2).try_fold(1u64, |a, &d| a.checked_mul(d as u64));
+    match pixels {
+        Some(p) if p <= max => Ok(()),
+        _ => Err(err(format!("{what}: shape {shape:?} has more than max_frame_pixels {max} pixels"))),
+    }
+}
+
 /// A uint8 (or bool) array of any shape, as its shape and values.
 fn bytes(v: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>)> {
     if let Ok(a) = v.extract::<PyReadonlyArrayDyn<'_, u8>>() {
+        check_pixels(a.shape(), what)?;
         return Ok((a.shape().to_vec(), a.as_array().iter().copied().collect()));
     }
     if let Ok(a) = v.extract::<PyReadonlyArrayDyn<'_, bool>>() {
+        check_pixels(a.shape(), what)?;
         return Ok((a.shape().to_vec(), a.as_array().iter().map(|&b| b as u8).collect()));
     }
     let kind = v.getattr("dtype").map(|d| d.to_string()).unwrap_or_else(|_| v.get_type().to_string());
     Err(err(format!("{what}: need a numpy uint8 array, got {kind}")))
+}
+
+/// An object mask of any integer, bool or float dtype, as 0 / 255 bytes: non-zero is the object (the rule of
+/// `imitdiff.policy.preprocess.object_mask` for PNGs).
+fn mask_bytes(v: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<u8>)> {
+    macro_rules! nonzero {
+        ($($t:ty),*) => {$(
+            if let Ok(a) = v.extract::<PyReadonlyArrayDyn<'_, $t>>() {
+                check_pixels(a.shape(), what)?;
+                let on = a.as_array().iter().map(|&x| if x != (0 as $t) { 255 } else { 0 }).collect();
+                return Ok((a.shape().to_vec(), on));
+            }
+        )*};
+    }
+    nonzero!(u8, u16, u32, u64, i8, i16, i32, i64, f32, f64);
+    bytes(v, what)
 }
 
 fn rgb(v: &Bound<'_, PyAny>, what: &str) -> PyResult<RgbImage> {
@@ -236,7 +320,7 @@ fn to_masks(v: Option<Bound<'_, PyAny>>, camera: &str) -> PyResult<Masks> {
         let mut objects = Vec::new();
         for (k, m) in v.try_iter()?.enumerate() {
             let w = format!("{what}[{k}]");
-            let (shape, data) = bytes(&m?, &w)?;
+            let (shape, data) = mask_bytes(&m?, &w)?;
             if shape.len() != 2 {
                 return Err(err(format!("{w}: need shape (H, W), got {shape:?}")));
             }

@@ -122,3 +122,65 @@ def test_backends_agree_for_one_seed():
         p.set_seed(11)
     for o in (0, 1):
         assert rel_l2(gpu.act(**observation(o)), cpu.act(**observation(o))) < 1e-3
+
+
+def test_paths_as_bytes_and_pathlike_and_huge_frames_refused_before_copying():
+    assert imitdiff.Policy.load(os.fsencode(str(TINY)), backend="cpu").cameras == CAMERAS
+    assert imitdiff.Policy.load(TINY, backend="cpu").cameras == CAMERAS
+    with pytest.raises(TypeError, match="os.PathLike"):
+        imitdiff.Policy.load(3)
+    policy = imitdiff.Policy.load(TINY, backend="cpu")
+    obs = observation(0)
+    huge = np.broadcast_to(np.zeros(3, np.uint8), (30000, 30000, 3))  # a view: no 2.7 GB behind it
+    with pytest.raises(imitdiff.ImitDiffError, match="max_frame_pixels"):
+        policy.act(images={**obs["images"], "left": huge}, state=obs["state"])
+    # Masks of any numeric dtype: non-zero is the object.
+    as_u16 = {c: [m.astype(np.uint16) for m in ms] for c, ms in obs["masks"].items()}
+    policy.set_seed(0)
+    a = policy.act(images=obs["images"], masks=obs["masks"], state=obs["state"])
+    policy.reset()
+    policy.set_seed(0)
+    np.testing.assert_array_equal(policy.act(images=obs["images"], masks=as_u16, state=obs["state"]), a)
+
+
+def long_policy():
+    """The tiny policy on a teacher sampler long enough (EDM Heun 1000: 1999 evaluations) to interrupt."""
+    policy = imitdiff.Policy.load(TINY, backend="cpu")
+    policy.set_sampler("edm_heun", steps=1000)
+    return policy
+
+
+def test_waiting_for_the_policy_leaves_other_python_threads_running():
+    import threading
+    import time
+    policy, obs = long_policy(), observation(0)
+    done = threading.Event()
+    actor = threading.Thread(target=lambda: (policy.act(**obs), done.set()))
+    actor.start()
+    time.sleep(0.05)  # the actor holds the policy now
+    waiter = threading.Thread(target=lambda: policy.backend)  # blocks on the policy until the act is done
+    waiter.start()
+    spins = 0
+    while not done.is_set():
+        spins += 1
+    actor.join()
+    waiter.join()
+    # Had the waiter held the GIL while blocked, this thread could not have run until the act returned.
+    assert spins > 10_000, spins
+
+
+def test_ctrl_c_interrupts_a_long_act_and_the_policy_stays_usable():
+    import _thread
+    import threading
+    import time
+    policy, obs = long_policy(), observation(0)
+    t0 = time.monotonic()
+    policy.act(**obs)
+    full = time.monotonic() - t0
+    threading.Timer(0.05, _thread.interrupt_main).start()
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        policy.act(**obs)
+    assert time.monotonic() - t0 < full / 2, (time.monotonic() - t0, full)
+    policy.set_sampler("ctm")  # waits for the interrupted step to finish in the background
+    assert policy.act(**obs).shape == (8, 3)

@@ -44,7 +44,9 @@ fn input_err(name: &str, msg: impl Into<String>) -> Error {
 
 pub fn read_json(path: &Path, cfg: &PolicyConfig) -> Result<LoadedObservation> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| input_err(&name, format!("cannot read: {e}")))?;
+    let bytes = imitdiff::budget::read_capped(path, imitdiff::Budget::default().max_config_bytes)
+        .map_err(|e| input_err(&name, e))?;
+    let text = String::from_utf8(bytes).map_err(|e| input_err(&name, format!("is not UTF-8: {e}")))?;
     let file: ObservationFile = serde_json::from_str(&text).map_err(|e| input_err(&name, e.to_string()))?;
     let base = path.parent().unwrap_or(Path::new("."));
     let mut cameras = file.cameras;
@@ -123,15 +125,29 @@ fn assemble(
     Ok(LoadedObservation { observation: Observation { cameras, state }, projections, object_names })
 }
 
+/// Decodes an image within the default budget's pixel limit (a huge PNG is refused from its header, before its
+/// pixels are allocated).
 fn open(path: &Path) -> Result<imitdiff::image::DynamicImage> {
-    imitdiff::image::open(path).map_err(|e| input_err(&path.display().to_string(), e.to_string()))
+    let name = path.display().to_string();
+    let max = imitdiff::Budget::default().max_frame_pixels;
+    let reader = imitdiff::image::ImageReader::open(path).map_err(|e| input_err(&name, e.to_string()))?;
+    let mut reader = reader.with_guessed_format().map_err(|e| input_err(&name, e.to_string()))?;
+    let mut limits = imitdiff::image::Limits::default();
+    limits.max_alloc = Some(max * 16); // RGBA f32, the largest layout a decoded frame is converted to
+    reader.limits(limits);
+    let (w, h) = reader.into_dimensions().map_err(|e| input_err(&name, e.to_string()))?;
+    if w as u64 * h as u64 > max {
+        return Err(input_err(&name, format!("is {w}x{h}, more than max_frame_pixels {max} (Budget)")));
+    }
+    imitdiff::image::open(path).map_err(|e| input_err(&name, e.to_string()))
 }
 
 fn open_rgb(path: &Path) -> Result<RgbImage> {
     Ok(open(path)?.to_rgb8())
 }
 
-/// A per-object mask: any non-zero pixel of its first channel is the object.
+/// A per-object mask, by the library's rule (`preprocess::object_mask`: any non-zero colour channel, or the alpha
+/// of an alpha-only image), for every PNG kind.
 fn open_gray(path: &Path) -> Result<GrayImage> {
-    Ok(open(path)?.to_luma8())
+    Ok(imitdiff::policy::preprocess::object_mask(&open(path)?))
 }
