@@ -31,9 +31,9 @@ fn policy_with(name: &str, edit: impl FnOnce(&mut Value)) -> PathBuf {
     dir
 }
 
-/// `imitdiff run` on the policy, on blank 32-px frames, under an 8 GiB address-space cap and 120 s.
+/// `imitdiff run` on the policy (never written to), on blank 32-px frames, under an 8 GiB address-space cap and 120 s.
 fn run_cli(dir: &Path, state: &str) -> (bool, String) {
-    let frame = dir.join("frame.png");
+    let frame = std::env::temp_dir().join(format!("imitdiff-hardening-{}-frame.png", std::process::id()));
     imitdiff::image::RgbImage::new(32, 32).save(&frame).unwrap();
     let image = |cam: &str| format!("{cam}={}", frame.display());
     let out = Command::new("prlimit")
