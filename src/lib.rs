@@ -13,6 +13,7 @@ pub mod model;
 pub mod policy;
 pub mod tensor;
 
+pub use backend::cpu::simd::Tier as CpuTier;
 pub use backend::cpu::CpuExecutable;
 pub use backend::gpu::{Gpu, GpuExecutable, GpuOptions};
 pub use backend::Executable;

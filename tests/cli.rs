@@ -87,6 +87,48 @@ fn run_prints_json_for_an_observation_file_and_for_options() {
     assert_eq!(a["actions"], b["actions"], "the same observation, however it is given, gives the same actions");
 }
 
+/// The chunk of `imitdiff run` on the sample with IMITDIFF_CPU set (or not).
+fn actions_on_tier(tier: Option<&str>) -> Result<Vec<f64>, String> {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_imitdiff"));
+    cmd.args(["run", "--backend", "cpu", "--obs", "weights/demo/sample/observation.json"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("IMITDIFF_CPU");
+    if let Some(tier) = tier {
+        cmd.env("IMITDIFF_CPU", tier);
+    }
+    let out = cmd.output().expect("the binary runs");
+    if !out.status.success() {
+        return Err(String::from_utf8_lossy(&out.stderr).into());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    Ok(v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().clone())
+        .map(|x| x.as_f64().unwrap())
+        .collect())
+}
+
+#[test]
+fn every_cpu_tier_this_machine_runs_gives_the_same_chunk() {
+    let detected = actions_on_tier(None).unwrap();
+    let tiers = imitdiff::CpuTier::available();
+    assert!(tiers.contains(&imitdiff::CpuTier::Scalar));
+    for tier in tiers {
+        let got = actions_on_tier(Some(tier.name())).unwrap();
+        let err = got.iter().zip(&detected).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        // Fused and unfused multiply-adds and other summation orders; the actions are of order 1.
+        assert!(err <= 1e-4, "IMITDIFF_CPU={tier}: the chunk departs from the detected tier's by {err}");
+        eprintln!("IMITDIFF_CPU={tier}: max |difference| {err:.1e}");
+    }
+    let err = actions_on_tier(Some("sse9")).unwrap_err();
+    assert!(err.contains("IMITDIFF_CPU") && err.contains("sse9") && err.contains("scalar"), "{err}");
+    let foreign = if cfg!(target_arch = "aarch64") { "avx2" } else { "neon" };
+    let err = actions_on_tier(Some(foreign)).unwrap_err();
+    assert!(err.contains("IMITDIFF_CPU") && err.contains("does not run"), "{err}");
+}
+
 #[test]
 fn bench_json_has_stages_and_samplers() {
     let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();

@@ -33,7 +33,10 @@ pub fn info() -> imitdiff::Result<()> {
         }
         Err(e) => println!("gpu: none ({e})"),
     }
-    println!("cpu backend: {} threads", rayon::current_num_threads());
+    imitdiff::backend::cpu::simd::from_env()?;
+    let (tier, detected) = (imitdiff::CpuTier::current(), imitdiff::CpuTier::detected());
+    let forced = if tier == detected { String::new() } else { format!(" (IMITDIFF_CPU; the CPU runs {detected})") };
+    println!("cpu backend: {} threads, SIMD tier {tier}{forced}", rayon::current_num_threads());
     Ok(())
 }
 

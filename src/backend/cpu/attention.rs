@@ -2,7 +2,9 @@
 
 use super::elementwise::softmax_row;
 use super::matmul::{gemm_view, View};
+use super::simd::{self, Tier};
 use gemm::Parallelism;
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 pub struct AttentionShape {
@@ -105,39 +107,38 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
     });
 }
 
-/// Up to this many queries per head (the action head's 16: one AVX-512 register holds a key's score for all of
-/// them), `few_queries` runs instead of two gemm calls per head and segment, whose fixed cost (~15 us each here)
-/// was most of the time.
+/// Up to this many queries per head (the action head's 16: one AVX-512 register, two AVX2 ones, hold a key's score
+/// for all of them), `few_queries` runs instead of two gemm calls per head and segment, whose fixed cost (~15 us
+/// each on a Xeon) was most of the time.
 const FEW_QUERIES: usize = 16;
 
-/// Whether `few_queries` can run: AVX-512F, no mask, few queries and a head width of whole registers.
+/// Whether `few_queries` can run: a vector tier, no mask, few queries and a head width of whole registers.
 fn few_queries_applies(s: &AttentionShape, masked: bool) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        !masked && s.lq <= FEW_QUERIES && (s.d / s.heads) % 16 == 0 && std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (s, masked);
-        false
-    }
+    let vector = Tier::current() != Tier::Scalar;
+    !masked && s.lq <= FEW_QUERIES && (s.d / s.heads).is_multiple_of(16) && vector
 }
 
 /// `attention` for few queries, per (batch, head), with the scores kept transposed, [Lk, 16]: a key's scores for
-/// every query fill one register, so the scores, the softmax over keys and p V all run 16 queries wide and no key
-/// is ever transposed.
+/// every query fill whole registers, so the scores, the softmax over keys and p V all run 16 queries wide and no
+/// key is ever transposed.
 fn few_queries(q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
+    few_queries_on(Tier::current(), q, segments, s, out)
+}
+
+/// `few_queries` on the given tier (the tests run each).
+fn few_queries_on(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
     let batch = q.len() / (s.lq * s.d);
+    assert!(q.len() == batch * s.lq * s.d && s.lq <= FEW_QUERIES && dh.is_multiple_of(16));
+    assert_eq!(segments.iter().map(|seg| seg.len).sum::<usize>(), s.lk);
+    for seg in segments {
+        assert!(seg.k.len() >= batch * seg.len * s.d && seg.v.len() >= batch * seg.len * s.d);
+    }
     let heads: Vec<Vec<f32>> = (0..batch * s.heads)
         .into_par_iter()
         .map(|bh| {
             let mut o = vec![0.0f32; s.lq * dh];
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: few_queries_applies checked AVX-512F; shapes were validated with the graph.
-            unsafe {
-                few_queries_head_avx512(q, segments, s, bh / s.heads, bh % s.heads, &mut o)
-            };
+            simd::dispatch_on(tier, FewQueriesHead { q, segments, s, b: bh / s.heads, h: bh % s.heads, o: &mut o });
             o
         })
         .collect();
@@ -150,26 +151,38 @@ fn few_queries(q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut
 }
 
 /// One (batch, head) of `few_queries` into o [Lq, dh]. Separate multiplies and adds, as the gemm path rounds
-/// them; queries past Lq are zeros, computed and dropped.
-///
-/// # Safety
-/// AVX-512F must be available; q, the segments and o must have the shapes `s` describes.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn few_queries_head_avx512(
-    q: &[f32],
-    segments: &[KeySegment],
-    s: &AttentionShape,
+/// them; queries past Lq are zeros, computed and dropped. Shapes were checked by `few_queries_on`.
+struct FewQueriesHead<'a> {
+    q: &'a [f32],
+    segments: &'a [KeySegment<'a>],
+    s: &'a AttentionShape,
     b: usize,
     h: usize,
-    o: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    let dh = s.d / s.heads;
-    assert!(q.len() >= (b + 1) * s.lq * s.d && o.len() == s.lq * dh && s.lq <= 16 && dh % 16 == 0);
-    for seg in segments {
-        assert!(seg.k.len() >= (b + 1) * seg.len * s.d && seg.v.len() >= (b + 1) * seg.len * s.d);
+    o: &'a mut [f32],
+}
+
+impl WithSimd for FewQueriesHead<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        // Accumulators for the scores: KB keys x Q registers (a key's 16 scores), with room for Q query registers
+        // and a broadcast; QB queries at once for p V.
+        match S::F32_LANES {
+            16 => few_queries_head::<S, 8, 1, 16>(simd, self),
+            8 => few_queries_head::<S, 4, 2, 8>(simd, self),
+            4 => few_queries_head::<S, 4, 4, 8>(simd, self),
+            _ => few_queries_head::<S, 1, 16, 8>(simd, self),
+        }
     }
+}
+
+/// Q registers hold a key's 16 scores (Q x lanes = 16); KB keys' scores are accumulated at once, and p V takes QB
+/// queries at once.
+#[inline(always)]
+fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(simd: S, t: FewQueriesHead) {
+    let FewQueriesHead { q, segments, s, b, h, o } = t;
+    let lanes = S::F32_LANES;
+    let dh = s.d / s.heads;
     // q_h transposed, [dh, 16].
     let mut qt = vec![0.0f32; dh * 16];
     for i in 0..s.lq {
@@ -177,102 +190,123 @@ unsafe fn few_queries_head_avx512(
             qt[dd * 16 + i] = x;
         }
     }
-    // Scores, [Lk, 16], by blocks of 8 keys (8 independent accumulators); a short block repeats its last key.
+    // SAFETY (every `simd::load` of qt and st below): rows are 16 floats, offsets c * lanes + lanes <= 16 (Q x
+    // lanes = 16), and the row is inside.
+    // Scores, [Lk, 16], by blocks of KB keys; a short block repeats its last key.
     let mut st = vec![0.0f32; s.lk * 16];
-    let scale = _mm512_set1_ps(s.scale);
+    let scale = simd.splat_f32s(s.scale);
     let mut col = 0;
     for seg in segments {
-        let kb = seg.k.as_ptr().add(b * seg.len * s.d + h * dh);
-        for j0 in (0..seg.len).step_by(8) {
-            let n = (seg.len - j0).min(8);
-            let keys: [*const f32; 8] = std::array::from_fn(|r| kb.add((j0 + r.min(n - 1)) * s.d));
+        let kb = &seg.k[b * seg.len * s.d + h * dh..];
+        for j0 in (0..seg.len).step_by(KB) {
+            let n = (seg.len - j0).min(KB);
+            let keys: [&[f32]; KB] = std::array::from_fn(|r| &kb[(j0 + r.min(n - 1)) * s.d..][..dh]);
             // The keys come from L3 (the action head's memory is computed once, then read by every evaluation),
             // a row of dh floats every s.d: prefetch the next block's.
-            for r in 0..8.min(seg.len.saturating_sub(j0 + 8)) {
-                prefetch_row(kb.add((j0 + 8 + r) * s.d), dh);
+            for r in 0..KB.min(seg.len.saturating_sub(j0 + KB)) {
+                prefetch_row(&kb[(j0 + KB + r) * s.d..][..dh]);
             }
-            let mut acc = [_mm512_setzero_ps(); 8];
+            let mut acc = [[simd.splat_f32s(0.0); Q]; KB];
             for dd in 0..dh {
-                let qv = _mm512_loadu_ps(qt.as_ptr().add(dd * 16));
+                let qv: [S::f32s; Q] =
+                    std::array::from_fn(|c| unsafe { simd::load::<S>(qt.as_ptr().add(dd * 16 + c * lanes)) });
                 for (acc, key) in acc.iter_mut().zip(&keys) {
-                    *acc = _mm512_add_ps(*acc, _mm512_mul_ps(_mm512_set1_ps(*key.add(dd)), qv));
+                    let k = simd.splat_f32s(key[dd]);
+                    for (a, q) in acc.iter_mut().zip(&qv) {
+                        *a = simd.add_f32s(*a, simd.mul_f32s(k, *q));
+                    }
                 }
             }
             for (r, acc) in acc.iter().enumerate().take(n) {
-                _mm512_storeu_ps(st.as_mut_ptr().add((col + j0 + r) * 16), _mm512_mul_ps(*acc, scale));
+                for (c, a) in acc.iter().enumerate() {
+                    let at = (col + j0 + r) * 16 + c * lanes;
+                    simd.partial_store_f32s(&mut st[at..at + lanes], simd.mul_f32s(*a, scale));
+                }
             }
         }
         col += seg.len;
     }
     // Softmax over keys, 16 queries at a time. A NaN score is skipped by the max and then poisons its sum.
-    let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
-    for j in 0..s.lk {
-        m = _mm512_max_ps(_mm512_loadu_ps(st.as_ptr().add(j * 16)), m);
+    for c in 0..Q {
+        let row = |j: usize| j * 16 + c * lanes;
+        let mut m = simd.splat_f32s(f32::NEG_INFINITY);
+        for j in 0..s.lk {
+            m = simd.max_f32s(unsafe { simd::load::<S>(st.as_ptr().add(row(j))) }, m);
+        }
+        let mut sum = simd.splat_f32s(0.0);
+        for j in 0..s.lk {
+            let e = exp(simd, simd.sub_f32s(unsafe { simd::load::<S>(st.as_ptr().add(row(j))) }, m));
+            simd.partial_store_f32s(&mut st[row(j)..row(j) + lanes], e);
+            sum = simd.add_f32s(sum, e);
+        }
+        let inv = simd.div_f32s(simd.splat_f32s(1.0), sum);
+        for j in 0..s.lk {
+            let p = simd.mul_f32s(unsafe { simd::load::<S>(st.as_ptr().add(row(j))) }, inv);
+            simd.partial_store_f32s(&mut st[row(j)..row(j) + lanes], p);
+        }
     }
-    let mut sum = _mm512_setzero_ps();
-    for j in 0..s.lk {
-        let p = st.as_mut_ptr().add(j * 16);
-        let e = exp_avx512(_mm512_sub_ps(_mm512_loadu_ps(p), m));
-        _mm512_storeu_ps(p, e);
-        sum = _mm512_add_ps(sum, e);
-    }
-    let inv = _mm512_div_ps(_mm512_set1_ps(1.0), sum);
-    for j in 0..s.lk {
-        let p = st.as_mut_ptr().add(j * 16);
-        _mm512_storeu_ps(p, _mm512_mul_ps(_mm512_loadu_ps(p), inv));
-    }
-    // o_h = p V_h, 16 output columns at a time: 16 accumulators, one per query.
-    for c0 in (0..dh).step_by(16) {
-        let mut acc = [_mm512_setzero_ps(); 16];
-        let mut col = 0;
-        for seg in segments {
-            let vb = seg.v.as_ptr().add(b * seg.len * s.d + h * dh + c0);
-            for j in 0..seg.len {
-                if c0 == 0 && j + 8 < seg.len {
-                    // The first pass brings each value row (dh floats, strided like the keys) in whole.
-                    prefetch_row(vb.add((j + 8) * s.d), dh);
+    // o_h = p V_h, one register of output columns and QB queries at a time.
+    for c0 in (0..dh).step_by(lanes) {
+        for i0 in (0..s.lq).step_by(QB) {
+            let mut acc = [simd.splat_f32s(0.0); QB];
+            let mut col = 0;
+            for seg in segments {
+                let vb = &seg.v[b * seg.len * s.d + h * dh..];
+                for j in 0..seg.len {
+                    if c0 == 0 && i0 == 0 && j + 8 < seg.len {
+                        // The first pass brings each value row (dh floats, strided like the keys) in whole.
+                        prefetch_row(&vb[(j + 8) * s.d..][..dh]);
+                    }
+                    // SAFETY: c0 + lanes <= dh, inside the value row.
+                    let v = unsafe { simd::load::<S>(vb[j * s.d..][..dh].as_ptr().add(c0)) };
+                    let p = &st[(col + j) * 16 + i0..][..QB];
+                    for (acc, &p) in acc.iter_mut().zip(p) {
+                        *acc = simd.add_f32s(*acc, simd.mul_f32s(simd.splat_f32s(p), v));
+                    }
                 }
-                let v = _mm512_loadu_ps(vb.add(j * s.d));
-                let p = st.as_ptr().add((col + j) * 16);
-                for (i, acc) in acc.iter_mut().enumerate() {
-                    *acc = _mm512_add_ps(*acc, _mm512_mul_ps(_mm512_set1_ps(*p.add(i)), v));
-                }
+                col += seg.len;
             }
-            col += seg.len;
-        }
-        for (i, acc) in acc.iter().enumerate().take(s.lq) {
-            _mm512_storeu_ps(o.as_mut_ptr().add(i * dh + c0), *acc);
+            for (i, acc) in acc.iter().enumerate().take(s.lq.saturating_sub(i0)) {
+                let at = (i0 + i) * dh + c0;
+                simd.partial_store_f32s(&mut o[at..at + lanes], *acc);
+            }
         }
     }
 }
 
-/// Prefetches `len` floats from `p` into L1, one cache line at a time.
-#[cfg(target_arch = "x86_64")]
+/// Prefetches a row into L1, one cache line at a time (x86; elsewhere the hardware prefetcher is left to it).
 #[inline(always)]
-unsafe fn prefetch_row(p: *const f32, len: usize) {
-    use std::arch::x86_64::*;
-    for off in (0..len).step_by(16) {
-        _mm_prefetch::<_MM_HINT_T0>(p.add(off) as *const i8);
+fn prefetch_row(row: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    for off in (0..row.len()).step_by(16) {
+        // SAFETY: prefetch never faults; the address is inside `row`.
+        #[allow(unused_unsafe)]
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(row.as_ptr().add(off) as *const i8)
+        };
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = row;
 }
 
-/// `elementwise::exp` on 16 lanes, the same operations in the same order (so the same bits).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    let c = |v: f32| _mm512_set1_ps(v);
-    // max / min return their second operand when either is NaN: NaN stays NaN.
-    let x = _mm512_min_ps(c(88.3), _mm512_max_ps(c(-87.3), x));
+/// `elementwise::exp` on a register, the same operations in the same order (so the same bits). 2^n is built from
+/// n's bits without a float-to-int conversion: n + 1.5 * 2^23 holds n in its low mantissa bits.
+#[inline(always)]
+fn exp<S: Simd>(simd: S, x: S::f32s) -> S::f32s {
+    let c = |v: f32| simd.splat_f32s(v);
+    let xc = simd.min_f32s(c(88.3), simd.max_f32s(c(-87.3), x));
     let round = c(12_582_912.0);
-    let n = _mm512_sub_ps(_mm512_add_ps(_mm512_mul_ps(x, c(std::f32::consts::LOG2_E)), round), round);
-    let r = _mm512_sub_ps(_mm512_sub_ps(x, _mm512_mul_ps(n, c(0.693_145_75))), _mm512_mul_ps(n, c(1.428_606_8e-6)));
+    let n = simd.sub_f32s(simd.add_f32s(simd.mul_f32s(xc, c(std::f32::consts::LOG2_E)), round), round);
+    let r = simd.sub_f32s(simd.sub_f32s(xc, simd.mul_f32s(n, c(0.693_145_75))), simd.mul_f32s(n, c(1.428_606_8e-6)));
     let mut p = c(1.0 / 720.0);
     for k in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm512_add_ps(c(k), _mm512_mul_ps(r, p));
+        p = simd.add_f32s(c(k), simd.mul_f32s(r, p));
     }
-    let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)));
-    _mm512_mul_ps(p, _mm512_castsi512_ps(bits))
+    // n in [-126, 128]: (n + 127) << 23 as a multiply, n + 127 from the bits of n + 1.5 * 2^23.
+    let biased = simd.sub_u32s(simd.transmute_u32s_f32s(simd.add_f32s(n, round)), simd.splat_u32s(0x4B40_0000 - 127));
+    let pow2 = simd.transmute_f32s_u32s(simd.mul_u32s(biased, simd.splat_u32s(1 << 23)));
+    // NaN in, NaN out, whatever the tier's min and max do with it.
+    simd.select_f32s(simd.equal_f32s(x, x), simd.mul_f32s(p, pow2), x)
 }
 
 /// q [B, G, D], k and v [B, G, S, D] -> out [B, G, D]: query g attends only to the S keys of group g.
@@ -305,4 +339,90 @@ pub fn grouped_attention(
             }
         }
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tensor::{Rng, Tensor};
+
+    /// softmax(q k^T * scale) v per (batch, head) in f64, over the segments' concatenation.
+    fn reference(q: &[f32], segs: &[(Vec<f32>, Vec<f32>, usize)], s: &AttentionShape) -> Vec<f64> {
+        let dh = s.d / s.heads;
+        let batch = q.len() / (s.lq * s.d);
+        let mut out = vec![0.0; q.len()];
+        for b in 0..batch {
+            for h in 0..s.heads {
+                for i in 0..s.lq {
+                    let qi = &q[(b * s.lq + i) * s.d + h * dh..][..dh];
+                    let mut scores = Vec::new();
+                    let mut values = Vec::new();
+                    for (k, v, len) in segs {
+                        for j in 0..*len {
+                            let kj = &k[(b * len + j) * s.d + h * dh..][..dh];
+                            let dot: f64 = qi.iter().zip(kj).map(|(a, b)| *a as f64 * *b as f64).sum();
+                            scores.push(dot * s.scale as f64);
+                            values.push(&v[(b * len + j) * s.d + h * dh..][..dh]);
+                        }
+                    }
+                    let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = scores.iter().map(|x| (x - m).exp()).collect();
+                    let sum: f64 = e.iter().sum();
+                    for (p, v) in e.iter().zip(&values) {
+                        for (dd, &x) in v.iter().enumerate() {
+                            out[(b * s.lq + i) * s.d + h * dh + dd] += p / sum * x as f64;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn few_queries_matches_a_plain_loop_on_every_tier_and_awkward_shapes() {
+        let mut rng = Rng::new(11);
+        // (batch, lq, heads, dh, segment lengths)
+        let shapes =
+            [(1, 16, 4, 16, vec![129, 16]), (2, 5, 2, 32, vec![7]), (1, 1, 1, 64, vec![1, 3]), (1, 16, 3, 48, vec![9])];
+        for tier in Tier::available() {
+            for (batch, lq, heads, dh, lens) in &shapes {
+                let d = heads * dh;
+                let s = AttentionShape {
+                    lq: *lq,
+                    lk: lens.iter().sum(),
+                    d,
+                    heads: *heads,
+                    scale: 1.0 / (*dh as f32).sqrt(),
+                    mask_batch_stride: 0,
+                };
+                let q = Tensor::randn([batch * lq * d], 1.0, &mut rng).data;
+                let segs: Vec<_> = lens
+                    .iter()
+                    .map(|&len| {
+                        let k = Tensor::randn([batch * len * d], 1.0, &mut rng).data;
+                        (k, Tensor::randn([batch * len * d], 1.0, &mut rng).data, len)
+                    })
+                    .collect();
+                let views: Vec<_> = segs.iter().map(|(k, v, len)| KeySegment { k, v, len: *len }).collect();
+                let mut out = vec![f32::NAN; q.len()];
+                few_queries_on(tier, &q, &views, &s, &mut out);
+                for (i, (got, want)) in out.iter().zip(reference(&q, &segs, &s)).enumerate() {
+                    assert!(
+                        (*got as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                        "{tier} {batch}x{lq}x{heads}x{dh} {lens:?} [{i}]: {got} vs {want}"
+                    );
+                }
+                // A NaN key poisons its head's outputs, and only its head's.
+                let mut poisoned = segs.clone();
+                poisoned[0].0[0] = f32::NAN;
+                let views: Vec<_> = poisoned.iter().map(|(k, v, len)| KeySegment { k, v, len: *len }).collect();
+                few_queries_on(tier, &q, &views, &s, &mut out);
+                for i in 0..*lq {
+                    assert!(out[i * d..i * d + dh].iter().all(|x| x.is_nan()), "{tier}: NaN lost in head 0");
+                    assert!(out[i * d + dh..(i + 1) * d].iter().all(|x| x.is_finite()), "{tier}: NaN spread");
+                }
+            }
+        }
+    }
 }

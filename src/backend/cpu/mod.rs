@@ -6,7 +6,7 @@
 //! every comparison; release builds skip that pass over a reused buffer (the perception writes 1 GB a step).
 
 /// Defines `fn $name` whose body is compiled three times, for AVX-512, for AVX2 and for the baseline, the variant
-/// picked at run time: the crate is built for baseline x86-64, whose loops vectorise only 4 lanes wide. Write the
+/// picked at run time by the tier in use (`simd::Tier::current`): the crate is built for baseline x86-64, whose loops vectorise only 4 lanes wide. Write the
 /// body's hot loops as plain `for` loops: an iterator adapter's fold is a function of its own, which was seen not to
 /// be inlined, and then runs without the variant's features. Bodies use separate multiplies and adds (never fused),
 /// so every variant gives the same bits.
@@ -30,13 +30,12 @@ macro_rules! multiversion {
                 unsafe fn avx2($($arg: $ty),*) {
                     body($($arg),*)
                 }
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the feature was just detected.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the feature was just detected.
-                    return unsafe { avx2($($arg),*) };
+                match $crate::backend::cpu::simd::Tier::current() {
+                    // SAFETY: a tier is in use only where the CPU runs it (`simd::Tier::runs_here`).
+                    $crate::backend::cpu::simd::Tier::Avx512 => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::backend::cpu::simd::Tier::Avx2 => return unsafe { avx2($($arg),*) },
+                    _ => {}
                 }
             }
             body($($arg),*)
@@ -53,6 +52,7 @@ pub mod layout;
 pub mod matmul;
 pub mod norm;
 pub mod probe;
+pub mod simd;
 
 pub use elementwise::{activation, broadcast_strides, erf};
 
@@ -138,6 +138,7 @@ enum Profile {
 
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
+        simd::from_env()?; // a bad IMITDIFF_CPU is an error here, not silently the detected tier
         let graph = super::fold_constants(graph);
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
@@ -151,13 +152,14 @@ impl CpuExecutable {
                 *r = (r.0.min(rows), r.1.max(rows));
             }
         }
-        let streamed =
-            |(lo, hi): (usize, usize)| lo >= STREAMED_MIN_ROWS && hi <= few_rows::MAX_ROWS && few_rows::available();
+        let streamed = |(lo, hi): (usize, usize), n, k| {
+            lo >= STREAMED_MIN_ROWS && hi <= few_rows::MAX_ROWS && few_rows::worthwhile(n, k)
+        };
         let linear_weights = (0..graph.tensors.len())
             .map(|i| {
                 let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
-                Some(if streamed(range) {
+                Some(if streamed(range, n, k) {
                     PreparedWeight::Strips(Arc::new(few_rows::strip_columns(&w.data, n, k)))
                 } else {
                     PreparedWeight::Blocks(Arc::new(matmul::block_columns(&w.data, n, k)))

@@ -1,5 +1,5 @@
 //! The CPU's own peaks, the denominators of the roofline fractions in `imitdiff bench --kernels`: f32 FMA
-//! throughput on every thread of the pool, and streaming copy bandwidth.
+//! throughput on every thread of the pool at the tier in use, and streaming copy bandwidth.
 
 use rayon::prelude::*;
 use std::time::Instant;
@@ -12,13 +12,13 @@ use crate::backend::Peaks;
 fn fma_chains(iters: usize) -> f64 {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was just detected.
-            return unsafe { x86::avx512(iters) };
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the features were just detected.
-            return unsafe { x86::avx2(iters) };
+        use super::simd::Tier;
+        match super::simd::Tier::current() {
+            // SAFETY: a tier is in use only where the CPU runs it.
+            Tier::Avx512 => return unsafe { x86::avx512(iters) },
+            // SAFETY: as above (x86-64-v3 includes FMA).
+            Tier::Avx2 => return unsafe { x86::avx2(iters) },
+            _ => {}
         }
     }
     let mut a = [[0.5f32; 4]; 12];
