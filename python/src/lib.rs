@@ -69,7 +69,7 @@ impl PyPolicy {
 fn path_arg(v: &Bound<'_, PyAny>) -> PyResult<std::path::PathBuf> {
     if let Ok(b) = v.cast::<pyo3::types::PyBytes>() {
         #[cfg(unix)]
-        return Ok(std::os::unix::ffi::OsStrExt::from_bytes(b.as_bytes()).into());
+        return Ok(<std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(b.as_bytes()).into());
         #[cfg(not(unix))]
         return String::from_utf8(b.as_bytes().to_vec()).map(Into::into).map_err(err);
     }
@@ -137,8 +137,12 @@ impl PyPolicy {
                 let _ = tx.send(r);
             })
             .map_err(|e| err(format!("cannot start the step's thread: {e}")))?;
+        let mut rx = rx;
         let chunk = loop {
-            match py.detach(|| rx.recv_timeout(std::time::Duration::from_millis(50))) {
+            // The receiver goes into the GIL-free closure and back (it is Send, not Sync).
+            let (got, back) = py.detach(move || (rx.recv_timeout(std::time::Duration::from_millis(50)), rx));
+            rx = back;
+            match got {
                 Ok(r) => break r?,
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => py.check_signals()?,
                 Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
