@@ -97,8 +97,9 @@ fn benches(c: &mut Criterion) {
         bench_gpu(c, &gpu, "conv2d", name, flops, g, inputs);
     }
 
-    // Attention: ViT-B self-attention (197 tokens, 12 heads of 64), and a decoder cross-attention over memory.
-    for &(lq, lk, d, heads) in &[(197usize, 197usize, 768usize, 12usize), (16, 394, 512, 8)] {
+    // Attention: ViT-B self-attention (197 tokens, 12 heads of 64), a decoder cross-attention over memory, and the
+    // demo policy's (16 queries over 129 keys, 4 heads of 16).
+    for &(lq, lk, d, heads) in &[(197usize, 197usize, 768usize, 12usize), (16, 394, 512, 8), (16, 129, 64, 4)] {
         let (q, k, v) = (randn(&[1, lq, d], &mut rng), randn(&[1, lk, d], &mut rng), randn(&[1, lk, d], &mut rng));
         let shape = attention::AttentionShape { lq, lk, d, heads, scale: 0.125, mask_batch_stride: 0 };
         let mut out = vec![0.0; lq * d];
