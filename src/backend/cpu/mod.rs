@@ -6,9 +6,9 @@
 //! every comparison; release builds skip that pass over a reused buffer (the perception writes 1 GB a step).
 
 /// Defines `fn $name` whose body is compiled three times, for AVX-512, for AVX2 and for the baseline, the variant
-/// picked at run time by the tier in use (`simd::Tier::current`): the crate is built for baseline x86-64, whose loops vectorise only 4 lanes wide. Write the
-/// body's hot loops as plain `for` loops: an iterator adapter's fold is a function of its own, which was seen not to
-/// be inlined, and then runs without the variant's features. Bodies use separate multiplies and adds (never fused),
+/// picked at run time by the tier in use (`simd::Tier::current`): the crate is built for baseline x86-64, whose loops
+/// vectorise only 4 lanes wide. Write the body's hot loops as plain `for` loops: an iterator adapter's fold is a
+/// function of its own, which was seen not to be inlined, and then runs without the variant's features. Bodies use separate multiplies and adds (never fused),
 /// so every variant gives the same bits.
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {

@@ -124,7 +124,10 @@ static FORCED: AtomicU8 = AtomicU8::new(0);
 
 /// `IMITDIFF_CPU`'s tier, if set; an unknown name or a tier this CPU does not run is an error naming the variable.
 pub fn from_env() -> Result<Option<Tier>> {
-    let Ok(value) = std::env::var("IMITDIFF_CPU") else { return Ok(None) };
+    let value = std::env::var("IMITDIFF_CPU").unwrap_or_default();
+    if value.trim().is_empty() {
+        return Ok(None); // unset, or set empty to unset it
+    }
     match value.parse() {
         Ok(tier) => Ok(Some(tier)),
         Err(Error::Config { msg, .. }) => Err(Error::Config { field: "IMITDIFF_CPU".into(), msg }),
