@@ -33,8 +33,13 @@ fn policy_with(name: &str, edit: impl FnOnce(&mut Value)) -> PathBuf {
 
 /// `imitdiff run` on the policy (never written to), on blank 32-px frames, under an 8 GiB address-space cap and 120 s.
 fn run_cli(dir: &Path, state: &str) -> (bool, String) {
-    let frame = std::env::temp_dir().join(format!("imitdiff-hardening-{}-frame.png", std::process::id()));
-    imitdiff::image::RgbImage::new(32, 32).save(&frame).unwrap();
+    // Written once: the tests run in parallel threads, and one must not read the file while another rewrites it.
+    static FRAME: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    let frame = FRAME.get_or_init(|| {
+        let frame = std::env::temp_dir().join(format!("imitdiff-hardening-{}-frame.png", std::process::id()));
+        imitdiff::image::RgbImage::new(32, 32).save(&frame).unwrap();
+        frame
+    });
     let image = |cam: &str| format!("{cam}={}", frame.display());
     let out = Command::new("prlimit")
         .args(["--as=8589934592", "--", "timeout", "120", env!("CARGO_BIN_EXE_imitdiff"), "run", "--backend", "cpu"])
