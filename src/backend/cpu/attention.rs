@@ -182,6 +182,8 @@ impl WithSimd for FewQueriesHead<'_> {
 fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(simd: S, t: FewQueriesHead) {
     let FewQueriesHead { q, segments, s, b, h, o } = t;
     let lanes = S::F32_LANES;
+    // The loads of qt and st below stay inside a row of 16 only so.
+    assert!(Q * lanes == 16 && 16 % KB == 0 && 16 % QB == 0 && KB <= 16);
     let dh = s.d / s.heads;
     // q_h transposed, [dh, 16].
     let mut qt = vec![0.0f32; dh * 16];
@@ -377,6 +379,67 @@ mod tests {
             }
         }
         out
+    }
+
+    /// `few_queries_head` with a blocking of the test's choice, where Q registers hold 16 floats on the tier.
+    struct Blocked<'a, const KB: usize, const Q: usize, const QB: usize>(FewQueriesHead<'a>);
+
+    impl<const KB: usize, const Q: usize, const QB: usize> WithSimd for Blocked<'_, KB, Q, QB> {
+        type Output = bool;
+        fn with_simd<S: Simd>(self, simd: S) -> bool {
+            let fits = Q * S::F32_LANES == 16;
+            if fits {
+                few_queries_head::<S, KB, Q, QB>(simd, self.0);
+            }
+            fits
+        }
+    }
+
+    #[test]
+    fn every_register_blocking_of_few_queries_is_right_on_every_tier() {
+        let mut rng = Rng::new(12);
+        let (lq, heads, dh, lens) = (13, 2, 32, [11usize, 6]);
+        let d = heads * dh;
+        let s = AttentionShape { lq, lk: lens.iter().sum(), d, heads, scale: 0.2, mask_batch_stride: 0 };
+        let q = Tensor::randn([lq * d], 1.0, &mut rng).data;
+        let segs: Vec<_> = lens
+            .iter()
+            .map(|&len| {
+                (Tensor::randn([len * d], 1.0, &mut rng).data, Tensor::randn([len * d], 1.0, &mut rng).data, len)
+            })
+            .collect();
+        let views: Vec<_> = segs.iter().map(|(k, v, len)| KeySegment { k, v, len: *len }).collect();
+        let want = reference(&q, &segs, &s);
+        for tier in Tier::available() {
+            type Run<'a> = &'a dyn Fn(FewQueriesHead) -> bool;
+            let runs: [(&str, Run); 8] = [
+                ("8x1x16", &|t| simd::dispatch_on(tier, Blocked::<8, 1, 16>(t))),
+                ("8x2x16", &|t| simd::dispatch_on(tier, Blocked::<8, 2, 16>(t))),
+                ("4x2x8", &|t| simd::dispatch_on(tier, Blocked::<4, 2, 8>(t))),
+                ("1x2x8", &|t| simd::dispatch_on(tier, Blocked::<1, 2, 8>(t))),
+                ("4x4x8", &|t| simd::dispatch_on(tier, Blocked::<4, 4, 8>(t))),
+                ("2x4x16", &|t| simd::dispatch_on(tier, Blocked::<2, 4, 16>(t))),
+                ("1x16x8", &|t| simd::dispatch_on(tier, Blocked::<1, 16, 8>(t))),
+                ("8x16x16", &|t| simd::dispatch_on(tier, Blocked::<8, 16, 16>(t))),
+            ];
+            for (name, run) in runs {
+                for h in 0..heads {
+                    let mut o = vec![f32::NAN; lq * dh];
+                    if !run(FewQueriesHead { q: &q, segments: &views, s: &s, b: 0, h, o: &mut o }) {
+                        break; // this blocking does not fit the tier's registers
+                    }
+                    for i in 0..lq {
+                        for dd in 0..dh {
+                            let (got, want) = (o[i * dh + dd] as f64, want[i * d + h * dh + dd]);
+                            assert!(
+                                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                                "{tier} {name} head {h} [{i}, {dd}]: {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -153,6 +153,8 @@ const PREFETCH_AHEAD: usize = 1024;
 #[inline(always)]
 fn strips<S: Simd, const C: usize, const R: usize>(simd: S, p: &Strips, range: std::ops::Range<usize>) {
     let lanes = S::F32_LANES;
+    // The loads below stay inside a strip and a pass only so.
+    assert!(STRIP.is_multiple_of(C * lanes) && MAX_ROWS.is_multiple_of(R));
     let (k, n) = (p.k, p.n);
     // The strips of this range are contiguous: one stream from the first to the end of the last.
     let end = range.end * k * STRIP;
@@ -221,6 +223,65 @@ fn prefetch(w: &[f32], at: usize, end: usize) {
 mod tests {
     use super::Tier;
     use crate::tensor::{Rng, Tensor};
+    use pulp::{Simd, WithSimd};
+
+    /// `strips` with a blocking of the test's choice, where it fits the tier's registers of `lanes` floats.
+    struct Blocked<'a, const C: usize, const R: usize>(&'a super::Strips<'a>, usize);
+
+    impl<const C: usize, const R: usize> WithSimd for Blocked<'_, C, R> {
+        type Output = bool;
+        fn with_simd<S: Simd>(self, simd: S) -> bool {
+            let fits = super::STRIP.is_multiple_of(C * S::F32_LANES);
+            if fits {
+                super::strips::<S, C, R>(simd, self.0, 0..self.1);
+            }
+            fits
+        }
+    }
+
+    #[test]
+    fn every_register_blocking_of_the_strips_is_right_on_every_tier() {
+        let mut rng = Rng::new(8);
+        for tier in Tier::available() {
+            for (rows, k, n) in [(16, 37, 45), (3, 5, 16), (16, 1, 17)] {
+                let x = Tensor::randn([rows, k], 1.0, &mut rng).data;
+                let w = Tensor::randn([n, k], 1.0, &mut rng).data;
+                let b = Tensor::randn([n], 1.0, &mut rng).data;
+                let strips = super::strip_columns(&w, n, k);
+                let packed = super::pack_rows(&x, k, 0);
+                let mut out = vec![f32::NAN; rows * n];
+                let shared = super::SharedOut(out.as_mut_ptr());
+                let pass = super::Strips { xp: &packed, rows, k, w: &strips, bias: Some(&b), out: shared, row0: 0, n };
+                let count = n.div_ceil(super::STRIP);
+                let runs: [(&str, &dyn Fn() -> bool); 5] = [
+                    ("1x16", &|| super::simd::dispatch_on(tier, Blocked::<1, 16>(&pass, count))),
+                    ("2x4", &|| super::simd::dispatch_on(tier, Blocked::<2, 4>(&pass, count))),
+                    ("4x4", &|| super::simd::dispatch_on(tier, Blocked::<4, 4>(&pass, count))),
+                    ("2x8", &|| super::simd::dispatch_on(tier, Blocked::<2, 8>(&pass, count))),
+                    ("1x2", &|| super::simd::dispatch_on(tier, Blocked::<1, 2>(&pass, count))),
+                ];
+                for (name, run) in runs {
+                    // SAFETY: nothing else holds `out` while the pass writes through its pointer.
+                    unsafe { std::slice::from_raw_parts_mut(shared.0, rows * n) }.fill(f32::NAN);
+                    if !run() {
+                        continue;
+                    }
+                    let out = unsafe { std::slice::from_raw_parts(shared.0, rows * n) };
+                    for r in 0..rows {
+                        for j in 0..n {
+                            let want: f64 =
+                                b[j] as f64 + (0..k).map(|kk| x[r * k + kk] as f64 * w[j * k + kk] as f64).sum::<f64>();
+                            let got = out[r * n + j] as f64;
+                            assert!(
+                                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                                "{tier} {name} {rows}x{k}x{n} [{r},{j}]: {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn streamed_linear_matches_a_plain_loop_on_awkward_shapes_on_every_tier() {
