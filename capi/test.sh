@@ -12,7 +12,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 start=$SECONDS
 profile="${IMITDIFF_CAPI_PROFILE:-test}"
-target="${CARGO_TARGET_DIR:-target}"
+# Absolute, so that CMake, make and the rpaths see the same paths whether CARGO_TARGET_DIR is relative or not.
+target="$(realpath -m "${CARGO_TARGET_DIR:-target}")"
 case "$profile" in
   test | dev) libdir="$target/debug" ;;
   *) libdir="$target/$profile" ;;
@@ -51,11 +52,11 @@ bash capi/install.sh --from "$libdir" "$prefix"
 cargo run --quiet -- run --backend cpu --obs weights/demo/sample/observation.json --seed 0 >"$out/cli.json"
 
 echo "== capi: examples with CMake (find_package)"
-cmake -S capi/examples -B "$out/cmake" -DCMAKE_PREFIX_PATH="$PWD/$prefix" -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake -S capi/examples -B "$out/cmake" -DCMAKE_PREFIX_PATH="$prefix" -DCMAKE_BUILD_TYPE=Release >/dev/null
 cmake --build "$out/cmake" -j 2 >/dev/null
 
 echo "== capi: examples with make and pkg-config"
-PKG_CONFIG_PATH="$PWD/$prefix/lib/pkgconfig" make --no-print-directory -s -C capi/examples OUT="$PWD/$out/make"
+PKG_CONFIG_PATH="$prefix/lib/pkgconfig" make --no-print-directory -s -C capi/examples OUT="$out/make"
 
 echo "== capi: the examples' chunks against the CLI's"
 for exe in cmake/act_c cmake/act_cpp cmake/act_c_static make/act_c make/act_cpp; do
@@ -84,7 +85,7 @@ echo "== capi: ABI tests under AddressSanitizer"
 cflags=$(PKG_CONFIG_PATH="$prefix/lib/pkgconfig" pkg-config --cflags imitdiff)
 libs=$(PKG_CONFIG_PATH="$prefix/lib/pkgconfig" pkg-config --libs imitdiff)
 cc -std=c99 -D_DEFAULT_SOURCE -O1 -g -Wall -Wextra -fsanitize=address -fno-omit-frame-pointer $cflags \
-  -Icapi/examples capi/tests/abi_test.c -o "$out/abi_test_asan" $libs -Wl,-rpath,"$PWD/$prefix/lib" -lpthread -lm
+  -Icapi/examples capi/tests/abi_test.c -o "$out/abi_test_asan" $libs -Wl,-rpath,"$prefix/lib" -lpthread -lm
 export ASAN_OPTIONS=detect_leaks=1:halt_on_error=1
 "$out/abi_test_asan" weights/demo "$out/sample" errors
 "$out/abi_test_asan" weights/demo "$out/sample" threads
@@ -96,7 +97,7 @@ unset ASAN_OPTIONS
 if [[ "${IMITDIFF_CAPI_VALGRIND:-0}" == 1 ]]; then
   echo "== capi: error paths under Valgrind"
   cc -std=c99 -D_DEFAULT_SOURCE -O1 -g $cflags -Icapi/examples capi/tests/abi_test.c -o "$out/abi_test" $libs \
-    -Wl,-rpath,"$PWD/$prefix/lib" -lpthread -lm
+    -Wl,-rpath,"$prefix/lib" -lpthread -lm
   valgrind -q --error-exitcode=9 "$out/abi_test" weights/demo "$out/sample" errors
 fi
 echo "== capi: all passed in $((SECONDS - start)) s"
