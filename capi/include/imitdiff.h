@@ -112,6 +112,16 @@ extern "C" {
 // The version of imitdiff, as "MAJOR.MINOR.PATCH"; a static string.
 const char *imitdiff_version(void);
 
+// The SIMD tier the CPU backend's kernels run with: "avx512", "avx2", "neon" or "scalar"; a static string.
+const char *imitdiff_cpu_tier(void);
+
+// Runs the CPU backend's kernels of the whole process on the tier `name` from now on (as the environment variable
+// IMITDIFF_CPU does), to benchmark or test a lower tier than the detected one. `IMITDIFF_STATUS_CONFIG` for a
+// name that is not a tier or a tier this CPU does not run.
+//
+// Requires: `name` is a NUL-terminated string.
+enum ImitdiffStatus imitdiff_set_cpu_tier(const char *name);
+
 // The message of the most recent call on this thread that did not return `IMITDIFF_STATUS_OK` ("" when none
 // has failed). Never null. Valid until the next failing call on this thread; successful calls leave it alone.
 const char *imitdiff_last_error(void);

@@ -44,6 +44,9 @@ inline void check(ImitdiffStatus status) {
 }
 
 inline const char* version() noexcept { return imitdiff_version(); }
+/// The CPU backend's SIMD tier ("avx512", "avx2", "neon", "scalar"); set_cpu_tier forces a lower one process-wide.
+inline std::string cpu_tier() { return imitdiff_cpu_tier(); }
+inline void set_cpu_tier(const std::string& name) { check(imitdiff_set_cpu_tier(name.c_str())); }
 
 /// Views of caller memory (not copied until act): an RGB8 frame or mask image, an 8-bit mask plane.
 /// stride 0 = rows packed (width * 3, or width).

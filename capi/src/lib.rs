@@ -294,6 +294,32 @@ pub extern "C" fn imitdiff_version() -> *const c_char {
     concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
 }
 
+/// The SIMD tier the CPU backend's kernels run with: "avx512", "avx2", "neon" or "scalar"; a static string.
+#[no_mangle]
+pub extern "C" fn imitdiff_cpu_tier() -> *const c_char {
+    let name: &'static CStr = match imitdiff::CpuTier::current() {
+        imitdiff::CpuTier::Avx512 => c"avx512",
+        imitdiff::CpuTier::Avx2 => c"avx2",
+        imitdiff::CpuTier::Neon => c"neon",
+        imitdiff::CpuTier::Scalar => c"scalar",
+    };
+    name.as_ptr()
+}
+
+/// Runs the CPU backend's kernels of the whole process on the tier `name` from now on (as the environment variable
+/// IMITDIFF_CPU does), to benchmark or test a lower tier than the detected one. `IMITDIFF_STATUS_CONFIG` for a
+/// name that is not a tier or a tier this CPU does not run.
+///
+/// Requires: `name` is a NUL-terminated string.
+#[no_mangle]
+pub unsafe extern "C" fn imitdiff_set_cpu_tier(name: *const c_char) -> ImitdiffStatus {
+    guard(|| {
+        let name = unsafe { text(name, "name") }?;
+        name.parse::<imitdiff::CpuTier>()?.force()?;
+        Ok(())
+    })
+}
+
 /// The message of the most recent call on this thread that did not return `IMITDIFF_STATUS_OK` ("" when none
 /// has failed). Never null. Valid until the next failing call on this thread; successful calls leave it alone.
 #[no_mangle]

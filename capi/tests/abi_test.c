@@ -100,6 +100,20 @@ static void test_errors(void) {
 
   CHECK(imitdiff_version()[0] != 0, "empty version");
 
+  /* The CPU tier: lowered to scalar and back; unknown and foreign names refused. */
+  {
+    char detected[16];
+    snprintf(detected, sizeof detected, "%s", imitdiff_cpu_tier());
+    EXPECT(imitdiff_set_cpu_tier("scalar"), IMITDIFF_STATUS_OK, NULL);
+    CHECK(strcmp(imitdiff_cpu_tier(), "scalar") == 0, "tier is %s after setting scalar", imitdiff_cpu_tier());
+    EXPECT(imitdiff_set_cpu_tier(detected), IMITDIFF_STATUS_OK, NULL);
+    EXPECT(imitdiff_set_cpu_tier("sse9"), IMITDIFF_STATUS_CONFIG, "sse9");
+    const char *foreign = strcmp(detected, "neon") == 0 ? "avx2" : "neon";
+    EXPECT(imitdiff_set_cpu_tier(foreign), IMITDIFF_STATUS_CONFIG, "does not run");
+    EXPECT(imitdiff_set_cpu_tier(NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "name");
+    CHECK(strcmp(imitdiff_cpu_tier(), detected) == 0, "a refused tier changed the tier to %s", imitdiff_cpu_tier());
+  }
+
   /* Loading. */
   EXPECT(imitdiff_policy_load("/no/such/policy", "cpu", &p), IMITDIFF_STATUS_POLICY, "config.json");
   CHECK(p == NULL, "a failed load left *out non-null");

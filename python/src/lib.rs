@@ -347,10 +347,25 @@ fn to_masks(v: Option<Bound<'_, PyAny>>, camera: &str) -> PyResult<Masks> {
     }
 }
 
+/// The SIMD tier the CPU backend's kernels run with: "avx512", "avx2", "neon" or "scalar".
+#[pyfunction]
+fn cpu_tier() -> &'static str {
+    imitdiff::CpuTier::current().name()
+}
+
+/// Runs the CPU backend's kernels of the whole process on a lower tier from now on (as IMITDIFF_CPU does), to
+/// benchmark or test one tier; an ImitDiffError if this CPU does not run it.
+#[pyfunction]
+fn set_cpu_tier(name: &str) -> PyResult<()> {
+    name.parse::<imitdiff::CpuTier>().and_then(|t| t.force()).map_err(err)
+}
+
 #[pymodule]
 #[pyo3(name = "imitdiff")]
 fn imitdiff_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyPolicy>()?;
+    m.add_function(wrap_pyfunction!(cpu_tier, m)?)?;
+    m.add_function(wrap_pyfunction!(set_cpu_tier, m)?)?;
     m.add("ImitDiffError", m.py().get_type::<ImitDiffError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

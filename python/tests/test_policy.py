@@ -95,6 +95,24 @@ def test_errors_carry_the_runtime_message():
         policy.act(images=obs["images"], masks={"left": [np.ones((5, 5), np.uint8)]}, state=obs["state"])
 
 
+def test_cpu_tier_can_be_lowered_and_gives_the_same_chunk():
+    detected = imitdiff.cpu_tier()
+    assert detected in ("avx512", "avx2", "neon", "scalar")
+    obs = observation(0)
+    chunks = {}
+    for tier in [detected, "scalar"]:
+        imitdiff.set_cpu_tier(tier)
+        assert imitdiff.cpu_tier() == tier
+        policy = imitdiff.Policy.load(str(TINY), backend="cpu")
+        chunks[tier] = policy.act(images=obs["images"], masks=obs["masks"], state=obs["state"])
+    imitdiff.set_cpu_tier(detected)
+    np.testing.assert_allclose(chunks["scalar"], chunks[detected], rtol=0, atol=1e-4)
+    with pytest.raises(imitdiff.ImitDiffError, match="not one of"):
+        imitdiff.set_cpu_tier("sse9")
+    with pytest.raises(imitdiff.ImitDiffError, match="does not run"):
+        imitdiff.set_cpu_tier("avx2" if detected == "neon" else "neon")
+
+
 def load(backend):
     try:
         return imitdiff.Policy.load(str(TINY), backend=backend)
