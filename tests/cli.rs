@@ -146,6 +146,33 @@ fn bench_json_has_stages_and_samplers() {
     }
     assert_eq!(r["samplers"][2]["nfe"], 35, "EDM Heun 18 steps: 35 evaluations");
     assert_eq!(r["control_step"][0]["submissions"], 0, "the CPU backend submits nothing");
+
+    // Once per SIMD tier, each labelled with its tier.
+    let (ok, stdout, stderr) = imitdiff(&[
+        "bench",
+        "--policy",
+        &tiny,
+        "--backend",
+        "cpu",
+        "--cpu-tiers",
+        "all",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+    ]);
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let labels: Vec<&str> =
+        r["control_step"].as_array().unwrap().iter().map(|s| s["backend"].as_str().unwrap()).collect();
+    let tiers = imitdiff::CpuTier::available();
+    assert_eq!(labels.len(), tiers.len(), "{labels:?}");
+    for (label, tier) in labels.iter().zip(&tiers) {
+        assert!(label.starts_with("cpu (") && label.ends_with(&format!(", {tier})")), "{label}");
+    }
+    let (ok, _, stderr) = imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--cpu-tiers", "sse9"]);
+    assert!(!ok && stderr.contains("sse9"), "{stderr}");
 }
 
 #[test]

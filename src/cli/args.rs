@@ -117,6 +117,22 @@ pub struct BenchArgs {
     /// Per kernel and shape: GFLOP/s, GB/s and their share of the device's probed peaks (the roofline).
     #[arg(long)]
     pub kernels: bool,
+    /// Measure the CPU backend once per SIMD tier, one after another in this run: `all` (every tier this CPU runs)
+    /// or tiers separated by commas (avx512, avx2, neon, scalar). Without it, the tier in use (IMITDIFF_CPU's or
+    /// the detected one).
+    #[arg(long, value_name = "all|TIER[,TIER]", value_parser = parse_tiers, conflicts_with_all = ["profile", "kernels"])]
+    pub cpu_tiers: Option<CpuTiers>,
+}
+
+/// `--cpu-tiers`, one value (a Vec would make clap take the option many times).
+#[derive(Clone)]
+pub struct CpuTiers(pub Vec<imitdiff::CpuTier>);
+
+fn parse_tiers(s: &str) -> Result<CpuTiers, String> {
+    if s == "all" {
+        return Ok(CpuTiers(imitdiff::CpuTier::available()));
+    }
+    s.split(',').map(|t| t.parse().map_err(|e: imitdiff::Error| e.to_string())).collect::<Result<_, _>>().map(CpuTiers)
 }
 
 #[derive(Clone)]

@@ -1,6 +1,7 @@
 //! `imitdiff bench`: the policy's stages and the paper's samplers (DDPM 100, DDIM 8, EDM Heun 18, CTM 1) on each
 //! backend, as a table or (`--json`) one JSON object. Each figure is the median of `--iters` act() calls after
-//! `--warmup` more; progress goes to stderr.
+//! `--warmup` more, taken in up to 3 rounds that alternate between the backends (and CPU tiers), so that ratios
+//! between them are measured side by side; progress goes to stderr.
 
 use crate::cli::args::{policy_dir, Backends, BenchArgs};
 use crate::cli::demo::ms;
@@ -33,15 +34,32 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let obs_for = |policy: &Policy| observation_for(policy, &dir, obs_path.as_deref());
         return crate::cli::profile::run(&dir, &obs_for, backends, args.kernels, as_json);
     }
-    let (mut stages, mut samplers, mut steps_moved) = (Vec::new(), Vec::new(), Vec::new());
-    for backend in backends {
+    // The CPU backend once per tier asked for (each loaded after its tier is forced, as its weights are arranged
+    // for the tier), anything else once.
+    let runs: Vec<(BackendChoice, Option<imitdiff::CpuTier>)> = backends
+        .into_iter()
+        .flat_map(|b| match (&b, &args.cpu_tiers) {
+            (BackendChoice::Cpu, Some(tiers)) => tiers.0.iter().map(|&t| (BackendChoice::Cpu, Some(t))).collect(),
+            _ => vec![(b, None)],
+        })
+        .collect();
+    let mut subjects = Vec::new();
+    for (backend, tier) in runs {
+        if let Some(tier) = tier {
+            tier.force()?;
+        }
         eprintln!("loading {} on {backend:?} ...", dir.display());
-        let mut policy = Policy::load(&dir, backend)?;
-        let name = policy.backend_name();
+        let policy = Policy::load(&dir, backend)?;
         let obs = observation_for(&policy, &dir, obs_path.as_deref())?;
-        let configured = policy.sampler().clone();
-        eprintln!("  [{name}] stages, sampler {} ...", configured.name());
-        let runs = measure(&mut policy, &obs, warmup, iters)?;
+        subjects.push(Subject { name: policy.backend_name(), policy, obs, tier });
+    }
+    let (mut stages, mut samplers, mut steps_moved) = (Vec::new(), Vec::new(), Vec::new());
+    let configured = subjects.first().map(|s| s.policy.sampler().name()).unwrap_or_default();
+    eprintln!("  stages, sampler {configured} ...");
+    let all: Vec<usize> = (0..subjects.len()).collect();
+    let runs = measure(&mut subjects, &all, warmup, iters)?;
+    for (subject, runs) in subjects.iter().zip(&runs) {
+        let name = &subject.name;
         for (stage, pick) in [
             ("preprocess", (|t| t.preprocess) as fn(&imitdiff::policy::StageTimings) -> Duration),
             ("perception", |t| t.perception),
@@ -50,21 +68,27 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ] {
             stages.push(json!({"name": stage, "backend": name, "median_ms": median_ms(runs.iter().map(pick))}));
         }
-        let s = policy.step_stats();
+        let s = subject.policy.step_stats();
         steps_moved.push(json!({
             "backend": name, "submissions": s.submissions, "dispatches": s.dispatches,
             "uploaded_bytes": s.uploaded_bytes, "read_back_bytes": s.read_back_bytes,
         }));
-        for sampler in [Sampler::ddpm(100), Sampler::ddim(8), Sampler::edm_heun(18), Sampler::ctm(1, 0.0)] {
-            let label = format!("{} ({} steps)", sampler.name(), steps(&sampler));
-            if let Err(e) = policy.set_sampler(sampler.clone()) {
-                eprintln!("  [{name}] {label}: skipped ({e})");
-                continue;
+    }
+    for sampler in [Sampler::ddpm(100), Sampler::ddim(8), Sampler::edm_heun(18), Sampler::ctm(1, 0.0)] {
+        let label = format!("{} ({} steps)", sampler.name(), steps(&sampler));
+        let mut ready = Vec::new();
+        for (i, subject) in subjects.iter_mut().enumerate() {
+            subject.focus()?;
+            match subject.policy.set_sampler(sampler.clone()) {
+                Ok(()) => ready.push(i),
+                Err(e) => eprintln!("  [{}] {label}: skipped ({e})", subject.name),
             }
-            eprintln!("  [{name}] {label} ...");
-            let runs = measure(&mut policy, &obs, warmup, iters)?;
+        }
+        eprintln!("  {label} ...");
+        let runs = measure(&mut subjects, &ready, warmup, iters)?;
+        for (&i, runs) in ready.iter().zip(&runs) {
             samplers.push(json!({
-                "name": sampler.name(), "backend": name, "steps": steps(&sampler), "nfe": sampler.nfe(),
+                "name": sampler.name(), "backend": subjects[i].name, "steps": steps(&sampler), "nfe": sampler.nfe(),
                 "median_ms": median_ms(runs.iter().map(|t| t.action_head)),
             }));
         }
@@ -133,16 +157,50 @@ fn steps(s: &Sampler) -> usize {
     }
 }
 
+/// A policy under measurement, with the CPU tier it runs on (the tier is the process's, so it is forced again
+/// before each of its turns).
+struct Subject {
+    policy: Policy,
+    name: String,
+    obs: Observation,
+    tier: Option<imitdiff::CpuTier>,
+}
+
+impl Subject {
+    fn focus(&self) -> Result<()> {
+        self.tier.map_or(Ok(()), |t| t.force())
+    }
+}
+
+/// Stage timings of `iters` control steps for each of `which`, after `warmup` untimed ones: in up to 3 rounds that
+/// take the subjects in turn, so that the machine's drift (and a first run's slower start) falls on all of them.
 fn measure(
-    policy: &mut Policy,
-    obs: &Observation,
+    subjects: &mut [Subject],
+    which: &[usize],
     warmup: usize,
     iters: usize,
-) -> Result<Vec<imitdiff::policy::StageTimings>> {
-    for _ in 0..warmup {
-        policy.act(obs)?;
+) -> Result<Vec<Vec<imitdiff::policy::StageTimings>>> {
+    for &i in which {
+        subjects[i].focus()?;
+        for _ in 0..warmup {
+            subjects[i].policy.act(&subjects[i].obs)?;
+        }
     }
-    (0..iters).map(|_| policy.act(obs).map(|_| policy.timings())).collect()
+    let rounds = iters.min(3);
+    let mut out = vec![Vec::with_capacity(iters); which.len()];
+    for round in 0..rounds {
+        // Round r takes its share of the iterations, the first rounds the remainder.
+        let take = iters / rounds + usize::from(round < iters % rounds);
+        for (&i, times) in which.iter().zip(&mut out) {
+            let s = &mut subjects[i];
+            s.focus()?;
+            for _ in 0..take {
+                s.policy.act(&s.obs)?;
+                times.push(s.policy.timings());
+            }
+        }
+    }
+    Ok(out)
 }
 
 fn median_ms(times: impl Iterator<Item = Duration>) -> f64 {

@@ -306,7 +306,7 @@ impl Executable for CpuExecutable {
     }
 
     fn backend_name(&self) -> String {
-        format!("cpu ({} threads)", rayon::current_num_threads())
+        format!("cpu ({} threads, {})", rayon::current_num_threads(), simd::Tier::current())
     }
 
     fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {
