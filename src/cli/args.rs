@@ -117,10 +117,11 @@ pub struct BenchArgs {
     /// Per kernel and shape: GFLOP/s, GB/s and their share of the device's probed peaks (the roofline).
     #[arg(long)]
     pub kernels: bool,
-    /// Measure the CPU backend once per SIMD tier, one after another in this run: `all` (every tier this CPU runs)
-    /// or tiers separated by commas (avx512, avx2, neon, scalar). Without it, the tier in use (IMITDIFF_CPU's or
-    /// the detected one).
-    #[arg(long, value_name = "all|TIER[,TIER]", value_parser = parse_tiers, conflicts_with_all = ["profile", "kernels"])]
+    /// Measure the CPU backend once per SIMD tier, the tiers taking turns in this run: `all` (every tier this CPU
+    /// runs) or tiers separated by commas (avx512, avx2, neon, scalar). Without it, the tier in use (IMITDIFF_CPU's
+    /// or the detected one).
+    #[arg(long, value_name = "all|TIER[,TIER]", value_parser = parse_tiers)]
+    #[arg(conflicts_with_all = ["profile", "kernels"])]
     pub cpu_tiers: Option<CpuTiers>,
 }
 
