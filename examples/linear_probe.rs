@@ -29,7 +29,7 @@ fn main() {
                     let strips = &strips;
                     kernels.push((
                         format!("few_rows {tier}"),
-                        Box::new(move |i, o| few_rows::linear_on(tier, xs, &strips[i], None, None, k, n, o)),
+                        Box::new(move |i, o| few_rows::linear(tier, xs, &strips[i], None, None, k, n, o)),
                     ));
                 }
                 // Rounds alternate the kernels, so that the machine's drift falls on all of them; best round.

@@ -32,7 +32,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
     let dh = s.d / s.heads;
     let batch = q.len() / (s.lq * s.d);
     if few_queries_applies(s, mask.is_some()) {
-        return few_queries(q, segments, s, out);
+        return few_queries(Tier::current(), q, segments, s, out);
     }
     // Heads write interleaved columns of `out`, which cannot be split into disjoint slices: each (batch, head)
     // computes into its own buffer, then the heads are scattered into place.
@@ -120,13 +120,8 @@ fn few_queries_applies(s: &AttentionShape, masked: bool) -> bool {
 
 /// `attention` for few queries, per (batch, head), with the scores kept transposed, [Lk, 16]: a key's scores for
 /// every query fill whole registers, so the scores, the softmax over keys and p V all run 16 queries wide and no
-/// key is ever transposed.
-fn few_queries(q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
-    few_queries_on(Tier::current(), q, segments, s, out)
-}
-
-/// `few_queries` on the given tier (the tests run each).
-fn few_queries_on(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
+/// key is ever transposed. On `tier` (the tests run each).
+fn few_queries(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
     let batch = q.len() / (s.lq * s.d);
     assert!(q.len() == batch * s.lq * s.d && s.lq <= FEW_QUERIES && dh.is_multiple_of(16));
@@ -138,7 +133,7 @@ fn few_queries_on(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionS
         .into_par_iter()
         .map(|bh| {
             let mut o = vec![0.0f32; s.lq * dh];
-            simd::dispatch_on(tier, FewQueriesHead { q, segments, s, b: bh / s.heads, h: bh % s.heads, o: &mut o });
+            simd::dispatch(tier, FewQueriesHead { q, segments, s, b: bh / s.heads, h: bh % s.heads, o: &mut o });
             o
         })
         .collect();
@@ -151,7 +146,7 @@ fn few_queries_on(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionS
 }
 
 /// One (batch, head) of `few_queries` into o [Lq, dh]. Separate multiplies and adds, as the gemm path rounds
-/// them; queries past Lq are zeros, computed and dropped. Shapes were checked by `few_queries_on`.
+/// them; queries past Lq are zeros, computed and dropped. Shapes were checked by `few_queries`.
 struct FewQueriesHead<'a> {
     q: &'a [f32],
     segments: &'a [KeySegment<'a>],
@@ -413,14 +408,14 @@ mod tests {
         for tier in Tier::available() {
             type Run<'a> = &'a dyn Fn(FewQueriesHead) -> bool;
             let runs: [(&str, Run); 8] = [
-                ("8x1x16", &|t| simd::dispatch_on(tier, Blocked::<8, 1, 16>(t))),
-                ("8x2x16", &|t| simd::dispatch_on(tier, Blocked::<8, 2, 16>(t))),
-                ("4x2x8", &|t| simd::dispatch_on(tier, Blocked::<4, 2, 8>(t))),
-                ("1x2x8", &|t| simd::dispatch_on(tier, Blocked::<1, 2, 8>(t))),
-                ("4x4x8", &|t| simd::dispatch_on(tier, Blocked::<4, 4, 8>(t))),
-                ("2x4x16", &|t| simd::dispatch_on(tier, Blocked::<2, 4, 16>(t))),
-                ("1x16x8", &|t| simd::dispatch_on(tier, Blocked::<1, 16, 8>(t))),
-                ("8x16x16", &|t| simd::dispatch_on(tier, Blocked::<8, 16, 16>(t))),
+                ("8x1x16", &|t| simd::dispatch(tier, Blocked::<8, 1, 16>(t))),
+                ("8x2x16", &|t| simd::dispatch(tier, Blocked::<8, 2, 16>(t))),
+                ("4x2x8", &|t| simd::dispatch(tier, Blocked::<4, 2, 8>(t))),
+                ("1x2x8", &|t| simd::dispatch(tier, Blocked::<1, 2, 8>(t))),
+                ("4x4x8", &|t| simd::dispatch(tier, Blocked::<4, 4, 8>(t))),
+                ("2x4x16", &|t| simd::dispatch(tier, Blocked::<2, 4, 16>(t))),
+                ("1x16x8", &|t| simd::dispatch(tier, Blocked::<1, 16, 8>(t))),
+                ("8x16x16", &|t| simd::dispatch(tier, Blocked::<8, 16, 16>(t))),
             ];
             for (name, run) in runs {
                 for h in 0..heads {
@@ -469,7 +464,7 @@ mod tests {
                     .collect();
                 let views: Vec<_> = segs.iter().map(|(k, v, len)| KeySegment { k, v, len: *len }).collect();
                 let mut out = vec![f32::NAN; q.len()];
-                few_queries_on(tier, &q, &views, &s, &mut out);
+                few_queries(tier, &q, &views, &s, &mut out);
                 for (i, (got, want)) in out.iter().zip(reference(&q, &segs, &s)).enumerate() {
                     assert!(
                         (*got as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()),
@@ -480,7 +475,7 @@ mod tests {
                 let mut poisoned = segs.clone();
                 poisoned[0].0[0] = f32::NAN;
                 let views: Vec<_> = poisoned.iter().map(|(k, v, len)| KeySegment { k, v, len: *len }).collect();
-                few_queries_on(tier, &q, &views, &s, &mut out);
+                few_queries(tier, &q, &views, &s, &mut out);
                 for i in 0..*lq {
                     assert!(out[i * d..i * d + dh].iter().all(|x| x.is_nan()), "{tier}: NaN lost in head 0");
                     assert!(out[i * d + dh..(i + 1) * d].iter().all(|x| x.is_finite()), "{tier}: NaN spread");

@@ -60,23 +60,10 @@ fn pack_rows(x: &[f32], k: usize, r0: usize) -> Vec<f32> {
     out
 }
 
-/// y [rows, N] = act(x [rows, K] W^T + b), `w` as `strip_columns` arranges it: strips split across threads, rows
-/// in passes of MAX_ROWS.
-pub fn linear(
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    act: Option<Activation>,
-    k: usize,
-    n: usize,
-    out: &mut [f32],
-) {
-    linear_on(simd::Tier::current(), x, w, bias, act, k, n, out)
-}
-
-/// `linear` on the given tier.
+/// y [rows, N] = act(x [rows, K] W^T + b) on `tier`, `w` as `strip_columns` arranges it: strips split across
+/// threads, rows in passes of MAX_ROWS.
 #[allow(clippy::too_many_arguments)]
-pub fn linear_on(
+pub fn linear(
     tier: Tier,
     x: &[f32],
     w: &[f32],
@@ -93,7 +80,7 @@ pub fn linear_on(
     for r0 in (0..rows).step_by(MAX_ROWS) {
         let packed = pack_rows(x, k, r0);
         let pass = Strips { xp: &packed, rows: (rows - r0).min(MAX_ROWS), k, w, bias, out: dst, row0: r0, n };
-        let part = |range: std::ops::Range<usize>| simd::dispatch_on(tier, StripRange { pass: &pass, strips: range });
+        let part = |range: std::ops::Range<usize>| simd::dispatch(tier, StripRange { pass: &pass, strips: range });
         let threads = rayon::current_num_threads();
         if threads > 1 && strips > 1 && pass.rows * n * k >= PARALLEL_MIN_MACS {
             let per = strips.div_ceil(threads);
@@ -254,11 +241,11 @@ mod tests {
                 let pass = super::Strips { xp: &packed, rows, k, w: &strips, bias: Some(&b), out: shared, row0: 0, n };
                 let count = n.div_ceil(super::STRIP);
                 let runs: [(&str, &dyn Fn() -> bool); 5] = [
-                    ("1x16", &|| super::simd::dispatch_on(tier, Blocked::<1, 16>(&pass, count))),
-                    ("2x4", &|| super::simd::dispatch_on(tier, Blocked::<2, 4>(&pass, count))),
-                    ("4x4", &|| super::simd::dispatch_on(tier, Blocked::<4, 4>(&pass, count))),
-                    ("2x8", &|| super::simd::dispatch_on(tier, Blocked::<2, 8>(&pass, count))),
-                    ("1x2", &|| super::simd::dispatch_on(tier, Blocked::<1, 2>(&pass, count))),
+                    ("1x16", &|| super::simd::dispatch(tier, Blocked::<1, 16>(&pass, count))),
+                    ("2x4", &|| super::simd::dispatch(tier, Blocked::<2, 4>(&pass, count))),
+                    ("4x4", &|| super::simd::dispatch(tier, Blocked::<4, 4>(&pass, count))),
+                    ("2x8", &|| super::simd::dispatch(tier, Blocked::<2, 8>(&pass, count))),
+                    ("1x2", &|| super::simd::dispatch(tier, Blocked::<1, 2>(&pass, count))),
                 ];
                 for (name, run) in runs {
                     // SAFETY: nothing else holds `out` while the pass writes through its pointer.
@@ -294,7 +281,7 @@ mod tests {
                 let w = Tensor::randn([n, k], 1.0, &mut rng).data;
                 let b = bias.then(|| Tensor::randn([n], 1.0, &mut rng).data);
                 let mut out = vec![f32::NAN; rows * n];
-                super::linear_on(tier, &x, &super::strip_columns(&w, n, k), b.as_deref(), None, k, n, &mut out);
+                super::linear(tier, &x, &super::strip_columns(&w, n, k), b.as_deref(), None, k, n, &mut out);
                 for r in 0..rows {
                     for j in 0..n {
                         let want: f64 = b.as_ref().map_or(0.0, |b| b[j] as f64)

@@ -243,7 +243,16 @@ impl CpuExecutable {
                     }
                     (Op::Linear { act }, Some(PreparedWeight::Strips(w))) => {
                         let d = dims(1);
-                        few_rows::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
+                        few_rows::linear(
+                            simd::Tier::current(),
+                            ins[0],
+                            w,
+                            ins.get(2).copied(),
+                            *act,
+                            d[1],
+                            d[0],
+                            &mut out,
+                        )
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }

@@ -135,16 +135,11 @@ pub fn from_env() -> Result<Option<Tier>> {
     }
 }
 
-/// Runs `op` with the current tier's instruction set.
+/// Runs `op` with `tier`'s instruction set (the scalar one if this CPU does not run `tier`). Kernels take the tier
+/// as an argument (`Tier::current()` in the backend), so the tests run every tier side by side without changing
+/// the process's.
 #[inline]
-pub fn dispatch<Op: WithSimd>(op: Op) -> Op::Output {
-    dispatch_on(Tier::current(), op)
-}
-
-/// Runs `op` with `tier`'s instruction set (the scalar one if this CPU does not run `tier`): the tests run every
-/// tier side by side without changing the process's.
-#[inline]
-pub fn dispatch_on<Op: WithSimd>(tier: Tier, op: Op) -> Op::Output {
+pub fn dispatch<Op: WithSimd>(tier: Tier, op: Op) -> Op::Output {
     match tier {
         #[cfg(target_arch = "x86_64")]
         Tier::Avx512 => match pulp::x86::V4::try_new() {
