@@ -101,7 +101,7 @@ fn benches(c: &mut Criterion) {
     // demo policy's (16 queries over 129 keys, 4 heads of 16).
     for &(lq, lk, d, heads) in &[(197usize, 197usize, 768usize, 12usize), (16, 394, 512, 8), (16, 129, 64, 4)] {
         let (q, k, v) = (randn(&[1, lq, d], &mut rng), randn(&[1, lk, d], &mut rng), randn(&[1, lk, d], &mut rng));
-        let shape = attention::AttentionShape { lq, lk, d, heads, scale: 0.125, mask_batch_stride: 0 };
+        let shape = attention::AttentionShape { lq, lk, d, heads, scale: 0.125, mask_strides: [0, 0] };
         let mut out = vec![0.0; lq * d];
         let flops = 4 * (lq * lk * d) as u64;
         let id = format!("q{lq}_k{lk}_d{d}_h{heads}");

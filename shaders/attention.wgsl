@@ -17,14 +17,18 @@ struct AttentionParams {
     head_dim: u32,
     scale: f32,
     has_mask: u32,
-    mask_batch_stride: u32, // 0: one [lq, lk] mask for all batches
+    mask_batch_stride: u32, // 0: one mask for all batches
     lk1: u32,
+    mask_head_stride: u32,  // 0: one mask for all heads
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read_write> q: array<f32>;    // [batch, lq, d]
 @group(0) @binding(2) var<storage, read_write> k: array<f32>;    // [batch, lk, d]
 @group(0) @binding(3) var<storage, read_write> v: array<f32>;    // [batch, lk, d]
-@group(0) @binding(4) var<storage, read_write> mask: array<f32>; // [lq, lk] or [batch, lq, lk] (dummy if none)
+@group(0) @binding(4) var<storage, read_write> mask: array<f32>; // [(batch,) (heads,) lq, lk] (dummy if none)
 @group(0) @binding(5) var<storage, read_write> o: array<f32>;    // [batch, lq, d]
 @group(0) @binding(6) var<storage, read_write> k2: array<f32>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
 @group(0) @binding(7) var<storage, read_write> v2: array<f32>;   // [batch, lk - lk1, d]
@@ -102,7 +106,9 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             var dot = 0.0;
             for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[sk * ld + j]; }
             let row = min(q0 + sq, p.lq - 1u);
-            if (p.has_mask == 1u) { dot += mask[batch * p.mask_batch_stride + row * p.lk + key]; }
+            if (p.has_mask == 1u) {
+                dot += mask[batch * p.mask_batch_stride + head * p.mask_head_stride + row * p.lk + key];
+            }
             s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
         }
         weights[lid] = s;

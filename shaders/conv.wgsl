@@ -1,5 +1,6 @@
 // NCHW convolutions that are not GEMMs: the depthwise kernel (ConvNeXt's 7x7), tiled through workgroup memory,
-// and a direct kernel for whatever else (grouped convolutions, a depthwise window too large for the tile). Dense
+// a direct kernel for whatever else (grouped convolutions, a depthwise window too large for the tile), and the
+// transposed convolution. Dense
 // convolutions go through matmul.wgsl: 1x1 as a matmul, the rest as an implicit GEMM (conv2d_gemm).
 
 struct ConvParams {
@@ -49,6 +50,38 @@ fn conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
                 let ix = ox * p.stride_w + kx - p.pad_w;
                 if (ix >= p.w) { continue; }
                 s += x[(x_plane + iy) * p.w + ix] * wt[(w_base + ky) * p.kw + kx];
+            }
+        }
+    }
+    y[i] = s;
+}
+
+// Transposed (SAM's output upscaling): one thread per output element, gathering the input pixels whose windows
+// cover it. Output row oy takes input row iy through tap ky where oy = iy * stride + ky - pad, so
+// iy = (oy + pad - ky) / stride wherever that divides exactly. Here wt is [c, o, kh, kw] (PyTorch's layout for a
+// transposed weight) and cg = c, og = o.
+@compute @workgroup_size(256)
+fn conv_transpose2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= p.n) { return; }
+    let ox = i % p.ow;
+    let oy = (i / p.ow) % p.oh;
+    let oc = (i / (p.ow * p.oh)) % p.o;
+    let batch = i / (p.ow * p.oh * p.o);
+    var s = select(0.0, bias[oc], p.has_bias == 1u);
+    for (var ky = 0u; ky < p.kh; ky++) {
+        let ty = i32(oy + p.pad_h) - i32(ky);
+        if (ty < 0 || ty % i32(p.stride_h) != 0) { continue; }
+        let iy = u32(ty) / p.stride_h;
+        if (iy >= p.h) { continue; }
+        for (var kx = 0u; kx < p.kw; kx++) {
+            let tx = i32(ox + p.pad_w) - i32(kx);
+            if (tx < 0 || tx % i32(p.stride_w) != 0) { continue; }
+            let ix = u32(tx) / p.stride_w;
+            if (ix >= p.w) { continue; }
+            for (var ci = 0u; ci < p.c; ci++) {
+                s += x[((batch * p.c + ci) * p.h + iy) * p.w + ix] * wt[((ci * p.o + oc) * p.kh + ky) * p.kw + kx];
             }
         }
     }

@@ -1,5 +1,5 @@
 // Data movement: one strided copy serves permute, slice and every part of a concat; nearest upsampling of NCHW
-// maps with PyTorch's legacy rule.
+// maps with PyTorch's legacy rule, and bilinear resizing with its align_corners=False rule.
 //
 // Conventions (read_write bindings, 2-D folding) are in common.wgsl.
 
@@ -63,4 +63,36 @@ fn upsample_nearest(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let sy = min((y * upp.h) / upp.oh, upp.h - 1u);
     let sx = min((x * upp.w) / upp.ow, upp.w - 1u);
     upy[i] = upx[(plane * upp.h + sy) * upp.w + sx];
+}
+
+// Bilinear resize (up or down), PyTorch's align_corners=False: source = (dst + 0.5) * in / out - 0.5, clamped at
+// 0, between the two nearest source pixels (the second clamped to the edge). Shares UpsampleParams' layout.
+@group(0) @binding(0) var<uniform> rbp: UpsampleParams;
+@group(0) @binding(1) var<storage, read_write> rbx: array<f32>; // [planes, h, w]
+@group(0) @binding(2) var<storage, read_write> rby: array<f32>; // [planes, oh, ow]
+
+// The source index below and the weight of the one after it, along an axis of `len` pixels resized to `out`.
+fn bilinear_tap(d: u32, len: u32, out: u32) -> vec2<f32> {
+    let src = max((f32(d) + 0.5) * (f32(len) / f32(out)) - 0.5, 0.0);
+    let i0 = min(u32(src), len - 1u);
+    return vec2<f32>(f32(i0), clamp(src - f32(i0), 0.0, 1.0));
+}
+
+@compute @workgroup_size(256)
+fn resize_bilinear(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= rbp.n) { return; }
+    let x = i % rbp.ow;
+    let y = (i / rbp.ow) % rbp.oh;
+    let base = (i / (rbp.ow * rbp.oh)) * rbp.h * rbp.w;
+    let ty = bilinear_tap(y, rbp.h, rbp.oh);
+    let tx = bilinear_tap(x, rbp.w, rbp.ow);
+    let y0 = u32(ty.x);
+    let x0 = u32(tx.x);
+    let y1 = min(y0 + 1u, rbp.h - 1u);
+    let x1 = min(x0 + 1u, rbp.w - 1u);
+    let r0 = (1.0 - tx.y) * rbx[base + y0 * rbp.w + x0] + tx.y * rbx[base + y0 * rbp.w + x1];
+    let r1 = (1.0 - tx.y) * rbx[base + y1 * rbp.w + x0] + tx.y * rbx[base + y1 * rbp.w + x1];
+    rby[i] = (1.0 - ty.y) * r0 + ty.y * r1;
 }

@@ -177,6 +177,29 @@ fn conv_family() {
 }
 
 #[test]
+fn conv_transpose_family() {
+    // (name, x, w [C_in, C_out, kh, kw], stride, padding, bias)
+    let shapes: [(&str, [usize; 4], [usize; 4], [usize; 2], [usize; 2], bool); 4] = [
+        ("SAM's 2x2/2 upscaling", [1, 32, 16, 16], [32, 8, 2, 2], [2, 2], [0, 0], true),
+        ("3x3/2 pad 1", [2, 5, 7, 6], [5, 3, 3, 3], [2, 2], [1, 1], false),
+        ("4x3 stride 3x1 pad 1x2", [1, 6, 5, 7], [6, 5, 4, 3], [3, 1], [1, 2], true),
+        ("1x1 stride 1 (a matmul)", [2, 7, 9, 11], [7, 13, 1, 1], [1, 1], [0, 0], true),
+    ];
+    let cases = shapes
+        .iter()
+        .map(|&(name, xs, ws, s, p, has_bias)| {
+            case(&format!("conv_transpose2d {name} x{xs:?} w{ws:?}"), ARITH, |b| {
+                let x = b.input(&xs, 1.0);
+                let w = b.weight(&ws, 0.3);
+                let bias = has_bias.then(|| b.weight(&[ws[1]], 1.0));
+                b.g.conv_transpose2d(x, w, bias, s, p)
+            })
+        })
+        .collect();
+    check(cases);
+}
+
+#[test]
 fn norm_and_elementwise_family() {
     let mut cases = vec![
         case("layer_norm [5,7,129] affine", ARITH, |b| {
@@ -291,6 +314,17 @@ fn attention_family() {
             let mask = b.input(&[2, 5, 3], 1.0);
             b.g.attention(q, k, v, Some(mask), 4, 0.5)
         }),
+        // TinyViT's windows: a learned bias per head, shared by every window (batch), and one per batch and head.
+        case("window attention [6,49,80] per-head bias [1,5,49,49]", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[6, 49, 80], 1.0), b.input(&[6, 49, 80], 1.0), b.input(&[6, 49, 80], 1.0));
+            let bias = b.weight(&[1, 5, 49, 49], 1.0);
+            b.g.attention(q, k, v, Some(bias), 5, 0.25)
+        }),
+        case("attention mask [2,3,7,9] per batch and head", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[2, 7, 24], 1.0), b.input(&[2, 9, 24], 1.0), b.input(&[2, 9, 24], 1.0));
+            let mask = b.input(&[2, 3, 7, 9], 1.0);
+            b.g.attention(q, k, v, Some(mask), 3, 0.4)
+        }),
         case("attention head_dim 128 [1,20,256] one key", TRANSCENDENTAL, |b| {
             let (q, k, v) = (b.input(&[1, 20, 256], 1.0), b.input(&[1, 1, 256], 1.0), b.input(&[1, 1, 256], 1.0));
             b.g.attention(q, k, v, None, 2, 0.1)
@@ -349,6 +383,18 @@ fn layout_family() {
         case("upsample [1,2,5,7] -> [12,9] (non-integer)", ARITH, |b| {
             let x = b.input(&[1, 2, 5, 7], 1.0);
             b.g.upsample_nearest(x, [12, 9])
+        }),
+        case("resize_bilinear [2,3,5,7] -> [12,9] (up, non-integer)", ARITH, |b| {
+            let x = b.input(&[2, 3, 5, 7], 1.0);
+            b.g.resize_bilinear(x, [12, 9])
+        }),
+        case("resize_bilinear [1,4,33,17] -> [8,5] (down)", ARITH, |b| {
+            let x = b.input(&[1, 4, 33, 17], 1.0);
+            b.g.resize_bilinear(x, [8, 5])
+        }),
+        case("resize_bilinear [1,2,64,48] -> [256,192] (SAM's 4x)", ARITH, |b| {
+            let x = b.input(&[1, 2, 64, 48], 1.0);
+            b.g.resize_bilinear(x, [256, 192])
         }),
         case("permute [2,3,4,5] -> [0,2,3,1]", ARITH, |b| {
             let x = b.input(&[2, 3, 4, 5], 1.0);

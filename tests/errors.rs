@@ -39,6 +39,14 @@ fn mismatched_shapes_are_refused_when_the_graph_is_built() {
     shape_error(g.permute(q, &[0, 0, 1]), "permute", "not a permutation");
     let k = g.input("k", [1, 4, 9, 31]).unwrap();
     shape_error(g.grouped_attention(q, k, k, 2, 1.0), "grouped_attention", "k and v [B, G, S, D]");
+    let tw = g.weight("upscale.weight", Tensor::zeros([4, 2, 2, 2])).unwrap();
+    shape_error(g.conv_transpose2d(img, tw, None, [2, 2], [0, 0]), "conv_transpose2d", "upscale.weight [4, 2, 2, 2]");
+    let small = g.input("small", [1, 4, 1, 1]).unwrap();
+    shape_error(g.conv_transpose2d(small, tw, None, [1, 1], [1, 1]), "conv_transpose2d", "leaves no output");
+    let tb = g.weight("upscale.bias", Tensor::zeros([4])).unwrap();
+    shape_error(g.conv_transpose2d(small, tw, Some(tb), [2, 2], [0, 0]), "conv_transpose2d", "bias must be [2]");
+    shape_error(g.resize_bilinear(q, [4, 4]), "resize_bilinear", "NCHW");
+    shape_error(g.resize_bilinear(img, [0, 4]), "resize_bilinear", "positive size");
 }
 
 #[test]

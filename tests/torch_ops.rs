@@ -87,6 +87,22 @@ fn convolutions_match_torch() {
 }
 
 #[test]
+fn transposed_convolutions_match_torch() {
+    let fx = Fixture::load();
+    for (case, stride, pad, bias) in [
+        ("conv_transpose_2x2_s2", [2, 2], [0, 0], true),
+        ("conv_transpose_3x3_s2_p1", [2, 2], [1, 1], false),
+        ("conv_transpose_4x3_s3x1_p1x2", [3, 1], [1, 2], true),
+    ] {
+        check(&fx, case, |g, inp| {
+            let (x, w) = (inp(g, "x"), inp(g, "w"));
+            let b = bias.then(|| inp(g, "b"));
+            g.conv_transpose2d(x, w, b, stride, pad)
+        });
+    }
+}
+
+#[test]
 fn norms_and_softmax_match_torch() {
     let fx = Fixture::load();
     check(&fx, "layer_norm", |g, inp| {
@@ -114,6 +130,10 @@ fn attention_matches_torch_sdpa() {
         let (q, k, v, m) = (inp(g, "q"), inp(g, "k"), inp(g, "v"), inp(g, "mask"));
         g.attention(q, k, v, Some(m), 2, 0.3)
     });
+    check(&fx, "attention_head_bias", |g, inp| {
+        let (q, k, v, b) = (inp(g, "q"), inp(g, "k"), inp(g, "v"), inp(g, "bias"));
+        g.attention(q, k, v, Some(b), 5, 0.25)
+    });
     check(&fx, "grouped_attention", |g, inp| {
         let (q, k, v) = (inp(g, "q"), inp(g, "k"), inp(g, "v"));
         g.grouped_attention(q, k, v, 4, 1.0 / 8f32.sqrt())
@@ -131,6 +151,14 @@ fn upsampling_and_embedding_match_torch() {
         let x = inp(g, "x");
         g.upsample_nearest(x, [12, 9])
     });
+    for (case, size) in
+        [("bilinear_2x", [10, 14]), ("bilinear_odd", [12, 9]), ("bilinear_down", [3, 4]), ("bilinear_to_one", [1, 1])]
+    {
+        check(&fx, case, |g, inp| {
+            let x = inp(g, "x");
+            g.resize_bilinear(x, size)
+        });
+    }
     check(&fx, "sinusoidal_dit", |g, inp| {
         let t = inp(g, "t");
         g.sinusoidal(t, Sinusoidal { dim: 256, max_period: 10000.0, cos_first: true, denominator_shift: 0, scale: 1.0 })

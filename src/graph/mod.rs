@@ -72,6 +72,12 @@ pub enum Op {
         padding: [usize; 2],
         groups: usize,
     },
+    /// NCHW transposed convolution (PyTorch's ConvTranspose2d, groups 1, no output padding), weight
+    /// [C_in, C_out, kh, kw], optional bias [C_out]; output side (in - 1) * stride - 2 * padding + kernel.
+    ConvTranspose2d {
+        stride: [usize; 2],
+        padding: [usize; 2],
+    },
     /// Over the last dim, optional affine weight and bias.
     LayerNorm {
         eps: f32,
@@ -99,7 +105,8 @@ pub enum Op {
     /// Over the last dim.
     Softmax,
     /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
-    /// [Lq, Lk] or [B, Lq, Lk]; D = heads * head_dim. With `split`, the keys come in two segments, inputs
+    /// [Lq, Lk], [B, Lq, Lk], or per head [1, H, Lq, Lk] or [B, H, Lq, Lk] (TinyViT's learned attention biases);
+    /// D = heads * head_dim. With `split`, the keys come in two segments, inputs
     /// q, k, v, k2, v2 (no mask): attention over their concatenation without materialising it.
     Attention {
         heads: usize,
@@ -114,6 +121,11 @@ pub enum Op {
     },
     /// NCHW nearest upsampling with PyTorch's legacy rule src = floor(dst * in / out).
     UpsampleNearest {
+        size: [usize; 2],
+    },
+    /// NCHW bilinear resize (up or down) with PyTorch's align_corners=False rule: source coordinate
+    /// (dst + 0.5) * in / out - 0.5, clamped at 0; no antialiasing.
+    ResizeBilinear {
         size: [usize; 2],
     },
     /// A view with the same elements; costs nothing (the output aliases the input's storage).
@@ -143,6 +155,7 @@ impl Op {
             Op::Linear { .. } => "linear",
             Op::MatMul { .. } => "matmul",
             Op::Conv2d { .. } => "conv2d",
+            Op::ConvTranspose2d { .. } => "conv_transpose2d",
             Op::LayerNorm { .. } => "layer_norm",
             Op::LayerNorm2d { .. } => "layer_norm2d",
             Op::Unary(_) => "unary",
@@ -154,6 +167,7 @@ impl Op {
             Op::Attention { .. } => "attention",
             Op::GroupedAttention { .. } => "grouped_attention",
             Op::UpsampleNearest { .. } => "upsample_nearest",
+            Op::ResizeBilinear { .. } => "resize_bilinear",
             Op::Reshape => "reshape",
             Op::Permute { .. } => "permute",
             Op::Concat { .. } => "concat",
@@ -161,6 +175,17 @@ impl Op {
             Op::Mean { .. } => "mean",
             Op::Sinusoidal(_) => "sinusoidal",
         }
+    }
+}
+
+/// The element strides of an attention mask (checked by `Graph::attention`) between batches and between heads:
+/// [Lq, Lk] none, [B, Lq, Lk] Lq * Lk between batches, [1, H, Lq, Lk] Lq * Lk between heads, [B, H, Lq, Lk] both.
+pub fn attention_mask_strides(mask: &[usize]) -> [usize; 2] {
+    match *mask {
+        [_, lq, lk] => [lq * lk, 0],
+        [1, _, lq, lk] => [0, lq * lk],
+        [_, h, lq, lk] => [h * lq * lk, lq * lk],
+        _ => [0, 0],
     }
 }
 
@@ -186,6 +211,11 @@ impl Graph {
             Op::Conv2d { .. } => {
                 let w = dims(1);
                 2 * out * (w[1] * w[2] * w[3]) as u64
+            }
+            // Every input element times every weight of its output channels' windows.
+            Op::ConvTranspose2d { .. } => {
+                let w = dims(1);
+                2 * numel(node.inputs[0]) * (w[1] * w[2] * w[3]) as u64
             }
             // QK^T and PV, 2 flops each per query, key and channel.
             Op::Attention { split, .. } => {
@@ -391,6 +421,44 @@ impl Graph {
         self.push(Op::Conv2d { stride, padding, groups }, ins, Shape::new([n, o, ho, wo]))
     }
 
+    /// PyTorch's ConvTranspose2d (groups 1, dilation 1, no output padding): x [N, C_in, H, W], weight
+    /// [C_in, C_out, kh, kw], optional bias [C_out].
+    pub fn conv_transpose2d(
+        &mut self,
+        x: TensorId,
+        w: TensorId,
+        b: Option<TensorId>,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> Result<TensorId> {
+        let (xs, ws) = (self.shape(x).clone(), self.shape(w).clone());
+        let mut ins = vec![x, w];
+        ins.extend(b);
+        if stride.contains(&0) {
+            return unsupported("conv_transpose2d", format!("stride {stride:?} must be positive"));
+        }
+        if xs.rank() != 4 || ws.rank() != 4 || xs.dims()[1] != ws.dims()[0] {
+            return shape_err(
+                "conv_transpose2d",
+                format!("x [N, C, H, W] and weight [C, O, kh, kw] needed, got {}", self.describe(&ins)),
+            );
+        }
+        let (n, h, wd) = (xs.dims()[0], xs.dims()[2], xs.dims()[3]);
+        let (o, kh, kw) = (ws.dims()[1], ws.dims()[2], ws.dims()[3]);
+        if let Some(b) = b {
+            if self.shape(b).dims() != [o] {
+                return shape_err("conv_transpose2d", format!("bias must be [{o}], got {}", self.describe(&ins)));
+            }
+        }
+        let side = |len: usize, s: usize, p: usize, k: usize| ((len.max(1) - 1) * s + k).checked_sub(2 * p);
+        match (side(h, stride[0], padding[0], kh), side(wd, stride[1], padding[1], kw)) {
+            (Some(ho), Some(wo)) if ho > 0 && wo > 0 && h > 0 && wd > 0 => {
+                self.push(Op::ConvTranspose2d { stride, padding }, ins, Shape::new([n, o, ho, wo]))
+            }
+            _ => shape_err("conv_transpose2d", format!("padding {padding:?} leaves no output: {}", self.describe(&ins))),
+        }
+    }
+
     fn check_affine(&self, op: &str, x: TensorId, c: usize, wb: [Option<TensorId>; 2]) -> Result<Vec<TensorId>> {
         let mut ins = vec![x];
         for t in wb.into_iter().flatten() {
@@ -487,10 +555,15 @@ impl Graph {
         check_heads("attention", d, heads)?;
         if let Some(m) = mask {
             let ms = self.shape(m).dims();
-            if ms != [lq, lk] && ms != [b, lq, lk] {
+            let fits = ms == [lq, lk] || ms == [b, lq, lk] || ms == [1, heads, lq, lk] || ms == [b, heads, lq, lk];
+            if !fits {
                 return shape_err(
                     "attention",
-                    format!("mask must be [{lq}, {lk}] or [{b}, {lq}, {lk}], got {}", self.describe(&ins)),
+                    format!(
+                        "mask must be [{lq}, {lk}], [{b}, {lq}, {lk}], [1, {heads}, {lq}, {lk}] or \
+                         [{b}, {heads}, {lq}, {lk}], got {}",
+                        self.describe(&ins)
+                    ),
                 );
             }
         }
@@ -557,6 +630,18 @@ impl Graph {
             );
         }
         self.push(Op::UpsampleNearest { size }, vec![x], Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]))
+    }
+
+    /// PyTorch's F.interpolate(x, size, mode="bilinear", align_corners=False) of an NCHW map.
+    pub fn resize_bilinear(&mut self, x: TensorId, size: [usize; 2]) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if s.rank() != 4 || size.contains(&0) || s.numel() == 0 {
+            return shape_err(
+                "resize_bilinear",
+                format!("needs a non-empty NCHW map and a positive size, got {} to {size:?}", self.describe(&[x])),
+            );
+        }
+        self.push(Op::ResizeBilinear { size }, vec![x], Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]))
     }
 
     pub fn reshape(&mut self, x: TensorId, shape: impl Into<Shape>) -> Result<TensorId> {

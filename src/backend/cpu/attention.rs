@@ -13,8 +13,8 @@ pub struct AttentionShape {
     pub d: usize,
     pub heads: usize,
     pub scale: f32,
-    /// Mask batch stride: 0 for a shared [Lq, Lk] mask.
-    pub mask_batch_stride: usize,
+    /// The mask's strides between batches and between heads (`graph::attention_mask_strides`).
+    pub mask_strides: [usize; 2],
 }
 
 /// One block of keys with its values, [B, len, D] each. Attention over several segments is attention over their
@@ -68,7 +68,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
                 let row = &mut scores[i * s.lk..(i + 1) * s.lk];
                 match mask {
                     Some(m) => {
-                        let mrow = &m[b * s.mask_batch_stride + i * s.lk..][..s.lk];
+                        let mrow = &m[b * s.mask_strides[0] + h * s.mask_strides[1] + i * s.lk..][..s.lk];
                         row.iter_mut().zip(mrow).for_each(|(x, m)| *x = *x * s.scale + m);
                     }
                     None => row.iter_mut().for_each(|x| *x *= s.scale),
@@ -395,7 +395,7 @@ mod tests {
         let mut rng = Rng::new(12);
         let (lq, heads, dh, lens) = (13, 2, 32, [11usize, 6]);
         let d = heads * dh;
-        let s = AttentionShape { lq, lk: lens.iter().sum(), d, heads, scale: 0.2, mask_batch_stride: 0 };
+        let s = AttentionShape { lq, lk: lens.iter().sum(), d, heads, scale: 0.2, mask_strides: [0, 0] };
         let q = Tensor::randn([lq * d], 1.0, &mut rng).data;
         let segs: Vec<_> = lens
             .iter()
@@ -452,7 +452,7 @@ mod tests {
                     d,
                     heads: *heads,
                     scale: 1.0 / (*dh as f32).sqrt(),
-                    mask_batch_stride: 0,
+                    mask_strides: [0, 0],
                 };
                 let q = Tensor::randn([batch * lq * d], 1.0, &mut rng).data;
                 let segs: Vec<_> = lens

@@ -39,6 +39,54 @@ impl ConvShape {
     }
 }
 
+impl ConvShape {
+    /// A transposed convolution of x [N, C, H, W] by w [C, O, kh, kw] into out [N, O, HO, WO] (checked by the
+    /// graph); `h`, `w` are the input's and `ho`, `wo` the output's, as for a convolution.
+    pub fn transposed(x: &[usize], w: &[usize], out: &[usize], stride: [usize; 2], padding: [usize; 2]) -> Self {
+        let (kh, kw) = (w[2], w[3]);
+        ConvShape { n: x[0], c: x[1], h: x[2], w: x[3], o: w[1], kh, kw, ho: out[2], wo: out[3], stride, padding, groups: 1 }
+    }
+}
+
+/// The transposed convolution as PyTorch computes it: col [O * kh * kw, H * W] = W^T x (one GEMM per image),
+/// then every output plane gathers the columns whose windows cover it (col2im), in parallel over planes.
+pub fn conv_transpose2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    let (plane, hw, taps) = (s.ho * s.wo, s.h * s.w, s.kh * s.kw);
+    let mut col = vec![0.0f32; s.o * taps * hw];
+    for n in 0..s.n {
+        gemm_into(
+            s.o * taps,
+            hw,
+            s.c,
+            w,
+            View::transposed(s.o * taps),
+            &x[n * s.c * hw..],
+            View::row_major(hw),
+            &mut col,
+            false,
+            Parallelism::Rayon(rayon::current_num_threads()),
+        );
+        let planes = &mut out[n * s.o * plane..(n + 1) * s.o * plane];
+        planes.par_chunks_mut(plane).enumerate().for_each(|(o, dst)| {
+            dst.fill(bias.map_or(0.0, |b| b[o]));
+            for (t, src) in col[o * taps * hw..(o + 1) * taps * hw].chunks_exact(hw).enumerate() {
+                let (ky, kx) = (t / s.kw, t % s.kw);
+                for iy in 0..s.h {
+                    // Output row iy * stride + ky - pad, if inside the map.
+                    let Some(oy) = (iy * s.stride[0] + ky).checked_sub(s.padding[0]).filter(|&y| y < s.ho) else {
+                        continue;
+                    };
+                    for ix in 0..s.w {
+                        if let Some(ox) = (ix * s.stride[1] + kx).checked_sub(s.padding[1]).filter(|&x| x < s.wo) {
+                            dst[oy * s.wo + ox] += src[iy * s.w + ix];
+                        }
+                    }
+                }
+            }
+        });
+    }
+}
+
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Start from the bias (or zero): both paths accumulate into `out`.

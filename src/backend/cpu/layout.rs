@@ -41,6 +41,35 @@ pub fn upsample_nearest(x: &[f32], h: usize, w: usize, oh: usize, ow: usize, out
     });
 }
 
+/// PyTorch's bilinear taps along one axis (align_corners=False, as `upsample_bilinear2d`'s CPU kernel computes
+/// them in f32): for each output index, the two source indices and the second one's weight.
+fn bilinear_taps(out: usize, len: usize) -> Vec<(usize, usize, f32)> {
+    let scale = len as f32 / out as f32;
+    (0..out)
+        .map(|d| {
+            let src = (scale * (d as f32 + 0.5) - 0.5).max(0.0);
+            let i0 = (src as usize).min(len - 1);
+            let i1 = (i0 + 1).min(len - 1);
+            (i0, i1, (src - i0 as f32).clamp(0.0, 1.0))
+        })
+        .collect()
+}
+
+/// x [planes, h, w] -> out [planes, oh, ow], bilinear with PyTorch's align_corners=False rule.
+pub fn resize_bilinear(x: &[f32], h: usize, w: usize, oh: usize, ow: usize, out: &mut [f32]) {
+    let (ty, tx) = (bilinear_taps(oh, h), bilinear_taps(ow, w));
+    out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
+        let src = &x[p * h * w..(p + 1) * h * w];
+        for (line, &(y0, y1, ly)) in o.chunks_exact_mut(ow).zip(&ty) {
+            let (r0, r1) = (&src[y0 * w..][..w], &src[y1 * w..][..w]);
+            for (d, &(x0, x1, lx)) in line.iter_mut().zip(&tx) {
+                // PyTorch's order: h0 * (w0 * a + w1 * b) + h1 * (w0 * c + w1 * d).
+                *d = (1.0 - ly) * ((1.0 - lx) * r0[x0] + lx * r0[x1]) + ly * ((1.0 - lx) * r1[x0] + lx * r1[x1]);
+            }
+        }
+    });
+}
+
 /// Shape viewed as [outer, axis, inner] -> [outer, inner] (outer = out.len() / inner).
 pub fn mean(x: &[f32], axis: usize, inner: usize, out: &mut [f32]) {
     out.par_chunks_mut(inner).enumerate().for_each(|(o, dst)| {

@@ -349,6 +349,10 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             let s = conv::ConvShape::new(xs, ws, *stride, *padding, *groups);
             conv::conv2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
         }
+        Op::ConvTranspose2d { stride, padding } => {
+            let s = conv::ConvShape::transposed(shape(0).dims(), shape(1).dims(), os.dims(), *stride, *padding);
+            conv::conv_transpose2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
+        }
         Op::LayerNorm { eps } => {
             norm::layer_norm(ins[0], ins.get(1).copied(), ins.get(2).copied(), os.last(), *eps, out)
         }
@@ -371,9 +375,8 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
                 if *split { (vec![seg(1), seg(3)], None) } else { (vec![seg(1)], ins.get(3).copied()) };
             let sq = shape(0).dims();
             let lk = segments.iter().map(|s| s.len).sum::<usize>();
-            let mask_batch_stride = if mask.is_some() && shape(3).rank() == 3 { sq[1] * lk } else { 0 };
-            let s =
-                attention::AttentionShape { lq: sq[1], lk, d: sq[2], heads: *heads, scale: *scale, mask_batch_stride };
+            let mask_strides = if mask.is_some() { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
+            let s = attention::AttentionShape { lq: sq[1], lk, d: sq[2], heads: *heads, scale: *scale, mask_strides };
             attention::attention(ins[0], &segments, mask, &s, out)
         }
         Op::GroupedAttention { heads, scale } => {
@@ -383,6 +386,10 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
             layout::upsample_nearest(ins[0], xs[2], xs[3], size[0], size[1], out)
+        }
+        Op::ResizeBilinear { size } => {
+            let xs = shape(0).dims();
+            layout::resize_bilinear(ins[0], xs[2], xs[3], size[0], size[1], out)
         }
         Op::Reshape => out.copy_from_slice(ins[0]),
         Op::Permute { perm } => {

@@ -290,6 +290,31 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             }
             one(k("conv.wgsl", "conv2d"), params, binds, fold(name, n, 256)?)
         }
+        Op::ConvTranspose2d { stride, padding } => {
+            let (xs, ws) = (shape(0).dims(), shape(1).dims());
+            let (od, n) = (os.dims(), os.numel());
+            // ConvParams with the transposed weight's layout: cg = C_in, og = C_out.
+            let params = Params::default()
+                .u(n)
+                .u(xs[1])
+                .u(xs[2])
+                .u(xs[3])
+                .u(ws[1])
+                .u(od[2])
+                .u(od[3])
+                .u(ws[2])
+                .u(ws[3])
+                .u(stride[0])
+                .u(stride[1])
+                .u(padding[0])
+                .u(padding[1])
+                .u(xs[1])
+                .u(ws[1])
+                .u((node.inputs.len() > 2) as usize)
+                .done();
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
+            one(k("conv.wgsl", "conv_transpose2d"), params, binds, fold(name, n, 256)?)
+        }
         Op::LayerNorm { eps } => {
             let n = os.last();
             let rows = os.numel() / n;
@@ -372,7 +397,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let lk1 = shape(1).dims()[1];
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
-            let mask_batch_stride = if has_mask && shape(3).rank() == 3 { sq[1] * lk } else { 0 };
+            let mask_strides = if has_mask { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
             let params = Params::default()
                 .u(sq[1])
                 .u(lk)
@@ -380,8 +405,9 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .u(sq[2] / heads)
                 .f(*scale)
                 .u(has_mask as usize)
-                .u(mask_batch_stride)
+                .u(mask_strides[0])
                 .u(lk1)
+                .u(mask_strides[1])
                 .done();
             let (mask, k2, v2) = if *split {
                 (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
@@ -403,6 +429,12 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let n = os.numel();
             let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(size[0]).u(size[1]).done();
             one(k("layout.wgsl", "upsample_nearest"), params, vec![x, out], fold(name, n, 256)?)
+        }
+        Op::ResizeBilinear { size } => {
+            let xs = shape(0).dims();
+            let n = os.numel();
+            let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(size[0]).u(size[1]).done();
+            one(k("layout.wgsl", "resize_bilinear"), params, vec![x, out], fold(name, n, 256)?)
         }
         Op::Reshape => Ok(vec![]),
         Op::Permute { perm } => {
