@@ -455,7 +455,9 @@ impl Graph {
             (Some(ho), Some(wo)) if ho > 0 && wo > 0 && h > 0 && wd > 0 => {
                 self.push(Op::ConvTranspose2d { stride, padding }, ins, Shape::new([n, o, ho, wo]))
             }
-            _ => shape_err("conv_transpose2d", format!("padding {padding:?} leaves no output: {}", self.describe(&ins))),
+            _ => {
+                shape_err("conv_transpose2d", format!("padding {padding:?} leaves no output: {}", self.describe(&ins)))
+            }
         }
     }
 

@@ -6,5 +6,6 @@ pub mod dit;
 pub mod fpn;
 pub mod layers;
 pub mod perception;
+pub mod tiny_vit;
 pub mod vit;
 pub mod weights;

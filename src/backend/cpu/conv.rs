@@ -44,7 +44,20 @@ impl ConvShape {
     /// graph); `h`, `w` are the input's and `ho`, `wo` the output's, as for a convolution.
     pub fn transposed(x: &[usize], w: &[usize], out: &[usize], stride: [usize; 2], padding: [usize; 2]) -> Self {
         let (kh, kw) = (w[2], w[3]);
-        ConvShape { n: x[0], c: x[1], h: x[2], w: x[3], o: w[1], kh, kw, ho: out[2], wo: out[3], stride, padding, groups: 1 }
+        ConvShape {
+            n: x[0],
+            c: x[1],
+            h: x[2],
+            w: x[3],
+            o: w[1],
+            kh,
+            kw,
+            ho: out[2],
+            wo: out[3],
+            stride,
+            padding,
+            groups: 1,
+        }
     }
 }
 

@@ -375,7 +375,8 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
                 if *split { (vec![seg(1), seg(3)], None) } else { (vec![seg(1)], ins.get(3).copied()) };
             let sq = shape(0).dims();
             let lk = segments.iter().map(|s| s.len).sum::<usize>();
-            let mask_strides = if mask.is_some() { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
+            let mask_strides =
+                if mask.is_some() { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
             let s = attention::AttentionShape { lq: sq[1], lk, d: sq[2], heads: *heads, scale: *scale, mask_strides };
             attention::attention(ins[0], &segments, mask, &s, out)
         }
