@@ -23,6 +23,7 @@ fn activate(x: f32, act: u32, factor: f32) -> f32 {
             let sp = select(log(1.0 + exp(x)), x, x > 20.0);
             return x * tanh(clamp(sp, -15.0, 15.0));
         }
+        case 6u: { return max(x, 0.0); }
         default: { return x * factor; }
     }
 }

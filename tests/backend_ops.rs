@@ -273,7 +273,8 @@ fn norm_and_elementwise_family() {
             b.g.mean(x, 0)
         }),
     ];
-    for act in [Activation::GeluErf, Activation::GeluTanh, Activation::QuickGelu, Activation::Silu, Activation::Mish] {
+    use Activation::*;
+    for act in [GeluErf, GeluTanh, QuickGelu, Silu, Mish, Relu] {
         cases.push(case(&format!("unary {act:?} [3,1000] std 8"), TRANSCENDENTAL, |b| {
             let x = b.input(&[3, 1000], 8.0);
             b.g.unary(x, act)

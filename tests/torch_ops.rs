@@ -58,6 +58,7 @@ fn linear_with_each_activation_matches_torch() {
         ("linear_quick_gelu", Activation::QuickGelu),
         ("linear_silu", Activation::Silu),
         ("linear_mish", Activation::Mish),
+        ("linear_relu", Activation::Relu),
     ] {
         check(&fx, case, |g, inp| {
             let (x, w, b) = (inp(g, "x"), inp(g, "w"), inp(g, "b"));

@@ -41,6 +41,8 @@ pub enum Activation {
     QuickGelu = 3,
     Silu = 4,
     Mish = 5,
+    /// max(x, 0) (SAM's mask decoder).
+    Relu = 6,
 }
 
 /// Parameters of a sinusoidal embedding. Sources disagree (../shared/SPEC.md, parity hazard 1), so all of them are

@@ -6,6 +6,7 @@ pub mod dit;
 pub mod fpn;
 pub mod layers;
 pub mod perception;
+pub mod sam;
 pub mod tiny_vit;
 pub mod vit;
 pub mod weights;

@@ -63,6 +63,7 @@ pub fn activation(x: f32, act: Activation) -> f32 {
         Activation::Silu => x / (1.0 + exp(-x)),
         // softplus with PyTorch's threshold of 20.
         Activation::Mish => x * (if x > 20.0 { x } else { x.exp().ln_1p() }).tanh(),
+        Activation::Relu => x.max(0.0),
     }
 }
 
@@ -89,6 +90,10 @@ macro_rules! with_activation {
             }
             Activation::Mish => {
                 let $f = |x: f32| activation(x, Activation::Mish);
+                $body
+            }
+            Activation::Relu => {
+                let $f = |x: f32| activation(x, Activation::Relu);
                 $body
             }
         }
