@@ -130,8 +130,9 @@ fn image_embedding_matches_ultralytics_tiny_vit() {
     common::check_against_reference("tiny_vit", g, &[images], &[&want], 1e-4, 1e-3);
 }
 
-/// MobileSAM's own encoder at 1024 px and SAM's decoder on its embedding (4 minutes on 2 cores, most of it the GPU
-/// side on lavapipe):
+/// All of MobileSAM at 1024 px as ultralytics' build_mobile_sam builds it, saved as `mobile_sam.pt` is and converted
+/// by tools/train/convert_mobile_sam.py: the encoder, and the decoder on its embedding (4 minutes on 2 cores, most of
+/// it the GPU side on lavapipe):
 /// python tools/fixtures/gen_segmenter_fixtures.py --official --out target/segmenter_official.safetensors
 /// cargo test --release --test segmenter -- --ignored
 #[test]
