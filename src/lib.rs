@@ -11,6 +11,7 @@ pub mod error;
 pub mod graph;
 pub mod model;
 pub mod policy;
+pub mod segment;
 pub mod tensor;
 
 pub use backend::cpu::simd::Tier as CpuTier;

@@ -6,9 +6,14 @@
 
 mod common;
 
+use image::{GrayImage, RgbImage};
+use imitdiff::backend::gpu::AdapterChoice;
 use imitdiff::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig};
 use imitdiff::model::tiny_vit::{TinyVit, TinyVitConfig};
 use imitdiff::model::weights::WeightFile;
+use imitdiff::policy::BackendChoice;
+use imitdiff::segment::track::bounding_box;
+use imitdiff::segment::{BoxSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig};
 use imitdiff::tensor::nmse;
 use imitdiff::{Error, Graph, Tensor};
 
@@ -191,5 +196,192 @@ fn a_checkpoint_that_does_not_fit_the_preset_is_refused_with_every_culprit() {
     match encoder.embed(&mut g, images) {
         Err(Error::Shape { op, msg }) => assert!(op == "tiny_vit" && msg.contains("[B, 3, 128, 128]"), "{msg}"),
         other => panic!("{other:?}"),
+    }
+}
+
+/// A weight file with a random tensor for every key `load` asks for: the load is retried with what its error says
+/// is missing (names and shapes) until it succeeds. For tests of the plumbing, where the values do not matter.
+fn random_weights<T>(load: impl Fn(WeightFile) -> imitdiff::Result<T>) -> (T, Vec<u8>) {
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    let mut rng = imitdiff::Rng::new(5);
+    for _ in 0..8 {
+        let bytes = safetensors_bytes(&tensors);
+        match load(WeightFile::from_bytes(&bytes, "random").unwrap()) {
+            Ok(v) => return (v, bytes),
+            Err(Error::Weights { problems, .. }) => {
+                for p in problems {
+                    let (Some(name), Some(shape)) = (p.split('`').nth(1), p.split("expected shape ").nth(1)) else {
+                        panic!("unexpected problem {p}")
+                    };
+                    let dims: Vec<usize> = shape
+                        .trim_end_matches(')')
+                        .trim_matches(['[', ']'])
+                        .split(", ")
+                        .map(|d| d.parse().unwrap())
+                        .collect();
+                    let n: usize = dims.iter().product();
+                    let fan_in = if dims.len() > 1 { n / dims[0] } else { 1 };
+                    let data = if name.ends_with("running_var") || (dims.len() == 1 && name.ends_with(".weight")) {
+                        vec![1.0; n]
+                    } else {
+                        Tensor::randn(dims.clone(), 1.0 / (fan_in as f32).sqrt(), &mut rng).data
+                    };
+                    tensors.push((name.to_string(), Tensor::new(dims, data).unwrap()));
+                }
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+    panic!("the load kept asking for more weights")
+}
+
+fn safetensors_bytes(tensors: &[(String, Tensor)]) -> Vec<u8> {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            let bytes: &[u8] = bytemuck::cast_slice(&t.data);
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, t.shape.dims().to_vec(), bytes).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize(views, None).unwrap()
+}
+
+fn small_segmenter_config() -> SegmenterConfig {
+    let (_, encoder) = fixture();
+    let side = encoder.embedding_side();
+    let decoder = SamDecoderConfig {
+        embed_dim: 256,
+        image_size: encoder.image_size,
+        embedding_side: side,
+        depth: 1,
+        heads: 8,
+        mlp_dim: 64,
+        iou_head_hidden: 16,
+    };
+    SegmenterConfig { encoder, decoder, tracking: TrackingConfig { min_iou: -1.0, ..Default::default() } }
+}
+
+fn test_frame() -> RgbImage {
+    RgbImage::from_fn(100, 60, |x, y| image::Rgb([(x * 2) as u8, (y * 4) as u8, ((x + y) % 256) as u8]))
+}
+
+#[test]
+fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
+    let cfg = small_segmenter_config();
+    let (mut cpu, bytes) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
+    let frame = test_frame();
+    // SAM's preprocessing: the longest side to 128, the rest zero padding.
+    let (image, (rh, rw)) = cpu.preprocess(&frame).unwrap();
+    assert_eq!((rh, rw), (77, 128));
+    assert!(image.data[(2 * 128 + 100) * 128 + 5] == 0.0 && image.data[(2 * 128 + 50) * 128 + 5] != 0.0);
+    let boxes = [[10.0, 5.0, 60.0, 40.0], [0.0, 0.0, 100.0, 60.0], [70.5, 20.0, 71.0, 20.5]];
+    let got = cpu.segment(&frame, &boxes).unwrap();
+    assert_eq!(got.len(), 3);
+    for s in &got {
+        assert_eq!(s.mask.dimensions(), (100, 60));
+        assert!(s.iou.is_finite() && s.mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
+    }
+    for (boxes, what) in
+        [(vec![], "1 to 64 boxes"), (vec![[5.0, 5.0, 1.0, 9.0]], "x0 <= x1"), (vec![[f32::NAN; 4]], "finite")]
+    {
+        match cpu.segment(&frame, &boxes) {
+            Err(Error::Input { msg, .. }) => assert!(msg.contains(what), "{msg}"),
+            other => panic!("{other:?}"),
+        }
+    }
+    if common::gpu().is_none() {
+        return; // not CI, no adapter (under CI=true, common::gpu fails instead)
+    }
+    let file = WeightFile::from_bytes(&bytes, "random").unwrap();
+    let mut on_gpu = Segmenter::load(cfg, file, BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
+    for (c, g) in got.iter().zip(on_gpu.segment(&frame, &boxes).unwrap()) {
+        let e = nmse(&g.logits, &c.logits).sqrt();
+        let mean = c.logits.iter().sum::<f32>() / c.logits.len() as f32;
+        let spread = c.logits.iter().map(|v| (v - mean).abs()).fold(0.0f32, f32::max);
+        println!("logits: GPU against CPU rel L2 {e:.2e}, spread {spread:.3}; IoU {} and {}", c.iou, g.iou);
+        assert!(e <= 1e-3 && spread > 1e-3 && (c.iou - g.iou).abs() <= 1e-3 * c.iou.abs().max(1.0));
+    }
+}
+
+/// A stand-in segmenter: one square object that moves 3 px right a step, found where a box overlaps it, for
+/// `visible` steps.
+struct MovingSquare {
+    step: usize,
+    visible: usize,
+}
+
+impl BoxSegmenter for MovingSquare {
+    fn segment(&mut self, frame: &RgbImage, boxes: &[[f32; 4]]) -> imitdiff::Result<Vec<Segmentation>> {
+        let x0 = 10 + 3 * self.step as u32;
+        self.step += 1;
+        let here = self.step <= self.visible;
+        Ok(boxes
+            .iter()
+            .map(|b| {
+                let hit = here && b[0] < (x0 + 20) as f32 && b[2] > x0 as f32 && b[1] < 40.0 && b[3] > 20.0;
+                let mask = GrayImage::from_fn(frame.width(), frame.height(), |x, y| {
+                    image::Luma([if hit && (x0..x0 + 20).contains(&x) && (20..40).contains(&y) { 255 } else { 0 }])
+                });
+                let logits = mask.pixels().map(|p| if p[0] > 0 { 1.0 } else { -1.0 }).collect();
+                Segmentation { mask, logits, iou: if hit { 0.9 } else { 0.2 } }
+            })
+            .collect())
+    }
+}
+
+#[test]
+fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
+    let frame = RgbImage::new(120, 60);
+    let cfg = TrackingConfig { box_margin: 0.25, min_iou: 0.5, hold_steps: 2 };
+    let mut tracker = Tracker::new(cfg).unwrap();
+    assert!(matches!(tracker.step(&mut MovingSquare { step: 0, visible: 9 }, &frame), Err(Error::Input { .. })));
+    let mut seg = MovingSquare { step: 0, visible: 12 };
+    tracker.start(&[[8.0, 18.0, 32.0, 42.0], [100.0, 0.0, 119.0, 10.0]]);
+    for step in 0..12 {
+        let out = tracker.step(&mut seg, &frame).unwrap();
+        // The square is followed by its own masks' boxes (it moves 3 px a step, the margin is 5 px).
+        assert_eq!(out[0].status, TrackStatus::Tracked, "step {step}");
+        assert_eq!(bounding_box(&out[0].mask), Some([(10 + 3 * step) as f32, 20.0, (30 + 3 * step) as f32, 40.0]));
+        if step > 0 {
+            assert_eq!(
+                out[0].prompt,
+                [(10 + 3 * (step - 1)) as f32 - 5.0, 15.0, (30 + 3 * (step - 1)) as f32 + 5.0, 45.0]
+            );
+        }
+        // The second box never holds the object: held with an empty mask, then lost and no longer prompted.
+        let want = if step < 2 { TrackStatus::Held { missed: step + 1 } } else { TrackStatus::Lost };
+        assert_eq!(out[1].status, want, "step {step}");
+        assert!(bounding_box(&out[1].mask).is_none());
+    }
+    // The square is gone: its last mask is kept for 2 steps, then it is lost.
+    let last = bounding_box(&tracker.step(&mut seg, &frame).unwrap()[0].mask);
+    assert_eq!(last, Some([43.0, 20.0, 63.0, 40.0]));
+    assert_eq!(tracker.step(&mut seg, &frame).unwrap()[0].status, TrackStatus::Held { missed: 2 });
+    let lost = tracker.step(&mut seg, &frame).unwrap();
+    assert_eq!(lost[0].status, TrackStatus::Lost);
+    assert!(bounding_box(&lost[0].mask).is_none());
+    // A new episode starts from its own boxes.
+    tracker.reset();
+    assert!(tracker.step(&mut seg, &frame).is_err());
+    tracker.start(&[[0.0, 0.0, 119.0, 59.0]]);
+    let mut seg = MovingSquare { step: 0, visible: 1 };
+    assert_eq!(tracker.step(&mut seg, &frame).unwrap()[0].status, TrackStatus::Tracked);
+    assert!(Tracker::new(TrackingConfig { box_margin: f32::NAN, ..Default::default() }).is_err());
+}
+
+#[test]
+fn the_real_segmenter_drives_the_tracker() {
+    let (mut seg, _) = random_weights(|w| Segmenter::load(small_segmenter_config(), w, BackendChoice::Cpu));
+    let mut tracker = Tracker::new(seg.config().tracking.clone()).unwrap();
+    tracker.start(&[[10.0, 5.0, 60.0, 40.0]]);
+    let frame = test_frame();
+    for _ in 0..3 {
+        let out = tracker.step(&mut seg, &frame).unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].mask.dimensions(), (100, 60));
+        assert!(out[0].prompt.iter().all(|v| v.is_finite()) && out[0].prompt[2] <= 100.0 && out[0].prompt[3] <= 60.0);
     }
 }

@@ -483,8 +483,9 @@ fn check_finite(stage: &str, data: &[f32]) -> Result<()> {
     }
 }
 
-fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
-    let gpu = match backend {
+/// The GPU `backend` asks for, or None for the CPU backend (what `Auto` chose, with a logged note saying why).
+pub(crate) fn open_gpu(backend: BackendChoice) -> Result<Option<Gpu>> {
+    Ok(match backend {
         BackendChoice::Cpu => None,
         BackendChoice::Gpu(choice) => Some(Gpu::new(choice)?),
         BackendChoice::Auto => match Gpu::auto()? {
@@ -494,8 +495,11 @@ fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph,
                 None
             }
         },
-    };
-    let Some(gpu) = gpu else {
+    })
+}
+
+fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
+    let Some(gpu) = open_gpu(backend)? else {
         let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
         return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new() });
     };

@@ -1,0 +1,226 @@
+//! Segment and track the task objects on the runtime: MobileSAM (`model::tiny_vit`, `model::sam`) prompted with one
+//! box per object, and a tracker that turns each step's mask into the next step's box prompt (`track`).
+//!
+//! A frame goes through SAM's preprocessing on the host (the longest side resized to the model's input, SAM's pixel
+//! mean and std, zero padding to the square), then one graph on the segmenter's backend runs the image encoder and
+//! the mask decoder for every object's box; the low-resolution masks come back and are upsampled to the frame as
+//! SAM does (to the input square, the padding cropped, to the frame), then thresholded at 0.
+//!
+//! Not like SAM: the frame is resized with the runtime's bilinear rule (PyTorch's align_corners=False, no
+//! antialiasing), where SAM resizes through PIL; the masks match SAM's for SAM's own preprocessed input
+//! (tests/segmenter.rs), and differ slightly for a raw frame.
+
+pub mod track;
+
+use crate::backend::cpu::layout::resize_bilinear;
+use crate::error::{Error, Result};
+use crate::graph::Graph;
+use crate::model::sam::{MaskDecoder, PromptEncoder, SamDecoderConfig, MASKS};
+use crate::model::tiny_vit::{TinyVit, TinyVitConfig, EMBED_DIM};
+use crate::model::weights::WeightFile;
+use crate::policy::{open_gpu, BackendChoice};
+use crate::tensor::Tensor;
+use crate::{CpuExecutable, Executable, Gpu, GpuOptions};
+use image::{GrayImage, RgbImage};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+pub use track::{BoxSegmenter, TrackStatus, TrackedObject, Tracker, TrackingConfig};
+
+/// SAM's pixel normalisation (ImageNet's, in 0..255 units).
+const PIXEL_MEAN: [f32; 3] = [123.675, 116.28, 103.53];
+const PIXEL_STD: [f32; 3] = [58.395, 57.12, 57.375];
+/// Objects one call may segment.
+pub const MAX_OBJECTS: usize = 64;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SegmenterConfig {
+    pub encoder: TinyVitConfig,
+    pub decoder: SamDecoderConfig,
+    #[serde(default)]
+    pub tracking: TrackingConfig,
+}
+
+impl SegmenterConfig {
+    /// MobileSAM as published (1024 px input).
+    pub fn mobile_sam() -> SegmenterConfig {
+        SegmenterConfig {
+            encoder: TinyVitConfig::mobile_sam(),
+            decoder: SamDecoderConfig::sam(),
+            tracking: TrackingConfig::default(),
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.encoder.validate()?;
+        self.decoder.validate()?;
+        self.tracking.validate()?;
+        let (e, d) = (&self.encoder, &self.decoder);
+        let bad = |field: &str, msg: String| Err(Error::Config { field: format!("segmenter.{field}"), msg });
+        if d.embed_dim != EMBED_DIM {
+            return bad(
+                "decoder.embed_dim",
+                format!("must be the encoder's neck width {EMBED_DIM}, got {}", d.embed_dim),
+            );
+        }
+        if d.image_size != e.image_size || d.embedding_side != e.embedding_side() {
+            return bad(
+                "decoder.image_size",
+                format!(
+                    "image_size {} and embedding_side {} must be the encoder's {} and {}",
+                    d.image_size,
+                    d.embedding_side,
+                    e.image_size,
+                    e.embedding_side()
+                ),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One object's mask in the frame, with the decoder's prediction of its IoU.
+#[derive(Clone, Debug)]
+pub struct Segmentation {
+    /// 255 inside the object (where the logit is above 0), 0 outside; the frame's size.
+    pub mask: GrayImage,
+    /// The mask's logits upsampled to the frame, row-major.
+    pub logits: Vec<f32>,
+    pub iou: f32,
+}
+
+/// A box (x0, y0, x1, y1) in pixels; x0 <= x1 and y0 <= y1.
+pub type BoxPrompt = [f32; 4];
+
+pub struct Segmenter {
+    cfg: SegmenterConfig,
+    weights: WeightFile,
+    prompts: PromptEncoder,
+    gpu: Option<Gpu>,
+    /// One executable per number of objects (the graph's shapes are static).
+    exes: HashMap<usize, Box<dyn Executable>>,
+}
+
+impl Segmenter {
+    /// The segmenter of `cfg` with MobileSAM's tensors (`image_encoder.*`, `prompt_encoder.*`, `mask_decoder.*`, as
+    /// tools/train/convert_mobile_sam.py writes them) on `backend`. Every weight is checked here, once.
+    pub fn load(cfg: SegmenterConfig, weights: WeightFile, backend: BackendChoice) -> Result<Segmenter> {
+        cfg.validate()?;
+        let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
+        let mut seg = Segmenter { cfg, weights, prompts, gpu: open_gpu(backend)?, exes: HashMap::new() };
+        seg.executable(1)?;
+        Ok(seg)
+    }
+
+    pub fn config(&self) -> &SegmenterConfig {
+        &self.cfg
+    }
+
+    pub fn backend_name(&self) -> String {
+        self.exes.values().next().map_or_else(|| "none".into(), |e| e.backend_name())
+    }
+
+    /// Image [1, 3, S, S] and prompts [objects, 2, 256] in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
+    fn graph(&self, objects: usize) -> Result<Graph> {
+        let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
+        let mut g = Graph::new();
+        let image = g.input("image", [1, 3, s, s])?;
+        let prompts = g.input("prompts", [objects, 2, d])?;
+        let encoder = self.weights.read("image_encoder.", |r| TinyVit::declare(&mut g, &self.cfg.encoder, r))?;
+        let embedding = encoder.embed(&mut g, image)?;
+        let decoder = self.weights.read("mask_decoder.", |r| MaskDecoder::declare(&mut g, &self.prompts, r))?;
+        let (masks, iou) = decoder.decode(&mut g, embedding, prompts)?;
+        g.output(masks);
+        g.output(iou);
+        Ok(g)
+    }
+
+    fn executable(&mut self, objects: usize) -> Result<&mut Box<dyn Executable>> {
+        if !self.exes.contains_key(&objects) {
+            let g = self.graph(objects)?;
+            let exe: Box<dyn Executable> = match &self.gpu {
+                Some(gpu) => Box::new(gpu.load(g, GpuOptions::default())?),
+                None => Box::new(CpuExecutable::new(g)?),
+            };
+            self.exes.insert(objects, exe);
+        }
+        Ok(self.exes.get_mut(&objects).expect("inserted above"))
+    }
+
+    /// SAM's input for `frame`: [1, 3, S, S] normalised and zero-padded, and the resized frame's (height, width).
+    pub fn preprocess(&self, frame: &RgbImage) -> Result<(Tensor, (usize, usize))> {
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let s = self.cfg.encoder.image_size;
+        if w == 0 || h == 0 {
+            return Err(Error::Input { name: "frame".into(), msg: "is empty".into() });
+        }
+        // SAM's ResizeLongestSide.get_preprocess_shape.
+        let scale = s as f64 / h.max(w) as f64;
+        let (rh, rw) = (((h as f64 * scale) + 0.5) as usize, ((w as f64 * scale) + 0.5) as usize);
+        let mut planes = vec![0.0f32; 3 * h * w];
+        for (i, px) in frame.pixels().enumerate() {
+            for c in 0..3 {
+                planes[c * h * w + i] = px[c] as f32;
+            }
+        }
+        let mut resized = vec![0.0f32; 3 * rh * rw];
+        resize_bilinear(&planes, h, w, rh, rw, &mut resized);
+        let mut image = vec![0.0f32; 3 * s * s];
+        for c in 0..3 {
+            for y in 0..rh {
+                for x in 0..rw {
+                    image[(c * s + y) * s + x] = (resized[(c * rh + y) * rw + x] - PIXEL_MEAN[c]) / PIXEL_STD[c];
+                }
+            }
+        }
+        Ok((Tensor::new([1, 3, s, s], image)?, (rh, rw)))
+    }
+
+    /// The mask of each box's object in `frame` (SAM's single-mask output, the first mask token).
+    pub fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>> {
+        if boxes.is_empty() || boxes.len() > MAX_OBJECTS {
+            return Err(Error::Input {
+                name: "boxes".into(),
+                msg: format!("give 1 to {MAX_OBJECTS} boxes, got {}", boxes.len()),
+            });
+        }
+        for (i, b) in boxes.iter().enumerate() {
+            if !b.iter().all(|v| v.is_finite()) || b[0] > b[2] || b[1] > b[3] {
+                return Err(Error::Input {
+                    name: format!("box {i}"),
+                    msg: format!("{b:?} must be finite (x0, y0, x1, y1) with x0 <= x1 and y0 <= y1"),
+                });
+            }
+        }
+        let (image, (rh, rw)) = self.preprocess(frame)?;
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        // Box corners into the resized frame, as SAM's apply_boxes.
+        let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
+        let scaled: Vec<BoxPrompt> = boxes.iter().map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]).collect();
+        let prompts = self.prompts.embed_boxes(&scaled)?;
+        let s = self.cfg.encoder.image_size;
+        let out = self.executable(boxes.len())?.run(&[image, prompts])?;
+        let (masks, iou) = (&out[0], &out[1]);
+        let low = masks.shape.dims()[2];
+        let mut square = vec![0.0f32; s * s];
+        let mut full = vec![0.0f32; h * w];
+        let mut result = Vec::with_capacity(boxes.len());
+        for b in 0..boxes.len() {
+            let logits = &masks.data[b * MASKS * low * low..][..low * low];
+            resize_bilinear(logits, low, low, s, s, &mut square);
+            let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
+            resize_bilinear(&cropped, rh, rw, h, w, &mut full);
+            let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
+                image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
+            });
+            result.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
+        }
+        Ok(result)
+    }
+}
+
+impl BoxSegmenter for Segmenter {
+    fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>> {
+        Segmenter::segment(self, frame, boxes)
+    }
+}

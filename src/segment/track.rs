@@ -1,0 +1,171 @@
+//! Tracking by propagation (the paper's track step, done by the segmenter itself): per object, the last good mask's
+//! bounding box, widened by a margin, is the next step's box prompt. A mask that comes out empty, or whose
+//! predicted IoU is below a threshold, is not taken: the object keeps its last good mask for up to `hold_steps`
+//! steps and is then reported lost, never silently. `reset` (or `start`) begins a new episode.
+
+use super::{BoxPrompt, Segmentation};
+use crate::error::{Error, Result};
+use image::{GrayImage, RgbImage};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingConfig {
+    /// The next prompt is the mask's bounding box widened on every side by this fraction of its width and height.
+    pub box_margin: f32,
+    /// A mask whose predicted IoU is below this is not taken.
+    pub min_iou: f32,
+    /// Steps an object keeps its last good mask before it is reported lost.
+    pub hold_steps: usize,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> TrackingConfig {
+        TrackingConfig { box_margin: 0.1, min_iou: 0.5, hold_steps: 3 }
+    }
+}
+
+impl TrackingConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &str, msg: String| Err(Error::Config { field: format!("segmenter.tracking.{field}"), msg });
+        if !(self.box_margin.is_finite() && (0.0..=4.0).contains(&self.box_margin)) {
+            return bad("box_margin", format!("must be in [0, 4], got {}", self.box_margin));
+        }
+        if !(self.min_iou.is_finite() && self.min_iou <= 1.0) {
+            return bad("min_iou", format!("must be a number up to 1, got {}", self.min_iou));
+        }
+        if self.hold_steps > 10_000 {
+            return bad("hold_steps", format!("must be at most 10000, got {}", self.hold_steps));
+        }
+        Ok(())
+    }
+}
+
+/// Whatever segments boxes in a frame: the `Segmenter`, or a stand-in in tests.
+pub trait BoxSegmenter {
+    fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>>;
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrackStatus {
+    /// This step's mask was taken.
+    Tracked,
+    /// This step's mask was not taken (`missed` steps in a row); the mask is the last good one.
+    Held { missed: usize },
+    /// Missed for more than `hold_steps`: no longer prompted; the mask is empty.
+    Lost,
+}
+
+/// One object's result of a step.
+#[derive(Clone, Debug)]
+pub struct TrackedObject {
+    pub mask: GrayImage,
+    /// The segmenter's IoU prediction for this step's mask (0 for a lost object).
+    pub iou: f32,
+    pub status: TrackStatus,
+    /// The box this step prompted with.
+    pub prompt: BoxPrompt,
+}
+
+struct ObjectState {
+    prompt: BoxPrompt,
+    last_good: Option<GrayImage>,
+    missed: usize,
+    lost: bool,
+}
+
+#[derive(Default)]
+pub struct Tracker {
+    cfg: TrackingConfig,
+    objects: Vec<ObjectState>,
+}
+
+impl Tracker {
+    pub fn new(cfg: TrackingConfig) -> Result<Tracker> {
+        cfg.validate()?;
+        Ok(Tracker { cfg, objects: Vec::new() })
+    }
+
+    /// Begins an episode with one box per task object (from a detector or an operator), the first step's prompts.
+    pub fn start(&mut self, boxes: &[BoxPrompt]) {
+        self.objects =
+            boxes.iter().map(|&prompt| ObjectState { prompt, last_good: None, missed: 0, lost: false }).collect();
+    }
+
+    /// Forgets the episode; `step` fails until `start` is called again.
+    pub fn reset(&mut self) {
+        self.objects.clear();
+    }
+
+    pub fn objects(&self) -> usize {
+        self.objects.len()
+    }
+
+    /// Segments every object that is not lost in `frame`, and updates its prompt for the next step.
+    pub fn step(&mut self, segmenter: &mut impl BoxSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
+        if self.objects.is_empty() {
+            return Err(Error::Input { name: "tracker".into(), msg: "no objects: call start with their boxes".into() });
+        }
+        let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
+        let boxes: Vec<BoxPrompt> = active.iter().map(|&i| self.objects[i].prompt).collect();
+        let segs = if boxes.is_empty() { Vec::new() } else { segmenter.segment(frame, &boxes)? };
+        if segs.len() != boxes.len() {
+            return Err(Error::Input {
+                name: "segmenter".into(),
+                msg: format!("returned {} masks for {} boxes", segs.len(), boxes.len()),
+            });
+        }
+        let empty = GrayImage::new(frame.width(), frame.height());
+        let mut out: Vec<TrackedObject> = self
+            .objects
+            .iter()
+            .map(|o| TrackedObject { mask: empty.clone(), iou: 0.0, status: TrackStatus::Lost, prompt: o.prompt })
+            .collect();
+        for (&i, seg) in active.iter().zip(segs) {
+            let o = &mut self.objects[i];
+            let taken = seg.iou >= self.cfg.min_iou && seg.iou.is_finite();
+            match bounding_box(&seg.mask).filter(|_| taken) {
+                Some(b) => {
+                    o.prompt = widen(b, self.cfg.box_margin, frame.width() as f32, frame.height() as f32);
+                    o.missed = 0;
+                    o.last_good = Some(seg.mask.clone());
+                    out[i] =
+                        TrackedObject { mask: seg.mask, iou: seg.iou, status: TrackStatus::Tracked, ..out[i].clone() };
+                }
+                None => {
+                    o.missed += 1;
+                    if o.missed > self.cfg.hold_steps {
+                        o.lost = true;
+                        out[i].iou = seg.iou;
+                    } else {
+                        let mask = o.last_good.clone().unwrap_or_else(|| empty.clone());
+                        out[i] = TrackedObject {
+                            mask,
+                            iou: seg.iou,
+                            status: TrackStatus::Held { missed: o.missed },
+                            ..out[i].clone()
+                        };
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// The smallest box (x0, y0, x1, y1, pixel edges) holding every set pixel, None for an empty mask.
+pub fn bounding_box(mask: &GrayImage) -> Option<BoxPrompt> {
+    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0, 0);
+    for (x, y, p) in mask.enumerate_pixels() {
+        if p[0] > 0 {
+            (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+        }
+    }
+    (x0 != u32::MAX).then(|| [x0 as f32, y0 as f32, x1 as f32, y1 as f32])
+}
+
+/// `b` widened by `margin` of its width and height on every side, clamped to the frame.
+fn widen(b: BoxPrompt, margin: f32, w: f32, h: f32) -> BoxPrompt {
+    let (mx, my) = ((b[2] - b[0]) * margin, (b[3] - b[1]) * margin);
+    [(b[0] - mx).max(0.0), (b[1] - my).max(0.0), (b[2] + mx).min(w), (b[3] + my).min(h)]
+}
