@@ -5,9 +5,9 @@
 
 struct UnaryParams {
     n: u32,        // elements
-    act: u32,      // activation code, 0 = scale, 6 = clamp
+    act: u32,      // activation code, 0 = scale, 255 = clamp
     factor: f32,   // scale factor for act 0
-    lo: f32,       // clamp bounds for act 6
+    lo: f32,       // clamp bounds for act 255
     hi: f32,
     _pad0: u32,
     _pad1: u32,
@@ -22,7 +22,7 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32) {
     let i = (wid.y * nwg.x + wid.x) * WG + lid;
     if (i >= up.n) { return; }
-    if (up.act == 6u) {
+    if (up.act == 255u) {
         uy[i] = clamp(ux[i], up.lo, up.hi);
     } else {
         uy[i] = activate(ux[i], up.act, up.factor);

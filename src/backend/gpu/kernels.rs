@@ -53,8 +53,8 @@ pub struct DispatchDesc {
 const DW_TILE: usize = 16;
 const DW_IN: usize = 48;
 
-/// Code of clamp in the unary kernel (after the `Activation` codes).
-const CLAMP: usize = 6;
+/// Code of clamp in the unary kernel (past every `Activation` code, so a new activation never takes it).
+const CLAMP: usize = 255;
 
 /// Most workgroups per dispatch dimension (WebGPU's default max_compute_workgroups_per_dimension).
 pub const MAX_GROUPS: usize = 65535;
