@@ -21,7 +21,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut seg = Segmenter::load(cfg, WeightFile::open(weights)?, backend.parse::<BackendChoice>()?)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     // A 640 x 480 camera frame (a gradient; the weights are random, so what it shows does not matter).
-    let frame = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x / 3) as u8, (y / 2) as u8, ((x + y) / 5) as u8]));
+    let frame =
+        image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x / 3) as u8, (y / 2) as u8, ((x + y) / 5) as u8]));
     for n in objects {
         let n: usize = n.parse()?;
         let boxes: Vec<[f32; 4]> = (0..n).map(|i| [40.0 * i as f32, 30.0, 40.0 * i as f32 + 200.0, 300.0]).collect();

@@ -1,7 +1,7 @@
 // NCHW convolutions that are not GEMMs: the depthwise kernel (ConvNeXt's 7x7), tiled through workgroup memory,
 // a direct kernel for whatever else (grouped convolutions, a depthwise window too large for the tile), and the
-// transposed convolution. Dense
-// convolutions go through matmul.wgsl: 1x1 as a matmul, the rest as an implicit GEMM (conv2d_gemm).
+// transposed convolution. Dense convolutions go through matmul.wgsl: 1x1 as a matmul, the rest as an implicit GEMM
+// (conv2d_gemm).
 
 struct ConvParams {
     n: u32,          // output elements = batch * o * oh * ow

@@ -1,4 +1,4 @@
-//! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group.
+//! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group; transposed as GEMM + col2im.
 
 use super::matmul::{gemm_into, View};
 use gemm::Parallelism;
@@ -37,9 +37,7 @@ impl ConvShape {
             groups,
         }
     }
-}
 
-impl ConvShape {
     /// A transposed convolution of x [N, C, H, W] by w [C, O, kh, kw] into out [N, O, HO, WO] (checked by the
     /// graph); `h`, `w` are the input's and `ho`, `wo` the output's, as for a convolution.
     pub fn transposed(x: &[usize], w: &[usize], out: &[usize], stride: [usize; 2], padding: [usize; 2]) -> Self {
