@@ -11,7 +11,7 @@ use imitdiff::backend::gpu::AdapterChoice;
 use imitdiff::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig};
 use imitdiff::model::tiny_vit::{TinyVit, TinyVitConfig};
 use imitdiff::model::weights::WeightFile;
-use imitdiff::policy::BackendChoice;
+use imitdiff::policy::{BackendChoice, CameraObservation, Masks, Observation, Policy};
 use imitdiff::segment::track::bounding_box;
 use imitdiff::segment::{BoxSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig};
 use imitdiff::tensor::nmse;
@@ -201,9 +201,10 @@ fn a_checkpoint_that_does_not_fit_the_preset_is_refused_with_every_culprit() {
 
 /// A weight file with a random tensor for every key `load` asks for: the load is retried with what its error says
 /// is missing (names and shapes) until it succeeds. For tests of the plumbing, where the values do not matter.
+/// The seed is one whose masks are neither empty nor full (about 60% of a frame), so that they show.
 fn random_weights<T>(load: impl Fn(WeightFile) -> imitdiff::Result<T>) -> (T, Vec<u8>) {
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
-    let mut rng = imitdiff::Rng::new(5);
+    let mut rng = imitdiff::Rng::new(6);
     for _ in 0..8 {
         let bytes = safetensors_bytes(&tensors);
         match load(WeightFile::from_bytes(&bytes, "random").unwrap()) {
@@ -384,4 +385,151 @@ fn the_real_segmenter_drives_the_tracker() {
         assert_eq!(out[0].mask.dimensions(), (100, 60));
         assert!(out[0].prompt.iter().all(|v| v.is_finite()) && out[0].prompt[2] <= 100.0 && out[0].prompt[3] <= 60.0);
     }
+}
+
+/// The tiny test policy with a random segmenter beside it, in a fresh directory.
+fn policy_with_segmenter(test: &str) -> tempdir::Dir {
+    let dir = tempdir::Dir::new(test);
+    let tiny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_policy");
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(tiny.join(f), dir.path().join(f)).unwrap();
+    }
+    let cfg = small_segmenter_config();
+    let (_, bytes) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
+    std::fs::write(dir.path().join("segmenter.safetensors"), bytes).unwrap();
+    std::fs::write(dir.path().join("segmenter.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
+    dir
+}
+
+mod tempdir {
+    /// A directory removed when dropped.
+    pub struct Dir(std::path::PathBuf);
+    impl Dir {
+        pub fn new(name: &str) -> Dir {
+            let p = std::env::temp_dir().join(format!("imitdiff-test-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&p);
+            std::fs::create_dir_all(&p).unwrap();
+            Dir(p)
+        }
+        pub fn path(&self) -> &std::path::Path {
+            &self.0
+        }
+    }
+    impl Drop for Dir {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+fn observation(masks: [Masks; 2]) -> Observation {
+    let cameras = masks.into_iter().map(|masks| CameraObservation { frame: test_frame(), masks }).collect();
+    Observation { cameras, state: vec![0.0; 5] }
+}
+
+#[test]
+fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
+    let dir = policy_with_segmenter("tracks-from-boxes");
+    let mut policy = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();
+    assert!(policy.has_segmenter());
+    let boxes = vec![[10.0, 5.0, 60.0, 40.0], [30.0, 10.0, 90.0, 50.0]];
+    // Tracking before any boxes is refused, and a failed step leaves the trackers as they were.
+    let err = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap_err();
+    assert!(err.to_string().contains("give its boxes"), "{err}");
+    let mut bad = observation([Masks::Boxes(boxes.clone()), Masks::Objects(vec![])]);
+    bad.state[0] = f32::NAN;
+    assert!(policy.act(&bad).is_err());
+    assert!(policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).is_err());
+    // The first step segments the boxes; later steps track them.
+    policy.set_seed(3);
+    let first = policy.act(&observation([Masks::Boxes(boxes.clone()), Masks::Objects(vec![])])).unwrap();
+    assert_eq!(first.objects.len(), 2);
+    assert!(first.objects[1].is_empty());
+    assert_eq!(first.objects[0].len(), 2);
+    let set: usize = first.objects[0].iter().map(|o| o.mask.pixels().filter(|p| p[0] > 0).count()).sum();
+    assert!(set > 0, "the random segmenter's masks should show");
+    for (o, b) in first.objects[0].iter().zip(&boxes) {
+        assert_eq!((o.status, o.prompt), (TrackStatus::Tracked, *b));
+    }
+    let next = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap();
+    assert_eq!(next.objects[0].len(), 2);
+    // The step acted on the segmenter's masks: a fresh policy given those masks as the observation's acts alike.
+    let mut given = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();
+    given.set_seed(3);
+    let masks = first.objects[0].iter().map(|o| o.mask.clone()).collect();
+    let same = given.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
+    assert_eq!(same.actions, first.actions);
+    assert!(same.objects.iter().all(Vec::is_empty));
+    // ... and not alike without them.
+    given.reset();
+    given.set_seed(3);
+    let without = given.act(&observation([Masks::Objects(vec![]), Masks::Objects(vec![])])).unwrap();
+    assert_ne!(without.actions, first.actions);
+    // A new episode forgets what was tracked.
+    policy.reset();
+    assert!(policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).is_err());
+    // On the GPU, on the policy's own device.
+    if common::gpu().is_some() {
+        let mut on_gpu = Policy::load(dir.path(), BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
+        on_gpu.set_seed(3);
+        let g = on_gpu.act(&observation([Masks::Boxes(boxes), Masks::Objects(vec![])])).unwrap();
+        let e = nmse(&g.actions, &first.actions).sqrt();
+        let differ: usize = g.objects[0]
+            .iter()
+            .zip(&first.objects[0])
+            .map(|(a, b)| a.mask.pixels().zip(b.mask.pixels()).filter(|(p, q)| p != q).count())
+            .sum();
+        println!("GPU against CPU: actions rel L2 {e:.2e}, {differ} mask pixels differ");
+        assert!(e <= 1e-3 && differ <= 12);
+    }
+}
+
+#[test]
+fn boxes_for_a_policy_without_a_segmenter_are_refused() {
+    let tiny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_policy");
+    let mut policy = Policy::load(tiny, BackendChoice::Cpu).unwrap();
+    assert!(!policy.has_segmenter());
+    let err = policy.act(&observation([Masks::Boxes(vec![[0.0, 0.0, 5.0, 5.0]]), Masks::Objects(vec![])])).unwrap_err();
+    assert!(matches!(err, Error::Input { .. }) && err.to_string().contains("segmenter.json"), "{err}");
+    // A broken segmenter config fails the load, naming the file.
+    let dir = policy_with_segmenter("broken-segmenter");
+    std::fs::write(dir.path().join("segmenter.json"), "{\"encoder\": 3}").unwrap();
+    match Policy::load(dir.path(), BackendChoice::Cpu) {
+        Err(Error::Policy { path, .. }) => assert!(path.ends_with("segmenter.json"), "{path}"),
+        other => panic!("{:?}", other.map(|_| ())),
+    }
+}
+
+#[test]
+fn imitdiff_run_takes_boxes_and_reports_and_saves_the_masks_it_used() {
+    let dir = policy_with_segmenter("cli-boxes");
+    let frame = dir.path().join("frame.png");
+    test_frame().save(&frame).unwrap();
+    let (policy, frame) = (dir.path().to_str().unwrap(), format!("{}", frame.display()));
+    let masks_dir = dir.path().join("masks");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["run", "--policy", policy, "--backend", "cpu", "--state", "0,0,0,0,0"];
+        let (left, right) = (format!("left={frame}"), format!("right={frame}"));
+        args.extend(["--image", left.as_str(), "--image", right.as_str()]);
+        args.extend(extra);
+        std::process::Command::new(env!("CARGO_BIN_EXE_imitdiff")).args(&args).output().unwrap()
+    };
+    let saved = masks_dir.to_str().unwrap();
+    let out = run(&["--box", "left=10,5,60,40", "--box", "left=30,10,90,50", "--save-masks", saved]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let left = json["objects"]["left"].as_array().unwrap();
+    assert_eq!(left.len(), 2);
+    assert!(json["objects"].get("right").is_none());
+    for (k, o) in left.iter().enumerate() {
+        assert_eq!(o["status"], "Tracked");
+        let png = image::open(masks_dir.join(format!("left-{k}.png"))).unwrap().to_luma8();
+        assert_eq!(png.pixels().filter(|p| p[0] != 0).count() as u64, o["mask_pixels"].as_u64().unwrap());
+    }
+    assert_eq!(left[0]["prompt"], serde_json::json!([10.0, 5.0, 60.0, 40.0]));
+    let out = run(&["--box", "left=1,2,3", "--box", "right=0,0,9,9"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is not x0,y0,x1,y1"));
+    let mask = format!("left={frame}");
+    let out = run(&["--box", "left=1,2,3,4", "--mask", mask.as_str()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("masks or boxes, not both"));
 }

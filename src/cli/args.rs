@@ -69,12 +69,14 @@ pub struct DemoArgs {
 }
 
 #[derive(Args)]
-#[command(after_help = "Give either --obs, or --image for every camera (with --mask or --mask-image) and --state.")]
+#[command(
+    after_help = "Give either --obs, or --image for every camera (with --mask, --mask-image or --box) and --state."
+)]
 pub struct RunArgs {
     #[command(flatten)]
     pub policy: PolicyArgs,
     /// Observation JSON (as weights/demo/sample/observation.json; paths in it are relative to the file).
-    #[arg(long, value_name = "FILE.json", conflicts_with_all = ["image", "mask", "mask_image", "state"])]
+    #[arg(long, value_name = "FILE.json", conflicts_with_all = ["image", "mask", "mask_image", "boxes", "state"])]
     pub obs: Option<PathBuf>,
     /// A camera's frame (PNG), once per camera.
     #[arg(long, value_name = "CAMERA=FILE", required_unless_present = "obs")]
@@ -85,6 +87,13 @@ pub struct RunArgs {
     /// A prepared RGB mask image (objects in the palette's colours) instead of per-object masks.
     #[arg(long, value_name = "CAMERA=FILE")]
     pub mask_image: Vec<String>,
+    /// Instead of masks: one task object's box in the frame's pixels, segmented by the policy's segmenter (a
+    /// policy directory with segmenter.json); repeat per object, in the policy's order.
+    #[arg(long = "box", value_name = "CAMERA=X0,Y0,X1,Y1", allow_hyphen_values = true)]
+    pub boxes: Vec<String>,
+    /// Write the masks the segmenter found to DIR/CAMERA-K.png.
+    #[arg(long, value_name = "DIR")]
+    pub save_masks: Option<PathBuf>,
     /// The proprioceptive state, comma-separated.
     #[arg(long, value_name = "V1,V2,...", required_unless_present = "obs", allow_hyphen_values = true)]
     pub state: Option<String>,

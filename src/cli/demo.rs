@@ -185,7 +185,8 @@ fn legend_entries(loaded: &LoadedObservation, chunk: &ActionChunk, has_path: boo
         .iter()
         .map(|c| match &c.masks {
             Masks::Objects(m) => m.len(),
-            Masks::Image(_) => 0,
+            Masks::Boxes(b) => b.len(),
+            Masks::Image(_) | Masks::Track => 0,
         })
         .max()
         .unwrap_or(0);
@@ -255,6 +256,8 @@ fn tint_masks(view: &mut RgbImage, masks: &Masks, scale: u32) {
             let (mw, mh) = img.dimensions();
             paint(&|x, y| (x < mw && y < mh).then(|| img.get_pixel(x, y).0).filter(|c| *c != [0, 0, 0]))
         }
+        // Segmented by the policy: drawn from the chunk's masks, not the observation's.
+        Masks::Boxes(_) | Masks::Track => {}
     }
 }
 

@@ -1,5 +1,5 @@
 //! Observations from files: an observation JSON (as weights/demo/sample/observation.json) or `--image`, `--mask`,
-//! `--mask-image` and `--state` options. Paths in a JSON file are relative to the file.
+//! `--mask-image`, `--box` and `--state` options. Paths in a JSON file are relative to the file.
 
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::{CameraObservation, Error, Masks, Observation, PolicyConfig, Result};
@@ -23,6 +23,9 @@ pub struct CameraFile {
     pub masks: Vec<PathBuf>,
     #[serde(default)]
     pub mask_image: Option<PathBuf>,
+    /// Instead of masks, one box (x0, y0, x1, y1, frame pixels) per task object, for a policy with a segmenter.
+    #[serde(default)]
+    pub boxes: Vec<[f32; 4]>,
     #[serde(default)]
     pub projection: Option<Projection>,
     /// The task objects' names, in the order of `masks` (for pictures only).
@@ -62,18 +65,19 @@ pub fn read_json(path: &Path, cfg: &PolicyConfig) -> Result<LoadedObservation> {
     assemble(cfg, cameras, file.state, &name)
 }
 
-/// From `--image cam=path`, `--mask cam=path` (one per object, repeatable), `--mask-image cam=path` and
-/// `--state v1,v2,...`.
+/// From `--image cam=path`, `--mask cam=path` (one per object, repeatable), `--mask-image cam=path`,
+/// `--box cam=x0,y0,x1,y1` (one per object, repeatable) and `--state v1,v2,...`.
 pub fn from_options(
     cfg: &PolicyConfig,
     images: &[String],
     masks: &[String],
     mask_images: &[String],
+    boxes: &[String],
     state: &str,
 ) -> Result<LoadedObservation> {
     let mut cameras: BTreeMap<String, CameraFile> = BTreeMap::new();
     let split = |opt: &str, v: &String| -> Result<(String, PathBuf)> {
-        let (cam, path) = v.split_once('=').ok_or_else(|| input_err(opt, format!("`{v}` is not CAMERA=FILE")))?;
+        let (cam, path) = v.split_once('=').ok_or_else(|| input_err(opt, format!("`{v}` is not CAMERA=VALUE")))?;
         if !cfg.cameras.iter().any(|c| c == cam) {
             return Err(input_err(opt, format!("camera `{cam}` is not one of the policy's {:?}", cfg.cameras)));
         }
@@ -90,6 +94,18 @@ pub fn from_options(
     for v in mask_images {
         let (cam, path) = split("--mask-image", v)?;
         cameras.entry(cam).or_default().mask_image = Some(path);
+    }
+    for v in boxes {
+        let (cam, corners) = split("--box", v)?;
+        let corners = corners.to_string_lossy().to_string();
+        let values: Vec<f32> = corners
+            .split(',')
+            .map(|s| s.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| input_err("--box", format!("`{corners}` is not x0,y0,x1,y1")))?;
+        let b: [f32; 4] =
+            values.try_into().map_err(|_| input_err("--box", format!("`{corners}` is not x0,y0,x1,y1")))?;
+        cameras.entry(cam).or_default().boxes.push(b);
     }
     let state = state
         .split(',')
@@ -112,6 +128,10 @@ fn assemble(
         }
         let frame = open_rgb(&cam.frame)?;
         let masks = match (&cam.mask_image, cam.masks.is_empty()) {
+            _ if !cam.boxes.is_empty() && (cam.mask_image.is_some() || !cam.masks.is_empty()) => {
+                return Err(input_err(name, "give masks or boxes, not both"));
+            }
+            _ if !cam.boxes.is_empty() => Masks::Boxes(cam.boxes.clone()),
             (Some(_), false) => {
                 return Err(input_err(name, "give per-object masks or one mask image, not both"));
             }

@@ -3,7 +3,7 @@
 use crate::cli::args::{policy_dir, RunArgs};
 use crate::cli::demo::ms;
 use crate::cli::observation;
-use imitdiff::{Policy, Result};
+use imitdiff::{Error, Policy, Result};
 use serde_json::json;
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -18,12 +18,33 @@ pub fn run(args: RunArgs) -> Result<()> {
             &args.image,
             &args.mask,
             &args.mask_image,
+            &args.boxes,
             state.as_deref().unwrap_or_default(),
         )?,
     };
     policy.set_seed(seed);
     let chunk = policy.act(&loaded.observation)?;
     let t = policy.timings();
+    let cameras = &policy.config().cameras;
+    let mut objects = serde_json::Map::new();
+    for (cam, found) in cameras.iter().zip(&chunk.objects).filter(|(_, f)| !f.is_empty()) {
+        let rows = found.iter().enumerate().map(|(k, o)| {
+            let pixels = o.mask.pixels().filter(|p| p.0[0] != 0).count();
+            json!({"status": format!("{:?}", o.status), "iou": o.iou, "prompt": o.prompt, "mask_pixels": pixels,
+                   "mask": args.save_masks.as_ref().map(|d| d.join(format!("{cam}-{k}.png")))})
+        });
+        objects.insert(cam.clone(), rows.collect());
+        if let Some(dir) = &args.save_masks {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| Error::Input { name: dir.display().to_string(), msg: e.to_string() })?;
+            for (k, o) in found.iter().enumerate() {
+                let path = dir.join(format!("{cam}-{k}.png"));
+                o.mask
+                    .save(&path)
+                    .map_err(|e| Error::Input { name: path.display().to_string(), msg: e.to_string() })?;
+            }
+        }
+    }
     let out = json!({
         "backend": policy.backend_name(),
         "sampler": policy.sampler().name(),
@@ -34,6 +55,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         "execute": [chunk.execute.start, chunk.execute.end],
         "actions": chunk.rows().collect::<Vec<_>>(),
         "timings_ms": {"preprocess": ms(t.preprocess), "perception": ms(t.perception), "action_head": ms(t.action_head)},
+        "objects": objects,
     });
     println!("{}", serde_json::to_string_pretty(&out).expect("a JSON value serialises"));
     Ok(())

@@ -34,6 +34,7 @@ use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
+use crate::segment::{Segmenter, SegmenterConfig, TrackedObject, Tracker};
 use crate::tensor::{Rng, Tensor};
 use image::RgbImage;
 use std::collections::VecDeque;
@@ -98,6 +99,9 @@ pub struct ActionChunk {
     pub action_dim: usize,
     /// The rows meant to be executed before the next control step (Diffusion Policy's To - 1 .. To - 1 + Ta).
     pub execute: std::ops::Range<usize>,
+    /// Per camera, the objects the policy's segmenter found this step (masks, IoU predictions, tracking status),
+    /// in the order of the camera's boxes; empty for a camera whose masks came with the observation.
+    pub objects: Vec<Vec<TrackedObject>>,
 }
 
 impl ActionChunk {
@@ -168,6 +172,9 @@ pub struct Policy {
     rng: Rng,
     timings: StageTimings,
     stats: StepStats,
+    /// The segmenter, when the directory has one, and its tracker of each camera's objects.
+    segmenter: Option<Segmenter>,
+    trackers: Vec<Tracker>,
 }
 
 /// Largest magnitude a normalised state feature may have: the network was trained on [-1, 1], and a state ten
@@ -176,6 +183,9 @@ pub const MAX_NORMALIZED_STATE: f32 = 1e4;
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// An optional segmenter: its config (`SegmenterConfig`) and MobileSAM's tensors (tools/train/convert_mobile_sam.py).
+pub const SEGMENTER_CONFIG_FILE: &str = "segmenter.json";
+pub const SEGMENTER_WEIGHTS_FILE: &str = "segmenter.safetensors";
 const PREFIXES: [&str; 3] = ["perception.", "action_head.", "teacher."];
 
 impl Policy {
@@ -207,6 +217,9 @@ impl Policy {
             check_activations(name, graph, &budget)?;
         }
         let engine = open_engine(&config, backend, perception, action_head)?;
+        let segmenter = load_segmenter(&dir, &engine, &budget)?;
+        let tracking = segmenter.as_ref().map(|s| s.config().tracking.clone()).unwrap_or_default();
+        let trackers = vec![Tracker::new(tracking)?; config.cameras.len()];
         Ok(Policy {
             config,
             dir,
@@ -218,7 +231,15 @@ impl Policy {
             rng: Rng::new(0),
             timings: StageTimings::default(),
             stats: StepStats::default(),
+            segmenter,
+            trackers,
         })
+    }
+
+    /// Whether the directory has a segmenter, so that observations may carry boxes ([`Masks::Boxes`]) and then
+    /// [`Masks::Track`] instead of masks.
+    pub fn has_segmenter(&self) -> bool {
+        self.segmenter.is_some()
     }
 
     pub fn config(&self) -> &PolicyConfig {
@@ -266,6 +287,7 @@ impl Policy {
     /// Forgets the observation history: the next `act` starts an episode.
     pub fn reset(&mut self) {
         self.states.clear();
+        self.trackers.iter_mut().for_each(Tracker::reset);
         match &mut self.engine {
             Engine::Cpu { features, .. } => features.clear(),
             Engine::Gpu { slots, .. } => slots.clear(),
@@ -306,7 +328,8 @@ impl Policy {
     pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
         let horizon = self.config.obs_horizon;
         let t0 = Instant::now();
-        let (lr, masks, hr) = self.preprocess(obs)?;
+        let (segmented, trackers, objects) = self.segment(obs)?;
+        let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;
         let state = self.normalized_state(obs)?;
         let t1 = Instant::now();
         let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
@@ -346,11 +369,54 @@ impl Policy {
         check_finite("unnormalised actions", &actions)?;
         // Nothing below can fail: the history takes the new step only once the whole step has succeeded.
         advance(&mut self.states, state, horizon);
+        self.trackers = trackers;
         self.timings = timings;
         self.stats = stats;
         let c = &self.config;
         let h = &c.action_head;
-        Ok(ActionChunk { actions, chunk_len: h.chunk_len, action_dim: h.action_dim, execute: c.execute_rows() })
+        let (chunk_len, action_dim, execute) = (h.chunk_len, h.action_dim, c.execute_rows());
+        Ok(ActionChunk { actions, chunk_len, action_dim, execute, objects })
+    }
+
+    /// The masks of every camera whose observation carries boxes or asks for tracking, from the segmenter, with
+    /// the trackers as they will be if the step succeeds (the policy's own change only then) and what they found.
+    #[allow(clippy::type_complexity)]
+    fn segment(&mut self, obs: &Observation) -> Result<(Vec<Option<Masks>>, Vec<Tracker>, Vec<Vec<TrackedObject>>)> {
+        let mut trackers = self.trackers.clone();
+        let cams = obs.cameras.len();
+        let (mut masks, mut objects) = (vec![None; cams], vec![Vec::new(); cams]);
+        for (i, (cam, name)) in obs.cameras.iter().zip(&self.config.cameras).enumerate() {
+            let boxes = match &cam.masks {
+                Masks::Boxes(b) => Some(b),
+                Masks::Track => None,
+                Masks::Objects(_) | Masks::Image(_) => continue,
+            };
+            let input = |msg: String| Error::Input { name: format!("{name}.masks"), msg };
+            let Some(segmenter) = self.segmenter.as_mut() else {
+                return Err(input(format!(
+                    "boxes and tracking need a segmenter ({SEGMENTER_CONFIG_FILE} in the policy's directory), and \
+                     this policy has none: give masks"
+                )));
+            };
+            preprocess::check_frame(name, &cam.frame, &self.budget)?;
+            let tracker = &mut trackers[i];
+            match boxes {
+                Some(b) if b.is_empty() || b.len() > self.budget.max_masks => {
+                    return Err(input(format!("give 1 to max_masks {} boxes, got {}", self.budget.max_masks, b.len())))
+                }
+                Some(b) => tracker.start(b),
+                None if tracker.objects() == 0 => {
+                    return Err(input(
+                        "nothing is tracked in this camera: give its boxes at the episode's first step".into(),
+                    ))
+                }
+                None => {}
+            }
+            let found = tracker.step(segmenter, &cam.frame)?;
+            masks[i] = Some(Masks::Objects(found.iter().map(|o| o.mask.clone()).collect()));
+            objects[i] = found;
+        }
+        Ok((masks, trackers, objects))
     }
 
     /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of perception, then of the action head
@@ -398,6 +464,12 @@ impl Policy {
     /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
     /// high-res frames, each [cameras, 3, side, side], CLIP-normalised.
     pub fn preprocess(&self, obs: &Observation) -> Result<(Tensor, Tensor, Tensor)> {
+        self.preprocess_with(obs, &[])
+    }
+
+    /// [`Policy::preprocess`], with the masks of `segmented` (by camera, where `Some`) in place of the
+    /// observation's.
+    fn preprocess_with(&self, obs: &Observation, segmented: &[Option<Masks>]) -> Result<(Tensor, Tensor, Tensor)> {
         let c = &self.config;
         if obs.cameras.len() != c.cameras.len() {
             return Err(Error::Input {
@@ -425,9 +497,10 @@ impl Policy {
         let (lr, hr) = (c.perception.vit.image_size, c.perception.hr_image_size);
         let cams = c.cameras.len();
         let (mut lr_data, mut mask_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
-        for (name, cam) in c.cameras.iter().zip(&obs.cameras) {
+        for (i, (name, cam)) in c.cameras.iter().zip(&obs.cameras).enumerate() {
             preprocess::check_frame(name, &cam.frame, &self.budget)?;
-            if let Masks::Objects(objects) = &cam.masks {
+            let masks = segmented.get(i).and_then(Option::as_ref).unwrap_or(&cam.masks);
+            if let Masks::Objects(objects) = masks {
                 if objects.len() > self.budget.max_masks {
                     return Err(Error::Input {
                         name: format!("{name}.masks"),
@@ -439,7 +512,7 @@ impl Policy {
                     });
                 }
             }
-            let mask = preprocess::compose_mask(name, &cam.frame, &cam.masks, c.mask_style)?;
+            let mask = preprocess::compose_mask(name, &cam.frame, masks, c.mask_style)?;
             preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
             preprocess::push_clip_tensor(&mask, lr, &mut mask_data);
             preprocess::push_clip_tensor(&cam.frame, hr, &mut hr_data);
@@ -481,6 +554,23 @@ fn check_finite(stage: &str, data: &[f32]) -> Result<()> {
         None => Ok(()),
         Some(i) => Err(Error::NonFinite { stage: stage.to_string(), index: i, value: data[i] }),
     }
+}
+
+/// The directory's segmenter, if it has one, on the engine's device.
+fn load_segmenter(dir: &Path, engine: &Engine, budget: &Budget) -> Result<Option<Segmenter>> {
+    let config_path = dir.join(SEGMENTER_CONFIG_FILE);
+    if !config_path.exists() {
+        return Ok(None);
+    }
+    let policy_err = |msg: String| Error::Policy { path: config_path.display().to_string(), problems: vec![msg] };
+    let bytes = read_capped(&config_path, budget.max_config_bytes).map_err(policy_err)?;
+    let cfg: SegmenterConfig = serde_json::from_slice(&bytes).map_err(|e| policy_err(e.to_string()))?;
+    let weights = WeightFile::open_with(dir.join(SEGMENTER_WEIGHTS_FILE), budget)?;
+    let gpu = match engine {
+        Engine::Gpu { gpu, .. } => Some(gpu.clone()),
+        Engine::Cpu { .. } => None,
+    };
+    Segmenter::on(cfg, weights, gpu).map(Some)
 }
 
 /// The GPU `backend` asks for, or None for the CPU backend (what `Auto` chose, with a logged note saying why).

@@ -29,6 +29,11 @@ pub enum Masks {
     /// A mask image prepared upstream (for example by a segmentation pipeline that already colours its output),
     /// the size of the frame; used as it is.
     Image(RgbImage),
+    /// An episode's first step: one box (x0, y0, x1, y1, frame pixels) per task object, which the policy's
+    /// segmenter turns into masks and then tracks.
+    Boxes(Vec<[f32; 4]>),
+    /// A later step: the objects the policy's segmenter is tracking in this camera.
+    Track,
 }
 
 /// The RGB semantic-mask image of `frame`, at the frame's size.
@@ -42,6 +47,10 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
         return Ok(RgbImage::new(size.0, size.1));
     }
     match masks {
+        Masks::Boxes(_) | Masks::Track => Err(Error::Input {
+            name: format!("{camera}.masks"),
+            msg: "boxes and tracking are resolved into masks by the policy's segmenter before they are composed".into(),
+        }),
         Masks::Image(img) if img.dimensions() != size => Err(bad("mask_image".into(), img.dimensions())),
         Masks::Image(img) => Ok(img.clone()),
         Masks::Objects(objects) => {

@@ -105,9 +105,14 @@ impl Segmenter {
     /// The segmenter of `cfg` with MobileSAM's tensors (`image_encoder.*`, `prompt_encoder.*`, `mask_decoder.*`, as
     /// tools/train/convert_mobile_sam.py writes them) on `backend`. Every weight is checked here, once.
     pub fn load(cfg: SegmenterConfig, weights: WeightFile, backend: BackendChoice) -> Result<Segmenter> {
+        Self::on(cfg, weights, open_gpu(backend)?)
+    }
+
+    /// [`Segmenter::load`] on a device already open (a policy's), or on the CPU backend for None.
+    pub fn on(cfg: SegmenterConfig, weights: WeightFile, gpu: Option<Gpu>) -> Result<Segmenter> {
         cfg.validate()?;
         let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
-        let mut seg = Segmenter { cfg, weights, prompts, gpu: open_gpu(backend)?, exes: HashMap::new() };
+        let mut seg = Segmenter { cfg, weights, prompts, gpu, exes: HashMap::new() };
         seg.executable(1)?;
         Ok(seg)
     }

@@ -57,7 +57,7 @@ pub enum TrackStatus {
 }
 
 /// One object's result of a step.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct TrackedObject {
     pub mask: GrayImage,
     /// The segmenter's IoU prediction for this step's mask (0 for a lost object).
@@ -67,6 +67,7 @@ pub struct TrackedObject {
     pub prompt: BoxPrompt,
 }
 
+#[derive(Clone)]
 struct ObjectState {
     prompt: BoxPrompt,
     last_good: Option<GrayImage>,
@@ -74,7 +75,7 @@ struct ObjectState {
     lost: bool,
 }
 
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct Tracker {
     cfg: TrackingConfig,
     objects: Vec<ObjectState>,
