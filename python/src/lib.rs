@@ -14,6 +14,7 @@
 
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::segment::TrackStatus;
 use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy, Tensor};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
@@ -93,31 +94,41 @@ impl PyPolicy {
 
     /// One control step. `images` and `masks` are dicts by camera name (or lists in the config's camera order);
     /// a camera's masks are a list of H x W object masks (uint8 or bool, non-zero = object), one K x H x W array,
-    /// an H x W x 3 uint8 mask image, or None. `noise` (optional, float32 [K, 1, chunk_len, action_dim]) replaces
+    /// an H x W x 3 uint8 mask image, or None. For a policy with a segmenter, `boxes` (by camera) gives a camera's
+    /// task objects as an N x 4 array of (x0, y0, x1, y1) frame pixels at an episode's first step, and a camera's
+    /// masks may then be "track" at later steps; with `return_objects` the call returns (chunk, objects), objects
+    /// by camera: for each object a dict of its mask (uint8 H x W, 255 = object), iou, status ("tracked", "held"
+    /// or "lost"), missed (steps held) and prompt (the box it was prompted with). `noise` (optional, float32 [K, 1, chunk_len, action_dim]) replaces
     /// the seeded noise, to compare with a PyTorch run. Returns the unnormalised chunk, float32 [chunk_len,
     /// action_dim].
-    #[pyo3(signature = (*, images, state, masks = None, noise = None))]
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (*, images, state, masks = None, boxes = None, noise = None, return_objects = false))]
     fn act<'py>(
         &self,
         py: Python<'py>,
         images: &Bound<'py, PyAny>,
         state: Vec<f32>,
         masks: Option<&Bound<'py, PyAny>>,
+        boxes: Option<&Bound<'py, PyAny>>,
         noise: Option<PyReadonlyArrayDyn<'py, f32>>,
+        return_objects: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let names = self.with(py, |p| Ok(p.config().cameras.clone()))?;
         let frames = per_camera(images, &names, "images")?;
-        let masks = match masks {
-            Some(m) => per_camera(m, &names, "masks")?,
-            None => vec![None; names.len()],
-        };
+        let none = || vec![None; names.len()];
+        let masks = masks.map(|m| per_camera(m, &names, "masks")).transpose()?.unwrap_or_else(none);
+        let boxes = boxes.map(|b| per_camera(b, &names, "boxes")).transpose()?.unwrap_or_else(none);
         let mut cameras = Vec::new();
-        for ((name, frame), mask) in names.iter().zip(frames).zip(masks) {
+        for (((name, frame), mask), b) in names.iter().zip(frames).zip(masks).zip(boxes) {
             let frame = frame.ok_or_else(|| err(format!("images: no frame for camera `{name}`")))?;
-            cameras.push(CameraObservation {
-                frame: rgb(&frame, &format!("images[{name}]"))?,
-                masks: to_masks(mask, name)?,
-            });
+            let b = b.filter(|b| !b.is_none());
+            let masks = match (b, mask.filter(|m| !m.is_none())) {
+                (Some(_), Some(_)) => return Err(err(format!("camera `{name}`: give masks or boxes, not both"))),
+                (Some(b), None) => Masks::Boxes(to_boxes(&b, name)?),
+                (None, Some(m)) if m.extract::<String>().is_ok_and(|s| s == "track") => Masks::Track,
+                (None, m) => to_masks(m, name)?,
+            };
+            cameras.push(CameraObservation { frame: rgb(&frame, &format!("images[{name}]"))?, masks });
         }
         let obs = Observation { cameras, state };
         let noise = noise
@@ -151,7 +162,37 @@ impl PyPolicy {
             }
         };
         let array = PyArray1::from_vec(py, chunk.actions).reshape([chunk.chunk_len, chunk.action_dim])?;
-        Ok(array.into_any())
+        if !return_objects {
+            return Ok(array.into_any());
+        }
+        let objects = PyDict::new(py);
+        for (name, found) in names.iter().zip(&chunk.objects).filter(|(_, f)| !f.is_empty()) {
+            let list = PyList::empty(py);
+            for o in found {
+                let (w, h) = o.mask.dimensions();
+                let mask = PyArray1::from_slice(py, o.mask.as_raw()).reshape([h as usize, w as usize])?;
+                let (status, missed) = match o.status {
+                    TrackStatus::Tracked => ("tracked", 0),
+                    TrackStatus::Held { missed } => ("held", missed),
+                    TrackStatus::Lost => ("lost", 0),
+                };
+                let d = PyDict::new(py);
+                d.set_item("mask", mask)?;
+                d.set_item("iou", o.iou)?;
+                d.set_item("status", status)?;
+                d.set_item("missed", missed)?;
+                d.set_item("prompt", o.prompt.to_vec())?;
+                list.append(d)?;
+            }
+            objects.set_item(name, list)?;
+        }
+        Ok(PyTuple::new(py, [array.into_any(), objects.into_any()])?.into_any())
+    }
+
+    /// Whether the policy's directory has a segmenter, so that `act` takes boxes and "track".
+    #[getter]
+    fn has_segmenter(&self, py: Python<'_>) -> PyResult<bool> {
+        self.with(py, |p| Ok(p.has_segmenter()))
     }
 
     /// Forgets the observation history: the next `act` starts an episode.
@@ -315,6 +356,15 @@ fn rgb(v: &Bound<'_, PyAny>, what: &str) -> PyResult<RgbImage> {
 
 fn gray(shape: &[usize], data: Vec<u8>, what: &str) -> PyResult<GrayImage> {
     GrayImage::from_raw(shape[1] as u32, shape[0] as u32, data).ok_or_else(|| err(format!("{what}: bad buffer")))
+}
+
+/// A camera's boxes: an N x 4 array (or nested sequences) of (x0, y0, x1, y1).
+fn to_boxes(v: &Bound<'_, PyAny>, camera: &str) -> PyResult<Vec<[f32; 4]>> {
+    let rows: Vec<Vec<f32>> =
+        v.extract().map_err(|_| err(format!("boxes[{camera}]: need an N x 4 array of x0, y0, x1, y1")))?;
+    rows.into_iter()
+        .map(|r| <[f32; 4]>::try_from(r).map_err(|r| err(format!("boxes[{camera}]: {r:?} is not x0, y0, x1, y1"))))
+        .collect()
 }
 
 fn to_masks(v: Option<Bound<'_, PyAny>>, camera: &str) -> PyResult<Masks> {

@@ -202,3 +202,66 @@ def test_ctrl_c_interrupts_a_long_act_and_the_policy_stays_usable():
     assert time.monotonic() - t0 < full / 2, (time.monotonic() - t0, full)
     policy.set_sampler("ctm")  # waits for the interrupted step to finish in the background
     assert policy.act(**obs).shape == (8, 3)
+
+
+def segmenter_policy(tmp_path):
+    """The tiny policy with a small random segmenter beside it (the encoder preset of the segmenter fixture, a
+    decoder at the neck's width); its weights are random tensors for whatever the load says is missing."""
+    import json
+    import re
+    import shutil
+
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    d = tmp_path / "policy"
+    shutil.copytree(TINY, d)
+    with safe_open(str(ROOT / "tests" / "fixtures" / "segmenter.safetensors"), "np") as f:
+        encoder = json.loads(f.metadata()["preset"])
+    decoder = dict(embed_dim=256, image_size=encoder["image_size"], embedding_side=encoder["image_size"] // 16,
+                   depth=1, heads=8, mlp_dim=64, iou_head_hidden=16)
+    (d / "segmenter.json").write_text(json.dumps({"encoder": encoder, "decoder": decoder, "tracking": {"min_iou": -1}}))
+    rng, tensors = np.random.default_rng(6), {}
+    for _ in range(8):
+        save_file(tensors, str(d / "segmenter.safetensors"))
+        try:
+            return imitdiff.Policy.load(str(d), backend="cpu")
+        except imitdiff.ImitDiffError as e:
+            missing = re.findall(r"missing `([^`]+)` \(expected shape \[([0-9, ]*)\]\)", str(e))
+            assert missing, str(e)
+            for name, shape in missing:
+                dims = [int(x) for x in shape.split(", ")]
+                if name.endswith("running_var") or (len(dims) == 1 and name.endswith(".weight")):
+                    tensors[name] = np.ones(dims, np.float32)
+                else:
+                    fan_in = int(np.prod(dims[1:])) if len(dims) > 1 else 1
+                    tensors[name] = (rng.standard_normal(dims) / np.sqrt(fan_in)).astype(np.float32)
+    raise AssertionError("the load kept asking for more weights")
+
+
+def test_a_policy_with_a_segmenter_takes_boxes_then_tracks_and_returns_the_masks(tmp_path):
+    policy = segmenter_policy(tmp_path)
+    assert policy.has_segmenter
+    obs = observation(0)
+    h, w = obs["images"]["left"].shape[:2]
+    boxes = [[1.0, 2.0, w / 2, h / 2], [w / 4, h / 4, w - 1.0, h - 1.0]]
+    chunk, objects = policy.act(images=obs["images"], state=obs["state"], masks={"right": obs["masks"]["right"]},
+                                boxes={"left": np.array(boxes, np.float32)}, return_objects=True)
+    assert chunk.shape == (8, 3) and np.isfinite(chunk).all()
+    assert list(objects) == ["left"] and len(objects["left"]) == 2
+    for o, b in zip(objects["left"], boxes):
+        assert o["mask"].shape == (h, w) and o["mask"].dtype == np.uint8
+        assert o["status"] == "tracked" and o["missed"] == 0 and o["prompt"] == pytest.approx(b)
+    _, later = policy.act(images=obs["images"], state=obs["state"], masks={"left": "track"}, return_objects=True)
+    assert len(later["left"]) == 2
+    with pytest.raises(imitdiff.ImitDiffError, match="not both"):
+        policy.act(images=obs["images"], state=obs["state"], masks={"left": "track"}, boxes={"left": boxes})
+    with pytest.raises(imitdiff.ImitDiffError, match="x0, y0, x1, y1"):
+        policy.act(images=obs["images"], state=obs["state"], boxes={"left": [[1, 2, 3]]})
+    policy.reset()
+    with pytest.raises(imitdiff.ImitDiffError, match="give its boxes"):
+        policy.act(images=obs["images"], state=obs["state"], masks={"left": "track"})
+    plain = imitdiff.Policy.load(str(TINY), backend="cpu")
+    assert not plain.has_segmenter
+    with pytest.raises(imitdiff.ImitDiffError, match="segmenter.json"):
+        plain.act(images=obs["images"], state=obs["state"], boxes={"left": boxes})

@@ -98,7 +98,7 @@ pub struct Segmenter {
     prompts: PromptEncoder,
     gpu: Option<Gpu>,
     /// One executable per number of objects (the graph's shapes are static).
-    exes: HashMap<usize, Box<dyn Executable>>,
+    exes: HashMap<usize, Box<dyn Executable + Send>>,
 }
 
 impl Segmenter {
@@ -140,10 +140,10 @@ impl Segmenter {
         Ok(g)
     }
 
-    fn executable(&mut self, objects: usize) -> Result<&mut Box<dyn Executable>> {
+    fn executable(&mut self, objects: usize) -> Result<&mut Box<dyn Executable + Send>> {
         if !self.exes.contains_key(&objects) {
             let g = self.graph(objects)?;
-            let exe: Box<dyn Executable> = match &self.gpu {
+            let exe: Box<dyn Executable + Send> = match &self.gpu {
                 Some(gpu) => Box::new(gpu.load(g, GpuOptions::default())?),
                 None => Box::new(CpuExecutable::new(g)?),
             };
