@@ -528,8 +528,35 @@ fn imitdiff_run_takes_boxes_and_reports_and_saves_the_masks_it_used() {
     }
     assert_eq!(left[0]["prompt"], serde_json::json!([10.0, 5.0, 60.0, 40.0]));
     let out = run(&["--box", "left=1,2,3", "--box", "right=0,0,9,9"]);
-    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is not x0,y0,x1,y1"));
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is not CAMERA=x0,y0,x1,y1"));
     let mask = format!("left={frame}");
     let out = run(&["--box", "left=1,2,3,4", "--mask", mask.as_str()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("masks or boxes, not both"));
+}
+
+#[test]
+fn demo_draws_the_segmented_masks_and_observation_files_take_boxes() {
+    let dir = policy_with_segmenter("demo-boxes");
+    test_frame().save(dir.path().join("frame.png")).unwrap();
+    let obs = serde_json::json!({
+        "state": [0.0, 0.0, 0.0, 0.0, 0.0],
+        "cameras": {"left": {"frame": "frame.png", "boxes": [[10.0, 5.0, 60.0, 40.0]]}, "right": {"frame": "frame.png"}}
+    });
+    let obs_path = dir.path().join("observation.json");
+    std::fs::write(&obs_path, obs.to_string()).unwrap();
+    let imitdiff =
+        |args: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_imitdiff")).args(args).output().unwrap();
+    let (policy, obs) = (dir.path().to_str().unwrap(), obs_path.to_str().unwrap());
+    let out = imitdiff(&["run", "--policy", policy, "--backend", "cpu", "--obs", obs]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["objects"]["left"].as_array().unwrap().len(), 1);
+    // demo --box replaces the file's prompts for that camera; the picture is written.
+    let picture = dir.path().join("demo.png");
+    let args = ["demo", "--policy", policy, "--backend", "cpu", "--obs", obs, "--box", "left=0,0,50,30"];
+    let out = imitdiff(&[&args[..], &["--box", "left=40,20,99,59", "--out", picture.to_str().unwrap()]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("wrote"), "{text}");
+    assert!(image::open(&picture).unwrap().width() >= 640);
 }

@@ -66,6 +66,10 @@ pub struct DemoArgs {
     /// The picture to write: the views with their masks, the predicted path and the timings.
     #[arg(long, value_name = "FILE.png", default_value = "demo.png")]
     pub out: PathBuf,
+    /// Segment this camera's task objects from boxes instead of the observation's masks (a policy directory with
+    /// segmenter.json); repeat per object. The picture shows the masks the segmenter found.
+    #[arg(long = "box", value_name = "CAMERA=X0,Y0,X1,Y1", allow_hyphen_values = true)]
+    pub boxes: Vec<String>,
 }
 
 #[derive(Args)]

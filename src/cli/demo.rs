@@ -22,9 +22,19 @@ pub fn run(args: DemoArgs) -> Result<()> {
     if !cfg.trained {
         println!("note     these weights are UNTRAINED (random initialisation): the actions below are not a skill");
     }
-    let loaded = observation::read_json(&obs_path, &cfg)?;
+    let mut loaded = observation::read_json(&obs_path, &cfg)?;
+    for (cam, boxes) in observation::parse_boxes(&cfg, &args.boxes)? {
+        let i = cfg.cameras.iter().position(|c| *c == cam).expect("parse_boxes checks the camera");
+        loaded.observation.cameras[i].masks = Masks::Boxes(boxes);
+    }
     policy.set_seed(args.policy.seed);
     let chunk = policy.act(&loaded.observation)?;
+    // The picture shows the masks the step used: the segmenter's, where it ran.
+    for (cam, found) in loaded.observation.cameras.iter_mut().zip(&chunk.objects) {
+        if !found.is_empty() {
+            cam.masks = Masks::Objects(found.iter().map(|o| o.mask.clone()).collect());
+        }
+    }
     println!(
         "\naction chunk ({} x {}; rows {}..{} are executed):",
         chunk.chunk_len, chunk.action_dim, chunk.execute.start, chunk.execute.end

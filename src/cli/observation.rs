@@ -95,23 +95,33 @@ pub fn from_options(
         let (cam, path) = split("--mask-image", v)?;
         cameras.entry(cam).or_default().mask_image = Some(path);
     }
-    for v in boxes {
-        let (cam, corners) = split("--box", v)?;
-        let corners = corners.to_string_lossy().to_string();
-        let values: Vec<f32> = corners
-            .split(',')
-            .map(|s| s.trim().parse::<f32>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|_| input_err("--box", format!("`{corners}` is not x0,y0,x1,y1")))?;
-        let b: [f32; 4] =
-            values.try_into().map_err(|_| input_err("--box", format!("`{corners}` is not x0,y0,x1,y1")))?;
-        cameras.entry(cam).or_default().boxes.push(b);
+    for (cam, b) in parse_boxes(cfg, boxes)? {
+        cameras.entry(cam).or_default().boxes = b;
     }
     let state = state
         .split(',')
         .map(|s| s.trim().parse::<f32>().map_err(|_| input_err("--state", format!("`{s}` is not a number"))))
         .collect::<Result<Vec<f32>>>()?;
     assemble(cfg, cameras, state, "command line")
+}
+
+/// `--box CAMERA=x0,y0,x1,y1` values (repeated per object), by camera, in the order given.
+pub fn parse_boxes(cfg: &PolicyConfig, values: &[String]) -> Result<BTreeMap<String, Vec<[f32; 4]>>> {
+    let mut out: BTreeMap<String, Vec<[f32; 4]>> = BTreeMap::new();
+    for v in values {
+        let bad = || input_err("--box", format!("`{v}` is not CAMERA=x0,y0,x1,y1"));
+        let (cam, corners) = v.split_once('=').ok_or_else(bad)?;
+        if !cfg.cameras.iter().any(|c| c == cam) {
+            return Err(input_err("--box", format!("camera `{cam}` is not one of the policy's {:?}", cfg.cameras)));
+        }
+        let values: Vec<f32> = corners
+            .split(',')
+            .map(|s| s.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad())?;
+        out.entry(cam.to_string()).or_default().push(values.try_into().map_err(|_| bad())?);
+    }
+    Ok(out)
 }
 
 fn assemble(
