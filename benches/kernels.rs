@@ -74,9 +74,12 @@ fn benches(c: &mut Criterion) {
         bench_gpu(c, &gpu, "matmul", &id, flops, g, inputs);
     }
 
-    // Convolutions of the perception stack: ConvNeXt depthwise 7x7, an FPN 3x3, the ViT patchify.
-    let convs: [(&str, [usize; 4], [usize; 4], usize, usize, usize); 3] = [
+    // Convolutions of the perception stack (ConvNeXt depthwise 7x7, an FPN 3x3, the ViT patchify) and the segmenter
+    // (TinyViT's MBConv depthwise 3x3 at 1024 px).
+    let convs: [(&str, [usize; 4], [usize; 4], usize, usize, usize); 5] = [
         ("depthwise7x7_128x56x56", [1, 128, 56, 56], [128, 1, 7, 7], 1, 3, 128),
+        ("depthwise7x7_512x16x16", [1, 512, 16, 16], [512, 1, 7, 7], 1, 3, 512),
+        ("depthwise3x3_256x256x256", [1, 256, 256, 256], [256, 1, 3, 3], 1, 1, 256),
         ("3x3_64to64_56x56", [1, 64, 56, 56], [64, 64, 3, 3], 1, 1, 1),
         ("patchify16_3x224x224", [1, 3, 224, 224], [768, 3, 16, 16], 16, 0, 1),
     ];

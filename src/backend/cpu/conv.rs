@@ -1,7 +1,9 @@
 //! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group; transposed as GEMM + col2im.
 
 use super::matmul::{gemm_into, View};
+use super::simd::{self, Tier};
 use gemm::Parallelism;
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 pub struct ConvShape {
@@ -100,11 +102,11 @@ pub fn conv_transpose2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShap
 
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
-    // Start from the bias (or zero): both paths accumulate into `out`.
-    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
     if s.groups == s.c && s.o == s.c {
-        return depthwise(x, w, s, out);
+        return depthwise(Tier::current(), x, w, bias, s, out);
     }
+    // Start from the bias (or zero): the GEMMs accumulate into `out`.
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
     let (cg, og) = (s.c / s.groups, s.o / s.groups);
     let kdim = cg * s.kh * s.kw;
     let direct = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0];
@@ -176,53 +178,157 @@ fn im2col(x: &[f32], cg: usize, s: &ConvShape, col: &mut [f32]) {
 }
 
 /// Planes copied into a zero-bordered buffer, so that every tap is a plain multiply-add with no bounds logic; each
-/// output row is computed 16 columns at a time in an accumulator that stays in registers over all the taps (the
-/// ConvNeXt's 7x7 planes are 14 to 112 wide: a pass over the row per tap cost more in loads and stores than in
-/// arithmetic). The buffer is wide enough for the last 16 columns to read past the row; those lanes are dropped.
-fn depthwise(x: &[f32], w: &[f32], s: &ConvShape, out: &mut [f32]) {
+/// output row is computed a block of columns at a time in accumulators that stay in registers over all the taps
+/// (the ConvNeXt's 7x7 planes are 14 to 112 wide: a pass over the row per tap cost more in loads and stores than in
+/// arithmetic). The buffer is wide enough for the last block to read past the row; those lanes are dropped. Each
+/// worker thread keeps one buffer for all its planes (only their interior is written, so the border stays zero):
+/// allocating it per plane faulted in fresh pages every time.
+fn depthwise(tier: Tier, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Planes per task: about 16K outputs, so that a 16 x 16 plane does not cost a task of its own.
     let per_task = (1usize << 14).div_ceil(plane);
     let ph = s.h + 2 * s.padding[0];
-    let pw = (s.w + 2 * s.padding[1]).max((s.wo - 1) * s.stride[1] + 16 + s.kw);
-    out.par_chunks_mut(plane * per_task).enumerate().for_each(|(t, planes)| {
-        let mut padded = vec![0.0f32; ph * pw];
+    let pw = (s.w + 2 * s.padding[1]).max((s.wo - 1 + DW_BLOCK_MAX) * s.stride[1] + s.kw);
+    let buffer = || vec![0.0f32; ph * pw];
+    out.par_chunks_mut(plane * per_task).enumerate().for_each_init(buffer, |padded, (t, planes)| {
         for (j, dst) in planes.chunks_exact_mut(plane).enumerate() {
             let i = t * per_task + j;
             let (src, k) = (&x[i * s.h * s.w..(i + 1) * s.h * s.w], &w[(i % s.c) * s.kh * s.kw..][..s.kh * s.kw]);
             for (y, row) in src.chunks_exact(s.w).enumerate() {
                 padded[(y + s.padding[0]) * pw + s.padding[1]..][..s.w].copy_from_slice(row);
             }
-            depthwise_plane(&padded, pw, k, s, dst)
+            let plane = DepthwisePlane { padded, pw, k, bias: bias.map_or(0.0, |b| b[i % s.c]), s, dst };
+            simd::dispatch(tier, plane)
         }
     });
 }
 
-multiversion! {
-fn depthwise_plane(padded: &[f32], pw: usize, k: &[f32], s: &ConvShape, dst: &mut [f32]) {
-    for (oy, line) in dst.chunks_exact_mut(s.wo).enumerate() {
-        for c0 in (0..s.wo).step_by(16) {
-            let mut acc = [0.0f32; 16];
+/// Output columns of one block at most: 8 registers of the widest tier (AVX-512's 16 lanes).
+const DW_BLOCK_MAX: usize = 128;
+
+/// One plane of a depthwise convolution from its zero-bordered copy `padded` (rows `pw` wide), plus `bias`, into
+/// `dst` (written, not accumulated: at 256 x 256 x 256 the map is twice this CPU's L3, and a pass to fill the
+/// output first cost as much as the arithmetic):
+/// each output row a block of up to 8 registers of columns at a time, their sums in registers over every tap.
+/// Eight independent sums keep the multiply-adds from waiting on one another (with one 16-column block, 2 AVX2
+/// registers, every tap waited on the previous one's result: 8.6 GFLOP/s for a 3x3 over 256 planes of 256 x 256 on
+/// 2 EPYC cores). Written over `pulp::Simd` for every tier.
+struct DepthwisePlane<'a> {
+    padded: &'a [f32],
+    pw: usize,
+    k: &'a [f32],
+    bias: f32,
+    s: &'a ConvShape,
+    dst: &'a mut [f32],
+}
+
+impl WithSimd for DepthwisePlane<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        // Up to 8 registers of columns, fewer where the row is narrower (a 16-wide ConvNeXt plane needs 2 on AVX2).
+        match self.s.wo.div_ceil(S::F32_LANES) {
+            1 => depthwise_rows::<S, 1>(simd, self),
+            2 => depthwise_rows::<S, 2>(simd, self),
+            3 | 4 => depthwise_rows::<S, 4>(simd, self),
+            _ => depthwise_rows::<S, 8>(simd, self),
+        }
+    }
+}
+
+#[inline(always)]
+fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
+    let (s, lanes) = (p.s, S::F32_LANES);
+    let block = R * lanes;
+    assert!(block <= DW_BLOCK_MAX && p.padded.len() >= (s.kh + (s.ho - 1) * s.stride[0]) * p.pw);
+    // The copy is wide enough for a whole block past the row's end (see `depthwise`).
+    assert!((s.wo - 1 + DW_BLOCK_MAX) * s.stride[1] + s.kw <= p.pw);
+    let mut gathered = [0.0f32; DW_BLOCK_MAX];
+    for (oy, line) in p.dst.chunks_exact_mut(s.wo).enumerate() {
+        for c0 in (0..s.wo).step_by(block) {
+            let mut acc = [simd.splat_f32s(p.bias); R];
             for ky in 0..s.kh {
-                let prow = &padded[(oy * s.stride[0] + ky) * pw..][..pw];
+                let prow = &p.padded[(oy * s.stride[0] + ky) * p.pw..][..p.pw];
                 for kx in 0..s.kw {
-                    let wt = k[ky * s.kw + kx];
+                    let w = simd.splat_f32s(p.k[ky * s.kw + kx]);
                     if s.stride[1] == 1 {
-                        let p: &[f32; 16] = prow[c0 + kx..c0 + kx + 16].try_into().expect("16 lanes");
-                        for l in 0..16 {
-                            acc[l] += wt * p[l];
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            // SAFETY: c0 + kx + block <= pw (asserted above): the lanes lie inside `prow`.
+                            let x = unsafe { simd::load::<S>(prow.as_ptr().add(c0 + kx + r * lanes)) };
+                            *a = simd.mul_add_e_f32s(w, x, *a);
                         }
                     } else {
-                        for (l, a) in acc.iter_mut().enumerate() {
-                            *a += wt * prow[(c0 + l) * s.stride[1] + kx];
+                        for (l, v) in gathered[..block].iter_mut().enumerate() {
+                            *v = prow[(c0 + l) * s.stride[1] + kx];
+                        }
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            let x = simd.partial_load_f32s(&gathered[r * lanes..(r + 1) * lanes]);
+                            *a = simd.mul_add_e_f32s(w, x, *a);
                         }
                     }
                 }
             }
-            for (d, a) in line[c0..].iter_mut().zip(acc) {
-                *d += a;
+            for (r, a) in acc.iter().enumerate() {
+                let lo = c0 + r * lanes;
+                if lo >= s.wo {
+                    break;
+                }
+                let out = &mut line[lo..(lo + lanes).min(s.wo)];
+                if out.len() == lanes {
+                    // SAFETY: `out` holds exactly one register's lanes.
+                    unsafe { (out.as_mut_ptr() as *mut S::f32s).write_unaligned(*a) };
+                } else {
+                    simd.partial_store_f32s(out, *a);
+                }
             }
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{depthwise, ConvShape, Tier};
+    use crate::tensor::{Rng, Tensor};
+
+    #[test]
+    fn the_depthwise_kernel_is_right_on_every_tier() {
+        let mut rng = Rng::new(4);
+        // (channels, h, w, kernel, stride, padding): widths below, at and past a block, strides 1 and 2.
+        for (c, h, w, k, st, pad) in
+            [(3, 9, 7, 3, 1, 1), (2, 13, 150, 7, 1, 3), (4, 11, 37, 3, 2, 1), (1, 5, 300, 5, 2, 2)]
+        {
+            let x = Tensor::randn([1, c, h, w], 1.0, &mut rng).data;
+            let wt = Tensor::randn([c, 1, k, k], 1.0, &mut rng).data;
+            let b = Tensor::randn([c], 1.0, &mut rng).data;
+            let s = ConvShape::new(&[1, c, h, w], &[c, 1, k, k], [st, st], [pad, pad], c);
+            for tier in Tier::available() {
+                let mut out = vec![f32::NAN; c * s.ho * s.wo];
+                depthwise(tier, &x, &wt, Some(&b), &s, &mut out);
+                for ch in 0..c {
+                    for oy in 0..s.ho {
+                        for ox in 0..s.wo {
+                            let mut want = b[ch] as f64;
+                            for ky in 0..k {
+                                for kx in 0..k {
+                                    let (iy, ix) = (
+                                        (oy * st + ky) as isize - pad as isize,
+                                        (ox * st + kx) as isize - pad as isize,
+                                    );
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                        let xv = x[(ch * h + iy as usize) * w + ix as usize] as f64;
+                                        want += xv * wt[(ch * k + ky) * k + kx] as f64;
+                                    }
+                                }
+                            }
+                            let got = out[(ch * s.ho + oy) * s.wo + ox] as f64;
+                            assert!(
+                                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                                "{tier} {c}x{h}x{w} k{k}/{st}: {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
