@@ -142,7 +142,10 @@ fn matmul_family() {
 #[test]
 fn conv_family() {
     // (name, x, w, stride, padding, groups, bias)
-    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 15] = [
+    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 17] = [
+        // The CPU's GEMM split by blocks of 2048 output pixels, the last block ragged.
+        ("1x1 over 4900 pixels", [1, 5, 70, 70], [7, 5, 1, 1], 1, 0, 1, true),
+        ("3x3 pad 1 over 4160 pixels", [1, 3, 65, 64], [6, 3, 3, 3], 1, 1, 1, false),
         ("patchify 16x16/16", [2, 3, 48, 40], [16, 3, 16, 16], 16, 0, 1, false),
         // The implicit GEMM past one 64 x 64 tile in both directions, K not a multiple of its 16-deep steps.
         ("3x3 pad 1, 70 outputs over 380 pixels", [2, 7, 20, 19], [70, 7, 3, 3], 1, 1, 1, true),

@@ -1,6 +1,6 @@
 //! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group; transposed as GEMM + col2im.
 
-use super::matmul::{gemm_into, View};
+use super::matmul::{gemm_into, gemm_ptr, SharedOut, View};
 use super::simd::{self, Tier};
 use gemm::Parallelism;
 use pulp::{Simd, WithSimd};
@@ -122,6 +122,10 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
             };
             let dst = &mut out[(n * s.o + g * og) * plane..(n * s.o + (g + 1) * og) * plane];
             let wg = &w[g * og * kdim..];
+            if plane >= 2 * PIXEL_BLOCK && rayon::current_num_threads() > 1 {
+                pixel_blocks(og, plane, kdim, wg, src, dst);
+                continue;
+            }
             gemm_into(
                 og,
                 plane,
@@ -136,6 +140,38 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
             );
         }
     }
+}
+
+/// Pixels per task when a convolution's GEMM is split by output pixels.
+const PIXEL_BLOCK: usize = 2048;
+
+/// dst [og, plane] += w [og, kdim] src [kdim, plane], the pixels split into blocks of PIXEL_BLOCK columns across
+/// threads, each block's GEMM on one thread. gemm's own threading of these shapes (few output channels over a
+/// large map: TinyViT's 1x1 convolutions at 256 x 256 pixels) split them too little.
+fn pixel_blocks(og: usize, plane: usize, kdim: usize, w: &[f32], src: &[f32], dst: &mut [f32]) {
+    assert!(w.len() >= og * kdim && src.len() >= kdim * plane && dst.len() >= og * plane);
+    let out = SharedOut(dst.as_mut_ptr());
+    (0..plane.div_ceil(PIXEL_BLOCK)).into_par_iter().for_each(|b| {
+        let out = out;
+        let (j0, cols) = (b * PIXEL_BLOCK, PIXEL_BLOCK.min(plane - b * PIXEL_BLOCK));
+        // SAFETY: block b reads columns [j0, j0 + cols) of src and writes the same columns of dst, which no other
+        // block touches; every row of both lies inside its slice (asserted above).
+        unsafe {
+            gemm_ptr(
+                og,
+                cols,
+                kdim,
+                w.as_ptr(),
+                View::row_major(kdim),
+                src.as_ptr().add(j0),
+                View { rs: plane as isize, cs: 1 },
+                out.0.add(j0),
+                plane,
+                true,
+                Parallelism::None,
+            )
+        }
+    });
 }
 
 /// Output columns [lo, hi) whose input column ox * stride + k - pad falls inside [0, w).

@@ -96,7 +96,7 @@ pub fn gemm_view(
 /// # Safety
 /// The pointers must address every element their views and `c_rs` reach for the given m, n, k.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_ptr(
+pub(super) unsafe fn gemm_ptr(
     m: usize,
     n: usize,
     k: usize,
