@@ -522,7 +522,7 @@ fn imitdiff_run_takes_boxes_and_reports_and_saves_the_masks_it_used() {
     assert_eq!(left.len(), 2);
     assert!(json["objects"].get("right").is_none());
     for (k, o) in left.iter().enumerate() {
-        assert_eq!(o["status"], "Tracked");
+        assert_eq!((o["status"].as_str(), o["missed"].as_u64()), (Some("tracked"), Some(0)));
         let png = image::open(masks_dir.join(format!("left-{k}.png"))).unwrap().to_luma8();
         assert_eq!(png.pixels().filter(|p| p[0] != 0).count() as u64, o["mask_pixels"].as_u64().unwrap());
     }

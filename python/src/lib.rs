@@ -14,7 +14,6 @@
 
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
-use imitdiff::segment::TrackStatus;
 use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy, Tensor};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
@@ -171,16 +170,11 @@ impl PyPolicy {
             for o in found {
                 let (w, h) = o.mask.dimensions();
                 let mask = PyArray1::from_slice(py, o.mask.as_raw()).reshape([h as usize, w as usize])?;
-                let (status, missed) = match o.status {
-                    TrackStatus::Tracked => ("tracked", 0),
-                    TrackStatus::Held { missed } => ("held", missed),
-                    TrackStatus::Lost => ("lost", 0),
-                };
                 let d = PyDict::new(py);
                 d.set_item("mask", mask)?;
                 d.set_item("iou", o.iou)?;
-                d.set_item("status", status)?;
-                d.set_item("missed", missed)?;
+                d.set_item("status", o.status.name())?;
+                d.set_item("missed", o.status.missed())?;
                 d.set_item("prompt", o.prompt.to_vec())?;
                 list.append(d)?;
             }

@@ -30,7 +30,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     for (cam, found) in cameras.iter().zip(&chunk.objects).filter(|(_, f)| !f.is_empty()) {
         let rows = found.iter().enumerate().map(|(k, o)| {
             let pixels = o.mask.pixels().filter(|p| p.0[0] != 0).count();
-            json!({"status": format!("{:?}", o.status), "iou": o.iou, "prompt": o.prompt, "mask_pixels": pixels,
+            json!({"status": o.status.name(), "missed": o.status.missed(), "iou": o.iou, "prompt": o.prompt,
+                   "mask_pixels": pixels,
                    "mask": args.save_masks.as_ref().map(|d| d.join(format!("{cam}-{k}.png")))})
         });
         objects.insert(cam.clone(), rows.collect());

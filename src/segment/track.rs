@@ -56,6 +56,25 @@ pub enum TrackStatus {
     Lost,
 }
 
+impl TrackStatus {
+    /// "tracked", "held" or "lost", as the CLI and the Python module write it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            TrackStatus::Tracked => "tracked",
+            TrackStatus::Held { .. } => "held",
+            TrackStatus::Lost => "lost",
+        }
+    }
+
+    /// Steps missed in a row (0 unless held).
+    pub fn missed(&self) -> usize {
+        match self {
+            TrackStatus::Held { missed } => *missed,
+            _ => 0,
+        }
+    }
+}
+
 /// One object's result of a step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrackedObject {
