@@ -36,6 +36,21 @@ SAMPLERS = [("ddpm", 100, "DDPM"), ("ddim", 8, "DDIM"), ("edm", 18, "EDM (Heun)"
 NFE = {"ddpm": lambda s: s, "ddim": lambda s: s, "edm": lambda s: 2 * s - 1, "ctm": lambda s: s}
 
 
+def write_nets(folder):
+    """The three networks (seeded), and their weights and configs written into `folder` for the runtime's example:
+    returns (nets, weights path, config path)."""
+    torch.manual_seed(0)
+    nets, tensors = {}, {}
+    for name, cfg in NETS.items():
+        nets[name] = ref.ActionHead(cfg).eval()
+        tensors.update({f"{name}.{k}": v.detach().clone().contiguous() for k, v in nets[name].state_dict().items()})
+    weights, config = os.path.join(folder, "weights.safetensors"), os.path.join(folder, "config.json")
+    save_file(tensors, weights)
+    with open(config, "w") as f:
+        json.dump(NETS, f)
+    return nets, weights, config
+
+
 def torch_ms(kind, steps, nets, reps):
     g = torch.Generator().manual_seed(0)
     n = BASE["cameras"] * BASE["tokens_per_camera"]
@@ -67,16 +82,8 @@ def main():
     ap.add_argument("--out", default=None, help="also write the table to this Markdown file")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count())
-    torch.manual_seed(0)
     tmp = tempfile.mkdtemp(prefix="imitdiff_bench_")
-    nets, tensors = {}, {}
-    for name, cfg in NETS.items():
-        nets[name] = ref.ActionHead(cfg).eval()
-        tensors.update({f"{name}.{k}": v.detach().clone().contiguous() for k, v in nets[name].state_dict().items()})
-    weights, config = os.path.join(tmp, "weights.safetensors"), os.path.join(tmp, "config.json")
-    save_file(tensors, weights)
-    with open(config, "w") as f:
-        json.dump(NETS, f)
+    nets, weights, config = write_nets(tmp)
     print("building the benchmark example ...", file=sys.stderr, flush=True)
     subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "action_head_bench"], cwd=ROOT, check=True)
     exe = os.path.join(ROOT, "target", "release", "examples", "action_head_bench")

@@ -39,7 +39,7 @@ from safetensors.torch import save_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
-from tools.bench.bench_action_head import BASE, NETS  # noqa: E402
+from tools.bench.bench_action_head import BASE, NETS, write_nets  # noqa: E402
 from tools.reference import action_head_ref as ref  # noqa: E402
 from tools.reference import perception_ref  # noqa: E402
 
@@ -143,15 +143,7 @@ def perception_subjects(preset, args, tmp, ov_core, ov_default):
 
 def head_subjects(specs, args, tmp, ov_core, ov_default):
     """Returns {workload: {subject: (timer, output)}} for the head workloads, the networks exported once."""
-    torch.manual_seed(0)
-    nets, tensors = {}, {}
-    for name, cfg in NETS.items():
-        nets[name] = ref.ActionHead(cfg).eval()
-        tensors.update({f"{name}.{k}": v.detach().clone().contiguous() for k, v in nets[name].state_dict().items()})
-    weights, config = os.path.join(tmp, "head.safetensors"), os.path.join(tmp, "head.json")
-    save_file(tensors, weights)
-    with open(config, "w") as f:
-        json.dump(NETS, f)
+    nets, weights, config = write_nets(tmp)
     g = torch.Generator().manual_seed(0)
     n = BASE["cameras"] * BASE["tokens_per_camera"]
     f_sem, proprio = torch.randn(1, n, BASE["feature_dim"], generator=g), torch.randn(1, BASE["proprio_dim"], generator=g)

@@ -93,6 +93,39 @@ impl Params {
     }
 }
 
+/// conv.wgsl's ConvParams: `n` output elements, input x [N, C, H, W], output [N, O, OH, OW], the window, stride and
+/// padding, the input and output channels of a group, and whether there is a bias.
+#[allow(clippy::too_many_arguments)]
+fn conv_params(
+    n: usize,
+    x: &[usize],
+    out: &[usize],
+    window: [usize; 2],
+    stride: [usize; 2],
+    padding: [usize; 2],
+    [cg, og]: [usize; 2],
+    has_bias: bool,
+) -> Vec<u32> {
+    Params::default()
+        .u(n)
+        .u(x[1])
+        .u(x[2])
+        .u(x[3])
+        .u(out[1])
+        .u(out[2])
+        .u(out[3])
+        .u(window[0])
+        .u(window[1])
+        .u(stride[0])
+        .u(stride[1])
+        .u(padding[0])
+        .u(padding[1])
+        .u(cg)
+        .u(og)
+        .u(has_bias as usize)
+        .done()
+}
+
 /// Workgroups for `units` independent units of work, `per_group` per workgroup, folded into 2-D past 65535.
 pub fn fold(op: &str, units: usize, per_group: usize) -> Result<[u32; 3]> {
     let groups = units.div_ceil(per_group).max(1);
@@ -257,24 +290,8 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 )?]);
             }
             let n = os.numel();
-            let params = Params::default()
-                .u(n)
-                .u(xs[1])
-                .u(xs[2])
-                .u(xs[3])
-                .u(ws[0])
-                .u(od[2])
-                .u(od[3])
-                .u(ws[2])
-                .u(ws[3])
-                .u(stride[0])
-                .u(stride[1])
-                .u(padding[0])
-                .u(padding[1])
-                .u(ws[1])
-                .u(ws[0] / groups)
-                .u(has_bias as usize)
-                .done();
+            let window = [ws[2], ws[3]];
+            let params = conv_params(n, xs, od, window, *stride, *padding, [ws[1], ws[0] / groups], has_bias);
             if *groups == 1 {
                 // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B.
                 let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
@@ -293,25 +310,9 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
         Op::ConvTranspose2d { stride, padding } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
             let (od, n) = (os.dims(), os.numel());
-            // ConvParams with the transposed weight's layout: cg = C_in, og = C_out.
-            let params = Params::default()
-                .u(n)
-                .u(xs[1])
-                .u(xs[2])
-                .u(xs[3])
-                .u(ws[1])
-                .u(od[2])
-                .u(od[3])
-                .u(ws[2])
-                .u(ws[3])
-                .u(stride[0])
-                .u(stride[1])
-                .u(padding[0])
-                .u(padding[1])
-                .u(xs[1])
-                .u(ws[1])
-                .u((node.inputs.len() > 2) as usize)
-                .done();
+            // The transposed weight is [C_in, C_out, kh, kw]: one group, cg = C_in, og = C_out.
+            let has_bias = node.inputs.len() > 2;
+            let params = conv_params(n, xs, od, [ws[2], ws[3]], *stride, *padding, [xs[1], ws[1]], has_bias);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             one(k("conv.wgsl", "conv_transpose2d"), params, binds, fold(name, n, 256)?)
         }
