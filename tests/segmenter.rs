@@ -560,3 +560,54 @@ fn demo_draws_the_segmented_masks_and_observation_files_take_boxes() {
     assert!(text.contains("wrote"), "{text}");
     assert!(image::open(&picture).unwrap().width() >= 640);
 }
+
+/// IoU of two masks (non-zero = object).
+fn mask_iou(a: &GrayImage, b: &GrayImage) -> f64 {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        inter += (p[0] > 0 && q[0] > 0) as usize;
+        union += (p[0] > 0 || q[0] > 0) as usize;
+    }
+    inter as f64 / union.max(1) as f64
+}
+
+/// The segmenter shipped in weights/ (trained by tools/train/train_segmenter.py) finds the task objects of the demo
+/// policy's sample observation, an episode it was not trained on, from their ground-truth boxes; alike on the GPU.
+#[test]
+fn the_shipped_segmenter_finds_the_sample_observations_objects() {
+    let dir = std::path::Path::new("weights/demo");
+    let cfg: SegmenterConfig =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("segmenter.json")).unwrap()).unwrap();
+    let open = || WeightFile::open(dir.join("segmenter.safetensors")).unwrap();
+    let mut cpu = Segmenter::load(cfg.clone(), open(), BackendChoice::Cpu).unwrap();
+    let mut gpu = common::gpu().map(|_| Segmenter::load(cfg, open(), BackendChoice::Gpu(AdapterChoice::Auto)).unwrap());
+    let sample = dir.join("sample");
+    let mut checked = 0;
+    for (camera, objects) in [("front", ["button", "buttonbox"]), ("wrist", ["button", "buttonbox"])] {
+        let frame = image::open(sample.join(format!("{camera}.png"))).unwrap().to_rgb8();
+        let truths: Vec<GrayImage> = objects
+            .iter()
+            .map(|o| image::open(sample.join(format!("{camera}_{o}.png"))).unwrap().to_luma8())
+            .filter(|m| m.pixels().filter(|p| p[0] > 0).count() >= 4) // in view
+            .collect();
+        if truths.is_empty() {
+            continue;
+        }
+        let boxes: Vec<[f32; 4]> = truths.iter().map(|m| bounding_box(m).unwrap()).collect();
+        let found = cpu.segment(&frame, &boxes).unwrap();
+        for (k, (s, truth)) in found.iter().zip(&truths).enumerate() {
+            let iou = mask_iou(&s.mask, truth);
+            println!("{camera} object {k}: IoU {iou:.3} with the ground truth, predicted {:.3}", s.iou);
+            assert!(iou >= 0.8, "{camera} object {k}: IoU {iou:.3}");
+            checked += 1;
+        }
+        if let Some(gpu) = gpu.as_mut() {
+            for (k, (g, c)) in gpu.segment(&frame, &boxes).unwrap().iter().zip(&found).enumerate() {
+                let same = mask_iou(&g.mask, &c.mask);
+                println!("{camera} object {k}: GPU mask against CPU mask IoU {same:.4}");
+                assert!(same >= 0.99, "{camera} object {k}: GPU and CPU masks differ (IoU {same:.4})");
+            }
+        }
+    }
+    assert!(checked >= 2, "the sample shows {checked} objects");
+}
