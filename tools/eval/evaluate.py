@@ -9,12 +9,18 @@ episode's scene, so two models' rows on one cell can be compared episode by epis
 per episode, the least distance (m) of the hand to the task object, which tells the failures that never reached the
 object from the near misses, and `object_start_m` where the task object stood at the start (xyz), which tells the
 scenes a model fails in (report.py splits the successes by the object's distance from the table's midline).
+`--masks segmenter` gives the policy no masks: at an episode's first step each camera gets a box per task object in
+view (the ground-truth box jittered as a detector's would be, tools/sim/detector.py, seeded by the episode), and
+the runtime's segmenter and tracker make every step's masks from there (a camera with no object in view at the first
+step gets none all episode); `--segment-cameras front` segments those cameras only and gives the others their
+ground-truth masks, to tell which camera's masks cost success. Its rows carry `masks: "segmenter"` (and
+`segmented_cameras`) and per episode the share of tracked object-steps.
 `--backfill-starts` adds `object_start_m` to older rows of --results by resetting the environment on their seeds:
 a reset places the scene from the seed alone, so this needs no policy (under a minute a row).
 
 Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
-       [--backend auto|cpu|gpu] --results results/eval.jsonl
+       [--backend auto|cpu|gpu] [--masks truth|segmenter] --results results/eval.jsonl
        python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
 import argparse
@@ -29,6 +35,7 @@ from tqdm import tqdm
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 import imitdiff  # noqa: E402  (bash python/test.sh builds and installs it)
+from tools.sim.detector import detect  # noqa: E402
 from tools.sim.metaworld_env import ImitDiffEnv  # noqa: E402
 
 SEED_BASE = 10_000
@@ -52,22 +59,39 @@ def load_policy(path, backend, sampler, steps=None):
     return policy, f"{policy.sampler}-{steps}" if steps else policy.sampler
 
 
-def act(policy, obs):
-    """The policy's chunk for an ImitDiffEnv observation."""
-    return policy.act(images={c: obs[c] for c in policy.cameras}, masks=obs["masks"], state=obs["state"])
+def act(policy, obs, prompts=None):
+    """The policy's chunk for an ImitDiffEnv observation: with its ground-truth masks, or with `prompts` (per
+    camera: boxes, "track" or [] for no masks; a camera not in it gets its ground truth) for the policy's
+    segmenter, then also the objects it found."""
+    images = {c: obs[c] for c in policy.cameras}
+    if prompts is None:
+        return policy.act(images=images, masks=obs["masks"], state=obs["state"])
+    boxes = {c: np.stack(p) for c, p in prompts.items() if isinstance(p, list) and p}
+    masks = {c: prompts.get(c, obs["masks"][c]) for c in policy.cameras if c not in boxes}
+    return policy.act(images=images, boxes=boxes, masks=masks, state=obs["state"], return_objects=True)
 
 
-def episode(env, policy, seed, on_step=None):
+def episode(env, policy, seed, on_step=None, segment=()):
     """One closed-loop episode; `on_step(obs, row, next_obs)` (optional) sees every step: the observation, the
-    chunk row executed on it and the observation after it."""
+    chunk row executed on it and the observation after it. With `segment` (camera names), those cameras' masks
+    come from the policy's segmenter (first-step boxes from tools/sim/detector.py); the last value returned is then
+    the share of the tracked objects' steps on which they were tracked (not held or lost), else None."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
     policy.set_seed(seed)
     start, end = policy.execute
-    head_ms, steps, closest = [], 0, np.inf
+    head_ms, steps, closest, tracked = [], 0, np.inf, []
+    prompts = None
+    if segment:
+        rng = np.random.default_rng(seed)
+        prompts = {c: detect(obs["masks"][c], rng)[0] for c in segment}
     while True:
-        chunk = act(policy, obs)
+        chunk = act(policy, obs, prompts)
+        if segment:
+            chunk, objects = chunk
+            tracked += [o["status"] == "tracked" for found in objects.values() for o in found]
+            prompts = {c: "track" if p else [] for c, p in prompts.items()}
         head_ms.append(policy.timings["action_head"])
         for row in chunk[start:end]:
             next_obs, success, done = env.step(row)
@@ -77,7 +101,8 @@ def episode(env, policy, seed, on_step=None):
                 on_step(obs, row, next_obs)
             obs = next_obs
             if done:
-                return bool(success), steps, head_ms, closest, start_xyz
+                share = float(np.mean(tracked)) if tracked else None
+                return bool(success), steps, head_ms, closest, start_xyz, share
 
 
 def backfill_starts(path, size):
@@ -112,6 +137,9 @@ def main():
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--size", type=int, default=128, help="render size (the training data's)")
+    ap.add_argument("--masks", choices=["truth", "segmenter"], default="truth",
+                    help="ground-truth masks, or the policy's segmenter and tracker from first-step boxes")
+    ap.add_argument("--segment-cameras", help="with --masks segmenter: the cameras to segment (default: all)")
     ap.add_argument("--results", default="results/eval.jsonl")
     ap.add_argument("--backfill-starts", action="store_true",
                     help="add object_start_m to the rows of --results that lack it, then exit "
@@ -123,6 +151,13 @@ def main():
         ap.error("--policy and --name are required (or --backfill-starts)")
 
     policy, sampler = load_policy(args.policy, args.backend, args.sampler, args.steps)
+    segment = ()
+    if args.masks == "segmenter":
+        segment = tuple(args.segment_cameras.split(",")) if args.segment_cameras else tuple(policy.cameras)
+        if unknown := set(segment) - set(policy.cameras):
+            sys.exit(f"--segment-cameras: the policy has no camera {sorted(unknown)} (it has {policy.cameras})")
+    if segment and not policy.has_segmenter:
+        sys.exit(f"{args.policy}: --masks segmenter needs a segmenter (segmenter.json in the directory)")
     print(f"{args.policy}: {policy.backend}, sampler {sampler}; trained: {policy.config['trained']}")
     os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
     done_cells = set()
@@ -140,11 +175,12 @@ def main():
                     continue
                 env = ImitDiffEnv(task, level=level, variant=None if variant == "none" else variant, seed=SEED_BASE,
                                   size=args.size)
-                outcomes, lengths, head, closest, starts = "", [], [], [], []
+                outcomes, lengths, head, closest, starts, tracked = "", [], [], [], [], []
                 t0 = time.time()
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {sampler} {task} {level} {variant}")
                 for ep in bar:
-                    ok, steps, ms, near, start_xyz = episode(env, policy, SEED_BASE + ep)
+                    ok, steps, ms, near, start_xyz, share = episode(env, policy, SEED_BASE + ep, segment=segment)
+                    tracked.append(share)
                     outcomes += "1" if ok else "0"
                     closest.append(round(near, 4))
                     starts.append(start_xyz)
@@ -161,6 +197,8 @@ def main():
                            mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)
+                if segment:
+                    row.update(masks="segmenter", segmented_cameras=list(segment), tracked_share=tracked)
                 with open(args.results, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(json.dumps(row))

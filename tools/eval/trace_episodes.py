@@ -65,7 +65,7 @@ def main():
             if trace["near_at"] is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
                 trace["near_at"] = trace["steps"]
 
-        success, steps, _, _, start_xyz = episode(env, policy, seed, on_step)
+        success, steps, _, _, start_xyz, _ = episode(env, policy, seed, on_step)
         last = trace["last"]["sim"]
         moved = np.linalg.norm(last[OBJECT] - np.array(start_xyz))
         gap = np.linalg.norm(last[HAND] - last[OBJECT])
