@@ -1,11 +1,17 @@
 #!/usr/bin/env python3
-"""The segmenter's time per frame (a 640 x 480 camera frame, 1 and 3 box prompts) on the runtime's CPU backend beside
-PyTorch CPU eager running MobileSAM (ultralytics' build_mobile_sam) with the same random weights, converted by
-tools/train/convert_mobile_sam.py, in one run. Both sides do the whole step: SAM's preprocessing (resize the longest
-side, normalise, pad), the image encoder, the prompt encoder and mask decoder for every box, and the masks upsampled
-to the frame and thresholded. The input size is MobileSAM's 1024 px and smaller ones (the weights do not depend on
-it). The sides alternate, --rounds times; each ratio is the median of the rounds' ratios.
+"""The segmenter's time per frame (1 and 3 box prompts) on the runtime's backends beside PyTorch CPU eager running
+the same model with the same weights, in one run:
+- by default MobileSAM (ultralytics' build_mobile_sam) with random weights, converted by
+  tools/train/convert_mobile_sam.py, on a 640 x 480 frame, at MobileSAM's 1024 px input and smaller ones (the weights
+  do not depend on the input size);
+- with --config, a shipped segmenter (segmenter.json and the segmenter.safetensors beside it, run in PyTorch through
+  the reference modules of tools/train/train_segmenter.py) on a --frame of its cameras' size.
+Both sides do the whole step: SAM's preprocessing (resize the longest side, normalise, pad), the image encoder, the
+prompt encoder and mask decoder for every box, and the masks upsampled to the frame and thresholded. The sides
+alternate, --rounds times; each ratio is the median of the rounds' ratios. `gpu` in --backends is the runtime's GPU
+adapter (absolute times count only on a real GPU; lavapipe's are a sanity check).
 Usage: python tools/bench/bench_segmenter.py [--sizes 1024 512 256] [--objects 1 3] [--reps 3] [--rounds 3]
+       python tools/bench/bench_segmenter.py --config weights/demo/segmenter.json --frame 128x128 --backends cpu gpu
 """
 import argparse
 import json
@@ -18,12 +24,13 @@ import time
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 from ultralytics.models.sam.build import build_mobile_sam
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 from tools.train.convert_mobile_sam import convert  # noqa: E402
+from tools.train.train_segmenter import Sam  # noqa: E402
 
 MEAN = torch.tensor([123.675, 116.28, 103.53]).view(3, 1, 1)
 STD = torch.tensor([58.395, 57.12, 57.375]).view(3, 1, 1)
@@ -52,38 +59,58 @@ def resize_model(sam, size):
     sam.prompt_encoder.image_embedding_size = (size // 16, size // 16)
 
 
+def gradient(width, height):
+    """examples/segmenter_bench.rs's frame: a 640 x 480 gradient's pattern at width x height."""
+    ys, xs = torch.meshgrid(torch.arange(height) * 480 // height, torch.arange(width) * 640 // width, indexing="ij")
+    return torch.stack([xs // 3, ys // 2, (xs + ys) // 5]).float()
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", nargs="+", type=int, default=[1024, 512, 256])
+    ap.add_argument("--sizes", nargs="+", type=int, help="input sizes (default 1024 512 256; the config's own)")
     ap.add_argument("--objects", nargs="+", type=int, default=[1, 3])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--config", help="a shipped segmenter.json (its weights beside it) instead of MobileSAM")
+    ap.add_argument("--frame", default="640x480", help="WIDTHxHEIGHT of the camera frame")
+    ap.add_argument("--backends", nargs="+", default=["cpu"], help="the runtime's: cpu, gpu")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
-    sam = build_mobile_sam().eval()
-    tmp = tempfile.mkdtemp(prefix="imitdiff_segmenter_")
-    weights = os.path.join(tmp, "segmenter.safetensors")
-    save_file(convert(sam.state_dict()), weights)
+    width, height = map(int, args.frame.split("x"))
+    if args.config:
+        with open(args.config) as f:
+            cfg = json.load(f)
+        weights = os.path.join(os.path.dirname(args.config), "segmenter.safetensors")
+        sam = Sam(cfg).eval()
+        sam.load_state_dict({k: v.float() for k, v in load_file(weights).items()})
+        config, sizes, model = args.config, args.sizes or [cfg["encoder"]["image_size"]], os.path.dirname(args.config)
+    else:
+        sam = build_mobile_sam().eval()
+        weights = os.path.join(tempfile.mkdtemp(prefix="imitdiff_segmenter_"), "segmenter.safetensors")
+        save_file(convert(sam.state_dict()), weights)
+        config, sizes, model = "mobile_sam", args.sizes or [1024, 512, 256], "MobileSAM (random weights)"
     subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "segmenter_bench"], cwd=ROOT, check=True)
     exe = os.path.join(ROOT, "target", "release", "examples", "segmenter_bench")
-    ys, xs = torch.meshgrid(torch.arange(480.0), torch.arange(640.0), indexing="ij")
-    frame = torch.stack([xs / 3, ys / 2, (xs + ys) / 5]).floor()  # the example's frame
-    rows = []
-    for size in args.sizes:
+    frame = gradient(width, height)
+    rows, names = [], {}
+    for size in sizes:
         resize_model(sam, size)
-        ours, theirs = {n: [] for n in args.objects}, {n: [] for n in args.objects}
+        ours = {(b, n): [] for b in args.backends for n in args.objects}
+        theirs = {n: [] for n in args.objects}
         for r in range(args.rounds):
-            print(f"{size} px: round {r + 1}/{args.rounds}: imitdiff ...", file=sys.stderr, flush=True)
-            out = subprocess.run([exe, weights, "cpu", str(size), str(args.reps), *map(str, args.objects)],
-                                 capture_output=True, text=True, check=True).stdout
-            for line in out.splitlines():
-                row = json.loads(line)
-                ours[row["objects"]].append(row["median_ms"])
-                backend = row["backend"]
+            for b in args.backends:
+                print(f"{size} px: round {r + 1}/{args.rounds}: imitdiff {b} ...", file=sys.stderr, flush=True)
+                out = subprocess.run([exe, weights, config, b, str(size), args.frame, str(args.reps),
+                                      *map(str, args.objects)], capture_output=True, text=True, check=True).stdout
+                for line in out.splitlines():
+                    row = json.loads(line)
+                    ours[(b, row["objects"])].append(row["median_ms"])
+                    names[b] = row["backend"]
             print(f"{size} px: round {r + 1}/{args.rounds}: torch ...", file=sys.stderr, flush=True)
             for n in args.objects:
                 boxes = torch.tensor([[40.0 * i, 30.0, 40.0 * i + 200.0, 300.0] for i in range(n)])
+                boxes *= torch.tensor([width / 640, height / 480, width / 640, height / 480])
                 with torch.inference_mode():
                     torch_step(sam, frame, boxes, size)
                     times = []
@@ -93,15 +120,17 @@ def main():
                         times.append((time.perf_counter() - t0) * 1e3)
                 theirs[n].append(statistics.median(times))
         for n in args.objects:
-            ratio = statistics.median(o / t for o, t in zip(ours[n], theirs[n]))
-            rows.append((size, n, statistics.median(ours[n]), statistics.median(theirs[n]), ratio))
-    print("| input | boxes | imitdiff CPU (ms) | PyTorch CPU eager (ms) | imitdiff / PyTorch |")
-    print("|---|---|---|---|---|")
-    for size, n, o, t, ratio in rows:
-        print(f"| {size} px | {n} | {o:.0f} | {t:.0f} | {ratio:.2f} |")
-    print(f"\nA 640 x 480 frame, the whole step each side; {backend}; torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, f32, random weights; medians over {args.rounds} rounds of {args.reps} "
-          f"runs, the ratio the median of the rounds' ratios.")
+            for b in args.backends:
+                ratio = statistics.median(o / t for o, t in zip(ours[(b, n)], theirs[n]))
+                rows.append((size, n, b, statistics.median(ours[(b, n)]), statistics.median(theirs[n]), ratio))
+    print("| input | boxes | imitdiff backend | imitdiff (ms) | PyTorch CPU eager (ms) | imitdiff / PyTorch |")
+    print("|---|---|---|---|---|---|")
+    for size, n, b, o, t, ratio in rows:
+        print(f"| {size} px | {n} | {b} | {o:.1f} | {t:.1f} | {ratio:.2f} |")
+    print(f"\n{model}; a {width} x {height} frame, the whole step each side; "
+          + "; ".join(f"{b}: {name}" for b, name in names.items())
+          + f"; torch {torch.__version__}, {torch.get_num_threads()} threads, f32; medians over {args.rounds} rounds "
+          f"of {args.reps} runs, the ratio the median of the rounds' ratios.")
 
 
 if __name__ == "__main__":
