@@ -2,7 +2,8 @@
 # The C ABI end to end: builds the library, checks that include/imitdiff.h is what cbindgen makes of src/lib.rs,
 # installs into a prefix under target/, builds the C and C++ examples from that prefix with CMake and with make +
 # pkg-config, checks their chunks against the Rust CLI's, runs the control loop briefly, and runs the ABI tests
-# (error paths, threads, a 1,000-call soak) under AddressSanitizer with leak detection. CPU backend throughout.
+# (error paths, threads, the segmenter's prompts, a 1,000-call soak) under AddressSanitizer with leak detection, and
+# resident memory over the soak on a plain build. CPU backend throughout.
 #
 # IMITDIFF_CAPI_PROFILE (default `test`): the cargo profile of the library. `test` builds the crates with
 # opt-level 2 (the speed of release, within a few percent) and reuses the dependencies that `cargo run` and
@@ -89,15 +90,19 @@ cc -std=c99 -D_DEFAULT_SOURCE -O1 -g -Wall -Wextra -fsanitize=address -fno-omit-
 export ASAN_OPTIONS=detect_leaks=1:halt_on_error=1
 "$out/abi_test_asan" weights/demo "$out/sample" errors
 "$out/abi_test_asan" weights/demo "$out/sample" threads
-# A small quarantine (ASan holds freed memory back to catch use after free), so that resident memory is flat by
-# act 100 and the soak's check of it means something.
-ASAN_OPTIONS=$ASAN_OPTIONS:quarantine_size_mb=16 "$out/abi_test_asan" weights/demo "$out/sample" soak 1000 1024
+"$out/abi_test_asan" weights/demo "$out/sample" segmenter
+# Leaks (LeakSanitizer at exit) and bad accesses over a 1,000-act soak. Resident memory under ASan is the
+# sanitizer's (its quarantine and per-size caches grow with the allocation pattern), so the growth check runs on a
+# plain build below.
+"$out/abi_test_asan" weights/demo "$out/sample" soak 1000 -1
 unset ASAN_OPTIONS
 
+echo "== capi: resident memory over 1,000 acts (plain build)"
+cc -std=c99 -D_DEFAULT_SOURCE -O1 -g $cflags -Icapi/examples capi/tests/abi_test.c -o "$out/abi_test" $libs \
+  -Wl,-rpath,"$prefix/lib" -lpthread -lm
+"$out/abi_test" weights/demo "$out/sample" soak 1000 256
 if [[ "${IMITDIFF_CAPI_VALGRIND:-0}" == 1 ]]; then
   echo "== capi: error paths under Valgrind"
-  cc -std=c99 -D_DEFAULT_SOURCE -O1 -g $cflags -Icapi/examples capi/tests/abi_test.c -o "$out/abi_test" $libs \
-    -Wl,-rpath,"$prefix/lib" -lpthread -lm
   valgrind -q --error-exitcode=9 "$out/abi_test" weights/demo "$out/sample" errors
 fi
 echo "== capi: all passed in $((SECONDS - start)) s"

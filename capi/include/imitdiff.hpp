@@ -16,6 +16,7 @@
 
 #include "imitdiff.h"
 
+#include <array>
 #include <cstddef>
 #include <cstdint>
 #include <stdexcept>
@@ -59,11 +60,21 @@ inline ImitdiffImage gray_view(const std::uint8_t* data, std::uint32_t width, st
   return ImitdiffImage{data, width, height, stride};
 }
 
-/// One camera: the frame and either per-object masks or a prepared mask image (mask_image.data != nullptr).
+/// One camera: the frame and one of per-object masks, a prepared mask image (mask_image.data != nullptr), or, for
+/// a policy with a segmenter, the first step's boxes ({x0, y0, x1, y1} per object) and then track = true.
 struct Camera {
   ImitdiffImage frame{};
   std::vector<ImitdiffImage> masks;
   ImitdiffImage mask_image{};
+  std::vector<std::array<float, 4>> boxes;
+  bool track = false;
+};
+
+/// One object the segmenter found at the last act: its status, IoU prediction, prompt and mask (width * height
+/// bytes, 255 = object).
+struct Object {
+  ImitdiffObject info{};
+  std::vector<std::uint8_t> mask;
 };
 
 /// One observation: cameras in the policy's order (Policy::cameras()), the state (state_dim floats).
@@ -144,7 +155,8 @@ class Policy {
     cams.reserve(obs.cameras.size());
     for (const Camera& c : obs.cameras) {
       cams.push_back(ImitdiffCamera{c.frame, c.masks.data(), c.masks.size(),
-                                    c.mask_image.data != nullptr ? &c.mask_image : nullptr});
+                                    c.mask_image.data != nullptr ? &c.mask_image : nullptr,
+                                    c.boxes.empty() ? nullptr : c.boxes.front().data(), c.boxes.size(), c.track});
     }
 #if __cplusplus >= 202002L
     ImitdiffObservation o{cams.data(), cams.size(), obs.state.data(), obs.state.size()};
@@ -172,6 +184,23 @@ class Policy {
     check(imitdiff_policy_set_sampler(handle_, name.c_str(), steps, gamma));
   }
   void set_seed(std::uint64_t seed) { check(imitdiff_policy_set_seed(handle_, seed)); }
+  bool has_segmenter() const {
+    bool has = false;
+    check(imitdiff_policy_has_segmenter(handle_, &has));
+    return has;
+  }
+  /// The objects the segmenter found in camera `camera` at the last act (none for a camera given masks).
+  std::vector<Object> objects(std::size_t camera) const {
+    std::size_t n = 0;
+    check(imitdiff_policy_object_count(handle_, camera, &n));
+    std::vector<Object> found(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      check(imitdiff_policy_object(handle_, camera, i, &found[i].info, nullptr, 0));
+      found[i].mask.resize(std::size_t(found[i].info.width) * found[i].info.height);
+      check(imitdiff_policy_object(handle_, camera, i, &found[i].info, found[i].mask.data(), found[i].mask.size()));
+    }
+    return found;
+  }
   void reset() { check(imitdiff_policy_reset(handle_)); }
   ImitdiffTimings timings() const {
     ImitdiffTimings t{};

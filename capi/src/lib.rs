@@ -17,6 +17,7 @@
 
 use imitdiff::diffusion::{EdmSolver, Sampler};
 use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::segment::{TrackStatus, TrackedObject};
 use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
@@ -74,6 +75,14 @@ pub struct ImitdiffCamera {
     pub masks_len: usize,
     /// Instead of `masks`: a prepared RGB8 mask image the frame's size, used as it is; null when `masks` are given.
     pub mask_image: *const ImitdiffImage,
+    /// For a policy with a segmenter (`imitdiff_policy_has_segmenter`), instead of masks, at an episode's first
+    /// step: `boxes_len` boxes, one per task object in view, each 4 floats (x0, y0, x1, y1) in frame pixels, from
+    /// which the policy segments and then tracks the objects. Null when `boxes_len` is 0.
+    pub boxes: *const f32,
+    pub boxes_len: usize,
+    /// For a policy with a segmenter, at the steps after the boxes: true to track the objects (no masks, mask
+    /// image or boxes). `imitdiff_policy_object` reads what was found.
+    pub track: bool,
 }
 
 /// What the robot sees at one control step.
@@ -108,9 +117,40 @@ pub struct ImitdiffTimings {
     pub action_head_ms: f64,
 }
 
+/// How a tracked object fared at the last act.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImitdiffTrackStatus {
+    /// This step's mask is the segmenter's.
+    Tracked = 0,
+    /// The segmenter found nothing good enough: the last good mask is given again (for a few steps).
+    Held = 1,
+    /// Held too long: the mask is empty from now on, until the next boxes.
+    Lost = 2,
+}
+
+/// One object the policy's segmenter found in a camera at the last act.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ImitdiffObject {
+    pub status: ImitdiffTrackStatus,
+    /// Steps in a row the last good mask has been held (0 when tracked or lost).
+    pub missed: u32,
+    /// The segmenter's prediction of this step's mask's IoU (0 for a lost object).
+    pub iou: f32,
+    /// The box this step's mask was prompted with (x0, y0, x1, y1), frame pixels.
+    pub prompt: [f32; 4],
+    /// The mask's size, the frame's: `imitdiff_policy_object` writes width * height bytes.
+    pub width: u32,
+    pub height: u32,
+}
+
 /// A loaded policy (opaque). Made by `imitdiff_policy_load`, released by `imitdiff_policy_free`.
 pub struct ImitdiffPolicy {
     policy: Mutex<Policy>,
+    /// Per camera, the objects the last successful act segmented (empty for cameras given masks).
+    objects: Mutex<Vec<Vec<TrackedObject>>>,
+    has_segmenter: bool,
     // Fixed for the handle's life, so their getters do not lock and their strings stay valid until it is freed.
     cameras: Vec<CString>,
     backend: CString,
@@ -260,7 +300,18 @@ unsafe fn observation(obs: &ImitdiffObservation) -> Res<Observation> {
     for (i, cam) in cams.iter().enumerate() {
         let what = format!("observation.cameras[{i}]");
         let frame = unsafe { rgb(&cam.frame, &format!("{what}.frame")) }?;
-        let masks = if cam.mask_image.is_null() {
+        let prompted = cam.boxes_len > 0 || cam.track;
+        let masks = if prompted && (cam.masks_len > 0 || !cam.mask_image.is_null()) {
+            return Err(invalid(format!("{what}: give masks, a mask image, boxes or track, only one")));
+        } else if cam.boxes_len > 0 && cam.track {
+            return Err(invalid(format!("{what}: boxes start tracking; give boxes or track, not both")));
+        } else if cam.boxes_len > 0 {
+            let n = cam.boxes_len.checked_mul(4).ok_or_else(|| invalid(format!("{what}.boxes_len overflows")))?;
+            let coords = unsafe { slice(cam.boxes, n, &format!("{what}.boxes")) }?;
+            Masks::Boxes(coords.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect())
+        } else if cam.track {
+            Masks::Track
+        } else if cam.mask_image.is_null() {
             let planes = unsafe { slice(cam.masks, cam.masks_len, &format!("{what}.masks")) }?;
             let masks = planes.iter().enumerate().map(|(k, m)| unsafe { gray(m, &format!("{what}.masks[{k}]")) });
             Masks::Objects(masks.collect::<Res<_>>()?)
@@ -276,6 +327,15 @@ unsafe fn observation(obs: &ImitdiffObservation) -> Res<Observation> {
 }
 
 impl ImitdiffPolicy {
+    /// Runs `f` on camera `camera`'s objects of the last successful act.
+    fn with_objects(&self, camera: usize, f: impl FnOnce(&[TrackedObject]) -> Res<()>) -> Res<()> {
+        let objects = self.objects.lock().unwrap_or_else(|e| e.into_inner());
+        let found = objects
+            .get(camera)
+            .ok_or_else(|| invalid(format!("`camera` is {camera}, the policy has {} cameras", self.cameras.len())))?;
+        f(found)
+    }
+
     fn lock(&self) -> Res<MutexGuard<'_, Policy>> {
         self.policy.lock().map_err(|_| Failure {
             status: ImitdiffStatus::Panic,
@@ -359,6 +419,8 @@ pub unsafe extern "C" fn imitdiff_policy_load(
                 execute_end: execute.end,
             },
             state_dim: c.state_dim,
+            has_segmenter: policy.has_segmenter(),
+            objects: Mutex::new(vec![Vec::new(); c.cameras.len()]),
             policy: Mutex::new(policy),
         };
         *out = Box::into_raw(Box::new(handle));
@@ -418,12 +480,110 @@ pub unsafe extern "C" fn imitdiff_policy_act(
         }
         // Copy the frames before taking the lock: another thread's step on this handle need not wait for it.
         let observation = unsafe { observation(obs) }?;
-        let chunk = handle.lock()?.act(&observation)?;
+        let mut locked = handle.lock()?;
+        let chunk = locked.act(&observation)?;
+        // Still under the policy's lock, so the objects are those of this act, not of another thread's.
+        *handle.objects.lock().unwrap_or_else(|e| e.into_inner()) = chunk.objects;
+        drop(locked);
         // SAFETY: non-null, `out_len` >= needed writable floats by the caller's promise.
         let out = unsafe { std::slice::from_raw_parts_mut(out, needed) };
         out.copy_from_slice(&chunk.actions[..needed]);
         Ok(())
     })
+}
+
+/// Whether the policy's directory has a segmenter (`segmenter.json`), so that cameras may give boxes and track.
+///
+/// Requires: `policy` is a live handle; `out` is writable.
+#[no_mangle]
+pub unsafe extern "C" fn imitdiff_policy_has_segmenter(
+    policy: *const ImitdiffPolicy,
+    out: *mut bool,
+) -> ImitdiffStatus {
+    guard(|| {
+        let handle = unsafe { get(policy, "policy") }?;
+        *unsafe { out_ref(out, "out") }? = handle.has_segmenter;
+        Ok(())
+    })
+}
+
+/// How many objects the policy's segmenter found in camera `camera` at the last successful act: the camera's
+/// boxes, tracked or not; 0 for a camera given masks, and before the first act.
+///
+/// Requires: `policy` is a live handle; `out` is writable.
+#[no_mangle]
+pub unsafe extern "C" fn imitdiff_policy_object_count(
+    policy: *const ImitdiffPolicy,
+    camera: usize,
+    out: *mut usize,
+) -> ImitdiffStatus {
+    guard(|| {
+        let handle = unsafe { get(policy, "policy") }?;
+        let out = unsafe { out_ref(out, "out") }?;
+        handle.with_objects(camera, |found| {
+            *out = found.len();
+            Ok(())
+        })
+    })
+}
+
+/// Object `index` of camera `camera` at the last successful act (in the order of that camera's boxes): its status,
+/// IoU prediction, prompt and mask size into `info`, and, when `mask` is not null, its mask (255 = object, 0 =
+/// background; rows packed) into `mask`, which must hold `mask_len` >= width * height bytes. A short `mask` is
+/// `IMITDIFF_STATUS_BUFFER_TOO_SMALL`, with `info` filled in (to size the buffer).
+///
+/// Requires: `policy` is a live handle; `info` is writable; `mask` is null or has `mask_len` writable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn imitdiff_policy_object(
+    policy: *const ImitdiffPolicy,
+    camera: usize,
+    index: usize,
+    info: *mut ImitdiffObject,
+    mask: *mut u8,
+    mask_len: usize,
+) -> ImitdiffStatus {
+    guard(|| {
+        let handle = unsafe { get(policy, "policy") }?;
+        let info = unsafe { out_ref(info, "info") }?;
+        handle.with_objects(camera, |found| {
+            let o = found.get(index).ok_or_else(|| {
+                invalid(format!("`index` is {index}, camera {camera} had {} objects at the last act", found.len()))
+            })?;
+            unsafe { write_object(o, info, mask, mask_len) }
+        })
+    })
+}
+
+/// `o`'s info into `info`, and its mask into `mask` unless null.
+///
+/// Requires: `mask` is null or has `mask_len` writable bytes.
+unsafe fn write_object(o: &TrackedObject, info: &mut ImitdiffObject, mask: *mut u8, mask_len: usize) -> Res<()> {
+    let (width, height) = o.mask.dimensions();
+    *info = ImitdiffObject {
+        status: match o.status {
+            TrackStatus::Tracked => ImitdiffTrackStatus::Tracked,
+            TrackStatus::Held { .. } => ImitdiffTrackStatus::Held,
+            TrackStatus::Lost => ImitdiffTrackStatus::Lost,
+        },
+        missed: o.status.missed() as u32,
+        iou: o.iou,
+        prompt: o.prompt,
+        width,
+        height,
+    };
+    if mask.is_null() {
+        return Ok(());
+    }
+    let pixels = o.mask.as_raw();
+    if mask_len < pixels.len() {
+        return Err(Failure {
+            status: ImitdiffStatus::BufferTooSmall,
+            msg: format!("`mask_len` is {mask_len}, the mask has {width} x {height} = {} bytes", pixels.len()),
+        });
+    }
+    // SAFETY: non-null, `mask_len` >= pixels.len() writable bytes by the caller's promise.
+    unsafe { std::slice::from_raw_parts_mut(mask, pixels.len()) }.copy_from_slice(pixels);
+    Ok(())
 }
 
 /// The chunk's shape and the rows to execute, without acting (to size the output buffer).
@@ -559,7 +719,7 @@ pub unsafe extern "C" fn imitdiff_policy_set_seed(policy: *mut ImitdiffPolicy, s
     })
 }
 
-/// Forgets the observation history: the next act starts an episode. The noise generator goes on (set the seed
+/// Forgets the observation history and the tracked objects: the next act starts an episode. The noise generator goes on (set the seed
 /// too for a repeatable episode).
 ///
 /// Requires: `policy` is a live handle.

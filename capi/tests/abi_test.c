@@ -4,9 +4,11 @@
  *   abi_test POLICY_DIR SAMPLE_DIR errors      every error path: null pointers, impossible sizes, a wrong camera
  *                                              count, a short output buffer, bad names; strides and mask images
  *   abi_test POLICY_DIR SAMPLE_DIR threads     separate handles on several threads at once, and one shared handle
+ *   abi_test POLICY_DIR SAMPLE_DIR segmenter   (a policy with a segmenter) boxes, then tracking, the objects found,
+ *                                              and the prompts' error paths
  *   abi_test POLICY_DIR SAMPLE_DIR soak N [MAX_GROWTH_KIB]
  *                                              N acts on one handle; resident memory at act 100 and act N must
- *                                              differ by at most MAX_GROWTH_KIB (default 1024)
+ *                                              differ by at most MAX_GROWTH_KIB (default 1024; -1: not checked)
  *
  * The CPU backend throughout, so that no GPU driver is involved (nor its allocations in the leak report). */
 #include "imitdiff.h"
@@ -14,6 +16,7 @@
 
 #include <math.h>
 #include <pthread.h>
+#include <stdbool.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -343,6 +346,93 @@ static void test_threads(void) {
   imitdiff_policy_free(shared);
 }
 
+/* The bounding box (x0, y0, x1, y1, exclusive ends) of a packed 8-bit mask; 0 if the mask is empty. */
+static int bounding_box(const ImitdiffImage *m, float *box) {
+  uint32_t x, y, x0 = m->width, y0 = m->height, x1 = 0, y1 = 0;
+  for (y = 0; y < m->height; ++y)
+    for (x = 0; x < m->width; ++x)
+      if (m->data[(size_t)y * m->width + x]) {
+        x0 = x < x0 ? x : x0, y0 = y < y0 ? y : y0, x1 = x + 1 > x1 ? x + 1 : x1, y1 = y + 1 > y1 ? y + 1 : y1;
+      }
+  box[0] = (float)x0, box[1] = (float)y0, box[2] = (float)x1, box[3] = (float)y1;
+  return x1 > 0;
+}
+
+static void test_segmenter(void) {
+  ImitdiffPolicy *p = load();
+  SampleObservation so;
+  ImitdiffObservation obs;
+  ImitdiffCamera cams[SAMPLE_MAX_CAMERAS];
+  ImitdiffObject info;
+  float out[1024], boxes[4 * SAMPLE_MAX_MASKS];
+  unsigned char *mask, tiny[4];
+  size_t n = 99, k, i, objects = 0, wrong = 0;
+  bool has = false;
+  CHECK(sample_observation(&sample, p, &so) == 0, "sample");
+  EXPECT(imitdiff_policy_has_segmenter(p, &has), IMITDIFF_STATUS_OK, NULL);
+  if (!has) {
+    CHECK(0, "%s has no segmenter", policy_dir);
+    imitdiff_policy_free(p);
+    return;
+  }
+  EXPECT(imitdiff_policy_object_count(p, 0, &n), IMITDIFF_STATUS_OK, NULL);
+  CHECK(n == 0, "%zu objects before the first act", n);
+  obs = so.obs;
+  memcpy(cams, so.obs.cameras, so.obs.cameras_len * sizeof *cams);
+  obs.cameras = cams;
+
+  /* Camera 0 gives the boxes of its masks instead of the masks. */
+  for (k = 0; k < cams[0].masks_len; ++k) objects += bounding_box(&cams[0].masks[k], boxes + 4 * objects);
+  CHECK(objects > 0, "the sample's camera 0 shows no object");
+  cams[0].masks = NULL, cams[0].masks_len = 0, cams[0].boxes = boxes, cams[0].boxes_len = objects;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_OK, NULL);
+  EXPECT(imitdiff_policy_object_count(p, 0, &n), IMITDIFF_STATUS_OK, NULL);
+  CHECK(n == objects, "camera 0: %zu objects for %zu boxes", n, objects);
+  EXPECT(imitdiff_policy_object_count(p, 1, &n), IMITDIFF_STATUS_OK, NULL);
+  CHECK(n == 0, "camera 1 was given masks, yet %zu objects", n);
+  for (k = 0; k < objects; ++k) {
+    EXPECT(imitdiff_policy_object(p, 0, k, &info, NULL, 0), IMITDIFF_STATUS_OK, NULL);
+    CHECK(info.width == cams[0].frame.width && info.height == cams[0].frame.height, "object %zu: mask %ux%u", k,
+          info.width, info.height);
+    CHECK(memcmp(info.prompt, boxes + 4 * k, sizeof info.prompt) == 0, "object %zu: not prompted with its box", k);
+    CHECK(info.status != IMITDIFF_TRACK_STATUS_LOST, "object %zu lost at the first step", k);
+    mask = (unsigned char *)malloc((size_t)info.width * info.height);
+    EXPECT(imitdiff_policy_object(p, 0, k, &info, mask, (size_t)info.width * info.height), IMITDIFF_STATUS_OK, NULL);
+    for (i = 0; i < (size_t)info.width * info.height; ++i) wrong += mask[i] != 0 && mask[i] != 255;
+    free(mask);
+  }
+  CHECK(wrong == 0, "%zu mask bytes neither 0 nor 255", wrong);
+  memset(&info, 0, sizeof info);
+  EXPECT(imitdiff_policy_object(p, 0, 0, &info, tiny, sizeof tiny), IMITDIFF_STATUS_BUFFER_TOO_SMALL, "mask_len");
+  CHECK(info.width == cams[0].frame.width, "a short mask buffer left the info unfilled");
+  EXPECT(imitdiff_policy_object(p, 0, objects, &info, NULL, 0), IMITDIFF_STATUS_INVALID_ARGUMENT, "index");
+  EXPECT(imitdiff_policy_object(p, 9, 0, &info, NULL, 0), IMITDIFF_STATUS_INVALID_ARGUMENT, "camera");
+  EXPECT(imitdiff_policy_object(p, 0, 0, NULL, NULL, 0), IMITDIFF_STATUS_INVALID_ARGUMENT, "info");
+  EXPECT(imitdiff_policy_object_count(p, 9, &n), IMITDIFF_STATUS_INVALID_ARGUMENT, "camera");
+
+  /* Later steps track. */
+  cams[0].boxes = NULL, cams[0].boxes_len = 0, cams[0].track = true;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_OK, NULL);
+  EXPECT(imitdiff_policy_object_count(p, 0, &n), IMITDIFF_STATUS_OK, NULL);
+  CHECK(n == objects, "camera 0 tracked %zu objects of %zu", n, objects);
+
+  /* Prompts that cannot be right. */
+  cams[0].masks = so.obs.cameras[0].masks, cams[0].masks_len = so.obs.cameras[0].masks_len;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "only one");
+  cams[0].masks = NULL, cams[0].masks_len = 0, cams[0].boxes = boxes, cams[0].boxes_len = objects;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "not both");
+  cams[0].track = false, cams[0].boxes = NULL;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "boxes");
+  cams[0].boxes = boxes, boxes[0] = boxes[2] + 1.0f; /* x0 > x1 */
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "box 0");
+  boxes[0] = NAN;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "box 0");
+  EXPECT(imitdiff_policy_reset(p), IMITDIFF_STATUS_OK, NULL);
+  cams[0].boxes = NULL, cams[0].boxes_len = 0, cams[0].track = true;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "nothing is tracked");
+  imitdiff_policy_free(p);
+}
+
 static void test_soak(long n, long max_growth_kib) {
   ImitdiffPolicy *p = load();
   SampleObservation so;
@@ -359,7 +449,7 @@ static void test_soak(long n, long max_growth_kib) {
   rss_end = rss_kib();
   printf("soak: %ld acts, resident %ld KiB at act 100, %ld KiB at act %ld (%+ld KiB)\n", n, rss100, rss_end, n,
          rss_end - rss100);
-  CHECK(n < 100 || rss_end - rss100 <= max_growth_kib, "resident memory grew by %ld KiB (> %ld)",
+  CHECK(n < 100 || max_growth_kib < 0 || rss_end - rss100 <= max_growth_kib, "resident memory grew by %ld KiB (> %ld)",
         rss_end - rss100, max_growth_kib);
   imitdiff_policy_free(p);
 }
@@ -368,7 +458,7 @@ int main(int argc, char **argv) {
   ImitdiffPolicy *p;
   SampleObservation so;
   if (argc < 4) {
-    fprintf(stderr, "usage: %s POLICY_DIR SAMPLE_DIR errors|threads|soak N [MAX_GROWTH_KIB]\n", argv[0]);
+    fprintf(stderr, "usage: %s POLICY_DIR SAMPLE_DIR errors|threads|segmenter|soak N [MAX_GROWTH_KIB]\n", argv[0]);
     return 2;
   }
   policy_dir = argv[1];
@@ -391,6 +481,7 @@ int main(int argc, char **argv) {
 
   if (strcmp(argv[3], "errors") == 0) test_errors();
   else if (strcmp(argv[3], "threads") == 0) test_threads();
+  else if (strcmp(argv[3], "segmenter") == 0) test_segmenter();
   else if (strcmp(argv[3], "soak") == 0 && argc > 4) test_soak(atol(argv[4]), argc > 5 ? atol(argv[5]) : 1024);
   else {
     fprintf(stderr, "unknown test `%s`\n", argv[3]);
