@@ -286,7 +286,7 @@ fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
         assert!(s.iou.is_finite() && s.mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
     }
     for (boxes, what) in
-        [(vec![], "1 to 64 boxes"), (vec![[5.0, 5.0, 1.0, 9.0]], "x0 <= x1"), (vec![[f32::NAN; 4]], "finite")]
+        [(vec![], "1 to 64 boxes"), (vec![[5.0, 5.0, 1.0, 9.0]], "x0 < x1"), (vec![[f32::NAN; 4]], "finite")]
     {
         match cpu.segment(&frame, &boxes) {
             Err(Error::Input { msg, .. }) => assert!(msg.contains(what), "{msg}"),
@@ -467,6 +467,22 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     assert_ne!(without.actions, first.actions);
     // A new episode forgets what was tracked.
     policy.reset();
+    assert!(policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).is_err());
+    // A box that is not one inside the frame is refused, naming the camera and the object; nothing is tracked.
+    let camera = policy.config().cameras[0].clone();
+    for (bad, what) in [
+        ([5.0, 5.0, 5.0, 9.0], "empty or inverted"),
+        ([50.0, 5.0, 20.0, 9.0], "empty or inverted"),
+        ([90.0, 5.0, 101.0, 9.0], "outside the 100 x 60 frame"),
+        ([-1.0, 5.0, 20.0, 9.0], "outside the 100 x 60 frame"),
+        ([f32::NAN, 0.0, 1.0, 1.0], "not finite"),
+    ] {
+        let err = policy.act(&observation([Masks::Boxes(vec![boxes[0], bad]), Masks::Objects(vec![])])).unwrap_err();
+        match &err {
+            Error::Input { name, msg } => assert!(*name == format!("{camera}.boxes[1]") && msg.contains(what), "{err}"),
+            other => panic!("{other}"),
+        }
+    }
     assert!(policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).is_err());
     // On the GPU, on the policy's own device.
     if common::gpu().is_some() {

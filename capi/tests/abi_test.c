@@ -424,9 +424,11 @@ static void test_segmenter(void) {
   cams[0].track = false, cams[0].boxes = NULL;
   EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "boxes");
   cams[0].boxes = boxes, boxes[0] = boxes[2] + 1.0f; /* x0 > x1 */
-  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "box 0");
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "boxes[0]");
   boxes[0] = NAN;
-  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "box 0");
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "boxes[0]");
+  boxes[0] = -5.0f; /* outside the frame */
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "outside");
   EXPECT(imitdiff_policy_reset(p), IMITDIFF_STATUS_OK, NULL);
   cams[0].boxes = NULL, cams[0].boxes_len = 0, cams[0].track = true;
   EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "nothing is tracked");

@@ -404,7 +404,13 @@ impl Policy {
                 Some(b) if b.is_empty() || b.len() > self.budget.max_masks => {
                     return Err(input(format!("give 1 to max_masks {} boxes, got {}", self.budget.max_masks, b.len())))
                 }
-                Some(b) => tracker.start(b),
+                Some(b) => {
+                    for (k, bx) in b.iter().enumerate() {
+                        crate::segment::check_box(bx, cam.frame.width(), cam.frame.height())
+                            .map_err(|msg| Error::Input { name: format!("{name}.boxes[{k}]"), msg })?;
+                    }
+                    tracker.start(b)
+                }
                 None if tracker.objects() == 0 => {
                     return Err(input(
                         "nothing is tracked in this camera: give its boxes at the episode's first step".into(),

@@ -89,8 +89,23 @@ pub struct Segmentation {
     pub iou: f32,
 }
 
-/// A box (x0, y0, x1, y1) in pixels; x0 <= x1 and y0 <= y1.
+/// A box (x0, y0, x1, y1) in pixels; x0 < x1 and y0 < y1, inside the frame.
 pub type BoxPrompt = [f32; 4];
+
+/// Why `b` is not a box prompt for a `width` x `height` frame, if it is not: its corners must be finite, span a
+/// non-empty box (x0 < x1, y0 < y1) and lie inside the frame.
+pub fn check_box(b: &BoxPrompt, width: u32, height: u32) -> std::result::Result<(), String> {
+    if !b.iter().all(|v| v.is_finite()) {
+        return Err(format!("{b:?} is not finite"));
+    }
+    if !(b[0] < b[2] && b[1] < b[3]) {
+        return Err(format!("{b:?} is empty or inverted: give (x0, y0, x1, y1) with x0 < x1 and y0 < y1"));
+    }
+    if b[0] < 0.0 || b[1] < 0.0 || b[2] > width as f32 || b[3] > height as f32 {
+        return Err(format!("{b:?} reaches outside the {width} x {height} frame"));
+    }
+    Ok(())
+}
 
 pub struct Segmenter {
     cfg: SegmenterConfig,
@@ -190,12 +205,8 @@ impl Segmenter {
             });
         }
         for (i, b) in boxes.iter().enumerate() {
-            if !b.iter().all(|v| v.is_finite()) || b[0] > b[2] || b[1] > b[3] {
-                return Err(Error::Input {
-                    name: format!("box {i}"),
-                    msg: format!("{b:?} must be finite (x0, y0, x1, y1) with x0 <= x1 and y0 <= y1"),
-                });
-            }
+            check_box(b, frame.width(), frame.height())
+                .map_err(|msg| Error::Input { name: format!("box {i}"), msg })?;
         }
         let (image, (rh, rw)) = self.preprocess(frame)?;
         let (w, h) = (frame.width() as usize, frame.height() as usize);
