@@ -262,8 +262,8 @@ enum ImitdiffStatus imitdiff_policy_set_sampler(struct ImitdiffPolicy *policy,
 enum ImitdiffStatus imitdiff_policy_set_seed(struct ImitdiffPolicy *policy,
                                              uint64_t seed);
 
-// Forgets the observation history and the tracked objects: the next act starts an episode. The noise generator goes on (set the seed
-// too for a repeatable episode).
+// Forgets the observation history and the tracked objects: the next act starts an episode. The noise generator
+// goes on (set the seed too for a repeatable episode).
 //
 // Requires: `policy` is a live handle.
 enum ImitdiffStatus imitdiff_policy_reset(struct ImitdiffPolicy *policy);

@@ -719,8 +719,8 @@ pub unsafe extern "C" fn imitdiff_policy_set_seed(policy: *mut ImitdiffPolicy, s
     })
 }
 
-/// Forgets the observation history and the tracked objects: the next act starts an episode. The noise generator goes on (set the seed
-/// too for a repeatable episode).
+/// Forgets the observation history and the tracked objects: the next act starts an episode. The noise generator
+/// goes on (set the seed too for a repeatable episode).
 ///
 /// Requires: `policy` is a live handle.
 #[no_mangle]
