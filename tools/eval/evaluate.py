@@ -20,7 +20,7 @@ a reset places the scene from the seed alone, so this needs no policy (under a m
 
 Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
-       [--backend auto|cpu|gpu] [--masks truth|segmenter] --results results/eval.jsonl
+       [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS]] --results results/eval.jsonl
        python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
 import argparse
