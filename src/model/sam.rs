@@ -403,6 +403,7 @@ impl MaskDecoder {
             };
             queries = ln(g, queries, blk.norms[0])?;
             let q = g.add(queries, tokens)?;
+            // The keys change only at the block's end, so both cross-attentions share their positional sum.
             let k = g.add(keys, self.image_pe)?;
             let a = blk.token_to_image.apply(g, q, k, keys, heads)?;
             let x = g.add(queries, a)?;
@@ -412,7 +413,6 @@ impl MaskDecoder {
             let x = g.add(queries, m)?;
             queries = ln(g, x, blk.norms[2])?;
             let q = g.add(queries, tokens)?;
-            let k = g.add(keys, self.image_pe)?;
             let a = blk.image_to_token.apply(g, k, q, queries, heads)?;
             let x = g.add(keys, a)?;
             keys = ln(g, x, blk.norms[3])?;
