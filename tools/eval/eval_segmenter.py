@@ -27,6 +27,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
 import imitdiff  # noqa: E402
+from tools.eval.evaluate import act  # noqa: E402
 from tools.sim.detector import MIN_PIXELS, detect  # noqa: E402
 
 CAMERAS = ("front", "wrist")
@@ -40,11 +41,9 @@ def iou(pred, truth):
 def step(policy, z, i, prompts):
     """One policy step on step i of file z; prompts per camera: a list of boxes, "track", or [] (no masks).
     Returns the runtime's objects by camera (only cameras that were segmented)."""
-    images = {c: z[c][i] for c in CAMERAS}
-    boxes = {c: np.stack(p) for c, p in prompts.items() if isinstance(p, list) and p}
-    masks = {c: p if p == "track" else [] for c, p in prompts.items() if not (isinstance(p, list) and p)}
-    _, objects = policy.act(images=images, state=z["state"][i], boxes=boxes, masks=masks, return_objects=True)
-    return objects
+    obs = {c: z[c][i] for c in CAMERAS}
+    obs.update(state=z["state"][i], masks={c: z[f"masks_{c}"][i] for c in CAMERAS})
+    return act(policy, obs, prompts)[1]
 
 
 def frame_ious(policy, z, stride, rng):
