@@ -12,8 +12,15 @@ one camera, one task object whose ground-truth mask has at least MIN_PIXELS pixe
 ground truth as a detector or the runtime's tracker would give it:
 - detector: the object's bounding box with every side moved by N(0, 0.06 x the box's side) (tools/sim/detector.py);
 - tracker: the bounding box of the same object 1 to 8 steps earlier in the episode (the object or the wrist camera
-  has moved since), widened by the tracker's margin (0.1 of its side on every side) -- what Tracker prompts with.
+  has moved since), widened by the tracker's margin (0.1 of its side on every side) -- what Tracker prompts with;
+- with --point-share, that share of the detector's prompts is one foreground point instead (a pixel of the object
+  drawn at random, as an operator's click), SAM's point prompt with its padding point.
 Frames are flipped left-right at random, and their brightness and contrast jittered by up to 10%.
+With --start-share, that share of every batch is drawn from the first --start-steps steps of the episodes: the
+frames where a policy is prompted by the detector and tracking begins, which decide an episode (on the wrist camera
+they show the objects cut by the frame's edge, their boxes nearly one inside the other), and which a uniform draw
+visits too rarely. --init starts from another run's checkpoint (its weights; a fresh optimiser and schedule), so a
+trained segmenter can be fine-tuned that way.
 
 Loss, on the single-mask output (mask token 0, the one the runtime's Segmenter reads), computed at the frame's
 resolution after the runtime's postprocessing (low-res logits bilinear to the input size, then to the frame):
@@ -21,7 +28,8 @@ binary cross-entropy + dice, plus the IoU head's squared error against the mask'
 BCE in place of its focal term). The three multimask outputs are not trained and not used.
 
 Usage: python tools/train/train_segmenter.py --data data/seg_train --out runs/segmenter [--steps 3000]
-       [--batch 16] [--lr 1e-3] [--threads 2] [--seed 0]
+       [--batch 16] [--lr 1e-3] [--threads 2] [--seed 0] [--init runs/other/checkpoint.pt]
+       [--start-share 0.5 --start-steps 16] [--point-share 0.25]
 Writes <out>/segmenter.json, <out>/segmenter.safetensors (float16) and <out>/train.json (loss curve, timing),
 and a checkpoint every --save-every steps (<out>/checkpoint.pt; a rerun resumes from it).
 """
@@ -80,12 +88,19 @@ class Sam(nn.Module):
                                         transformer=TwoWayTransformer(depth=d["depth"], embedding_dim=d["embed_dim"],
                                                                       mlp_dim=d["mlp_dim"], num_heads=d["heads"]))
 
-    def forward(self, images, boxes):
+    def forward(self, images, boxes, is_point=None):
         """images [B, 3, S, S] normalised, boxes [B, 4] in input pixels -> low-res logits [B, 4, s, s], IoU [B, 4].
-        MaskDecoder.predict_masks with one box per image: its repeat_interleave (one image, many prompts) dropped."""
+        Where is_point [B] holds, the row is a foreground point (x, y, unused, unused) instead of a box; a point with
+        SAM's padding point is two tokens, like a box's two corners. MaskDecoder.predict_masks with one prompt per
+        image: its repeat_interleave (one image, many prompts) dropped."""
         d = self.mask_decoder
         embedding = self.image_encoder(images)
         sparse, dense = self.prompt_encoder(points=None, boxes=boxes, masks=None)
+        if is_point is not None and is_point.any():
+            coords = boxes[is_point, None, :2]
+            labels = torch.ones(len(coords), 1, dtype=torch.int)
+            sparse = sparse.clone()
+            sparse[is_point] = self.prompt_encoder(points=(coords, labels), boxes=None, masks=None)[0]
         tokens = torch.cat([d.iou_token.weight, d.mask_tokens.weight], 0).unsqueeze(0).expand(len(boxes), -1, -1)
         tokens = torch.cat((tokens, sparse), 1)
         src = embedding + dense
@@ -100,12 +115,17 @@ class Sam(nn.Module):
 
 
 def check_forward(model, images, boxes):
-    """The batched forward against segment_anything's own predict_masks, image by image."""
+    """The batched forward against segment_anything's own predict_masks, image by image (the last as a point)."""
+    is_point = torch.arange(len(boxes)) == len(boxes) - 1
     with torch.no_grad():
-        masks, iou = model(images, boxes)
+        masks, iou = model(images, boxes, is_point)
         for i in range(len(boxes)):
             emb = model.image_encoder(images[i:i + 1])
-            sparse, dense = model.prompt_encoder(points=None, boxes=boxes[i:i + 1], masks=None)
+            if is_point[i]:
+                points = (boxes[i:i + 1, None, :2], torch.ones(1, 1, dtype=torch.int))
+                sparse, dense = model.prompt_encoder(points=points, boxes=None, masks=None)
+            else:
+                sparse, dense = model.prompt_encoder(points=None, boxes=boxes[i:i + 1], masks=None)
             ref_m, ref_i = model.mask_decoder.predict_masks(emb, model.prompt_encoder.get_dense_pe(), sparse, dense)
             assert torch.allclose(masks[i:i + 1], ref_m, atol=1e-4, rtol=1e-4), "batched masks differ"
             assert torch.allclose(iou[i:i + 1], ref_i, atol=1e-4, rtol=1e-4), "batched IoU differ"
@@ -137,38 +157,52 @@ def load(data_dir):
             np.concatenate(starts), np.array(samples, np.int64))
 
 
-def prompt_box(rng, masks, starts, step, cam, k, side):
-    """A box prompt for object k at `step`, as a detector (jittered) or the tracker (an earlier mask's box, widened)
-    would give it; in frame pixels, clamped to the frame."""
+def prompt_box(rng, masks, starts, step, cam, k, side, point_share=0.0):
+    """A prompt for object k at `step`, as a detector (jittered box, or with `point_share` a point on the object) or
+    the tracker (an earlier mask's box, widened) would give it; in frame pixels, clamped to the frame. Returns the
+    box (or the point, padded to 4) and whether it is a point."""
     box = bounding_box(masks[cam][step, k])
     if rng.random() < 0.5:
         back = step - rng.integers(1, 9)
         if back >= starts[step] and masks[cam][back, k].sum() >= MIN_PIXELS:
             b = bounding_box(masks[cam][back, k])
             m = (b[2:] - b[:2]) * SMALL["tracking"]["box_margin"]
-            return np.clip(np.concatenate([b[:2] - m, b[2:] + m]), 0, side)
-    return jittered(box, rng, side)
+            return np.clip(np.concatenate([b[:2] - m, b[2:] + m]), 0, side), False
+    if point_share and rng.random() < point_share:
+        ys, xs = np.nonzero(masks[cam][step, k])
+        j = rng.integers(0, len(xs))
+        return np.array([xs[j], ys[j], 0, 0], np.float32), True
+    return jittered(box, rng, side), False
 
 
-def batch(rng, frames, masks, starts, samples, size, n):
-    """n samples: normalised input images [n, 3, S, S], boxes in input pixels [n, 4], target masks [n, side, side]."""
-    idx = samples[rng.integers(0, len(samples), n)]
-    imgs, boxes, targets = [], [], []
+def batch(rng, frames, masks, starts, samples, size, n, early=None, early_share=0.0, point_share=0.0):
+    """n samples: normalised input images [n, 3, S, S], prompts in input pixels [n, 4] (boxes, or points where the
+    fourth output [n] holds), target masks [n, side, side]. A share `early_share` of them is drawn from the rows
+    `early` of `samples`, the rest from all."""
+    n_early = int(round(n * early_share)) if early is not None and len(early) else 0
+    idx = np.concatenate([samples[rng.integers(0, len(samples), n - n_early)],
+                          samples[early[rng.integers(0, len(early), n_early)]] if n_early else samples[:0]])
+    imgs, boxes, targets, points = [], [], [], []
     for step, ci, k in idx:
         cam = CAMERAS[ci]
         frame, target = frames[cam][step], masks[cam][step, k]
         side = frame.shape[0]
-        box = prompt_box(rng, masks, starts, step, cam, k, side)
+        box, point = prompt_box(rng, masks, starts, step, cam, k, side, point_share)
         if rng.random() < 0.5:
             frame, target = frame[:, ::-1], target[:, ::-1]
-            box = np.array([side - box[2], box[1], side - box[0], box[3]], np.float32)
+            if point:  # pixel indices: x -> side - 1 - x
+                box = np.array([side - 1 - box[0], box[1], 0, 0], np.float32)
+            else:  # pixel edges: x -> side - x
+                box = np.array([side - box[2], box[1], side - box[0], box[3]], np.float32)
+        points.append(point)
         img = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).float()
         img = (img - img.mean()) * rng.uniform(0.9, 1.1) + img.mean() * rng.uniform(0.9, 1.1)
         imgs.append(img.clamp(0, 255))
         boxes.append(box * (size / side))
         targets.append(torch.from_numpy(np.ascontiguousarray(target)))
     imgs = F.interpolate(torch.stack(imgs), size=(size, size), mode="bilinear", align_corners=False)
-    return (imgs - PIXEL_MEAN) / PIXEL_STD, torch.from_numpy(np.stack(boxes)), torch.stack(targets).float()
+    return ((imgs - PIXEL_MEAN) / PIXEL_STD, torch.from_numpy(np.stack(boxes)), torch.stack(targets).float(),
+            torch.tensor(points))
 
 
 def to_frame(low, size, side):
@@ -177,9 +211,9 @@ def to_frame(low, size, side):
     return F.interpolate(up, size=(side, side), mode="bilinear", align_corners=False)
 
 
-def losses(model, images, boxes, targets):
+def losses(model, images, boxes, targets, is_point):
     size, side = images.shape[-1], targets.shape[-1]
-    masks, iou = model(images, boxes)
+    masks, iou = model(images, boxes, is_point)
     logits = to_frame(masks[:, :1], size, side)[:, 0]
     bce = F.binary_cross_entropy_with_logits(logits, targets)
     p = logits.sigmoid()
@@ -213,7 +247,16 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--save-every", type=int, default=250)
+    ap.add_argument("--init", help="a checkpoint.pt whose weights to start from (fresh optimiser and schedule)")
+    ap.add_argument("--start-share", type=float, default=0.0,
+                    help="share of each batch drawn from the episodes' first --start-steps steps")
+    ap.add_argument("--start-steps", type=int, default=16)
+    ap.add_argument("--point-share", type=float, default=0.0,
+                    help="share of the detector's prompts given as one point on the object instead of a box")
     args = ap.parse_args()
+    for name in ("start_share", "point_share"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            sys.exit(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -221,6 +264,9 @@ def main():
     print(f"loading {args.data}")
     frames, masks, starts, samples = load(args.data)
     print(f"{len(samples)} (frame, camera, object) samples")
+    early = np.nonzero(samples[:, 0] - starts[samples[:, 0]] < args.start_steps)[0]
+    if args.start_share:
+        print(f"{len(early)} of them in the episodes' first {args.start_steps} steps, {args.start_share:.0%} of a batch")
     cfg, size = SMALL, SMALL["encoder"]["image_size"]
     model = Sam(cfg)
     print(f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")
@@ -238,12 +284,16 @@ def main():
         history, start = state["history"], state["step"]
         print(f"resumed at step {start}")
     else:
+        if args.init:
+            model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"])
+            print(f"starting from {args.init}")
         check_forward(model.eval(), *batch(rng, frames, masks, starts, samples, size, 3)[:2])
     model.train()
     t0, window = time.time(), []
     for step in range(start, args.steps):
-        images, boxes, targets = batch(rng, frames, masks, starts, samples, size, args.batch)
-        bce, dice, iou_err, iou = losses(model, images, boxes, targets)
+        images, boxes, targets, is_point = batch(rng, frames, masks, starts, samples, size, args.batch, early,
+                                                 args.start_share, args.point_share)
+        bce, dice, iou_err, iou = losses(model, images, boxes, targets, is_point)
         loss = bce + dice + iou_err
         opt.zero_grad()
         loss.backward()
