@@ -6,7 +6,7 @@
 //!        OBJECTS...
 use imitdiff::model::weights::WeightFile;
 use imitdiff::policy::BackendChoice;
-use imitdiff::segment::{Segmenter, SegmenterConfig};
+use imitdiff::segment::{Prompt, Segmenter, SegmenterConfig};
 use std::time::Instant;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -41,8 +41,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let n: usize = n.parse()?;
         // Boxes of a 640 x 480 frame's proportions, scaled to this one.
         let (sx, sy) = (width as f32 / 640.0, height as f32 / 480.0);
-        let boxes: Vec<[f32; 4]> =
-            (0..n).map(|i| [40.0 * i as f32 * sx, 30.0 * sy, (40.0 * i as f32 + 200.0) * sx, 300.0 * sy]).collect();
+        let boxes: Vec<Prompt> = (0..n)
+            .map(|i| Prompt::Box([40.0 * i as f32 * sx, 30.0 * sy, (40.0 * i as f32 + 200.0) * sx, 300.0 * sy]))
+            .collect();
         seg.segment(&frame, &boxes)?; // builds the graph for n boxes, warms up
         let mut times: Vec<f64> = (0..reps)
             .map(|_| {

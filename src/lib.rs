@@ -24,6 +24,7 @@ pub use graph::{Activation, Graph, Op, TensorId};
 /// The image crate of [`Observation`]'s frames and masks.
 pub use image;
 pub use policy::{ActionChunk, BackendChoice, CameraObservation, Masks, Observation, Policy, PolicyConfig};
+pub use segment::Prompt;
 pub use tensor::{Rng, Shape, Tensor};
 /// The wgpu this crate was built with, for callers that pass limits or adapters in.
 pub use wgpu;

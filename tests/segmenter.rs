@@ -13,7 +13,9 @@ use imitdiff::model::tiny_vit::{TinyVit, TinyVitConfig};
 use imitdiff::model::weights::WeightFile;
 use imitdiff::policy::{BackendChoice, CameraObservation, Masks, Observation, Policy};
 use imitdiff::segment::track::bounding_box;
-use imitdiff::segment::{BoxSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig};
+use imitdiff::segment::{
+    Prompt, PromptSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig,
+};
 use imitdiff::tensor::nmse;
 use imitdiff::{Error, Graph, Tensor};
 
@@ -279,16 +281,16 @@ fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
     assert_eq!((rh, rw), (77, 128));
     assert!(image.data[(2 * 128 + 100) * 128 + 5] == 0.0 && image.data[(2 * 128 + 50) * 128 + 5] != 0.0);
     let boxes = [[10.0, 5.0, 60.0, 40.0], [0.0, 0.0, 100.0, 60.0], [70.5, 20.0, 71.0, 20.5]];
-    let got = cpu.segment(&frame, &boxes).unwrap();
+    let got = cpu.segment(&frame, &as_prompts(&boxes)).unwrap();
     assert_eq!(got.len(), 3);
     for s in &got {
         assert_eq!(s.mask.dimensions(), (100, 60));
         assert!(s.iou.is_finite() && s.mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
     }
     for (boxes, what) in
-        [(vec![], "1 to 64 boxes"), (vec![[5.0, 5.0, 1.0, 9.0]], "x0 < x1"), (vec![[f32::NAN; 4]], "finite")]
+        [(vec![], "1 to 64 prompts"), (vec![[5.0, 5.0, 1.0, 9.0]], "x0 < x1"), (vec![[f32::NAN; 4]], "finite")]
     {
-        match cpu.segment(&frame, &boxes) {
+        match cpu.segment(&frame, &as_prompts(&boxes)) {
             Err(Error::Input { msg, .. }) => assert!(msg.contains(what), "{msg}"),
             other => panic!("{other:?}"),
         }
@@ -298,7 +300,7 @@ fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
     }
     let file = WeightFile::from_bytes(&bytes, "random").unwrap();
     let mut on_gpu = Segmenter::load(cfg, file, BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
-    for (c, g) in got.iter().zip(on_gpu.segment(&frame, &boxes).unwrap()) {
+    for (c, g) in got.iter().zip(on_gpu.segment(&frame, &as_prompts(&boxes)).unwrap()) {
         let e = nmse(&g.logits, &c.logits).sqrt();
         let mean = c.logits.iter().sum::<f32>() / c.logits.len() as f32;
         let spread = c.logits.iter().map(|v| (v - mean).abs()).fold(0.0f32, f32::max);
@@ -314,14 +316,18 @@ struct MovingSquare {
     visible: usize,
 }
 
-impl BoxSegmenter for MovingSquare {
-    fn segment(&mut self, frame: &RgbImage, boxes: &[[f32; 4]]) -> imitdiff::Result<Vec<Segmentation>> {
+impl PromptSegmenter for MovingSquare {
+    fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> imitdiff::Result<Vec<Segmentation>> {
         let x0 = 10 + 3 * self.step as u32;
         self.step += 1;
         let here = self.step <= self.visible;
-        Ok(boxes
+        Ok(prompts
             .iter()
-            .map(|b| {
+            .map(|p| {
+                let b = match *p {
+                    Prompt::Box(b) => b,
+                    Prompt::Point([x, y]) => [x, y, x + 1.0, y + 1.0],
+                };
                 let hit = here && b[0] < (x0 + 20) as f32 && b[2] > x0 as f32 && b[1] < 40.0 && b[3] > 20.0;
                 let mask = GrayImage::from_fn(frame.width(), frame.height(), |x, y| {
                     image::Luma([if hit && (x0..x0 + 20).contains(&x) && (20..40).contains(&y) { 255 } else { 0 }])
@@ -340,7 +346,7 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
     let mut tracker = Tracker::new(cfg).unwrap();
     assert!(matches!(tracker.step(&mut MovingSquare { step: 0, visible: 9 }, &frame), Err(Error::Input { .. })));
     let mut seg = MovingSquare { step: 0, visible: 12 };
-    tracker.start(&[[8.0, 18.0, 32.0, 42.0], [100.0, 0.0, 119.0, 10.0]]);
+    tracker.start(&as_prompts(&[[8.0, 18.0, 32.0, 42.0], [100.0, 0.0, 119.0, 10.0]]));
     for step in 0..12 {
         let out = tracker.step(&mut seg, &frame).unwrap();
         // The square is followed by its own masks' boxes (it moves 3 px a step, the margin is 5 px).
@@ -349,7 +355,7 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
         if step > 0 {
             assert_eq!(
                 out[0].prompt,
-                [(10 + 3 * (step - 1)) as f32 - 5.0, 15.0, (30 + 3 * (step - 1)) as f32 + 5.0, 45.0]
+                Prompt::Box([(10 + 3 * (step - 1)) as f32 - 5.0, 15.0, (30 + 3 * (step - 1)) as f32 + 5.0, 45.0])
             );
         }
         // The second box never holds the object: held with an empty mask, then lost and no longer prompted.
@@ -367,7 +373,7 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
     // A new episode starts from its own boxes.
     tracker.reset();
     assert!(tracker.step(&mut seg, &frame).is_err());
-    tracker.start(&[[0.0, 0.0, 119.0, 59.0]]);
+    tracker.start(&as_prompts(&[[0.0, 0.0, 119.0, 59.0]]));
     let mut seg = MovingSquare { step: 0, visible: 1 };
     assert_eq!(tracker.step(&mut seg, &frame).unwrap()[0].status, TrackStatus::Tracked);
     assert!(Tracker::new(TrackingConfig { box_margin: f32::NAN, ..Default::default() }).is_err());
@@ -377,13 +383,14 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
 fn the_real_segmenter_drives_the_tracker() {
     let (mut seg, _) = random_weights(|w| Segmenter::load(small_segmenter_config(), w, BackendChoice::Cpu));
     let mut tracker = Tracker::new(seg.config().tracking.clone()).unwrap();
-    tracker.start(&[[10.0, 5.0, 60.0, 40.0]]);
+    tracker.start(&as_prompts(&[[10.0, 5.0, 60.0, 40.0]]));
     let frame = test_frame();
     for _ in 0..3 {
         let out = tracker.step(&mut seg, &frame).unwrap();
         assert_eq!(out.len(), 1);
         assert_eq!(out[0].mask.dimensions(), (100, 60));
-        assert!(out[0].prompt.iter().all(|v| v.is_finite()) && out[0].prompt[2] <= 100.0 && out[0].prompt[3] <= 60.0);
+        let c = out[0].prompt.coords();
+        assert!(c.len() == 4 && c.iter().all(|v| v.is_finite()) && c[2] <= 100.0 && c[3] <= 60.0);
     }
 }
 
@@ -422,6 +429,11 @@ mod tempdir {
     }
 }
 
+/// One box prompt per object.
+fn as_prompts(boxes: &[[f32; 4]]) -> Vec<Prompt> {
+    boxes.iter().map(|&b| Prompt::Box(b)).collect()
+}
+
 fn observation(masks: [Masks; 2]) -> Observation {
     let cameras = masks.into_iter().map(|masks| CameraObservation { frame: test_frame(), masks }).collect();
     Observation { cameras, state: vec![0.0; 5] }
@@ -435,21 +447,21 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     let boxes = vec![[10.0, 5.0, 60.0, 40.0], [30.0, 10.0, 90.0, 50.0]];
     // Tracking before any boxes is refused, and a failed step leaves the trackers as they were.
     let err = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap_err();
-    assert!(err.to_string().contains("give its boxes"), "{err}");
-    let mut bad = observation([Masks::Boxes(boxes.clone()), Masks::Objects(vec![])]);
+    assert!(err.to_string().contains("give its prompts"), "{err}");
+    let mut bad = observation([Masks::Prompts(as_prompts(&boxes)), Masks::Objects(vec![])]);
     bad.state[0] = f32::NAN;
     assert!(policy.act(&bad).is_err());
     assert!(policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).is_err());
     // The first step segments the boxes; later steps track them.
     policy.set_seed(3);
-    let first = policy.act(&observation([Masks::Boxes(boxes.clone()), Masks::Objects(vec![])])).unwrap();
+    let first = policy.act(&observation([Masks::Prompts(as_prompts(&boxes)), Masks::Objects(vec![])])).unwrap();
     assert_eq!(first.objects.len(), 2);
     assert!(first.objects[1].is_empty());
     assert_eq!(first.objects[0].len(), 2);
     let set: usize = first.objects[0].iter().map(|o| o.mask.pixels().filter(|p| p[0] > 0).count()).sum();
     assert!(set > 0, "the random segmenter's masks should show");
     for (o, b) in first.objects[0].iter().zip(&boxes) {
-        assert_eq!((o.status, o.prompt), (TrackStatus::Tracked, *b));
+        assert_eq!((o.status, o.prompt), (TrackStatus::Tracked, Prompt::Box(*b)));
     }
     let next = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap();
     assert_eq!(next.objects[0].len(), 2);
@@ -477,9 +489,13 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
         ([-1.0, 5.0, 20.0, 9.0], "outside the 100 x 60 frame"),
         ([f32::NAN, 0.0, 1.0, 1.0], "not finite"),
     ] {
-        let err = policy.act(&observation([Masks::Boxes(vec![boxes[0], bad]), Masks::Objects(vec![])])).unwrap_err();
+        let err = policy
+            .act(&observation([Masks::Prompts(as_prompts(&[boxes[0], bad])), Masks::Objects(vec![])]))
+            .unwrap_err();
         match &err {
-            Error::Input { name, msg } => assert!(*name == format!("{camera}.boxes[1]") && msg.contains(what), "{err}"),
+            Error::Input { name, msg } => {
+                assert!(*name == format!("{camera}.prompts[1]") && msg.contains(what), "{err}")
+            }
             other => panic!("{other}"),
         }
     }
@@ -488,7 +504,7 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     if common::gpu().is_some() {
         let mut on_gpu = Policy::load(dir.path(), BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
         on_gpu.set_seed(3);
-        let g = on_gpu.act(&observation([Masks::Boxes(boxes), Masks::Objects(vec![])])).unwrap();
+        let g = on_gpu.act(&observation([Masks::Prompts(as_prompts(&boxes)), Masks::Objects(vec![])])).unwrap();
         let e = nmse(&g.actions, &first.actions).sqrt();
         let differ: usize = g.objects[0]
             .iter()
@@ -501,11 +517,51 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
 }
 
 #[test]
+fn a_policy_with_a_segmenter_tracks_from_points_and_refuses_bad_ones() {
+    let dir = policy_with_segmenter("tracks-from-points");
+    let mut policy = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();
+    let points = vec![Prompt::Point([30.0, 20.0]), Prompt::Point([60.0, 30.0])];
+    let first = policy.act(&observation([Masks::Prompts(points.clone()), Masks::Objects(vec![])])).unwrap();
+    for (o, p) in first.objects[0].iter().zip(&points) {
+        assert_eq!(o.prompt, *p);
+    }
+    // A tracked object's next prompt is its mask's box; one whose mask was not taken keeps prompting its point.
+    let next = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap();
+    for (before, o) in first.objects[0].iter().zip(&next.objects[0]) {
+        match before.status {
+            TrackStatus::Tracked => assert!(matches!(o.prompt, Prompt::Box(_)), "{:?}", o.prompt),
+            _ => assert_eq!(o.prompt, before.prompt),
+        }
+    }
+    // Boxes and points mix, one per object.
+    let mixed = vec![Prompt::Box([10.0, 5.0, 60.0, 40.0]), Prompt::Point([60.0, 30.0])];
+    let out = policy.act(&observation([Masks::Prompts(mixed), Masks::Objects(vec![])])).unwrap();
+    assert_eq!(out.objects[0].len(), 2);
+    let camera = policy.config().cameras[0].clone();
+    for (bad, what) in [
+        ([100.0, 5.0], "outside the 100 x 60 frame"),
+        ([5.0, -0.5], "outside the 100 x 60 frame"),
+        ([5.0, f32::INFINITY], "not finite"),
+    ] {
+        let prompts = vec![points[0], Prompt::Point(bad)];
+        let err = policy.act(&observation([Masks::Prompts(prompts), Masks::Objects(vec![])])).unwrap_err();
+        match &err {
+            Error::Input { name, msg } => {
+                assert!(*name == format!("{camera}.prompts[1]") && msg.contains(what), "{err}")
+            }
+            other => panic!("{other}"),
+        }
+    }
+}
+
+#[test]
 fn boxes_for_a_policy_without_a_segmenter_are_refused() {
     let tiny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_policy");
     let mut policy = Policy::load(tiny, BackendChoice::Cpu).unwrap();
     assert!(!policy.has_segmenter());
-    let err = policy.act(&observation([Masks::Boxes(vec![[0.0, 0.0, 5.0, 5.0]]), Masks::Objects(vec![])])).unwrap_err();
+    let err = policy
+        .act(&observation([Masks::Prompts(as_prompts(&[[0.0, 0.0, 5.0, 5.0]])), Masks::Objects(vec![])]))
+        .unwrap_err();
     assert!(matches!(err, Error::Input { .. }) && err.to_string().contains("segmenter.json"), "{err}");
     // A broken segmenter config fails the load, naming the file.
     let dir = policy_with_segmenter("broken-segmenter");
@@ -545,9 +601,20 @@ fn imitdiff_run_takes_boxes_and_reports_and_saves_the_masks_it_used() {
     assert_eq!(left[0]["prompt"], serde_json::json!([10.0, 5.0, 60.0, 40.0]));
     let out = run(&["--box", "left=1,2,3", "--box", "right=0,0,9,9"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is not CAMERA=x0,y0,x1,y1"));
+    let out = run(&["--point", "left=20,30", "--point", "left=70,40"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["objects"]["left"][1]["prompt"], serde_json::json!([70.0, 40.0]));
+    let out = run(&["--point", "left=20,30", "--box", "left=1,2,3,4"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("give one kind per camera"));
+    let out = run(&["--point", "left=20"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("is not CAMERA=x,y"));
     let mask = format!("left={frame}");
     let out = run(&["--box", "left=1,2,3,4", "--mask", mask.as_str()]);
-    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("masks or boxes, not both"));
+    assert!(
+        !out.status.success()
+            && String::from_utf8_lossy(&out.stderr).contains("masks or prompts (boxes or points), not both")
+    );
 }
 
 #[test]
@@ -610,7 +677,7 @@ fn the_shipped_segmenter_finds_the_sample_observations_objects() {
             continue;
         }
         let boxes: Vec<[f32; 4]> = truths.iter().map(|m| bounding_box(m).unwrap()).collect();
-        let found = cpu.segment(&frame, &boxes).unwrap();
+        let found = cpu.segment(&frame, &as_prompts(&boxes)).unwrap();
         for (k, (s, truth)) in found.iter().zip(&truths).enumerate() {
             let iou = mask_iou(&s.mask, truth);
             println!("{camera} object {k}: IoU {iou:.3} with the ground truth, predicted {:.3}", s.iou);
@@ -618,7 +685,7 @@ fn the_shipped_segmenter_finds_the_sample_observations_objects() {
             checked += 1;
         }
         if let Some(gpu) = gpu.as_mut() {
-            for (k, (g, c)) in gpu.segment(&frame, &boxes).unwrap().iter().zip(&found).enumerate() {
+            for (k, (g, c)) in gpu.segment(&frame, &as_prompts(&boxes)).unwrap().iter().zip(&found).enumerate() {
                 let same = mask_iou(&g.mask, &c.mask);
                 println!("{camera} object {k}: GPU mask against CPU mask IoU {same:.4}");
                 assert!(same >= 0.99, "{camera} object {k}: GPU and CPU masks differ (IoU {same:.4})");

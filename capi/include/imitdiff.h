@@ -93,8 +93,12 @@ typedef struct ImitdiffCamera {
   // which the policy segments and then tracks the objects. Null when `boxes_len` is 0.
   const float *boxes;
   size_t boxes_len;
-  // For a policy with a segmenter, at the steps after the boxes: true to track the objects (no masks, mask
-  // image or boxes). `imitdiff_policy_object` reads what was found.
+  // Or instead of boxes: `points_len` points, one on each task object, each 2 floats (x, y: a pixel's column and
+  // row). Null when `points_len` is 0.
+  const float *points;
+  size_t points_len;
+  // For a policy with a segmenter, at the steps after the boxes or points: true to track the objects (no masks,
+  // mask image, boxes or points). `imitdiff_policy_object` reads what was found.
   bool track;
 } ImitdiffCamera;
 
@@ -124,8 +128,11 @@ typedef struct ImitdiffObject {
   uint32_t missed;
   // The segmenter's prediction of this step's mask's IoU (0 for a lost object).
   float iou;
-  // The box this step's mask was prompted with (x0, y0, x1, y1), frame pixels.
+  // What this step's mask was prompted with, frame pixels: a box (x0, y0, x1, y1), or at the first step a point
+  // (x, y, then two zeros).
   float prompt[4];
+  // 4 for a box, 2 for a point.
+  uint32_t prompt_len;
   // The mask's size, the frame's: `imitdiff_policy_object` writes width * height bytes.
   uint32_t width;
   uint32_t height;

@@ -61,12 +61,14 @@ inline ImitdiffImage gray_view(const std::uint8_t* data, std::uint32_t width, st
 }
 
 /// One camera: the frame and one of per-object masks, a prepared mask image (mask_image.data != nullptr), or, for
-/// a policy with a segmenter, the first step's boxes ({x0, y0, x1, y1} per object) and then track = true.
+/// a policy with a segmenter, the first step's boxes ({x0, y0, x1, y1} per object) or points ({x, y} per object)
+/// and then track = true.
 struct Camera {
   ImitdiffImage frame{};
   std::vector<ImitdiffImage> masks;
   ImitdiffImage mask_image{};
   std::vector<std::array<float, 4>> boxes;
+  std::vector<std::array<float, 2>> points;
   bool track = false;
 };
 
@@ -156,7 +158,8 @@ class Policy {
     for (const Camera& c : obs.cameras) {
       cams.push_back(ImitdiffCamera{c.frame, c.masks.data(), c.masks.size(),
                                     c.mask_image.data != nullptr ? &c.mask_image : nullptr,
-                                    c.boxes.empty() ? nullptr : c.boxes.front().data(), c.boxes.size(), c.track});
+                                    c.boxes.empty() ? nullptr : c.boxes.front().data(), c.boxes.size(),
+                                    c.points.empty() ? nullptr : c.points.front().data(), c.points.size(), c.track});
     }
 #if __cplusplus >= 202002L
     ImitdiffObservation o{cams.data(), cams.size(), obs.state.data(), obs.state.size()};

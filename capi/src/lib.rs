@@ -18,7 +18,7 @@
 use imitdiff::diffusion::{EdmSolver, Sampler};
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::segment::{TrackStatus, TrackedObject};
-use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy};
+use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy, Prompt};
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -80,8 +80,12 @@ pub struct ImitdiffCamera {
     /// which the policy segments and then tracks the objects. Null when `boxes_len` is 0.
     pub boxes: *const f32,
     pub boxes_len: usize,
-    /// For a policy with a segmenter, at the steps after the boxes: true to track the objects (no masks, mask
-    /// image or boxes). `imitdiff_policy_object` reads what was found.
+    /// Or instead of boxes: `points_len` points, one on each task object, each 2 floats (x, y: a pixel's column and
+    /// row). Null when `points_len` is 0.
+    pub points: *const f32,
+    pub points_len: usize,
+    /// For a policy with a segmenter, at the steps after the boxes or points: true to track the objects (no masks,
+    /// mask image, boxes or points). `imitdiff_policy_object` reads what was found.
     pub track: bool,
 }
 
@@ -138,8 +142,11 @@ pub struct ImitdiffObject {
     pub missed: u32,
     /// The segmenter's prediction of this step's mask's IoU (0 for a lost object).
     pub iou: f32,
-    /// The box this step's mask was prompted with (x0, y0, x1, y1), frame pixels.
+    /// What this step's mask was prompted with, frame pixels: a box (x0, y0, x1, y1), or at the first step a point
+    /// (x, y, then two zeros).
     pub prompt: [f32; 4],
+    /// 4 for a box, 2 for a point.
+    pub prompt_len: u32,
     /// The mask's size, the frame's: `imitdiff_policy_object` writes width * height bytes.
     pub width: u32,
     pub height: u32,
@@ -300,15 +307,21 @@ unsafe fn observation(obs: &ImitdiffObservation) -> Res<Observation> {
     for (i, cam) in cams.iter().enumerate() {
         let what = format!("observation.cameras[{i}]");
         let frame = unsafe { rgb(&cam.frame, &format!("{what}.frame")) }?;
-        let prompted = cam.boxes_len > 0 || cam.track;
+        let prompted = cam.boxes_len > 0 || cam.points_len > 0 || cam.track;
         let masks = if prompted && (cam.masks_len > 0 || !cam.mask_image.is_null()) {
-            return Err(invalid(format!("{what}: give masks, a mask image, boxes or track, only one")));
-        } else if cam.boxes_len > 0 && cam.track {
-            return Err(invalid(format!("{what}: boxes start tracking; give boxes or track, not both")));
+            return Err(invalid(format!("{what}: give masks, a mask image, boxes, points or track, only one")));
+        } else if cam.boxes_len > 0 && cam.points_len > 0 {
+            return Err(invalid(format!("{what}: give boxes or points, not both")));
+        } else if (cam.boxes_len > 0 || cam.points_len > 0) && cam.track {
+            return Err(invalid(format!("{what}: boxes and points start tracking; give them or track, not both")));
         } else if cam.boxes_len > 0 {
             let n = cam.boxes_len.checked_mul(4).ok_or_else(|| invalid(format!("{what}.boxes_len overflows")))?;
             let coords = unsafe { slice(cam.boxes, n, &format!("{what}.boxes")) }?;
-            Masks::Boxes(coords.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect())
+            Masks::Prompts(coords.chunks_exact(4).map(|b| Prompt::Box([b[0], b[1], b[2], b[3]])).collect())
+        } else if cam.points_len > 0 {
+            let n = cam.points_len.checked_mul(2).ok_or_else(|| invalid(format!("{what}.points_len overflows")))?;
+            let coords = unsafe { slice(cam.points, n, &format!("{what}.points")) }?;
+            Masks::Prompts(coords.chunks_exact(2).map(|p| Prompt::Point([p[0], p[1]])).collect())
         } else if cam.track {
             Masks::Track
         } else if cam.mask_image.is_null() {
@@ -567,7 +580,8 @@ unsafe fn write_object(o: &TrackedObject, info: &mut ImitdiffObject, mask: *mut 
         },
         missed: o.status.missed() as u32,
         iou: o.iou,
-        prompt: o.prompt,
+        prompt: std::array::from_fn(|i| o.prompt.coords().get(i).copied().unwrap_or(0.0)),
+        prompt_len: o.prompt.coords().len() as u32,
         width,
         height,
     };

@@ -364,7 +364,7 @@ static void test_segmenter(void) {
   ImitdiffObservation obs;
   ImitdiffCamera cams[SAMPLE_MAX_CAMERAS];
   ImitdiffObject info;
-  float out[1024], boxes[4 * SAMPLE_MAX_MASKS];
+  float out[1024], boxes[4 * SAMPLE_MAX_MASKS], points[2 * SAMPLE_MAX_MASKS];
   unsigned char *mask, tiny[4];
   size_t n = 99, k, i, objects = 0, wrong = 0;
   bool has = false;
@@ -394,7 +394,8 @@ static void test_segmenter(void) {
     EXPECT(imitdiff_policy_object(p, 0, k, &info, NULL, 0), IMITDIFF_STATUS_OK, NULL);
     CHECK(info.width == cams[0].frame.width && info.height == cams[0].frame.height, "object %zu: mask %ux%u", k,
           info.width, info.height);
-    CHECK(memcmp(info.prompt, boxes + 4 * k, sizeof info.prompt) == 0, "object %zu: not prompted with its box", k);
+    CHECK(memcmp(info.prompt, boxes + 4 * k, sizeof info.prompt) == 0 && info.prompt_len == 4,
+          "object %zu: not prompted with its box", k);
     CHECK(info.status != IMITDIFF_TRACK_STATUS_LOST, "object %zu lost at the first step", k);
     mask = (unsigned char *)malloc((size_t)info.width * info.height);
     EXPECT(imitdiff_policy_object(p, 0, k, &info, mask, (size_t)info.width * info.height), IMITDIFF_STATUS_OK, NULL);
@@ -416,6 +417,25 @@ static void test_segmenter(void) {
   EXPECT(imitdiff_policy_object_count(p, 0, &n), IMITDIFF_STATUS_OK, NULL);
   CHECK(n == objects, "camera 0 tracked %zu objects of %zu", n, objects);
 
+  /* A new episode from one point per object (its box's centre) instead of boxes. */
+  for (k = 0; k < objects; ++k) {
+    points[2 * k] = floorf((boxes[4 * k] + boxes[4 * k + 2]) / 2);
+    points[2 * k + 1] = floorf((boxes[4 * k + 1] + boxes[4 * k + 3]) / 2);
+  }
+  cams[0].track = false, cams[0].points = points, cams[0].points_len = objects;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_OK, NULL);
+  for (k = 0; k < objects; ++k) {
+    EXPECT(imitdiff_policy_object(p, 0, k, &info, NULL, 0), IMITDIFF_STATUS_OK, NULL);
+    CHECK(info.prompt_len == 2 && info.prompt[0] == points[2 * k] && info.prompt[1] == points[2 * k + 1] &&
+              info.prompt[2] == 0.0f && info.prompt[3] == 0.0f,
+          "object %zu: not prompted with its point", k);
+  }
+  cams[0].boxes = boxes, cams[0].boxes_len = objects;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "boxes or points");
+  cams[0].boxes = NULL, cams[0].boxes_len = 0, points[1] = -1.0f;
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "prompts[0]");
+  cams[0].points = NULL, cams[0].points_len = 0, cams[0].track = true;
+
   /* Prompts that cannot be right. */
   cams[0].masks = so.obs.cameras[0].masks, cams[0].masks_len = so.obs.cameras[0].masks_len;
   EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "only one");
@@ -424,9 +444,9 @@ static void test_segmenter(void) {
   cams[0].track = false, cams[0].boxes = NULL;
   EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INVALID_ARGUMENT, "boxes");
   cams[0].boxes = boxes, boxes[0] = boxes[2] + 1.0f; /* x0 > x1 */
-  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "boxes[0]");
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "prompts[0]");
   boxes[0] = NAN;
-  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "boxes[0]");
+  EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "prompts[0]");
   boxes[0] = -5.0f; /* outside the frame */
   EXPECT(imitdiff_policy_act(p, &obs, out, chunk_floats, NULL), IMITDIFF_STATUS_INPUT, "outside");
   EXPECT(imitdiff_policy_reset(p), IMITDIFF_STATUS_OK, NULL);

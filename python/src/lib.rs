@@ -14,7 +14,7 @@
 
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
-use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy, Tensor};
+use imitdiff::{BackendChoice, CameraObservation, Masks, Observation, Policy, Prompt, Tensor};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
@@ -94,14 +94,16 @@ impl PyPolicy {
     /// One control step. `images` and `masks` are dicts by camera name (or lists in the config's camera order);
     /// a camera's masks are a list of H x W object masks (uint8 or bool, non-zero = object), one K x H x W array,
     /// an H x W x 3 uint8 mask image, or None. For a policy with a segmenter, `boxes` (by camera) gives a camera's
-    /// task objects as an N x 4 array of (x0, y0, x1, y1) frame pixels at an episode's first step, and a camera's
-    /// masks may then be "track" at later steps; with `return_objects` the call returns (chunk, objects), objects
-    /// by camera: for each object a dict of its mask (uint8 H x W, 255 = object), iou, status ("tracked", "held"
-    /// or "lost"), missed (steps held) and prompt (the box it was prompted with). `noise` (optional, float32 [K, 1, chunk_len, action_dim]) replaces
+    /// task objects as an N x 4 array of (x0, y0, x1, y1) frame pixels at an episode's first step, or `points` as
+    /// an N x 2 array of (x, y), one pixel on each object; a camera's masks may then be "track" at later steps;
+    /// with `return_objects` the call returns (chunk, objects), objects by camera: for each object a dict of its
+    /// mask (uint8 H x W, 255 = object), iou, status ("tracked", "held" or "lost"), missed (steps held) and prompt
+    /// (the box, or the first step's point, it was prompted with). `noise` (optional, float32 [K, 1, chunk_len, action_dim]) replaces
     /// the seeded noise, to compare with a PyTorch run. Returns the unnormalised chunk, float32 [chunk_len,
     /// action_dim].
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (*, images, state, masks = None, boxes = None, noise = None, return_objects = false))]
+    #[pyo3(signature = (*, images, state, masks = None, boxes = None, points = None, noise = None,
+                        return_objects = false))]
     fn act<'py>(
         &self,
         py: Python<'py>,
@@ -109,6 +111,7 @@ impl PyPolicy {
         state: Vec<f32>,
         masks: Option<&Bound<'py, PyAny>>,
         boxes: Option<&Bound<'py, PyAny>>,
+        points: Option<&Bound<'py, PyAny>>,
         noise: Option<PyReadonlyArrayDyn<'py, f32>>,
         return_objects: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
@@ -117,13 +120,19 @@ impl PyPolicy {
         let none = || vec![None; names.len()];
         let masks = masks.map(|m| per_camera(m, &names, "masks")).transpose()?.unwrap_or_else(none);
         let boxes = boxes.map(|b| per_camera(b, &names, "boxes")).transpose()?.unwrap_or_else(none);
+        let points = points.map(|p| per_camera(p, &names, "points")).transpose()?.unwrap_or_else(none);
         let mut cameras = Vec::new();
-        for (((name, frame), mask), b) in names.iter().zip(frames).zip(masks).zip(boxes) {
+        for ((((name, frame), mask), b), p) in names.iter().zip(frames).zip(masks).zip(boxes).zip(points) {
             let frame = frame.ok_or_else(|| err(format!("images: no frame for camera `{name}`")))?;
-            let b = b.filter(|b| !b.is_none());
-            let masks = match (b, mask.filter(|m| !m.is_none())) {
-                (Some(_), Some(_)) => return Err(err(format!("camera `{name}`: give masks or boxes, not both"))),
-                (Some(b), None) => Masks::Boxes(to_boxes(&b, name)?),
+            let prompts = match (b.filter(|b| !b.is_none()), p.filter(|p| !p.is_none())) {
+                (Some(_), Some(_)) => return Err(err(format!("camera `{name}`: give boxes or points, not both"))),
+                (Some(b), None) => Some(to_prompts::<4>(&b, "boxes", "x0, y0, x1, y1", name)?),
+                (None, Some(p)) => Some(to_prompts::<2>(&p, "points", "x, y", name)?),
+                (None, None) => None,
+            };
+            let masks = match (prompts, mask.filter(|m| !m.is_none())) {
+                (Some(_), Some(_)) => return Err(err(format!("camera `{name}`: give masks or prompts, not both"))),
+                (Some(p), None) => Masks::Prompts(p),
                 (None, Some(m)) if m.extract::<String>().is_ok_and(|s| s == "track") => Masks::Track,
                 (None, m) => to_masks(m, name)?,
             };
@@ -175,7 +184,7 @@ impl PyPolicy {
                 d.set_item("iou", o.iou)?;
                 d.set_item("status", o.status.name())?;
                 d.set_item("missed", o.status.missed())?;
-                d.set_item("prompt", o.prompt.to_vec())?;
+                d.set_item("prompt", o.prompt.coords().to_vec())?;
                 list.append(d)?;
             }
             objects.set_item(name, list)?;
@@ -353,11 +362,16 @@ fn gray(shape: &[usize], data: Vec<u8>, what: &str) -> PyResult<GrayImage> {
 }
 
 /// A camera's boxes: an N x 4 array (or nested sequences) of (x0, y0, x1, y1).
-fn to_boxes(v: &Bound<'_, PyAny>, camera: &str) -> PyResult<Vec<[f32; 4]>> {
+/// An N x C array of `what` (boxes, C = 4, or points, C = 2) as prompts.
+fn to_prompts<const C: usize>(v: &Bound<'_, PyAny>, what: &str, form: &str, camera: &str) -> PyResult<Vec<Prompt>> {
     let rows: Vec<Vec<f32>> =
-        v.extract().map_err(|_| err(format!("boxes[{camera}]: need an N x 4 array of x0, y0, x1, y1")))?;
+        v.extract().map_err(|_| err(format!("{what}[{camera}]: need an N x {C} array of {form}")))?;
     rows.into_iter()
-        .map(|r| <[f32; 4]>::try_from(r).map_err(|r| err(format!("boxes[{camera}]: {r:?} is not x0, y0, x1, y1"))))
+        .map(|r| match r[..] {
+            [x0, y0, x1, y1] if C == 4 => Ok(Prompt::Box([x0, y0, x1, y1])),
+            [x, y] if C == 2 => Ok(Prompt::Point([x, y])),
+            _ => Err(err(format!("{what}[{camera}]: {r:?} is not {form}"))),
+        })
         .collect()
 }
 

@@ -259,8 +259,19 @@ def test_a_policy_with_a_segmenter_takes_boxes_then_tracks_and_returns_the_masks
     with pytest.raises(imitdiff.ImitDiffError, match="x0, y0, x1, y1"):
         policy.act(images=obs["images"], state=obs["state"], boxes={"left": [[1, 2, 3]]})
     policy.reset()
-    with pytest.raises(imitdiff.ImitDiffError, match="give its boxes"):
+    with pytest.raises(imitdiff.ImitDiffError, match="give its prompts"):
         policy.act(images=obs["images"], state=obs["state"], masks={"left": "track"})
+    # One point per object instead of a box: the prompt comes back as (x, y).
+    points = [[w / 4, h / 4], [w / 2, h / 2]]
+    _, objects = policy.act(images=obs["images"], state=obs["state"], points={"left": np.array(points, np.float32)},
+                            return_objects=True)
+    assert [o["prompt"] for o in objects["left"]] == [pytest.approx(p) for p in points]
+    with pytest.raises(imitdiff.ImitDiffError, match="boxes or points, not both"):
+        policy.act(images=obs["images"], state=obs["state"], boxes={"left": boxes}, points={"left": points})
+    with pytest.raises(imitdiff.ImitDiffError, match="x, y"):
+        policy.act(images=obs["images"], state=obs["state"], points={"left": [[1, 2, 3]]})
+    with pytest.raises(imitdiff.ImitDiffError, match=r"left\.prompts\[0\].*outside"):
+        policy.act(images=obs["images"], state=obs["state"], points={"left": [[w, 0]]})
     plain = imitdiff.Policy.load(str(TINY), backend="cpu")
     assert not plain.has_segmenter
     with pytest.raises(imitdiff.ImitDiffError, match="segmenter.json"):

@@ -70,6 +70,9 @@ pub struct DemoArgs {
     /// segmenter.json); repeat per object. The picture shows the masks the segmenter found.
     #[arg(long = "box", value_name = "CAMERA=X0,Y0,X1,Y1", allow_hyphen_values = true)]
     pub boxes: Vec<String>,
+    /// As --box, with one point on each object (its pixel's column and row) instead of a box.
+    #[arg(long = "point", value_name = "CAMERA=X,Y", allow_hyphen_values = true)]
+    pub points: Vec<String>,
 }
 
 #[derive(Args)]
@@ -80,7 +83,7 @@ pub struct RunArgs {
     #[command(flatten)]
     pub policy: PolicyArgs,
     /// Observation JSON (as weights/demo/sample/observation.json; paths in it are relative to the file).
-    #[arg(long, value_name = "FILE.json", conflicts_with_all = ["image", "mask", "mask_image", "boxes", "state"])]
+    #[arg(long, value_name = "FILE.json", conflicts_with_all = ["image", "mask", "mask_image", "boxes", "points", "state"])]
     pub obs: Option<PathBuf>,
     /// A camera's frame (PNG), once per camera.
     #[arg(long, value_name = "CAMERA=FILE", required_unless_present = "obs")]
@@ -95,6 +98,9 @@ pub struct RunArgs {
     /// policy directory with segmenter.json); repeat per object, in the policy's order.
     #[arg(long = "box", value_name = "CAMERA=X0,Y0,X1,Y1", allow_hyphen_values = true)]
     pub boxes: Vec<String>,
+    /// As --box, with one point on each object (its pixel's column and row) instead of a box.
+    #[arg(long = "point", value_name = "CAMERA=X,Y", allow_hyphen_values = true)]
+    pub points: Vec<String>,
     /// Write the masks the segmenter found to DIR/CAMERA-K.png.
     #[arg(long, value_name = "DIR")]
     pub save_masks: Option<PathBuf>,

@@ -23,9 +23,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         println!("note     these weights are UNTRAINED (random initialisation): the actions below are not a skill");
     }
     let mut loaded = observation::read_json(&obs_path, &cfg)?;
-    for (cam, boxes) in observation::parse_boxes(&cfg, &args.boxes)? {
-        let i = cfg.cameras.iter().position(|c| *c == cam).expect("parse_boxes checks the camera");
-        loaded.observation.cameras[i].masks = Masks::Boxes(boxes);
+    for (cam, prompts) in observation::parse_prompts(&cfg, &args.boxes, &args.points)? {
+        let i = cfg.cameras.iter().position(|c| *c == cam).expect("parse_prompts checks the camera");
+        loaded.observation.cameras[i].masks = Masks::Prompts(prompts);
     }
     policy.set_seed(args.policy.seed);
     let chunk = policy.act(&loaded.observation)?;
@@ -195,7 +195,7 @@ fn legend_entries(loaded: &LoadedObservation, chunk: &ActionChunk, has_path: boo
         .iter()
         .map(|c| match &c.masks {
             Masks::Objects(m) => m.len(),
-            Masks::Boxes(b) => b.len(),
+            Masks::Prompts(p) => p.len(),
             Masks::Image(_) | Masks::Track => 0,
         })
         .max()
@@ -267,7 +267,7 @@ fn tint_masks(view: &mut RgbImage, masks: &Masks, scale: u32) {
             paint(&|x, y| (x < mw && y < mh).then(|| img.get_pixel(x, y).0).filter(|c| *c != [0, 0, 0]))
         }
         // Segmented by the policy: drawn from the chunk's masks, not the observation's.
-        Masks::Boxes(_) | Masks::Track => {}
+        Masks::Prompts(_) | Masks::Track => {}
     }
 }
 

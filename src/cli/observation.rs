@@ -2,7 +2,7 @@
 //! `--mask-image`, `--box` and `--state` options. Paths in a JSON file are relative to the file.
 
 use imitdiff::image::{GrayImage, RgbImage};
-use imitdiff::{CameraObservation, Error, Masks, Observation, PolicyConfig, Result};
+use imitdiff::{CameraObservation, Error, Masks, Observation, PolicyConfig, Prompt, Result};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -26,6 +26,9 @@ pub struct CameraFile {
     /// Instead of masks, one box (x0, y0, x1, y1, frame pixels) per task object, for a policy with a segmenter.
     #[serde(default)]
     pub boxes: Vec<[f32; 4]>,
+    /// Or one point (x, y: a pixel's column and row) per task object.
+    #[serde(default)]
+    pub points: Vec<[f32; 2]>,
     #[serde(default)]
     pub projection: Option<Projection>,
     /// The task objects' names, in the order of `masks` (for pictures only).
@@ -73,6 +76,7 @@ pub fn from_options(
     masks: &[String],
     mask_images: &[String],
     boxes: &[String],
+    points: &[String],
     state: &str,
 ) -> Result<LoadedObservation> {
     let mut cameras: BTreeMap<String, CameraFile> = BTreeMap::new();
@@ -95,8 +99,14 @@ pub fn from_options(
         let (cam, path) = split("--mask-image", v)?;
         cameras.entry(cam).or_default().mask_image = Some(path);
     }
-    for (cam, b) in parse_boxes(cfg, boxes)? {
-        cameras.entry(cam).or_default().boxes = b;
+    for (cam, prompts) in parse_prompts(cfg, boxes, points)? {
+        let file = cameras.entry(cam).or_default();
+        for p in prompts {
+            match p {
+                Prompt::Box(b) => file.boxes.push(b),
+                Prompt::Point(p) => file.points.push(p),
+            }
+        }
     }
     let state = state
         .split(',')
@@ -105,21 +115,33 @@ pub fn from_options(
     assemble(cfg, cameras, state, "command line")
 }
 
-/// `--box CAMERA=x0,y0,x1,y1` values (repeated per object), by camera, in the order given.
-pub fn parse_boxes(cfg: &PolicyConfig, values: &[String]) -> Result<BTreeMap<String, Vec<[f32; 4]>>> {
-    let mut out: BTreeMap<String, Vec<[f32; 4]>> = BTreeMap::new();
-    for v in values {
-        let bad = || input_err("--box", format!("`{v}` is not CAMERA=x0,y0,x1,y1"));
-        let (cam, corners) = v.split_once('=').ok_or_else(bad)?;
-        if !cfg.cameras.iter().any(|c| c == cam) {
-            return Err(input_err("--box", format!("camera `{cam}` is not one of the policy's {:?}", cfg.cameras)));
+/// `--box CAMERA=x0,y0,x1,y1` and `--point CAMERA=x,y` values (repeated per object), by camera, in the order
+/// given; a camera takes boxes or points, not both, so that its objects' order is the order of one option.
+pub fn parse_prompts(cfg: &PolicyConfig, boxes: &[String], points: &[String]) -> Result<BTreeMap<String, Vec<Prompt>>> {
+    let mut out: BTreeMap<String, Vec<Prompt>> = BTreeMap::new();
+    for (opt, values, form) in [("--box", boxes, "x0,y0,x1,y1"), ("--point", points, "x,y")] {
+        for v in values {
+            let bad = || input_err(opt, format!("`{v}` is not CAMERA={form}"));
+            let (cam, coords) = v.split_once('=').ok_or_else(bad)?;
+            if !cfg.cameras.iter().any(|c| c == cam) {
+                return Err(input_err(opt, format!("camera `{cam}` is not one of the policy's {:?}", cfg.cameras)));
+            }
+            let c: Vec<f32> = coords
+                .split(',')
+                .map(|s| s.trim().parse::<f32>())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| bad())?;
+            let prompt = match (opt, c.as_slice()) {
+                ("--box", &[x0, y0, x1, y1]) => Prompt::Box([x0, y0, x1, y1]),
+                ("--point", &[x, y]) => Prompt::Point([x, y]),
+                _ => return Err(bad()),
+            };
+            let cam_prompts = out.entry(cam.to_string()).or_default();
+            if cam_prompts.first().is_some_and(|p| std::mem::discriminant(p) != std::mem::discriminant(&prompt)) {
+                return Err(input_err(opt, format!("camera `{cam}` has boxes and points: give one kind per camera")));
+            }
+            cam_prompts.push(prompt);
         }
-        let values: Vec<f32> = corners
-            .split(',')
-            .map(|s| s.trim().parse::<f32>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|_| bad())?;
-        out.entry(cam.to_string()).or_default().push(values.try_into().map_err(|_| bad())?);
     }
     Ok(out)
 }
@@ -138,10 +160,16 @@ fn assemble(
         }
         let frame = open_rgb(&cam.frame)?;
         let masks = match (&cam.mask_image, cam.masks.is_empty()) {
-            _ if !cam.boxes.is_empty() && (cam.mask_image.is_some() || !cam.masks.is_empty()) => {
-                return Err(input_err(name, "give masks or boxes, not both"));
+            _ if !cam.boxes.is_empty() && !cam.points.is_empty() => {
+                return Err(input_err(name, "give boxes or points, not both"));
             }
-            _ if !cam.boxes.is_empty() => Masks::Boxes(cam.boxes.clone()),
+            _ if !(cam.boxes.is_empty() && cam.points.is_empty())
+                && (cam.mask_image.is_some() || !cam.masks.is_empty()) =>
+            {
+                return Err(input_err(name, "give masks or prompts (boxes or points), not both"));
+            }
+            _ if !cam.boxes.is_empty() => Masks::Prompts(cam.boxes.iter().map(|&b| Prompt::Box(b)).collect()),
+            _ if !cam.points.is_empty() => Masks::Prompts(cam.points.iter().map(|&p| Prompt::Point(p)).collect()),
             (Some(_), false) => {
                 return Err(input_err(name, "give per-object masks or one mask image, not both"));
             }

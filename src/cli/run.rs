@@ -19,6 +19,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             &args.mask,
             &args.mask_image,
             &args.boxes,
+            &args.points,
             state.as_deref().unwrap_or_default(),
         )?,
     };
@@ -30,7 +31,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     for (cam, found) in cameras.iter().zip(&chunk.objects).filter(|(_, f)| !f.is_empty()) {
         let rows = found.iter().enumerate().map(|(k, o)| {
             let pixels = o.mask.pixels().filter(|p| p.0[0] != 0).count();
-            json!({"status": o.status.name(), "missed": o.status.missed(), "iou": o.iou, "prompt": o.prompt,
+            json!({"status": o.status.name(), "missed": o.status.missed(), "iou": o.iou, "prompt": o.prompt.coords(),
                    "mask_pixels": pixels,
                    "mask": args.save_masks.as_ref().map(|d| d.join(format!("{cam}-{k}.png")))})
         });

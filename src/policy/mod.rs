@@ -236,7 +236,7 @@ impl Policy {
         })
     }
 
-    /// Whether the directory has a segmenter, so that observations may carry boxes ([`Masks::Boxes`]) and then
+    /// Whether the directory has a segmenter, so that observations may carry prompts ([`Masks::Prompts`]) and then
     /// [`Masks::Track`] instead of masks.
     pub fn has_segmenter(&self) -> bool {
         self.segmenter.is_some()
@@ -386,34 +386,39 @@ impl Policy {
         let cams = obs.cameras.len();
         let (mut masks, mut objects) = (vec![None; cams], vec![Vec::new(); cams]);
         for (i, (cam, name)) in obs.cameras.iter().zip(&self.config.cameras).enumerate() {
-            let boxes = match &cam.masks {
-                Masks::Boxes(b) => Some(b),
+            let prompts = match &cam.masks {
+                Masks::Prompts(p) => Some(p),
                 Masks::Track => None,
                 Masks::Objects(_) | Masks::Image(_) => continue,
             };
             let input = |msg: String| Error::Input { name: format!("{name}.masks"), msg };
             let Some(segmenter) = self.segmenter.as_mut() else {
                 return Err(input(format!(
-                    "boxes and tracking need a segmenter ({SEGMENTER_CONFIG_FILE} in the policy's directory), and \
+                    "prompts and tracking need a segmenter ({SEGMENTER_CONFIG_FILE} in the policy's directory), and \
                      this policy has none: give masks"
                 )));
             };
             preprocess::check_frame(name, &cam.frame, &self.budget)?;
             let tracker = &mut trackers[i];
-            match boxes {
-                Some(b) if b.is_empty() || b.len() > self.budget.max_masks => {
-                    return Err(input(format!("give 1 to max_masks {} boxes, got {}", self.budget.max_masks, b.len())))
+            match prompts {
+                Some(p) if p.is_empty() || p.len() > self.budget.max_masks => {
+                    return Err(input(format!(
+                        "give 1 to max_masks {} prompts, got {}",
+                        self.budget.max_masks,
+                        p.len()
+                    )))
                 }
-                Some(b) => {
-                    for (k, bx) in b.iter().enumerate() {
-                        crate::segment::check_box(bx, cam.frame.width(), cam.frame.height())
-                            .map_err(|msg| Error::Input { name: format!("{name}.boxes[{k}]"), msg })?;
+                Some(p) => {
+                    for (k, prompt) in p.iter().enumerate() {
+                        prompt
+                            .check(cam.frame.width(), cam.frame.height())
+                            .map_err(|msg| Error::Input { name: format!("{name}.prompts[{k}]"), msg })?;
                     }
-                    tracker.start(b)
+                    tracker.start(p)
                 }
                 None if tracker.objects() == 0 => {
                     return Err(input(
-                        "nothing is tracked in this camera: give its boxes at the episode's first step".into(),
+                        "nothing is tracked in this camera: give its prompts at the episode's first step".into(),
                     ))
                 }
                 None => {}

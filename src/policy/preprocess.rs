@@ -9,6 +9,7 @@
 use crate::budget::Budget;
 use crate::error::{Error, Result};
 use crate::policy::config::MaskStyle;
+use crate::segment::Prompt;
 use image::imageops::{self, FilterType};
 use image::{GrayImage, Rgb32FImage, RgbImage};
 
@@ -29,9 +30,9 @@ pub enum Masks {
     /// A mask image prepared upstream (for example by a segmentation pipeline that already colours its output),
     /// the size of the frame; used as it is.
     Image(RgbImage),
-    /// An episode's first step: one box (x0, y0, x1, y1, frame pixels) per task object, which the policy's
-    /// segmenter turns into masks and then tracks.
-    Boxes(Vec<[f32; 4]>),
+    /// An episode's first step: one prompt per task object (a box x0, y0, x1, y1 or a point x, y, in frame
+    /// pixels), which the policy's segmenter turns into masks and then tracks.
+    Prompts(Vec<Prompt>),
     /// A later step: the objects the policy's segmenter is tracking in this camera.
     Track,
 }
@@ -47,7 +48,7 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
         return Ok(RgbImage::new(size.0, size.1));
     }
     match masks {
-        Masks::Boxes(_) | Masks::Track => Err(Error::Input {
+        Masks::Prompts(_) | Masks::Track => Err(Error::Input {
             name: format!("{camera}.masks"),
             msg: "boxes and tracking are resolved into masks by the policy's segmenter before they are composed".into(),
         }),

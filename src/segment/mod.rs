@@ -1,9 +1,9 @@
 //! Segment and track the task objects on the runtime: MobileSAM (`model::tiny_vit`, `model::sam`) prompted with one
-//! box per object, and a tracker that turns each step's mask into the next step's box prompt (`track`).
+//! box or one point per object, and a tracker that turns each step's mask into the next step's box prompt (`track`).
 //!
 //! A frame goes through SAM's preprocessing on the host (the longest side resized to the model's input, SAM's pixel
 //! mean and std, zero padding to the square), then one graph on the segmenter's backend runs the image encoder and
-//! the mask decoder for every object's box; the low-resolution masks come back and are upsampled to the frame as
+//! the mask decoder for every object's prompt; the low-resolution masks come back and are upsampled to the frame as
 //! SAM does (to the input square, the padding cropped, to the frame), then thresholded at 0.
 //!
 //! Not like SAM: the frame is resized with the runtime's bilinear rule (PyTorch's align_corners=False, no
@@ -15,7 +15,7 @@ pub mod track;
 use crate::backend::cpu::layout::resize_bilinear;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
-use crate::model::sam::{MaskDecoder, PromptEncoder, SamDecoderConfig, MASKS};
+use crate::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig, MASKS};
 use crate::model::tiny_vit::{TinyVit, TinyVitConfig, EMBED_DIM};
 use crate::model::weights::WeightFile;
 use crate::policy::{open_gpu, BackendChoice};
@@ -24,7 +24,7 @@ use crate::{CpuExecutable, Executable, Gpu, GpuOptions};
 use image::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-pub use track::{BoxSegmenter, TrackStatus, TrackedObject, Tracker, TrackingConfig};
+pub use track::{PromptSegmenter, TrackStatus, TrackedObject, Tracker, TrackingConfig};
 
 /// SAM's pixel normalisation (ImageNet's, in 0..255 units).
 const PIXEL_MEAN: [f32; 3] = [123.675, 116.28, 103.53];
@@ -92,6 +92,44 @@ pub struct Segmentation {
 /// A box (x0, y0, x1, y1) in pixels; x0 < x1 and y0 < y1, inside the frame.
 pub type BoxPrompt = [f32; 4];
 
+/// What marks one object in a frame, in frame pixels: a box, or one point on the object (x, y: the pixel's column
+/// and row; SAM's foreground point, with its padding point).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Prompt {
+    Box(BoxPrompt),
+    Point([f32; 2]),
+}
+
+impl Prompt {
+    /// Why this is not a prompt for a `width` x `height` frame, if it is not ([`check_box`]; a point must be finite
+    /// and inside the frame).
+    pub fn check(&self, width: u32, height: u32) -> std::result::Result<(), String> {
+        match self {
+            Prompt::Box(b) => check_box(b, width, height),
+            Prompt::Point(p) if !p.iter().all(|v| v.is_finite()) => Err(format!("{p:?} is not finite")),
+            Prompt::Point(p) if p[0] < 0.0 || p[1] < 0.0 || p[0] >= width as f32 || p[1] >= height as f32 => {
+                Err(format!("{p:?} is outside the {width} x {height} frame"))
+            }
+            Prompt::Point(_) => Ok(()),
+        }
+    }
+
+    /// The coordinates: x0, y0, x1, y1 of a box, x, y of a point.
+    pub fn coords(&self) -> &[f32] {
+        match self {
+            Prompt::Box(b) => b,
+            Prompt::Point(p) => p,
+        }
+    }
+
+    fn scaled(&self, sx: f32, sy: f32) -> Prompt {
+        match *self {
+            Prompt::Box(b) => Prompt::Box([b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]),
+            Prompt::Point(p) => Prompt::Point([p[0] * sx, p[1] * sy]),
+        }
+    }
+}
+
 /// Why `b` is not a box prompt for a `width` x `height` frame, if it is not: its corners must be finite, span a
 /// non-empty box (x0 < x1, y0 < y1) and lie inside the frame.
 pub fn check_box(b: &BoxPrompt, width: u32, height: u32) -> std::result::Result<(), String> {
@@ -140,7 +178,7 @@ impl Segmenter {
         self.exes.values().next().map_or_else(|| "none".into(), |e| e.backend_name())
     }
 
-    /// Image [1, 3, S, S] and prompts [objects, 2, 256] in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
+    /// Image [1, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point) in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
     fn graph(&self, objects: usize) -> Result<Graph> {
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
         let mut g = Graph::new();
@@ -196,32 +234,38 @@ impl Segmenter {
         Ok((Tensor::new([1, 3, s, s], image)?, (rh, rw)))
     }
 
-    /// The mask of each box's object in `frame` (SAM's single-mask output, the first mask token).
-    pub fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>> {
-        if boxes.is_empty() || boxes.len() > MAX_OBJECTS {
+    /// The mask of each prompt's object in `frame` (SAM's single-mask output, the first mask token).
+    pub fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<Segmentation>> {
+        if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
             return Err(Error::Input {
-                name: "boxes".into(),
-                msg: format!("give 1 to {MAX_OBJECTS} boxes, got {}", boxes.len()),
+                name: "prompts".into(),
+                msg: format!("give 1 to {MAX_OBJECTS} prompts, got {}", prompts.len()),
             });
         }
-        for (i, b) in boxes.iter().enumerate() {
-            check_box(b, frame.width(), frame.height())
-                .map_err(|msg| Error::Input { name: format!("box {i}"), msg })?;
+        for (i, p) in prompts.iter().enumerate() {
+            p.check(frame.width(), frame.height()).map_err(|msg| Error::Input { name: format!("prompt {i}"), msg })?;
         }
         let (image, (rh, rw)) = self.preprocess(frame)?;
         let (w, h) = (frame.width() as usize, frame.height() as usize);
-        // Box corners into the resized frame, as SAM's apply_boxes.
+        // Coordinates into the resized frame, as SAM's apply_boxes and apply_coords; each prompt is two tokens.
         let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
-        let scaled: Vec<BoxPrompt> = boxes.iter().map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]).collect();
-        let prompts = self.prompts.embed_boxes(&scaled)?;
+        let mut tokens = Vec::with_capacity(prompts.len() * 2 * self.cfg.decoder.embed_dim);
+        for p in prompts {
+            let t = match p.scaled(sx, sy) {
+                Prompt::Box(b) => self.prompts.embed_boxes(&[b])?,
+                Prompt::Point(p) => self.prompts.embed_points(&[vec![(p, PointLabel::Foreground)]])?,
+            };
+            tokens.extend_from_slice(&t.data);
+        }
+        let tokens = Tensor::new([prompts.len(), 2, self.cfg.decoder.embed_dim], tokens)?;
         let s = self.cfg.encoder.image_size;
-        let out = self.executable(boxes.len())?.run(&[image, prompts])?;
+        let out = self.executable(prompts.len())?.run(&[image, tokens])?;
         let (masks, iou) = (&out[0], &out[1]);
         let low = masks.shape.dims()[2];
         let mut square = vec![0.0f32; s * s];
         let mut full = vec![0.0f32; h * w];
-        let mut result = Vec::with_capacity(boxes.len());
-        for b in 0..boxes.len() {
+        let mut result = Vec::with_capacity(prompts.len());
+        for b in 0..prompts.len() {
             let logits = &masks.data[b * MASKS * low * low..][..low * low];
             resize_bilinear(logits, low, low, s, s, &mut square);
             let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
@@ -235,8 +279,8 @@ impl Segmenter {
     }
 }
 
-impl BoxSegmenter for Segmenter {
-    fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>> {
-        Segmenter::segment(self, frame, boxes)
+impl PromptSegmenter for Segmenter {
+    fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<Segmentation>> {
+        Segmenter::segment(self, frame, prompts)
     }
 }

@@ -1,9 +1,9 @@
-//! Tracking by propagation (the paper's track step, done by the segmenter itself): per object, the last good mask's
-//! bounding box, widened by a margin, is the next step's box prompt. A mask that comes out empty, or whose
+//! Tracking by propagation (the paper's track step, done by the segmenter itself): per object, the first step's
+//! prompt (a box or a point), then the last good mask's bounding box, widened by a margin, as the next step's box. A mask that comes out empty, or whose
 //! predicted IoU is below a threshold, is not taken: the object keeps its last good mask for up to `hold_steps`
 //! steps and is then reported lost, never silently. `reset` (or `start`) begins a new episode.
 
-use super::{BoxPrompt, Segmentation};
+use super::{BoxPrompt, Prompt, Segmentation};
 use crate::error::{Error, Result};
 use image::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
@@ -41,9 +41,9 @@ impl TrackingConfig {
     }
 }
 
-/// Whatever segments boxes in a frame: the `Segmenter`, or a stand-in in tests.
-pub trait BoxSegmenter {
-    fn segment(&mut self, frame: &RgbImage, boxes: &[BoxPrompt]) -> Result<Vec<Segmentation>>;
+/// Whatever segments prompted objects in a frame: the `Segmenter`, or a stand-in in tests.
+pub trait PromptSegmenter {
+    fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<Segmentation>>;
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -82,13 +82,13 @@ pub struct TrackedObject {
     /// The segmenter's IoU prediction for this step's mask (0 for a lost object).
     pub iou: f32,
     pub status: TrackStatus,
-    /// The box this step prompted with.
-    pub prompt: BoxPrompt,
+    /// What this step prompted with: the first step's prompt, then a box.
+    pub prompt: Prompt,
 }
 
 #[derive(Clone)]
 struct ObjectState {
-    prompt: BoxPrompt,
+    prompt: Prompt,
     last_good: Option<GrayImage>,
     missed: usize,
     lost: bool,
@@ -106,10 +106,10 @@ impl Tracker {
         Ok(Tracker { cfg, objects: Vec::new() })
     }
 
-    /// Begins an episode with one box per task object (from a detector or an operator), the first step's prompts.
-    pub fn start(&mut self, boxes: &[BoxPrompt]) {
+    /// Begins an episode with one prompt per task object (from a detector or an operator), the first step's.
+    pub fn start(&mut self, prompts: &[Prompt]) {
         self.objects =
-            boxes.iter().map(|&prompt| ObjectState { prompt, last_good: None, missed: 0, lost: false }).collect();
+            prompts.iter().map(|&prompt| ObjectState { prompt, last_good: None, missed: 0, lost: false }).collect();
     }
 
     /// Forgets the episode; `step` fails until `start` is called again.
@@ -122,17 +122,20 @@ impl Tracker {
     }
 
     /// Segments every object that is not lost in `frame`, and updates its prompt for the next step.
-    pub fn step(&mut self, segmenter: &mut impl BoxSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
+    pub fn step(&mut self, segmenter: &mut impl PromptSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
         if self.objects.is_empty() {
-            return Err(Error::Input { name: "tracker".into(), msg: "no objects: call start with their boxes".into() });
+            return Err(Error::Input {
+                name: "tracker".into(),
+                msg: "no objects: call start with their prompts".into(),
+            });
         }
         let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
-        let boxes: Vec<BoxPrompt> = active.iter().map(|&i| self.objects[i].prompt).collect();
-        let segs = if boxes.is_empty() { Vec::new() } else { segmenter.segment(frame, &boxes)? };
-        if segs.len() != boxes.len() {
+        let prompts: Vec<Prompt> = active.iter().map(|&i| self.objects[i].prompt).collect();
+        let segs = if prompts.is_empty() { Vec::new() } else { segmenter.segment(frame, &prompts)? };
+        if segs.len() != prompts.len() {
             return Err(Error::Input {
                 name: "segmenter".into(),
-                msg: format!("returned {} masks for {} boxes", segs.len(), boxes.len()),
+                msg: format!("returned {} masks for {} prompts", segs.len(), prompts.len()),
             });
         }
         let empty = GrayImage::new(frame.width(), frame.height());
@@ -146,7 +149,7 @@ impl Tracker {
             let taken = seg.iou >= self.cfg.min_iou && seg.iou.is_finite();
             match bounding_box(&seg.mask).filter(|_| taken) {
                 Some(b) => {
-                    o.prompt = widen(b, self.cfg.box_margin, frame.width() as f32, frame.height() as f32);
+                    o.prompt = Prompt::Box(widen(b, self.cfg.box_margin, frame.width() as f32, frame.height() as f32));
                     o.missed = 0;
                     o.last_good = Some(seg.mask.clone());
                     out[i] =
