@@ -3,7 +3,8 @@
 (tools/sim/collect_demos.py files of seeds the segmenter was not trained on), per task, camera and distraction level:
 
 - `frame`: every --stride-th step on its own, each object in view prompted with its detector box (the ground-truth
-  box jittered, tools/sim/detector.py): the IoU of the predicted mask with the ground truth.
+  box jittered, tools/sim/detector.py): the IoU of the predicted mask with the ground truth; `point`: the same
+  with one point per object instead (a pixel of the object drawn at random, detector.click).
 - `track`: whole episodes at the control step's cadence (every --every-th step, the policy's action horizon), the
   objects in view at the first step prompted with detector boxes, then tracked by the runtime (`masks="track"`).
   Over the later steps where an object is in view (ground-truth mask of MIN_PIXELS or more): the mean IoU (a lost
@@ -28,7 +29,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 sys.path.insert(0, ROOT)
 import imitdiff  # noqa: E402
 from tools.eval.evaluate import act  # noqa: E402
-from tools.sim.detector import MIN_PIXELS, detect  # noqa: E402
+from tools.sim.detector import MIN_PIXELS, click, detect  # noqa: E402
 
 CAMERAS = ("front", "wrist")
 
@@ -38,26 +39,29 @@ def iou(pred, truth):
     return np.count_nonzero(pred & truth) / union if union else 1.0
 
 
-def step(policy, z, i, prompts):
-    """One policy step on step i of file z; prompts per camera: a list of boxes, "track", or [] (no masks).
-    Returns the runtime's objects by camera (only cameras that were segmented)."""
+def step(policy, z, i, prompts, kind="boxes"):
+    """One policy step on step i of file z; prompts per camera: a list of boxes (or of points, kind "points"),
+    "track", or [] (no masks). Returns the runtime's objects by camera (only cameras that were segmented)."""
     obs = {c: z[c][i] for c in CAMERAS}
     obs.update(state=z["state"][i], masks={c: z[f"masks_{c}"][i] for c in CAMERAS})
-    return act(policy, obs, prompts)[1]
+    return act(policy, obs, prompts, kind)[1]
 
 
 def frame_ious(policy, z, stride, rng):
-    """Per camera, the IoU of every object in view on every stride-th step, each step prompted afresh."""
-    out = {c: [] for c in CAMERAS}
+    """Per camera, the IoU of every object in view on every stride-th step, each step prompted afresh: with
+    detector boxes, and with one click per object."""
+    out = {(c, kind): [] for c in CAMERAS for kind in ("boxes", "points")}
     for i in range(0, len(z["state"]), stride):
         prompts, which = {}, {}
         for c in CAMERAS:
             prompts[c], which[c] = detect(z[f"masks_{c}"][i], rng)
-        policy.reset()
-        objects = step(policy, z, i, prompts)
-        for c in CAMERAS:
-            for o, k in zip(objects.get(c, []), which[c]):
-                out[c].append(iou(o["mask"] > 0, z[f"masks_{c}"][i, k] > 0))
+        clicks = {c: [click(z[f"masks_{c}"][i, k] > 0, rng) for k in which[c]] for c in CAMERAS}
+        for kind, given in (("boxes", prompts), ("points", clicks)):
+            policy.reset()
+            objects = step(policy, z, i, given, kind)
+            for c in CAMERAS:
+                for o, k in zip(objects.get(c, []), which[c]):
+                    out[c, kind].append(iou(o["mask"] > 0, z[f"masks_{c}"][i, k] > 0))
     return out
 
 
@@ -121,7 +125,8 @@ def main():
         for c in CAMERAS:
             t = tracks[c]
             cells.append(dict(task=task, level=level, camera=c, episodes=len(z["episode_ends"]),
-                              frame_iou=mean(frames[c]), frame_objects=len(frames[c]),
+                              frame_iou=mean(frames[c, "boxes"]), frame_objects=len(frames[c, "boxes"]),
+                              point_iou=mean(frames[c, "points"]),
                               track_iou=mean(t["iou"]), tracked=mean(t["tracked"]), track_objects=len(t["iou"]),
                               ghost=mean(t["ghost"]), out_of_view=len(t["ghost"])))
             print(json.dumps(cells[-1]), flush=True)
@@ -131,11 +136,11 @@ def main():
                    "backend": policy.backend, "seconds": time.time() - t0, "cells": cells}, f, indent=1)
         f.write("\n")
     fmt = lambda v: "" if v is None else f"{v:.3f}"  # noqa: E731
-    print("\n| task | level | camera | frame IoU (objects) | tracking IoU | tracked | ghost masks |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| task | level | camera | frame IoU (objects) | from a point | tracking IoU | tracked | ghost masks |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in cells:
         print(f"| {r['task']} | {r['level']} | {r['camera']} | {fmt(r['frame_iou'])} ({r['frame_objects']}) | "
-              f"{fmt(r['track_iou'])} | {fmt(r['tracked'])} | {fmt(r['ghost'])} |")
+              f"{fmt(r['point_iou'])} | {fmt(r['track_iou'])} | {fmt(r['tracked'])} | {fmt(r['ghost'])} |")
 
 
 if __name__ == "__main__":

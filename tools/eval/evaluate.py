@@ -13,14 +13,16 @@ scenes a model fails in (report.py splits the successes by the object's distance
 view (the ground-truth box jittered as a detector's would be, tools/sim/detector.py, seeded by the episode), and
 the runtime's segmenter and tracker make every step's masks from there (a camera with no object in view at the first
 step gets none all episode); `--segment-cameras front` segments those cameras only and gives the others their
-ground-truth masks, to tell which camera's masks cost success. Its rows carry `masks: "segmenter"` (and
+ground-truth masks, to tell which camera's masks cost success; `--prompts points` prompts one click per object
+(a pixel of it drawn at random, tools/sim/detector.py's click) instead of its box. Its rows carry `masks: "segmenter"` (and
 `segmented_cameras`) and per episode the share of tracked object-steps.
 `--backfill-starts` adds `object_start_m` to older rows of --results by resetting the environment on their seeds:
 a reset places the scene from the seed alone, so this needs no policy (under a minute a row).
 
 Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
-       [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS]] --results results/eval.jsonl
+       [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS] [--prompts boxes|points]]
+       --results results/eval.jsonl
        python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
 import argparse
@@ -35,7 +37,7 @@ from tqdm import tqdm
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 import imitdiff  # noqa: E402  (bash python/test.sh builds and installs it)
-from tools.sim.detector import detect  # noqa: E402
+from tools.sim.detector import click, detect  # noqa: E402
 from tools.sim.metaworld_env import ImitDiffEnv  # noqa: E402
 
 SEED_BASE = 10_000
@@ -59,23 +61,24 @@ def load_policy(path, backend, sampler, steps=None):
     return policy, f"{policy.sampler}-{steps}" if steps else policy.sampler
 
 
-def act(policy, obs, prompts=None):
+def act(policy, obs, prompts=None, kind="boxes"):
     """The policy's chunk for an ImitDiffEnv observation: with its ground-truth masks, or with `prompts` (per
-    camera: boxes, "track" or [] for no masks; a camera not in it gets its ground truth) for the policy's
-    segmenter, then also the objects it found."""
+    camera: a list of boxes, or of points for kind "points", "track" or [] for no masks; a camera not in it gets
+    its ground truth) for the policy's segmenter, then also the objects it found."""
     images = {c: obs[c] for c in policy.cameras}
     if prompts is None:
         return policy.act(images=images, masks=obs["masks"], state=obs["state"])
-    boxes = {c: np.stack(p) for c, p in prompts.items() if isinstance(p, list) and p}
-    masks = {c: prompts.get(c, obs["masks"][c]) for c in policy.cameras if c not in boxes}
-    return policy.act(images=images, boxes=boxes, masks=masks, state=obs["state"], return_objects=True)
+    given = {c: np.stack(p) for c, p in prompts.items() if isinstance(p, list) and p}
+    masks = {c: prompts.get(c, obs["masks"][c]) for c in policy.cameras if c not in given}
+    return policy.act(images=images, masks=masks, state=obs["state"], return_objects=True, **{kind: given})
 
 
-def episode(env, policy, seed, on_step=None, segment=()):
+def episode(env, policy, seed, on_step=None, segment=(), kind="boxes"):
     """One closed-loop episode; `on_step(obs, row, next_obs)` (optional) sees every step: the observation, the
     chunk row executed on it and the observation after it. With `segment` (camera names), those cameras' masks
     come from the policy's segmenter (first-step boxes from tools/sim/detector.py); the last value returned is then
-    the share of the tracked objects' steps on which they were tracked (not held or lost), else None."""
+    the share of the tracked objects' steps on which they were tracked (not held or lost), else None. With kind
+    "points" the first step prompts one click per object (detector.click) instead of its box."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
@@ -85,9 +88,13 @@ def episode(env, policy, seed, on_step=None, segment=()):
     prompts = None
     if segment:
         rng = np.random.default_rng(seed)
-        prompts = {c: detect(obs["masks"][c], rng)[0] for c in segment}
+        prompts = {c: detect(obs["masks"][c], rng) for c in segment}
+        if kind == "points":
+            prompts = {c: [click(obs["masks"][c][k] > 0, rng) for k in found] for c, (_, found) in prompts.items()}
+        else:
+            prompts = {c: boxes for c, (boxes, _) in prompts.items()}
     while True:
-        chunk = act(policy, obs, prompts)
+        chunk = act(policy, obs, prompts, kind)
         if segment:
             chunk, objects = chunk
             tracked += [o["status"] == "tracked" for found in objects.values() for o in found]
@@ -140,6 +147,8 @@ def main():
     ap.add_argument("--masks", choices=["truth", "segmenter"], default="truth",
                     help="ground-truth masks, or the policy's segmenter and tracker from first-step boxes")
     ap.add_argument("--segment-cameras", help="with --masks segmenter: the cameras to segment (default: all)")
+    ap.add_argument("--prompts", choices=["boxes", "points"], default="boxes",
+                    help="with --masks segmenter: the first step's prompts, detector boxes or one click per object")
     ap.add_argument("--results", default="results/eval.jsonl")
     ap.add_argument("--backfill-starts", action="store_true",
                     help="add object_start_m to the rows of --results that lack it, then exit "
@@ -179,7 +188,8 @@ def main():
                 t0 = time.time()
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {sampler} {task} {level} {variant}")
                 for ep in bar:
-                    ok, steps, ms, near, start_xyz, share = episode(env, policy, SEED_BASE + ep, segment=segment)
+                    ok, steps, ms, near, start_xyz, share = episode(env, policy, SEED_BASE + ep, segment=segment,
+                                                                    kind=args.prompts)
                     tracked.append(share)
                     outcomes += "1" if ok else "0"
                     closest.append(round(near, 4))
@@ -198,7 +208,8 @@ def main():
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)
                 if segment:
-                    row.update(masks="segmenter", segmented_cameras=list(segment), tracked_share=tracked)
+                    row.update(masks="segmenter", segmented_cameras=list(segment), prompts=args.prompts,
+                               tracked_share=tracked)
                 with open(args.results, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(json.dumps(row))

@@ -1,5 +1,6 @@
 """A stand-in for the first-frame detector (the paper's GPT-4o + GroundingDINO, which stays upstream of the runtime):
-each task object's ground-truth bounding box with every side moved at random, as a detector's box would be off.
+each task object's ground-truth bounding box with every side moved at random, as a detector's box would be off; or
+one pixel of the object, as an operator's click (`click`).
 The segmenter's training (tools/train/train_segmenter.py), its evaluation (tools/eval/eval_segmenter.py) and the
 closed-loop evaluation with predicted masks (tools/eval/evaluate.py --masks segmenter) all prompt through here.
 """
@@ -20,6 +21,13 @@ def jittered(box, rng, side, jitter=JITTER):
     wh = np.tile(np.maximum(box[2:] - box[:2], 1.0), 2)
     b = np.clip(box + rng.normal(0.0, jitter, 4) * wh, 0, side)
     return np.concatenate([np.minimum(b[:2], b[2:]), np.maximum(b[:2], b[2:])]).astype(np.float32)
+
+
+def click(mask, rng):
+    """One point (x, y) on a non-empty boolean [H, W] mask, a pixel drawn at random: an operator's click."""
+    ys, xs = np.nonzero(mask)
+    j = rng.integers(0, len(xs))
+    return np.array([xs[j], ys[j]], np.float32)
 
 
 def detect(masks, rng, jitter=JITTER):

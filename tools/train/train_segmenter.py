@@ -51,7 +51,7 @@ from ultralytics.models.sam.modules.tiny_encoder import TinyViT
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
-from tools.sim.detector import MIN_PIXELS, bounding_box, jittered  # noqa: E402
+from tools.sim.detector import MIN_PIXELS, bounding_box, click, jittered  # noqa: E402
 from tools.train.convert_mobile_sam import convert  # noqa: E402
 
 # The shipped preset (SegmenterConfig in src/segment/mod.rs). Input 256 px (the 128-px cameras upsampled 2x) gives a
@@ -169,9 +169,7 @@ def prompt_box(rng, masks, starts, step, cam, k, side, point_share=0.0):
             m = (b[2:] - b[:2]) * SMALL["tracking"]["box_margin"]
             return np.clip(np.concatenate([b[:2] - m, b[2:] + m]), 0, side), False
     if point_share and rng.random() < point_share:
-        ys, xs = np.nonzero(masks[cam][step, k])
-        j = rng.integers(0, len(xs))
-        return np.array([xs[j], ys[j], 0, 0], np.float32), True
+        return np.concatenate([click(masks[cam][step, k], rng), [0, 0]]).astype(np.float32), True
     return jittered(box, rng, side), False
 
 
