@@ -178,7 +178,8 @@ impl Segmenter {
         self.exes.values().next().map_or_else(|| "none".into(), |e| e.backend_name())
     }
 
-    /// Image [1, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point) in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
+    /// Image [1, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point)
+    /// in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
     fn graph(&self, objects: usize) -> Result<Graph> {
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
         let mut g = Graph::new();

@@ -4,7 +4,8 @@
 
 - `frame`: every --stride-th step on its own, each object in view prompted with its detector box (the ground-truth
   box jittered, tools/sim/detector.py): the IoU of the predicted mask with the ground truth; `point`: the same
-  with one point per object instead (a pixel of the object drawn at random, detector.click).
+  with one point per object instead (a pixel of the object drawn at random, detector.click); `start`: the frame IoU
+  over the steps among the first --start-steps of each episode, the frames where an episode is prompted.
 - `track`: whole episodes at the control step's cadence (every --every-th step, the policy's action horizon), the
   objects in view at the first step prompted with detector boxes, then tracked by the runtime (`masks="track"`).
   Over the later steps where an object is in view (ground-truth mask of MIN_PIXELS or more): the mean IoU (a lost
@@ -47,11 +48,14 @@ def step(policy, z, i, prompts, kind="boxes"):
     return act(policy, obs, prompts, kind)[1]
 
 
-def frame_ious(policy, z, stride, rng):
+def frame_ious(policy, z, stride, rng, start_steps):
     """Per camera, the IoU of every object in view on every stride-th step, each step prompted afresh: with
-    detector boxes, and with one click per object."""
-    out = {(c, kind): [] for c in CAMERAS for kind in ("boxes", "points")}
+    detector boxes, with one click per object, and with the boxes on the steps among each episode's first
+    `start_steps`."""
+    out = {(c, kind): [] for c in CAMERAS for kind in ("boxes", "points", "start")}
+    ends = z["episode_ends"]
     for i in range(0, len(z["state"]), stride):
+        begin = ends[ends <= i].max(initial=0)
         prompts, which = {}, {}
         for c in CAMERAS:
             prompts[c], which[c] = detect(z[f"masks_{c}"][i], rng)
@@ -62,6 +66,8 @@ def frame_ious(policy, z, stride, rng):
             for c in CAMERAS:
                 for o, k in zip(objects.get(c, []), which[c]):
                     out[c, kind].append(iou(o["mask"] > 0, z[f"masks_{c}"][i, k] > 0))
+                    if kind == "boxes" and i - begin < start_steps:
+                        out[c, "start"].append(out[c, kind][-1])
     return out
 
 
@@ -106,6 +112,7 @@ def main():
     ap.add_argument("--every", type=int, help="steps between tracked steps (default: the policy's action horizon)")
     ap.add_argument("--backend", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--start-steps", type=int, default=16, help="an episode's first steps, for the `start` IoU")
     ap.add_argument("--out", default="results/segmenter.json")
     args = ap.parse_args()
     policy = imitdiff.Policy.load(args.policy, backend=args.backend)
@@ -120,27 +127,30 @@ def main():
     for path in files:
         task, level = os.path.basename(os.path.dirname(path)), os.path.splitext(os.path.basename(path))[0]
         z = dict(np.load(path))
-        frames = frame_ious(policy, z, args.stride, rng)
+        frames = frame_ious(policy, z, args.stride, rng, args.start_steps)
         tracks = track_episodes(policy, z, every, rng)
         for c in CAMERAS:
             t = tracks[c]
             cells.append(dict(task=task, level=level, camera=c, episodes=len(z["episode_ends"]),
                               frame_iou=mean(frames[c, "boxes"]), frame_objects=len(frames[c, "boxes"]),
-                              point_iou=mean(frames[c, "points"]),
+                              point_iou=mean(frames[c, "points"]), start_iou=mean(frames[c, "start"]),
                               track_iou=mean(t["iou"]), tracked=mean(t["tracked"]), track_objects=len(t["iou"]),
                               ghost=mean(t["ghost"]), out_of_view=len(t["ghost"])))
             print(json.dumps(cells[-1]), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"policy": args.policy, "data": args.data, "stride": args.stride, "every": every,
+                   "start_steps": args.start_steps,
                    "backend": policy.backend, "seconds": time.time() - t0, "cells": cells}, f, indent=1)
         f.write("\n")
     fmt = lambda v: "" if v is None else f"{v:.3f}"  # noqa: E731
-    print("\n| task | level | camera | frame IoU (objects) | from a point | tracking IoU | tracked | ghost masks |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"\n| task | level | camera | frame IoU (objects) | first {args.start_steps} steps | from a point | "
+          "tracking IoU | tracked | ghost masks |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in cells:
         print(f"| {r['task']} | {r['level']} | {r['camera']} | {fmt(r['frame_iou'])} ({r['frame_objects']}) | "
-              f"{fmt(r['point_iou'])} | {fmt(r['track_iou'])} | {fmt(r['tracked'])} | {fmt(r['ghost'])} |")
+              f"{fmt(r['start_iou'])} | {fmt(r['point_iou'])} | {fmt(r['track_iou'])} | {fmt(r['tracked'])} | "
+              f"{fmt(r['ghost'])} |")
 
 
 if __name__ == "__main__":

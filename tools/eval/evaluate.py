@@ -14,14 +14,16 @@ view (the ground-truth box jittered as a detector's would be, tools/sim/detector
 the runtime's segmenter and tracker make every step's masks from there (a camera with no object in view at the first
 step gets none all episode); `--segment-cameras front` segments those cameras only and gives the others their
 ground-truth masks, to tell which camera's masks cost success; `--prompts points` prompts one click per object
-(a pixel of it drawn at random, tools/sim/detector.py's click) instead of its box. Its rows carry `masks: "segmenter"` (and
+(a pixel of it drawn at random, tools/sim/detector.py's click) instead of its box, and `--redetect` prompts every
+control step afresh from the ground truth instead of tracking (what the segmenter gives with a detector at every
+step, to tell its own errors from the tracker's). Its rows carry `masks: "segmenter"` (and
 `segmented_cameras`) and per episode the share of tracked object-steps.
 `--backfill-starts` adds `object_start_m` to older rows of --results by resetting the environment on their seeds:
 a reset places the scene from the seed alone, so this needs no policy (under a minute a row).
 
 Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
-       [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS] [--prompts boxes|points]]
+       [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS] [--prompts boxes|points] [--redetect]]
        --results results/eval.jsonl
        python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
@@ -73,12 +75,13 @@ def act(policy, obs, prompts=None, kind="boxes"):
     return policy.act(images=images, masks=masks, state=obs["state"], return_objects=True, **{kind: given})
 
 
-def episode(env, policy, seed, on_step=None, segment=(), kind="boxes"):
+def episode(env, policy, seed, on_step=None, segment=(), kind="boxes", redetect=False):
     """One closed-loop episode; `on_step(obs, row, next_obs)` (optional) sees every step: the observation, the
     chunk row executed on it and the observation after it. With `segment` (camera names), those cameras' masks
     come from the policy's segmenter (first-step boxes from tools/sim/detector.py); the last value returned is then
     the share of the tracked objects' steps on which they were tracked (not held or lost), else None. With kind
-    "points" the first step prompts one click per object (detector.click) instead of its box."""
+    "points" the first step prompts one click per object (detector.click) instead of its box; with `redetect`,
+    every step is prompted afresh (nothing is tracked): what the segmenter gives from a detector at every step."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
@@ -86,13 +89,16 @@ def episode(env, policy, seed, on_step=None, segment=(), kind="boxes"):
     start, end = policy.execute
     head_ms, steps, closest, tracked = [], 0, np.inf, []
     prompts = None
-    if segment:
-        rng = np.random.default_rng(seed)
-        prompts = {c: detect(obs["masks"][c], rng) for c in segment}
+    rng = np.random.default_rng(seed)
+
+    def fresh(obs):
+        detected = {c: detect(obs["masks"][c], rng) for c in segment}
         if kind == "points":
-            prompts = {c: [click(obs["masks"][c][k] > 0, rng) for k in found] for c, (_, found) in prompts.items()}
-        else:
-            prompts = {c: boxes for c, (boxes, _) in prompts.items()}
+            return {c: [click(obs["masks"][c][k] > 0, rng) for k in found] for c, (_, found) in detected.items()}
+        return {c: boxes for c, (boxes, _) in detected.items()}
+
+    if segment:
+        prompts = fresh(obs)
     while True:
         chunk = act(policy, obs, prompts, kind)
         if segment:
@@ -110,6 +116,8 @@ def episode(env, policy, seed, on_step=None, segment=(), kind="boxes"):
             if done:
                 share = float(np.mean(tracked)) if tracked else None
                 return bool(success), steps, head_ms, closest, start_xyz, share
+        if segment and redetect:
+            prompts = fresh(obs)
 
 
 def backfill_starts(path, size):
@@ -149,6 +157,8 @@ def main():
     ap.add_argument("--segment-cameras", help="with --masks segmenter: the cameras to segment (default: all)")
     ap.add_argument("--prompts", choices=["boxes", "points"], default="boxes",
                     help="with --masks segmenter: the first step's prompts, detector boxes or one click per object")
+    ap.add_argument("--redetect", action="store_true",
+                    help="with --masks segmenter: prompt every step afresh instead of tracking")
     ap.add_argument("--results", default="results/eval.jsonl")
     ap.add_argument("--backfill-starts", action="store_true",
                     help="add object_start_m to the rows of --results that lack it, then exit "
@@ -189,7 +199,7 @@ def main():
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {sampler} {task} {level} {variant}")
                 for ep in bar:
                     ok, steps, ms, near, start_xyz, share = episode(env, policy, SEED_BASE + ep, segment=segment,
-                                                                    kind=args.prompts)
+                                                                    kind=args.prompts, redetect=args.redetect)
                     tracked.append(share)
                     outcomes += "1" if ok else "0"
                     closest.append(round(near, 4))
@@ -209,7 +219,7 @@ def main():
                            seconds=time.time() - t0)
                 if segment:
                     row.update(masks="segmenter", segmented_cameras=list(segment), prompts=args.prompts,
-                               tracked_share=tracked)
+                               redetect=args.redetect, tracked_share=tracked)
                 with open(args.results, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(json.dumps(row))
