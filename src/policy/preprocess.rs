@@ -50,7 +50,8 @@ pub fn compose_mask(camera: &str, frame: &RgbImage, masks: &Masks, style: MaskSt
     match masks {
         Masks::Prompts(_) | Masks::Track => Err(Error::Input {
             name: format!("{camera}.masks"),
-            msg: "prompts and tracking are resolved into masks by the policy's segmenter before they are composed".into(),
+            msg: "prompts and tracking are resolved into masks by the policy's segmenter before they are composed"
+                .into(),
         }),
         Masks::Image(img) if img.dimensions() != size => Err(bad("mask_image".into(), img.dimensions())),
         Masks::Image(img) => Ok(img.clone()),
