@@ -169,9 +169,10 @@ fn strips<S: Simd, const C: usize, const R: usize>(simd: S, p: &Strips, range: s
                     let wv: [S::f32s; C] =
                         std::array::from_fn(|c| unsafe { simd::load::<S>(strip.as_ptr().add(at + c * lanes)) });
                     // r0 + R <= MAX_ROWS, as R divides it; rows past the pass's are zeros.
-                    let xk = &p.xp[kk * MAX_ROWS + r0..][..R];
+                    // SAFETY: kk < k and r0 + R <= MAX_ROWS, so inside xp [K, MAX_ROWS].
+                    let xk = unsafe { p.xp.as_ptr().add(kk * MAX_ROWS + r0) };
                     for r in 0..R {
-                        let x = simd.splat_f32s(xk[r]);
+                        let x = simd.splat_f32s(unsafe { *xk.add(r) });
                         for c in 0..C {
                             acc[r][c] = simd.mul_add_e_f32s(x, wv[c], acc[r][c]);
                         }
