@@ -126,8 +126,8 @@ impl PyPolicy {
             let frame = frame.ok_or_else(|| err(format!("images: no frame for camera `{name}`")))?;
             let prompts = match (b.filter(|b| !b.is_none()), p.filter(|p| !p.is_none())) {
                 (Some(_), Some(_)) => return Err(err(format!("camera `{name}`: give boxes or points, not both"))),
-                (Some(b), None) => Some(to_prompts::<4>(&b, "boxes", "x0, y0, x1, y1", name)?),
-                (None, Some(p)) => Some(to_prompts::<2>(&p, "points", "x, y", name)?),
+                (Some(b), None) => Some(to_prompts(&b, "boxes", "x0, y0, x1, y1", name)?),
+                (None, Some(p)) => Some(to_prompts(&p, "points", "x, y", name)?),
                 (None, None) => None,
             };
             let masks = match (prompts, mask.filter(|m| !m.is_none())) {
@@ -362,14 +362,14 @@ fn gray(shape: &[usize], data: Vec<u8>, what: &str) -> PyResult<GrayImage> {
 }
 
 /// A camera's boxes: an N x 4 array (or nested sequences) of (x0, y0, x1, y1).
-/// An N x C array of `what` (boxes, C = 4, or points, C = 2) as prompts.
-fn to_prompts<const C: usize>(v: &Bound<'_, PyAny>, what: &str, form: &str, camera: &str) -> PyResult<Vec<Prompt>> {
+/// An N x 4 array of boxes (`what` "boxes") or an N x 2 array of points as prompts.
+fn to_prompts(v: &Bound<'_, PyAny>, what: &str, form: &str, camera: &str) -> PyResult<Vec<Prompt>> {
     let rows: Vec<Vec<f32>> =
-        v.extract().map_err(|_| err(format!("{what}[{camera}]: need an N x {C} array of {form}")))?;
+        v.extract().map_err(|_| err(format!("{what}[{camera}]: need an array of {form} rows")))?;
     rows.into_iter()
-        .map(|r| match r[..] {
-            [x0, y0, x1, y1] if C == 4 => Ok(Prompt::Box([x0, y0, x1, y1])),
-            [x, y] if C == 2 => Ok(Prompt::Point([x, y])),
+        .map(|r| match (what, r.as_slice()) {
+            ("boxes", &[x0, y0, x1, y1]) => Ok(Prompt::Box([x0, y0, x1, y1])),
+            ("points", &[x, y]) => Ok(Prompt::Point([x, y])),
             _ => Err(err(format!("{what}[{camera}]: {r:?} is not {form}"))),
         })
         .collect()
