@@ -61,7 +61,7 @@ typedef enum ImitdiffTrackStatus {
   IMITDIFF_TRACK_STATUS_TRACKED = 0,
   // The segmenter found nothing good enough: the last good mask is given again (for a few steps).
   IMITDIFF_TRACK_STATUS_HELD = 1,
-  // Held too long: the mask is empty from now on, until the next boxes.
+  // Held too long: the mask is empty from now on, until the next prompts.
   IMITDIFF_TRACK_STATUS_LOST = 2,
 } ImitdiffTrackStatus;
 

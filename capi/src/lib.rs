@@ -129,7 +129,7 @@ pub enum ImitdiffTrackStatus {
     Tracked = 0,
     /// The segmenter found nothing good enough: the last good mask is given again (for a few steps).
     Held = 1,
-    /// Held too long: the mask is empty from now on, until the next boxes.
+    /// Held too long: the mask is empty from now on, until the next prompts.
     Lost = 2,
 }
 
