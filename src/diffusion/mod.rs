@@ -225,11 +225,11 @@ impl Sampler {
         match *self {
             Sampler::Edm { steps, sigma_min, sigma_max, rho, sigma_data, solver, s_churn, s_tmin, s_tmax, s_noise } => {
                 let sig = schedules::karras_sigmas(steps, sigma_min, sigma_max, rho);
-                let mut denoise = |g: &mut Graph, x: TensorId, sigma: f64| -> Result<TensorId> {
+                // The raw network at `sigma`, and its scalings: D(x) = c_skip x + c_out F.
+                let mut evaluate = |g: &mut Graph, x: TensorId, sigma: f64| -> Result<(TensorId, f64, f64)> {
                     let (c_skip, c_out, c_in, c_noise) = schedules::edm_scalings(sigma, sigma_data);
                     let xin = g.scale(x, c_in as f32)?;
-                    let f = net(g, xin, c_noise as f32, None)?;
-                    g.axpby(c_skip as f32, x, c_out as f32, f)
+                    Ok((net(g, xin, c_noise as f32, None)?, c_skip, c_out))
                 };
                 let mut x = g.scale(z, sig[0] as f32)?;
                 for i in 0..steps {
@@ -247,15 +247,20 @@ impl Sampler {
                     } else {
                         x
                     };
-                    let d = denoise(g, x_hat, s_hat)?;
+                    // Every update is written over x and F, never over D: x - D = (1 - c_skip) x - c_out F, so the
+                    // Heun correction at the lowest sigma (a factor h / sn of hundreds) multiplies two well-scaled
+                    // terms instead of the difference of two nearly equal tensors, whose rounding it would amplify.
+                    let (f, c_skip, c_out) = evaluate(g, x_hat, s_hat)?;
                     let h = sn - s_hat;
                     // x' = x_hat + h (x_hat - D) / s_hat
-                    let x_euler = g.axpby((1.0 + h / s_hat) as f32, x_hat, (-h / s_hat) as f32, d)?;
+                    let k = h / s_hat;
+                    let x_euler = g.axpby((1.0 + k * (1.0 - c_skip)) as f32, x_hat, (-k * c_out) as f32, f)?;
                     x = if solver == EdmSolver::Heun && sn > 0.0 {
                         // x = x_hat + h/2 ((x_hat - D) / s_hat + (x' - D') / sn)
-                        let d2 = denoise(g, x_euler, sn)?;
-                        let a = g.axpby((1.0 + h / (2.0 * s_hat)) as f32, x_hat, (-h / (2.0 * s_hat)) as f32, d)?;
-                        let b = g.axpby((h / (2.0 * sn)) as f32, x_euler, (-h / (2.0 * sn)) as f32, d2)?;
+                        let (f2, c_skip2, c_out2) = evaluate(g, x_euler, sn)?;
+                        let (k, k2) = (h / (2.0 * s_hat), h / (2.0 * sn));
+                        let a = g.axpby((1.0 + k * (1.0 - c_skip)) as f32, x_hat, (-k * c_out) as f32, f)?;
+                        let b = g.axpby((k2 * (1.0 - c_skip2)) as f32, x_euler, (-k2 * c_out2) as f32, f2)?;
                         g.add(a, b)?
                     } else {
                         x_euler
