@@ -25,13 +25,13 @@ struct AttentionParams {
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
-@group(0) @binding(1) var<storage, read_write> q: array<f32>;    // [batch, lq, d]
-@group(0) @binding(2) var<storage, read_write> k: array<f32>;    // [batch, lk, d]
-@group(0) @binding(3) var<storage, read_write> v: array<f32>;    // [batch, lk, d]
-@group(0) @binding(4) var<storage, read_write> mask: array<f32>; // [(batch,) (heads,) lq, lk] (dummy if none)
-@group(0) @binding(5) var<storage, read_write> o: array<f32>;    // [batch, lq, d]
-@group(0) @binding(6) var<storage, read_write> k2: array<f32>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
-@group(0) @binding(7) var<storage, read_write> v2: array<f32>;   // [batch, lk - lk1, d]
+@group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, d]
+@group(0) @binding(2) var<storage, read_write> k: array<S>;    // [batch, lk, d]
+@group(0) @binding(3) var<storage, read_write> v: array<S>;    // [batch, lk, d]
+@group(0) @binding(4) var<storage, read_write> mask: array<S>; // [(batch,) (heads,) lq, lk] (dummy if none)
+@group(0) @binding(5) var<storage, read_write> o: array<S>;    // [batch, lq, d]
+@group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
+@group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, d]
 
 // Rows of the tiles are head_dim + 1 floats apart, so the threads of a score (one query, BLOCK_K keys) read
 // different banks.
@@ -47,13 +47,13 @@ fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
     // Branches, not select(): select reads both of its operands, so every tile load would read keys and values.
     if (key < p.lk1) {
         let i = (batch * p.lk1 + key) * p.d + col;
-        if (values) { return v[i]; }
-        return k[i];
+        if (values) { return f32(v[i]); }
+        return f32(k[i]);
     }
     if (key < p.lk) {
         let i = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
-        if (values) { return v2[i]; }
-        return k2[i];
+        if (values) { return f32(v2[i]); }
+        return f32(k2[i]);
     }
     return 0.0;
 }
@@ -74,7 +74,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let col0 = head * hd;
     for (var e = lid; e < BLOCK_Q * hd; e += 128u) {
         let row = q0 + e / hd;
-        let x = select(0.0, q[(batch * p.lq + row) * p.d + col0 + e % hd], row < p.lq);
+        let x = select(0.0, f32(q[(batch * p.lq + row) * p.d + col0 + e % hd]), row < p.lq);
         tile_q[(e / hd) * ld + e % hd] = x * p.scale;
     }
     if (lid < BLOCK_Q) {
@@ -107,7 +107,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[sk * ld + j]; }
             let row = min(q0 + sq, p.lq - 1u);
             if (p.has_mask == 1u) {
-                dot += mask[batch * p.mask_batch_stride + head * p.mask_head_stride + row * p.lk + key];
+                dot += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + row * p.lk + key]);
             }
             s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
         }
@@ -169,7 +169,7 @@ fn accumulate(a: f32, correction: f32, oq: u32, c: u32, hd: u32, ld: u32) -> f32
 }
 
 fn store_column(out: u32, j: u32, value: f32, oc: u32, hd: u32) {
-    if (oc + j * COLS < hd) { o[out + j * COLS] = value; }
+    if (oc + j * COLS < hd) { o[out + j * COLS] = S(value); }
 }
 
 struct GroupedParams {
@@ -183,10 +183,10 @@ struct GroupedParams {
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> gp: GroupedParams;
-@group(0) @binding(1) var<storage, read_write> gq: array<f32>; // [batch * groups, d]
-@group(0) @binding(2) var<storage, read_write> gk: array<f32>; // [batch * groups, keys, d]
-@group(0) @binding(3) var<storage, read_write> gv: array<f32>; // [batch * groups, keys, d]
-@group(0) @binding(4) var<storage, read_write> go: array<f32>; // [batch * groups, d]
+@group(0) @binding(1) var<storage, read_write> gq: array<S>; // [batch * groups, d]
+@group(0) @binding(2) var<storage, read_write> gk: array<S>; // [batch * groups, keys, d]
+@group(0) @binding(3) var<storage, read_write> gv: array<S>; // [batch * groups, keys, d]
+@group(0) @binding(4) var<storage, read_write> go: array<S>; // [batch * groups, d]
 
 const GROUP_WG: u32 = 64u;
 var<workgroup> g_query: array<f32, 128>;   // [MAX_HEAD_DIM], pre-scaled
@@ -206,7 +206,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     let g = i / gp.heads;
     let hd = gp.head_dim;
     let col0 = head * hd;
-    for (var j = lid; j < hd; j += GROUP_WG) { g_query[j] = gq[g * gp.d + col0 + j] * gp.scale; }
+    for (var j = lid; j < hd; j += GROUP_WG) { g_query[j] = f32(gq[g * gp.d + col0 + j]) * gp.scale; }
     if (lid == 0u) { g_stats[0] = NEG_BIG; }
     var acc0 = 0.0;
     var acc1 = 0.0;
@@ -218,7 +218,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         if (s < gp.keys) {
             let kbase = (g * gp.keys + s) * gp.d + col0;
             var dot = 0.0;
-            for (var j = 0u; j < hd; j++) { dot += g_query[j] * gk[kbase + j]; }
+            for (var j = 0u; j < hd; j++) { dot += g_query[j] * f32(gk[kbase + j]); }
             score = dot;
         }
         g_weight[lid] = score;
@@ -244,11 +244,11 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
             let w = g_weight[kk];
             let vbase = (g * gp.keys + s0 + kk) * gp.d + col0;
             l += w;
-            if (lid < hd) { acc0 += w * gv[vbase + lid]; }
-            if (lid + GROUP_WG < hd) { acc1 += w * gv[vbase + lid + GROUP_WG]; }
+            if (lid < hd) { acc0 += w * f32(gv[vbase + lid]); }
+            if (lid + GROUP_WG < hd) { acc1 += w * f32(gv[vbase + lid + GROUP_WG]); }
         }
         workgroupBarrier();
     }
-    if (lid < hd) { go[g * gp.d + col0 + lid] = acc0 / l; }
-    if (lid + GROUP_WG < hd) { go[g * gp.d + col0 + lid + GROUP_WG] = acc1 / l; }
+    if (lid < hd) { go[g * gp.d + col0 + lid] = S(acc0 / l); }
+    if (lid + GROUP_WG < hd) { go[g * gp.d + col0 + lid + GROUP_WG] = S(acc1 / l); }
 }

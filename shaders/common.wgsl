@@ -1,6 +1,10 @@
-// Prepended to every kernel file in shaders/ (WGSL has no includes), by the runtime and by the naga test.
+// Prepended to every kernel file in shaders/ (WGSL has no includes), by the runtime and by the naga test, after
+// the storage precision's header (src/backend/gpu/kernels.rs): `alias S = f32;` or `enable f16; alias S = f16;`.
 //
 // Conventions of all kernels:
+// - Tensors are stored as S (`array<S>`, `array<vec4<S>>`) and computed in f32: every read is wrapped in
+//   `f32(...)` and every write in `S(...)`, so that no abstract literal silently makes an accumulator f16.
+//   Uniform params and workgroup tiles are f32 at both precisions.
 // - Every storage binding is read_write, inputs included: intermediates live in shared arena buffers, and wgpu
 //   forbids using one buffer both read-only and read-write in one dispatch.
 // - Bindings are tensor ranges, so index 0 is the tensor's first element; binding 0 is the kernel's uniform params.

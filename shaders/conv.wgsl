@@ -22,10 +22,10 @@ struct ConvParams {
     has_bias: u32,
 }
 @group(0) @binding(0) var<uniform> p: ConvParams;
-@group(0) @binding(1) var<storage, read_write> x: array<f32>;    // [batch, c, h, w]
-@group(0) @binding(2) var<storage, read_write> wt: array<f32>;   // [o, cg, kh, kw]
-@group(0) @binding(3) var<storage, read_write> bias: array<f32>; // [o] (a dummy when has_bias is 0)
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;    // [batch, o, oh, ow]
+@group(0) @binding(1) var<storage, read_write> x: array<S>;    // [batch, c, h, w]
+@group(0) @binding(2) var<storage, read_write> wt: array<S>;   // [o, cg, kh, kw]
+@group(0) @binding(3) var<storage, read_write> bias: array<S>; // [o] (a dummy when has_bias is 0)
+@group(0) @binding(4) var<storage, read_write> y: array<S>;    // [batch, o, oh, ow]
 
 // Direct: one thread per output element, the window read straight from the input.
 @compute @workgroup_size(256)
@@ -38,7 +38,7 @@ fn conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let oc = (i / (p.ow * p.oh)) % p.o;
     let batch = i / (p.ow * p.oh * p.o);
     let c0 = (oc / p.og) * p.cg;
-    var s = select(0.0, bias[oc], p.has_bias == 1u);
+    var s = select(0.0, f32(bias[oc]), p.has_bias == 1u);
     for (var ci = 0u; ci < p.cg; ci++) {
         let x_plane = (batch * p.c + c0 + ci) * p.h;
         let w_base = (oc * p.cg + ci) * p.kh;
@@ -49,11 +49,11 @@ fn conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
             for (var kx = 0u; kx < p.kw; kx++) {
                 let ix = ox * p.stride_w + kx - p.pad_w;
                 if (ix >= p.w) { continue; }
-                s += x[(x_plane + iy) * p.w + ix] * wt[(w_base + ky) * p.kw + kx];
+                s += f32(x[(x_plane + iy) * p.w + ix]) * f32(wt[(w_base + ky) * p.kw + kx]);
             }
         }
     }
-    y[i] = s;
+    y[i] = S(s);
 }
 
 // Transposed (SAM's output upscaling): one thread per output element, gathering the input pixels whose windows
@@ -69,7 +69,7 @@ fn conv_transpose2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let oy = (i / p.ow) % p.oh;
     let oc = (i / (p.ow * p.oh)) % p.o;
     let batch = i / (p.ow * p.oh * p.o);
-    var s = select(0.0, bias[oc], p.has_bias == 1u);
+    var s = select(0.0, f32(bias[oc]), p.has_bias == 1u);
     for (var ky = 0u; ky < p.kh; ky++) {
         let ty = i32(oy + p.pad_h) - i32(ky);
         if (ty < 0 || ty % i32(p.stride_h) != 0) { continue; }
@@ -81,11 +81,11 @@ fn conv_transpose2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
             let ix = u32(tx) / p.stride_w;
             if (ix >= p.w) { continue; }
             for (var ci = 0u; ci < p.c; ci++) {
-                s += x[((batch * p.c + ci) * p.h + iy) * p.w + ix] * wt[((ci * p.o + oc) * p.kh + ky) * p.kw + kx];
+                s += f32(x[((batch * p.c + ci) * p.h + iy) * p.w + ix]) * f32(wt[((ci * p.o + oc) * p.kh + ky) * p.kw + kx]);
             }
         }
     }
-    y[i] = s;
+    y[i] = S(s);
 }
 
 const DW_TILE: u32 = 16u;   // outputs per side of a workgroup's tile
@@ -110,20 +110,20 @@ fn depthwise_conv2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         let iy = oy0 * p.stride_h + e / in_w - p.pad_h;
         let ix = ox0 * p.stride_w + e % in_w - p.pad_w;
         var v = 0.0;
-        if (iy < p.h && ix < p.w) { v = x[(plane * p.h + iy) * p.w + ix]; }
+        if (iy < p.h && ix < p.w) { v = f32(x[(plane * p.h + iy) * p.w + ix]); }
         dw_in[e] = v;
     }
     workgroupBarrier();
     let oy = oy0 + lid3.y;
     let ox = ox0 + lid3.x;
     if (oy >= p.oh || ox >= p.ow) { return; }
-    var s = select(0.0, bias[ch], p.has_bias == 1u);
+    var s = select(0.0, f32(bias[ch]), p.has_bias == 1u);
     let w_base = ch * p.kh * p.kw;
     for (var ky = 0u; ky < p.kh; ky++) {
         let in_row = (lid3.y * p.stride_h + ky) * in_w + lid3.x * p.stride_w;
         for (var kx = 0u; kx < p.kw; kx++) {
-            s += dw_in[in_row + kx] * wt[w_base + ky * p.kw + kx];
+            s += dw_in[in_row + kx] * f32(wt[w_base + ky * p.kw + kx]);
         }
     }
-    y[(plane * p.oh + oy) * p.ow + ox] = s;
+    y[(plane * p.oh + oy) * p.ow + ox] = S(s);
 }

@@ -14,8 +14,8 @@ struct UnaryParams {
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> up: UnaryParams;
-@group(0) @binding(1) var<storage, read_write> ux: array<f32>; // [n]
-@group(0) @binding(2) var<storage, read_write> uy: array<f32>; // [n]
+@group(0) @binding(1) var<storage, read_write> ux: array<S>; // [n]
+@group(0) @binding(2) var<storage, read_write> uy: array<S>; // [n]
 
 @compute @workgroup_size(256)
 fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -23,9 +23,9 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let i = (wid.y * nwg.x + wid.x) * WG + lid;
     if (i >= up.n) { return; }
     if (up.act == 255u) {
-        uy[i] = clamp(ux[i], up.lo, up.hi);
+        uy[i] = S(clamp(f32(ux[i]), up.lo, up.hi));
     } else {
-        uy[i] = activate(ux[i], up.act, up.factor);
+        uy[i] = S(activate(f32(ux[i]), up.act, up.factor));
     }
 }
 
@@ -40,9 +40,9 @@ struct BinaryParams {
     b_strides: array<vec4<u32>, 2>,  // element strides of b in output coordinates [6]
 }
 @group(0) @binding(0) var<uniform> bp: BinaryParams;
-@group(0) @binding(1) var<storage, read_write> ba: array<f32>; // a, broadcast to dims
-@group(0) @binding(2) var<storage, read_write> bb: array<f32>; // b, broadcast to dims
-@group(0) @binding(3) var<storage, read_write> bo: array<f32>; // [dims]
+@group(0) @binding(1) var<storage, read_write> ba: array<S>; // a, broadcast to dims
+@group(0) @binding(2) var<storage, read_write> bb: array<S>; // b, broadcast to dims
+@group(0) @binding(3) var<storage, read_write> bo: array<S>; // [dims]
 
 @compute @workgroup_size(256)
 fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -59,9 +59,9 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         ia += c * bp.a_strides[d / 4][d % 4];
         ib += c * bp.b_strides[d / 4][d % 4];
     }
-    let a = ba[ia];
-    let b = bb[ib];
-    bo[i] = select(bp.alpha * a + bp.beta * b, a * b, bp.op == 1u);
+    let a = f32(ba[ia]);
+    let b = f32(bb[ib]);
+    bo[i] = S(select(bp.alpha * a + bp.beta * b, a * b, bp.op == 1u));
 }
 
 struct SinusoidalParams {
@@ -75,8 +75,8 @@ struct SinusoidalParams {
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> sp: SinusoidalParams;
-@group(0) @binding(1) var<storage, read_write> st: array<f32>; // [batch]
-@group(0) @binding(2) var<storage, read_write> se: array<f32>; // [batch, 2 * half]
+@group(0) @binding(1) var<storage, read_write> st: array<S>; // [batch]
+@group(0) @binding(2) var<storage, read_write> se: array<S>; // [batch, 2 * half]
 
 @compute @workgroup_size(256)
 fn sinusoidal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -85,9 +85,9 @@ fn sinusoidal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     if (i >= sp.batch * sp.half) { return; }
     let b = i / sp.half;
     let k = i % sp.half;
-    let arg = sp.scale * st[b] * exp(sp.neg_log_period_over_denom * f32(k));
+    let arg = sp.scale * f32(st[b]) * exp(sp.neg_log_period_over_denom * f32(k));
     let first = select(sin(arg), cos(arg), sp.cos_first == 1u);
     let second = select(cos(arg), sin(arg), sp.cos_first == 1u);
-    se[b * 2u * sp.half + k] = first;
-    se[b * 2u * sp.half + sp.half + k] = second;
+    se[b * 2u * sp.half + k] = S(first);
+    se[b * 2u * sp.half + sp.half + k] = S(second);
 }

@@ -16,8 +16,8 @@ struct CopyParams {
     dst_strides: array<vec4<u32>, 2>,
 }
 @group(0) @binding(0) var<uniform> cp: CopyParams;
-@group(0) @binding(1) var<storage, read_write> csrc: array<f32>; // source tensor
-@group(0) @binding(2) var<storage, read_write> cdst: array<f32>; // destination tensor
+@group(0) @binding(1) var<storage, read_write> csrc: array<S>; // source tensor
+@group(0) @binding(2) var<storage, read_write> cdst: array<S>; // destination tensor
 
 @compute @workgroup_size(256)
 fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -48,8 +48,8 @@ struct UpsampleParams {
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> upp: UpsampleParams;
-@group(0) @binding(1) var<storage, read_write> upx: array<f32>; // [planes, h, w]
-@group(0) @binding(2) var<storage, read_write> upy: array<f32>; // [planes, oh, ow]
+@group(0) @binding(1) var<storage, read_write> upx: array<S>; // [planes, h, w]
+@group(0) @binding(2) var<storage, read_write> upy: array<S>; // [planes, oh, ow]
 
 @compute @workgroup_size(256)
 fn upsample_nearest(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -68,8 +68,8 @@ fn upsample_nearest(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
 // Bilinear resize (up or down), PyTorch's align_corners=False: source = (dst + 0.5) * in / out - 0.5, clamped at
 // 0, between the two nearest source pixels (the second clamped to the edge). Shares UpsampleParams' layout.
 @group(0) @binding(0) var<uniform> rbp: UpsampleParams;
-@group(0) @binding(1) var<storage, read_write> rbx: array<f32>; // [planes, h, w]
-@group(0) @binding(2) var<storage, read_write> rby: array<f32>; // [planes, oh, ow]
+@group(0) @binding(1) var<storage, read_write> rbx: array<S>; // [planes, h, w]
+@group(0) @binding(2) var<storage, read_write> rby: array<S>; // [planes, oh, ow]
 
 // The source index below and the weight of the one after it, along an axis of `len` pixels resized to `out`.
 fn bilinear_tap(d: u32, len: u32, out: u32) -> vec2<f32> {
@@ -92,7 +92,7 @@ fn resize_bilinear(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     let x0 = u32(tx.x);
     let y1 = min(y0 + 1u, rbp.h - 1u);
     let x1 = min(x0 + 1u, rbp.w - 1u);
-    let r0 = (1.0 - tx.y) * rbx[base + y0 * rbp.w + x0] + tx.y * rbx[base + y0 * rbp.w + x1];
-    let r1 = (1.0 - tx.y) * rbx[base + y1 * rbp.w + x0] + tx.y * rbx[base + y1 * rbp.w + x1];
-    rby[i] = (1.0 - ty.y) * r0 + ty.y * r1;
+    let r0 = (1.0 - tx.y) * f32(rbx[base + y0 * rbp.w + x0]) + tx.y * f32(rbx[base + y0 * rbp.w + x1]);
+    let r1 = (1.0 - tx.y) * f32(rbx[base + y1 * rbp.w + x0]) + tx.y * f32(rbx[base + y1 * rbp.w + x1]);
+    rby[i] = S((1.0 - ty.y) * r0 + ty.y * r1);
 }

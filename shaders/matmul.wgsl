@@ -27,12 +27,12 @@ struct MatmulParams {
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: MatmulParams;
-@group(0) @binding(1) var<storage, read_write> a: array<f32>;        // [batch, M, K]
-@group(0) @binding(2) var<storage, read_write> b: array<f32>;        // [batch, K, N] or [batch, N, K]
-@group(0) @binding(1) var<storage, read_write> a4: array<vec4<f32>>; // same, read four at a time
-@group(0) @binding(2) var<storage, read_write> b4: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> bias: array<f32>;     // [N] or [M] (a dummy when bias_mode 0)
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;        // [batch, M, N]
+@group(0) @binding(1) var<storage, read_write> a: array<S>;        // [batch, M, K]
+@group(0) @binding(2) var<storage, read_write> b: array<S>;        // [batch, K, N] or [batch, N, K]
+@group(0) @binding(1) var<storage, read_write> a4: array<vec4<S>>; // same, read four at a time
+@group(0) @binding(2) var<storage, read_write> b4: array<vec4<S>>;
+@group(0) @binding(3) var<storage, read_write> bias: array<S>;     // [N] or [M] (a dummy when bias_mode 0)
+@group(0) @binding(4) var<storage, read_write> c: array<S>;        // [batch, M, N]
 
 var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE] : A[m0 + r, k0 + kk] at kk * 64 + r
 var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE] : B'[k0 + kk, n0 + c] at kk * 64 + c
@@ -83,10 +83,10 @@ fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
             let col = n0 + tx * 4u + j;
             if (col >= p.n) { continue; }
             var v = r[j];
-            if (p.bias_mode == 1u) { v += bias[col]; }
-            if (p.bias_mode == 2u) { v += bias[row]; }
+            if (p.bias_mode == 1u) { v += f32(bias[col]); }
+            if (p.bias_mode == 2u) { v += f32(bias[row]); }
             if (p.act != 0u) { v = activate(v, p.act, 1.0); }
-            c[(batch * p.m + row) * p.n + col] = v;
+            c[(batch * p.m + row) * p.n + col] = S(v);
         }
     }
 }
@@ -109,14 +109,14 @@ fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocatio
         for (var j = 0u; j < 4u; j++) {
             let k = k0 + lk + j;
             let row = m0 + lr;
-            tile_a[(lk + j) * TILE + lr] = select(0.0, a[a_base + row * p.k + k], row < p.m && k < p.k);
+            tile_a[(lk + j) * TILE + lr] = select(0.0, f32(a[a_base + row * p.k + k]), row < p.m && k < p.k);
             if (p.trans_b == 1u) {
                 let col = n0 + lr;
-                tile_b[(lk + j) * TILE + lr] = select(0.0, b[b_base + col * p.k + k], col < p.n && k < p.k);
+                tile_b[(lk + j) * TILE + lr] = select(0.0, f32(b[b_base + col * p.k + k]), col < p.n && k < p.k);
             } else {
                 let kb = k0 + bk;
                 let col = n0 + bc + j;
-                tile_b[bk * TILE + bc + j] = select(0.0, b[b_base + kb * p.n + col], col < p.n && kb < p.k);
+                tile_b[bk * TILE + bc + j] = select(0.0, f32(b[b_base + kb * p.n + col]), col < p.n && kb < p.k);
             }
         }
         workgroupBarrier();
@@ -143,18 +143,18 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
         let k = k0 + lk; // K % 4 == 0, so k < K means all four are in range
         let row = m0 + lr;
         var va = zero;
-        if (row < p.m && k < p.k) { va = a4[(a_base + row * p.k + k) / 4u]; }
+        if (row < p.m && k < p.k) { va = vec4<f32>(a4[(a_base + row * p.k + k) / 4u]); }
         for (var j = 0u; j < 4u; j++) { tile_a[(lk + j) * TILE + lr] = va[j]; }
         if (p.trans_b == 1u) {
             let col = n0 + lr;
             var vb = zero;
-            if (col < p.n && k < p.k) { vb = b4[(b_base + col * p.k + k) / 4u]; }
+            if (col < p.n && k < p.k) { vb = vec4<f32>(b4[(b_base + col * p.k + k) / 4u]); }
             for (var j = 0u; j < 4u; j++) { tile_b[(lk + j) * TILE + lr] = vb[j]; }
         } else {
             let kb = k0 + bk;
             let col = n0 + bc; // N % 4 == 0 here
             var vb = zero;
-            if (col < p.n && kb < p.k) { vb = b4[(b_base + kb * p.n + col) / 4u]; }
+            if (col < p.n && kb < p.k) { vb = vec4<f32>(b4[(b_base + kb * p.n + col) / 4u]); }
             for (var j = 0u; j < 4u; j++) { tile_b[bk * TILE + bc + j] = vb[j]; }
         }
         workgroupBarrier();
@@ -209,7 +209,7 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
             let k = k0 + lk + j;
             let row = m0 + lr;
             var wv = 0.0;
-            if (row < cv.o && k < kdim) { wv = a[row * kdim + k]; }
+            if (row < cv.o && k < kdim) { wv = f32(a[row * kdim + k]); }
             tile_a[(lk + j) * TILE + lr] = wv;
         }
         let kb = k0 + bk;
@@ -223,7 +223,7 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
             let ix = (col % cv.ow) * cv.stride_w + kx - cv.pad_w;
             var xv = 0.0;
             if (kb < kdim && col < pixels && iy < cv.h && ix < cv.w) {
-                xv = b[x_base + (ci * cv.h + iy) * cv.w + ix];
+                xv = f32(b[x_base + (ci * cv.h + iy) * cv.w + ix]);
             }
             tile_b[bk * TILE + bc + j] = xv;
         }
@@ -239,8 +239,8 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
             let col = n0 + lid3.x * 4u + j;
             if (col >= pixels) { continue; }
             var v = r[j];
-            if (cv.has_bias == 1u) { v += bias[row]; }
-            c[(wid.z * cv.o + row) * pixels + col] = v;
+            if (cv.has_bias == 1u) { v += f32(bias[row]); }
+            c[(wid.z * cv.o + row) * pixels + col] = S(v);
         }
     }
 }

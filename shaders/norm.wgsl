@@ -18,10 +18,10 @@ struct LayerNormParams {
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> lp: LayerNormParams;
-@group(0) @binding(1) var<storage, read_write> lx: array<f32>; // [rows, n]
-@group(0) @binding(2) var<storage, read_write> lw: array<f32>; // [n] (unused unless has_w)
-@group(0) @binding(3) var<storage, read_write> lb: array<f32>; // [n] (unused unless has_b)
-@group(0) @binding(4) var<storage, read_write> ly: array<f32>; // [rows, n]
+@group(0) @binding(1) var<storage, read_write> lx: array<S>; // [rows, n]
+@group(0) @binding(2) var<storage, read_write> lw: array<S>; // [n] (unused unless has_w)
+@group(0) @binding(3) var<storage, read_write> lb: array<S>; // [n] (unused unless has_b)
+@group(0) @binding(4) var<storage, read_write> ly: array<S>; // [rows, n]
 
 // `lanes` threads per row, so that a short row (ConvNeXt's 16-channel pixels, the head's 96-wide tokens) does not
 // hold a 256-thread workgroup and its eight barriers to itself: each thread folds every lanes-th element with
@@ -41,7 +41,7 @@ fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     var m2 = 0.0;
     if (live) {
         for (var i = lane; i < lp.n; i += lanes) {
-            let v = lx[base + i];
+            let v = f32(lx[base + i]);
             count += 1.0;
             let delta = v - mean;
             mean += delta / count;
@@ -71,10 +71,10 @@ fn layer_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     let mu = red_mean[head];
     let inv = inverseSqrt(red_m2[head] / f32(lp.n) + lp.eps);
     for (var i = lane; i < lp.n; i += lanes) {
-        var y = (lx[base + i] - mu) * inv;
-        if (lp.has_w == 1u) { y *= lw[i]; }
-        if (lp.has_b == 1u) { y += lb[i]; }
-        ly[base + i] = y;
+        var y = (f32(lx[base + i]) - mu) * inv;
+        if (lp.has_w == 1u) { y *= f32(lw[i]); }
+        if (lp.has_b == 1u) { y += f32(lb[i]); }
+        ly[base + i] = S(y);
     }
 }
 
@@ -89,10 +89,10 @@ struct LayerNorm2dParams {
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> cp: LayerNorm2dParams;
-@group(0) @binding(1) var<storage, read_write> cx: array<f32>; // [batch, c, h, w]
-@group(0) @binding(2) var<storage, read_write> cw: array<f32>; // [c]
-@group(0) @binding(3) var<storage, read_write> cb: array<f32>; // [c]
-@group(0) @binding(4) var<storage, read_write> cy: array<f32>; // [batch, c, h, w]
+@group(0) @binding(1) var<storage, read_write> cx: array<S>; // [batch, c, h, w]
+@group(0) @binding(2) var<storage, read_write> cw: array<S>; // [c]
+@group(0) @binding(3) var<storage, read_write> cb: array<S>; // [c]
+@group(0) @binding(4) var<storage, read_write> cy: array<S>; // [batch, c, h, w]
 
 // One thread per pixel, Welford over the channels (neighbouring threads read neighbouring pixels).
 @compute @workgroup_size(256)
@@ -104,17 +104,17 @@ fn layer_norm2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var mean = 0.0;
     var m2 = 0.0;
     for (var ch = 0u; ch < cp.c; ch++) {
-        let v = cx[base + ch * cp.hw];
+        let v = f32(cx[base + ch * cp.hw]);
         let delta = v - mean;
         mean += delta / f32(ch + 1u);
         m2 += delta * (v - mean);
     }
     let inv = inverseSqrt(m2 / f32(cp.c) + cp.eps);
     for (var ch = 0u; ch < cp.c; ch++) {
-        var y = (cx[base + ch * cp.hw] - mean) * inv;
-        if (cp.has_w == 1u) { y *= cw[ch]; }
-        if (cp.has_b == 1u) { y += cb[ch]; }
-        cy[base + ch * cp.hw] = y;
+        var y = (f32(cx[base + ch * cp.hw]) - mean) * inv;
+        if (cp.has_w == 1u) { y *= f32(cw[ch]); }
+        if (cp.has_b == 1u) { y += f32(cb[ch]); }
+        cy[base + ch * cp.hw] = S(y);
     }
 }
 
@@ -125,8 +125,8 @@ struct SoftmaxParams {
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> sp: SoftmaxParams;
-@group(0) @binding(1) var<storage, read_write> sx: array<f32>; // [rows, n]
-@group(0) @binding(2) var<storage, read_write> sy: array<f32>; // [rows, n]
+@group(0) @binding(1) var<storage, read_write> sx: array<S>; // [rows, n]
+@group(0) @binding(2) var<storage, read_write> sy: array<S>; // [rows, n]
 
 // One workgroup per row: max, then sum of exponentials, then normalise. A row of -inf gives zeros.
 @compute @workgroup_size(256)
@@ -136,7 +136,7 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (row >= sp.rows) { return; }
     let base = row * sp.n;
     var m = -3.4028235e38;
-    for (var i = lid; i < sp.n; i += WG) { m = max(m, sx[base + i]); }
+    for (var i = lid; i < sp.n; i += WG) { m = max(m, f32(sx[base + i])); }
     red_mean[lid] = m;
     workgroupBarrier();
     for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
@@ -145,7 +145,7 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     }
     let row_max = red_mean[0];
     var s = 0.0;
-    for (var i = lid; i < sp.n; i += WG) { s += exp(sx[base + i] - row_max); }
+    for (var i = lid; i < sp.n; i += WG) { s += exp(f32(sx[base + i]) - row_max); }
     workgroupBarrier();
     red_count[lid] = s;
     workgroupBarrier();
@@ -155,7 +155,7 @@ fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     }
     let total = red_count[0];
     let inv = select(1.0 / total, 0.0, row_max <= -3.4028235e38);
-    for (var i = lid; i < sp.n; i += WG) { sy[base + i] = exp(sx[base + i] - row_max) * inv; }
+    for (var i = lid; i < sp.n; i += WG) { sy[base + i] = S(exp(f32(sx[base + i]) - row_max) * inv); }
 }
 
 struct MeanParams {
@@ -165,8 +165,8 @@ struct MeanParams {
     _pad: u32,
 }
 @group(0) @binding(0) var<uniform> mp: MeanParams;
-@group(0) @binding(1) var<storage, read_write> mx: array<f32>; // [outer, axis, inner]
-@group(0) @binding(2) var<storage, read_write> my: array<f32>; // [outer, inner]
+@group(0) @binding(1) var<storage, read_write> mx: array<S>; // [outer, axis, inner]
+@group(0) @binding(2) var<storage, read_write> my: array<S>; // [outer, inner]
 
 @compute @workgroup_size(256)
 fn mean_axis(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -175,6 +175,6 @@ fn mean_axis(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     if (i >= mp.n) { return; }
     let base = (i / mp.inner) * mp.axis * mp.inner + i % mp.inner;
     var s = 0.0;
-    for (var a = 0u; a < mp.axis; a++) { s += mx[base + a * mp.inner]; }
-    my[i] = s / f32(mp.axis);
+    for (var a = 0u; a < mp.axis; a++) { s += f32(mx[base + a * mp.inner]); }
+    my[i] = S(s / f32(mp.axis));
 }

@@ -5,6 +5,7 @@
 
 mod common;
 
+use imitdiff::backend::gpu::Precision;
 use imitdiff::graph::{Activation, Graph, Sinusoidal, TensorId};
 use imitdiff::tensor::{nmse, Rng, Tensor};
 use imitdiff::{CpuExecutable, Executable, GpuOptions, Result};
@@ -13,10 +14,15 @@ use imitdiff::{CpuExecutable, Executable, GpuOptions, Result};
 const ARITH: f64 = 1e-9;
 /// NMSE bound for ops with transcendental functions (exp, erf, tanh, sin differ by a few ulps per backend).
 const TRANSCENDENTAL: f64 = 1e-8;
+/// NMSE bound for every op with f16 storage: inputs, weights and the output each rounded to 11 significant bits
+/// (relative error up to 2^-11 = 4.9e-4 each), arithmetic in f32.
+const F16: f64 = 1e-5;
 
 struct Case {
     name: String,
     threshold: f64,
+    /// The bound with f16 storage.
+    f16_threshold: f64,
     graph: Graph,
     inputs: Vec<Tensor>,
 }
@@ -30,7 +36,14 @@ fn case(name: &str, threshold: f64, build: impl FnOnce(&mut Builder) -> Result<T
     let mut b = Builder { g: Graph::new(), rng: Rng::new(seed), inputs: Vec::new() };
     let out = build(&mut b).unwrap_or_else(|e| panic!("{name}: building failed: {e}"));
     b.g.output(out);
-    Case { name: name.to_string(), threshold, graph: b.g, inputs: b.inputs }
+    Case { name: name.to_string(), threshold, f16_threshold: F16, graph: b.g, inputs: b.inputs }
+}
+
+impl Case {
+    /// A case whose f16 bound differs from `F16`, for the reason given beside the call.
+    fn f16_limit(self, f16_threshold: f64) -> Case {
+        Case { f16_threshold, ..self }
+    }
 }
 
 struct Builder {
@@ -63,26 +76,30 @@ fn check(cases: Vec<Case>) {
             assert!(w.data.iter().all(|v| v.is_finite()), "{}: the CPU reference has non-finite values", c.name);
         }
         let Some(gpu) = gpu else { continue };
-        let mut exe = gpu
-            .load(c.graph.clone(), GpuOptions { poison: true, ..Default::default() })
-            .unwrap_or_else(|e| panic!("{}: {e}", c.name));
-        // Twice: the second run must not depend on what the first left behind.
-        for run in 0..2 {
-            let got = exe.run(&c.inputs).unwrap_or_else(|e| panic!("{}: {e}", c.name));
-            for (g, w) in got.iter().zip(&want) {
-                let e = nmse(&g.data, &w.data);
-                let nonfinite = g.data.iter().filter(|v| !v.is_finite()).count();
-                println!(
-                    "{:<44} run {run} nmse {e:.2e} (limit {:.0e}, {} unwritten/non-finite)",
-                    c.name, c.threshold, nonfinite
-                );
-                if !(e <= c.threshold) {
-                    failures.push(format!(
-                        "{}: nmse {e:.3e} > {:.0e}, {nonfinite} non-finite of {}",
-                        c.name,
-                        c.threshold,
-                        g.data.len()
-                    ));
+        for (precision, threshold) in [(Precision::F32, c.threshold), (Precision::F16, c.f16_threshold)] {
+            if !gpu.supports(precision) {
+                println!("{:<44} {precision}: the adapter lacks SHADER_F16, not run", c.name);
+                continue;
+            }
+            let options = GpuOptions { poison: true, precision, ..Default::default() };
+            let mut exe = gpu.load(c.graph.clone(), options).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+            // Twice: the second run must not depend on what the first left behind.
+            for run in 0..2 {
+                let got = exe.run(&c.inputs).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+                for (g, w) in got.iter().zip(&want) {
+                    let e = nmse(&g.data, &w.data);
+                    let nonfinite = g.data.iter().filter(|v| !v.is_finite()).count();
+                    println!(
+                        "{:<44} {precision} run {run} nmse {e:.2e} (limit {threshold:.0e}, {nonfinite} unwritten/non-finite)",
+                        c.name
+                    );
+                    if !(e <= threshold) {
+                        failures.push(format!(
+                            "{} ({precision}): nmse {e:.3e} > {threshold:.0e}, {nonfinite} non-finite of {}",
+                            c.name,
+                            g.data.len()
+                        ));
+                    }
                 }
             }
         }
@@ -284,10 +301,13 @@ fn norm_and_elementwise_family() {
         }));
     }
     for (cos_first, shift, scale) in [(true, 0, 1.0), (false, 1, 250.0)] {
-        cases.push(case(&format!("sinusoidal dim 64 cos_first {cos_first} shift {shift}"), TRANSCENDENTAL, |b| {
+        let c = case(&format!("sinusoidal dim 64 cos_first {cos_first} shift {shift}"), TRANSCENDENTAL, |b| {
             let t = b.input(&[5], 1.0);
             b.g.sinusoidal(t, Sinusoidal { dim: 64, max_period: 10000.0, cos_first, denominator_shift: shift, scale })
-        }));
+        });
+        // The timestep itself is stored in f16: its rounding (2^-11 relative) times the scale 250 moves the
+        // fastest frequencies' phase by up to 0.1 rad. (The action head folds its embeddings at load, in f32.)
+        cases.push(c.f16_limit(if scale > 1.0 { 2e-4 } else { F16 }));
     }
     check(cases);
 }

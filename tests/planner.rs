@@ -108,10 +108,10 @@ fn random_graphs_never_share_live_bytes() {
     let mut reused = 0;
     for seed in 0..200 {
         let (g, _) = random_graph(seed);
-        check_plan(&g, PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256 });
+        check_plan(&g, PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256, elem_bytes: 4 });
         // A limit just above the largest tensor forces several slabs.
         let largest = g.tensors.iter().map(|t| t.shape.bytes()).max().unwrap();
-        check_plan(&g, PlanLimits { max_binding_bytes: largest.max(4096), offset_alignment: 64 });
+        check_plan(&g, PlanLimits { max_binding_bytes: largest.max(4096), offset_alignment: 64, elem_bytes: 4 });
         let p = plan(&g, PlanLimits::default()).unwrap();
         if p.arena_bytes < p.total_bytes {
             reused += 1;
@@ -127,7 +127,7 @@ fn a_tensor_larger_than_the_binding_limit_is_refused_at_plan_time() {
     let x = g.input("x", [64, 64]).unwrap();
     let y = g.scale(x, 2.0).unwrap();
     g.output(y);
-    let err = plan(&g, PlanLimits { max_binding_bytes: 8192, offset_alignment: 256 }).unwrap_err();
+    let err = plan(&g, PlanLimits { max_binding_bytes: 8192, offset_alignment: 256, elem_bytes: 4 }).unwrap_err();
     match err {
         Error::Plan { tensor, msg } => {
             assert_eq!(tensor, "x");

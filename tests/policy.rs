@@ -165,6 +165,48 @@ fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
     assert_eq!(cpu.step_stats().submissions, 0);
 }
 
+/// Relative L2 bound of the f16 storage tier's actions against PyTorch's f32 run: every weight and activation
+/// rounded to 11 significant bits (2^-11 relative), arithmetic in f32; on lavapipe CTM gives 7e-4 and EDM Heun 4
+/// 3e-3.
+const F16_ACTIONS: f64 = 1e-2;
+
+#[test]
+fn f16_storage_from_the_config_matches_pytorch_within_its_limit_and_halves_the_upload() {
+    let Some(gpu) = common::gpu() else { return };
+    if !gpu.supports(imitdiff::backend::gpu::Precision::F16) {
+        println!("{} lacks SHADER_F16: the f16 tier is not run", gpu.describe());
+        return;
+    }
+    let f = fixture();
+    let (obs0, obs1) = (observation(&f, 0), observation(&f, 1));
+    let dir = edited_policy("f16", |c| c["gpu_precision"] = serde_json::json!("f16"));
+    let mut policy = Policy::load(&dir, BackendChoice::Gpu(Default::default())).unwrap();
+    let name = policy.backend_name();
+    assert!(name.contains("f16"), "{name}");
+    let noise = &get(&f, "noise.ctm");
+    policy.act_with_noise(&obs0, noise).unwrap();
+    let got = policy.act_with_noise(&obs1, noise).unwrap();
+    let e = rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data);
+    println!("{name} ctm act1: rel L2 {e:.2e}");
+    assert!(e <= F16_ACTIONS, "{name} ctm act1: relative L2 {e:.3e} > {F16_ACTIONS:.0e}");
+    let c = policy.config();
+    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
+    let h = &c.action_head;
+    let up = 2 * (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim);
+    assert_eq!(policy.step_stats().uploaded_bytes, up as u64);
+
+    // A sampler switch keeps the precision.
+    policy.set_sampler(Sampler::edm_heun(4)).unwrap();
+    assert!(policy.backend_name().contains("f16"));
+    policy.reset();
+    let noise = &get(&f, "noise.edm");
+    policy.act_with_noise(&obs0, noise).unwrap();
+    let got = policy.act_with_noise(&obs1, noise).unwrap();
+    let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
+    println!("{name} edm act1: rel L2 {e:.2e}");
+    assert!(e <= F16_ACTIONS, "{name} edm act1: relative L2 {e:.3e} > {F16_ACTIONS:.0e}");
+}
+
 #[test]
 fn same_seed_same_actions_on_every_backend() {
     let obs = observation(&fixture(), 0);

@@ -18,12 +18,14 @@ pub struct PlanLimits {
     pub max_binding_bytes: u64,
     /// min_storage_buffer_offset_alignment.
     pub offset_alignment: u64,
+    /// Bytes of one stored element: 4 for f32, 2 for the GPU's f16 tier.
+    pub elem_bytes: u64,
 }
 
 impl Default for PlanLimits {
     fn default() -> Self {
         // The WebGPU defaults, which many real devices have.
-        PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256 }
+        PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256, elem_bytes: 4 }
     }
 }
 
@@ -31,7 +33,7 @@ impl Default for PlanLimits {
 pub struct Placement {
     pub slab: usize,
     pub offset: u64,
-    /// Bytes of the tensor itself (unaligned).
+    /// Bytes of the tensor itself, rounded up to 4 (the granularity of buffer copies and bindings).
     pub bytes: u64,
 }
 
@@ -146,10 +148,11 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
     }
 
     // Greedy by size.
+    let stored = |t: usize| (graph.tensors[t].shape.numel() as u64 * limits.elem_bytes).div_ceil(4) * 4;
     let align = limits.offset_alignment.max(4);
     let mut roots: Vec<usize> = (0..nt).filter(|&t| lifetime[t].is_some()).collect();
     for &t in &roots {
-        let bytes = graph.tensors[t].shape.bytes();
+        let bytes = stored(t);
         if bytes > limits.max_binding_bytes {
             return Err(Error::Plan {
                 tensor: graph.tensors[t].name.clone(),
@@ -160,14 +163,14 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
             });
         }
     }
-    roots.sort_by_key(|&t| (std::cmp::Reverse(graph.tensors[t].shape.bytes()), t));
+    roots.sort_by_key(|&t| (std::cmp::Reverse(stored(t)), t));
     let steps = end + 1;
     let mut placement: Vec<Option<Placement>> = vec![None; nt];
     let mut slabs: Vec<LiveBlocks> = Vec::new();
     let mut slab_bytes: Vec<u64> = Vec::new();
     let mut busy = Vec::new();
     for &t in &roots {
-        let bytes = graph.tensors[t].shape.bytes();
+        let bytes = stored(t);
         let size = align_up(bytes, align);
         let (a0, a1) = lifetime[t].unwrap();
         let mut slab = 0;
@@ -214,15 +217,15 @@ pub fn plan(graph: &Graph, limits: PlanLimits) -> Result<Plan> {
     let mut delta = vec![0i128; end + 2];
     for &t in &roots {
         let (a, b) = lifetime[t].unwrap();
-        delta[a] += graph.tensors[t].shape.bytes() as i128;
-        delta[b + 1] -= graph.tensors[t].shape.bytes() as i128;
+        delta[a] += stored(t) as i128;
+        delta[b + 1] -= stored(t) as i128;
     }
     let (mut live, mut peak_live_bytes) = (0i128, 0u64);
     for d in &delta[..=end] {
         live += d;
         peak_live_bytes = peak_live_bytes.max(live as u64);
     }
-    let total_bytes = roots.iter().map(|&t| graph.tensors[t].shape.bytes()).sum();
+    let total_bytes = roots.iter().map(|&t| stored(t)).sum();
     let arena_bytes = slab_bytes.iter().sum();
     Ok(Plan { order, placement, lifetime, slab_bytes, arena_bytes, peak_live_bytes, total_bytes })
 }

@@ -40,6 +40,14 @@ pub struct PolicyConfig {
     pub action_head: DitConfig,
     pub sampler: Sampler,
     pub normalization: Normalization,
+    /// How the GPU backend stores weights and activations: `f32` (the default) or `f16` (half the bytes, f32
+    /// arithmetic) on adapters with SHADER_F16; `IMITDIFF_GPU_PRECISION` overrides it. The CPU backend ignores it.
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub gpu_precision: crate::backend::gpu::Precision,
+}
+
+fn is_f32(p: &crate::backend::gpu::Precision) -> bool {
+    *p == crate::backend::gpu::Precision::F32
 }
 
 fn one() -> usize {

@@ -24,7 +24,9 @@ pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
 pub use preprocess::Masks;
 
 use crate::backend::cpu::CpuExecutable;
-use crate::backend::gpu::{AdapterChoice, AutoChoice, FeatureRing, Gpu, GpuExecutable, GpuOptions, StepStats};
+use crate::backend::gpu::{
+    AdapterChoice, AutoChoice, FeatureRing, Gpu, GpuExecutable, GpuOptions, Precision, StepStats,
+};
 use crate::backend::{DispatchTime, Executable};
 use crate::budget::{read_capped, Budget};
 use crate::diffusion::Sampler;
@@ -306,7 +308,10 @@ impl Policy {
         check_activations("action_head", &graph, &self.budget)?;
         match &mut self.engine {
             Engine::Cpu { action_head, .. } => *action_head = CpuExecutable::new(graph)?,
-            Engine::Gpu { gpu, action_head, .. } => *action_head = gpu.load(graph, GpuOptions::default())?,
+            Engine::Gpu { gpu, action_head, .. } => {
+                let options = GpuOptions { precision: action_head.precision(), ..Default::default() };
+                *action_head = gpu.load(graph, options)?
+            }
         }
         self.sampler = sampler;
         Ok(())
@@ -546,7 +551,7 @@ impl Policy {
 
 /// The graph's intermediates, after the planner's reuse, against `budget.max_activation_bytes`.
 fn check_activations(name: &str, graph: &Graph, budget: &Budget) -> Result<()> {
-    let limits = crate::graph::planner::PlanLimits { max_binding_bytes: u64::MAX, offset_alignment: 4 };
+    let limits = crate::graph::planner::PlanLimits { max_binding_bytes: u64::MAX, offset_alignment: 4, elem_bytes: 4 };
     let plan = crate::graph::planner::plan(graph, limits)?;
     if plan.arena_bytes > budget.max_activation_bytes {
         return Err(Error::Config {
@@ -599,16 +604,31 @@ pub(crate) fn open_gpu(backend: BackendChoice) -> Result<Option<Gpu>> {
     })
 }
 
+/// The storage precision of the policy's graphs on `gpu`: a forced one ([`Precision::forced`]), which the device
+/// must support, else the config's `gpu_precision` where the device supports it, else f32 with a logged note (so a
+/// config asking for f16 still runs on an adapter without SHADER_F16).
+fn gpu_precision(config: &PolicyConfig, gpu: &Gpu) -> Result<Precision> {
+    if let Some(forced) = Precision::forced()? {
+        return Ok(forced); // the load names the missing feature, if any
+    }
+    let wanted = config.gpu_precision;
+    if gpu.supports(wanted) {
+        return Ok(wanted);
+    }
+    log::warn!("{} lacks SHADER_F16: the policy's gpu_precision {wanted} falls back to f32", gpu.info().name);
+    Ok(Precision::F32)
+}
+
 fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
     let Some(gpu) = open_gpu(backend)? else {
         let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
         return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new() });
     };
-    let perception = gpu.load(perception, GpuOptions::default())?;
-    let action_head = gpu.load(action_head, GpuOptions::default())?;
-    let h = &config.action_head;
-    let slot_bytes = perception.graph().shape(perception.graph().outputs[0]).bytes();
-    let chunk_bytes = 4 * (h.chunk_len * h.action_dim) as u64;
+    let options = GpuOptions { precision: gpu_precision(config, &gpu)?, ..Default::default() };
+    let perception = gpu.load(perception, options.clone())?;
+    let action_head = gpu.load(action_head, options)?;
+    let slot_bytes = perception.output_range(0).2;
+    let chunk_bytes = action_head.output_range(0).2;
     let ring = FeatureRing::new(&gpu, slot_bytes, config.obs_horizon, chunk_bytes)?;
     Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new() })
 }

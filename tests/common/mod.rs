@@ -27,8 +27,13 @@ pub fn gpu() -> Option<&'static Gpu> {
     .as_ref()
 }
 
-/// Runs `g` on the CPU backend and, when there is an adapter, on the GPU (arena poisoned with NaN), and checks every
-/// output against the reference implementation's: relative L2 at most `cpu_limit` and `gpu_limit`.
+/// Relative L2 bound of a whole model's outputs with the GPU's f16 storage against the f32 reference: every weight
+/// and activation rounded to 11 significant bits, arithmetic in f32.
+pub const F16_MODEL: f64 = 5e-3;
+
+/// Runs `g` on the CPU backend and, when there is an adapter, on the GPU (arena poisoned with NaN) at f32 and, where
+/// the adapter has SHADER_F16, f16 storage, and checks every output against the reference implementation's:
+/// relative L2 at most `cpu_limit`, `gpu_limit` and [`F16_MODEL`].
 pub fn check_against_reference(
     name: &str,
     g: imitdiff::Graph,
@@ -51,7 +56,12 @@ pub fn check_against_reference(
     compare("cpu", &cpu, cpu_limit);
     if let Some(gpu) = gpu() {
         let options = imitdiff::GpuOptions { poison: true, ..Default::default() };
-        let got = gpu.load(g, options).unwrap().run(inputs).unwrap();
+        let got = gpu.load(g.clone(), options.clone()).unwrap().run(inputs).unwrap();
         compare("gpu", &got, gpu_limit);
+        if gpu.supports(imitdiff::backend::gpu::Precision::F16) {
+            let options = imitdiff::GpuOptions { precision: imitdiff::backend::gpu::Precision::F16, ..options };
+            let got = gpu.load(g, options).unwrap().run(inputs).unwrap();
+            compare("gpu f16", &got, F16_MODEL);
+        }
     }
 }

@@ -141,7 +141,8 @@ impl CpuExecutable {
         simd::from_env()?; // a bad IMITDIFF_CPU is an error here, not silently the detected tier
         let graph = super::fold_constants(graph);
         // The CPU has no binding limit; the plan is used for order and lifetimes.
-        let plan = planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4 })?;
+        let plan =
+            planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4, elem_bytes: 4 })?;
         // The rows each linear weight is applied to, over all its uses: a weight only ever applied to a few rows
         // is streamed by `few_rows`, any other goes to gemm.
         let mut row_range: Vec<Option<(usize, usize)>> = vec![None; graph.tensors.len()];

@@ -4,7 +4,7 @@
 //! arena, every dispatch in one compute pass, outputs copied out), submits once and reads back only the outputs.
 
 use super::kernels::{self, Bind, DispatchDesc};
-use super::Gpu;
+use super::{Gpu, Precision};
 use crate::backend::cpu::CpuExecutable;
 use crate::backend::{check_inputs, DispatchTime, Executable};
 use crate::error::{Error, Result};
@@ -21,6 +21,9 @@ pub struct GpuOptions {
     /// Cap on the bytes one binding (and so one arena slab) may cover, below the device's own limit: lets tests
     /// exercise multi-slab plans, and users leave headroom on shared devices.
     pub max_binding_bytes: Option<u64>,
+    /// How weights and activations are stored on the device; kernels accumulate in f32 at either. Inputs and
+    /// outputs stay f32 on the host side: the executable converts them.
+    pub precision: Precision,
 }
 
 /// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
@@ -41,6 +44,7 @@ struct Dispatch {
 
 pub struct GpuExecutable {
     gpu: Gpu,
+    precision: Precision,
     graph: Graph,
     plan: Plan,
     slabs: Vec<wgpu::Buffer>,
@@ -62,6 +66,33 @@ fn host_inputs(inputs: &[Tensor]) -> Vec<Input<'_>> {
 
 fn align(x: u64, a: u64) -> u64 {
     x.div_ceil(a) * a
+}
+
+/// Values as they are stored on the device at `precision`, padded to the 4 bytes a buffer write needs.
+fn encode(values: &[f32], precision: Precision) -> Vec<u8> {
+    match precision {
+        Precision::F32 => bytemuck::cast_slice(values).to_vec(),
+        Precision::F16 => {
+            let mut bytes: Vec<u8> = values.iter().flat_map(|&v| half::f16::from_f32(v).to_le_bytes()).collect();
+            bytes.resize(align(bytes.len() as u64, 4) as usize, 0);
+            bytes
+        }
+    }
+}
+
+/// The f32 values of `n` elements stored at `precision` at the start of `bytes`.
+pub(super) fn decode_values(bytes: &[u8], n: usize, precision: Precision) -> Vec<f32> {
+    match precision {
+        Precision::F32 => decode(&bytes[..4 * n]),
+        Precision::F16 => {
+            bytes[..2 * n].chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+        }
+    }
+}
+
+/// Bytes a tensor of `numel` elements takes on the device, rounded up to 4 as copies and bindings need.
+pub(super) fn stored_bytes(numel: usize, precision: Precision) -> u64 {
+    align(numel as u64 * precision.bytes(), 4)
 }
 
 fn storage_buffer(device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
@@ -88,9 +119,17 @@ fn buffer_with(device: &wgpu::Device, label: &str, bytes: &[u8], usage: wgpu::Bu
 impl GpuExecutable {
     pub(super) fn new(gpu: &Gpu, graph: Graph, options: GpuOptions) -> Result<Self> {
         gpu.check_alive()?;
+        let precision = options.precision;
+        if !gpu.supports(precision) {
+            return Err(Error::AdapterFeature {
+                adapter: gpu.info().name.clone(),
+                feature: format!("SHADER_F16 (needed for {precision} storage; f32 works everywhere)"),
+            });
+        }
         let graph = crate::backend::fold_constants(graph);
         let device = &gpu.device;
         let mut limits = gpu.plan_limits();
+        limits.elem_bytes = precision.bytes();
         if let Some(cap) = options.max_binding_bytes {
             limits.max_binding_bytes = limits.max_binding_bytes.min(cap);
         }
@@ -103,12 +142,12 @@ impl GpuExecutable {
         for t in &graph.tensors {
             weights.push(match &t.kind {
                 TensorKind::Weight(w) => {
-                    if t.shape.bytes() > limits.max_binding_bytes {
+                    let bytes = stored_bytes(t.shape.numel(), precision);
+                    if bytes > limits.max_binding_bytes {
                         return Err(Error::Plan {
                             tensor: t.name.clone(),
                             msg: format!(
-                                "weight of {} bytes exceeds the device's max_storage_buffer_binding_size {}",
-                                t.shape.bytes(),
+                                "weight of {bytes} bytes exceeds the device's max_storage_buffer_binding_size {}",
                                 limits.max_binding_bytes
                             ),
                         });
@@ -116,7 +155,7 @@ impl GpuExecutable {
                     Some(buffer_with(
                         device,
                         &t.name,
-                        bytemuck::cast_slice(&w.data),
+                        &encode(&w.data, precision),
                         wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
                     ))
                 }
@@ -152,7 +191,7 @@ impl GpuExecutable {
         // Pipelines come from the device's cache; bind groups are built here, once.
         let mut dispatches = Vec::with_capacity(descs.len());
         for (i, (node, d)) in descs.iter().enumerate() {
-            let pipeline = gpu.pipeline(d.kernel);
+            let pipeline = gpu.pipeline(d.kernel, precision);
             let param_size = (d.params.len() * 4) as u64;
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,
@@ -165,7 +204,7 @@ impl GpuExecutable {
             for (j, b) in d.binds.iter().enumerate() {
                 let (buffer, offset, size) = match *b {
                     Bind::Dummy => (&dummy, 0, 16),
-                    Bind::Tensor(t) => Self::locate(&graph, &plan, &slabs, &weights, t),
+                    Bind::Tensor(t) => Self::locate(&graph, &plan, &slabs, &weights, precision, t),
                 };
                 entries.push(wgpu::BindGroupEntry {
                     binding: j as u32 + 1,
@@ -195,7 +234,7 @@ impl GpuExecutable {
         let mut at = 0u64;
         for &i in &graph.inputs {
             input_offsets.push(at);
-            at += align(graph.shape(i).bytes(), 16);
+            at += align(stored_bytes(graph.shape(i).numel(), precision), 16);
         }
         let staging_in =
             storage_buffer(device, "inputs", at, wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST);
@@ -203,14 +242,14 @@ impl GpuExecutable {
         let mut at = 0u64;
         for &o in &graph.outputs {
             output_offsets.push(at);
-            at += align(graph.shape(o).bytes(), 16);
+            at += align(stored_bytes(graph.shape(o).numel(), precision), 16);
         }
         let readback =
             storage_buffer(device, "outputs", at, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
         let poison = options.poison.then(|| {
             let largest = plan.slab_bytes.iter().copied().max().unwrap_or(16);
-            let nan = vec![f32::NAN; (align(largest, 16) / 4) as usize];
-            buffer_with(device, "poison", bytemuck::cast_slice(&nan), wgpu::BufferUsages::COPY_SRC)
+            let nan = vec![f32::NAN; (align(largest, 16) / precision.bytes()) as usize];
+            buffer_with(device, "poison", &encode(&nan, precision), wgpu::BufferUsages::COPY_SRC)
         });
 
         let oom = pollster::block_on(oom.pop());
@@ -221,6 +260,7 @@ impl GpuExecutable {
         gpu.check_alive()?;
         Ok(GpuExecutable {
             gpu: gpu.clone(),
+            precision,
             graph,
             plan,
             slabs,
@@ -242,10 +282,11 @@ impl GpuExecutable {
         plan: &Plan,
         slabs: &'a [wgpu::Buffer],
         weights: &'a [Option<wgpu::Buffer>],
+        precision: Precision,
         t: TensorId,
     ) -> (&'a wgpu::Buffer, u64, u64) {
         match &weights[t.0] {
-            Some(w) => (w, 0, graph.shape(t).bytes()),
+            Some(w) => (w, 0, stored_bytes(graph.shape(t).numel(), precision)),
             None => {
                 let p = plan.range(t);
                 (&slabs[p.slab], p.offset, p.bytes)
@@ -254,7 +295,12 @@ impl GpuExecutable {
     }
 
     fn tensor_range(&self, t: TensorId) -> (&wgpu::Buffer, u64, u64) {
-        Self::locate(&self.graph, &self.plan, &self.slabs, &self.weights, t)
+        Self::locate(&self.graph, &self.plan, &self.slabs, &self.weights, self.precision, t)
+    }
+
+    /// How this graph's tensors are stored on the device.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     pub fn plan(&self) -> &Plan {
@@ -282,7 +328,7 @@ impl GpuExecutable {
             });
         }
         let buffer = self.weights[id].as_ref().expect("weights have buffers");
-        self.gpu.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&value.data));
+        self.gpu.queue.write_buffer(buffer, 0, &encode(&value.data, self.precision));
         Ok(())
     }
 
@@ -315,11 +361,12 @@ impl GpuExecutable {
             match input {
                 Input::Host(t) => {
                     crate::backend::check_input(info, t)?;
-                    self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], bytemuck::cast_slice(&t.data));
+                    let bytes = encode(&t.data, self.precision);
+                    self.gpu.queue.write_buffer(&self.staging_in, self.input_offsets[k], &bytes);
                 }
                 Input::Device(ranges) => {
                     let bytes: u64 = ranges.iter().map(|r| r.2).sum();
-                    if bytes != info.shape.bytes() {
+                    if bytes != stored_bytes(info.shape.numel(), self.precision) {
                         return Err(Error::Input {
                             name: info.name.clone(),
                             msg: format!("{bytes} bytes on the device for a tensor of shape {}", info.shape),
@@ -376,15 +423,6 @@ impl GpuExecutable {
             pass.set_bind_group(0, &d.bind_group, &[]);
             pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
         }
-    }
-
-    fn submit_and_read(
-        &self,
-        encoder: wgpu::CommandEncoder,
-        scope: wgpu::ErrorScopeGuard,
-        buffer: &wgpu::Buffer,
-    ) -> Result<Vec<f32>> {
-        Ok(decode(&self.submit_and_read_bytes(encoder, scope, buffer)?))
     }
 
     fn submit_and_read_bytes(
@@ -516,9 +554,9 @@ impl GpuExecutable {
             let mut encoder = device.create_command_encoder(&Default::default());
             self.record_dispatches(&mut encoder, first..next);
             encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, bytes);
-            let got = self.submit_and_read(encoder, scope, &staging)?;
             let want = reference[node.output.0].as_deref().expect("reference kept every tensor");
-            let e = nmse(&got[..want.len()], want);
+            let got = decode_values(&self.submit_and_read_bytes(encoder, scope, &staging)?, want.len(), self.precision);
+            let e = nmse(&got, want);
             if e > threshold {
                 return Err(Error::Divergence { op: node.name.clone(), nmse: e, threshold });
             }
@@ -538,23 +576,25 @@ impl Executable for GpuExecutable {
             let (buffer, offset, bytes) = self.tensor_range(o);
             encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, self.output_offsets[k], bytes);
         }
-        let all = self.submit_and_read(encoder, scope, &self.readback)?;
+        let all = self.submit_and_read_bytes(encoder, scope, &self.readback)?;
         Ok(self
             .graph
             .outputs
             .iter()
             .enumerate()
             .map(|(k, &o)| {
-                let start = (self.output_offsets[k] / 4) as usize;
                 let shape = self.graph.shape(o).clone();
-                let n = shape.numel();
-                Tensor { shape, data: all[start..start + n].to_vec() }
+                let data = decode_values(&all[self.output_offsets[k] as usize..], shape.numel(), self.precision);
+                Tensor { shape, data }
             })
             .collect())
     }
 
     fn backend_name(&self) -> String {
-        format!("gpu ({})", self.gpu.info().name)
+        match self.precision {
+            Precision::F32 => format!("gpu ({})", self.gpu.info().name),
+            Precision::F16 => format!("gpu ({}, f16 storage)", self.gpu.info().name),
+        }
     }
 
     fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {

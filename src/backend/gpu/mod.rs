@@ -7,7 +7,7 @@ pub mod probe;
 mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
-pub use kernels::SHADER_FILES;
+pub use kernels::{shader_source, Precision, PRECISION_ENV, SHADER_FILES};
 pub use step::{FeatureRing, StepOutput, StepStats};
 
 use crate::error::{Error, Result};
@@ -137,8 +137,9 @@ pub struct Gpu {
     enabled: wgpu::Features,
     /// Set by the device-lost callback or an uncaptured error; every later call reports it.
     pub(crate) failure: Arc<Mutex<Option<String>>>,
-    /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once.
-    pipelines: Arc<Mutex<HashMap<Kernel, wgpu::ComputePipeline>>>,
+    /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once a
+    /// precision.
+    pipelines: Arc<Mutex<HashMap<(Kernel, Precision), wgpu::ComputePipeline>>>,
 }
 
 impl Gpu {
@@ -205,8 +206,9 @@ impl Gpu {
     fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
-        // Optional features, requested where offered: timestamps for `GpuExecutable::profile`.
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        // Optional features, requested where offered: timestamps for `GpuExecutable::profile`, f16 for the f16
+        // storage tier.
+        let features = adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16);
         let desc = wgpu::DeviceDescriptor {
             label: Some("imitdiff"),
             required_limits: limits.clone(),
@@ -240,9 +242,14 @@ impl Gpu {
         &self.limits
     }
 
-    /// What the adapter offers; the runtime requires none of these (f16 and subgroups are later, optional tiers).
+    /// What the adapter offers; the runtime requires none of these (SHADER_F16 enables the f16 tier).
     pub fn adapter_features(&self) -> wgpu::Features {
         self.features
+    }
+
+    /// Whether graphs can be loaded at `precision` on this device (f16 needs SHADER_F16).
+    pub fn supports(&self, precision: Precision) -> bool {
+        precision == Precision::F32 || self.enabled.contains(wgpu::Features::SHADER_F16)
     }
 
     /// Whether the device can time dispatches with timestamp queries.
@@ -262,6 +269,7 @@ impl Gpu {
         PlanLimits {
             max_binding_bytes: self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size),
             offset_alignment: self.limits.min_storage_buffer_offset_alignment as u64,
+            elem_bytes: 4,
         }
     }
 
@@ -272,15 +280,15 @@ impl Gpu {
         }
     }
 
-    /// The pipeline of a kernel, compiled on first use (common.wgsl prepended to its file).
-    pub(crate) fn pipeline(&self, kernel: Kernel) -> wgpu::ComputePipeline {
+    /// The pipeline of a kernel at a storage precision, compiled on first use ([`shader_source`]).
+    pub(crate) fn pipeline(&self, kernel: Kernel, precision: Precision) -> wgpu::ComputePipeline {
         let mut cache = self.pipelines.lock().unwrap_or_else(|p| p.into_inner());
         cache
-            .entry(kernel)
+            .entry((kernel, precision))
             .or_insert_with(|| {
                 let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                     label: Some(kernel.file),
-                    source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file).into()),
+                    source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file, precision).into()),
                 });
                 self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                     label: Some(kernel.entry),

@@ -3,7 +3,7 @@
 //! chunk read back. The host uploads the preprocessed frames, the state and the noise, and reads the chunk: F_sem
 //! never crosses the bus.
 
-use super::executor::{decode, submit_and_read, GpuExecutable, Input};
+use super::executor::{decode, decode_values, submit_and_read, GpuExecutable, Input};
 use super::Gpu;
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
@@ -135,14 +135,17 @@ impl FeatureRing {
             encoder.copy_buffer_to_buffer(resolve, 0, &self.readback, stamps_at, TIMESTAMP_BYTES);
         }
         let bytes = submit_and_read(gpu, encoder, scope, &self.readback)?;
-        let chunk: Vec<f32> = decode(&bytes[..c_bytes as usize]);
+        let chunk_len = head.graph().shape(head.graph().outputs[0]).numel();
+        let chunk = decode_values(&bytes, chunk_len, head.precision());
         let device_times = self.timestamps.as_ref().map(|_| {
             let t: Vec<u64> = decode(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
             let ns = gpu.queue.get_timestamp_period() as f64;
             let span = |a: u64, b: u64| Duration::from_secs_f64(b.saturating_sub(a) as f64 * ns * 1e-9);
             (span(t[0], t[1]), span(t[2], t[3]))
         });
-        let uploaded: u64 = perception_inputs.iter().chain(head_inputs).map(|t| 4 * t.data.len() as u64).sum();
+        let uploaded: u64 = (perception_inputs.iter().map(|t| perception.precision().bytes() * t.data.len() as u64))
+            .chain(head_inputs.iter().map(|t| head.precision().bytes() * t.data.len() as u64))
+            .sum();
         let stats = StepStats {
             submissions: 1,
             dispatches: perception.dispatch_count() + head.dispatch_count(),
