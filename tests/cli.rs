@@ -176,6 +176,33 @@ fn bench_json_has_stages_and_samplers() {
 }
 
 #[test]
+fn bench_measures_each_gpu_precision_and_a_bad_override_is_named() {
+    if common::gpu().is_none_or(|g| !g.supports(imitdiff::backend::gpu::Precision::F16)) {
+        return;
+    }
+    let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
+    let args = ["bench", "--policy", &tiny, "--backend", "gpu", "--gpu-precisions", "f32,f16"];
+    let (ok, stdout, stderr) = imitdiff(&[&args[..], &["--iters", "1", "--warmup", "0", "--json"]].concat());
+    assert!(ok, "{stderr}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let steps = r["control_step"].as_array().unwrap();
+    assert_eq!(steps.len(), 2, "{steps:?}");
+    assert!(!steps[0]["backend"].as_str().unwrap().contains("f16"), "{steps:?}");
+    assert!(steps[1]["backend"].as_str().unwrap().ends_with(", f16 storage)"), "{steps:?}");
+    let up = |i: usize| steps[i]["uploaded_bytes"].as_u64().unwrap();
+    assert_eq!(up(0), 2 * up(1), "f16 halves the upload");
+
+    let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
+        .args(["run", "--backend", "gpu", "--obs", "weights/demo/sample/observation.json"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("IMITDIFF_GPU_PRECISION", "f64")
+        .output()
+        .expect("the binary runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("IMITDIFF_GPU_PRECISION") && stderr.contains("f64"), "{stderr}");
+}
+
+#[test]
 fn bench_profile_and_kernels_report_every_stage() {
     let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
     let (ok, stdout, stderr) = imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--profile", "--json"]);

@@ -142,6 +142,23 @@ pub struct BenchArgs {
     #[arg(long, value_name = "all|TIER[,TIER]", value_parser = parse_tiers)]
     #[arg(conflicts_with_all = ["profile", "kernels"])]
     pub cpu_tiers: Option<CpuTiers>,
+    /// Measure each GPU backend once per storage precision, taking turns in this run: f32, f16 or f32,f16. Without
+    /// it, the policy config's gpu_precision (or IMITDIFF_GPU_PRECISION's, which also applies to --profile and
+    /// --kernels).
+    #[arg(long, value_name = "PRECISION[,PRECISION]", value_parser = parse_precisions)]
+    #[arg(conflicts_with_all = ["profile", "kernels"])]
+    pub gpu_precisions: Option<GpuPrecisions>,
+}
+
+/// `--gpu-precisions`, one value.
+#[derive(Clone)]
+pub struct GpuPrecisions(pub Vec<imitdiff::backend::gpu::Precision>);
+
+fn parse_precisions(s: &str) -> Result<GpuPrecisions, String> {
+    s.split(',')
+        .map(|p| p.parse().map_err(|e: imitdiff::Error| e.to_string()))
+        .collect::<Result<_, _>>()
+        .map(GpuPrecisions)
 }
 
 /// `--cpu-tiers`, one value (a Vec would make clap take the option many times).

@@ -6,7 +6,7 @@
 use crate::cli::args::{policy_dir, Backends, BenchArgs};
 use crate::cli::demo::ms;
 use crate::cli::observation;
-use imitdiff::backend::gpu::AdapterChoice;
+use imitdiff::backend::gpu::{AdapterChoice, Precision};
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::{BackendChoice, CameraObservation, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng};
@@ -35,18 +35,26 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return crate::cli::profile::run(&dir, &obs_for, backends, args.kernels, as_json);
     }
     // The CPU backend once per tier asked for (each loaded after its tier is forced, as its weights are arranged
-    // for the tier), anything else once.
-    let runs: Vec<(BackendChoice, Option<imitdiff::CpuTier>)> = backends
+    // for the tier), a GPU once per precision asked for (fixed when its graphs load), anything else once.
+    let runs: Vec<(BackendChoice, Option<imitdiff::CpuTier>, Option<Precision>)> = backends
         .into_iter()
-        .flat_map(|b| match (&b, &args.cpu_tiers) {
-            (BackendChoice::Cpu, Some(tiers)) => tiers.0.iter().map(|&t| (BackendChoice::Cpu, Some(t))).collect(),
-            _ => vec![(b, None)],
+        .flat_map(|b| match (&b, &args.cpu_tiers, &args.gpu_precisions) {
+            (BackendChoice::Cpu, Some(tiers), _) => {
+                tiers.0.iter().map(|&t| (BackendChoice::Cpu, Some(t), None)).collect()
+            }
+            (BackendChoice::Gpu(_) | BackendChoice::Auto, _, Some(precisions)) => {
+                precisions.0.iter().map(|&p| (b.clone(), None, Some(p))).collect()
+            }
+            _ => vec![(b, None, None)],
         })
         .collect();
     let mut subjects = Vec::new();
-    for (backend, tier) in runs {
+    for (backend, tier, precision) in runs {
         if let Some(tier) = tier {
             tier.force()?;
+        }
+        if let Some(precision) = precision {
+            precision.force();
         }
         eprintln!("loading {} on {backend:?} ...", dir.display());
         let policy = Policy::load(&dir, backend)?;

@@ -1,6 +1,6 @@
 //! `imitdiff info` (the adapters and what each backend choice takes) and `imitdiff selftest`.
 
-use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, ADAPTER_ENV};
+use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, Precision, ADAPTER_ENV, PRECISION_ENV};
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
 
@@ -30,8 +30,14 @@ pub fn info() -> imitdiff::Result<()> {
             println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
             println!("  min_storage_buffer_offset_alignment {}", l.min_storage_buffer_offset_alignment);
             println!("adapter features: {:?}", gpu.adapter_features());
+            let f16 = if gpu.supports(Precision::F16) { "f32, f16" } else { "f32 (no SHADER_F16)" };
+            println!("storage precisions: {f16}");
         }
         Err(e) => println!("gpu: none ({e})"),
+    }
+    match Precision::forced()? {
+        Some(p) => println!("gpu precision: {p} ({PRECISION_ENV}), whatever the policy config says"),
+        None => println!("gpu precision: each policy config's gpu_precision (f32 unless it says f16)"),
     }
     imitdiff::backend::cpu::simd::from_env()?;
     let (tier, detected) = (imitdiff::CpuTier::current(), imitdiff::CpuTier::detected());

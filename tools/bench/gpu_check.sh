@@ -10,10 +10,10 @@
 #
 # `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on the
 # adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
-# paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it beside PyTorch CUDA eager on
-# the same weights and samplers (tools/bench/bench_policy_torch.py), its roofline (`bench --kernels --json`: every
+# paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it at f32 and f16 storage beside
+# PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py), its roofline (`bench --kernels --json`: every
 # kernel against the adapter's probed peaks) and profile; the roofline and bench of the shipped demo policy; the same
-# bench pair at the simulation preset. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480),
+# bench pair at the simulation preset; the real-world roofline at f16. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480),
 # and a failed step is recorded, not fatal.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -107,7 +107,7 @@ run() {
     # The headline first: the real-world preset on the runtime and in PyTorch CUDA eager, then the rest.
     step make_real_world 90 python3 tools/reference/make_policy.py --preset real_world --out "$work/real_world"
     local run="--policy $work/real_world --backend gpu"
-    step bench_real_world 90 "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
+    step bench_real_world 120 "$bin/imitdiff" bench --json $run --gpu-precisions f32,f16 --iters 10 --warmup 3
     step torch_real_world 90 python3 tools/bench/bench_policy_torch.py "$work/real_world" --device cuda --iters 10
     step kernels_real_world 60 "$bin/imitdiff" bench --kernels --json $run
     step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
@@ -116,6 +116,7 @@ run() {
     step make_simulation 90 python3 tools/reference/make_policy.py --preset simulation --out "$work/simulation"
     step bench_simulation 90 "$bin/imitdiff" bench --json --policy "$work/simulation" --backend gpu --iters 10 --warmup 3
     step torch_simulation 90 python3 tools/bench/bench_policy_torch.py "$work/simulation" --device cuda --iters 10
+    step kernels_real_world_f16 60 env IMITDIFF_GPU_PRECISION=f16 "$bin/imitdiff" bench --kernels --json $run
     python3 tools/bench/gpu_check_record.py "$work" "$out/gpu_check.json" --summary
 }
 
