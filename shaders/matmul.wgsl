@@ -6,8 +6,9 @@
 // reads and needs K % 4 == 0 (and N % 4 == 0 when B is not transposed); `matmul_scalar` takes any shape.
 // Dispatch: (ceil(N / 64), ceil(M / 64), batch).
 //
-// Linear layers are trans_b = 1 with B the [N, K] weight and bias per column; 1x1 convolutions are A = the
-// [O, C] weight shared by the batch (a_batch_stride 0), B = the [C, H*W] map, and bias per row.
+// Linear layers are trans_b = 1 with B the [N, K] weight and bias per column, and the residual the backends fold
+// into them added last; 1x1 convolutions are A = the [O, C] weight shared by the batch (a_batch_stride 0), B = the
+// [C, H*W] map, and bias per row.
 
 const TILE: u32 = 64u;
 const TILE_K: u32 = 16u;
@@ -22,7 +23,7 @@ struct MatmulParams {
     trans_b: u32,         // 1: B is [N, K]; 0: B is [K, N]
     bias_mode: u32,       // 0 none, 1 one per column (n), 2 one per row (m)
     act: u32,             // activation code (common.wgsl)
-    _pad0: u32,
+    residual: u32,        // 1: add r after the activation (a residual add folded into a linear)
     _pad1: u32,
     _pad2: u32,
 }
@@ -33,6 +34,7 @@ struct MatmulParams {
 @group(0) @binding(2) var<storage, read_write> b4: array<vec4<S>>;
 @group(0) @binding(3) var<storage, read_write> bias: array<S>;     // [N] or [M] (a dummy when bias_mode 0)
 @group(0) @binding(4) var<storage, read_write> c: array<S>;        // [batch, M, N]
+@group(0) @binding(5) var<storage, read_write> res: array<S>;      // [batch, M, N] (a dummy unless residual)
 
 var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE] : A[m0 + r, k0 + kk] at kk * 64 + r
 var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE] : B'[k0 + kk, n0 + c] at kk * 64 + c
@@ -86,7 +88,9 @@ fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
             if (p.bias_mode == 1u) { v += f32(bias[col]); }
             if (p.bias_mode == 2u) { v += f32(bias[row]); }
             if (p.act != 0u) { v = activate(v, p.act, 1.0); }
-            c[(batch * p.m + row) * p.n + col] = S(v);
+            let at = (batch * p.m + row) * p.n + col;
+            if (p.residual == 1u) { v += f32(res[at]); }
+            c[at] = S(v);
         }
     }
 }

@@ -134,6 +134,19 @@ fn matmul_family() {
         let w = b.weight(&[33, 130], 0.2);
         b.g.linear(x, w, None, None)
     }));
+    // Folded into the linear at load (the residual first and second, on the gemm and the few-row paths).
+    cases.push(case("linear + residual x[3,37,45] w[67,45] GeluErf", TRANSCENDENTAL, |b| {
+        let (x, r) = (b.input(&[3, 37, 45], 1.0), b.input(&[3, 37, 67], 1.0));
+        let (w, bias) = (b.weight(&[67, 45], 0.2), b.weight(&[67], 0.5));
+        let y = b.g.linear(x, w, Some(bias), Some(Activation::GeluErf))?;
+        b.g.add(r, y)
+    }));
+    cases.push(case("few-row linear no bias + residual x[1,16,44] w[33,44]", ARITH, |b| {
+        let (x, r) = (b.input(&[1, 16, 44], 1.0), b.input(&[1, 16, 33], 1.0));
+        let w = b.weight(&[33, 44], 0.2);
+        let y = b.g.linear(x, w, None, None)?;
+        b.g.add(y, r)
+    }));
     cases.push(case("linear no bias x[1,7] w[130,7]", ARITH, |b| {
         let x = b.input(&[1, 7], 1.0);
         let w = b.weight(&[130, 7], 1.0);
@@ -515,5 +528,65 @@ fn constant_subgraphs_are_folded_at_load_and_still_correct() {
         let out = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&[xin]).unwrap();
         assert_eq!(out[0].data, want_c);
         assert!(nmse(&out[1].data, &want_y) < 1e-12);
+    }
+}
+
+#[test]
+fn residual_adds_fold_into_the_linear_that_feeds_them_and_nothing_else() {
+    use imitdiff::graph::Op;
+    let mut rng = Rng::new(12);
+    let mut g = Graph::new();
+    let x = g.input("x", [4, 6]).unwrap();
+    let r = g.input("r", [4, 5]).unwrap();
+    let mut weight = |g: &mut Graph, name: &str, dims: &[usize]| g.weight(name, Tensor::randn(dims, 0.5, &mut rng));
+    let w = weight(&mut g, "w", &[5, 6]).unwrap();
+    let row = weight(&mut g, "row", &[5]).unwrap();
+    let a = g.linear(x, w, None, Some(Activation::Silu)).unwrap();
+    let fused = g.add(a, r).unwrap(); // folds
+    let b = g.linear(x, w, None, None).unwrap();
+    let scaled = g.axpby(1.0, b, 2.0, r).unwrap(); // not a plain add
+    let c = g.linear(x, w, None, None).unwrap();
+    let broadcast = g.add(c, row).unwrap(); // broadcasts
+    let d = g.linear(x, w, None, None).unwrap();
+    let shared = g.add(r, d).unwrap(); // d is also an output
+    for t in [fused, scaled, broadcast, shared, d] {
+        g.output(t);
+    }
+    let folded = imitdiff::backend::fuse_residuals(g.clone());
+    let kinds: Vec<&Op> = folded.nodes.iter().map(|n| &n.op).collect();
+    let linear = |residual| Op::Linear { act: None, residual };
+    assert_eq!(
+        kinds,
+        [
+            &Op::Linear { act: Some(Activation::Silu), residual: true },
+            &linear(false),
+            &Op::Add { alpha: 1.0, beta: 2.0 },
+            &linear(false),
+            &Op::Add { alpha: 1.0, beta: 1.0 },
+            &linear(false),
+            &Op::Add { alpha: 1.0, beta: 1.0 },
+        ]
+    );
+    // The folded graph computes what the ops did one by one.
+    let inputs = [Tensor::randn([4, 6], 1.0, &mut rng), Tensor::randn([4, 5], 1.0, &mut rng)];
+    let silu = |v: f32| v / (1.0 + (-v).exp());
+    let wv = match &g.info(w).kind {
+        imitdiff::graph::TensorKind::Weight(t) => t.data.clone(),
+        _ => unreachable!(),
+    };
+    let mut expect = vec![0.0f32; 4 * 5];
+    for i in 0..4 {
+        for o in 0..5 {
+            let dot: f32 = (0..6).map(|k| inputs[0].data[i * 6 + k] * wv[o * 6 + k]).sum();
+            expect[i * 5 + o] = silu(dot) + inputs[1].data[i * 5 + o];
+        }
+    }
+    let out = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
+    assert!(nmse(&out[0].data, &expect) < 1e-12, "cpu nmse {}", nmse(&out[0].data, &expect));
+    if let Some(gpu) = common::gpu() {
+        let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
+        for (k, (a, b)) in got.iter().zip(&out).enumerate() {
+            assert!(nmse(&a.data, &b.data) < 1e-10, "output {k}: gpu nmse {}", nmse(&a.data, &b.data));
+        }
     }
 }

@@ -4,7 +4,7 @@ pub mod cpu;
 pub mod gpu;
 
 use crate::error::{Error, Result};
-use crate::graph::{Graph, OpCost, TensorKind};
+use crate::graph::{Graph, Op, OpCost, TensorId, TensorKind};
 use crate::tensor::Tensor;
 
 /// A graph loaded onto a backend, ready to run many times.
@@ -106,5 +106,50 @@ pub fn fold_constants(mut g: Graph) -> Graph {
     }
     let mut k = keep.into_iter();
     g.nodes.retain(|_| k.next().unwrap_or(true));
+    g
+}
+
+/// Residual fusion, run by both backends at load after constant folding: `linear(x) + r` becomes one linear that
+/// adds `r` as it writes its output, so the sum costs no op of its own, no dispatch and no second pass over the
+/// tensor. Applies where the add is a plain one (alpha = beta = 1) of two equal shapes and the linear's output feeds
+/// nothing else. The fused op takes the add's place in the order (every input of both is computed by then) and the
+/// linear's name.
+pub fn fuse_residuals(mut g: Graph) -> Graph {
+    let mut uses = vec![0usize; g.tensors.len()];
+    for n in &g.nodes {
+        for &t in &n.inputs {
+            uses[t.0] += 1;
+        }
+    }
+    for &t in &g.outputs {
+        uses[t.0] += 1;
+    }
+    let producer: std::collections::HashMap<usize, usize> =
+        g.nodes.iter().enumerate().map(|(i, n)| (n.output.0, i)).collect();
+    let mut remove = vec![false; g.nodes.len()];
+    for i in 0..g.nodes.len() {
+        let node = &g.nodes[i];
+        if node.op != (Op::Add { alpha: 1.0, beta: 1.0 }) || g.shape(node.inputs[0]) != g.shape(node.inputs[1]) {
+            continue;
+        }
+        let (a, b) = (node.inputs[0], node.inputs[1]);
+        let fusable = |t: TensorId| {
+            producer.get(&t.0).copied().filter(|&p| {
+                !remove[p] && uses[t.0] == 1 && matches!(g.nodes[p].op, Op::Linear { residual: false, .. })
+            })
+        };
+        let Some((linear, r)) = fusable(a).map(|p| (p, b)).or_else(|| fusable(b).map(|p| (p, a))) else { continue };
+        let Op::Linear { act, .. } = g.nodes[linear].op else { unreachable!("checked above") };
+        let mut inputs = g.nodes[linear].inputs.clone();
+        inputs.push(r);
+        let name = g.nodes[linear].name.clone();
+        let add = &mut g.nodes[i];
+        add.op = Op::Linear { act, residual: true };
+        add.inputs = inputs;
+        add.name = name;
+        remove[linear] = true;
+    }
+    let mut k = remove.into_iter();
+    g.nodes.retain(|_| !k.next().unwrap_or(false));
     g
 }

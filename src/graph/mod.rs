@@ -59,9 +59,12 @@ pub struct Sinusoidal {
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Op {
-    /// y = x W^T + b, then the optional activation. x [..., K], W [N, K] (PyTorch layout), b [N].
+    /// y = x W^T + b, then the optional activation, then plus r when `residual`: inputs x [..., K], W [N, K]
+    /// (PyTorch layout), optional b [N], and r [..., N] last when `residual`. Graphs are built without r; the
+    /// backends fold a residual add into the linear that feeds it at load ([`crate::backend::fuse_residuals`]).
     Linear {
         act: Option<Activation>,
+        residual: bool,
     },
     /// Batched matmul a [..., M, K] x b [..., K, N] (or b [..., N, K] when `trans_b`); equal batch dims, or b
     /// without batch dims (shared by every batch).
@@ -243,6 +246,20 @@ pub struct Node {
     pub output: TensorId,
 }
 
+impl Node {
+    /// A linear's bias and residual inputs (None for other ops).
+    pub fn linear_extras(&self) -> (Option<TensorId>, Option<TensorId>) {
+        match self.op {
+            Op::Linear { residual, .. } => {
+                let r = residual.then(|| *self.inputs.last().expect("a residual linear has its r"));
+                let bias_at = self.inputs.len() - residual as usize;
+                (if bias_at > 2 { Some(self.inputs[2]) } else { None }, r)
+            }
+            _ => (None, None),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Graph {
     pub tensors: Vec<TensorInfo>,
@@ -364,7 +381,7 @@ impl Graph {
         }
         let mut out = xs.dims().to_vec();
         *out.last_mut().unwrap() = ws.dims()[0];
-        self.push(Op::Linear { act }, ins, Shape::new(out))
+        self.push(Op::Linear { act, residual: false }, ins, Shape::new(out))
     }
 
     pub fn matmul(&mut self, a: TensorId, b: TensorId, trans_b: bool) -> Result<TensorId> {

@@ -104,6 +104,13 @@ pub fn apply_activation(data: &mut [f32], act: Activation) {
     data.par_chunks_mut(CHUNK).for_each(|c| activate_in_place(c, act));
 }
 
+/// out += r, in parallel chunks (a fused linear's residual).
+pub fn add_in_place(out: &mut [f32], r: &[f32]) {
+    out.par_chunks_mut(CHUNK)
+        .zip(r.par_chunks(CHUNK))
+        .for_each(|(o, r)| o.iter_mut().zip(r).for_each(|(o, r)| *o += r));
+}
+
 pub fn unary(x: &[f32], act: Activation, out: &mut [f32]) {
     out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, x)| activate(x, o, act));
 }

@@ -139,7 +139,7 @@ enum Profile {
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
         simd::from_env()?; // a bad IMITDIFF_CPU is an error here, not silently the detected tier
-        let graph = super::fold_constants(graph);
+        let graph = super::fuse_residuals(super::fold_constants(graph));
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan =
             planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4, elem_bytes: 4 })?;
@@ -238,22 +238,16 @@ impl CpuExecutable {
                 };
                 let dims = |i: usize| g.shape(node.inputs[i]).dims();
                 match (&node.op, prepared) {
-                    (Op::Linear { act }, Some(PreparedWeight::Blocks(w))) => {
+                    (Op::Linear { act, .. }, Some(PreparedWeight::Blocks(w))) => {
                         let d = dims(1);
-                        matmul::linear(ins[0], w, ins.get(2).copied(), *act, d[1], d[0], &mut out)
+                        matmul::linear(ins[0], w, bias(node, &ins), *act, d[1], d[0], &mut out);
+                        add_residual(node, &ins, &mut out);
                     }
-                    (Op::Linear { act }, Some(PreparedWeight::Strips(w))) => {
+                    (Op::Linear { act, .. }, Some(PreparedWeight::Strips(w))) => {
                         let d = dims(1);
-                        few_rows::linear(
-                            simd::Tier::current(),
-                            ins[0],
-                            w,
-                            ins.get(2).copied(),
-                            *act,
-                            d[1],
-                            d[0],
-                            &mut out,
-                        )
+                        let b = bias(node, &ins);
+                        few_rows::linear(simd::Tier::current(), ins[0], w, b, *act, d[1], d[0], &mut out);
+                        add_residual(node, &ins, &mut out);
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
@@ -329,14 +323,27 @@ impl Executable for CpuExecutable {
 }
 
 /// Executes one op on plain row-major tensors (PyTorch layouts). Shapes were validated when the graph was built. A linear layer's weight (ins[1]) is [K, N].
+/// A linear's bias among its input values.
+fn bias<'a>(node: &Node, ins: &[&'a [f32]]) -> Option<&'a [f32]> {
+    node.linear_extras().0.map(|_| ins[2])
+}
+
+/// A fused linear's residual, added to its output while that is still in cache.
+fn add_residual(node: &Node, ins: &[&[f32]], out: &mut [f32]) {
+    if node.linear_extras().1.is_some() {
+        elementwise::add_in_place(out, ins[ins.len() - 1]);
+    }
+}
+
 pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
     let shape = |i: usize| -> &Shape { g.shape(node.inputs[i]) };
     let os = g.shape(node.output);
     match &node.op {
-        Op::Linear { act } => {
+        Op::Linear { act, .. } => {
             let ws = shape(1).dims();
             let blocked = matmul::block_columns(ins[1], ws[0], ws[1]);
-            matmul::linear(ins[0], &blocked, ins.get(2).copied(), *act, ws[1], ws[0], out)
+            matmul::linear(ins[0], &blocked, bias(node, ins), *act, ws[1], ws[0], out);
+            add_residual(node, ins, out);
         }
         Op::MatMul { trans_b } => {
             let (sa, sb) = (shape(0), shape(1));

@@ -265,6 +265,7 @@ fn matmul_desc(
     trans_b: bool,
     bias_mode: usize,
     act: usize,
+    residual: bool,
     binds: Vec<Bind>,
 ) -> Result<DispatchDesc> {
     let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
@@ -278,6 +279,7 @@ fn matmul_desc(
         .u(trans_b as usize)
         .u(bias_mode)
         .u(act)
+        .u(residual as usize)
         .done();
     Ok(DispatchDesc {
         kernel: k("matmul.wgsl", if vec4 { "matmul_vec4" } else { "matmul_scalar" }),
@@ -336,11 +338,13 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
         Ok(vec![DispatchDesc { kernel, params, binds, workgroups }])
     };
     match &node.op {
-        Op::Linear { act } => {
+        Op::Linear { act, .. } => {
             let ws = shape(1).dims();
             let rows = os.numel() / ws[0];
-            let bias_mode = if node.inputs.len() > 2 { 1 } else { 0 };
-            let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
+            let (bias, residual) = node.linear_extras();
+            let bias_mode = if bias.is_some() { 1 } else { 0 };
+            let tensor_or_dummy = |t: Option<TensorId>| t.map_or(Bind::Dummy, Bind::Tensor);
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), tensor_or_dummy(bias), out, tensor_or_dummy(residual)];
             Ok(vec![matmul_desc(
                 name,
                 1,
@@ -351,6 +355,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 true,
                 bias_mode,
                 act.map_or(0, |a| a as usize),
+                residual.is_some(),
                 binds,
             )?])
         }
@@ -359,8 +364,8 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let (m, kd, n) = (sa.dim(-2), sa.dim(-1), os.dim(-1));
             let batch = sa.numel() / (m * kd);
             let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
-            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out];
-            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, binds)?])
+            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out, Bind::Dummy];
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds)?])
         }
         Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
@@ -369,7 +374,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             if ws[2] == 1 && ws[3] == 1 && *stride == [1, 1] && *padding == [0, 0] && *groups == 1 {
                 // 1x1: out[b] = W [O, C] . x[b] [C, H*W], bias per row.
                 let hw = xs[2] * xs[3];
-                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out, Bind::Dummy];
                 return Ok(vec![matmul_desc(
                     name,
                     xs[0],
@@ -380,6 +385,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                     false,
                     if has_bias { 2 } else { 0 },
                     0,
+                    false,
                     binds,
                 )?]);
             }
