@@ -76,12 +76,23 @@ fn check(cases: Vec<Case>) {
             assert!(w.data.iter().all(|v| v.is_finite()), "{}: the CPU reference has non-finite values", c.name);
         }
         let Some(gpu) = gpu else { continue };
-        for (precision, threshold) in [(Precision::F32, c.threshold), (Precision::F16, c.f16_threshold)] {
+        // f32, f16, and f32 with the workgroup-memory reductions where the adapter would take subgroups.
+        let runs = [
+            (Precision::F32, c.threshold, false),
+            (Precision::F16, c.f16_threshold, false),
+            (Precision::F32, c.threshold, true),
+        ];
+        for (precision, threshold, workgroup_reductions) in runs {
             if !gpu.supports(precision) {
                 println!("{:<44} {precision}: the adapter lacks SHADER_F16, not run", c.name);
                 continue;
             }
-            let options = GpuOptions { poison: true, precision, ..Default::default() };
+            if workgroup_reductions && !gpu.has_subgroups() {
+                continue; // the first run took them
+            }
+            let options = GpuOptions { poison: true, precision, workgroup_reductions, ..Default::default() };
+            let precision =
+                if workgroup_reductions { format!("{precision}, workgroup reductions") } else { precision.to_string() };
             let mut exe = gpu.load(c.graph.clone(), options).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             // Twice: the second run must not depend on what the first left behind.
             for run in 0..2 {
@@ -146,6 +157,21 @@ fn matmul_family() {
         let w = b.weight(&[33, 44], 0.2);
         let y = b.g.linear(x, w, None, None)?;
         b.g.add(y, r)
+    }));
+    // The GPU's few-row kernel (at most 16 rows, K % 4 == 0): every row count of its four row groups, an odd N
+    // (the second column of the last workgroup is past the end), bias, activation, residual.
+    for (rows, n, act) in
+        [(1, 67, None), (5, 33, Some(Activation::GeluErf)), (12, 130, None), (16, 513, Some(Activation::Silu))]
+    {
+        cases.push(case(&format!("few-row linear x[{rows},132] w[{n},132] act {act:?}"), TRANSCENDENTAL, |b| {
+            let x = b.input(&[1, rows, 132], 1.0);
+            let (w, bias) = (b.weight(&[n, 132], 0.2), b.weight(&[n], 0.5));
+            b.g.linear(x, w, Some(bias), act)
+        }));
+    }
+    cases.push(case("few-row matmul [1,9,64] x [33,64]^T", ARITH, |b| {
+        let (a, w) = (b.input(&[1, 9, 64], 1.0), b.input(&[33, 64], 1.0));
+        b.g.matmul(a, w, true)
     }));
     cases.push(case("linear no bias x[1,7] w[130,7]", ARITH, |b| {
         let x = b.input(&[1, 7], 1.0);

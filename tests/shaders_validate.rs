@@ -1,7 +1,8 @@
 //! Every WGSL file in shaders/ parses and validates with naga (the same version wgpu compiles with), with no
-//! device needed, at every storage precision: the source is assembled exactly as the runtime does.
+//! device needed, at every storage precision and, for the kernels that end in a reduction, with both reductions:
+//! the source is assembled exactly as the runtime does.
 
-use imitdiff::backend::gpu::{shader_source, Precision, SHADER_FILES};
+use imitdiff::backend::gpu::{shader_source, Precision, REDUCED, REDUCTIONS, SHADER_FILES};
 use std::path::Path;
 
 #[test]
@@ -17,19 +18,22 @@ fn every_shader_validates_with_naga() {
         let name = path.file_name().unwrap().to_str().unwrap();
         let embedded = SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s);
         assert_eq!(embedded, Some(std::fs::read_to_string(&path).unwrap().as_str()), "{name} in SHADER_FILES");
+        if name == "common.wgsl" || REDUCTIONS.contains(&name) {
+            continue; // validated as parts of the other files
+        }
+        let reductions: &[bool] = if REDUCED.contains(&name) { &[false, true] } else { &[false] };
         for precision in [Precision::F32, Precision::F16] {
-            let source = shader_source(name, precision);
-            let module = naga::front::wgsl::parse_str(&source)
-                .unwrap_or_else(|e| panic!("{name} ({precision}): {}", e.emit_to_string(&source)));
-            let mut validator = naga::valid::Validator::new(
-                naga::valid::ValidationFlags::all(),
-                naga::valid::Capabilities::SHADER_FLOAT16,
-            );
-            validator
-                .validate(&module)
-                .unwrap_or_else(|e| panic!("{name} ({precision}): {}", e.emit_to_string(&source)));
+            for &subgroups in reductions {
+                let what = format!("{name} ({precision}{})", if subgroups { ", subgroups" } else { "" });
+                let source = shader_source(name, precision, subgroups);
+                let module = naga::front::wgsl::parse_str(&source)
+                    .unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(&source)));
+                let capabilities = naga::valid::Capabilities::SHADER_FLOAT16 | naga::valid::Capabilities::SUBGROUP;
+                let mut validator = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities);
+                validator.validate(&module).unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(&source)));
+            }
         }
         checked += 1;
     }
-    assert!(checked >= 7, "expected the kernel files, found {checked}");
+    assert!(checked >= 8, "expected the kernel files, found {checked}");
 }

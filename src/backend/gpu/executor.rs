@@ -24,6 +24,8 @@ pub struct GpuOptions {
     /// How weights and activations are stored on the device; kernels accumulate in f32 at either. Inputs and
     /// outputs stay f32 on the host side: the executable converts them.
     pub precision: Precision,
+    /// Reduce through workgroup memory even where the adapter has subgroups (so that one adapter tests both).
+    pub workgroup_reductions: bool,
 }
 
 /// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
@@ -191,7 +193,7 @@ impl GpuExecutable {
         // Pipelines come from the device's cache; bind groups are built here, once.
         let mut dispatches = Vec::with_capacity(descs.len());
         for (i, (node, d)) in descs.iter().enumerate() {
-            let pipeline = gpu.pipeline(d.kernel, precision);
+            let pipeline = gpu.pipeline(d.kernel, precision, gpu.has_subgroups() && !options.workgroup_reductions);
             let param_size = (d.params.len() * 4) as u64;
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,

@@ -7,8 +7,8 @@ use crate::graph::{Graph, Node, Op, TensorId};
 use crate::tensor::{Shape, MAX_RANK};
 
 /// Every kernel file, embedded at build time. The precision's header and common.wgsl are prepended to each of the
-/// others.
-pub const SHADER_FILES: [(&str, &str); 8] = [
+/// others; a file in `REDUCED` is followed by one of the reduction files.
+pub const SHADER_FILES: [(&str, &str); 11] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
@@ -17,7 +17,17 @@ pub const SHADER_FILES: [(&str, &str); 8] = [
     ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
     ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
     ("probe.wgsl", include_str!("../../../shaders/probe.wgsl")),
+    ("few_rows.wgsl", include_str!("../../../shaders/few_rows.wgsl")),
+    ("reduce_workgroup.wgsl", include_str!("../../../shaders/reduce_workgroup.wgsl")),
+    ("reduce_subgroup.wgsl", include_str!("../../../shaders/reduce_subgroup.wgsl")),
 ];
+
+/// Files whose kernels end in a reduction across the workgroup, and so take their entry point from
+/// reduce_subgroup.wgsl (subgroupAdd, where the adapter has SUBGROUP) or reduce_workgroup.wgsl (workgroup memory).
+pub const REDUCED: [&str; 1] = ["few_rows.wgsl"];
+
+/// The reduction files: parts of a `REDUCED` kernel's module, never modules of their own.
+pub const REDUCTIONS: [&str; 2] = ["reduce_workgroup.wgsl", "reduce_subgroup.wgsl"];
 
 /// How tensors are stored on the device. Kernels compute and accumulate in f32 either way; `F16` halves the bytes
 /// every weight and activation takes and moves, on adapters with SHADER_F16.
@@ -111,10 +121,17 @@ impl std::str::FromStr for Precision {
     }
 }
 
-/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file.
-pub fn shader_source(file: &str, precision: Precision) -> String {
+/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file, and for a
+/// `REDUCED` file its reduction (by subgroups when `subgroups`; ignored elsewhere). wgpu's WGSL takes the subgroup
+/// builtins without `enable subgroups;` (which naga does not parse yet) on a device opened with SUBGROUP.
+pub fn shader_source(file: &str, precision: Precision, subgroups: bool) -> String {
     let get = |name: &str| SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s).expect("known shader file");
-    format!("{}{}\n{}", precision.header(), get("common.wgsl"), get(file))
+    let module = format!("{}{}\n{}", precision.header(), get("common.wgsl"), get(file));
+    if !REDUCED.contains(&file) {
+        return module;
+    }
+    let reduction = if subgroups { "reduce_subgroup.wgsl" } else { "reduce_workgroup.wgsl" };
+    format!("{module}\n{}", get(reduction))
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -268,7 +285,6 @@ fn matmul_desc(
     residual: bool,
     binds: Vec<Bind>,
 ) -> Result<DispatchDesc> {
-    let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
     let params = Params::default()
         .u(m)
         .u(n)
@@ -281,6 +297,12 @@ fn matmul_desc(
         .u(act)
         .u(residual as usize)
         .done();
+    // At most 16 rows against a [N, K] matrix (the action head's linears): few_rows.wgsl, two columns a workgroup.
+    if trans_b && batch == 1 && m <= FEW_ROWS && kdim % 4 == 0 {
+        let workgroups = fold(name, n.div_ceil(2), 1)?;
+        return Ok(DispatchDesc { kernel: k("few_rows.wgsl", "linear_few_rows"), params, binds, workgroups });
+    }
+    let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
     Ok(DispatchDesc {
         kernel: k("matmul.wgsl", if vec4 { "matmul_vec4" } else { "matmul_scalar" }),
         params,
@@ -288,6 +310,9 @@ fn matmul_desc(
         workgroups: grid(name, n.div_ceil(64), m.div_ceil(64), batch)?,
     })
 }
+
+/// Rows up to which a linear takes few_rows.wgsl instead of the 64 x 64 tiles.
+const FEW_ROWS: usize = 16;
 
 /// Threads that share one row of a row reduction: about eight elements each, a power of two from 1 to 256.
 fn row_lanes(n: usize) -> usize {

@@ -7,7 +7,7 @@ pub mod probe;
 mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
-pub use kernels::{shader_source, Precision, PRECISION_ENV, SHADER_FILES};
+pub use kernels::{shader_source, Precision, PRECISION_ENV, REDUCED, REDUCTIONS, SHADER_FILES};
 pub use step::{FeatureRing, StepOutput, StepStats};
 
 use crate::error::{Error, Result};
@@ -138,8 +138,8 @@ pub struct Gpu {
     /// Set by the device-lost callback or an uncaptured error; every later call reports it.
     pub(crate) failure: Arc<Mutex<Option<String>>>,
     /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once a
-    /// precision.
-    pipelines: Arc<Mutex<HashMap<(Kernel, Precision), wgpu::ComputePipeline>>>,
+    /// precision and reduction.
+    pipelines: Arc<Mutex<HashMap<(Kernel, Precision, bool), wgpu::ComputePipeline>>>,
 }
 
 impl Gpu {
@@ -207,8 +207,9 @@ impl Gpu {
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
         // Optional features, requested where offered: timestamps for `GpuExecutable::profile`, f16 for the f16
-        // storage tier.
-        let features = adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16);
+        // storage tier, subgroups for the reductions of `kernels::REDUCED` kernels.
+        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        let features = adapter.features() & wanted;
         let desc = wgpu::DeviceDescriptor {
             label: Some("imitdiff"),
             required_limits: limits.clone(),
@@ -242,7 +243,8 @@ impl Gpu {
         &self.limits
     }
 
-    /// What the adapter offers; the runtime requires none of these (SHADER_F16 enables the f16 tier).
+    /// What the adapter offers; the runtime requires none of these (SHADER_F16 enables the f16 tier, SUBGROUP the
+    /// subgroup reductions).
     pub fn adapter_features(&self) -> wgpu::Features {
         self.features
     }
@@ -250,6 +252,11 @@ impl Gpu {
     /// Whether graphs can be loaded at `precision` on this device (f16 needs SHADER_F16).
     pub fn supports(&self, precision: Precision) -> bool {
         precision == Precision::F32 || self.enabled.contains(wgpu::Features::SHADER_F16)
+    }
+
+    /// Whether the device runs subgroup operations (the few-row linear's reduction uses them where it does).
+    pub fn has_subgroups(&self) -> bool {
+        self.enabled.contains(wgpu::Features::SUBGROUP)
     }
 
     /// Whether the device can time dispatches with timestamp queries.
@@ -280,15 +287,17 @@ impl Gpu {
         }
     }
 
-    /// The pipeline of a kernel at a storage precision, compiled on first use ([`shader_source`]).
-    pub(crate) fn pipeline(&self, kernel: Kernel, precision: Precision) -> wgpu::ComputePipeline {
+    /// The pipeline of a kernel at a storage precision, compiled on first use ([`shader_source`]); `subgroups`
+    /// picks the subgroup reduction of a `kernels::REDUCED` kernel (the device must have them).
+    pub(crate) fn pipeline(&self, kernel: Kernel, precision: Precision, subgroups: bool) -> wgpu::ComputePipeline {
+        let subgroups = subgroups && kernels::REDUCED.contains(&kernel.file);
         let mut cache = self.pipelines.lock().unwrap_or_else(|p| p.into_inner());
         cache
-            .entry((kernel, precision))
+            .entry((kernel, precision, subgroups))
             .or_insert_with(|| {
                 let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                     label: Some(kernel.file),
-                    source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file, precision).into()),
+                    source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file, precision, subgroups).into()),
                 });
                 self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                     label: Some(kernel.entry),

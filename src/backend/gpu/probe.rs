@@ -62,7 +62,7 @@ impl<'a> Probe<'a> {
         let (gpu, device) = (self.gpu, &self.gpu.device);
         let n = (self.bytes / 16) as u32;
         gpu.queue.write_buffer(&self.params, 0, bytemuck::cast_slice(&[iters, n, 0, 0]));
-        let pipeline = gpu.pipeline(k("probe.wgsl", entry), super::Precision::F32);
+        let pipeline = gpu.pipeline(k("probe.wgsl", entry), super::Precision::F32, false);
         // The layout comes from the shader, so fma_peak, which reads no source, has no binding 1.
         let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: self.params.as_entire_binding() }];
         if entry == "stream_copy" {
