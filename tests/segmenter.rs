@@ -7,7 +7,7 @@
 mod common;
 
 use image::{GrayImage, RgbImage};
-use imitdiff::backend::gpu::AdapterChoice;
+use imitdiff::backend::gpu::{AdapterChoice, Precision};
 use imitdiff::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig};
 use imitdiff::model::tiny_vit::{TinyVit, TinyVitConfig};
 use imitdiff::model::weights::WeightFile;
@@ -663,7 +663,13 @@ fn the_shipped_segmenter_finds_the_sample_observations_objects() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("segmenter.json")).unwrap()).unwrap();
     let open = || WeightFile::open(dir.join("segmenter.safetensors")).unwrap();
     let mut cpu = Segmenter::load(cfg.clone(), open(), BackendChoice::Cpu).unwrap();
-    let mut gpu = common::gpu().map(|_| Segmenter::load(cfg, open(), BackendChoice::Gpu(AdapterChoice::Auto)).unwrap());
+    // On the GPU at f32 and, where the adapter has SHADER_F16, f16 storage (as a policy with gpu_precision f16).
+    let mut gpus: Vec<(Precision, Segmenter)> = Vec::new();
+    if let Some(gpu) = common::gpu() {
+        for precision in [Precision::F32, Precision::F16].into_iter().filter(|&p| gpu.supports(p)) {
+            gpus.push((precision, Segmenter::on(cfg.clone(), open(), Some(gpu.clone()), precision).unwrap()));
+        }
+    }
     let sample = dir.join("sample");
     let mut checked = 0;
     for (camera, objects) in [("front", ["button", "buttonbox"]), ("wrist", ["button", "buttonbox"])] {
@@ -684,11 +690,11 @@ fn the_shipped_segmenter_finds_the_sample_observations_objects() {
             assert!(iou >= 0.8, "{camera} object {k}: IoU {iou:.3}");
             checked += 1;
         }
-        if let Some(gpu) = gpu.as_mut() {
+        for (precision, gpu) in &mut gpus {
             for (k, (g, c)) in gpu.segment(&frame, &as_prompts(&boxes)).unwrap().iter().zip(&found).enumerate() {
                 let same = mask_iou(&g.mask, &c.mask);
-                println!("{camera} object {k}: GPU mask against CPU mask IoU {same:.4}");
-                assert!(same >= 0.99, "{camera} object {k}: GPU and CPU masks differ (IoU {same:.4})");
+                println!("{camera} object {k}: GPU ({precision}) mask against CPU mask IoU {same:.4}");
+                assert!(same >= 0.99, "{camera} object {k}: GPU ({precision}) and CPU masks differ (IoU {same:.4})");
             }
         }
     }

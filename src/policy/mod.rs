@@ -582,11 +582,12 @@ fn load_segmenter(dir: &Path, engine: &Engine, budget: &Budget) -> Result<Option
     let bytes = read_capped(&config_path, budget.max_config_bytes).map_err(policy_err)?;
     let cfg: SegmenterConfig = serde_json::from_slice(&bytes).map_err(|e| policy_err(e.to_string()))?;
     let weights = WeightFile::open_with(dir.join(SEGMENTER_WEIGHTS_FILE), budget)?;
-    let gpu = match engine {
-        Engine::Gpu { gpu, .. } => Some(gpu.clone()),
-        Engine::Cpu { .. } => None,
+    // On the policy's device, at its precision.
+    let (gpu, precision) = match engine {
+        Engine::Gpu { gpu, perception, .. } => (Some(gpu.clone()), perception.precision()),
+        Engine::Cpu { .. } => (None, Precision::F32),
     };
-    Segmenter::on(cfg, weights, gpu).map(Some)
+    Segmenter::on(cfg, weights, gpu, precision).map(Some)
 }
 
 /// The GPU `backend` asks for, or None for the CPU backend (what `Auto` chose, with a logged note saying why).

@@ -13,6 +13,7 @@
 pub mod track;
 
 use crate::backend::cpu::layout::resize_bilinear;
+use crate::backend::gpu::Precision;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig, MASKS};
@@ -150,6 +151,8 @@ pub struct Segmenter {
     weights: WeightFile,
     prompts: PromptEncoder,
     gpu: Option<Gpu>,
+    /// How the GPU stores the segmenter's tensors.
+    precision: Precision,
     /// One executable per number of objects (the graph's shapes are static).
     exes: HashMap<usize, Box<dyn Executable + Send>>,
 }
@@ -158,14 +161,15 @@ impl Segmenter {
     /// The segmenter of `cfg` with MobileSAM's tensors (`image_encoder.*`, `prompt_encoder.*`, `mask_decoder.*`, as
     /// tools/train/convert_mobile_sam.py writes them) on `backend`. Every weight is checked here, once.
     pub fn load(cfg: SegmenterConfig, weights: WeightFile, backend: BackendChoice) -> Result<Segmenter> {
-        Self::on(cfg, weights, open_gpu(backend)?)
+        Self::on(cfg, weights, open_gpu(backend)?, Precision::F32)
     }
 
-    /// [`Segmenter::load`] on a device already open (a policy's), or on the CPU backend for None.
-    pub fn on(cfg: SegmenterConfig, weights: WeightFile, gpu: Option<Gpu>) -> Result<Segmenter> {
+    /// [`Segmenter::load`] on a device already open (a policy's) with its tensors stored at `precision`, or on the
+    /// CPU backend for None.
+    pub fn on(cfg: SegmenterConfig, weights: WeightFile, gpu: Option<Gpu>, precision: Precision) -> Result<Segmenter> {
         cfg.validate()?;
         let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
-        let mut seg = Segmenter { cfg, weights, prompts, gpu, exes: HashMap::new() };
+        let mut seg = Segmenter { cfg, weights, prompts, gpu, precision, exes: HashMap::new() };
         seg.executable(1)?;
         Ok(seg)
     }
@@ -198,7 +202,7 @@ impl Segmenter {
         if !self.exes.contains_key(&objects) {
             let g = self.graph(objects)?;
             let exe: Box<dyn Executable + Send> = match &self.gpu {
-                Some(gpu) => Box::new(gpu.load(g, GpuOptions::default())?),
+                Some(gpu) => Box::new(gpu.load(g, GpuOptions { precision: self.precision, ..Default::default() })?),
                 None => Box::new(CpuExecutable::new(g)?),
             };
             self.exes.insert(objects, exe);
