@@ -198,7 +198,7 @@ fn matmul_family() {
 #[test]
 fn conv_family() {
     // (name, x, w, stride, padding, groups, bias)
-    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 17] = [
+    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 19] = [
         // The CPU's GEMM split by blocks of 2048 output pixels, the last block ragged.
         ("1x1 over 4900 pixels", [1, 5, 70, 70], [7, 5, 1, 1], 1, 0, 1, true),
         ("3x3 pad 1 over 4160 pixels", [1, 3, 65, 64], [6, 3, 3, 3], 1, 1, 1, false),
@@ -220,6 +220,9 @@ fn conv_family() {
         ("3x3 pad 1", [1, 6, 10, 12], [5, 6, 3, 3], 1, 1, 1, true),
         ("grouped 3x3", [1, 8, 7, 7], [6, 4, 3, 3], 1, 1, 2, true),
         ("3x3 stride 2 pad 1", [2, 5, 11, 10], [7, 5, 3, 3], 2, 1, 1, false),
+        // The CPU's Winograd F(2x2, 3x3): an odd output width (a half tile at the edge), and no padding.
+        ("3x3 pad 1 (Winograd) odd width", [1, 64, 18, 17], [70, 64, 3, 3], 1, 1, 1, true),
+        ("3x3 pad 0 (Winograd) odd height", [2, 64, 19, 20], [64, 64, 3, 3], 1, 0, 1, false),
     ];
     let cases = shapes
         .iter()

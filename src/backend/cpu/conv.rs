@@ -101,10 +101,18 @@ pub fn conv_transpose2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShap
 }
 
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
-    let plane = s.ho * s.wo;
     if s.groups == s.c && s.o == s.c {
         return depthwise(Tier::current(), x, w, bias, s, out);
     }
+    if winograd_fits(s) {
+        return winograd(x, w, bias, s, out);
+    }
+    im2col_gemm(x, w, bias, s, out)
+}
+
+/// Any convolution as im2col + GEMM per group (1x1 ones straight as GEMMs).
+fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    let plane = s.ho * s.wo;
     // Start from the bias (or zero): the GEMMs accumulate into `out`.
     out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
     let (cg, og) = (s.c / s.groups, s.o / s.groups);
@@ -140,6 +148,157 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
             );
         }
     }
+}
+
+/// Whether a convolution takes `winograd`: 3x3, stride 1, no groups (the FPN's and hr_smooth's 3x3 convolutions),
+/// with channels enough (16 x 16) that the GEMMs' savings outweigh the transforms.
+pub fn winograd_fits(s: &ConvShape) -> bool {
+    [s.kh, s.kw] == [3, 3] && s.stride == [1, 1] && s.groups == 1 && s.c * s.o >= 16 * 16
+}
+
+/// Winograd's F(2x2, 3x3) (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016): each 2x2
+/// block of outputs comes from a 4x4 input tile d and each 3x3 filter g as A^T [(G g G^T) . (B^T d B)] A, so the
+/// channel sums become 16 GEMMs U_e [O, C] x V_e [C, tiles], one per element e of the 4x4 transform, with 2.25x
+/// fewer multiply-adds than im2col's [O, 9C] x [9C, pixels]. The transforms are O(C * pixels) and take only adds
+/// and halvings, so the rounding stays close to the direct sum's (larger tiles' transforms would not).
+fn winograd(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    let (c, o) = (s.c, s.o);
+    let (th, tw) = (s.ho.div_ceil(2), s.wo.div_ceil(2));
+    let tiles = th * tw;
+    // U [16, O, C]: G g G^T of every filter, G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]].
+    let gg = |a: f32, b: f32, cc: f32| [a, 0.5 * (a + b + cc), 0.5 * (a - b + cc), cc];
+    let filters: Vec<[f32; 16]> = (0..o * c)
+        .into_par_iter()
+        .map(|oc| {
+            let g = &w[oc * 9..oc * 9 + 9];
+            let cols: [[f32; 4]; 3] = std::array::from_fn(|j| gg(g[j], g[3 + j], g[6 + j])); // G g, by column
+            let mut t = [0.0f32; 16];
+            for i in 0..4 {
+                t[i * 4..i * 4 + 4].copy_from_slice(&gg(cols[0][i], cols[1][i], cols[2][i]));
+            }
+            t
+        })
+        .collect();
+    let mut u = vec![0.0f32; 16 * o * c];
+    for (oc, t) in filters.iter().enumerate() {
+        for (e, &v) in t.iter().enumerate() {
+            u[e * o * c + oc] = v;
+        }
+    }
+    // Tiles a block at a time, so that the transformed block (V [16, C, block], M [16, O, block]) stays in the
+    // last-level cache, in scratch this thread keeps between calls (fresh pages cost more than the transforms).
+    let block = WINOGRAD_BLOCK.min(tiles);
+    WINOGRAD_SCRATCH.with_borrow_mut(|scratch| {
+        scratch.resize(scratch.len().max(16 * (c + o) * block), 0.0);
+        let (v, rest) = scratch.split_at_mut(16 * c * block);
+        let m = &mut rest[..16 * o * block];
+        let plane = s.ho * s.wo;
+        for n in 0..s.n {
+            let xn = &x[n * c * s.h * s.w..(n + 1) * c * s.h * s.w];
+            let yn = &mut out[n * o * plane..(n + 1) * o * plane];
+            for t0 in (0..tiles).step_by(block) {
+                let nt = block.min(tiles - t0);
+                winograd_input(xn, s, tw, t0, nt, block, v);
+                // M_e [O, nt] = U_e [O, C] V_e [C, nt]: the 16 GEMMs split across threads, one thread each.
+                m.par_chunks_mut(o * block).zip(v.par_chunks(c * block)).enumerate().for_each(|(e, (me, ve))| {
+                    gemm_into(
+                        o,
+                        nt,
+                        c,
+                        &u[e * o * c..(e + 1) * o * c],
+                        View::row_major(c),
+                        ve,
+                        View { rs: block as isize, cs: 1 },
+                        &mut me[..o * nt],
+                        false,
+                        Parallelism::None,
+                    )
+                });
+                winograd_output(m, bias, s, tw, t0, nt, block, yn);
+            }
+        }
+    });
+}
+
+/// Tiles per block of `winograd`.
+const WINOGRAD_BLOCK: usize = 512;
+
+thread_local! {
+    /// `winograd`'s V and M blocks, kept by each calling thread.
+    static WINOGRAD_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// V [16, C, block] for tiles t0..t0 + nt: B^T d B of each 4x4 input tile (zero in the padding), B^T = [[1, 0, -1, 0],
+/// [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]. Channels in parallel, each writing only its rows of the 16.
+fn winograd_input(xn: &[f32], s: &ConvShape, tw: usize, t0: usize, nt: usize, block: usize, v: &mut [f32]) {
+    let c = s.c;
+    let vv = SharedOut(v.as_mut_ptr());
+    (0..c).into_par_iter().for_each(|ch| {
+        let vv = vv;
+        let src = &xn[ch * s.h * s.w..(ch + 1) * s.h * s.w];
+        let at = |iy: isize, ix: isize| {
+            if iy < 0 || ix < 0 || iy >= s.h as isize || ix >= s.w as isize {
+                0.0
+            } else {
+                src[iy as usize * s.w + ix as usize]
+            }
+        };
+        let bt = |a: [f32; 4]| [a[0] - a[2], a[1] + a[2], a[2] - a[1], a[1] - a[3]];
+        for t in 0..nt {
+            let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
+            let (y0, x0) = ((2 * ty) as isize - s.padding[0] as isize, (2 * tx) as isize - s.padding[1] as isize);
+            let inside = y0 >= 0 && x0 >= 0 && y0 as usize + 4 <= s.h && x0 as usize + 4 <= s.w;
+            let d: [[f32; 4]; 4] = if inside {
+                let (y0, x0) = (y0 as usize, x0 as usize);
+                std::array::from_fn(|i| src[(y0 + i) * s.w + x0..][..4].try_into().expect("four values"))
+            } else {
+                std::array::from_fn(|i| std::array::from_fn(|j| at(y0 + i as isize, x0 + j as isize)))
+            };
+            let rows: [[f32; 4]; 4] = std::array::from_fn(|j| bt([d[0][j], d[1][j], d[2][j], d[3][j]]));
+            for i in 0..4 {
+                let r = bt([rows[0][i], rows[1][i], rows[2][i], rows[3][i]]);
+                for (j, &val) in r.iter().enumerate() {
+                    // SAFETY: e < 16, ch < c, t < block: inside v; channel ch's rows are this task's alone.
+                    unsafe { *vv.0.add(((i * 4 + j) * c + ch) * block + t) = val };
+                }
+            }
+        }
+    });
+}
+
+/// Y = A^T M A + bias for tiles t0..t0 + nt of M [16, O, block] (rows of nt), A^T = [[1, 1, 1, 0], [0, 1, -1, -1]],
+/// into yn [O, ho, wo]; output channels in parallel.
+#[allow(clippy::too_many_arguments)]
+fn winograd_output(
+    m: &[f32],
+    bias: Option<&[f32]>,
+    s: &ConvShape,
+    tw: usize,
+    t0: usize,
+    nt: usize,
+    block: usize,
+    yn: &mut [f32],
+) {
+    let o = s.o;
+    yn.par_chunks_mut(s.ho * s.wo).enumerate().for_each(|(oc, dst)| {
+        let b = bias.map_or(0.0, |b| b[oc]);
+        let at = |a: [f32; 4]| [a[0] + a[1] + a[2], a[1] - a[2] - a[3]];
+        for t in 0..nt {
+            let me = |e: usize| m[e * o * block + oc * nt + t];
+            let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
+            let cols: [[f32; 2]; 4] = std::array::from_fn(|j| at([me(j), me(4 + j), me(8 + j), me(12 + j)]));
+            for i in 0..2 {
+                let y = at([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
+                let oy = 2 * ty + i;
+                for (j, &val) in y.iter().enumerate() {
+                    let ox = 2 * tx + j;
+                    if oy < s.ho && ox < s.wo {
+                        dst[oy * s.wo + ox] = val + b;
+                    }
+                }
+            }
+        }
+    });
 }
 
 /// Pixels per task when a convolution's GEMM is split by output pixels.
@@ -325,6 +484,30 @@ fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
 mod tests {
     use super::{depthwise, ConvShape, Tier};
     use crate::tensor::{Rng, Tensor};
+
+    #[test]
+    fn winograd_equals_im2col_and_gemm() {
+        let mut rng = Rng::new(5);
+        // Odd output sizes (half tiles at the edges), padding 1 and 0, a batch of two, bias and none, and 600 tiles
+        // (a block of 512, then a ragged one) after smaller convolutions have sized the scratch.
+        for (xs, o, pad, bias) in
+            [([2, 64, 17, 23], 65, 1, true), ([1, 70, 20, 19], 64, 0, false), ([2, 64, 50, 47], 66, 1, true)]
+        {
+            let ws = [o, xs[1], 3, 3];
+            let s = super::ConvShape::new(&xs, &ws, [1, 1], [pad, pad], 1);
+            assert!(super::winograd_fits(&s));
+            let x = Tensor::randn(xs, 1.0, &mut rng);
+            let w = Tensor::randn(ws, 0.1, &mut rng);
+            let b = Tensor::randn([o], 1.0, &mut rng);
+            let bias = bias.then_some(b.data.as_slice());
+            let mut want = vec![f32::NAN; xs[0] * o * s.ho * s.wo];
+            let mut got = want.clone();
+            super::im2col_gemm(&x.data, &w.data, bias, &s, &mut want);
+            super::winograd(&x.data, &w.data, bias, &s, &mut got);
+            let e = crate::tensor::nmse(&got, &want);
+            assert!(e < 1e-12, "x {xs:?} pad {pad}: nmse {e:.2e}");
+        }
+    }
 
     #[test]
     fn the_depthwise_kernel_is_right_on_every_tier() {
