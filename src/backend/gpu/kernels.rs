@@ -2,6 +2,7 @@
 //! bindings, and its workgroup counts. Pure data: the executor turns these into pipelines and bind groups once, at
 //! load.
 
+use super::Precision;
 use crate::error::{unsupported, Result};
 use crate::graph::{Graph, Node, Op, TensorId};
 use crate::tensor::{Shape, MAX_RANK};
@@ -28,98 +29,6 @@ pub const REDUCED: [&str; 1] = ["few_rows.wgsl"];
 
 /// The reduction files: parts of a `REDUCED` kernel's module, never modules of their own.
 pub const REDUCTIONS: [&str; 2] = ["reduce_workgroup.wgsl", "reduce_subgroup.wgsl"];
-
-/// How tensors are stored on the device. Kernels compute and accumulate in f32 either way; `F16` halves the bytes
-/// every weight and activation takes and moves, on adapters with SHADER_F16.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    #[default]
-    F32 = 0,
-    F16 = 1,
-}
-
-impl Precision {
-    /// Bytes of one stored element.
-    pub fn bytes(self) -> u64 {
-        match self {
-            Precision::F32 => 4,
-            Precision::F16 => 2,
-        }
-    }
-
-    /// The WGSL that names the storage type: kernels declare tensors as `array<S>` (or `array<vec4<S>>`), convert
-    /// what they read with `f32(...)` and what they write with `S(...)`.
-    fn header(self) -> &'static str {
-        match self {
-            Precision::F32 => "alias S = f32;\n",
-            Precision::F16 => "enable f16;\nalias S = f16;\n",
-        }
-    }
-}
-
-/// Environment variable that overrides the policy config's `gpu_precision`: `f32` or `f16`.
-pub const PRECISION_ENV: &str = "IMITDIFF_GPU_PRECISION";
-
-/// The process-wide override: 0 not read yet, 1 none, 2 f32, 3 f16.
-static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
-
-impl Precision {
-    /// The precision forced on every policy loaded from now on ([`Precision::force`], else `IMITDIFF_GPU_PRECISION`),
-    /// or None to take each policy's config. A bad variable is an error naming it.
-    pub fn forced() -> Result<Option<Precision>> {
-        use std::sync::atomic::Ordering;
-        match FORCED.load(Ordering::Relaxed) {
-            1 => Ok(None),
-            2 => Ok(Some(Precision::F32)),
-            3 => Ok(Some(Precision::F16)),
-            _ => {
-                let value = std::env::var(PRECISION_ENV).unwrap_or_default();
-                let value = value.trim();
-                let forced = if value.is_empty() {
-                    None
-                } else {
-                    Some(value.parse::<Precision>().map_err(|e| match e {
-                        crate::error::Error::Config { msg, .. } => {
-                            crate::error::Error::Config { field: PRECISION_ENV.into(), msg }
-                        }
-                        e => e,
-                    })?)
-                };
-                FORCED.store(forced.map_or(1, |p| p as u8 + 2), Ordering::Relaxed);
-                Ok(forced)
-            }
-        }
-    }
-
-    /// Overrides every policy config's `gpu_precision` from now on (as the benchmark does to compare the two).
-    pub fn force(self) {
-        FORCED.store(self as u8 + 2, std::sync::atomic::Ordering::Relaxed);
-    }
-}
-
-impl std::fmt::Display for Precision {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::F16 => "f16",
-        })
-    }
-}
-
-impl std::str::FromStr for Precision {
-    type Err = crate::error::Error;
-    fn from_str(s: &str) -> Result<Precision> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "f16" => Ok(Precision::F16),
-            _ => Err(crate::error::Error::Config {
-                field: "precision".into(),
-                msg: format!("`{s}` is not one of f32, f16"),
-            }),
-        }
-    }
-}
 
 /// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file, and for a
 /// `REDUCED` file its reduction (by subgroups when `subgroups`; ignored elsewhere). wgpu's WGSL takes the subgroup

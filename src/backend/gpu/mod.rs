@@ -3,11 +3,13 @@
 
 mod executor;
 mod kernels;
+mod precision;
 pub mod probe;
 mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
-pub use kernels::{shader_source, Precision, PRECISION_ENV, REDUCED, REDUCTIONS, SHADER_FILES};
+pub use kernels::{shader_source, REDUCED, REDUCTIONS, SHADER_FILES};
+pub use precision::{Precision, PRECISION_ENV};
 pub use step::{FeatureRing, StepOutput, StepStats};
 
 use crate::error::{Error, Result};
