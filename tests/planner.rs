@@ -144,7 +144,7 @@ fn gpu_runs_plans_split_over_several_slabs() {
     for seed in 0..12 {
         let (g, inputs) = random_graph(1000 + seed);
         let want = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
-        let options = GpuOptions { poison: true, max_binding_bytes: Some(16 << 10) };
+        let options = GpuOptions { poison: true, max_binding_bytes: Some(16 << 10), ..Default::default() };
         let mut exe = match gpu.load(g, options) {
             Ok(e) => e,
             Err(Error::Plan { .. }) => continue, // a tensor above 16 KiB: refused, as it should be
