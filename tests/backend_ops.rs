@@ -169,6 +169,15 @@ fn matmul_family() {
             b.g.linear(x, w, Some(bias), act)
         }));
     }
+    // The CPU streams a constant batched b to few rows (the action head's per-head products).
+    cases.push(case("few-row matmul [3,9,64] x weight [3,64,33]", ARITH, |b| {
+        let (a, w) = (b.input(&[3, 9, 64], 1.0), b.weight(&[3, 64, 33], 0.3));
+        b.g.matmul(a, w, false)
+    }));
+    cases.push(case("few-row matmul [2,16,40] x weight [2,37,40]^T", ARITH, |b| {
+        let (a, w) = (b.input(&[2, 16, 40], 1.0), b.weight(&[2, 37, 40], 0.3));
+        b.g.matmul(a, w, true)
+    }));
     cases.push(case("few-row matmul [1,9,64] x [33,64]^T", ARITH, |b| {
         let (a, w) = (b.input(&[1, 9, 64], 1.0), b.input(&[33, 64], 1.0));
         b.g.matmul(a, w, true)

@@ -82,6 +82,9 @@ enum PreparedWeight {
     Blocks(Arc<Vec<f32>>),
     /// `few_rows::strip_columns`, for a weight only ever applied to a few rows (the action head's 16 queries).
     Strips(Arc<Vec<f32>>),
+    /// One `few_rows::strip_columns` arrangement per batch of a matmul's constant b (the action head's per-head
+    /// products with its attention weights, [heads, 16, 64] x [heads, 64, 512]).
+    BatchStrips(Arc<Vec<Vec<f32>>>),
 }
 
 /// Rows from which a weight-streaming pass (all rows at once, `few_rows`) beats gemm here; below, the 16-row pass
@@ -156,7 +159,7 @@ impl CpuExecutable {
         let streamed = |(lo, hi): (usize, usize), n, k| {
             lo >= STREAMED_MIN_ROWS && hi <= few_rows::MAX_ROWS && few_rows::worthwhile(n, k)
         };
-        let linear_weights = (0..graph.tensors.len())
+        let mut linear_weights: Vec<Option<PreparedWeight>> = (0..graph.tensors.len())
             .map(|i| {
                 let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
@@ -167,6 +170,33 @@ impl CpuExecutable {
                 })
             })
             .collect();
+        // A matmul of few rows against a constant batched b: each batch's b streamed as a few-row linear weight,
+        // on the SIMD tiers (the scalar tier leaves it to gemm's own SIMD, as for linears). The action head's
+        // per-head products take half the time so (CTM 1 step 0.94-0.99 of its time, 2 EPYC cores, AVX2).
+        for node in graph.nodes.iter().filter(|_| simd::Tier::current() != simd::Tier::Scalar) {
+            let Op::MatMul { trans_b } = node.op else { continue };
+            let (a, b) = (graph.shape(node.inputs[0]), graph.shape(node.inputs[1]));
+            let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind else { continue };
+            let (m, k, n) = (a.dim(-2), a.dim(-1), graph.shape(node.output).dim(-1));
+            let batch = a.numel() / (m * k);
+            if b.rank() < 3
+                || m > few_rows::MAX_ROWS
+                || m < STREAMED_MIN_ROWS
+                || linear_weights[node.inputs[1].0].is_some()
+            {
+                continue;
+            }
+            let per_batch = (0..batch)
+                .map(|i| {
+                    let bi = &w.data[i * k * n..(i + 1) * k * n];
+                    // few_rows takes PyTorch's [N, K] layout.
+                    let nk: Vec<f32> =
+                        if trans_b { bi.to_vec() } else { (0..n * k).map(|j| bi[(j % k) * n + j / k]).collect() };
+                    few_rows::strip_columns(&nk, n, k)
+                })
+                .collect();
+            linear_weights[node.inputs[1].0] = Some(PreparedWeight::BatchStrips(Arc::new(per_batch)));
+        }
         let profile = match std::env::var("IMITDIFF_PROFILE").as_deref() {
             Ok("shapes") => Profile::ByShape,
             Ok("" | "0") | Err(_) => Profile::Off,
@@ -233,7 +263,7 @@ impl CpuExecutable {
                 let mut out = pool.take(g.shape(node.output).numel());
                 // A linear weight arranged at load; `run_node` arranges a computed one itself.
                 let prepared = match node.op {
-                    Op::Linear { .. } => self.linear_weights[node.inputs[1].0].as_ref(),
+                    Op::Linear { .. } | Op::MatMul { .. } => self.linear_weights[node.inputs[1].0].as_ref(),
                     _ => None,
                 };
                 let dims = |i: usize| g.shape(node.inputs[i]).dims();
@@ -248,6 +278,16 @@ impl CpuExecutable {
                         let b = bias(node, &ins);
                         few_rows::linear(simd::Tier::current(), ins[0], w, b, *act, d[1], d[0], &mut out);
                         add_residual(node, &ins, &mut out);
+                    }
+                    (Op::MatMul { .. }, Some(PreparedWeight::BatchStrips(ws))) => {
+                        let (k, n) = (dims(0)[dims(0).len() - 1], g.shape(node.output).dim(-1));
+                        let m = ins[0].len() / (ws.len() * k);
+                        let tier = simd::Tier::current();
+                        use rayon::prelude::*;
+                        out.par_chunks_mut(m * n)
+                            .zip(ins[0].par_chunks(m * k))
+                            .zip(ws.par_iter())
+                            .for_each(|((o, a), w)| few_rows::linear(tier, a, w, None, None, k, n, o));
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
