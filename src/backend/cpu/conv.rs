@@ -187,9 +187,13 @@ fn winograd(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut
     }
     // Tiles a block at a time, so that the transformed block (V [16, C, block], M [16, O, block]) stays in the
     // last-level cache, in scratch this thread keeps between calls (fresh pages cost more than the transforms).
+    // The scratch is taken out for the call, not borrowed: while this call waits on its parallel parts, rayon may
+    // run another convolution on this thread (another policy's, sharing the pool), which then finds none and
+    // allocates its own.
     let block = WINOGRAD_BLOCK.min(tiles);
-    WINOGRAD_SCRATCH.with_borrow_mut(|scratch| {
-        scratch.resize(scratch.len().max(16 * (c + o) * block), 0.0);
+    let mut scratch = WINOGRAD_SCRATCH.take();
+    scratch.resize(scratch.len().max(16 * (c + o) * block), 0.0);
+    {
         let (v, rest) = scratch.split_at_mut(16 * c * block);
         let m = &mut rest[..16 * o * block];
         let plane = s.ho * s.wo;
@@ -217,7 +221,8 @@ fn winograd(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut
                 winograd_output(m, bias, s, tw, t0, nt, block, yn);
             }
         }
-    });
+    }
+    WINOGRAD_SCRATCH.set(scratch);
 }
 
 /// Tiles per block of `winograd`.
@@ -225,7 +230,7 @@ const WINOGRAD_BLOCK: usize = 512;
 
 thread_local! {
     /// `winograd`'s V and M blocks, kept by each calling thread.
-    static WINOGRAD_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static WINOGRAD_SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
 /// V [16, C, block] for tiles t0..t0 + nt: B^T d B of each 4x4 input tile (zero in the padding), B^T = [[1, 0, -1, 0],
