@@ -139,10 +139,12 @@ pub struct Gpu {
     enabled: wgpu::Features,
     /// Set by the device-lost callback or an uncaptured error; every later call reports it.
     pub(crate) failure: Arc<Mutex<Option<String>>>,
-    /// Every pipeline built on this device, shared by all graphs loaded on it: each kernel compiles once a
-    /// precision and reduction.
-    pipelines: Arc<Mutex<HashMap<(Kernel, Precision, bool), wgpu::ComputePipeline>>>,
+    /// Every pipeline built on this device, shared by all graphs loaded on it.
+    pipelines: Arc<Mutex<PipelineCache>>,
 }
+
+/// Pipelines by kernel, storage precision and reduction (true: by subgroups): each compiles once.
+type PipelineCache = HashMap<(Kernel, Precision, bool), wgpu::ComputePipeline>;
 
 impl Gpu {
     /// Picks an adapter (`Auto` honours `IMITDIFF_ADAPTER`) and opens a device with the limits the kernels need.
