@@ -105,7 +105,7 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
         return depthwise(Tier::current(), x, w, bias, s, out);
     }
     if winograd_fits(s) {
-        return winograd(x, w, bias, s, out);
+        return winograd(x, &winograd_filters(w, s), bias, s, out);
     }
     im2col_gemm(x, w, bias, s, out)
 }
@@ -161,30 +161,11 @@ pub fn winograd_fits(s: &ConvShape) -> bool {
 /// channel sums become 16 GEMMs U_e [O, C] x V_e [C, tiles], one per element e of the 4x4 transform, with 2.25x
 /// fewer multiply-adds than im2col's [O, 9C] x [9C, pixels]. The transforms are O(C * pixels) and take only adds
 /// and halvings, so the rounding stays close to the direct sum's (larger tiles' transforms would not).
-fn winograd(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let (c, o) = (s.c, s.o);
     let (th, tw) = (s.ho.div_ceil(2), s.wo.div_ceil(2));
     let tiles = th * tw;
-    // U [16, O, C]: G g G^T of every filter, G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]].
-    let gg = |a: f32, b: f32, cc: f32| [a, 0.5 * (a + b + cc), 0.5 * (a - b + cc), cc];
-    let filters: Vec<[f32; 16]> = (0..o * c)
-        .into_par_iter()
-        .map(|oc| {
-            let g = &w[oc * 9..oc * 9 + 9];
-            let cols: [[f32; 4]; 3] = std::array::from_fn(|j| gg(g[j], g[3 + j], g[6 + j])); // G g, by column
-            let mut t = [0.0f32; 16];
-            for i in 0..4 {
-                t[i * 4..i * 4 + 4].copy_from_slice(&gg(cols[0][i], cols[1][i], cols[2][i]));
-            }
-            t
-        })
-        .collect();
-    let mut u = vec![0.0f32; 16 * o * c];
-    for (oc, t) in filters.iter().enumerate() {
-        for (e, &v) in t.iter().enumerate() {
-            u[e * o * c + oc] = v;
-        }
-    }
+    assert_eq!(u.len(), 16 * o * c, "U of winograd_filters");
     // Tiles a block at a time, so that the transformed block (V [16, C, block], M [16, O, block]) stays in the
     // last-level cache, in scratch this thread keeps between calls (fresh pages cost more than the transforms).
     // The scratch is taken out for the call, not borrowed: while this call waits on its parallel parts, rayon may
@@ -223,6 +204,32 @@ fn winograd(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut
         }
     }
     WINOGRAD_SCRATCH.set(scratch);
+}
+
+/// `winograd`'s U [16, O, C]: G g G^T of every 3x3 filter g of w [O, C, 3, 3], with G = [[1, 0, 0],
+/// [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]. The CPU executor computes it once, at load.
+pub fn winograd_filters(w: &[f32], s: &ConvShape) -> Vec<f32> {
+    let (c, o) = (s.c, s.o);
+    let gg = |a: f32, b: f32, cc: f32| [a, 0.5 * (a + b + cc), 0.5 * (a - b + cc), cc];
+    let filters: Vec<[f32; 16]> = (0..o * c)
+        .into_par_iter()
+        .map(|oc| {
+            let g = &w[oc * 9..oc * 9 + 9];
+            let cols: [[f32; 4]; 3] = std::array::from_fn(|j| gg(g[j], g[3 + j], g[6 + j])); // G g, by column
+            let mut t = [0.0f32; 16];
+            for i in 0..4 {
+                t[i * 4..i * 4 + 4].copy_from_slice(&gg(cols[0][i], cols[1][i], cols[2][i]));
+            }
+            t
+        })
+        .collect();
+    let mut u = vec![0.0f32; 16 * o * c];
+    for (oc, t) in filters.iter().enumerate() {
+        for (e, &v) in t.iter().enumerate() {
+            u[e * o * c + oc] = v;
+        }
+    }
+    u
 }
 
 /// Tiles per block of `winograd`.
@@ -508,7 +515,7 @@ mod tests {
             let mut want = vec![f32::NAN; xs[0] * o * s.ho * s.wo];
             let mut got = want.clone();
             super::im2col_gemm(&x.data, &w.data, bias, &s, &mut want);
-            super::winograd(&x.data, &w.data, bias, &s, &mut got);
+            super::winograd(&x.data, &super::winograd_filters(&w.data, &s), bias, &s, &mut got);
             let e = crate::tensor::nmse(&got, &want);
             assert!(e < 1e-12, "x {xs:?} pad {pad}: nmse {e:.2e}");
         }

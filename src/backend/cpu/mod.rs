@@ -67,8 +67,8 @@ pub struct CpuExecutable {
     /// Weights are read from the graph itself, never copied.
     graph: Graph,
     plan: Plan,
-    /// Linear weights arranged at load, by tensor id.
-    linear_weights: Vec<Option<PreparedWeight>>,
+    /// Weights arranged at load for the kernel that reads them (linears, few-row matmuls, Winograd), by tensor id.
+    prepared_weights: Vec<Option<PreparedWeight>>,
     /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
     profile: Profile,
     /// Buffers of earlier runs, reused for outputs.
@@ -85,6 +85,8 @@ enum PreparedWeight {
     /// One `few_rows::strip_columns` arrangement per batch of a matmul's constant b (the action head's per-head
     /// products with its attention weights, [heads, 16, 64] x [heads, 64, 512]).
     BatchStrips(Arc<Vec<Vec<f32>>>),
+    /// `conv::winograd_filters` of a constant 3x3 convolution weight that `conv::winograd` runs.
+    Winograd(Arc<Vec<f32>>),
 }
 
 /// Rows from which a weight-streaming pass (all rows at once, `few_rows`) beats gemm here; below, the 16-row pass
@@ -159,7 +161,7 @@ impl CpuExecutable {
         let streamed = |(lo, hi): (usize, usize), n, k| {
             lo >= STREAMED_MIN_ROWS && hi <= few_rows::MAX_ROWS && few_rows::worthwhile(n, k)
         };
-        let mut linear_weights: Vec<Option<PreparedWeight>> = (0..graph.tensors.len())
+        let mut prepared_weights: Vec<Option<PreparedWeight>> = (0..graph.tensors.len())
             .map(|i| {
                 let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
@@ -182,7 +184,7 @@ impl CpuExecutable {
             if b.rank() < 3
                 || m > few_rows::MAX_ROWS
                 || m < STREAMED_MIN_ROWS
-                || linear_weights[node.inputs[1].0].is_some()
+                || prepared_weights[node.inputs[1].0].is_some()
             {
                 continue;
             }
@@ -195,14 +197,24 @@ impl CpuExecutable {
                     few_rows::strip_columns(&nk, n, k)
                 })
                 .collect();
-            linear_weights[node.inputs[1].0] = Some(PreparedWeight::BatchStrips(Arc::new(per_batch)));
+            prepared_weights[node.inputs[1].0] = Some(PreparedWeight::BatchStrips(Arc::new(per_batch)));
+        }
+        // A convolution weight Winograd runs: its filters transformed once.
+        for node in &graph.nodes {
+            let Op::Conv2d { stride, padding, groups } = node.op else { continue };
+            let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind else { continue };
+            let s = conv::ConvShape::new(graph.shape(node.inputs[0]).dims(), w.shape.dims(), stride, padding, groups);
+            if conv::winograd_fits(&s) && prepared_weights[node.inputs[1].0].is_none() {
+                let u = conv::winograd_filters(&w.data, &s);
+                prepared_weights[node.inputs[1].0] = Some(PreparedWeight::Winograd(Arc::new(u)));
+            }
         }
         let profile = match std::env::var("IMITDIFF_PROFILE").as_deref() {
             Ok("shapes") => Profile::ByShape,
             Ok("" | "0") | Err(_) => Profile::Off,
             Ok(_) => Profile::ByKind,
         };
-        Ok(CpuExecutable { graph, plan, linear_weights, profile, pool: BufferPool::default() })
+        Ok(CpuExecutable { graph, plan, prepared_weights, profile, pool: BufferPool::default() })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -263,7 +275,9 @@ impl CpuExecutable {
                 let mut out = pool.take(g.shape(node.output).numel());
                 // A linear weight arranged at load; `run_node` arranges a computed one itself.
                 let prepared = match node.op {
-                    Op::Linear { .. } | Op::MatMul { .. } => self.linear_weights[node.inputs[1].0].as_ref(),
+                    Op::Linear { .. } | Op::MatMul { .. } | Op::Conv2d { .. } => {
+                        self.prepared_weights[node.inputs[1].0].as_ref()
+                    }
                     _ => None,
                 };
                 let dims = |i: usize| g.shape(node.inputs[i]).dims();
@@ -288,6 +302,10 @@ impl CpuExecutable {
                             .zip(ins[0].par_chunks(m * k))
                             .zip(ws.par_iter())
                             .for_each(|((o, a), w)| few_rows::linear(tier, a, w, None, None, k, n, o));
+                    }
+                    (Op::Conv2d { stride, padding, groups }, Some(PreparedWeight::Winograd(u))) => {
+                        let s = conv::ConvShape::new(dims(0), dims(1), *stride, *padding, *groups);
+                        conv::winograd(ins[0], u, ins.get(2).copied(), &s, &mut out)
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
