@@ -96,6 +96,21 @@ fn few_rows_partials(wg: u32, lid: u32) -> Partials {
     return s;
 }
 
+// Where the reduction puts its partial vectors: accumulator j of contributor g (a thread, or a subgroup's sum) at
+// j * FR_THREADS + g, for `few_rows_finish`.
+var<workgroup> fr_part: array<vec4<f32>, 512>;
+
+// After the reduction's barrier: 32 threads each add one (column, row) sum over the `contributors` entries of
+// fr_part, and store it.
+fn few_rows_finish(wg: u32, lid: u32, contributors: u32) {
+    if (lid >= 32u) { return; }
+    let j = lid / 4u;
+    let i = lid % 4u;
+    var sum = 0.0;
+    for (var g = 0u; g < contributors; g++) { sum += fr_part[j * FR_THREADS + g][i]; }
+    few_rows_store(wg, j, i, sum);
+}
+
 // Writes the workgroup's sum for accumulator j, component i: column wg * 2 + j / 4, row (j % 4) * 4 + i.
 fn few_rows_store(wg: u32, j: u32, i: u32, sum: f32) {
     let col = wg * 2u + j / 4u;
