@@ -81,30 +81,41 @@ fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
 
 #[test]
 fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
+    for (backend, limit) in backends() {
+        actions_match_pytorch(&mut Policy::load(tiny_dir(), backend).unwrap(), limit);
+    }
+}
+
+/// CTM after one and two observations, then EDM Heun 4 through the teacher, against the fixture's PyTorch run.
+fn actions_match_pytorch(policy: &mut Policy, limit: f64) {
     let f = fixture();
     let (obs0, obs1) = (observation(&f, 0), observation(&f, 1));
-    for (backend, limit) in backends() {
-        let mut policy = Policy::load(tiny_dir(), backend).unwrap();
-        let name = policy.backend_name();
-        let noise = &get(&f, "noise.ctm");
-        let a0 = policy.act_with_noise(&obs0, noise).unwrap();
-        let a1 = policy.act_with_noise(&obs1, noise).unwrap();
-        for (act, got) in [("act0", &a0), ("act1", &a1)] {
-            let e = rel_l2(&got.actions, &get(&f, &format!("expected.ctm.{act}")).data);
-            println!("{name} ctm {act}: rel L2 {e:.2e}");
-            assert!(e <= limit, "{name} ctm {act}: relative L2 {e:.3e} > {limit:.0e}");
-        }
-        assert_eq!((a1.chunk_len, a1.action_dim, a1.execute.clone()), (8, 3, 1..5));
-
-        policy.set_sampler(Sampler::edm_heun(4)).unwrap();
-        policy.reset();
-        let noise = &get(&f, "noise.edm");
-        policy.act_with_noise(&obs0, noise).unwrap();
-        let got = policy.act_with_noise(&obs1, noise).unwrap();
-        let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
-        println!("{name} edm act1: rel L2 {e:.2e}");
-        assert!(e <= limit, "{name} edm act1: relative L2 {e:.3e} > {limit:.0e}");
+    let name = policy.backend_name();
+    let noise = &get(&f, "noise.ctm");
+    let a0 = policy.act_with_noise(&obs0, noise).unwrap();
+    let a1 = policy.act_with_noise(&obs1, noise).unwrap();
+    for (act, got) in [("act0", &a0), ("act1", &a1)] {
+        let e = rel_l2(&got.actions, &get(&f, &format!("expected.ctm.{act}")).data);
+        println!("{name} ctm {act}: rel L2 {e:.2e}");
+        assert!(e <= limit, "{name} ctm {act}: relative L2 {e:.3e} > {limit:.0e}");
     }
+    assert_eq!((a1.chunk_len, a1.action_dim, a1.execute.clone()), (8, 3, 1..5));
+
+    policy.set_sampler(Sampler::edm_heun(4)).unwrap();
+    policy.reset();
+    let noise = &get(&f, "noise.edm");
+    policy.act_with_noise(&obs0, noise).unwrap();
+    let got = policy.act_with_noise(&obs1, noise).unwrap();
+    let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
+    println!("{name} edm act1: rel L2 {e:.2e}");
+    assert!(e <= limit, "{name} edm act1: relative L2 {e:.3e} > {limit:.0e}");
+}
+
+/// Values a control step uploads: the frames and mask images at both resolutions, the stacked state, the noise.
+fn uploaded_values(c: &imitdiff::PolicyConfig) -> u64 {
+    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
+    let h = &c.action_head;
+    (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim) as u64
 }
 
 #[test]
@@ -152,13 +163,9 @@ fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
     let s = policy.step_stats();
     assert_eq!(s.submissions, 1);
     assert!(s.dispatches > 50, "{s:?}");
-    // Up: the frames and mask images at both resolutions, the stacked state and the noise; down: the chunk and at
-    // most the four timestamps of its two passes.
-    let c = policy.config();
-    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
-    let h = &c.action_head;
-    let up = 4 * (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim);
-    assert_eq!(s.uploaded_bytes, up as u64);
+    // Up: the frames, mask images, state and noise as f32; down: the chunk and at most the four timestamps of its
+    // two passes.
+    assert_eq!(s.uploaded_bytes, 4 * uploaded_values(policy.config()));
     let down = 4 * chunk.actions.len() as u64;
     assert!(s.read_back_bytes == down || s.read_back_bytes == down + 32, "{s:?}");
     let cpu = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
@@ -166,8 +173,8 @@ fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
 }
 
 /// Relative L2 bound of the f16 storage tier's actions against PyTorch's f32 run: every weight and activation
-/// rounded to 11 significant bits (2^-11 relative), arithmetic in f32; on lavapipe CTM gives 7e-4 and EDM Heun 4
-/// 3e-3.
+/// rounded to 11 significant bits (2^-11 relative), arithmetic in f32; on lavapipe CTM gives 5e-4 to 6e-4 and EDM
+/// Heun 4 3.4e-3.
 const F16_ACTIONS: f64 = 1e-2;
 
 #[test]
@@ -177,34 +184,13 @@ fn f16_storage_from_the_config_matches_pytorch_within_its_limit_and_halves_the_u
         println!("{} lacks SHADER_F16: the f16 tier is not run", gpu.describe());
         return;
     }
-    let f = fixture();
-    let (obs0, obs1) = (observation(&f, 0), observation(&f, 1));
     let dir = edited_policy("f16", |c| c["gpu_precision"] = serde_json::json!("f16"));
     let mut policy = Policy::load(&dir, BackendChoice::Gpu(Default::default())).unwrap();
-    let name = policy.backend_name();
-    assert!(name.contains("f16"), "{name}");
-    let noise = &get(&f, "noise.ctm");
-    policy.act_with_noise(&obs0, noise).unwrap();
-    let got = policy.act_with_noise(&obs1, noise).unwrap();
-    let e = rel_l2(&got.actions, &get(&f, "expected.ctm.act1").data);
-    println!("{name} ctm act1: rel L2 {e:.2e}");
-    assert!(e <= F16_ACTIONS, "{name} ctm act1: relative L2 {e:.3e} > {F16_ACTIONS:.0e}");
-    let c = policy.config();
-    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
-    let h = &c.action_head;
-    let up = 2 * (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim);
-    assert_eq!(policy.step_stats().uploaded_bytes, up as u64);
-
-    // A sampler switch keeps the precision.
-    policy.set_sampler(Sampler::edm_heun(4)).unwrap();
-    assert!(policy.backend_name().contains("f16"));
-    policy.reset();
-    let noise = &get(&f, "noise.edm");
-    policy.act_with_noise(&obs0, noise).unwrap();
-    let got = policy.act_with_noise(&obs1, noise).unwrap();
-    let e = rel_l2(&got.actions, &get(&f, "expected.edm.act1").data);
-    println!("{name} edm act1: rel L2 {e:.2e}");
-    assert!(e <= F16_ACTIONS, "{name} edm act1: relative L2 {e:.3e} > {F16_ACTIONS:.0e}");
+    assert!(policy.backend_name().contains("f16"), "{}", policy.backend_name());
+    actions_match_pytorch(&mut policy, F16_ACTIONS);
+    // The sampler switch kept the precision, and a step uploads f16.
+    assert!(policy.backend_name().contains("f16"), "{}", policy.backend_name());
+    assert_eq!(policy.step_stats().uploaded_bytes, 2 * uploaded_values(policy.config()));
 }
 
 #[test]
