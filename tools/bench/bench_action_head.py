@@ -36,6 +36,19 @@ SAMPLERS = [("ddpm", 100, "DDPM"), ("ddim", 8, "DDIM"), ("edm", 18, "EDM (Heun)"
 NFE = {"ddpm": lambda s: s, "ddim": lambda s: s, "edm": lambda s: 2 * s - 1, "ctm": lambda s: s}
 
 
+def own_layer_weights(net):
+    """nn.TransformerDecoder deep-copies one layer, so every layer starts with the same weights. A trained network's
+    layers differ, and a runtime that finds them equal may share them: ONNX Runtime and OpenVINO merge the equal
+    initializers and then the equal memory projections, so with cloned layers they project the memory once per
+    evaluation instead of once per layer, and stream one layer's weights from cache instead of eight from memory.
+    Each layer gets its own draw of PyTorch's default initialisation."""
+    for layer in net.decoder.layers:
+        for m in layer.modules():
+            reset = getattr(m, "_reset_parameters", None) or getattr(m, "reset_parameters", None)
+            if reset is not None and m is not layer:
+                reset()
+
+
 def write_nets(folder):
     """The three networks (seeded), and their weights and configs written into `folder` for the runtime's example:
     returns (nets, weights path, config path)."""
@@ -43,6 +56,7 @@ def write_nets(folder):
     nets, tensors = {}, {}
     for name, cfg in NETS.items():
         nets[name] = ref.ActionHead(cfg).eval()
+        own_layer_weights(nets[name])
         tensors.update({f"{name}.{k}": v.detach().clone().contiguous() for k, v in nets[name].state_dict().items()})
     weights, config = os.path.join(folder, "weights.safetensors"), os.path.join(folder, "config.json")
     save_file(tensors, weights)
