@@ -164,14 +164,14 @@ pub fn winograd_fits(s: &ConvShape) -> bool {
 pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let (c, o) = (s.c, s.o);
     let (th, tw) = (s.ho.div_ceil(2), s.wo.div_ceil(2));
-    let tiles = th * tw;
     assert_eq!(u.len(), 16 * o * c, "U of winograd_filters");
-    // Tiles a block at a time, so that the transformed block (V [16, C, block], M [16, O, block]) stays in the
-    // last-level cache, in scratch this thread keeps between calls (fresh pages cost more than the transforms).
-    // The scratch is taken out for the call, not borrowed: while this call waits on its parallel parts, rayon may
-    // run another convolution on this thread (another policy's, sharing the pool), which then finds none and
-    // allocates its own.
-    let block = WINOGRAD_BLOCK.min(tiles);
+    // Whole rows of tiles a block at a time, so that the transforms run along rows and the transformed block
+    // (V [16, C, block], M [16, O, block]) stays in the last-level cache, in scratch this thread keeps between
+    // calls (fresh pages cost more than the transforms). The scratch is taken out for the call, not borrowed:
+    // while this call waits on its parallel parts, rayon may run another convolution on this thread (another
+    // policy's, sharing the pool), which then finds none and allocates its own.
+    let rows = (WINOGRAD_BLOCK / tw).clamp(1, th);
+    let block = rows * tw;
     let mut scratch = WINOGRAD_SCRATCH.take();
     scratch.resize(scratch.len().max(16 * (c + o) * block), 0.0);
     {
@@ -181,9 +181,10 @@ pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: 
         for n in 0..s.n {
             let xn = &x[n * c * s.h * s.w..(n + 1) * c * s.h * s.w];
             let yn = &mut out[n * o * plane..(n + 1) * o * plane];
-            for t0 in (0..tiles).step_by(block) {
-                let nt = block.min(tiles - t0);
-                winograd_input(xn, s, tw, t0, nt, block, v);
+            for ty0 in (0..th).step_by(rows) {
+                let tiles = TileRows { ty0, rows: rows.min(th - ty0), tw, block };
+                let nt = tiles.rows * tw;
+                winograd_input(xn, s, &tiles, v);
                 // M_e [O, nt] = U_e [O, C] V_e [C, nt]: the 16 GEMMs split across threads, one thread each.
                 m.par_chunks_mut(o * block).zip(v.par_chunks(c * block)).enumerate().for_each(|(e, (me, ve))| {
                     gemm_into(
@@ -199,7 +200,7 @@ pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: 
                         Parallelism::None,
                     )
                 });
-                winograd_output(m, bias, s, tw, t0, nt, block, yn);
+                winograd_output(m, bias, s, &tiles, yn);
             }
         }
     }
@@ -232,7 +233,7 @@ pub fn winograd_filters(w: &[f32], s: &ConvShape) -> Vec<f32> {
     u
 }
 
-/// Tiles per block of `winograd`.
+/// Tiles per block of `winograd` (at least one row of them).
 const WINOGRAD_BLOCK: usize = 512;
 
 thread_local! {
@@ -240,77 +241,128 @@ thread_local! {
     static WINOGRAD_SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
-/// V [16, C, block] for tiles t0..t0 + nt: B^T d B of each 4x4 input tile (zero in the padding), B^T = [[1, 0, -1, 0],
-/// [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]. Channels in parallel, each writing only its rows of the 16.
-fn winograd_input(xn: &[f32], s: &ConvShape, tw: usize, t0: usize, nt: usize, block: usize, v: &mut [f32]) {
-    let c = s.c;
+/// One block of `winograd`: tile rows ty0..ty0 + rows, each of tw tiles, at tile index (ty - ty0) * tw + tx of
+/// rows `block` long.
+struct TileRows {
+    ty0: usize,
+    rows: usize,
+    tw: usize,
+    block: usize,
+}
+
+/// V [16, C, block] for a block of tile rows: B^T d B of each 4x4 input tile d (zero in the padding), B^T =
+/// [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]. Channels in parallel, each writing only its rows
+/// of the 16. Along a row of tiles, tile tx covers input columns 2 tx .. 2 tx + 3, so with each input row split
+/// into its even and odd columns (E, O) the tile's columns are E[tx], O[tx], E[tx + 1], O[tx + 1] and every step is
+/// a loop over tx on contiguous slices.
+fn winograd_input(xn: &[f32], s: &ConvShape, tiles: &TileRows, v: &mut [f32]) {
+    let (c, tw) = (s.c, tiles.tw);
     let vv = SharedOut(v.as_mut_ptr());
-    (0..c).into_par_iter().for_each(|ch| {
-        let vv = vv;
-        let src = &xn[ch * s.h * s.w..(ch + 1) * s.h * s.w];
-        let at = |iy: isize, ix: isize| {
-            if iy < 0 || ix < 0 || iy >= s.h as isize || ix >= s.w as isize {
-                0.0
-            } else {
-                src[iy as usize * s.w + ix as usize]
+    (0..c).into_par_iter().for_each_init(
+        || vec![0.0f32; 8 * (tw + 1)],
+        |split, ch| {
+            let vv = vv;
+            let src = &xn[ch * s.h * s.w..(ch + 1) * s.h * s.w];
+            for r in 0..tiles.rows {
+                let y0 = 2 * (tiles.ty0 + r) as isize - s.padding[0] as isize;
+                // split[(2 k + parity) * (tw + 1) + m]: input row y0 + k at column 2 m + parity - padding.
+                for k in 0..4 {
+                    let y = y0 + k as isize;
+                    let row = (0..s.h as isize).contains(&y).then(|| &src[y as usize * s.w..(y as usize + 1) * s.w]);
+                    for parity in 0..2 {
+                        let dst = &mut split[(2 * k + parity) * (tw + 1)..(2 * k + parity + 1) * (tw + 1)];
+                        split_columns(row, parity as isize - s.padding[1] as isize, dst);
+                    }
+                }
+                let t = r * tw;
+                for i in 0..4 {
+                    // SAFETY: e = 4 i + j < 16, ch < c, t + tw <= block: inside v; channel ch's rows are this
+                    // task's alone, and no other slice of v lives while the tasks run.
+                    let rows: [&mut [f32]; 4] = std::array::from_fn(|j| unsafe {
+                        std::slice::from_raw_parts_mut(vv.0.add(((4 * i + j) * c + ch) * tiles.block + t), tw)
+                    });
+                    winograd_input_row(split, tw, i, rows);
+                }
             }
-        };
-        let bt = |a: [f32; 4]| [a[0] - a[2], a[1] + a[2], a[2] - a[1], a[1] - a[3]];
-        for t in 0..nt {
-            let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
-            let (y0, x0) = ((2 * ty) as isize - s.padding[0] as isize, (2 * tx) as isize - s.padding[1] as isize);
-            let inside = y0 >= 0 && x0 >= 0 && y0 as usize + 4 <= s.h && x0 as usize + 4 <= s.w;
-            let d: [[f32; 4]; 4] = if inside {
-                let (y0, x0) = (y0 as usize, x0 as usize);
-                std::array::from_fn(|i| src[(y0 + i) * s.w + x0..][..4].try_into().expect("four values"))
-            } else {
-                std::array::from_fn(|i| std::array::from_fn(|j| at(y0 + i as isize, x0 + j as isize)))
-            };
-            let rows: [[f32; 4]; 4] = std::array::from_fn(|j| bt([d[0][j], d[1][j], d[2][j], d[3][j]]));
-            for i in 0..4 {
-                let r = bt([rows[0][i], rows[1][i], rows[2][i], rows[3][i]]);
-                for (j, &val) in r.iter().enumerate() {
-                    // SAFETY: e < 16, ch < c, t < block: inside v; channel ch's rows are this task's alone.
-                    unsafe { *vv.0.add(((i * 4 + j) * c + ch) * block + t) = val };
+        },
+    );
+}
+
+/// dst[m] = row[2 m + offset], zero outside the row (or everywhere without one).
+fn split_columns(row: Option<&[f32]>, offset: isize, dst: &mut [f32]) {
+    let Some(row) = row else { return dst.fill(0.0) };
+    for (m, d) in dst.iter_mut().enumerate() {
+        let x = 2 * m as isize + offset;
+        *d = if (0..row.len() as isize).contains(&x) { row[x as usize] } else { 0.0 };
+    }
+}
+
+multiversion! {
+/// Row i of B^T d B for every tile of a row: the vertical transform's row i of the even and odd columns (from
+/// `winograd_input`'s split rows), then the horizontal one into the four outputs j.
+fn winograd_input_row(split: &[f32], tw: usize, i: usize, out: [&mut [f32]; 4]) {
+    let part = |k: usize, parity: usize| &split[(2 * k + parity) * (tw + 1)..(2 * k + parity + 1) * (tw + 1)];
+    // B^T's row i over the four input rows: d0 - d2, d1 + d2, d2 - d1, d1 - d3.
+    let (a, b, sign) = match i {
+        0 => (0, 2, -1.0),
+        1 => (1, 2, 1.0),
+        2 => (2, 1, -1.0),
+        _ => (1, 3, -1.0),
+    };
+    let (ea, eb, oa, ob) = (part(a, 0), part(b, 0), part(a, 1), part(b, 1));
+    let [o0, o1, o2, o3] = out;
+    for tx in 0..tw {
+        let (e0, e1) = (ea[tx] + sign * eb[tx], ea[tx + 1] + sign * eb[tx + 1]);
+        let (d0, d1) = (oa[tx] + sign * ob[tx], oa[tx + 1] + sign * ob[tx + 1]);
+        // Columns E[tx], O[tx], E[tx + 1], O[tx + 1] through B^T's rows.
+        o0[tx] = e0 - e1;
+        o1[tx] = d0 + e1;
+        o2[tx] = e1 - d0;
+        o3[tx] = d0 - d1;
+    }
+}
+}
+
+/// Y = A^T M A + bias for a block of tile rows of M [16, O, block] (rows of nt), A^T = [[1, 1, 1, 0],
+/// [0, 1, -1, -1]], into yn [O, ho, wo]; output channels in parallel, each along rows of tiles as in
+/// `winograd_input`.
+fn winograd_output(m: &[f32], bias: Option<&[f32]>, s: &ConvShape, tiles: &TileRows, yn: &mut [f32]) {
+    let (o, tw) = (s.o, tiles.tw);
+    let nt = tiles.rows * tw;
+    yn.par_chunks_mut(s.ho * s.wo).enumerate().for_each(|(oc, dst)| {
+        let b = bias.map_or(0.0, |b| b[oc]);
+        for r in 0..tiles.rows {
+            let me: [&[f32]; 16] = std::array::from_fn(|e| &m[e * o * tiles.block + oc * nt + r * tw..][..tw]);
+            for i in 0..2 {
+                let oy = 2 * (tiles.ty0 + r) + i;
+                if oy < s.ho {
+                    winograd_output_row(&me, i, b, &mut dst[oy * s.wo..(oy + 1) * s.wo]);
                 }
             }
         }
     });
 }
 
-/// Y = A^T M A + bias for tiles t0..t0 + nt of M [16, O, block] (rows of nt), A^T = [[1, 1, 1, 0], [0, 1, -1, -1]],
-/// into yn [O, ho, wo]; output channels in parallel.
-#[allow(clippy::too_many_arguments)]
-fn winograd_output(
-    m: &[f32],
-    bias: Option<&[f32]>,
-    s: &ConvShape,
-    tw: usize,
-    t0: usize,
-    nt: usize,
-    block: usize,
-    yn: &mut [f32],
-) {
-    let o = s.o;
-    yn.par_chunks_mut(s.ho * s.wo).enumerate().for_each(|(oc, dst)| {
-        let b = bias.map_or(0.0, |b| b[oc]);
-        let at = |a: [f32; 4]| [a[0] + a[1] + a[2], a[1] - a[2] - a[3]];
-        for t in 0..nt {
-            let me = |e: usize| m[e * o * block + oc * nt + t];
-            let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
-            let cols: [[f32; 2]; 4] = std::array::from_fn(|j| at([me(j), me(4 + j), me(8 + j), me(12 + j)]));
-            for i in 0..2 {
-                let y = at([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
-                let oy = 2 * ty + i;
-                for (j, &val) in y.iter().enumerate() {
-                    let ox = 2 * tx + j;
-                    if oy < s.ho && ox < s.wo {
-                        dst[oy * s.wo + ox] = val + b;
-                    }
-                }
-            }
-        }
-    });
+multiversion! {
+/// Output row i of A^T M A + bias for every tile of a row: A^T's row i over M's rows, then over its columns,
+/// the two outputs of tile tx at columns 2 tx and 2 tx + 1 of `out` (the last one dropped where the width is odd).
+fn winograd_output_row(me: &[&[f32]; 16], i: usize, bias: f32, out: &mut [f32]) {
+    // A^T's row i over the rows a of M (element e = 4 a + j): M0 + M1 + M2, or M1 - M2 - M3.
+    let col = |j: usize, tx: usize| {
+        let (m0, m1, m2, m3) = (me[j][tx], me[4 + j][tx], me[8 + j][tx], me[12 + j][tx]);
+        if i == 0 { m0 + m1 + m2 } else { m1 - m2 - m3 }
+    };
+    let pairs = out.len() / 2;
+    let mut chunks = out.chunks_exact_mut(2);
+    for (tx, pair) in (&mut chunks).enumerate() {
+        let (q0, q1, q2, q3) = (col(0, tx), col(1, tx), col(2, tx), col(3, tx));
+        pair[0] = q0 + q1 + q2 + bias;
+        pair[1] = q1 - q2 - q3 + bias;
+    }
+    if let [last] = chunks.into_remainder() {
+        *last = col(0, pairs) + col(1, pairs) + col(2, pairs) + bias;
+    }
+}
 }
 
 /// Pixels per task when a convolution's GEMM is split by output pixels.
@@ -500,11 +552,15 @@ mod tests {
     #[test]
     fn winograd_equals_im2col_and_gemm() {
         let mut rng = Rng::new(5);
-        // Odd output sizes (half tiles at the edges), padding 1 and 0, a batch of two, bias and none, and 600 tiles
-        // (a block of 512, then a ragged one) after smaller convolutions have sized the scratch.
-        for (xs, o, pad, bias) in
-            [([2, 64, 17, 23], 65, 1, true), ([1, 70, 20, 19], 64, 0, false), ([2, 64, 50, 47], 66, 1, true)]
-        {
+        // Odd output sizes (half tiles at the edges), padding 1 and 0, a batch of two, bias and none, 25 rows of 24
+        // tiles (a block of 21 rows, then a ragged one) after smaller convolutions have sized the scratch, and rows
+        // of 515 tiles (one row a block, wider than WINOGRAD_BLOCK).
+        for (xs, o, pad, bias) in [
+            ([2, 64, 17, 23], 65, 1, true),
+            ([1, 70, 20, 19], 64, 0, false),
+            ([2, 64, 50, 47], 66, 1, true),
+            ([1, 16, 5, 1030], 17, 1, true),
+        ] {
             let ws = [o, xs[1], 3, 3];
             let s = super::ConvShape::new(&xs, &ws, [1, 1], [pad, pad], 1);
             assert!(super::winograd_fits(&s));
