@@ -81,11 +81,20 @@ pub fn cases() -> Vec<Case> {
         let shape = conv::ConvShape::new(&xs, &ws, [s, s], [p, p], groups);
         let mut out = vec![0.0; xs[0] * ws[0] * shape.ho * shape.wo];
         let flops = 2 * (xs[0] * ws[0] * shape.ho * shape.wo * ws[1] * ws[2] * ws[3]) as u64;
+        // As the executor runs it: a Winograd convolution's filters transformed once, at load.
+        let winograd = conv::winograd_fits(&shape);
+        let u = if winograd { conv::winograd_filters(&w.data, &shape) } else { Vec::new() };
         cases.push(Case {
             family: "conv2d",
             id: name.to_string(),
             work: Work::Flops(flops),
-            run: Box::new(move || conv::conv2d(&x.data, &w.data, None, &shape, &mut out)),
+            run: Box::new(move || {
+                if winograd {
+                    conv::winograd(&x.data, &u, None, &shape, &mut out)
+                } else {
+                    conv::conv2d(&x.data, &w.data, None, &shape, &mut out)
+                }
+            }),
             graph: Box::new(move || {
                 one_op(&[("x", &xs), ("w", &ws)], |g, i| g.conv2d(i[0], i[1], None, [s, s], [p, p], groups).unwrap())
             }),
