@@ -22,13 +22,15 @@ fn imitdiff_in(dir: &Path, args: &[&str]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
-fn scratch(name: &str) -> String {
-    std::env::temp_dir().join(format!("imitdiff-cli-{}-{name}", std::process::id())).display().to_string()
+/// A scratch directory, removed when dropped.
+fn scratch() -> tempfile::TempDir {
+    tempfile::Builder::new().prefix("imitdiff-cli-").tempdir().unwrap()
 }
 
 #[test]
 fn demo_prints_the_chunk_and_writes_the_overlay_png() {
-    let png = scratch("demo.png");
+    let scratch = scratch();
+    let png = scratch.path().join("demo.png").display().to_string();
     let (ok, stdout, stderr) = imitdiff(&["demo", "--backend", "cpu", "--out", &png]);
     assert!(ok, "{stdout}\n{stderr}");
     for want in ["trained on Meta-World", "action chunk (16 x 4", "timings: preprocess", "wrote"] {
@@ -49,15 +51,14 @@ fn demo_prints_the_chunk_and_writes_the_overlay_png() {
 
 #[test]
 fn demo_finds_the_shipped_policy_from_any_directory_and_the_loader_stays_quiet() {
-    let dir = std::env::temp_dir().join(format!("imitdiff-cli-{}-elsewhere", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let (ok, stdout, stderr) = imitdiff_in(&dir, &["demo", "--backend", "cpu", "--out", "here.png"]);
+    let scratch = scratch();
+    let dir = scratch.path();
+    let (ok, stdout, stderr) = imitdiff_in(dir, &["demo", "--backend", "cpu", "--out", "here.png"]);
     assert!(ok, "{stdout}\n{stderr}");
     assert!(dir.join("here.png").is_file());
     // `info` opens every adapter, so the Vulkan loader speaks here if it speaks at all.
-    let (ok, _, stderr) = imitdiff_in(&dir, &["info"]);
+    let (ok, _, stderr) = imitdiff_in(dir, &["info"]);
     assert!(ok && !stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

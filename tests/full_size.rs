@@ -16,7 +16,8 @@ use imitdiff::{Graph, Tensor};
 #[test]
 #[ignore = "needs PyTorch, open_clip and timm; run with --ignored"]
 fn full_size_vit_b16_and_convnext_base_match_pytorch() {
-    let dir = std::env::temp_dir().join(format!("imitdiff_full_size_{}", std::process::id()));
+    let scratch = tempfile::Builder::new().prefix("imitdiff-full-size-").tempdir().unwrap();
+    let dir = scratch.path();
     let python = std::env::var("IMITDIFF_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/fixtures/gen_full_size_fixture.py");
     let status = std::process::Command::new(&python).arg(script).arg(&dir).status().expect("run the fixture generator");
@@ -42,5 +43,4 @@ fn full_size_vit_b16_and_convnext_base_match_pytorch() {
     let want: Vec<Tensor> = (0..4).map(|i| file.get(&format!("data.stage{i}")).unwrap()).collect();
     let want: Vec<&Tensor> = want.iter().collect();
     common::check_against_reference("ConvNeXt-Base 448", g, &[file.get("data.hr").unwrap()], &want, 1e-4, 1e-3);
-    let _ = std::fs::remove_dir_all(&dir);
 }

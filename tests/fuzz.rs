@@ -115,13 +115,9 @@ proptest! {
         if let Ok(parsed) = PolicyConfig::from_json(&text) {
             let budget = imitdiff::Budget::default();
             if parsed.budget_problems(&budget).is_empty() && parsed.problems().is_empty() {
-                let dir = std::env::temp_dir().join(format!("imitdiff-fuzz-{}", std::process::id()));
-                std::fs::create_dir_all(&dir).unwrap();
-                std::fs::write(dir.join("config.json"), &text).unwrap();
-                let weights = dir.join("model.safetensors");
-                if !weights.exists() {
-                    std::fs::copy(Path::new(TINY).join("model.safetensors"), &weights).unwrap();
-                }
+                let dir = tempfile::Builder::new().prefix("imitdiff-fuzz-").tempdir().unwrap();
+                std::fs::write(dir.path().join("config.json"), &text).unwrap();
+                std::fs::copy(Path::new(TINY).join("model.safetensors"), dir.path().join("model.safetensors")).unwrap();
                 let _ = Policy::load(&dir, BackendChoice::Cpu);
             }
         }

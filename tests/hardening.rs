@@ -5,16 +5,15 @@
 use imitdiff::policy::preprocess::object_mask;
 use imitdiff::{BackendChoice, Budget, CameraObservation, Error, Masks, Observation, Policy};
 use serde_json::{json, Value};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+use tempfile::TempDir;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/tiny_policy");
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("imitdiff-hardening-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A scratch directory, removed when dropped.
+fn scratch(name: &str) -> TempDir {
+    tempfile::Builder::new().prefix(&format!("imitdiff-hardening-{name}-")).tempdir().unwrap()
 }
 
 fn tiny_config() -> Value {
@@ -22,24 +21,20 @@ fn tiny_config() -> Value {
 }
 
 /// A copy of the tiny policy with its config edited.
-fn policy_with(name: &str, edit: impl FnOnce(&mut Value)) -> PathBuf {
+fn policy_with(name: &str, edit: impl FnOnce(&mut Value)) -> TempDir {
     let dir = scratch(name);
     let mut cfg = tiny_config();
     edit(&mut cfg);
-    std::fs::write(dir.join("config.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
-    std::fs::copy(Path::new(TINY).join("model.safetensors"), dir.join("model.safetensors")).unwrap();
+    std::fs::write(dir.path().join("config.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
+    std::fs::copy(Path::new(TINY).join("model.safetensors"), dir.path().join("model.safetensors")).unwrap();
     dir
 }
 
 /// `imitdiff run` on the policy (never written to), on blank 32-px frames, under an 8 GiB address-space cap and 120 s.
 fn run_cli(dir: &Path, state: &str) -> (bool, String) {
-    // Written once: the tests run in parallel threads, and one must not read the file while another rewrites it.
-    static FRAME: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    let frame = FRAME.get_or_init(|| {
-        let frame = std::env::temp_dir().join(format!("imitdiff-hardening-{}-frame.png", std::process::id()));
-        imitdiff::image::RgbImage::new(32, 32).save(&frame).unwrap();
-        frame
-    });
+    let scratch = scratch("frame");
+    let frame = scratch.path().join("frame.png");
+    imitdiff::image::RgbImage::new(32, 32).save(&frame).unwrap();
     let image = |cam: &str| format!("{cam}={}", frame.display());
     let out = Command::new("prlimit")
         .args(["--as=8589934592", "--", "timeout", "120", env!("CARGO_BIN_EXE_imitdiff"), "run", "--backend", "cpu"])
@@ -55,12 +50,11 @@ fn run_cli(dir: &Path, state: &str) -> (bool, String) {
 
 fn expect_error(name: &str, edit: impl FnOnce(&mut Value), want: &[&str]) {
     let dir = policy_with(name, edit);
-    let (ok, stderr) = run_cli(&dir, "0,0.5,0.2,0,0.3");
+    let (ok, stderr) = run_cli(dir.path(), "0,0.5,0.2,0,0.3");
     assert!(!ok, "{name}: accepted");
     for w in want {
         assert!(stderr.contains(w), "{name}: expected `{w}` in:\n{stderr}");
     }
-    std::fs::remove_dir_all(dir).ok();
 }
 
 fn set(cfg: &mut Value, path: &str, v: Value) {
@@ -172,15 +166,15 @@ fn unknown_fields_are_refused_at_every_level_with_the_nearest_name() {
 fn files_that_are_not_regular_files_are_refused_without_reading() {
     for (file, target) in [("config.json", "/dev/zero"), ("model.safetensors", "/dev/zero")] {
         let dir = policy_with(&format!("dev-zero-{file}"), |_| {});
-        std::fs::remove_file(dir.join(file)).unwrap();
-        std::os::unix::fs::symlink(target, dir.join(file)).unwrap();
-        let (ok, stderr) = run_cli(&dir, "0,0.5,0.2,0,0.3");
+        std::fs::remove_file(dir.path().join(file)).unwrap();
+        std::os::unix::fs::symlink(target, dir.path().join(file)).unwrap();
+        let (ok, stderr) = run_cli(dir.path(), "0,0.5,0.2,0,0.3");
         assert!(!ok && stderr.contains("not a regular file"), "{file}: {stderr}");
     }
     let dir = policy_with("fifo", |_| {});
-    std::fs::remove_file(dir.join("config.json")).unwrap();
-    assert!(Command::new("mkfifo").arg(dir.join("config.json")).status().unwrap().success());
-    let (ok, stderr) = run_cli(&dir, "0,0.5,0.2,0,0.3");
+    std::fs::remove_file(dir.path().join("config.json")).unwrap();
+    assert!(Command::new("mkfifo").arg(dir.path().join("config.json")).status().unwrap().success());
+    let (ok, stderr) = run_cli(dir.path(), "0,0.5,0.2,0,0.3");
     assert!(!ok && stderr.contains("not a regular file"), "{stderr}");
 }
 
@@ -193,9 +187,9 @@ fn a_config_larger_than_the_budget_is_refused() {
 }
 
 /// The tiny policy's weights with `edit` applied to the (name, dtype, shape, bytes) list.
-fn weights_with(name: &str, edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>)) -> PathBuf {
+fn weights_with(name: &str, edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>)) -> TempDir {
     let dir = policy_with(name, |_| {});
-    let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
+    let bytes = std::fs::read(dir.path().join("model.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let mut tensors: Vec<_> =
         st.tensors().into_iter().map(|(k, v)| (k, v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
@@ -205,7 +199,7 @@ fn weights_with(name: &str, edit: impl FnOnce(&mut Vec<(String, safetensors::Dty
         .iter()
         .map(|(k, d, s, b)| (k.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap()))
         .collect();
-    std::fs::write(dir.join("model.safetensors"), safetensors::serialize(views, None).unwrap()).unwrap();
+    std::fs::write(dir.path().join("model.safetensors"), safetensors::serialize(views, None).unwrap()).unwrap();
     dir
 }
 

@@ -68,13 +68,13 @@ fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
         assert!(e < 1e-5, "{name}: relative L2 {e:.2e} against torch");
     }
     let dir = edited_policy("masked-frame", |c| c["mask_style"] = serde_json::json!("masked_frame"));
-    let (_, masks, _) = Policy::load(dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
+    let (_, masks, _) = Policy::load(&dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
     let e = rel_l2(&masks.data, &get(&f, "expected.masks_masked_frame.obs1").data);
     assert!(e < 1e-5, "masked_frame masks: relative L2 {e:.2e} against torch");
 
     // mask_style "none" (a policy trained without masks): whatever the masks, the mask image is black.
     let dir = edited_policy("no-masks", |c| c["mask_style"] = serde_json::json!("none"));
-    let (_, masks, _) = Policy::load(dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
+    let (_, masks, _) = Policy::load(&dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
     let black: Vec<f32> = (0..3).flat_map(|c| vec![-CLIP_MEAN[c] / CLIP_STD[c]; 32 * 32]).collect();
     assert_eq!(masks.data, [black.clone(), black].concat());
 }
@@ -259,19 +259,18 @@ fn bad_observations_get_typed_errors_naming_the_culprit() {
 }
 
 /// A copy of the tiny policy in a scratch directory, its config edited by `edit`.
-fn edited_policy(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("imitdiff-test-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+fn edited_policy(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> tempfile::TempDir {
+    let dir = tempfile::Builder::new().prefix(&format!("imitdiff-test-{name}-")).tempdir().unwrap();
     let mut config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tiny_dir().join("config.json")).unwrap()).unwrap();
     edit(&mut config);
-    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config).unwrap()).unwrap();
-    std::fs::copy(tiny_dir().join("model.safetensors"), dir.join("model.safetensors")).unwrap();
+    std::fs::write(dir.path().join("config.json"), serde_json::to_string_pretty(&config).unwrap()).unwrap();
+    std::fs::copy(tiny_dir().join("model.safetensors"), dir.path().join("model.safetensors")).unwrap();
     dir
 }
 
 fn load_error(dir: &Path) -> Error {
-    match Policy::load(dir, BackendChoice::Cpu) {
+    match Policy::load(&dir, BackendChoice::Cpu) {
         Err(e) => e,
         Ok(_) => panic!("{} loaded", dir.display()),
     }
@@ -285,7 +284,7 @@ fn a_wrong_config_lists_every_problem() {
         c["normalization"]["action"]["max"] = serde_json::json!([1.0, -1.0]);
         c["perception"]["hr_level"] = serde_json::json!(7);
     });
-    let Error::Policy { problems, .. } = load_error(&dir) else { panic!("expected Error::Policy") };
+    let Error::Policy { problems, .. } = load_error(dir.path()) else { panic!("expected Error::Policy") };
     let text = problems.join("\n");
     for want in ["`left` is listed twice", "action_horizon", "normalization.action", "hr_level", "action_head.cameras"]
     {
@@ -293,13 +292,13 @@ fn a_wrong_config_lists_every_problem() {
     }
 
     let dir = edited_policy("typo", |c| c["action_horizn"] = serde_json::json!(4));
-    assert!(load_error(&dir).to_string().contains("unknown field `action_horizn`"));
+    assert!(load_error(dir.path()).to_string().contains("unknown field `action_horizn`"));
     let dir = edited_policy("sampler", |c| c["sampler"]["steps"] = serde_json::json!(0));
-    assert!(load_error(&dir).to_string().contains("sampler.steps"));
+    assert!(load_error(dir.path()).to_string().contains("sampler.steps"));
     let dir = edited_policy("student", |c| {
         c["sampler"] = serde_json::json!({"kind": "ddim", "train_steps": 100, "steps": 8, "clip_sample": true})
     });
-    assert!(load_error(&dir).to_string().contains("action_head.student"));
+    assert!(load_error(dir.path()).to_string().contains("action_head.student"));
     assert!(matches!(load_error(&tiny_dir().join("nonexistent")), Error::Policy { .. }));
 }
 
@@ -324,15 +323,15 @@ fn mismatched_or_corrupt_weights_are_refused_with_every_culprit() {
         .map(|(k, s, b)| (k.clone(), TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
         .collect();
     let dir = edited_policy("weights", |_| {});
-    std::fs::write(dir.join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
-    let Error::Weights { problems, .. } = load_error(&dir) else { panic!("expected Error::Weights") };
+    std::fs::write(dir.path().join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
+    let Error::Weights { problems, .. } = load_error(dir.path()) else { panic!("expected Error::Weights") };
     let text = problems.join("\n");
     for want in ["perception.vit.ln_pre.weight", "teacher.head.bias", "action_head.ln_f.weight", "optimizer.step"] {
         assert!(text.contains(want), "missing `{want}` in:\n{text}");
     }
 
-    std::fs::write(dir.join("model.safetensors"), b"not a safetensors file").unwrap();
-    assert!(load_error(&dir).to_string().contains("not a valid safetensors file"));
+    std::fs::write(dir.path().join("model.safetensors"), b"not a safetensors file").unwrap();
+    assert!(load_error(dir.path()).to_string().contains("not a valid safetensors file"));
 }
 
 #[test]
@@ -355,7 +354,7 @@ fn a_teacher_sampler_without_a_teacher_is_refused() {
         })
         .collect();
     let dir = edited_policy("no-teacher", |_| {});
-    std::fs::write(dir.join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
+    std::fs::write(dir.path().join("model.safetensors"), serialize(views, None).unwrap()).unwrap();
     let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
     assert!(!policy.has_teacher());
     let e = policy.set_sampler(Sampler::ddim(8)).unwrap_err();

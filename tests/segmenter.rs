@@ -395,8 +395,8 @@ fn the_real_segmenter_drives_the_tracker() {
 }
 
 /// The tiny test policy with a random segmenter beside it, in a fresh directory.
-fn policy_with_segmenter(test: &str) -> tempdir::Dir {
-    let dir = tempdir::Dir::new(test);
+fn policy_with_segmenter(test: &str) -> tempfile::TempDir {
+    let dir = tempfile::Builder::new().prefix(&format!("imitdiff-test-{test}-")).tempdir().unwrap();
     let tiny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_policy");
     for f in ["config.json", "model.safetensors"] {
         std::fs::copy(tiny.join(f), dir.path().join(f)).unwrap();
@@ -406,27 +406,6 @@ fn policy_with_segmenter(test: &str) -> tempdir::Dir {
     std::fs::write(dir.path().join("segmenter.safetensors"), bytes).unwrap();
     std::fs::write(dir.path().join("segmenter.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
     dir
-}
-
-mod tempdir {
-    /// A directory removed when dropped.
-    pub struct Dir(std::path::PathBuf);
-    impl Dir {
-        pub fn new(name: &str) -> Dir {
-            let p = std::env::temp_dir().join(format!("imitdiff-test-{name}-{}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&p);
-            std::fs::create_dir_all(&p).unwrap();
-            Dir(p)
-        }
-        pub fn path(&self) -> &std::path::Path {
-            &self.0
-        }
-    }
-    impl Drop for Dir {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
 }
 
 /// One box prompt per object.

@@ -73,7 +73,9 @@ pub fn cases() -> Vec<Case> {
             id: format!("{m}x{k}x{n}"),
             work: Work::Flops(2 * (m * k * n) as u64),
             run: Box::new(move || matmul::matmul(&a.data, &b.data, 1, m, k, n, false, false, &mut out)),
-            graph: Box::new(move || one_op(&[("a", &[m, k]), ("b", &[k, n])], |g, i| g.matmul(i[0], i[1], false).unwrap())),
+            graph: Box::new(move || {
+                one_op(&[("a", &[m, k]), ("b", &[k, n])], |g, i| g.matmul(i[0], i[1], false).unwrap())
+            }),
         });
     }
     for (name, xs, ws, s, p, groups) in CONVS {
