@@ -485,10 +485,11 @@ impl WithSimd for DepthwisePlane<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        // Up to 8 registers of columns, fewer where the row is narrower (a 16-wide ConvNeXt plane needs 2 on AVX2).
+        // Up to 8 registers of columns, fewer where the row is narrower; where a row takes only one or two (a
+        // 16-wide ConvNeXt plane on AVX2), several output rows at a time, so that eight sums still run side by side.
         match self.s.wo.div_ceil(S::F32_LANES) {
-            1 => depthwise_rows::<S, 1>(simd, self),
-            2 => depthwise_rows::<S, 2>(simd, self),
+            1 => depthwise_row_groups::<S, 1, 8>(simd, self),
+            2 => depthwise_row_groups::<S, 2, 4>(simd, self),
             3 | 4 => depthwise_rows::<S, 4>(simd, self),
             _ => depthwise_rows::<S, 8>(simd, self),
         }
@@ -544,6 +545,60 @@ fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
     }
 }
 
+/// Planes whose rows take at most two registers: `ROWS` output rows at a time, each one block of `R` registers
+/// (the whole row). The last group is computed whole, its rows past the plane's end repeating the last row, and only
+/// the real rows are stored.
+#[inline(always)]
+fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize>(simd: S, p: DepthwisePlane) {
+    let (s, lanes) = (p.s, S::F32_LANES);
+    assert!(s.wo <= R * lanes && p.padded.len() >= (s.kh + (s.ho - 1) * s.stride[0]) * p.pw);
+    // The copy is wide enough for a whole block past the row's end (see `depthwise`).
+    assert!((s.wo - 1 + DW_BLOCK_MAX) * s.stride[1] + s.kw <= p.pw);
+    let mut gathered = [0.0f32; DW_BLOCK_MAX];
+    for oy0 in (0..s.ho).step_by(ROWS) {
+        let mut acc = [[simd.splat_f32s(p.bias); R]; ROWS];
+        for ky in 0..s.kh {
+            let rows: [&[f32]; ROWS] = std::array::from_fn(|j| {
+                let oy = (oy0 + j).min(s.ho - 1);
+                &p.padded[(oy * s.stride[0] + ky) * p.pw..][..p.pw]
+            });
+            for kx in 0..s.kw {
+                let w = simd.splat_f32s(p.k[ky * s.kw + kx]);
+                for (row, acc) in rows.iter().zip(&mut acc) {
+                    let x: [S::f32s; R] = if s.stride[1] == 1 {
+                        // SAFETY: kx + R * lanes <= pw (asserted above): the lanes lie inside `row`.
+                        std::array::from_fn(|r| unsafe { simd::load::<S>(row.as_ptr().add(kx + r * lanes)) })
+                    } else {
+                        for (l, v) in gathered[..R * lanes].iter_mut().enumerate() {
+                            *v = row[l * s.stride[1] + kx];
+                        }
+                        std::array::from_fn(|r| simd.partial_load_f32s(&gathered[r * lanes..(r + 1) * lanes]))
+                    };
+                    for (a, x) in acc.iter_mut().zip(x) {
+                        *a = simd.mul_add_e_f32s(w, x, *a);
+                    }
+                }
+            }
+        }
+        for (j, acc) in acc.iter().enumerate().take(s.ho - oy0) {
+            let line = &mut p.dst[(oy0 + j) * s.wo..(oy0 + j + 1) * s.wo];
+            for (r, a) in acc.iter().enumerate() {
+                let lo = r * lanes;
+                if lo >= s.wo {
+                    break;
+                }
+                let out = &mut line[lo..(lo + lanes).min(s.wo)];
+                if out.len() == lanes {
+                    // SAFETY: `out` holds exactly one register's lanes.
+                    unsafe { (out.as_mut_ptr() as *mut S::f32s).write_unaligned(*a) };
+                } else {
+                    simd.partial_store_f32s(out, *a);
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::{depthwise, ConvShape, Tier};
@@ -580,10 +635,16 @@ mod tests {
     #[test]
     fn the_depthwise_kernel_is_right_on_every_tier() {
         let mut rng = Rng::new(4);
-        // (channels, h, w, kernel, stride, padding): widths below, at and past a block, strides 1 and 2.
-        for (c, h, w, k, st, pad) in
-            [(3, 9, 7, 3, 1, 1), (2, 13, 150, 7, 1, 3), (4, 11, 37, 3, 2, 1), (1, 5, 300, 5, 2, 2)]
-        {
+        // (channels, h, w, kernel, stride, padding): widths below, at and past a block, strides 1 and 2, and rows of
+        // one or two registers in groups of rows with a partial last group (h 9 and 12).
+        for (c, h, w, k, st, pad) in [
+            (3, 9, 7, 3, 1, 1),
+            (2, 13, 150, 7, 1, 3),
+            (4, 11, 37, 3, 2, 1),
+            (1, 5, 300, 5, 2, 2),
+            (3, 12, 20, 3, 2, 1),
+            (2, 9, 16, 7, 1, 3),
+        ] {
             let x = Tensor::randn([1, c, h, w], 1.0, &mut rng).data;
             let wt = Tensor::randn([c, 1, k, k], 1.0, &mut rng).data;
             let b = Tensor::randn([c], 1.0, &mut rng).data;
