@@ -1,4 +1,4 @@
-//! Kernel benchmarks on both backends, over the cases of benches/cases.rs. Throughput is reported by criterion as
+//! Kernel benchmarks on both backends, over the cases of benches/cases. Throughput is reported by criterion as
 //! "elem/s", where one element is one floating-point operation (GFLOP/s = Gelem/s), or as bytes/s for layer norm
 //! (bytes read + written).
 //!

@@ -41,7 +41,7 @@ def own_layer_weights(net):
     layers differ, and a runtime that finds them equal may share them: ONNX Runtime and OpenVINO merge the equal
     initializers and then the equal memory projections, so with cloned layers they project the memory once per
     evaluation instead of once per layer, and stream one layer's weights from cache instead of eight from memory.
-    Each layer gets its own draw of PyTorch's default initialisation."""
+    Each layer is drawn again by its modules' own reset_parameters, as PyTorch initialises them."""
     for layer in net.decoder.layers:
         for m in layer.modules():
             reset = getattr(m, "_reset_parameters", None) or getattr(m, "reset_parameters", None)

@@ -1,4 +1,5 @@
-//! NCHW conv2d: depthwise directly, everything else as im2col + GEMM per group; transposed as GEMM + col2im.
+//! NCHW conv2d: depthwise directly, stride-1 3x3 ones as Winograd F(2x2, 3x3), everything else as im2col + GEMM per
+//! group; transposed as GEMM + col2im.
 
 use super::matmul::{gemm_into, gemm_ptr, SharedOut, View};
 use super::simd::{self, Tier};
@@ -241,8 +242,8 @@ thread_local! {
     static WINOGRAD_SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
-/// One block of `winograd`: tile rows ty0..ty0 + rows, each of tw tiles, at tile index (ty - ty0) * tw + tx of
-/// rows `block` long.
+/// One block of `winograd`: the tile rows ty0..ty0 + rows, each of tw tiles; tile (ty, tx) is element
+/// (ty - ty0) * tw + tx of V's and M's rows, which are `block` long.
 struct TileRows {
     ty0: usize,
     rows: usize,
