@@ -140,7 +140,8 @@ fn bench_json_has_stages_and_samplers() {
     let names = |key: &str| -> Vec<String> {
         r[key].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect()
     };
-    assert_eq!(names("stages"), ["preprocess", "perception", "action_head", "total"]);
+    assert_eq!(names("stages"), ["segment", "preprocess", "perception", "action_head", "total"]);
+    assert!(r.get("stages_from_boxes").is_none(), "the tiny policy has no segmenter");
     assert_eq!(names("samplers"), ["ddpm", "ddim", "edm_heun", "ctm"]);
     for s in r["samplers"].as_array().unwrap() {
         assert!(s["median_ms"].as_f64().unwrap() > 0.0 && s["backend"].as_str().unwrap().starts_with("cpu"));

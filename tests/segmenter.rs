@@ -444,12 +444,14 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     }
     let next = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap();
     assert_eq!(next.objects[0].len(), 2);
+    assert!(policy.timings().segment > std::time::Duration::ZERO, "the segmenter's time is a stage of its own");
     // The step acted on the segmenter's masks: a fresh policy given those masks as the observation's acts alike.
     let mut given = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();
     given.set_seed(3);
     let masks = first.objects[0].iter().map(|o| o.mask.clone()).collect();
     let same = given.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
     assert_eq!(same.actions, first.actions);
+    assert_eq!(given.timings().segment, std::time::Duration::ZERO, "masks given: nothing segmented");
     assert!(same.objects.iter().all(Vec::is_empty));
     // ... and not alike without them.
     given.reset();
@@ -594,6 +596,24 @@ fn imitdiff_run_takes_boxes_and_reports_and_saves_the_masks_it_used() {
         !out.status.success()
             && String::from_utf8_lossy(&out.stderr).contains("masks or prompts (boxes or points), not both")
     );
+}
+
+#[test]
+fn bench_times_a_step_from_first_step_boxes_apart_from_one_with_masks() {
+    let dir = policy_with_segmenter("bench-boxes");
+    let args = ["bench", "--policy", dir.path().to_str().unwrap(), "--backend", "cpu", "--iters", "2", "--json"];
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_imitdiff")).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stage = |key: &str, name: &str| {
+        let rows = r[key].as_array().unwrap_or_else(|| panic!("no {key} in {r}"));
+        rows.iter().find(|s| s["name"] == name).unwrap()["median_ms"].as_f64().unwrap()
+    };
+    // The observation's masks (bench's synthetic one: a square per camera) give no segment stage; as boxes at the
+    // first step and tracking after, the segmenter's time is its own stage and part of the total.
+    assert_eq!(stage("stages", "segment"), 0.0);
+    let segment = stage("stages_from_boxes", "segment");
+    assert!(segment > 0.0 && stage("stages_from_boxes", "total") > segment, "{r}");
 }
 
 #[test]

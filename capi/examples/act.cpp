@@ -43,8 +43,9 @@ int main(int argc, char** argv) {
                 policy.backend_name().c_str(), static_cast<unsigned long long>(seed));
     std::printf("  \"chunk_len\": %zu,\n  \"action_dim\": %zu,\n  \"execute\": [%zu, %zu],\n", chunk.info.chunk_len,
                 chunk.info.action_dim, chunk.info.execute_start, chunk.info.execute_end);
-    std::printf("  \"timings_ms\": {\"preprocess\": %.3f, \"perception\": %.3f, \"action_head\": %.3f},\n",
-                t.preprocess_ms, t.perception_ms, t.action_head_ms);
+    std::printf("  \"timings_ms\": {\"segment\": %.3f, \"preprocess\": %.3f, \"perception\": %.3f, "
+                "\"action_head\": %.3f},\n",
+                t.segment_ms, t.preprocess_ms, t.perception_ms, t.action_head_ms);
     std::printf("  \"actions\": [\n");
     for (std::size_t i = 0; i < chunk.info.chunk_len; ++i) {
       std::printf("    [");

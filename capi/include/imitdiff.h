@@ -140,6 +140,8 @@ typedef struct ImitdiffObject {
 
 // Wall time of each stage of the last successful act, in milliseconds.
 typedef struct ImitdiffTimings {
+  // The segmenter and trackers (zero where every camera brings its masks).
+  double segment_ms;
   double preprocess_ms;
   double perception_ms;
   double action_head_ms;

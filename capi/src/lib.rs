@@ -116,6 +116,8 @@ pub struct ImitdiffChunkInfo {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ImitdiffTimings {
+    /// The segmenter and trackers (zero where every camera brings its masks).
+    pub segment_ms: f64,
     pub preprocess_ms: f64,
     pub perception_ms: f64,
     pub action_head_ms: f64,
@@ -759,6 +761,7 @@ pub unsafe extern "C" fn imitdiff_policy_timings(
         let t = handle.lock()?.timings();
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
         *out = ImitdiffTimings {
+            segment_ms: ms(t.segment),
             preprocess_ms: ms(t.preprocess),
             perception_ms: ms(t.perception),
             action_head_ms: ms(t.action_head),

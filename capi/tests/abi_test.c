@@ -151,8 +151,8 @@ static void test_errors(void) {
   EXPECT(imitdiff_policy_act(p, &so.obs, reference, chunk_floats, &info), IMITDIFF_STATUS_OK, NULL);
   for (i = 0; i < chunk_floats; ++i) CHECK(isfinite(reference[i]), "reference[%zu] = %g", i, reference[i]);
   EXPECT(imitdiff_policy_timings(p, &t), IMITDIFF_STATUS_OK, NULL);
-  CHECK(t.preprocess_ms >= 0 && t.perception_ms > 0 && t.action_head_ms > 0, "timings %g %g %g", t.preprocess_ms,
-        t.perception_ms, t.action_head_ms);
+  CHECK(t.segment_ms == 0 && t.preprocess_ms >= 0 && t.perception_ms > 0 && t.action_head_ms > 0,
+        "timings %g %g %g %g", t.segment_ms, t.preprocess_ms, t.perception_ms, t.action_head_ms);
   EXPECT(act_fresh(p, &so.obs, out), IMITDIFF_STATUS_OK, NULL);
   CHECK(max_diff(out, reference, chunk_floats) == 0.0f, "reset + seed 0 differs by %g",
         max_diff(out, reference, chunk_floats));
@@ -364,6 +364,7 @@ static void test_segmenter(void) {
   ImitdiffObservation obs;
   ImitdiffCamera cams[SAMPLE_MAX_CAMERAS];
   ImitdiffObject info;
+  ImitdiffTimings t;
   float out[1024], boxes[4 * SAMPLE_MAX_MASKS], points[2 * SAMPLE_MAX_MASKS];
   unsigned char *mask, tiny[4];
   size_t n = 99, k, i, objects = 0, wrong = 0;
@@ -390,6 +391,8 @@ static void test_segmenter(void) {
   CHECK(n == objects, "camera 0: %zu objects for %zu boxes", n, objects);
   EXPECT(imitdiff_policy_object_count(p, 1, &n), IMITDIFF_STATUS_OK, NULL);
   CHECK(n == 0, "camera 1 was given masks, yet %zu objects", n);
+  EXPECT(imitdiff_policy_timings(p, &t), IMITDIFF_STATUS_OK, NULL);
+  CHECK(t.segment_ms > 0, "segmenting camera 0 took %g ms", t.segment_ms);
   for (k = 0; k < objects; ++k) {
     EXPECT(imitdiff_policy_object(p, 0, k, &info, NULL, 0), IMITDIFF_STATUS_OK, NULL);
     CHECK(info.width == cams[0].frame.width && info.height == cams[0].frame.height, "object %zu: mask %ux%u", k,

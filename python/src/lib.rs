@@ -263,6 +263,7 @@ impl PyPolicy {
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let t = self.with(py, |p| Ok(p.timings()))?;
         let d = PyDict::new(py);
+        d.set_item("segment", t.segment.as_secs_f64() * 1e3)?;
         d.set_item("preprocess", t.preprocess.as_secs_f64() * 1e3)?;
         d.set_item("perception", t.perception.as_secs_f64() * 1e3)?;
         d.set_item("action_head", t.action_head.as_secs_f64() * 1e3)?;

@@ -40,7 +40,7 @@ def test_act_returns_a_float32_chunk_and_seeds_repeat():
     policy.set_seed(3)
     a = policy.act(**observation(0))
     assert a.shape == (8, 3) and a.dtype == np.float32 and np.isfinite(a).all()
-    assert set(policy.timings) == {"preprocess", "perception", "action_head"}
+    assert set(policy.timings) == {"segment", "preprocess", "perception", "action_head"}
     b = policy.act(**observation(1))
     assert not np.array_equal(a, b)
     policy.reset()

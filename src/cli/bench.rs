@@ -1,7 +1,8 @@
 //! `imitdiff bench`: the policy's stages and the paper's samplers (DDPM 100, DDIM 8, EDM Heun 18, CTM 1) on each
 //! backend, as a table or (`--json`) one JSON object. Each figure is the median of `--iters` act() calls after
 //! `--warmup` more, taken in up to 3 rounds that alternate between the backends (and CPU tiers), so that ratios
-//! between them are measured side by side; progress goes to stderr.
+//! between them are measured side by side; progress goes to stderr. For a policy with a segmenter the stages are
+//! timed a second time from the first step's boxes, then tracking, as a robot runs a step from frames.
 
 use crate::cli::args::{policy_dir, Backends, BenchArgs};
 use crate::cli::demo::ms;
@@ -9,6 +10,8 @@ use crate::cli::observation;
 use imitdiff::backend::gpu::{AdapterChoice, Precision};
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
+use imitdiff::segment::track::bounding_box;
+use imitdiff::segment::Prompt;
 use imitdiff::{BackendChoice, CameraObservation, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng};
 use serde_json::json;
 use std::path::Path;
@@ -67,20 +70,32 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let all: Vec<usize> = (0..subjects.len()).collect();
     let runs = measure(&mut subjects, &all, warmup, iters)?;
     for (subject, runs) in subjects.iter().zip(&runs) {
-        let name = &subject.name;
-        for (stage, pick) in [
-            ("preprocess", (|t| t.preprocess) as fn(&imitdiff::policy::StageTimings) -> Duration),
-            ("perception", |t| t.perception),
-            ("action_head", |t| t.action_head),
-            ("total", |t| t.total()),
-        ] {
-            stages.push(json!({"name": stage, "backend": name, "median_ms": median_ms(runs.iter().map(pick))}));
-        }
+        stages.extend(stage_rows(&subject.name, runs));
         let s = subject.policy.step_stats();
         steps_moved.push(json!({
-            "backend": name, "submissions": s.submissions, "dispatches": s.dispatches,
+            "backend": subject.name, "submissions": s.submissions, "dispatches": s.dispatches,
             "uploaded_bytes": s.uploaded_bytes, "read_back_bytes": s.read_back_bytes,
         }));
+    }
+    // With a segmenter, the step a robot runs: frames in, each object's box at the first step, tracking after.
+    let mut from_boxes = Vec::new();
+    if let Some((first, later)) =
+        subjects.first().filter(|s| s.policy.has_segmenter()).and_then(|s| boxes_then_tracking(&s.obs))
+    {
+        eprintln!("  stages from first-step boxes, then tracking ...");
+        let mut given = Vec::with_capacity(subjects.len());
+        for s in subjects.iter_mut() {
+            s.focus()?;
+            s.policy.reset();
+            s.policy.act(&first)?;
+            given.push(std::mem::replace(&mut s.obs, later.clone()));
+        }
+        let runs = measure(&mut subjects, &all, warmup, iters)?;
+        for ((s, runs), obs) in subjects.iter_mut().zip(&runs).zip(given) {
+            from_boxes.extend(stage_rows(&s.name, runs));
+            s.obs = obs;
+            s.policy.reset();
+        }
     }
     for sampler in [Sampler::ddpm(100), Sampler::ddim(8), Sampler::edm_heun(18), Sampler::ctm(1, 0.0)] {
         let label = format!("{} ({} steps)", sampler.name(), steps(&sampler));
@@ -101,21 +116,20 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }));
         }
     }
-    let report = json!({
+    let mut report = json!({
         "policy": dir.display().to_string(), "iters": iters, "stages": stages, "samplers": samplers,
         "control_step": steps_moved,
     });
+    if !from_boxes.is_empty() {
+        report["stages_from_boxes"] = json!(from_boxes);
+    }
     if as_json {
         println!("{}", serde_json::to_string_pretty(&report).expect("a JSON value serialises"));
     } else {
-        println!("{:<14} {:<44} {:>12}", "stage", "backend", "median ms");
-        for s in &stages {
-            println!(
-                "{:<14} {:<44} {:>12.3}",
-                s["name"].as_str().unwrap_or(""),
-                s["backend"].as_str().unwrap_or(""),
-                s["median_ms"].as_f64().unwrap_or(f64::NAN)
-            );
+        print_stages(&stages);
+        if !from_boxes.is_empty() {
+            println!("\nfrom the first step's boxes (each object mask's bounding box), then tracking:");
+            print_stages(&from_boxes);
         }
         println!(
             "\n{:<44} {:>11} {:>10} {:>12} {:>12}",
@@ -209,6 +223,49 @@ fn measure(
         }
     }
     Ok(out)
+}
+
+/// The stage rows of one subject's runs.
+fn stage_rows(backend: &str, runs: &[imitdiff::policy::StageTimings]) -> Vec<serde_json::Value> {
+    let stages: [(&str, fn(&imitdiff::policy::StageTimings) -> Duration); 5] = [
+        ("segment", |t| t.segment),
+        ("preprocess", |t| t.preprocess),
+        ("perception", |t| t.perception),
+        ("action_head", |t| t.action_head),
+        ("total", |t| t.total()),
+    ];
+    stages
+        .into_iter()
+        .map(|(stage, pick)| json!({"name": stage, "backend": backend, "median_ms": median_ms(runs.iter().map(pick))}))
+        .collect()
+}
+
+fn print_stages(rows: &[serde_json::Value]) {
+    println!("{:<14} {:<44} {:>12}", "stage", "backend", "median ms");
+    for s in rows {
+        println!(
+            "{:<14} {:<44} {:>12.3}",
+            s["name"].as_str().unwrap_or(""),
+            s["backend"].as_str().unwrap_or(""),
+            s["median_ms"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+}
+
+/// The observation as an episode from frames starts it, and its later steps: each camera's object masks become
+/// their bounding boxes as first-step prompts, then tracking. None where no camera has all its objects in view.
+fn boxes_then_tracking(obs: &Observation) -> Option<(Observation, Observation)> {
+    let (mut first, mut later) = (obs.clone(), obs.clone());
+    let mut any = false;
+    for (cam, (a, b)) in obs.cameras.iter().zip(first.cameras.iter_mut().zip(&mut later.cameras)) {
+        let Masks::Objects(masks) = &cam.masks else { continue };
+        // A camera where some object is out of view keeps its masks: its prompts would miss that object.
+        let boxes: Option<Vec<Prompt>> = masks.iter().map(|m| bounding_box(m).map(Prompt::Box)).collect();
+        if let Some(boxes) = boxes.filter(|b| !b.is_empty()) {
+            (a.masks, b.masks, any) = (Masks::Prompts(boxes), Masks::Track, true);
+        }
+    }
+    any.then_some((first, later))
 }
 
 fn median_ms(times: impl Iterator<Item = Duration>) -> f64 {

@@ -45,8 +45,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         println!("  {mark} {i:>3}  {}", vals.join("  "));
     }
     let t = policy.timings();
+    let segment = if t.segment.is_zero() { String::new() } else { format!("segment {:.2} ms, ", ms(t.segment)) };
     let timings = format!(
-        "preprocess {:.2} ms, perception {:.2} ms, action head {:.2} ms, total {:.2} ms",
+        "{segment}preprocess {:.2} ms, perception {:.2} ms, action head {:.2} ms, total {:.2} ms",
         ms(t.preprocess),
         ms(t.perception),
         ms(t.action_head),

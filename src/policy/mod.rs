@@ -124,6 +124,9 @@ impl ActionChunk {
 /// rest of the step: the action head, the transfers and the wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StageTimings {
+    /// The segmenter and trackers, for the cameras whose observation carries prompts or asks for tracking (zero
+    /// where every camera brings its masks).
+    pub segment: Duration,
     pub preprocess: Duration,
     pub perception: Duration,
     pub action_head: Duration,
@@ -131,7 +134,7 @@ pub struct StageTimings {
 
 impl StageTimings {
     pub fn total(&self) -> Duration {
-        self.preprocess + self.perception + self.action_head
+        self.segment + self.preprocess + self.perception + self.action_head
     }
 }
 
@@ -332,8 +335,10 @@ impl Policy {
     /// inject the noise of a PyTorch run this way).
     pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
         let horizon = self.config.obs_horizon;
-        let t0 = Instant::now();
+        let start = Instant::now();
         let (segmented, trackers, objects) = self.segment(obs)?;
+        let t0 = Instant::now();
+        let segment = if segmented.iter().any(Option::is_some) { t0 - start } else { Duration::ZERO };
         let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;
         let state = self.normalized_state(obs)?;
         let t1 = Instant::now();
@@ -352,7 +357,7 @@ impl Policy {
                 check_finite("action_head", &out.data)?;
                 let t3 = Instant::now();
                 advance(features, f_sem, horizon);
-                let timings = StageTimings { preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
+                let timings = StageTimings { segment, preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
                 (out.data, timings, StepStats::default())
             }
             Engine::Gpu { perception, action_head, ring, slots, .. } => {
@@ -365,7 +370,7 @@ impl Policy {
                 advance(slots, slot, horizon);
                 let wall = t1.elapsed();
                 let perception = step.device_times.map_or(Duration::ZERO, |(p, _)| p.min(wall));
-                let timings = StageTimings { preprocess: t1 - t0, perception, action_head: wall - perception };
+                let timings = StageTimings { segment, preprocess: t1 - t0, perception, action_head: wall - perception };
                 (step.chunk, timings, step.stats)
             }
         };
