@@ -529,19 +529,7 @@ fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
                     }
                 }
             }
-            for (r, a) in acc.iter().enumerate() {
-                let lo = c0 + r * lanes;
-                if lo >= s.wo {
-                    break;
-                }
-                let out = &mut line[lo..(lo + lanes).min(s.wo)];
-                if out.len() == lanes {
-                    // SAFETY: `out` holds exactly one register's lanes.
-                    unsafe { (out.as_mut_ptr() as *mut S::f32s).write_unaligned(*a) };
-                } else {
-                    simd.partial_store_f32s(out, *a);
-                }
-            }
+            store_block(simd, &acc, &mut line[c0..]);
         }
     }
 }
@@ -582,20 +570,21 @@ fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize>(simd: S, p: 
             }
         }
         for (j, acc) in acc.iter().enumerate().take(s.ho - oy0) {
-            let line = &mut p.dst[(oy0 + j) * s.wo..(oy0 + j + 1) * s.wo];
-            for (r, a) in acc.iter().enumerate() {
-                let lo = r * lanes;
-                if lo >= s.wo {
-                    break;
-                }
-                let out = &mut line[lo..(lo + lanes).min(s.wo)];
-                if out.len() == lanes {
-                    // SAFETY: `out` holds exactly one register's lanes.
-                    unsafe { (out.as_mut_ptr() as *mut S::f32s).write_unaligned(*a) };
-                } else {
-                    simd.partial_store_f32s(out, *a);
-                }
-            }
+            store_block(simd, acc, &mut p.dst[(oy0 + j) * s.wo..(oy0 + j + 1) * s.wo]);
+        }
+    }
+}
+
+/// A block of registers into the start of `out`, register r at lanes * r, those past its end dropped and the last
+/// one cut to fit.
+#[inline(always)]
+fn store_block<S: Simd>(simd: S, acc: &[S::f32s], out: &mut [f32]) {
+    for (a, out) in acc.iter().zip(out.chunks_mut(S::F32_LANES)) {
+        if out.len() == S::F32_LANES {
+            // SAFETY: `out` holds exactly one register's lanes.
+            unsafe { (out.as_mut_ptr() as *mut S::f32s).write_unaligned(*a) };
+        } else {
+            simd.partial_store_f32s(out, *a);
         }
     }
 }
