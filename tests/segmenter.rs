@@ -379,6 +379,48 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
     assert!(Tracker::new(TrackingConfig { box_margin: f32::NAN, ..Default::default() }).is_err());
 }
 
+/// A stand-in segmenter that gives, at each step, the listed (rectangle x0, y0, x1, y1; IoU prediction) per
+/// prompt, whatever the prompt.
+struct Scripted {
+    steps: Vec<Vec<([u32; 4], f32)>>,
+    at: usize,
+}
+
+impl PromptSegmenter for Scripted {
+    fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> imitdiff::Result<Vec<Segmentation>> {
+        let step = &self.steps[self.at];
+        self.at += 1;
+        Ok(step[..prompts.len()]
+            .iter()
+            .map(|&([x0, y0, x1, y1], iou)| {
+                let inside = |x: u32, y: u32| (x0..x1).contains(&x) && (y0..y1).contains(&y);
+                let (w, h) = frame.dimensions();
+                let logits: Vec<f32> = (0..w * h).map(|p| if inside(p % w, p / w) { 1.0 } else { -1.0 }).collect();
+                let mask = GrayImage::from_fn(w, h, |x, y| image::Luma([if inside(x, y) { 255 } else { 0 }]));
+                Segmentation { mask, logits, iou }
+            })
+            .collect())
+    }
+}
+
+#[test]
+fn an_object_takes_its_first_mask_whatever_its_iou_then_holds_good_ones_against_unsure_ones() {
+    let frame = RgbImage::new(40, 30);
+    let unsure = ([5, 5, 15, 15], 0.3);
+    let sure = ([6, 5, 16, 15], 0.8);
+    let mut seg = Scripted { steps: vec![vec![unsure], vec![sure], vec![unsure]], at: 0 };
+    let mut tracker = Tracker::new(TrackingConfig::default()).unwrap();
+    tracker.start(&as_prompts(&[[4.0, 4.0, 16.0, 16.0]]));
+    // The first mask is taken though its IoU is below min_iou: holding would leave the object with no mask.
+    let first = tracker.step(&mut seg, &frame).unwrap();
+    assert_eq!((first[0].status, first[0].iou), (TrackStatus::Tracked, 0.3));
+    assert_eq!(tracker.step(&mut seg, &frame).unwrap()[0].status, TrackStatus::Tracked);
+    // Once it has a good mask, an unsure one is not taken: the good one is held.
+    let third = tracker.step(&mut seg, &frame).unwrap();
+    assert_eq!(third[0].status, TrackStatus::Held { missed: 1 });
+    assert_eq!(bounding_box(&third[0].mask), Some([6.0, 5.0, 16.0, 15.0]));
+}
+
 #[test]
 fn the_real_segmenter_drives_the_tracker() {
     let (mut seg, _) = random_weights(|w| Segmenter::load(small_segmenter_config(), w, BackendChoice::Cpu));

@@ -1,7 +1,9 @@
 //! Tracking by propagation (the paper's track step, done by the segmenter itself): per object, the first step's
-//! prompt (a box or a point), then the last good mask's bounding box, widened by a margin, as the next step's box. A mask that comes out empty, or whose
-//! predicted IoU is below a threshold, is not taken: the object keeps its last good mask for up to `hold_steps`
-//! steps and is then reported lost, never silently. `reset` (or `start`) begins a new episode.
+//! prompt (a box or a point), then the last good mask's bounding box, widened by a margin, as the next step's box.
+//! A mask that comes out empty, or whose predicted IoU is below a threshold, is not taken: the object keeps its last
+//! good mask for up to `hold_steps` steps and is then reported lost, never silently. An object with no good mask yet
+//! takes any mask that is not empty: there is nothing to hold, and its first prompt (a detector's or an operator's)
+//! is the best guide it has. `reset` (or `start`) begins a new episode.
 
 use super::{BoxPrompt, Prompt, Segmentation};
 use crate::error::{Error, Result};
@@ -13,7 +15,7 @@ use serde::{Deserialize, Serialize};
 pub struct TrackingConfig {
     /// The next prompt is the mask's bounding box widened on every side by this fraction of its width and height.
     pub box_margin: f32,
-    /// A mask whose predicted IoU is below this is not taken.
+    /// A mask whose predicted IoU is below this is not taken (once the object has a good mask to hold).
     pub min_iou: f32,
     /// Steps an object keeps its last good mask before it is reported lost.
     pub hold_steps: usize,
@@ -146,7 +148,7 @@ impl Tracker {
             .collect();
         for (&i, seg) in active.iter().zip(segs) {
             let o = &mut self.objects[i];
-            let taken = seg.iou >= self.cfg.min_iou && seg.iou.is_finite();
+            let taken = seg.iou.is_finite() && (seg.iou >= self.cfg.min_iou || o.last_good.is_none());
             match bounding_box(&seg.mask).filter(|_| taken) {
                 Some(b) => {
                     o.prompt = Prompt::Box(widen(b, self.cfg.box_margin, frame.width() as f32, frame.height() as f32));
