@@ -12,10 +12,14 @@ hand-to-object direction and across it. A stalled student whose teacher would mo
 from a scene neither can read; a mean move much shorter than the moves themselves tells samples that disagree.
 `--takeover STEP` replays each seed with the policy until environment step STEP and its teacher from there: where
 the teacher still succeeds, the student had not yet spoilt the episode by then.
+`--masks segmenter` gives the policy its segmenter's masks, as tools/eval/evaluate.py's `--masks segmenter` does
+(first-step detector boxes, then tracking), and prints at every control step, per camera, what the policy sees of
+them beside the ground truth: the IoU of the union of the camera's masks (the masked frame is the frame under that
+union) with the ground truth's union, both unions' pixels, and each object's tracking status.
 
 Usage: python tools/eval/trace_episodes.py --policy runs/do-masks-ctm-3k/policy --task drawer-open --level severe
        --seeds 10010,10024 [--sampler ctm|edm_heun] [--steps N] [--variant none|shape|size|color] [--probe 16]
-       [--takeover 60]
+       [--takeover 60] [--masks segmenter]
 """
 
 import argparse
@@ -44,6 +48,7 @@ def main():
     ap.add_argument("--probe", type=int, default=0, metavar="N",
                     help="at each failure's last observation, N chunks from the policy and its teacher")
     ap.add_argument("--takeover", type=int, metavar="STEP", help="the teacher acts from environment step STEP on")
+    ap.add_argument("--masks", choices=["truth", "segmenter"], default="truth")
     args = ap.parse_args()
 
     policy, label = load_policy(args.policy, args.backend, args.sampler, args.steps)
@@ -54,18 +59,25 @@ def main():
         sys.exit("--takeover hands a student's episode to its teacher: give a student and --sampler ctm")
     if args.takeover is not None:
         policy = Takeover(policy, probed["teacher (edm_heun)"], args.takeover)
+    segment = policy.cameras if args.masks == "segmenter" else ()
+    if segment:
+        policy = MaskRecorder(policy)
     env = ImitDiffEnv(args.task, level=args.level, variant=None if args.variant == "none" else args.variant,
                       seed=SEED_BASE, size=args.size)
     for seed in (int(s) for s in args.seeds.split(",")):
         trace = {"steps": 0, "near_at": None, "last": None}
 
-        def on_step(_obs, _row, obs):
+        def on_step(seen, _row, obs):
+            if segment and policy.objects is not None:
+                print(f"  step {trace['steps']:3d}: " + " | ".join(union_vs_truth(seen, policy.objects, c)
+                                                                  for c in segment), flush=True)
+                policy.objects = None
             trace["steps"] += 1
             trace["last"] = obs
             if trace["near_at"] is None and np.linalg.norm(obs["sim"][HAND] - obs["sim"][OBJECT]) < 0.03:
                 trace["near_at"] = trace["steps"]
 
-        success, steps, _, _, start_xyz, _ = episode(env, policy, seed, on_step)
+        success, steps, _, _, start_xyz, _ = episode(env, policy, seed, on_step, segment)
         last = trace["last"]["sim"]
         moved = np.linalg.norm(last[OBJECT] - np.array(start_xyz))
         gap = np.linalg.norm(last[HAND] - last[OBJECT])
@@ -101,6 +113,37 @@ class Takeover:
         chunk = acting.act(**obs)
         self.timings = acting.timings
         return chunk
+
+
+class MaskRecorder:
+    """A policy for evaluate.episode that keeps the objects (masks, status) of its last segmented step."""
+
+    def __init__(self, policy):
+        self.policy, self.objects = policy, None
+        self.cameras, self.execute = policy.cameras, policy.execute
+
+    def reset(self):
+        self.policy.reset()
+
+    def set_seed(self, seed):
+        self.policy.set_seed(seed)
+
+    def act(self, **obs):
+        chunk, self.objects = self.policy.act(**obs)
+        self.timings = self.policy.timings
+        return chunk, self.objects
+
+
+def union_vs_truth(obs, objects, camera):
+    """One camera's line: IoU of the union of its masks with the ground truth's, both unions' pixels, statuses."""
+    side = obs[camera].shape[:2]
+    truth = np.asarray(obs["masks"][camera], dtype=bool).reshape((-1,) + side).any(0)
+    found = objects.get(camera, [])
+    mine = np.any([o["mask"] > 0 for o in found], 0) if found else np.zeros(side, bool)
+    union = (truth | mine).sum()
+    iou = (truth & mine).sum() / union if union else 1.0
+    status = ",".join(o["status"] for o in found) or "none"
+    return f"{camera} IoU {iou:.2f} ({mine.sum()} px, truth {truth.sum()}) {status}"
 
 
 def probe(policies, obs, n):
