@@ -342,7 +342,7 @@ impl PromptSegmenter for MovingSquare {
 #[test]
 fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
     let frame = RgbImage::new(120, 60);
-    let cfg = TrackingConfig { box_margin: 0.25, min_iou: 0.5, hold_steps: 2 };
+    let cfg = TrackingConfig { box_margin: 0.25, min_iou: 0.5, hold_steps: 2, grow_masks: 0 };
     let mut tracker = Tracker::new(cfg).unwrap();
     assert!(matches!(tracker.step(&mut MovingSquare { step: 0, visible: 9 }, &frame), Err(Error::Input { .. })));
     let mut seg = MovingSquare { step: 0, visible: 12 };
@@ -419,6 +419,24 @@ fn an_object_takes_its_first_mask_whatever_its_iou_then_holds_good_ones_against_
     let third = tracker.step(&mut seg, &frame).unwrap();
     assert_eq!(third[0].status, TrackStatus::Held { missed: 1 });
     assert_eq!(bounding_box(&third[0].mask), Some([6.0, 5.0, 16.0, 15.0]));
+}
+
+#[test]
+fn grow_masks_dilates_every_mask_by_a_cross_a_pixel() {
+    let frame = RgbImage::new(40, 30);
+    let cfg = TrackingConfig { grow_masks: 2, ..Default::default() };
+    let mut tracker = Tracker::new(cfg).unwrap();
+    tracker.start(&as_prompts(&[[4.0, 4.0, 16.0, 16.0], [0.0, 0.0, 5.0, 5.0]]));
+    let mut seg = Scripted { steps: vec![vec![([10, 10, 20, 20], 0.9), ([0, 0, 1, 1], 0.9)]], at: 0 };
+    let out = tracker.step(&mut seg, &frame).unwrap();
+    // A 10 x 10 square grown twice by a cross: two rows or columns on each side, less the corners' 1 + 2 pixels.
+    let count = |m: &GrayImage| m.pixels().filter(|p| p[0] == 255).count();
+    assert_eq!(count(&out[0].mask), 14 * 14 - 4 * 3);
+    assert_eq!(bounding_box(&out[0].mask), Some([8.0, 8.0, 22.0, 22.0]));
+    // At the frame's corner the growth is clipped: the pixels within 2 steps of (0, 0).
+    assert_eq!(count(&out[1].mask), 6);
+    let bad = Tracker::new(TrackingConfig { grow_masks: 65, ..Default::default() }).err().unwrap();
+    assert!(bad.to_string().contains("segmenter.tracking.grow_masks"), "{bad}");
 }
 
 #[test]

@@ -19,11 +19,15 @@ pub struct TrackingConfig {
     pub min_iou: f32,
     /// Steps an object keeps its last good mask before it is reported lost.
     pub hold_steps: usize,
+    /// Pixels by which every mask is grown (one 3 x 3 cross a pixel) as it comes from the segmenter. A policy
+    /// trained on exact masks needs every part of its objects; a segmenter's masks at a quarter of its input's
+    /// resolution erode thin parts (a drawer's handle) first.
+    pub grow_masks: u32,
 }
 
 impl Default for TrackingConfig {
     fn default() -> TrackingConfig {
-        TrackingConfig { box_margin: 0.1, min_iou: 0.5, hold_steps: 3 }
+        TrackingConfig { box_margin: 0.1, min_iou: 0.5, hold_steps: 3, grow_masks: 0 }
     }
 }
 
@@ -38,6 +42,9 @@ impl TrackingConfig {
         }
         if self.hold_steps > 10_000 {
             return bad("hold_steps", format!("must be at most 10000, got {}", self.hold_steps));
+        }
+        if self.grow_masks > 64 {
+            return bad("grow_masks", format!("must be at most 64 pixels, got {}", self.grow_masks));
         }
         Ok(())
     }
@@ -146,7 +153,8 @@ impl Tracker {
             .iter()
             .map(|o| TrackedObject { mask: empty.clone(), iou: 0.0, status: TrackStatus::Lost, prompt: o.prompt })
             .collect();
-        for (&i, seg) in active.iter().zip(segs) {
+        for (&i, mut seg) in active.iter().zip(segs) {
+            grow(&mut seg.mask, self.cfg.grow_masks);
             let o = &mut self.objects[i];
             let taken = seg.iou.is_finite() && (seg.iou >= self.cfg.min_iou || o.last_good.is_none());
             match bounding_box(&seg.mask).filter(|_| taken) {
@@ -175,6 +183,25 @@ impl Tracker {
             }
         }
         Ok(out)
+    }
+}
+
+/// `mask` dilated `pixels` times by a 3 x 3 cross: every pixel within `pixels` steps (up, down, left, right) of a
+/// set one is set.
+pub fn grow(mask: &mut GrayImage, pixels: u32) {
+    let (w, h) = (mask.width() as usize, mask.height() as usize);
+    for _ in 0..pixels {
+        let before = mask.clone();
+        let set = |x: usize, y: usize| before.as_raw()[y * w + x] > 0;
+        for (p, out) in mask.as_mut().iter_mut().enumerate() {
+            let (x, y) = (p % w, p / w);
+            let near = set(x, y)
+                || (x > 0 && set(x - 1, y))
+                || (x + 1 < w && set(x + 1, y))
+                || (y > 0 && set(x, y - 1))
+                || (y + 1 < h && set(x, y + 1));
+            *out = if near { 255 } else { 0 };
+        }
     }
 }
 
