@@ -24,6 +24,7 @@ a reset places the scene from the seed alone, so this needs no policy (under a m
 Usage: python tools/eval/evaluate.py --policy runs/pick-place/policy --name masks --tasks pick-place
        --levels clean,mild,severe [--variants none,shape,size,color] [--sampler ctm|edm_heun] [--episodes 50]
        [--backend auto|cpu|gpu] [--masks truth|segmenter [--segment-cameras CAMS] [--prompts boxes|points] [--redetect]]
+       [--grow-truth N]
        --results results/eval.jsonl
        python tools/eval/evaluate.py --backfill-starts --results results/eval.jsonl
 """
@@ -34,6 +35,7 @@ import sys
 import time
 
 import numpy as np
+from scipy import ndimage
 from tqdm import tqdm
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
@@ -75,13 +77,23 @@ def act(policy, obs, prompts=None, kind="boxes"):
     return policy.act(images=images, masks=masks, state=obs["state"], return_objects=True, **{kind: given})
 
 
-def episode(env, policy, seed, on_step=None, segment=(), kind="boxes", redetect=False):
+def grown(masks, px):
+    """Each object's mask (u8 [K, H, W] or a list of [H, W]) dilated by `px` pixels (eroded for negative `px`), with
+    a 3 x 3 cross as the step."""
+    if not len(masks):
+        return masks
+    op = ndimage.binary_dilation if px > 0 else ndimage.binary_erosion
+    return np.stack([op(np.asarray(m) > 0, iterations=abs(px)).astype(np.uint8) * 255 for m in masks])
+
+
+def episode(env, policy, seed, on_step=None, segment=(), kind="boxes", redetect=False, grow=0):
     """One closed-loop episode; `on_step(obs, row, next_obs)` (optional) sees every step: the observation, the
     chunk row executed on it and the observation after it. With `segment` (camera names), those cameras' masks
     come from the policy's segmenter (first-step boxes from tools/sim/detector.py); the last value returned is then
     the share of the tracked objects' steps on which they were tracked (not held or lost), else None. With kind
     "points" the first step prompts one click per object (detector.click) instead of its box; with `redetect`,
-    every step is prompted afresh (nothing is tracked): what the segmenter gives from a detector at every step."""
+    every step is prompted afresh (nothing is tracked): what the segmenter gives from a detector at every step.
+    `grow` (pixels) grows the ground-truth masks the policy is given (see `grown`)."""
     obs = env.reset(seed=seed)
     start_xyz = object_start(obs)
     policy.reset()
@@ -100,7 +112,8 @@ def episode(env, policy, seed, on_step=None, segment=(), kind="boxes", redetect=
     if segment:
         prompts = fresh(obs)
     while True:
-        chunk = act(policy, obs, prompts, kind)
+        seen = dict(obs, masks={c: grown(m, grow) for c, m in obs["masks"].items()}) if grow else obs
+        chunk = act(policy, seen, prompts, kind)
         if segment:
             chunk, objects = chunk
             tracked += [o["status"] == "tracked" for found in objects.values() for o in found]
@@ -159,6 +172,8 @@ def main():
                     help="with --masks segmenter: the first step's prompts, detector boxes or one click per object")
     ap.add_argument("--redetect", action="store_true",
                     help="with --masks segmenter: prompt every step afresh instead of tracking")
+    ap.add_argument("--grow-truth", type=int, default=0, metavar="N",
+                    help="grow the ground-truth masks by N pixels (shrink for negative N)")
     ap.add_argument("--results", default="results/eval.jsonl")
     ap.add_argument("--backfill-starts", action="store_true",
                     help="add object_start_m to the rows of --results that lack it, then exit "
@@ -199,7 +214,8 @@ def main():
                 bar = tqdm(range(args.episodes), desc=f"{args.name} {sampler} {task} {level} {variant}")
                 for ep in bar:
                     ok, steps, ms, near, start_xyz, share = episode(env, policy, SEED_BASE + ep, segment=segment,
-                                                                    kind=args.prompts, redetect=args.redetect)
+                                                                    kind=args.prompts, redetect=args.redetect,
+                                                                    grow=args.grow_truth)
                     tracked.append(share)
                     outcomes += "1" if ok else "0"
                     closest.append(round(near, 4))
@@ -217,6 +233,8 @@ def main():
                            mean_steps=float(np.mean(lengths)),
                            action_head_ms_median=float(np.median(head)), backend=policy.backend,
                            seconds=time.time() - t0)
+                if args.grow_truth:
+                    row.update(truth_grown_px=args.grow_truth)
                 if segment:
                     row.update(masks="segmenter", segmented_cameras=list(segment), prompts=args.prompts,
                                redetect=args.redetect, tracked_share=tracked)

@@ -15,7 +15,8 @@ the teacher still succeeds, the student had not yet spoilt the episode by then.
 `--masks segmenter` gives the policy its segmenter's masks, as tools/eval/evaluate.py's `--masks segmenter` does
 (first-step detector boxes, then tracking), and prints at every control step, per camera, what the policy sees of
 them beside the ground truth: the IoU of the union of the camera's masks (the masked frame is the frame under that
-union) with the ground truth's union, both unions' pixels, and each object's tracking status.
+union) with the ground truth's union, both unions' pixels, and per object its tracking status and its mask's IoU
+with each object's ground truth (so a track that follows the wrong object shows).
 
 Usage: python tools/eval/trace_episodes.py --policy runs/do-masks-ctm-3k/policy --task drawer-open --level severe
        --seeds 10010,10024 [--sampler ctm|edm_heun] [--steps N] [--variant none|shape|size|color] [--probe 16]
@@ -135,15 +136,17 @@ class MaskRecorder:
 
 
 def union_vs_truth(obs, objects, camera):
-    """One camera's line: IoU of the union of its masks with the ground truth's, both unions' pixels, statuses."""
+    """One camera's line: IoU of the union of its masks with the ground truth's, both unions' pixels, and per
+    object its mask's IoU with each object's truth (which object a track follows) and its status."""
     side = obs[camera].shape[:2]
-    truth = np.asarray(obs["masks"][camera], dtype=bool).reshape((-1,) + side).any(0)
+    truths = np.asarray(obs["masks"][camera], dtype=bool).reshape((-1,) + side)
     found = objects.get(camera, [])
-    mine = np.any([o["mask"] > 0 for o in found], 0) if found else np.zeros(side, bool)
-    union = (truth | mine).sum()
-    iou = (truth & mine).sum() / union if union else 1.0
-    status = ",".join(o["status"] for o in found) or "none"
-    return f"{camera} IoU {iou:.2f} ({mine.sum()} px, truth {truth.sum()}) {status}"
+    masks = [o["mask"] > 0 for o in found]
+    iou = lambda a, b: (a & b).sum() / (a | b).sum() if (a | b).any() else 1.0
+    truth, mine = truths.any(0), np.any(masks, 0) if masks else np.zeros(side, bool)
+    each = " ".join(f"{o['status']} [" + ",".join(f"{iou(m, t):.2f}" for t in truths) + "]"
+                    for o, m in zip(found, masks)) or "none"
+    return f"{camera} IoU {iou(truth, mine):.2f} ({mine.sum()} px, truth {truth.sum()}) {each}"
 
 
 def probe(policies, obs, n):
