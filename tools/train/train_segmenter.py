@@ -63,7 +63,7 @@ SMALL = {
                 "mbconv_expand_ratio": 4.0},
     "decoder": {"embed_dim": 256, "image_size": 256, "embedding_side": 16, "depth": 2, "heads": 8, "mlp_dim": 512,
                 "iou_head_hidden": 128},
-    "tracking": {"box_margin": 0.1, "min_iou": 0.5, "hold_steps": 3},
+    "tracking": {"box_margin": 0.1, "min_iou": 0.5, "hold_steps": 3, "grow_masks": 3},
 }
 PIXEL_MEAN = torch.tensor([123.675, 116.28, 103.53]).view(1, 3, 1, 1)
 PIXEL_STD = torch.tensor([58.395, 57.12, 57.375]).view(1, 3, 1, 1)
