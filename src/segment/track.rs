@@ -20,8 +20,8 @@ pub struct TrackingConfig {
     /// Steps an object keeps its last good mask before it is reported lost.
     pub hold_steps: usize,
     /// Pixels by which every mask is grown (one 3 x 3 cross a pixel) as it comes from the segmenter. A policy
-    /// trained on exact masks needs every part of its objects; a segmenter's masks at a quarter of its input's
-    /// resolution erode thin parts (a drawer's handle) first.
+    /// trained on exact masks fails where a mask falls short of its object, as a segmenter's masks (upsampled from
+    /// a quarter of its input's resolution) do at thin parts such as a drawer's handle.
     pub grow_masks: u32,
 }
 
