@@ -188,7 +188,7 @@ impl Tracker {
 
 /// `mask` dilated `pixels` times by a 3 x 3 cross: every pixel within `pixels` steps (up, down, left, right) of a
 /// set one is set.
-pub fn grow(mask: &mut GrayImage, pixels: u32) {
+fn grow(mask: &mut GrayImage, pixels: u32) {
     let (w, h) = (mask.width() as usize, mask.height() as usize);
     for _ in 0..pixels {
         let before = mask.clone();

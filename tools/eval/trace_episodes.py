@@ -32,6 +32,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 from tools.eval.evaluate import HAND, OBJECT, SEED_BASE, act, episode, load_policy  # noqa: E402
+from tools.eval.eval_segmenter import iou  # noqa: E402
 from tools.sim.metaworld_env import ImitDiffEnv  # noqa: E402
 
 
@@ -142,7 +143,6 @@ def union_vs_truth(obs, objects, camera):
     truths = np.asarray(obs["masks"][camera], dtype=bool).reshape((-1,) + side)
     found = objects.get(camera, [])
     masks = [o["mask"] > 0 for o in found]
-    iou = lambda a, b: (a & b).sum() / (a | b).sum() if (a | b).any() else 1.0
     truth, mine = truths.any(0), np.any(masks, 0) if masks else np.zeros(side, bool)
     each = " ".join(f"{o['status']} [" + ",".join(f"{iou(m, t):.2f}" for t in truths) + "]"
                     for o, m in zip(found, masks)) or "none"
