@@ -30,6 +30,8 @@ Usage: python tools/train/train.py --data data/metaworld --tasks pick-place --ou
        python tools/train/train.py ... --teacher-from runs/s/policy --student-from-policy --rollouts a.npz,b.npz
        --lr 1e-4 --out runs/s-tuned   (fine-tunes that policy's student on the demonstrations and
        tools/sim/collect_rollouts.py's on-policy states, their labels its teacher's chunks)
+       python tools/train/train.py ... --train-masks mixed   (half the samples take the segmenter's masks of
+       tools/sim/segment_demos.py instead of the ground truth, so the policy learns the masks it will be given)
 """
 import argparse
 import copy
@@ -83,16 +85,29 @@ class Demos:
     (tools/sim/collect_rollouts.py); a sample is one step with its action chunk: a demonstration's following actions
     (padded with the episode's last action, as Diffusion Policy pads), a rollout's teacher chunk."""
 
-    def __init__(self, root, tasks, levels, chunk, rollouts=()):
-        parts = [dict(np.load(os.path.join(root, t, f"{lv}.npz"))) for t in tasks for lv in levels]
-        for path in rollouts:
-            parts.append(dict(np.load(path)))
-            if parts[-1]["chunk"].shape[1] != chunk:
-                raise ValueError(f"{path}: chunks of {parts[-1]['chunk'].shape[1]} steps, the model's are {chunk}")
+    def __init__(self, root, tasks, levels, chunk, rollouts=(), segmented=False):
+        paths = [os.path.join(root, t, f"{lv}.npz") for t in tasks for lv in levels] + list(rollouts)
+        parts = [dict(np.load(path)) for path in paths]
+        for path, part in zip(paths, parts):
+            if "chunk" in part and part["chunk"].shape[1] != chunk:
+                raise ValueError(f"{path}: chunks of {part['chunk'].shape[1]} steps, the model's are {chunk}")
         self.k = max(p["masks_front"].shape[1] for p in parts)
         cat = lambda key: np.concatenate([p[key] for p in parts])
         self.front, self.wrist = cat("front"), cat("wrist")
         self.masks = {c: np.concatenate([self._pad(p[f"masks_{c}"]) for p in parts]) for c in CAMERAS}
+        # The segmenter's masks of the same steps (tools/sim/segment_demos.py), when asked for.
+        self.segmented = None
+        if segmented:
+            seg = []
+            for path, part in zip(paths, parts):
+                side = path[:-4] + "_segmented.npz"
+                if not os.path.exists(side):
+                    raise FileNotFoundError(f"{side}: not there (python tools/sim/segment_demos.py makes it)")
+                seg.append(dict(np.load(side)))
+                if seg[-1]["masks_front"].shape != part["masks_front"].shape:
+                    raise ValueError(f"{side}: masks {seg[-1]['masks_front'].shape}, {path} has "
+                                     f"{part['masks_front'].shape}")
+            self.segmented = {c: np.concatenate([self._pad(p[f"masks_{c}"]) for p in seg]) for c in CAMERAS}
         self.state, self.action = cat("state").astype(np.float32), cat("action").astype(np.float32)
         self.chunks = np.concatenate([p["chunk"] if "chunk" in p else self._following(p, chunk) for p in parts])
         ends, offset = [], 0
@@ -119,9 +134,14 @@ class Demos:
     def __len__(self):
         return len(self.state)
 
-    def batch(self, idx):
-        return ({c: getattr(self, c)[idx] for c in CAMERAS}, {c: self.masks[c][idx] for c in CAMERAS},
-                self.state[idx], self.chunks[idx])
+    def batch(self, idx, segmented=None):
+        """Frames, masks, state and chunks of steps `idx`; a sample whose `segmented` flag is set takes the
+        segmenter's masks instead of the ground truth."""
+        masks = {c: self.masks[c][idx] for c in CAMERAS}
+        if segmented is not None and segmented.any():
+            for c in CAMERAS:
+                masks[c][segmented] = self.segmented[c][idx[segmented]]
+        return ({c: getattr(self, c)[idx] for c in CAMERAS}, masks, self.state[idx], self.chunks[idx])
 
 
 def preprocess(cfg, frames, masks):
@@ -295,6 +315,10 @@ def main():
     ap.add_argument("--config", choices=CONFIGS, default="small")
     ap.add_argument("--masks", choices=["masked_frame", "none"],
                     help="mask style: masked_frame (default), or none for the no-mask ablation")
+    ap.add_argument("--train-masks", choices=["truth", "segmenter", "mixed"], default="truth",
+                    help="the masks to train on: the ground truth, the segmenter's (tools/sim/segment_demos.py), or "
+                         "the segmenter's for a share --segmented-share of the samples, drawn per sample")
+    ap.add_argument("--segmented-share", type=float, default=0.5, help="with --train-masks mixed")
     ap.add_argument("--out", required=True)
     ap.add_argument("--teacher-from", metavar="POLICY_DIR",
                     help="start from this policy's perception and teacher, keeping its config, normalisation and "
@@ -345,7 +369,10 @@ def main():
     tasks = args.tasks.split(",")
     levels = args.levels.split(",")
     rollouts = args.rollouts.split(",") if args.rollouts else []
-    data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"], rollouts)
+    share = {"truth": 0.0, "segmenter": 1.0, "mixed": args.segmented_share}[args.train_masks]
+    if not 0.0 <= share <= 1.0:
+        ap.error(f"--segmented-share {share}: a share lies in 0..1")
+    data = Demos(args.data, tasks, levels, preset["dit"]["chunk_len"], rollouts, segmented=share > 0)
     print(f"{len(data)} steps in {data.episodes} episodes of {tasks} ({levels}; {data.rollout_episodes} of them "
           f"rollouts), {data.k} masks per camera")
     if args.teacher_from:
@@ -384,7 +411,8 @@ def main():
 
     def sample(with_grad_perception, rng=gen, size=args.batch):
         idx = rng.integers(0, len(data), size)
-        frames, masks, state, action = data.batch(idx)
+        # No draw when nothing is segmented, so that ground-truth runs keep the random stream they always had.
+        frames, masks, state, action = data.batch(idx, rng.random(size) < share if share > 0 else None)
         lr, mk, hr = (t.to(dev) for t in preprocess(cfg, frames, masks))
         with torch.set_grad_enabled(with_grad_perception):
             f_sem = perception(lr, mk, hr)
@@ -497,9 +525,11 @@ def main():
         nets = {"perception": perception, "action_head": teacher}
         student_desc = "no CTM student"
     size = "" if args.teacher_from else f" {args.config}"
+    mask_source = {"truth": "", "segmenter": " (the segmenter's)",
+                   "mixed": f" (the segmenter's for {share:.0%} of samples)"}[args.train_masks]
     cfg["description"] = (f"ImitDiff{size} trained on Meta-World {','.join(tasks)} ({args.levels}, "
-                          f"{data.episodes - data.rollout_episodes} demos), masks {args.masks}; {teacher_desc}, "
-                          f"{student_desc}")
+                          f"{data.episodes - data.rollout_episodes} demos), masks {args.masks}{mask_source}; "
+                          f"{teacher_desc}, {student_desc}")
     policy_dir = os.path.join(args.out, "policy")
     os.makedirs(policy_dir, exist_ok=True)
     with open(os.path.join(policy_dir, "config.json"), "w") as f:
