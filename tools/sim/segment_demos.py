@@ -17,7 +17,7 @@ Writes <level>_segmented.npz beside each <level>.npz (train.py --train-masks rea
 and a JSON sidecar saying which policy and segmenter made it.
 
 Usage: python tools/sim/segment_demos.py --policy weights/drawer-open --tasks drawer-open --levels clean,severe
-       [--data data/metaworld] [--backend cpu] [--force]
+       [--data data/metaworld] [--every 8] [--backend cpu] [--force]
 """
 import argparse
 import datetime
