@@ -33,7 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 sys.path.insert(0, ROOT)  # for the tools.<folder>.<module> imports
 from tools.sim.collect_demos import save_npz  # noqa: E402
 from tools.sim.detector import detect  # noqa: E402
-from tools.eval.evaluate import load_policy  # noqa: E402
+from tools.eval.evaluate import act, load_policy  # noqa: E402
 
 CAMERAS = ["front", "wrist"]
 
@@ -65,11 +65,10 @@ def segment_chain(policy, data, lo, steps, seed, rng, masks, tracked):
         boxes, found[c] = detect(data[f"masks_{c}"][lo + steps[0]], rng)
         prompts[c] = boxes
     for t in steps:
-        images = {c: data[c][lo + t] for c in CAMERAS}
-        given = {c: np.stack(p) for c, p in prompts.items() if isinstance(p, list) and p}
-        rest = {c: prompts[c] for c in CAMERAS if c not in given}
-        _, objects = policy.act(images=images, masks=rest, state=data["state"][lo + t], return_objects=True,
-                                boxes=given)
+        # evaluate.py's observation; every camera has prompts, so its ground-truth masks go unused.
+        obs = {c: data[c][lo + t] for c in CAMERAS}
+        obs.update(masks={c: data[f"masks_{c}"][lo + t] for c in CAMERAS}, state=data["state"][lo + t])
+        _, objects = act(policy, obs, prompts)
         for ci, c in enumerate(CAMERAS):
             for j, o in zip(found[c], objects.get(c, [])):
                 masks[c][t, j] = o["mask"]
