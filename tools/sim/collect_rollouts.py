@@ -9,6 +9,11 @@ these files teach it the teacher on the states it reaches itself, as DAgger does
 teacher's samples, not the scripted expert's actions: the student learns nothing its teacher does not know, so it stays
 a distillation.
 
+With --masks segmenter the student drives on its own segmenter's masks (first-step boxes, then tracking, as
+tools/eval/evaluate.py --masks segmenter runs it): the states it reaches when its masks are imperfect, which is where a
+policy trained on exact masks fails. The teacher still labels each state from its ground-truth masks, and the file
+records those; tools/sim/segment_demos.py --files then gives it the segmenter's masks for train.py --train-masks.
+
 Writes tools/sim/collect_demos.py's format (every episode kept, failures too), with two changes:
   action    float32 [N, 4]      what the student executed at that step
   chunk     float32 [N, L, 4]   the teacher's chunk at that step's observation (its EDM Heun sampler, noise seeded
@@ -18,7 +23,7 @@ Writes tools/sim/collect_demos.py's format (every episode kept, failures too), w
 and a JSON sidecar beside it.
 
 Usage: python tools/sim/collect_rollouts.py --policy runs/do-masks-ctm-6k/policy --task drawer-open --level severe
-       --episodes 50 [--seed 0] --out data/rollouts/drawer-open/severe_0.npz
+       --episodes 50 [--seed 0] [--masks truth|segmenter] --out data/rollouts/drawer-open/severe_0.npz
        (seeds seed .. seed + episodes - 1; the evaluation's are 10000 + episode: keep them apart)
 """
 import argparse
@@ -41,9 +46,9 @@ from tools.sim.metaworld_env import CAMERAS, ImitDiffEnv  # noqa: E402
 KEYS = STEP_KEYS + ["chunk"]
 
 
-def rollout(env, student, teacher, seed):
-    """One student episode on `seed` (evaluate.py's loop), every observation recorded with the teacher's chunk:
-    (success, arrays)."""
+def rollout(env, student, teacher, seed, segment=()):
+    """One student episode on `seed` (evaluate.py's loop; with `segment`, those cameras' masks from the student's
+    segmenter), every observation recorded with the teacher's chunk: (success, arrays)."""
     data = {k: [] for k in KEYS}
     teacher.reset()
     teacher.set_seed(seed)
@@ -52,7 +57,7 @@ def rollout(env, student, teacher, seed):
         record_step(data, obs, np.clip(row, -1.0, 1.0).astype(np.float32))
         data["chunk"].append(np.clip(np.asarray(act(teacher, obs)), -1.0, 1.0).astype(np.float32))
 
-    success = episode(env, student, seed, on_step)[0]
+    success = episode(env, student, seed, on_step, segment=segment)[0]
     return success, {k: np.stack(v) for k, v in data.items()}
 
 
@@ -65,19 +70,26 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="first reset seed")
     ap.add_argument("--backend", default="cpu")
     ap.add_argument("--size", type=int, default=128, help="render size (the training data's)")
+    ap.add_argument("--masks", choices=["truth", "segmenter"], default="truth",
+                    help="the student's masks: ground truth, or its segmenter's from first-step boxes")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     if args.seed < SEED_BASE <= args.seed + args.episodes - 1 or SEED_BASE <= args.seed < SEED_BASE + 10_000:
         sys.exit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap the evaluation's ({SEED_BASE}+)")
     student, _ = load_policy(args.policy, args.backend, "ctm")
     teacher, _ = load_policy(args.policy, args.backend, "edm_heun")
+    segment = ()
+    if args.masks == "segmenter":
+        if not os.path.exists(os.path.join(args.policy, "segmenter.json")):
+            sys.exit(f"{args.policy}: --masks segmenter needs a segmenter (segmenter.json in the directory)")
+        segment = tuple(CAMERAS)
     env = ImitDiffEnv(args.task, level=args.level, seed=args.seed, size=args.size)
     data = {k: [] for k in KEYS}
     ends, seeds, successes, distractors = [], [], [], []
     t0 = time.perf_counter()
     bar = tqdm(range(args.seed, args.seed + args.episodes), unit="episode", desc=f"{args.task} {args.level}")
     for seed in bar:
-        success, arrays = rollout(env, student, teacher, seed)
+        success, arrays = rollout(env, student, teacher, seed, segment)
         for k in KEYS:
             data[k].append(arrays[k])
         ends.append((ends[-1] if ends else 0) + env.steps)
@@ -93,6 +105,7 @@ def main():
     save_npz(args.out, data)
     meta = {"task": args.task, "level": args.level, "policy": args.policy,
             "student": student.config.get("description", ""), "labels": "teacher edm_heun chunk at every step",
+            "student_masks": args.masks,
             "seeds": [args.seed, args.seed + args.episodes - 1], "size": args.size, "cameras": CAMERAS,
             "mask_objects": mask_names, "episodes": args.episodes, "successes": sum(successes), "frames": ends[-1],
             "collection_seconds": round(time.perf_counter() - t0, 1), "bytes": os.path.getsize(args.out),

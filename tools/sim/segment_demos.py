@@ -10,7 +10,8 @@ horizon, the closed loop's cadence), so an episode is covered by --every chains,
 and tracking on its own from there. Each step keeps the masks the policy used; an object not in view at its
 chain's first step has an empty mask all along that chain, as in the evaluation.
 
-Writes <level>_segmented.npz beside each <level>.npz (train.py --train-masks reads it):
+Writes <level>_segmented.npz beside each <level>.npz (train.py --train-masks reads it), or <name>_segmented.npz beside
+each of --files (tools/sim/collect_rollouts.py's rollouts, for train.py --rollouts):
   masks_front, masks_wrist   uint8 [N, K, S, S], 0/255, in the data file's object order
   tracked                    uint8 [N, cams, K], 1 where that object's status was "tracked" (not held, lost or
                              out of view at the first step)
@@ -18,6 +19,7 @@ and a JSON sidecar saying which policy and segmenter made it.
 
 Usage: python tools/sim/segment_demos.py --policy weights/drawer-open --tasks drawer-open --levels clean,severe
        [--data data/metaworld] [--every 8] [--backend cpu] [--force]
+       python tools/sim/segment_demos.py --policy weights/drawer-open --files data/rollouts/drawer-open/severe_0.npz
 """
 import argparse
 import datetime
@@ -81,13 +83,24 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True, help="a policy directory with a segmenter")
     ap.add_argument("--data", default="data/metaworld")
-    ap.add_argument("--tasks", required=True)
+    ap.add_argument("--tasks", help="with --levels: the demonstrations under --data to segment")
     ap.add_argument("--levels", default="clean")
+    ap.add_argument("--files", metavar="NPZ,...", help="instead of --tasks: these files (rollouts, say)")
     ap.add_argument("--backend", default="cpu")
     ap.add_argument("--every", type=int, help="frames between the segmenter's calls (default: the policy's action "
                                                "horizon, the closed loop's cadence)")
     ap.add_argument("--force", action="store_true", help="redo files that exist")
     args = ap.parse_args()
+    if bool(args.tasks) == bool(args.files):
+        ap.error("give --tasks (with --levels) or --files")
+    if args.files:
+        sources = args.files.split(",")
+    else:
+        sources = [os.path.join(args.data, task, f"{level}.npz")
+                   for task in args.tasks.split(",") for level in args.levels.split(",")]
+    missing = [s for s in sources if not os.path.exists(s)]
+    if missing:
+        sys.exit(f"no such file: {', '.join(missing)}")
     policy, _ = load_policy(args.policy, args.backend, "ctm")
     if not policy.has_segmenter:
         sys.exit(f"{args.policy}: no segmenter (segmenter.json and segmenter.safetensors)")
@@ -95,37 +108,35 @@ def main():
         sys.exit(f"{args.policy}: cameras {policy.cameras}, the demonstrations have {CAMERAS}")
     segmenter_cfg = json.load(open(os.path.join(args.policy, "segmenter.json")))
     every = args.every or policy.execute[1] - policy.execute[0]
-    for task in args.tasks.split(","):
-        for level in args.levels.split(","):
-            src = os.path.join(args.data, task, f"{level}.npz")
-            out = src[:-4] + "_segmented.npz"
-            if os.path.exists(out) and not args.force:
-                print(f"{out}: exists (--force redoes it)")
-                continue
-            data = dict(np.load(src))
-            ends = data["episode_ends"]
-            starts = np.concatenate([[0], ends[:-1]])
-            parts = {"masks_front": [], "masks_wrist": [], "tracked": []}
-            prompted = 0
-            t0 = time.perf_counter()
-            for lo, hi, seed in tqdm(list(zip(starts, ends, data["seeds"])), unit="episode", desc=f"{task} {level}"):
-                masks, tracked, n = segment_episode(policy, data, int(lo), int(hi), int(seed), every)
-                prompted += n
-                for c in CAMERAS:
-                    parts[f"masks_{c}"].append(masks[c])
-                parts["tracked"].append(tracked)
-            share = float(sum(t.sum() for t in parts["tracked"])) / max(prompted, 1)
-            save_npz(out, parts)
-            meta = {"source": src, "policy": args.policy, "segmenter": segmenter_cfg, "backend": policy.backend,
-                    "prompts": "tools/sim/detector.py boxes at each chain's first step, seeded by the episode's "
-                               "reset seed", "every": every,
-                    "frames": int(ends[-1]), "tracked_share": round(share, 4),
-                    "seconds": round(time.perf_counter() - t0, 1),
-                    "made": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-            with open(out[:-4] + ".json", "w") as f:
-                json.dump(meta, f, indent=2)
-                f.write("\n")
-            print(f"{out}: {ends[-1]} frames, {share:.1%} of object-steps tracked, {meta['seconds']:.0f} s")
+    for src in sources:
+        out = src[:-4] + "_segmented.npz"
+        if os.path.exists(out) and not args.force:
+            print(f"{out}: exists (--force redoes it)")
+            continue
+        data = dict(np.load(src))
+        ends = data["episode_ends"]
+        starts = np.concatenate([[0], ends[:-1]])
+        parts = {"masks_front": [], "masks_wrist": [], "tracked": []}
+        prompted = 0
+        t0 = time.perf_counter()
+        for lo, hi, seed in tqdm(list(zip(starts, ends, data["seeds"])), unit="episode", desc=os.path.basename(src)):
+            masks, tracked, n = segment_episode(policy, data, int(lo), int(hi), int(seed), every)
+            prompted += n
+            for c in CAMERAS:
+                parts[f"masks_{c}"].append(masks[c])
+            parts["tracked"].append(tracked)
+        share = float(sum(t.sum() for t in parts["tracked"])) / max(prompted, 1)
+        save_npz(out, parts)
+        meta = {"source": src, "policy": args.policy, "segmenter": segmenter_cfg, "backend": policy.backend,
+                "prompts": "tools/sim/detector.py boxes at each chain's first step, seeded by the episode's "
+                           "reset seed", "every": every,
+                "frames": int(ends[-1]), "tracked_share": round(share, 4),
+                "seconds": round(time.perf_counter() - t0, 1),
+                "made": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        with open(out[:-4] + ".json", "w") as f:
+            json.dump(meta, f, indent=2)
+            f.write("\n")
+        print(f"{out}: {ends[-1]} frames, {share:.1%} of object-steps tracked, {meta['seconds']:.0f} s")
 
 
 if __name__ == "__main__":
