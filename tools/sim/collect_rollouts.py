@@ -78,11 +78,9 @@ def main():
         sys.exit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap the evaluation's ({SEED_BASE}+)")
     student, _ = load_policy(args.policy, args.backend, "ctm")
     teacher, _ = load_policy(args.policy, args.backend, "edm_heun")
-    segment = ()
-    if args.masks == "segmenter":
-        if not os.path.exists(os.path.join(args.policy, "segmenter.json")):
-            sys.exit(f"{args.policy}: --masks segmenter needs a segmenter (segmenter.json in the directory)")
-        segment = tuple(CAMERAS)
+    if args.masks == "segmenter" and not student.has_segmenter:
+        sys.exit(f"{args.policy}: --masks segmenter needs a segmenter (segmenter.json and segmenter.safetensors)")
+    segment = tuple(CAMERAS) if args.masks == "segmenter" else ()
     env = ImitDiffEnv(args.task, level=args.level, seed=args.seed, size=args.size)
     data = {k: [] for k in KEYS}
     ends, seeds, successes, distractors = [], [], [], []
