@@ -488,17 +488,23 @@ impl WithSimd for DepthwisePlane<'_> {
     fn with_simd<S: Simd>(self, simd: S) {
         // Up to 8 registers of columns, fewer where the row is narrower; where a row takes only one or two (a
         // 16-wide ConvNeXt plane on AVX2), several output rows at a time, so that eight sums still run side by side.
-        match self.s.wo.div_ceil(S::F32_LANES) {
-            1 => depthwise_row_groups::<S, 1, 8>(simd, self),
-            2 => depthwise_row_groups::<S, 2, 4>(simd, self),
-            3 | 4 => depthwise_rows::<S, 4>(simd, self),
-            _ => depthwise_rows::<S, 8>(simd, self),
+        // The stride is a type parameter so that the stride-1 loops hold no branch: with one inside, the sums
+        // went to the stack and back at every kernel row (0.6-0.8 ms for 512 planes of 16 x 16 on one EPYC core).
+        match (self.s.wo.div_ceil(S::F32_LANES), self.s.stride[1] == 1) {
+            (1, true) => depthwise_row_groups::<S, 1, 8, false>(simd, self),
+            (1, false) => depthwise_row_groups::<S, 1, 8, true>(simd, self),
+            (2, true) => depthwise_row_groups::<S, 2, 4, false>(simd, self),
+            (2, false) => depthwise_row_groups::<S, 2, 4, true>(simd, self),
+            (3 | 4, true) => depthwise_rows::<S, 4, false>(simd, self),
+            (3 | 4, false) => depthwise_rows::<S, 4, true>(simd, self),
+            (_, true) => depthwise_rows::<S, 8, false>(simd, self),
+            (_, false) => depthwise_rows::<S, 8, true>(simd, self),
         }
     }
 }
 
 #[inline(always)]
-fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
+fn depthwise_rows<S: Simd, const R: usize, const STRIDED: bool>(simd: S, p: DepthwisePlane) {
     let (s, lanes) = (p.s, S::F32_LANES);
     let block = R * lanes;
     assert!(block <= DW_BLOCK_MAX && p.padded.len() >= (s.kh + (s.ho - 1) * s.stride[0]) * p.pw);
@@ -512,7 +518,7 @@ fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
                 let prow = &p.padded[(oy * s.stride[0] + ky) * p.pw..][..p.pw];
                 for kx in 0..s.kw {
                     let w = simd.splat_f32s(p.k[ky * s.kw + kx]);
-                    if s.stride[1] == 1 {
+                    if !STRIDED {
                         for (r, a) in acc.iter_mut().enumerate() {
                             // SAFETY: c0 + kx + block <= pw (asserted above): the lanes lie inside `prow`.
                             let x = unsafe { simd::load::<S>(prow.as_ptr().add(c0 + kx + r * lanes)) };
@@ -538,7 +544,7 @@ fn depthwise_rows<S: Simd, const R: usize>(simd: S, p: DepthwisePlane) {
 /// (the whole row). The last group is computed whole, its rows past the plane's end repeating the last row, and only
 /// the real rows are stored.
 #[inline(always)]
-fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize>(simd: S, p: DepthwisePlane) {
+fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize, const STRIDED: bool>(simd: S, p: DepthwisePlane) {
     let (s, lanes) = (p.s, S::F32_LANES);
     assert!(s.wo <= R * lanes && p.padded.len() >= (s.kh + (s.ho - 1) * s.stride[0]) * p.pw);
     // The copy is wide enough for a whole block past the row's end (see `depthwise`).
@@ -554,7 +560,7 @@ fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize>(simd: S, p: 
             for kx in 0..s.kw {
                 let w = simd.splat_f32s(p.k[ky * s.kw + kx]);
                 for (row, acc) in rows.iter().zip(&mut acc) {
-                    let x: [S::f32s; R] = if s.stride[1] == 1 {
+                    let x: [S::f32s; R] = if !STRIDED {
                         // SAFETY: kx + R * lanes <= pw (asserted above): the lanes lie inside `row`.
                         std::array::from_fn(|r| unsafe { simd::load::<S>(row.as_ptr().add(kx + r * lanes)) })
                     } else {
