@@ -145,8 +145,8 @@ fn few_queries(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionShap
     }
 }
 
-/// One (batch, head) of `few_queries` into o [Lq, dh]. Separate multiplies and adds, as the gemm path rounds
-/// them; queries past Lq are zeros, computed and dropped. Shapes were checked by `few_queries`.
+/// One (batch, head) of `few_queries` into o [Lq, dh]; queries past Lq are zeros, computed and dropped. Shapes were
+/// checked by `few_queries`.
 struct FewQueriesHead<'a> {
     q: &'a [f32],
     segments: &'a [KeySegment<'a>],
@@ -160,25 +160,25 @@ impl WithSimd for FewQueriesHead<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        // Accumulators for the scores: KB keys x Q registers (a key's 16 scores), with room for Q query registers
-        // and a broadcast; QB queries at once for p V.
+        // Accumulators: KB keys (for the scores) or value columns (for p V) x Q registers of 16 queries, with room
+        // for Q query or p registers and a broadcast.
         match S::F32_LANES {
-            16 => few_queries_head::<S, 8, 1, 16>(simd, self),
-            8 => few_queries_head::<S, 4, 2, 8>(simd, self),
-            4 => few_queries_head::<S, 4, 4, 8>(simd, self),
-            _ => few_queries_head::<S, 1, 16, 8>(simd, self),
+            16 => few_queries_head::<S, 8, 1>(simd, self),
+            8 => few_queries_head::<S, 4, 2>(simd, self),
+            4 => few_queries_head::<S, 4, 4>(simd, self),
+            _ => few_queries_head::<S, 1, 16>(simd, self),
         }
     }
 }
 
-/// Q registers hold a key's 16 scores (Q x lanes = 16); KB keys' scores are accumulated at once, and p V takes QB
-/// queries at once.
+/// Q registers hold a key's 16 scores (Q x lanes = 16); KB keys' scores, and then KB columns of p V, are
+/// accumulated at once.
 #[inline(always)]
-fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(simd: S, t: FewQueriesHead) {
+fn few_queries_head<S: Simd, const KB: usize, const Q: usize>(simd: S, t: FewQueriesHead) {
     let FewQueriesHead { q, segments, s, b, h, o } = t;
     let lanes = S::F32_LANES;
     // The loads of qt and st below stay inside a row of 16 only so.
-    assert!(Q * lanes == 16 && 16 % KB == 0 && 16 % QB == 0 && KB <= 16);
+    assert!(Q * lanes == 16 && 16 % KB == 0 && KB <= 16);
     let dh = s.d / s.heads;
     // q_h transposed, [dh, 16].
     let mut qt = vec![0.0f32; dh * 16];
@@ -210,7 +210,7 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(s
                 for (acc, key) in acc.iter_mut().zip(&keys) {
                     let k = simd.splat_f32s(key[dd]);
                     for (a, q) in acc.iter_mut().zip(&qv) {
-                        *a = simd.add_f32s(*a, simd.mul_f32s(k, *q));
+                        *a = simd.mul_add_e_f32s(k, *q, *a);
                     }
                 }
             }
@@ -223,8 +223,10 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(s
         }
         col += seg.len;
     }
-    // Softmax over keys, 16 queries at a time. A NaN score is skipped by the max and then poisons its sum.
-    for c in 0..Q {
+    // Softmax over keys, 16 queries at a time, left unnormalised: p V is divided by the sums at the end. A NaN
+    // score is skipped by the max and then poisons its sum.
+    let mut inv = [simd.splat_f32s(0.0); Q];
+    for (c, inv) in inv.iter_mut().enumerate() {
         let row = |j: usize| j * 16 + c * lanes;
         let mut m = simd.splat_f32s(f32::NEG_INFINITY);
         for j in 0..s.lk {
@@ -236,37 +238,43 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize, const QB: usize>(s
             simd.partial_store_f32s(&mut st[row(j)..row(j) + lanes], e);
             sum = simd.add_f32s(sum, e);
         }
-        let inv = simd.div_f32s(simd.splat_f32s(1.0), sum);
-        for j in 0..s.lk {
-            let p = simd.mul_f32s(unsafe { simd::load::<S>(st.as_ptr().add(row(j))) }, inv);
-            simd.partial_store_f32s(&mut st[row(j)..row(j) + lanes], p);
-        }
+        *inv = simd.div_f32s(simd.splat_f32s(1.0), sum);
     }
-    // o_h = p V_h, one register of output columns and QB queries at a time.
-    for c0 in (0..dh).step_by(lanes) {
-        for i0 in (0..s.lq).step_by(QB) {
-            let mut acc = [simd.splat_f32s(0.0); QB];
-            let mut col = 0;
-            for seg in segments {
-                let vb = &seg.v[b * seg.len * s.d + h * dh..];
-                for j in 0..seg.len {
-                    if c0 == 0 && i0 == 0 && j + 8 < seg.len {
-                        // The first pass brings each value row (dh floats, strided like the keys) in whole.
-                        prefetch_row(&vb[(j + 8) * s.d..][..dh]);
-                    }
-                    // SAFETY: c0 + lanes <= dh, inside the value row.
-                    let v = unsafe { simd::load::<S>(vb[j * s.d..][..dh].as_ptr().add(c0)) };
-                    let p = &st[(col + j) * 16 + i0..][..QB];
-                    for (acc, &p) in acc.iter_mut().zip(p) {
-                        *acc = simd.add_f32s(*acc, simd.mul_f32s(simd.splat_f32s(p), v));
+    // (p V_h)^T = V_h^T p, [dh, 16], the scores' loop with value columns for keys: KB columns at a time over every
+    // key, a column's 16 sums in Q registers. A key's p is one row of st, its KB values adjacent floats of one
+    // value row. (Packing V_h's column blocks into one stream first was slower at 16 x 394 x 8 heads of 64.)
+    let mut ot = vec![0.0f32; dh * 16];
+    for d0 in (0..dh).step_by(KB) {
+        let mut acc = [[simd.splat_f32s(0.0); Q]; KB];
+        let mut col = 0;
+        for seg in segments {
+            let vb = &seg.v[b * seg.len * s.d + h * dh + d0..];
+            for j in 0..seg.len {
+                if d0 == 0 && j + 8 < seg.len {
+                    // The first pass brings each value row (dh floats, strided like the keys) in whole.
+                    prefetch_row(&vb[(j + 8) * s.d..][..dh]);
+                }
+                let p: [S::f32s; Q] =
+                    std::array::from_fn(|c| unsafe { simd::load::<S>(st.as_ptr().add((col + j) * 16 + c * lanes)) });
+                for (acc, &v) in acc.iter_mut().zip(&vb[j * s.d..][..KB]) {
+                    let v = simd.splat_f32s(v);
+                    for (a, p) in acc.iter_mut().zip(&p) {
+                        *a = simd.mul_add_e_f32s(v, *p, *a);
                     }
                 }
-                col += seg.len;
             }
-            for (i, acc) in acc.iter().enumerate().take(s.lq.saturating_sub(i0)) {
-                let at = (i0 + i) * dh + c0;
-                simd.partial_store_f32s(&mut o[at..at + lanes], *acc);
+            col += seg.len;
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            for (c, (a, inv)) in acc.iter().zip(&inv).enumerate() {
+                let at = (d0 + r) * 16 + c * lanes;
+                simd.partial_store_f32s(&mut ot[at..at + lanes], simd.mul_f32s(*a, *inv));
             }
+        }
+    }
+    for (i, o) in o.chunks_exact_mut(dh).enumerate() {
+        for (dd, o) in o.iter_mut().enumerate() {
+            *o = ot[dd * 16 + i];
         }
     }
 }
@@ -377,14 +385,14 @@ mod tests {
     }
 
     /// `few_queries_head` with a blocking of the test's choice, where Q registers hold 16 floats on the tier.
-    struct Blocked<'a, const KB: usize, const Q: usize, const QB: usize>(FewQueriesHead<'a>);
+    struct Blocked<'a, const KB: usize, const Q: usize>(FewQueriesHead<'a>);
 
-    impl<const KB: usize, const Q: usize, const QB: usize> WithSimd for Blocked<'_, KB, Q, QB> {
+    impl<const KB: usize, const Q: usize> WithSimd for Blocked<'_, KB, Q> {
         type Output = bool;
         fn with_simd<S: Simd>(self, simd: S) -> bool {
             let fits = Q * S::F32_LANES == 16;
             if fits {
-                few_queries_head::<S, KB, Q, QB>(simd, self.0);
+                few_queries_head::<S, KB, Q>(simd, self.0);
             }
             fits
         }
@@ -408,14 +416,14 @@ mod tests {
         for tier in Tier::available() {
             type Run<'a> = &'a dyn Fn(FewQueriesHead) -> bool;
             let runs: [(&str, Run); 8] = [
-                ("8x1x16", &|t| simd::dispatch(tier, Blocked::<8, 1, 16>(t))),
-                ("8x2x16", &|t| simd::dispatch(tier, Blocked::<8, 2, 16>(t))),
-                ("4x2x8", &|t| simd::dispatch(tier, Blocked::<4, 2, 8>(t))),
-                ("1x2x8", &|t| simd::dispatch(tier, Blocked::<1, 2, 8>(t))),
-                ("4x4x8", &|t| simd::dispatch(tier, Blocked::<4, 4, 8>(t))),
-                ("2x4x16", &|t| simd::dispatch(tier, Blocked::<2, 4, 16>(t))),
-                ("1x16x8", &|t| simd::dispatch(tier, Blocked::<1, 16, 8>(t))),
-                ("8x16x16", &|t| simd::dispatch(tier, Blocked::<8, 16, 16>(t))),
+                ("8x1", &|t| simd::dispatch(tier, Blocked::<8, 1>(t))),
+                ("16x1", &|t| simd::dispatch(tier, Blocked::<16, 1>(t))),
+                ("8x2", &|t| simd::dispatch(tier, Blocked::<8, 2>(t))),
+                ("4x2", &|t| simd::dispatch(tier, Blocked::<4, 2>(t))),
+                ("1x2", &|t| simd::dispatch(tier, Blocked::<1, 2>(t))),
+                ("4x4", &|t| simd::dispatch(tier, Blocked::<4, 4>(t))),
+                ("2x4", &|t| simd::dispatch(tier, Blocked::<2, 4>(t))),
+                ("1x16", &|t| simd::dispatch(tier, Blocked::<1, 16>(t))),
             ];
             for (name, run) in runs {
                 for h in 0..heads {
