@@ -488,8 +488,8 @@ impl WithSimd for DepthwisePlane<'_> {
     fn with_simd<S: Simd>(self, simd: S) {
         // Up to 8 registers of columns, fewer where the row is narrower; where a row takes only one or two (a
         // 16-wide ConvNeXt plane on AVX2), several output rows at a time, so that eight sums still run side by side.
-        // The stride is a type parameter so that the stride-1 loops hold no branch: with one inside, the sums
-        // went to the stack and back at every kernel row (0.6-0.8 ms for 512 planes of 16 x 16 on one EPYC core).
+        // The stride is a type parameter so that the stride-1 loops hold no branch: with one inside, LLVM kept the
+        // sums on the stack, a store and a reload of each at every kernel row.
         match (self.s.wo.div_ceil(S::F32_LANES), self.s.stride[1] == 1) {
             (1, true) => depthwise_row_groups::<S, 1, 8, false>(simd, self),
             (1, false) => depthwise_row_groups::<S, 1, 8, true>(simd, self),
