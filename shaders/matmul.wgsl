@@ -168,6 +168,185 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     store_tile(wid.z, m0, n0, lid3.x, lid3.y);
 }
 
+// 128 x 128 tiles, for the products big enough to fill a GPU with them: the classic SGEMM blocking of 8 x 8
+// accumulators a thread (as in ORT WebGPU's and llama.cpp's larger matmul tiles), so each k step reads 16 values
+// from workgroup memory for 64 FMAs where the 64 x 64 tiles read 8 for 16. A thread owns rows ty*4..+3 and
+// 64+ty*4..+3 and the same two column runs of four, so the threads of a row read consecutive vec4s of workgroup
+// memory. The next K step's tiles are loaded into registers while this one's are multiplied (one barrier pair a
+// step, 16 KiB of workgroup memory, WebGPU's default limit). Vec4 loads only: K % 4 == 0, and N % 4 == 0 when B is
+// not transposed. Dispatch: (ceil(N / 128), ceil(M / 128), batch).
+
+const TILE_L: u32 = 128u;
+const TILE_LQ: u32 = 32u; // vec4s across a 128 tile
+
+var<workgroup> tile_al: array<vec4<f32>, 512>; // [TILE_K][32]: A[m0 + 4q + i, k0 + kk] at [kk * 32 + q][i]
+var<workgroup> tile_bl: array<vec4<f32>, 512>; // [TILE_K][32]: B'[k0 + kk, n0 + 4q + j] at [kk * 32 + q][j]
+// Row i of the thread's block: lo{i} holds its first four columns, hi{i} the four 64 columns on.
+var<private> lo0: vec4<f32>;
+var<private> hi0: vec4<f32>;
+var<private> lo1: vec4<f32>;
+var<private> hi1: vec4<f32>;
+var<private> lo2: vec4<f32>;
+var<private> hi2: vec4<f32>;
+var<private> lo3: vec4<f32>;
+var<private> hi3: vec4<f32>;
+var<private> lo4: vec4<f32>;
+var<private> hi4: vec4<f32>;
+var<private> lo5: vec4<f32>;
+var<private> hi5: vec4<f32>;
+var<private> lo6: vec4<f32>;
+var<private> hi6: vec4<f32>;
+var<private> lo7: vec4<f32>;
+var<private> hi7: vec4<f32>;
+// The next step's A and B tiles, two vec4s of each a thread.
+var<private> next_a0: vec4<f32>;
+var<private> next_a1: vec4<f32>;
+var<private> next_b0: vec4<f32>;
+var<private> next_b1: vec4<f32>;
+
+fn clear_large() {
+    lo0 = vec4<f32>(0.0);
+    hi0 = vec4<f32>(0.0);
+    lo1 = vec4<f32>(0.0);
+    hi1 = vec4<f32>(0.0);
+    lo2 = vec4<f32>(0.0);
+    hi2 = vec4<f32>(0.0);
+    lo3 = vec4<f32>(0.0);
+    hi3 = vec4<f32>(0.0);
+    lo4 = vec4<f32>(0.0);
+    hi4 = vec4<f32>(0.0);
+    lo5 = vec4<f32>(0.0);
+    hi5 = vec4<f32>(0.0);
+    lo6 = vec4<f32>(0.0);
+    hi6 = vec4<f32>(0.0);
+    lo7 = vec4<f32>(0.0);
+    hi7 = vec4<f32>(0.0);
+}
+
+// Thread lid's share of the tiles at k0, from the storage buffers into the next_* registers: rows lid / 4 and
+// 64 + lid / 4 of A (and of B when transposed) at k0 + (lid % 4) * 4; else rows lid / 32 and 8 + lid / 32 of B at
+// columns (lid % 32) * 4.
+fn load_large(lid: u32, m0: u32, n0: u32, k0: u32, a_base: u32, b_base: u32) {
+    let zero = vec4<f32>(0.0);
+    let r = lid / 4u;
+    let k = k0 + (lid % 4u) * 4u; // K % 4 == 0, so k < K means all four are in range
+    next_a0 = zero;
+    next_a1 = zero;
+    if (k < p.k) {
+        if (m0 + r < p.m) { next_a0 = vec4<f32>(a4[(a_base + (m0 + r) * p.k + k) / 4u]); }
+        if (m0 + 64u + r < p.m) { next_a1 = vec4<f32>(a4[(a_base + (m0 + 64u + r) * p.k + k) / 4u]); }
+    }
+    next_b0 = zero;
+    next_b1 = zero;
+    if (p.trans_b == 1u) {
+        if (k < p.k) {
+            if (n0 + r < p.n) { next_b0 = vec4<f32>(b4[(b_base + (n0 + r) * p.k + k) / 4u]); }
+            if (n0 + 64u + r < p.n) { next_b1 = vec4<f32>(b4[(b_base + (n0 + 64u + r) * p.k + k) / 4u]); }
+        }
+    } else {
+        let kb = k0 + lid / 32u;
+        let col = n0 + (lid % 32u) * 4u; // N % 4 == 0 here
+        if (col < p.n) {
+            if (kb < p.k) { next_b0 = vec4<f32>(b4[(b_base + kb * p.n + col) / 4u]); }
+            if (kb + 8u < p.k) { next_b1 = vec4<f32>(b4[(b_base + (kb + 8u) * p.n + col) / 4u]); }
+        }
+    }
+}
+
+// The next_* registers into the workgroup tiles, k-major: a run of four along k is scattered over four k rows.
+fn store_large(lid: u32) {
+    let r = lid / 4u;
+    let kk = (lid % 4u) * 4u;
+    for (var j = 0u; j < 4u; j++) {
+        tile_al[(kk + j) * TILE_LQ + r / 4u][r % 4u] = next_a0[j];
+        tile_al[(kk + j) * TILE_LQ + 16u + r / 4u][r % 4u] = next_a1[j];
+    }
+    if (p.trans_b == 1u) {
+        for (var j = 0u; j < 4u; j++) {
+            tile_bl[(kk + j) * TILE_LQ + r / 4u][r % 4u] = next_b0[j];
+            tile_bl[(kk + j) * TILE_LQ + 16u + r / 4u][r % 4u] = next_b1[j];
+        }
+    } else {
+        tile_bl[(lid / 32u) * TILE_LQ + lid % 32u] = next_b0;
+        tile_bl[(8u + lid / 32u) * TILE_LQ + lid % 32u] = next_b1;
+    }
+}
+
+fn multiply_large(tx: u32, ty: u32) {
+    for (var kk = 0u; kk < TILE_K; kk++) {
+        let a0 = tile_al[kk * TILE_LQ + ty];
+        let a1 = tile_al[kk * TILE_LQ + 16u + ty];
+        let b0 = tile_bl[kk * TILE_LQ + tx];
+        let b1 = tile_bl[kk * TILE_LQ + 16u + tx];
+        lo0 += a0.x * b0;
+        hi0 += a0.x * b1;
+        lo1 += a0.y * b0;
+        hi1 += a0.y * b1;
+        lo2 += a0.z * b0;
+        hi2 += a0.z * b1;
+        lo3 += a0.w * b0;
+        hi3 += a0.w * b1;
+        lo4 += a1.x * b0;
+        hi4 += a1.x * b1;
+        lo5 += a1.y * b0;
+        hi5 += a1.y * b1;
+        lo6 += a1.z * b0;
+        hi6 += a1.z * b1;
+        lo7 += a1.w * b0;
+        hi7 += a1.w * b1;
+    }
+}
+
+// Row i (0..7) of the thread's block, its first four columns (half 0) or the four 64 on (half 1).
+fn large_acc(i: u32, half: u32) -> vec4<f32> {
+    switch i {
+        case 0u: { return select(lo0, hi0, half == 1u); }
+        case 1u: { return select(lo1, hi1, half == 1u); }
+        case 2u: { return select(lo2, hi2, half == 1u); }
+        case 3u: { return select(lo3, hi3, half == 1u); }
+        case 4u: { return select(lo4, hi4, half == 1u); }
+        case 5u: { return select(lo5, hi5, half == 1u); }
+        case 6u: { return select(lo6, hi6, half == 1u); }
+        default: { return select(lo7, hi7, half == 1u); }
+    }
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE_L;
+    let n0 = wid.x * TILE_L;
+    let a_base = wid.z * p.a_batch_stride;
+    let b_base = wid.z * p.b_batch_stride;
+    clear_large();
+    load_large(lid, m0, n0, 0u, a_base, b_base);
+    for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
+        store_large(lid);
+        workgroupBarrier();
+        if (k0 + TILE_K < p.k) { load_large(lid, m0, n0, k0 + TILE_K, a_base, b_base); }
+        multiply_large(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 8u; i++) {
+        let row = m0 + (i / 4u) * 64u + lid3.y * 4u + i % 4u;
+        if (row >= p.m) { continue; }
+        for (var half = 0u; half < 2u; half++) {
+            let v4 = large_acc(i, half);
+            for (var j = 0u; j < 4u; j++) {
+                let col = n0 + half * 64u + lid3.x * 4u + j;
+                if (col >= p.n) { continue; }
+                var v = v4[j];
+                if (p.bias_mode == 1u) { v += f32(bias[col]); }
+                if (p.bias_mode == 2u) { v += f32(bias[row]); }
+                if (p.act != 0u) { v = activate(v, p.act, 1.0); }
+                let at = (wid.z * p.m + row) * p.n + col;
+                if (p.residual == 1u) { v += f32(res[at]); }
+                c[at] = S(v);
+            }
+        }
+    }
+}
+
 // Implicit-GEMM convolution (groups = 1, NCHW): out[b] [O, OH*OW] = W [O, C*KH*KW] . im2col(x[b]) [C*KH*KW, OH*OW],
 // through the same 64 x 64 tiles and 4 x 4 register blocks as the matmul above. The im2col matrix is never
 // stored: each B tile is gathered from the input, k decoded into (channel, ky, kx) and the column into (oy, ox),

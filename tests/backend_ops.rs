@@ -5,7 +5,7 @@
 
 mod common;
 
-use imitdiff::backend::gpu::Precision;
+use imitdiff::backend::gpu::{MatmulTiles, Precision};
 use imitdiff::graph::{Activation, Graph, Sinusoidal, TensorId};
 use imitdiff::tensor::{nmse, Rng, Tensor};
 use imitdiff::{CpuExecutable, Executable, GpuOptions, Result};
@@ -67,6 +67,16 @@ impl Builder {
 }
 
 fn check(cases: Vec<Case>) {
+    check_runs(cases, false)
+}
+
+/// [`check`], and again with the matmuls forced onto their 128 x 128 tiles (at f32 and f16), which the device's
+/// own rule gives only to products too big for these cases.
+fn check_with_large_tiles(cases: Vec<Case>) {
+    check_runs(cases, true)
+}
+
+fn check_runs(cases: Vec<Case>, large_tiles: bool) {
     let gpu = common::gpu();
     let mut failures = Vec::new();
     for c in cases {
@@ -76,13 +86,18 @@ fn check(cases: Vec<Case>) {
             assert!(w.data.iter().all(|v| v.is_finite()), "{}: the CPU reference has non-finite values", c.name);
         }
         let Some(gpu) = gpu else { continue };
-        // f32, f16, and f32 with the workgroup-memory reductions where the adapter would take subgroups.
-        let runs = [
-            (Precision::F32, c.threshold, false),
-            (Precision::F16, c.f16_threshold, false),
-            (Precision::F32, c.threshold, true),
+        // f32, f16, and f32 with the workgroup-memory reductions where the adapter would take subgroups; then
+        // both precisions on the large tiles where asked.
+        let (auto, large) = (MatmulTiles::Auto, MatmulTiles::Large);
+        let mut runs = vec![
+            (Precision::F32, c.threshold, false, auto),
+            (Precision::F16, c.f16_threshold, false, auto),
+            (Precision::F32, c.threshold, true, auto),
         ];
-        for (precision, threshold, workgroup_reductions) in runs {
+        if large_tiles {
+            runs.extend([(Precision::F32, c.threshold, false, large), (Precision::F16, c.f16_threshold, false, large)]);
+        }
+        for (precision, threshold, workgroup_reductions, matmul_tiles) in runs {
             if !gpu.supports(precision) {
                 println!("{:<44} {precision}: the adapter lacks SHADER_F16, not run", c.name);
                 continue;
@@ -90,9 +105,15 @@ fn check(cases: Vec<Case>) {
             if workgroup_reductions && !gpu.has_subgroups() {
                 continue; // the first run took them
             }
-            let options = GpuOptions { poison: true, precision, workgroup_reductions, ..Default::default() };
-            let precision =
-                if workgroup_reductions { format!("{precision}, workgroup reductions") } else { precision.to_string() };
+            let options =
+                GpuOptions { poison: true, precision, workgroup_reductions, matmul_tiles, ..Default::default() };
+            let mut precision = precision.to_string();
+            if workgroup_reductions {
+                precision += ", workgroup reductions";
+            }
+            if matmul_tiles == large {
+                precision += ", 128 x 128 tiles";
+            }
             let mut exe = gpu.load(c.graph.clone(), options).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             // Twice: the second run must not depend on what the first left behind.
             for run in 0..2 {
@@ -201,7 +222,22 @@ fn matmul_family() {
         let w = b.weight(&[36, 44], 1.0);
         b.g.matmul(a, w, false)
     }));
-    check(cases);
+    // Past one 128 x 128 tile both ways with ragged edges, K not a multiple of the 16-deep steps, both layouts of
+    // B; and a linear with everything the epilogue adds.
+    for trans in [false, true] {
+        cases.push(case(&format!("matmul [2,130,36] x 204 trans_b {trans}"), ARITH, |b| {
+            let a = b.input(&[2, 130, 36], 1.0);
+            let bb = if trans { b.input(&[2, 204, 36], 1.0) } else { b.input(&[2, 36, 204], 1.0) };
+            b.g.matmul(a, bb, trans)
+        }));
+    }
+    cases.push(case("linear + residual x[1,150,68] w[260,68] Silu", TRANSCENDENTAL, |b| {
+        let (x, r) = (b.input(&[1, 150, 68], 1.0), b.input(&[1, 150, 260], 1.0));
+        let (w, bias) = (b.weight(&[260, 68], 0.2), b.weight(&[260], 0.5));
+        let y = b.g.linear(x, w, Some(bias), Some(Activation::Silu))?;
+        b.g.add(y, r)
+    }));
+    check_with_large_tiles(cases);
 }
 
 #[test]
@@ -244,7 +280,7 @@ fn conv_family() {
             })
         })
         .collect();
-    check(cases);
+    check_with_large_tiles(cases);
 }
 
 #[test]

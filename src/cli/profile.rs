@@ -42,8 +42,12 @@ pub fn run(
             let times = medians(runs.iter().map(|r| r[s].as_slice()));
             rows.extend(grouped(stage, &times, peaks));
         }
+        let square = match (peaks, policy.gpu()) {
+            (Some(p), Some(g)) => square_matmuls(g, p)?,
+            _ => Vec::new(),
+        };
         let peaks = peaks.map(|p| json!({"gflops": p.gflops, "gbps": p.gbps}));
-        reports.push(json!({"backend": name, "peaks": peaks, "rows": rows}));
+        reports.push(json!({"backend": name, "peaks": peaks, "rows": rows, "square_matmuls": square}));
     }
     if as_json {
         let key = if roofline { "kernels" } else { "profile" };
@@ -53,8 +57,42 @@ pub fn run(
     for r in &reports {
         println!("{}", r["backend"].as_str().unwrap_or(""));
         print_table(r["rows"].as_array().map_or(&[][..], |v| v), roofline);
+        print_square_matmuls(r["square_matmuls"].as_array().map_or(&[][..], |v| v));
     }
     Ok(())
+}
+
+/// The GPU's square f32 matmuls (`gpu::probe::SQUARE_MATMULS`) on both tile sizes, against its FMA peak.
+fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
+    let mut rows = Vec::new();
+    for n in gpu::probe::SQUARE_MATMULS {
+        for (tiles, side) in [(gpu::MatmulTiles::Small, 64), (gpu::MatmulTiles::Large, 128)] {
+            eprintln!("  [{}] square matmul {n} on {side} x {side} tiles ...", g.info().name);
+            let seconds = gpu::probe::square_matmul_seconds(g, n, tiles)?;
+            let gflops = 2.0 * (n as f64).powi(3) / seconds * 1e-9;
+            rows.push(json!({"n": n, "tile": side, "ms": seconds * 1e3, "gflops": gflops,
+                             "of_peak_flops": gflops / peaks.gflops}));
+        }
+    }
+    Ok(rows)
+}
+
+fn print_square_matmuls(rows: &[Value]) {
+    if rows.is_empty() {
+        return;
+    }
+    println!("square matmuls (n x n x n, f32): {:>6} {:>10} {:>9} {:>7}", "tile", "ms", "GFLOP/s", "%FMA");
+    for r in rows {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "  n = {:<26} {:>6} {:>10.3} {:>9.2} {:>6.1}%",
+            r["n"].as_u64().unwrap_or(0),
+            r["tile"].as_u64().unwrap_or(0),
+            f("ms"),
+            f("gflops"),
+            100.0 * f("of_peak_flops")
+        );
+    }
 }
 
 /// Each dispatch's median time over the runs (a run's dispatches come in the same order every time).

@@ -3,7 +3,7 @@
 //! the inputs into a staging buffer, records the whole graph into one command buffer (inputs copied into the
 //! arena, every dispatch in one compute pass, outputs copied out), submits once and reads back only the outputs.
 
-use super::kernels::{self, Bind, DispatchDesc};
+use super::kernels::{self, Bind, DispatchDesc, MatmulTiles};
 use super::{Gpu, Precision};
 use crate::backend::cpu::CpuExecutable;
 use crate::backend::{check_inputs, DispatchTime, Executable};
@@ -26,6 +26,8 @@ pub struct GpuOptions {
     pub precision: Precision,
     /// Reduce through workgroup memory even where the adapter has subgroups (so that one adapter tests both).
     pub workgroup_reductions: bool,
+    /// The matmuls' tiles (64 x 64, or 128 x 128 for the big products).
+    pub matmul_tiles: MatmulTiles,
 }
 
 /// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
@@ -176,7 +178,7 @@ impl GpuExecutable {
         // Lower every op; collect params into one uniform buffer at aligned offsets.
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {
-            for d in kernels::lower(&graph, &graph.nodes[n])? {
+            for d in kernels::lower(&graph, &graph.nodes[n], options.matmul_tiles)? {
                 descs.push((n, d));
             }
         }

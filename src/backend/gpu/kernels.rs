@@ -193,6 +193,7 @@ fn matmul_desc(
     act: usize,
     residual: bool,
     binds: Vec<Bind>,
+    tiles: MatmulTiles,
 ) -> Result<DispatchDesc> {
     let params = Params::default()
         .u(m)
@@ -212,12 +213,46 @@ fn matmul_desc(
         return Ok(DispatchDesc { kernel: k("few_rows.wgsl", "linear_few_rows"), params, binds, workgroups });
     }
     let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
+    if vec4 && tiles.large(m, n, batch) {
+        let workgroups = grid(name, n.div_ceil(128), m.div_ceil(128), batch)?;
+        return Ok(DispatchDesc { kernel: k("matmul.wgsl", "matmul_vec4_128"), params, binds, workgroups });
+    }
     Ok(DispatchDesc {
         kernel: k("matmul.wgsl", if vec4 { "matmul_vec4" } else { "matmul_scalar" }),
         params,
         binds,
         workgroups: grid(name, n.div_ceil(64), m.div_ceil(64), batch)?,
     })
+}
+
+/// Which tiles the matmuls take (matmul.wgsl): 64 x 64 with 4 x 4 accumulators a thread, or 128 x 128 with 8 x 8.
+/// The larger tile halves the workgroup-memory reads per FMA but makes a quarter as many workgroups, so it pays
+/// only where the product has enough of them to keep every core of a GPU busy.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MatmulTiles {
+    /// 128 x 128 for products of at least `LARGE_TILE_GROUPS` such tiles, 64 x 64 for the rest.
+    #[default]
+    Auto,
+    /// 64 x 64 everywhere.
+    Small,
+    /// 128 x 128 wherever the shape allows (K % 4 == 0, and N % 4 == 0 when B is not transposed), however small
+    /// the product: for tests and benchmarks.
+    Large,
+}
+
+/// 128 x 128 tiles a product needs before `MatmulTiles::Auto` gives it them: about two a compute unit on a large
+/// GPU (an H100 has 132 SMs, a Radeon 7900 96 CUs), a guess until `bench --kernels`'s square matmuls measure both
+/// tiles on real cards.
+pub const LARGE_TILE_GROUPS: usize = 256;
+
+impl MatmulTiles {
+    fn large(self, m: usize, n: usize, batch: usize) -> bool {
+        match self {
+            MatmulTiles::Small => false,
+            MatmulTiles::Large => true,
+            MatmulTiles::Auto => m.div_ceil(128) * n.div_ceil(128) * batch >= LARGE_TILE_GROUPS,
+        }
+    }
 }
 
 /// Rows up to which a linear takes few_rows.wgsl instead of the 64 x 64 tiles.
@@ -260,8 +295,8 @@ fn copy_desc(
     })
 }
 
-/// The dispatches that compute `node`; none for a reshape, which aliases its input.
-pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
+/// The dispatches that compute `node` (its matmuls on `tiles`); none for a reshape, which aliases its input.
+pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchDesc>> {
     check_u32(node, g)?;
     let name = node.name.as_str();
     let shape = |i: usize| g.shape(node.inputs[i]);
@@ -291,6 +326,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 act.map_or(0, |a| a as usize),
                 residual.is_some(),
                 binds,
+                tiles,
             )?])
         }
         Op::MatMul { trans_b } => {
@@ -299,7 +335,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
             let batch = sa.numel() / (m * kd);
             let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out, Bind::Dummy];
-            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds)?])
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, tiles)?])
         }
         Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
@@ -321,6 +357,7 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                     0,
                     false,
                     binds,
+                    tiles,
                 )?]);
             }
             let n = os.numel();
@@ -534,5 +571,36 @@ pub fn lower(g: &Graph, node: &Node) -> Result<Vec<DispatchDesc>> {
                 .done();
             one(k("elementwise.wgsl", "sinusoidal"), params, vec![x, out], fold(name, b * half, 256)?)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The kernel `lower` picks for a [batch, m, k] x [k, n] product on `tiles`.
+    fn matmul_kernel(batch: usize, m: usize, k: usize, n: usize, tiles: MatmulTiles) -> &'static str {
+        let mut g = Graph::new();
+        let a = g.input("a", [batch, m, k]).unwrap();
+        let b = g.input("b", [batch, k, n]).unwrap();
+        let c = g.matmul(a, b, false).unwrap();
+        g.output(c);
+        let node = g.nodes.last().unwrap();
+        lower(&g, node, tiles).unwrap()[0].kernel.entry
+    }
+
+    #[test]
+    fn large_tiles_go_to_big_products_only_unless_forced() {
+        use MatmulTiles::*;
+        // 16 x 16 tiles of 128 at 2048^2, and 256 products of one tile each: both big enough for Auto.
+        assert_eq!(matmul_kernel(1, 2048, 64, 2048, Auto), "matmul_vec4_128");
+        assert_eq!(matmul_kernel(256, 65, 8, 68, Auto), "matmul_vec4_128");
+        // One short of it, and the ViT's shapes.
+        assert_eq!(matmul_kernel(255, 65, 8, 68, Auto), "matmul_vec4");
+        assert_eq!(matmul_kernel(1, 197, 768, 768, Auto), "matmul_vec4");
+        assert_eq!(matmul_kernel(1, 2048, 64, 2048, Small), "matmul_vec4");
+        assert_eq!(matmul_kernel(1, 20, 8, 20, Large), "matmul_vec4_128");
+        // The 128 tiles load vec4s only: K % 4 != 0 stays on the scalar kernel.
+        assert_eq!(matmul_kernel(1, 2048, 63, 2048, Large), "matmul_scalar");
     }
 }

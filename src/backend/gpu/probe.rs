@@ -1,10 +1,12 @@
 //! The adapter's own peaks, measured by the probe kernels of shaders/probe.wgsl: FMA throughput and streaming
 //! bandwidth, the denominators of the roofline fractions in `imitdiff bench --kernels`.
 
-use super::kernels::k;
-use super::Gpu;
+use super::kernels::{k, MatmulTiles};
+use super::{Gpu, GpuOptions};
 use crate::backend::Peaks;
 use crate::error::{Error, Result};
+use crate::graph::Graph;
+use crate::tensor::{Rng, Tensor};
 use std::time::Instant;
 
 const FMA_GROUPS: u32 = 4096; // fma_peak threads: 4096 x 256
@@ -30,6 +32,28 @@ pub fn peaks(gpu: &Gpu) -> Result<Peaks> {
     let repeats = ((0.02 / once).ceil() as u32).clamp(1, 256);
     let copy_seconds = probe.seconds("stream_copy", 0, groups, repeats)? / repeats as f64;
     Ok(Peaks { gflops: flops / fma_seconds * 1e-9, gbps: 2.0 * probe.bytes as f64 / copy_seconds * 1e-9 })
+}
+
+/// Sides of the square matmuls `bench --kernels` times on both tile sizes: the reference GEMM of the roofline, and
+/// the measurements that `MatmulTiles::Auto`'s threshold (`LARGE_TILE_GROUPS`) should come from.
+pub const SQUARE_MATMULS: [usize; 3] = [512, 1024, 2048];
+
+/// The kernel time of an `n` x `n` by `n` x `n` f32 matmul on `tiles`: the best of three profiled runs after one
+/// to warm up.
+pub fn square_matmul_seconds(gpu: &Gpu, n: usize, tiles: MatmulTiles) -> Result<f64> {
+    let mut g = Graph::new();
+    let (a, b) = (g.input("a", [n, n])?, g.input("b", [n, n])?);
+    let c = g.matmul(a, b, false)?;
+    g.output(c);
+    let mut rng = Rng::new(n as u64);
+    let inputs = [Tensor::randn([n, n], 1.0, &mut rng), Tensor::randn([n, n], 1.0, &mut rng)];
+    let mut exe = gpu.load(g, GpuOptions { matmul_tiles: tiles, ..Default::default() })?;
+    crate::Executable::run(&mut exe, &inputs)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        best = best.min(exe.profile(&inputs)?.iter().map(|t| t.seconds).sum());
+    }
+    Ok(best)
 }
 
 struct Probe<'a> {
