@@ -62,10 +62,10 @@ pub fn run(
     Ok(())
 }
 
-/// The GPU's square f32 matmuls (`gpu::probe::SQUARE_MATMULS`) on both tile sizes, against its FMA peak.
+/// The GPU's square f32 matmuls (`gpu::probe::square_matmul_sides`) on both tile sizes, against its FMA peak.
 fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     let mut rows = Vec::new();
-    for n in gpu::probe::SQUARE_MATMULS {
+    for &n in gpu::probe::square_matmul_sides(g) {
         for (tiles, side) in [(gpu::MatmulTiles::Small, 64), (gpu::MatmulTiles::Large, 128)] {
             eprintln!("  [{}] square matmul {n} on {side} x {side} tiles ...", g.info().name);
             let seconds = gpu::probe::square_matmul_seconds(g, n, tiles)?;

@@ -176,9 +176,10 @@ impl GpuExecutable {
         let dummy = storage_buffer(device, "dummy", 16, wgpu::BufferUsages::STORAGE);
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
+        let large_from = options.matmul_tiles.large_from(super::is_software(gpu.info()));
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {
-            for d in kernels::lower(&graph, &graph.nodes[n], options.matmul_tiles)? {
+            for d in kernels::lower(&graph, &graph.nodes[n], large_from)? {
                 descs.push((n, d));
             }
         }

@@ -193,7 +193,7 @@ fn matmul_desc(
     act: usize,
     residual: bool,
     binds: Vec<Bind>,
-    tiles: MatmulTiles,
+    large_from: usize,
 ) -> Result<DispatchDesc> {
     let params = Params::default()
         .u(m)
@@ -213,7 +213,7 @@ fn matmul_desc(
         return Ok(DispatchDesc { kernel: k("few_rows.wgsl", "linear_few_rows"), params, binds, workgroups });
     }
     let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
-    if vec4 && tiles.large(m, n, batch) {
+    if vec4 && large_tiles(m, n, batch, large_from) {
         let workgroups = grid(name, n.div_ceil(128), m.div_ceil(128), batch)?;
         return Ok(DispatchDesc { kernel: k("matmul.wgsl", "matmul_vec4_128"), params, binds, workgroups });
     }
@@ -227,10 +227,11 @@ fn matmul_desc(
 
 /// Which tiles the matmuls take (matmul.wgsl): 64 x 64 with 4 x 4 accumulators a thread, or 128 x 128 with 8 x 8.
 /// The larger tile halves the workgroup-memory reads per FMA but makes a quarter as many workgroups, so it pays
-/// only where the product has enough of them to keep every core of a GPU busy.
+/// only where the product has enough of them to keep every core of the device busy.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MatmulTiles {
-    /// 128 x 128 for products of at least `LARGE_TILE_GROUPS` such tiles, 64 x 64 for the rest.
+    /// 128 x 128 for the products with enough such tiles for the device (`MatmulTiles::large_from`) and edges
+    /// that waste little of them, 64 x 64 for the rest.
     #[default]
     Auto,
     /// 64 x 64 everywhere.
@@ -240,19 +241,34 @@ pub enum MatmulTiles {
     Large,
 }
 
-/// 128 x 128 tiles a product needs before `MatmulTiles::Auto` gives it them: about two a compute unit on a large
-/// GPU (an H100 has 132 SMs, a Radeon 7900 96 CUs), a guess until `bench --kernels`'s square matmuls measure both
-/// tiles on real cards.
+/// The 128 x 128 tiles a product needs before `MatmulTiles::Auto` gives it them on a hardware GPU: about two a
+/// compute unit on a large one (an H100 has 132 SMs, a Radeon 7900 96 CUs), a guess until `bench --kernels`'s square
+/// matmuls measure both tiles on real cards.
 pub const LARGE_TILE_GROUPS: usize = 256;
 
 impl MatmulTiles {
-    fn large(self, m: usize, n: usize, batch: usize) -> bool {
+    /// How many 128 x 128 tiles a product needs to take them on an adapter (`software`: one that runs on the CPU).
+    /// A software adapter such as lavapipe runs whole workgroups on each of its threads (one a core), so there one
+    /// tile a thread keeps every core busy.
+    pub fn large_from(self, software: bool) -> usize {
         match self {
-            MatmulTiles::Small => false,
-            MatmulTiles::Large => true,
-            MatmulTiles::Auto => m.div_ceil(128) * n.div_ceil(128) * batch >= LARGE_TILE_GROUPS,
+            MatmulTiles::Small => usize::MAX,
+            MatmulTiles::Large => 0,
+            MatmulTiles::Auto if software => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            MatmulTiles::Auto => LARGE_TILE_GROUPS,
         }
     }
+}
+
+/// Whether an [m, n] product (`batch` of them) takes the 128 x 128 tiles: `large_from` of them or more, unless
+/// their ragged edges add more than an eighth to the work of the 64 x 64 tiles' (130 rows fill 256 in 128-row
+/// tiles, 192 in 64-row ones).
+fn large_tiles(m: usize, n: usize, batch: usize, large_from: usize) -> bool {
+    if large_from == 0 {
+        return true;
+    }
+    let padded = |t: usize| m.div_ceil(t) * t * n.div_ceil(t) * t;
+    m.div_ceil(128) * n.div_ceil(128) * batch >= large_from && 8 * padded(128) <= 9 * padded(64)
 }
 
 /// Rows up to which a linear takes few_rows.wgsl instead of the 64 x 64 tiles.
@@ -295,8 +311,9 @@ fn copy_desc(
     })
 }
 
-/// The dispatches that compute `node` (its matmuls on `tiles`); none for a reshape, which aliases its input.
-pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchDesc>> {
+/// The dispatches that compute `node` (its matmuls on 128 x 128 tiles where they make `large_from` of them or more:
+/// [`MatmulTiles::large_from`]); none for a reshape, which aliases its input.
+pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDesc>> {
     check_u32(node, g)?;
     let name = node.name.as_str();
     let shape = |i: usize| g.shape(node.inputs[i]);
@@ -326,7 +343,7 @@ pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchD
                 act.map_or(0, |a| a as usize),
                 residual.is_some(),
                 binds,
-                tiles,
+                large_from,
             )?])
         }
         Op::MatMul { trans_b } => {
@@ -335,7 +352,7 @@ pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchD
             let batch = sa.numel() / (m * kd);
             let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out, Bind::Dummy];
-            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, tiles)?])
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, large_from)?])
         }
         Op::Conv2d { stride, padding, groups } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
@@ -357,7 +374,7 @@ pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchD
                     0,
                     false,
                     binds,
-                    tiles,
+                    large_from,
                 )?]);
             }
             let n = os.numel();
@@ -578,7 +595,7 @@ pub fn lower(g: &Graph, node: &Node, tiles: MatmulTiles) -> Result<Vec<DispatchD
 mod tests {
     use super::*;
 
-    /// The kernel `lower` picks for a [batch, m, k] x [k, n] product on `tiles`.
+    /// The kernel `lower` picks for a [batch, m, k] x [k, n] product on `tiles` on a hardware GPU.
     fn matmul_kernel(batch: usize, m: usize, k: usize, n: usize, tiles: MatmulTiles) -> &'static str {
         let mut g = Graph::new();
         let a = g.input("a", [batch, m, k]).unwrap();
@@ -586,7 +603,7 @@ mod tests {
         let c = g.matmul(a, b, false).unwrap();
         g.output(c);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.large_from(false)).unwrap()[0].kernel.entry
     }
 
     #[test]
@@ -598,9 +615,16 @@ mod tests {
         // One short of it, and the ViT's shapes.
         assert_eq!(matmul_kernel(255, 65, 8, 68, Auto), "matmul_vec4");
         assert_eq!(matmul_kernel(1, 197, 768, 768, Auto), "matmul_vec4");
+        // Enough tiles, but 130 rows fill 256 in 128-row tiles and 192 in 64-row ones.
+        assert_eq!(matmul_kernel(1, 130, 8, 128 * 300, Auto), "matmul_vec4");
+        assert_eq!(matmul_kernel(1, 250, 8, 128 * 300, Auto), "matmul_vec4_128");
         assert_eq!(matmul_kernel(1, 2048, 64, 2048, Small), "matmul_vec4");
         assert_eq!(matmul_kernel(1, 20, 8, 20, Large), "matmul_vec4_128");
         // The 128 tiles load vec4s only: K % 4 != 0 stays on the scalar kernel.
         assert_eq!(matmul_kernel(1, 2048, 63, 2048, Large), "matmul_scalar");
+        // A software adapter: a tile for each of the host's threads is enough.
+        let threads = std::thread::available_parallelism().unwrap().get();
+        assert_eq!(Auto.large_from(true), threads);
+        assert_eq!(Small.large_from(true), usize::MAX);
     }
 }

@@ -34,9 +34,16 @@ pub fn peaks(gpu: &Gpu) -> Result<Peaks> {
     Ok(Peaks { gflops: flops / fma_seconds * 1e-9, gbps: 2.0 * probe.bytes as f64 / copy_seconds * 1e-9 })
 }
 
-/// Sides of the square matmuls `bench --kernels` times on both tile sizes: the reference GEMM of the roofline, and
-/// the measurements that `MatmulTiles::Auto`'s threshold (`LARGE_TILE_GROUPS`) should come from.
-pub const SQUARE_MATMULS: [usize; 3] = [512, 1024, 2048];
+/// Sides of the square matmuls `bench --kernels` times on both tile sizes on `gpu`: the reference GEMM of the
+/// roofline, and the measurements that `MatmulTiles::Auto`'s threshold (`LARGE_TILE_GROUPS`) should come from. A
+/// software adapter gets the smallest only: lavapipe takes about a minute for one 2048^3 product on 2 cores.
+pub fn square_matmul_sides(gpu: &Gpu) -> &'static [usize] {
+    if super::is_software(gpu.info()) {
+        &[512]
+    } else {
+        &[512, 1024, 2048]
+    }
+}
 
 /// The kernel time of an `n` x `n` by `n` x `n` f32 matmul on `tiles`: the best of three profiled runs after one
 /// to warm up.
