@@ -81,12 +81,13 @@ fn print_square_matmuls(rows: &[Value]) {
     if rows.is_empty() {
         return;
     }
-    println!("square matmuls (n x n x n, f32): {:>6} {:>10} {:>9} {:>7}", "tile", "ms", "GFLOP/s", "%FMA");
+    println!("{:<20} {:>6} {:>10} {:>9} {:>7}", "square f32 matmul", "tile", "ms", "GFLOP/s", "%FMA");
     for r in rows {
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let n = r["n"].as_u64().unwrap_or(0);
         println!(
-            "  n = {:<26} {:>6} {:>10.3} {:>9.2} {:>6.1}%",
-            r["n"].as_u64().unwrap_or(0),
+            "{:<20} {:>6} {:>10.3} {:>9.2} {:>6.1}%",
+            format!("{n} x {n} x {n}"),
             r["tile"].as_u64().unwrap_or(0),
             f("ms"),
             f("gflops"),
