@@ -76,22 +76,26 @@ fn multiply_tiles(tx: u32, ty: u32) {
     }
 }
 
+// Four accumulated values of C's row `row` from column col0 on, through the epilogue (bias, activation, the folded
+// residual), the columns past N skipped: the store of both tile sizes.
+fn store_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
+    for (var j = 0u; j < 4u; j++) {
+        let col = col0 + j;
+        if (col >= p.n) { continue; }
+        var v = v4[j];
+        if (p.bias_mode == 1u) { v += f32(bias[col]); }
+        if (p.bias_mode == 2u) { v += f32(bias[row]); }
+        if (p.act != 0u) { v = activate(v, p.act, 1.0); }
+        let at = (batch * p.m + row) * p.n + col;
+        if (p.residual == 1u) { v += f32(res[at]); }
+        c[at] = S(v);
+    }
+}
+
 fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + ty * 4u + i;
-        if (row >= p.m) { continue; }
-        let r = acc_row(i);
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + tx * 4u + j;
-            if (col >= p.n) { continue; }
-            var v = r[j];
-            if (p.bias_mode == 1u) { v += f32(bias[col]); }
-            if (p.bias_mode == 2u) { v += f32(bias[row]); }
-            if (p.act != 0u) { v = activate(v, p.act, 1.0); }
-            let at = (batch * p.m + row) * p.n + col;
-            if (p.residual == 1u) { v += f32(res[at]); }
-            c[at] = S(v);
-        }
+        if (row < p.m) { store_run(batch, row, n0 + tx * 4u, acc_row(i)); }
     }
 }
 
@@ -331,18 +335,7 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         let row = m0 + (i / 4u) * 64u + lid3.y * 4u + i % 4u;
         if (row >= p.m) { continue; }
         for (var half = 0u; half < 2u; half++) {
-            let v4 = large_acc(i, half);
-            for (var j = 0u; j < 4u; j++) {
-                let col = n0 + half * 64u + lid3.x * 4u + j;
-                if (col >= p.n) { continue; }
-                var v = v4[j];
-                if (p.bias_mode == 1u) { v += f32(bias[col]); }
-                if (p.bias_mode == 2u) { v += f32(bias[row]); }
-                if (p.act != 0u) { v = activate(v, p.act, 1.0); }
-                let at = (wid.z * p.m + row) * p.n + col;
-                if (p.residual == 1u) { v += f32(res[at]); }
-                c[at] = S(v);
-            }
+            store_run(wid.z, row, n0 + half * 64u + lid3.x * 4u, large_acc(i, half));
         }
     }
 }
