@@ -258,14 +258,14 @@ fn load_large(lid: u32, m0: u32, n0: u32, k0: u32, a_base: u32, b_base: u32) {
 }
 
 // The next_* registers into the workgroup tiles, k-major: a run of four along k is scattered over four k rows.
-fn store_large(lid: u32) {
+fn store_large(lid: u32, trans_b: bool) {
     let r = lid / 4u;
     let kk = (lid % 4u) * 4u;
     for (var j = 0u; j < 4u; j++) {
         tile_al[(kk + j) * TILE_LQ + r / 4u][r % 4u] = next_a0[j];
         tile_al[(kk + j) * TILE_LQ + 16u + r / 4u][r % 4u] = next_a1[j];
     }
-    if (p.trans_b == 1u) {
+    if (trans_b) {
         for (var j = 0u; j < 4u; j++) {
             tile_bl[(kk + j) * TILE_LQ + r / 4u][r % 4u] = next_b0[j];
             tile_bl[(kk + j) * TILE_LQ + 16u + r / 4u][r % 4u] = next_b1[j];
@@ -325,7 +325,7 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     clear_large();
     load_large(lid, m0, n0, 0u, a_base, b_base);
     for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
-        store_large(lid);
+        store_large(lid, p.trans_b == 1u);
         workgroupBarrier();
         if (k0 + TILE_K < p.k) { load_large(lid, m0, n0, k0 + TILE_K, a_base, b_base); }
         multiply_large(lid3.x, lid3.y);
@@ -366,57 +366,110 @@ struct ConvParams {
 }
 @group(0) @binding(0) var<uniform> cv: ConvParams;
 
+// Four weights of A ([O, C*KH*KW]) along k from k, zero past its edges.
+fn conv_weights(row: u32, k: u32, kdim: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    if (row >= cv.o) { return v; }
+    for (var j = 0u; j < 4u; j++) {
+        if (k + j < kdim) { v[j] = f32(a[row * kdim + k + j]); }
+    }
+    return v;
+}
+
+// Four values of the im2col matrix along its row k (one (channel, ky, kx)) from output pixel col on, zero in the
+// padding and past the edges.
+fn im2col_run(x_base: u32, k: u32, col: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    let window = cv.kh * cv.kw;
+    if (k >= cv.c * window) { return v; }
+    let ci = k / window;
+    let ky = (k % window) / cv.kw;
+    let kx = k % cv.kw;
+    for (var j = 0u; j < 4u; j++) {
+        let pixel = col + j;
+        // Unsigned arithmetic: a position in the top or left padding wraps around and fails `< h` / `< w`.
+        let iy = (pixel / cv.ow) * cv.stride_h + ky - cv.pad_h;
+        let ix = (pixel % cv.ow) * cv.stride_w + kx - cv.pad_w;
+        if (pixel < cv.oh * cv.ow && iy < cv.h && ix < cv.w) { v[j] = f32(b[x_base + (ci * cv.h + iy) * cv.w + ix]); }
+    }
+    return v;
+}
+
+// Four outputs of channel `row` from pixel col0 on, plus the bias, the pixels past the map skipped: the store of
+// both convolution tiles.
+fn store_conv_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
+    let pixels = cv.oh * cv.ow;
+    for (var j = 0u; j < 4u; j++) {
+        let col = col0 + j;
+        if (col >= pixels) { continue; }
+        var v = v4[j];
+        if (cv.has_bias == 1u) { v += f32(bias[row]); }
+        c[(batch * cv.o + row) * pixels + col] = S(v);
+    }
+}
+
 @compute @workgroup_size(16, 16)
 fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
     let n0 = wid.x * TILE;
     let x_base = wid.z * cv.c * cv.h * cv.w;
-    let pixels = cv.oh * cv.ow;
     let kdim = cv.c * cv.kh * cv.kw;
     clear_acc();
     let lr = lid / 4u;
     let lk = (lid % 4u) * 4u;
     let bk = lid / 16u;
     let bc = (lid % 16u) * 4u;
-    let window = cv.kh * cv.kw;
     for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
-        for (var j = 0u; j < 4u; j++) {
-            let k = k0 + lk + j;
-            let row = m0 + lr;
-            var wv = 0.0;
-            if (row < cv.o && k < kdim) { wv = f32(a[row * kdim + k]); }
-            tile_a[(lk + j) * TILE + lr] = wv;
-        }
-        let kb = k0 + bk;
-        let ci = kb / window;
-        let ky = (kb % window) / cv.kw;
-        let kx = kb % cv.kw;
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + bc + j;
-            // Unsigned arithmetic: a position in the top or left padding wraps around and fails `< h` / `< w`.
-            let iy = (col / cv.ow) * cv.stride_h + ky - cv.pad_h;
-            let ix = (col % cv.ow) * cv.stride_w + kx - cv.pad_w;
-            var xv = 0.0;
-            if (kb < kdim && col < pixels && iy < cv.h && ix < cv.w) {
-                xv = f32(b[x_base + (ci * cv.h + iy) * cv.w + ix]);
-            }
-            tile_b[bk * TILE + bc + j] = xv;
-        }
+        let wv = conv_weights(m0 + lr, k0 + lk, kdim);
+        for (var j = 0u; j < 4u; j++) { tile_a[(lk + j) * TILE + lr] = wv[j]; }
+        let xv = im2col_run(x_base, k0 + bk, n0 + bc);
+        for (var j = 0u; j < 4u; j++) { tile_b[bk * TILE + bc + j] = xv[j]; }
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {
         let row = m0 + lid3.y * 4u + i;
+        if (row < cv.o) { store_conv_run(wid.z, row, n0 + lid3.x * 4u, acc_row(i)); }
+    }
+}
+
+// The same convolution on the 128 x 128 tiles of matmul_vec4_128, for the large maps of high-resolution views: the
+// same registers, the next K step gathered while this one multiplies. Any shape (the loads are scalar).
+// Dispatch: (ceil(OH*OW / 128), ceil(O / 128), batch).
+fn load_conv_large(lid: u32, m0: u32, n0: u32, k0: u32, x_base: u32, kdim: u32) {
+    let r = lid / 4u;
+    let k = k0 + (lid % 4u) * 4u;
+    next_a0 = conv_weights(m0 + r, k, kdim);
+    next_a1 = conv_weights(m0 + 64u + r, k, kdim);
+    let kb = k0 + lid / 32u;
+    let col = n0 + (lid % 32u) * 4u;
+    next_b0 = im2col_run(x_base, kb, col);
+    next_b1 = im2col_run(x_base, kb + 8u, col);
+}
+
+@compute @workgroup_size(16, 16)
+fn conv2d_gemm_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE_L;
+    let n0 = wid.x * TILE_L;
+    let x_base = wid.z * cv.c * cv.h * cv.w;
+    let kdim = cv.c * cv.kh * cv.kw;
+    clear_large();
+    load_conv_large(lid, m0, n0, 0u, x_base, kdim);
+    for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
+        store_large(lid, false);
+        workgroupBarrier();
+        if (k0 + TILE_K < kdim) { load_conv_large(lid, m0, n0, k0 + TILE_K, x_base, kdim); }
+        multiply_large(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 8u; i++) {
+        let row = m0 + (i / 4u) * 64u + lid3.y * 4u + i % 4u;
         if (row >= cv.o) { continue; }
-        let r = acc_row(i);
-        for (var j = 0u; j < 4u; j++) {
-            let col = n0 + lid3.x * 4u + j;
-            if (col >= pixels) { continue; }
-            var v = r[j];
-            if (cv.has_bias == 1u) { v += f32(bias[row]); }
-            c[(wid.z * cv.o + row) * pixels + col] = S(v);
+        for (var half = 0u; half < 2u; half++) {
+            store_conv_run(wid.z, row, n0 + half * 64u + lid3.x * 4u, large_acc(i, half));
         }
     }
 }

@@ -70,8 +70,8 @@ fn check(cases: Vec<Case>) {
     check_runs(cases, false)
 }
 
-/// [`check`], and again with the matmuls forced onto their 128 x 128 tiles (at f32 and f16), which the device's
-/// own rule gives only to products too big for these cases.
+/// [`check`], and again with the matmuls and dense convolutions forced onto their 128 x 128 tiles (at f32 and f16),
+/// which the device's own rule gives only to products too big for these cases.
 fn check_with_large_tiles(cases: Vec<Case>) {
     check_runs(cases, true)
 }
@@ -243,13 +243,15 @@ fn matmul_family() {
 #[test]
 fn conv_family() {
     // (name, x, w, stride, padding, groups, bias)
-    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 19] = [
+    let shapes: [(&str, [usize; 4], [usize; 4], usize, usize, usize, bool); 20] = [
         // The CPU's GEMM split by blocks of 2048 output pixels, the last block ragged.
         ("1x1 over 4900 pixels", [1, 5, 70, 70], [7, 5, 1, 1], 1, 0, 1, true),
         ("3x3 pad 1 over 4160 pixels", [1, 3, 65, 64], [6, 3, 3, 3], 1, 1, 1, false),
         ("patchify 16x16/16", [2, 3, 48, 40], [16, 3, 16, 16], 16, 0, 1, false),
         // The implicit GEMM past one 64 x 64 tile in both directions, K not a multiple of its 16-deep steps.
         ("3x3 pad 1, 70 outputs over 380 pixels", [2, 7, 20, 19], [70, 7, 3, 3], 1, 1, 1, true),
+        // And past one 128 x 128 tile (forced onto them below), K = 45 not a multiple of four.
+        ("3x3 pad 1, 140 outputs over 300 pixels", [2, 5, 15, 20], [140, 5, 3, 3], 1, 1, 1, true),
         // The depthwise tile: several 16 x 16 tiles with ragged edges, a stride, the largest window it holds
         // (15 + 33 = 48) and one past it (the direct kernel), and a channel multiplier (the direct kernel).
         ("depthwise 7x7 over 3 x 3 tiles", [1, 5, 37, 35], [5, 1, 7, 7], 1, 3, 5, true),

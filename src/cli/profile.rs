@@ -42,12 +42,13 @@ pub fn run(
             let times = medians(runs.iter().map(|r| r[s].as_slice()));
             rows.extend(grouped(stage, &times, peaks));
         }
-        let square = match (peaks, policy.gpu()) {
-            (Some(p), Some(g)) => square_matmuls(g, p)?,
-            _ => Vec::new(),
+        let (square, convs) = match (peaks, policy.gpu()) {
+            (Some(p), Some(g)) => (square_matmuls(g, p)?, reference_convs(g, p)?),
+            _ => (Vec::new(), Vec::new()),
         };
         let peaks = peaks.map(|p| json!({"gflops": p.gflops, "gbps": p.gbps}));
-        reports.push(json!({"backend": name, "peaks": peaks, "rows": rows, "square_matmuls": square}));
+        reports.push(json!({"backend": name, "peaks": peaks, "rows": rows, "square_matmuls": square,
+                            "conv3x3": convs}));
     }
     if as_json {
         let key = if roofline { "kernels" } else { "profile" };
@@ -57,7 +58,8 @@ pub fn run(
     for r in &reports {
         println!("{}", r["backend"].as_str().unwrap_or(""));
         print_table(r["rows"].as_array().map_or(&[][..], |v| v), roofline);
-        print_square_matmuls(r["square_matmuls"].as_array().map_or(&[][..], |v| v));
+        print_tile_rows("square f32 matmul", r["square_matmuls"].as_array().map_or(&[][..], |v| v));
+        print_tile_rows("f32 conv 3x3", r["conv3x3"].as_array().map_or(&[][..], |v| v));
     }
     Ok(())
 }
@@ -66,28 +68,52 @@ pub fn run(
 fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     let mut rows = Vec::new();
     for &n in gpu::probe::square_matmul_sides(g) {
-        for (tiles, side) in [(gpu::MatmulTiles::Small, 64), (gpu::MatmulTiles::Large, 128)] {
+        for (tiles, side) in TILES {
             eprintln!("  [{}] square matmul {n} on {side} x {side} tiles ...", g.info().name);
             let seconds = gpu::probe::square_matmul_seconds(g, n, tiles)?;
-            let gflops = 2.0 * (n as f64).powi(3) / seconds * 1e-9;
-            rows.push(json!({"n": n, "tile": side, "ms": seconds * 1e3, "gflops": gflops,
-                             "of_peak_flops": gflops / peaks.gflops}));
+            let flops = 2.0 * (n as f64).powi(3);
+            let mut row = tile_row(format!("{n} x {n} x {n}"), side, seconds, flops, peaks);
+            row["n"] = json!(n);
+            rows.push(row);
         }
     }
     Ok(rows)
 }
 
-fn print_square_matmuls(rows: &[Value]) {
+/// The GPU's reference 3x3 convolution (`gpu::probe::reference_conv`) on both tile sizes, against its FMA peak.
+fn reference_convs(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
+    let (channels, map) = gpu::probe::reference_conv(g);
+    let mut rows = Vec::new();
+    for (tiles, side) in TILES {
+        eprintln!(
+            "  [{}] 3x3 conv of {channels} channels at {map} x {map} on {side} x {side} tiles ...",
+            g.info().name
+        );
+        let seconds = gpu::probe::conv3x3_seconds(g, channels, map, tiles)?;
+        let flops = 2.0 * (channels * channels * 9 * map * map) as f64;
+        rows.push(tile_row(format!("{channels} ch, {map} x {map}"), side, seconds, flops, peaks));
+    }
+    Ok(rows)
+}
+
+/// The two tile sizes of the GPU's matmuls and dense convolutions, by their side.
+const TILES: [(gpu::MatmulTiles, usize); 2] = [(gpu::MatmulTiles::Small, 64), (gpu::MatmulTiles::Large, 128)];
+
+fn tile_row(shape: String, tile: usize, seconds: f64, flops: f64, peaks: Peaks) -> Value {
+    let gflops = flops / seconds * 1e-9;
+    json!({"shape": shape, "tile": tile, "ms": seconds * 1e3, "gflops": gflops, "of_peak_flops": gflops / peaks.gflops})
+}
+
+fn print_tile_rows(title: &str, rows: &[Value]) {
     if rows.is_empty() {
         return;
     }
-    println!("{:<20} {:>6} {:>10} {:>9} {:>7}", "square f32 matmul", "tile", "ms", "GFLOP/s", "%FMA");
+    println!("{title:<20} {:>6} {:>10} {:>9} {:>7}", "tile", "ms", "GFLOP/s", "%FMA");
     for r in rows {
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
-        let n = r["n"].as_u64().unwrap_or(0);
         println!(
             "{:<20} {:>6} {:>10.3} {:>9.2} {:>6.1}%",
-            format!("{n} x {n} x {n}"),
+            r["shape"].as_str().unwrap_or(""),
             r["tile"].as_u64().unwrap_or(0),
             f("ms"),
             f("gflops"),

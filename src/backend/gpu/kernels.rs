@@ -236,8 +236,8 @@ pub enum MatmulTiles {
     Auto,
     /// 64 x 64 everywhere.
     Small,
-    /// 128 x 128 wherever the shape allows (K % 4 == 0, and N % 4 == 0 when B is not transposed), however small
-    /// the product: for tests and benchmarks.
+    /// 128 x 128 wherever the shape allows (K % 4 == 0, and N % 4 == 0 when B is not transposed; every dense
+    /// convolution), however small the product: for tests and benchmarks.
     Large,
 }
 
@@ -381,10 +381,16 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             let window = [ws[2], ws[3]];
             let params = conv_params(n, xs, od, window, *stride, *padding, [ws[1], ws[0] / groups], has_bias);
             if *groups == 1 {
-                // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B.
+                // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B; the large tiles on
+                // the same rule as a matmul's.
                 let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
-                let workgroups = grid(name, (od[2] * od[3]).div_ceil(64), ws[0].div_ceil(64), xs[0])?;
-                return one(k("matmul.wgsl", "conv2d_gemm"), params, binds, workgroups);
+                let pixels = od[2] * od[3];
+                let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], large_from) {
+                    true => ("conv2d_gemm_128", 128),
+                    false => ("conv2d_gemm", 64),
+                };
+                let workgroups = grid(name, pixels.div_ceil(tile), ws[0].div_ceil(tile), xs[0])?;
+                return one(k("matmul.wgsl", entry), params, binds, workgroups);
             }
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             let depthwise = *groups == xs[1] && ws[0] == xs[1];
@@ -626,5 +632,30 @@ mod tests {
         let threads = std::thread::available_parallelism().unwrap().get();
         assert_eq!(Auto.large_from(true), threads);
         assert_eq!(Small.large_from(true), usize::MAX);
+    }
+
+    /// The kernel `lower` picks for a [batch, c, h, w] input under an [o, c, k, k] convolution (stride k, no padding)
+    /// on `tiles` on a hardware GPU.
+    fn conv_kernel(batch: usize, c: usize, hw: usize, o: usize, k: usize, tiles: MatmulTiles) -> &'static str {
+        let mut g = Graph::new();
+        let x = g.input("x", [batch, c, hw, hw]).unwrap();
+        let w = g.input("w", [o, c, k, k]).unwrap();
+        let y = g.conv2d(x, w, None, [k, k], [0, 0], 1).unwrap();
+        g.output(y);
+        let node = g.nodes.last().unwrap();
+        lower(&g, node, tiles.large_from(false)).unwrap()[0].kernel.entry
+    }
+
+    #[test]
+    fn dense_convolutions_take_the_large_tiles_on_the_matmul_rule() {
+        use MatmulTiles::*;
+        // ConvNeXt-Base's stem at 448 px: 112 x 112 pixels of 128 channels, 98 tiles a view, so two views are too
+        // few and eight enough; its first 2x2 downsample (to 56 x 56 and 256 channels) is one view's 25 x 2.
+        assert_eq!(conv_kernel(2, 3, 448, 128, 4, Auto), "conv2d_gemm");
+        assert_eq!(conv_kernel(8, 3, 448, 128, 4, Auto), "conv2d_gemm_128");
+        assert_eq!(conv_kernel(1, 128, 112, 256, 2, Auto), "conv2d_gemm");
+        assert_eq!(conv_kernel(8, 3, 448, 128, 4, Small), "conv2d_gemm");
+        // Any shape takes them when forced: the loads are scalar.
+        assert_eq!(conv_kernel(1, 3, 9, 5, 3, Large), "conv2d_gemm_128");
     }
 }

@@ -54,11 +54,41 @@ pub fn square_matmul_seconds(gpu: &Gpu, n: usize, tiles: MatmulTiles) -> Result<
     g.output(c);
     let mut rng = Rng::new(n as u64);
     let inputs = [Tensor::randn([n, n], 1.0, &mut rng), Tensor::randn([n, n], 1.0, &mut rng)];
+    best_kernel_seconds(gpu, g, &inputs, tiles)
+}
+
+/// The 3x3 convolution (stride 1, padding 1, `channels` in and out, on a `side` x `side` map) that `bench
+/// --kernels` times on both tile sizes on `gpu`: the real-world preset's costliest, its FPN's and hr_smooth's 256
+/// channels on the 112 x 112 map of a 448 px view; half the channels and side on a software adapter.
+pub fn reference_conv(gpu: &Gpu) -> (usize, usize) {
+    if super::is_software(gpu.info()) {
+        (128, 56)
+    } else {
+        (256, 112)
+    }
+}
+
+/// The kernel time of `reference_conv`'s convolution at (`channels`, `side`) on `tiles`, as `square_matmul_seconds`.
+pub fn conv3x3_seconds(gpu: &Gpu, channels: usize, side: usize, tiles: MatmulTiles) -> Result<f64> {
+    let mut g = Graph::new();
+    let x = g.input("x", [1, channels, side, side])?;
+    let w = g.input("w", [channels, channels, 3, 3])?;
+    let y = g.conv2d(x, w, None, [1, 1], [1, 1], 1)?;
+    g.output(y);
+    let mut rng = Rng::new(side as u64);
+    let inputs = [
+        Tensor::randn([1, channels, side, side], 1.0, &mut rng),
+        Tensor::randn([channels, channels, 3, 3], 0.1, &mut rng),
+    ];
+    best_kernel_seconds(gpu, g, &inputs, tiles)
+}
+
+fn best_kernel_seconds(gpu: &Gpu, g: Graph, inputs: &[Tensor], tiles: MatmulTiles) -> Result<f64> {
     let mut exe = gpu.load(g, GpuOptions { matmul_tiles: tiles, ..Default::default() })?;
-    crate::Executable::run(&mut exe, &inputs)?;
+    crate::Executable::run(&mut exe, inputs)?;
     let mut best = f64::INFINITY;
     for _ in 0..3 {
-        best = best.min(exe.profile(&inputs)?.iter().map(|t| t.seconds).sum());
+        best = best.min(exe.profile(inputs)?.iter().map(|t| t.seconds).sum());
     }
     Ok(best)
 }
