@@ -20,6 +20,10 @@ struct ConvParams {
     cg: u32,         // input channels per group
     og: u32,         // output channels per group
     has_bias: u32,
+    act: u32,        // activation code (common.wgsl) after the bias: dense convolutions only
+    residual: u32,   // 1: add r last (an add folded into a dense convolution)
+    _pad0: u32,
+    _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read_write> x: array<S>;    // [batch, c, h, w]

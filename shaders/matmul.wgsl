@@ -363,6 +363,10 @@ struct ConvParams {
     cg: u32,         // input channels per group
     og: u32,         // output channels per group
     has_bias: u32,
+    act: u32,        // activation code (common.wgsl) after the bias: dense convolutions only
+    residual: u32,   // 1: add r last (an add folded into a dense convolution)
+    _pad0: u32,
+    _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> cv: ConvParams;
 
@@ -395,8 +399,8 @@ fn im2col_run(x_base: u32, k: u32, col: u32) -> vec4<f32> {
     return v;
 }
 
-// Four outputs of channel `row` from pixel col0 on, plus the bias, the pixels past the map skipped: the store of
-// both convolution tiles.
+// Four outputs of channel `row` from pixel col0 on through the epilogue (bias, activation, the folded residual),
+// the pixels past the map skipped: the store of both convolution tiles.
 fn store_conv_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
     let pixels = cv.oh * cv.ow;
     for (var j = 0u; j < 4u; j++) {
@@ -404,7 +408,10 @@ fn store_conv_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
         if (col >= pixels) { continue; }
         var v = v4[j];
         if (cv.has_bias == 1u) { v += f32(bias[row]); }
-        c[(batch * cv.o + row) * pixels + col] = S(v);
+        if (cv.act != 0u) { v = activate(v, cv.act, 1.0); }
+        let at = (batch * cv.o + row) * pixels + col;
+        if (cv.residual == 1u) { v += f32(res[at]); }
+        c[at] = S(v);
     }
 }
 

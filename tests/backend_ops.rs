@@ -628,7 +628,7 @@ fn residual_adds_fold_into_the_linear_that_feeds_them_and_nothing_else() {
     for t in [fused, scaled, broadcast, shared, d] {
         g.output(t);
     }
-    let folded = imitdiff::backend::fuse_residuals(g.clone());
+    let folded = imitdiff::backend::fuse_epilogues(g.clone());
     let kinds: Vec<&Op> = folded.nodes.iter().map(|n| &n.op).collect();
     let linear = |residual| Op::Linear { act: None, residual };
     assert_eq!(
@@ -663,6 +663,74 @@ fn residual_adds_fold_into_the_linear_that_feeds_them_and_nothing_else() {
         let got = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
         for (k, (a, b)) in got.iter().zip(&out).enumerate() {
             assert!(nmse(&a.data, &b.data) < 1e-10, "output {k}: gpu nmse {}", nmse(&a.data, &b.data));
+        }
+    }
+}
+
+#[test]
+fn activations_and_adds_fold_into_the_dense_convolutions_that_feed_them() {
+    use imitdiff::graph::Op;
+    let mut rng = Rng::new(13);
+    let mut g = Graph::new();
+    let x = g.input("x", [2, 8, 9, 7]).unwrap();
+    let r = g.input("r", [2, 12, 9, 7]).unwrap();
+    let mut weight = |g: &mut Graph, name: &str, dims: &[usize]| g.weight(name, Tensor::randn(dims, 0.3, &mut rng));
+    let (w3, b3) = (weight(&mut g, "w3", &[12, 8, 3, 3]).unwrap(), weight(&mut g, "b3", &[12]).unwrap());
+    let w1 = weight(&mut g, "w1", &[12, 8, 1, 1]).unwrap();
+    let wd = weight(&mut g, "wd", &[8, 1, 3, 3]).unwrap();
+    // A 3x3 convolution, GELU, plus r: one op (ConvNeXt's and MBConv's pattern, on the implicit GEMM).
+    let a = g.conv2d(x, w3, Some(b3), [1, 1], [1, 1], 1).unwrap();
+    let a = g.unary(a, Activation::GeluErf).unwrap();
+    let a = g.add(r, a).unwrap();
+    // A 1x1 convolution (the matmul path) and SiLU, with no bias: one op.
+    let b = g.conv2d(x, w1, None, [1, 1], [0, 0], 1).unwrap();
+    let b = g.unary(b, Activation::Silu).unwrap();
+    // A depthwise convolution keeps its activation; so does a convolution whose output is read elsewhere.
+    let c = g.conv2d(x, wd, None, [1, 1], [1, 1], 8).unwrap();
+    let c = g.unary(c, Activation::Relu).unwrap();
+    let d = g.conv2d(x, w1, None, [1, 1], [0, 0], 1).unwrap();
+    let e = g.unary(d, Activation::Relu).unwrap();
+    for t in [a, b, c, d, e] {
+        g.output(t);
+    }
+    let folded = imitdiff::backend::fuse_epilogues(g.clone());
+    let kinds: Vec<&Op> = folded.nodes.iter().map(|n| &n.op).collect();
+    let conv = |pad, groups, act, residual| Op::Conv2d { stride: [1, 1], padding: [pad, pad], groups, act, residual };
+    assert_eq!(
+        kinds,
+        [
+            &conv(1, 1, Some(Activation::GeluErf), true),
+            &conv(0, 1, Some(Activation::Silu), false),
+            &conv(1, 8, None, false),
+            &Op::Unary(Activation::Relu),
+            &conv(0, 1, None, false),
+            &Op::Unary(Activation::Relu),
+        ]
+    );
+    // The folded ops compute what the ops did one by one: the same graph with every intermediate an output too
+    // folds nothing.
+    let mut unfolded = g.clone();
+    for n in &g.nodes {
+        unfolded.output(n.output);
+    }
+    assert_eq!(imitdiff::backend::fuse_epilogues(unfolded.clone()).nodes.len(), g.nodes.len());
+    let inputs = [Tensor::randn([2, 8, 9, 7], 1.0, &mut rng), Tensor::randn([2, 12, 9, 7], 1.0, &mut rng)];
+    let want = CpuExecutable::new(unfolded).unwrap().run(&inputs).unwrap();
+    let got = CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap();
+    for k in 0..5 {
+        assert!(
+            nmse(&got[k].data, &want[k].data) < 1e-12,
+            "cpu output {k}: nmse {}",
+            nmse(&got[k].data, &want[k].data)
+        );
+    }
+    let Some(gpu) = common::gpu() else { return };
+    for tiles in [MatmulTiles::Small, MatmulTiles::Large] {
+        let opts = GpuOptions { poison: true, matmul_tiles: tiles, ..Default::default() };
+        let out = gpu.load(g.clone(), opts).unwrap().run(&inputs).unwrap();
+        for k in 0..5 {
+            let e = nmse(&out[k].data, &want[k].data);
+            assert!(e < 1e-10, "{tiles:?}: gpu output {k}: nmse {e}");
         }
     }
 }

@@ -109,12 +109,16 @@ pub fn fold_constants(mut g: Graph) -> Graph {
     g
 }
 
-/// Residual fusion, run by both backends at load after constant folding: `linear(x) + r` becomes one linear that
-/// adds `r` as it writes its output, so the sum costs no op of its own, no dispatch and no second pass over the
-/// tensor. Applies where the add is a plain one (alpha = beta = 1) of two equal shapes and the linear's output feeds
-/// nothing else. The fused op takes the add's place in the order (every input of both is computed by then) and the
-/// linear's name.
-pub fn fuse_residuals(mut g: Graph) -> Graph {
+/// Epilogue fusion, run by both backends at load after constant folding: an activation or a residual add after a
+/// linear or a dense convolution (groups 1) is done by that op as it writes its output, so it costs no op of its
+/// own, no dispatch and no second pass over the tensor:
+/// - `act(linear(x))` becomes a linear with that activation, where it has none yet and no residual;
+/// - `linear(x) + r` becomes one linear that adds `r` last, where the add is a plain one (alpha = beta = 1) of two
+///   equal shapes; after the first, `r + act(linear(x))` becomes one op too (ConvNeXt's MLP, MBConv).
+///
+/// Each applies only where the producer's output feeds nothing else. The fused op takes the later op's place in
+/// the order (every input of both is computed by then) and the producer's name.
+pub fn fuse_epilogues(mut g: Graph) -> Graph {
     let mut uses = vec![0usize; g.tensors.len()];
     for n in &g.nodes {
         for &t in &n.inputs {
@@ -129,27 +133,64 @@ pub fn fuse_residuals(mut g: Graph) -> Graph {
     let mut remove = vec![false; g.nodes.len()];
     for i in 0..g.nodes.len() {
         let node = &g.nodes[i];
-        if node.op != (Op::Add { alpha: 1.0, beta: 1.0 }) || g.shape(node.inputs[0]) != g.shape(node.inputs[1]) {
-            continue;
-        }
-        let (a, b) = (node.inputs[0], node.inputs[1]);
-        let fusable = |t: TensorId| {
-            producer.get(&t.0).copied().filter(|&p| {
-                !remove[p] && uses[t.0] == 1 && matches!(g.nodes[p].op, Op::Linear { residual: false, .. })
-            })
+        // The op computing t, where it can take the epilogue and t is used by this node alone.
+        let fusable = |t: TensorId, adding_act: bool| {
+            producer
+                .get(&t.0)
+                .copied()
+                .filter(|&p| !remove[p] && uses[t.0] == 1 && takes_epilogue(&g.nodes[p].op, adding_act))
         };
-        let Some((linear, r)) = fusable(a).map(|p| (p, b)).or_else(|| fusable(b).map(|p| (p, a))) else { continue };
-        let Op::Linear { act, .. } = g.nodes[linear].op else { unreachable!("checked above") };
-        let mut inputs = g.nodes[linear].inputs.clone();
-        inputs.push(r);
-        let name = g.nodes[linear].name.clone();
-        let add = &mut g.nodes[i];
-        add.op = Op::Linear { act, residual: true };
-        add.inputs = inputs;
-        add.name = name;
-        remove[linear] = true;
+        let (p, fused_op, extra) = match node.op {
+            Op::Unary(a) => {
+                let Some(p) = fusable(node.inputs[0], true) else { continue };
+                (p, with_epilogue(&g.nodes[p].op, Some(a), false), None)
+            }
+            Op::Add { alpha, beta }
+                if alpha == 1.0 && beta == 1.0 && g.shape(node.inputs[0]) == g.shape(node.inputs[1]) =>
+            {
+                let (a, b) = (node.inputs[0], node.inputs[1]);
+                let Some((p, r)) = fusable(a, false).map(|p| (p, b)).or_else(|| fusable(b, false).map(|p| (p, a)))
+                else {
+                    continue;
+                };
+                (p, with_epilogue(&g.nodes[p].op, None, true), Some(r))
+            }
+            _ => continue,
+        };
+        let mut inputs = g.nodes[p].inputs.clone();
+        inputs.extend(extra);
+        let name = g.nodes[p].name.clone();
+        let later = &mut g.nodes[i];
+        later.op = fused_op;
+        later.inputs = inputs;
+        later.name = name;
+        remove[p] = true;
     }
     let mut k = remove.into_iter();
     g.nodes.retain(|_| !k.next().unwrap_or(false));
     g
+}
+
+/// Whether `op` can take an epilogue (an activation when `adding_act`, else a residual): a linear or a dense
+/// convolution with no residual yet, and no activation yet where one is to be added.
+fn takes_epilogue(op: &Op, adding_act: bool) -> bool {
+    match op {
+        Op::Linear { act, residual: false } | Op::Conv2d { groups: 1, act, residual: false, .. } => {
+            !(adding_act && act.is_some())
+        }
+        _ => false,
+    }
+}
+
+/// `op` (one that `takes_epilogue`) with the activation `new_act` where given, and the residual where `residual`.
+fn with_epilogue(op: &Op, new_act: Option<crate::graph::Activation>, residual: bool) -> Op {
+    let mut op = op.clone();
+    match &mut op {
+        Op::Linear { act, residual: r } | Op::Conv2d { act, residual: r, .. } => {
+            *act = new_act.or(*act);
+            *r |= residual;
+        }
+        _ => unreachable!("takes_epilogue checked the op"),
+    }
+    op
 }

@@ -61,7 +61,7 @@ pub struct Sinusoidal {
 pub enum Op {
     /// y = x W^T + b, then the optional activation, then plus r when `residual`: inputs x [..., K], W [N, K]
     /// (PyTorch layout), optional b [N], and r [..., N] last when `residual`. Graphs are built without r; the
-    /// backends fold a residual add into the linear that feeds it at load ([`crate::backend::fuse_residuals`]).
+    /// backends fold a residual add into the linear that feeds it at load ([`crate::backend::fuse_epilogues`]).
     Linear {
         act: Option<Activation>,
         residual: bool,
@@ -71,11 +71,15 @@ pub enum Op {
     MatMul {
         trans_b: bool,
     },
-    /// NCHW convolution, weight [C_out, C_in / groups, kh, kw], optional bias [C_out].
+    /// NCHW convolution, weight [C_out, C_in / groups, kh, kw], optional bias [C_out], then the optional activation,
+    /// then plus r [N, C_out, H_out, W_out] (last) when `residual`. Graphs are built with neither; the backends fold
+    /// an activation or an add that follows a dense convolution (groups 1) into it at load, as for a linear.
     Conv2d {
         stride: [usize; 2],
         padding: [usize; 2],
         groups: usize,
+        act: Option<Activation>,
+        residual: bool,
     },
     /// NCHW transposed convolution (PyTorch's ConvTranspose2d, groups 1, no output padding), weight
     /// [C_in, C_out, kh, kw], optional bias [C_out]; output side (in - 1) * stride - 2 * padding + kernel.
@@ -247,11 +251,11 @@ pub struct Node {
 }
 
 impl Node {
-    /// A linear's bias and residual inputs (None for other ops).
-    pub fn linear_extras(&self) -> (Option<TensorId>, Option<TensorId>) {
+    /// A linear's or a convolution's bias and residual inputs (None for other ops).
+    pub fn bias_and_residual(&self) -> (Option<TensorId>, Option<TensorId>) {
         match self.op {
-            Op::Linear { residual, .. } => {
-                let r = residual.then(|| *self.inputs.last().expect("a residual linear has its r"));
+            Op::Linear { residual, .. } | Op::Conv2d { residual, .. } => {
+                let r = residual.then(|| *self.inputs.last().expect("a residual op has its r"));
                 let bias_at = self.inputs.len() - residual as usize;
                 (if bias_at > 2 { Some(self.inputs[2]) } else { None }, r)
             }
@@ -437,7 +441,7 @@ impl Graph {
         }
         let ho = (h + 2 * padding[0] - kh) / stride[0] + 1;
         let wo = (wd + 2 * padding[1] - kw) / stride[1] + 1;
-        self.push(Op::Conv2d { stride, padding, groups }, ins, Shape::new([n, o, ho, wo]))
+        self.push(Op::Conv2d { stride, padding, groups, act: None, residual: false }, ins, Shape::new([n, o, ho, wo]))
     }
 
     /// PyTorch's ConvTranspose2d (groups 1, dilation 1, no output padding): x [N, C_in, H, W], weight

@@ -52,8 +52,8 @@ struct Block {
     conv_dw: Affine,
     norm: Affine,
     fc1: Affine,
+    /// With the layer scale gamma folded in.
     fc2: Affine,
-    gamma: TensorId,
 }
 
 struct Stage {
@@ -82,11 +82,25 @@ fn norm(g: &mut Graph, r: &mut WeightReader, name: &str, c: usize) -> Result<Aff
     Ok((param(g, r, &format!("{name}.weight"), &[c])?, param(g, r, &format!("{name}.bias"), &[c])?))
 }
 
-/// A Linear [out, inp] as the weight of a 1x1 convolution.
-fn linear_as_conv(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize, inp: usize) -> Result<Affine> {
-    let w = r.take(&format!("{name}.weight"), &[out, inp])?;
+/// A Linear [out, inp] as the weight of a 1x1 convolution, each output channel o scaled by `scale[o]` (all ones
+/// but for fc2).
+fn linear_as_conv(
+    g: &mut Graph,
+    r: &mut WeightReader,
+    name: &str,
+    [out, inp]: [usize; 2],
+    scale: Option<&[f32]>,
+) -> Result<Affine> {
+    let mut w = r.take(&format!("{name}.weight"), &[out, inp])?;
+    let mut b = r.take(&format!("{name}.bias"), &[out])?;
+    if let Some(scale) = scale {
+        for (o, &s) in scale.iter().enumerate() {
+            w.data[o * inp..(o + 1) * inp].iter_mut().for_each(|v| *v *= s);
+            b.data[o] *= s;
+        }
+    }
     let w = g.weight(&format!("{name}.weight"), Tensor::new([out, inp, 1, 1], w.data)?)?;
-    Ok((w, param(g, r, &format!("{name}.bias"), &[out])?))
+    Ok((w, g.weight(&format!("{name}.bias"), b)?))
 }
 
 impl ConvNext {
@@ -109,13 +123,14 @@ impl ConvNext {
             let mut blocks = Vec::new();
             for j in 0..depth {
                 let b = format!("{s}.blocks.{j}");
+                // The layer scale folded into fc2: gamma (W y + b) = (gamma W) y + gamma b, so the block's MLP ends
+                // in one op (and, with the residual folded in at load, the block in four).
                 let gamma = r.take(&format!("{b}.gamma"), &[c])?;
                 blocks.push(Block {
                     conv_dw: conv(g, r, &format!("{b}.conv_dw"), [c, 1, 7, 7])?,
                     norm: norm(g, r, &format!("{b}.norm"), c)?,
-                    fc1: linear_as_conv(g, r, &format!("{b}.mlp.fc1"), 4 * c, c)?,
-                    fc2: linear_as_conv(g, r, &format!("{b}.mlp.fc2"), c, 4 * c)?,
-                    gamma: g.weight(&format!("{b}.gamma"), Tensor::new([c, 1, 1], gamma.data)?)?,
+                    fc1: linear_as_conv(g, r, &format!("{b}.mlp.fc1"), [4 * c, c], None)?,
+                    fc2: linear_as_conv(g, r, &format!("{b}.mlp.fc2"), [c, 4 * c], Some(&gamma.data))?,
                 });
             }
             stages.push(Stage { downsample, blocks });
@@ -153,7 +168,6 @@ impl ConvNext {
                 let y = g.conv2d(y, blk.fc1.0, Some(blk.fc1.1), [1, 1], [0, 0], 1)?;
                 let y = g.unary(y, Activation::GeluErf)?;
                 let y = g.conv2d(y, blk.fc2.0, Some(blk.fc2.1), [1, 1], [0, 0], 1)?;
-                let y = g.mul(y, blk.gamma)?;
                 x = g.add(x, y)?;
             }
             maps.push(x);

@@ -59,7 +59,7 @@ pub use elementwise::{activation, broadcast_strides, erf};
 use super::{check_inputs, DispatchTime, Executable};
 use crate::error::Result;
 use crate::graph::planner::{self, Plan, PlanLimits};
-use crate::graph::{Graph, Node, Op, TensorKind};
+use crate::graph::{Activation, Graph, Node, Op, TensorKind};
 use crate::tensor::{Shape, Tensor};
 use std::sync::Arc;
 
@@ -144,7 +144,7 @@ enum Profile {
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
         simd::from_env()?; // a bad IMITDIFF_CPU is an error here, not silently the detected tier
-        let graph = super::fuse_residuals(super::fold_constants(graph));
+        let graph = super::fuse_epilogues(super::fold_constants(graph));
         // The CPU has no binding limit; the plan is used for order and lifetimes.
         let plan =
             planner::plan(&graph, PlanLimits { max_binding_bytes: u64::MAX / 2, offset_alignment: 4, elem_bytes: 4 })?;
@@ -201,7 +201,7 @@ impl CpuExecutable {
         }
         // A convolution weight Winograd runs: its filters transformed once.
         for node in &graph.nodes {
-            let Op::Conv2d { stride, padding, groups } = node.op else { continue };
+            let Op::Conv2d { stride, padding, groups, .. } = node.op else { continue };
             let TensorKind::Weight(w) = &graph.info(node.inputs[1]).kind else { continue };
             let s = conv::ConvShape::new(graph.shape(node.inputs[0]).dims(), w.shape.dims(), stride, padding, groups);
             if conv::winograd_fits(&s) && prepared_weights[node.inputs[1].0].is_none() {
@@ -303,9 +303,10 @@ impl CpuExecutable {
                             .zip(ws.par_iter())
                             .for_each(|((o, a), w)| few_rows::linear(tier, a, w, None, None, k, n, o));
                     }
-                    (Op::Conv2d { stride, padding, groups }, Some(PreparedWeight::Winograd(u))) => {
+                    (Op::Conv2d { stride, padding, groups, act, .. }, Some(PreparedWeight::Winograd(u))) => {
                         let s = conv::ConvShape::new(dims(0), dims(1), *stride, *padding, *groups);
-                        conv::winograd(ins[0], u, ins.get(2).copied(), &s, &mut out)
+                        conv::winograd(ins[0], u, bias(node, &ins), &s, &mut out);
+                        epilogue(node, *act, &ins, &mut out);
                     }
                     _ => run_node(g, node, &ins, &mut out),
                 }
@@ -383,14 +384,22 @@ impl Executable for CpuExecutable {
 /// Executes one op on plain row-major tensors (PyTorch layouts). Shapes were validated when the graph was built. A linear layer's weight (ins[1]) is [K, N].
 /// A linear's bias among its input values.
 fn bias<'a>(node: &Node, ins: &[&'a [f32]]) -> Option<&'a [f32]> {
-    node.linear_extras().0.map(|_| ins[2])
+    node.bias_and_residual().0.map(|_| ins[2])
 }
 
-/// A fused linear's residual, added to its output while that is still in cache.
+/// A fused linear's or convolution's residual, added to its output while that is still in cache.
 fn add_residual(node: &Node, ins: &[&[f32]], out: &mut [f32]) {
-    if node.linear_extras().1.is_some() {
+    if node.bias_and_residual().1.is_some() {
         elementwise::add_in_place(out, ins[ins.len() - 1]);
     }
+}
+
+/// A fused convolution's activation, then its residual.
+fn epilogue(node: &Node, act: Option<Activation>, ins: &[&[f32]], out: &mut [f32]) {
+    if let Some(a) = act {
+        elementwise::apply_activation(out, a);
+    }
+    add_residual(node, ins, out);
 }
 
 pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
@@ -410,10 +419,11 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             let batch = sa.numel() / (m * k);
             matmul::matmul(ins[0], ins[1], batch, m, k, n, *trans_b, sb.rank() > 2, out)
         }
-        Op::Conv2d { stride, padding, groups } => {
+        Op::Conv2d { stride, padding, groups, act, .. } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
             let s = conv::ConvShape::new(xs, ws, *stride, *padding, *groups);
-            conv::conv2d(ins[0], ins[1], ins.get(2).copied(), &s, out)
+            conv::conv2d(ins[0], ins[1], bias(node, ins), &s, out);
+            epilogue(node, *act, ins, out);
         }
         Op::ConvTranspose2d { stride, padding } => {
             let s = conv::ConvShape::transposed(shape(0).dims(), shape(1).dims(), os.dims(), *stride, *padding);

@@ -130,7 +130,7 @@ impl GpuExecutable {
                 feature: format!("SHADER_F16 (needed for {precision} storage; f32 works everywhere)"),
             });
         }
-        let graph = crate::backend::fuse_residuals(crate::backend::fold_constants(graph));
+        let graph = crate::backend::fuse_epilogues(crate::backend::fold_constants(graph));
         let device = &gpu.device;
         let mut limits = gpu.plan_limits();
         limits.elem_bytes = precision.bytes();

@@ -114,7 +114,8 @@ impl Params {
 }
 
 /// conv.wgsl's ConvParams: `n` output elements, input x [N, C, H, W], output [N, O, OH, OW], the window, stride and
-/// padding, the input and output channels of a group, and whether there is a bias.
+/// padding, the input and output channels of a group, whether there is a bias, and the epilogue (activation code,
+/// residual) of a dense convolution.
 #[allow(clippy::too_many_arguments)]
 fn conv_params(
     n: usize,
@@ -125,6 +126,7 @@ fn conv_params(
     padding: [usize; 2],
     [cg, og]: [usize; 2],
     has_bias: bool,
+    [act, residual]: [usize; 2],
 ) -> Vec<u32> {
     Params::default()
         .u(n)
@@ -143,6 +145,8 @@ fn conv_params(
         .u(cg)
         .u(og)
         .u(has_bias as usize)
+        .u(act)
+        .u(residual)
         .done()
 }
 
@@ -178,6 +182,10 @@ fn check_u32(node: &Node, g: &Graph) -> Result<()> {
 
 fn opt(node: &Node, i: usize) -> Bind {
     node.inputs.get(i).map_or(Bind::Dummy, |&t| Bind::Tensor(t))
+}
+
+fn tensor_or_dummy(t: Option<TensorId>) -> Bind {
+    t.map_or(Bind::Dummy, Bind::Tensor)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -327,9 +335,8 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
         Op::Linear { act, .. } => {
             let ws = shape(1).dims();
             let rows = os.numel() / ws[0];
-            let (bias, residual) = node.linear_extras();
+            let (bias, residual) = node.bias_and_residual();
             let bias_mode = if bias.is_some() { 1 } else { 0 };
-            let tensor_or_dummy = |t: Option<TensorId>| t.map_or(Bind::Dummy, Bind::Tensor);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), tensor_or_dummy(bias), out, tensor_or_dummy(residual)];
             Ok(vec![matmul_desc(
                 name,
@@ -354,14 +361,15 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out, Bind::Dummy];
             Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, large_from)?])
         }
-        Op::Conv2d { stride, padding, groups } => {
+        Op::Conv2d { stride, padding, groups, act, residual } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
             let od = os.dims();
-            let has_bias = node.inputs.len() > 2;
+            let (bias, r) = node.bias_and_residual();
+            let act = act.map_or(0, |a| a as usize);
             if ws[2] == 1 && ws[3] == 1 && *stride == [1, 1] && *padding == [0, 0] && *groups == 1 {
                 // 1x1: out[b] = W [O, C] . x[b] [C, H*W], bias per row.
                 let hw = xs[2] * xs[3];
-                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out, Bind::Dummy];
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, tensor_or_dummy(bias), out, tensor_or_dummy(r)];
                 return Ok(vec![matmul_desc(
                     name,
                     xs[0],
@@ -370,20 +378,22 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
                     xs[1],
                     [0, xs[1] * hw],
                     false,
-                    if has_bias { 2 } else { 0 },
-                    0,
-                    false,
+                    if bias.is_some() { 2 } else { 0 },
+                    act,
+                    *residual,
                     binds,
                     large_from,
                 )?]);
             }
             let n = os.numel();
             let window = [ws[2], ws[3]];
-            let params = conv_params(n, xs, od, window, *stride, *padding, [ws[1], ws[0] / groups], has_bias);
+            let epilogue = [act, *residual as usize];
+            let groups_io = [ws[1], ws[0] / groups];
+            let params = conv_params(n, xs, od, window, *stride, *padding, groups_io, bias.is_some(), epilogue);
             if *groups == 1 {
                 // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B; the large tiles on
                 // the same rule as a matmul's.
-                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, tensor_or_dummy(bias), out, tensor_or_dummy(r)];
                 let pixels = od[2] * od[3];
                 let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], large_from) {
                     true => ("conv2d_gemm_128", 128),
@@ -391,6 +401,10 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
                 };
                 let workgroups = grid(name, pixels.div_ceil(tile), ws[0].div_ceil(tile), xs[0])?;
                 return one(k("matmul.wgsl", entry), params, binds, workgroups);
+            }
+            if epilogue != [0, 0] {
+                // backend::fuse_epilogues folds into dense convolutions only.
+                return unsupported(name, "an activation or residual on a grouped convolution");
             }
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             let depthwise = *groups == xs[1] && ws[0] == xs[1];
@@ -406,7 +420,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             let (od, n) = (os.dims(), os.numel());
             // The transposed weight is [C_in, C_out, kh, kw]: one group, cg = C_in, og = C_out.
             let has_bias = node.inputs.len() > 2;
-            let params = conv_params(n, xs, od, [ws[2], ws[3]], *stride, *padding, [xs[1], ws[1]], has_bias);
+            let params = conv_params(n, xs, od, [ws[2], ws[3]], *stride, *padding, [xs[1], ws[1]], has_bias, [0, 0]);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             one(k("conv.wgsl", "conv_transpose2d"), params, binds, fold(name, n, 256)?)
         }
