@@ -271,7 +271,7 @@ fn conv_family() {
         ("3x3 pad 1 (Winograd) odd width", [1, 64, 18, 17], [70, 64, 3, 3], 1, 1, 1, true),
         ("3x3 pad 0 (Winograd) odd height", [2, 64, 19, 20], [64, 64, 3, 3], 1, 0, 1, false),
     ];
-    let cases = shapes
+    let mut cases: Vec<Case> = shapes
         .iter()
         .map(|&(name, xs, ws, s, p, g, has_bias)| {
             case(&format!("conv2d {name} x{xs:?} w{ws:?}"), ARITH, |b| {
@@ -282,6 +282,17 @@ fn conv_family() {
             })
         })
         .collect();
+    // The epilogues fused at load (an activation, then a residual): on the implicit GEMM and on the 1x1 matmul.
+    for (name, ws, p) in [("3x3 pad 1", [70, 6, 3, 3], 1), ("1x1", [70, 6, 1, 1], 0)] {
+        cases.push(case(&format!("conv2d {name}, GELU, + r (fused)"), TRANSCENDENTAL, |b| {
+            let x = b.input(&[2, 6, 11, 13], 1.0);
+            let r = b.input(&[2, 70, 11, 13], 1.0);
+            let (w, bias) = (b.weight(&ws, 0.3), b.weight(&[70], 1.0));
+            let y = b.g.conv2d(x, w, Some(bias), [1, 1], [p, p], 1)?;
+            let y = b.g.unary(y, Activation::GeluErf)?;
+            b.g.add(y, r)
+        }));
+    }
     check_with_large_tiles(cases);
 }
 
