@@ -6,7 +6,7 @@
 
 const MAX_HEAD_DIM: u32 = 128u; // src/graph/mod.rs MAX_HEAD_DIM
 const BLOCK_Q: u32 = 8u;        // queries of one head per workgroup
-const BLOCK_K: u32 = 16u;       // keys per tile
+const MAX_BLOCK_K: u32 = 64u;   // keys per tile: 64 up to head dim 32, 32 up to 64, 16 up to 128 (key_tile)
 const COLS: u32 = 16u;          // threads that share one query's output row
 const NEG_BIG: f32 = -3.4028235e38;
 
@@ -33,11 +33,11 @@ struct AttentionParams {
 @group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
 @group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, d]
 
-// Rows of the tiles are head_dim + 1 floats apart, so the threads of a score (one query, BLOCK_K keys) read
-// different banks.
+// Rows of the tiles are head_dim + 1 floats apart, so the threads of a score (one query, 16 keys) read different
+// banks. 14.4 KiB in all, under WebGPU's default 16 KiB.
 var<workgroup> tile_q: array<f32, 1032>;   // [BLOCK_Q][MAX_HEAD_DIM + 1], pre-scaled
-var<workgroup> tile_kv: array<f32, 2064>;  // [BLOCK_K][MAX_HEAD_DIM + 1]: a tile's keys, then its values
-var<workgroup> weights: array<f32, 128>;   // [BLOCK_Q][BLOCK_K]: scores, then softmax weights
+var<workgroup> tile_kv: array<f32, 2112>;  // [key_tile][head_dim + 1]: a tile's keys, then its values
+var<workgroup> weights: array<f32, 512>;   // [BLOCK_Q][MAX_BLOCK_K]: scores, then softmax weights
 var<workgroup> row_max: array<f32, 8>;     // running max of each query's scores
 var<workgroup> row_sum: array<f32, 8>;     // running sum of its weights
 var<workgroup> row_rescale: array<f32, 8>; // this tile's correction of the accumulators
@@ -58,12 +58,21 @@ fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
     return 0.0;
 }
 
-// FlashAttention-2's split for one workgroup: BLOCK_Q queries of one head against tiles of BLOCK_K keys, with the
-// online softmax. The head dim is spread over threads instead of held in per-thread arrays sized to the maximum:
-// a score is one thread's dot product over the tiles in workgroup memory (BLOCK_Q x BLOCK_K = 128 threads), and
-// each query's output row is split over COLS threads, each accumulating at most MAX_HEAD_DIM / COLS = 8 columns.
-// Per tile: load the keys; scores; softmax bookkeeping (one thread per query) while the values load over the keys;
-// accumulate. Dispatch (ceil(lq / BLOCK_Q), heads, batch).
+// Keys per tile for a head dim: as many as the key tile holds (16 to 64), so that short heads (a ViT's 16 to 64
+// dims, TinyViT's 32) pass their keys in fewer tiles, each barrier shared by more work.
+fn key_tile(hd: u32) -> u32 {
+    if (hd <= 32u) { return 64u; }
+    if (hd <= 64u) { return 32u; }
+    return 16u;
+}
+
+// FlashAttention-2's split for one workgroup: BLOCK_Q queries of one head against tiles of key_tile(head_dim) keys,
+// with the online softmax. The head dim is spread over threads instead of held in per-thread arrays sized to the
+// maximum: a score is one thread's dot product over the tiles in workgroup memory (each of the 128 threads takes
+// one query and every 16th key of the tile: 1, 2 or 4 scores), and each query's output row is split over COLS
+// threads, each accumulating at most MAX_HEAD_DIM / COLS = 8 columns. Per tile: load the keys; scores; softmax
+// bookkeeping (one thread per query) while the values load over the keys; accumulate.
+// Dispatch (ceil(lq / BLOCK_Q), heads, batch).
 @compute @workgroup_size(128)
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let head = wid.y;
@@ -81,9 +90,10 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         row_max[lid] = NEG_BIG;
         row_sum[lid] = 0.0;
     }
-    // Thread roles: score (sq, sk) of the tile; output row `oq`, columns oc, oc + COLS, ...
-    let sq = lid / BLOCK_K;
-    let sk = lid % BLOCK_K;
+    let bk = key_tile(hd);
+    // Thread roles: scores (sq, sk + 16 j) of the tile; output row `oq`, columns oc, oc + COLS, ...
+    let sq = lid / 16u;
+    let sk = lid % 16u;
     let oq = lid / COLS;
     let oc = lid % COLS;
     // The thread's (at most 8) output columns oc, oc + 16, ..., as named registers.
@@ -95,36 +105,38 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var a5 = 0.0;
     var a6 = 0.0;
     var a7 = 0.0;
-    for (var t0 = 0u; t0 < p.lk; t0 += BLOCK_K) {
-        for (var e = lid; e < BLOCK_K * hd; e += 128u) {
+    let score_row = min(q0 + sq, p.lq - 1u); // a row past lq scores as the last, and is never stored
+    for (var t0 = 0u; t0 < p.lk; t0 += bk) {
+        for (var e = lid; e < bk * hd; e += 128u) {
             tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, false);
         }
         workgroupBarrier();
-        let key = t0 + sk;
-        var s = NEG_BIG;
-        if (key < p.lk) {
-            var dot = 0.0;
-            for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[sk * ld + j]; }
-            let row = min(q0 + sq, p.lq - 1u);
-            if (p.has_mask == 1u) {
-                dot += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + row * p.lk + key]);
+        for (var kk = sk; kk < bk; kk += 16u) {
+            let key = t0 + kk;
+            var s = NEG_BIG;
+            if (key < p.lk) {
+                var dot = 0.0;
+                for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[kk * ld + j]; }
+                if (p.has_mask == 1u) {
+                    dot += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + score_row * p.lk + key]);
+                }
+                s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
             }
-            s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
+            weights[sq * MAX_BLOCK_K + kk] = s;
         }
-        weights[lid] = s;
         workgroupBarrier();
-        for (var e = lid; e < BLOCK_K * hd; e += 128u) {
+        for (var e = lid; e < bk * hd; e += 128u) {
             tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, true);
         }
         if (lid < BLOCK_Q) {
             let m_old = row_max[lid];
             var m_new = m_old;
-            for (var kk = 0u; kk < BLOCK_K; kk++) { m_new = max(m_new, weights[lid * BLOCK_K + kk]); }
+            for (var kk = 0u; kk < bk; kk++) { m_new = max(m_new, weights[lid * MAX_BLOCK_K + kk]); }
             var sum = 0.0;
-            for (var kk = 0u; kk < BLOCK_K; kk++) {
-                let sc = weights[lid * BLOCK_K + kk];
+            for (var kk = 0u; kk < bk; kk++) {
+                let sc = weights[lid * MAX_BLOCK_K + kk];
                 let w = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
-                weights[lid * BLOCK_K + kk] = w;
+                weights[lid * MAX_BLOCK_K + kk] = w;
                 sum += w;
             }
             let correction = exp(m_old - m_new);
@@ -134,14 +146,14 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         }
         workgroupBarrier();
         let correction = row_rescale[oq];
-        a0 = accumulate(a0, correction, oq, oc, hd, ld);
-        a1 = accumulate(a1, correction, oq, oc + COLS, hd, ld);
-        a2 = accumulate(a2, correction, oq, oc + 2u * COLS, hd, ld);
-        a3 = accumulate(a3, correction, oq, oc + 3u * COLS, hd, ld);
-        a4 = accumulate(a4, correction, oq, oc + 4u * COLS, hd, ld);
-        a5 = accumulate(a5, correction, oq, oc + 5u * COLS, hd, ld);
-        a6 = accumulate(a6, correction, oq, oc + 6u * COLS, hd, ld);
-        a7 = accumulate(a7, correction, oq, oc + 7u * COLS, hd, ld);
+        a0 = accumulate(a0, correction, oq, oc, hd, ld, bk);
+        a1 = accumulate(a1, correction, oq, oc + COLS, hd, ld, bk);
+        a2 = accumulate(a2, correction, oq, oc + 2u * COLS, hd, ld, bk);
+        a3 = accumulate(a3, correction, oq, oc + 3u * COLS, hd, ld, bk);
+        a4 = accumulate(a4, correction, oq, oc + 4u * COLS, hd, ld, bk);
+        a5 = accumulate(a5, correction, oq, oc + 5u * COLS, hd, ld, bk);
+        a6 = accumulate(a6, correction, oq, oc + 6u * COLS, hd, ld, bk);
+        a7 = accumulate(a7, correction, oq, oc + 7u * COLS, hd, ld, bk);
         workgroupBarrier();
     }
     let row = q0 + oq;
@@ -160,11 +172,11 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
 }
 
-// One output column c of query oq: the old sum rescaled, plus this tile's weights times its values.
-fn accumulate(a: f32, correction: f32, oq: u32, c: u32, hd: u32, ld: u32) -> f32 {
+// One output column c of query oq: the old sum rescaled, plus this tile's bk weights times its values.
+fn accumulate(a: f32, correction: f32, oq: u32, c: u32, hd: u32, ld: u32, bk: u32) -> f32 {
     if (c >= hd) { return 0.0; }
     var acc = a * correction;
-    for (var kk = 0u; kk < BLOCK_K; kk++) { acc += weights[oq * BLOCK_K + kk] * tile_kv[kk * ld + c]; }
+    for (var kk = 0u; kk < bk; kk++) { acc += weights[oq * MAX_BLOCK_K + kk] * tile_kv[kk * ld + c]; }
     return acc;
 }
 

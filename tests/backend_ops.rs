@@ -453,6 +453,13 @@ fn attention_family() {
             let (q, k, v) = (b.input(&[1, 20, 256], 1.0), b.input(&[1, 1, 256], 1.0), b.input(&[1, 1, 256], 1.0));
             b.g.attention(q, k, v, None, 2, 0.1)
         }),
+        // The key tiles: 64 keys up to head dim 32 (above: 70 keys in two), 32 up to 64 (here: 75 in three), 16 up
+        // to 128.
+        case("attention head_dim 48 [1,21,96] over 75 keys, mask per head", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[1, 21, 96], 1.0), b.input(&[1, 75, 96], 1.0), b.input(&[1, 75, 96], 1.0));
+            let mask = b.weight(&[1, 2, 21, 75], 1.0);
+            b.g.attention(q, k, v, Some(mask), 2, 0.2)
+        }),
         case("attention 130 queries over 17 keys", TRANSCENDENTAL, |b| {
             let (q, k, v) = (b.input(&[1, 130, 24], 1.0), b.input(&[1, 17, 24], 1.0), b.input(&[1, 17, 24], 1.0));
             b.g.attention(q, k, v, None, 1, 0.2)
