@@ -57,7 +57,7 @@ fn both_backends_time_every_op_with_its_cost() {
 }
 
 #[test]
-fn a_policy_profiles_both_stages_and_leaves_its_history_alone() {
+fn a_policy_profiles_its_stages_and_leaves_its_history_and_trackers_alone() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo");
     let obs = imitdiff_sample(&dir);
     let mut backends = vec![BackendChoice::Cpu];
@@ -67,9 +67,19 @@ fn a_policy_profiles_both_stages_and_leaves_its_history_alone() {
     for backend in backends {
         let mut policy = Policy::load(&dir, backend).unwrap();
         let before = policy.act(&obs).unwrap();
-        let [perception, head] = policy.profile(&obs).unwrap();
+        let [segment, perception, head] = policy.profile(&obs).unwrap();
+        assert!(segment.is_empty(), "the observation brings its masks");
         assert!(perception.iter().any(|t| t.kernel.contains("attention")));
         assert!(!head.is_empty());
+        // A first step from boxes profiles the segmenter too, and starts no tracker.
+        let mut boxed = obs.clone();
+        boxed.cameras[0].masks = imitdiff::Masks::Prompts(vec![imitdiff::segment::Prompt::Box([8.0, 8.0, 40.0, 30.0])]);
+        let [segment, ..] = policy.profile(&boxed).unwrap();
+        assert!(segment.iter().any(|t| t.kernel.contains("attention")), "{}", policy.backend_name());
+        assert!(segment.iter().all(|t| t.seconds.is_finite() && t.seconds >= 0.0));
+        let mut tracking = obs.clone();
+        tracking.cameras[0].masks = imitdiff::Masks::Track;
+        assert!(policy.profile(&tracking).is_err(), "nothing is tracked yet");
         policy.reset();
         policy.set_seed(0);
         assert_eq!(policy.act(&obs).unwrap(), before, "{}", policy.backend_name());

@@ -254,7 +254,7 @@ fn print_stages(rows: &[serde_json::Value]) {
 
 /// The observation as an episode from frames starts it, and its later steps: each camera's object masks become
 /// their bounding boxes as first-step prompts, then tracking. None where no camera has all its objects in view.
-fn boxes_then_tracking(obs: &Observation) -> Option<(Observation, Observation)> {
+pub(super) fn boxes_then_tracking(obs: &Observation) -> Option<(Observation, Observation)> {
     let (mut first, mut later) = (obs.clone(), obs.clone());
     let mut any = false;
     for (cam, (a, b)) in obs.cameras.iter().zip(first.cameras.iter_mut().zip(&mut later.cameras)) {

@@ -8,7 +8,7 @@ use imitdiff::{BackendChoice, Observation, Policy, Result};
 use serde_json::{json, Value};
 use std::path::Path;
 
-const STAGES: [&str; 2] = ["perception", "action_head"];
+const STAGES: [&str; 3] = ["segment", "perception", "action_head"];
 const RUNS: usize = 3;
 /// Rows of the printed roofline table per stage (the JSON has them all).
 const SHOWN: usize = 20;
@@ -26,6 +26,11 @@ pub fn run(
         let mut policy = Policy::load(dir, backend)?;
         let name = policy.backend_name();
         let obs = observation_for(&policy)?;
+        // With a segmenter, the step from first-step boxes, so that its stage is profiled too.
+        let obs = match policy.has_segmenter().then(|| super::bench::boxes_then_tracking(&obs)).flatten() {
+            Some((first, _)) => first,
+            None => obs,
+        };
         policy.act(&obs)?; // first-use costs stay out of the profile
         eprintln!("  [{name}] profiling {RUNS} control steps ...");
         let runs = (0..RUNS).map(|_| policy.profile(&obs)).collect::<Result<Vec<_>>>()?;

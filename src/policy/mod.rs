@@ -440,11 +440,25 @@ impl Policy {
         Ok((masks, trackers, objects))
     }
 
-    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of perception, then of the action head
-    /// (on a history of this observation alone), with its time. The policy's history and noise generator are left
-    /// as they were.
-    pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 2]> {
-        let (lr, masks, hr) = self.preprocess(obs)?;
+    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of the segmenter (for each camera
+    /// that brings prompts or asks for tracking, on the prompts its step would use; empty when every camera brings
+    /// masks), of perception, then of the action head (on a history of this observation alone), with its time. The
+    /// policy's history, trackers and noise generator are left as they were.
+    pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 3]> {
+        let (segmented, _, _) = self.segment(obs)?;
+        let mut segment = Vec::new();
+        if let Some(segmenter) = self.segmenter.as_mut() {
+            for (i, cam) in obs.cameras.iter().enumerate().filter(|(i, _)| segmented[*i].is_some()) {
+                let prompts = match &cam.masks {
+                    Masks::Prompts(p) => p.clone(),
+                    _ => self.trackers[i].next_prompts(),
+                };
+                if !prompts.is_empty() {
+                    segment.extend(segmenter.profile(&cam.frame, &prompts)?);
+                }
+            }
+        }
+        let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;
         let state = self.normalized_state(obs)?;
         let horizon = self.config.obs_horizon;
         let h = &self.config.action_head;
@@ -460,7 +474,7 @@ impl Policy {
         check_finite("perception", &f_sem.data)?;
         let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], f_sem.data.repeat(horizon))?;
         let head = action_head.profile(&[memory, proprio, noise])?;
-        Ok([times, head])
+        Ok([segment, times, head])
     }
 
     /// The state mapped to [-1, 1] by the policy's limits. A state that lands past [`MAX_NORMALIZED_STATE`]

@@ -14,6 +14,7 @@ pub mod track;
 
 use crate::backend::cpu::layout::resize_bilinear;
 use crate::backend::gpu::Precision;
+use crate::backend::DispatchTime;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig, MASKS};
@@ -241,6 +242,40 @@ impl Segmenter {
 
     /// The mask of each prompt's object in `frame` (SAM's single-mask output, the first mask token).
     pub fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<Segmentation>> {
+        let (inputs, (rh, rw)) = self.inputs(frame, prompts)?;
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let s = self.cfg.encoder.image_size;
+        let out = self.executable(prompts.len())?.run(&inputs)?;
+        let (masks, iou) = (&out[0], &out[1]);
+        let low = masks.shape.dims()[2];
+        let mut square = vec![0.0f32; s * s];
+        let mut full = vec![0.0f32; h * w];
+        let mut result = Vec::with_capacity(prompts.len());
+        for b in 0..prompts.len() {
+            let logits = &masks.data[b * MASKS * low * low..][..low * low];
+            resize_bilinear(logits, low, low, s, s, &mut square);
+            let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
+            resize_bilinear(&cropped, rh, rw, h, w, &mut full);
+            let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
+                image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
+            });
+            result.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
+        }
+        Ok(result)
+    }
+}
+
+impl Segmenter {
+    /// [`Segmenter::segment`]'s device time per dispatch (or op, on the CPU) for `prompts` in `frame`, without its
+    /// postprocessing: what `imitdiff bench --profile` reports as the segment stage.
+    pub fn profile(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<DispatchTime>> {
+        let (inputs, _) = self.inputs(frame, prompts)?;
+        self.executable(prompts.len())?.profile(&inputs)
+    }
+
+    /// The graph's inputs for `prompts` in `frame` (image and prompt tokens), after checking them, and the resized
+    /// frame's (height, width).
+    fn inputs(&self, frame: &RgbImage, prompts: &[Prompt]) -> Result<([Tensor; 2], (usize, usize))> {
         if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
             return Err(Error::Input {
                 name: "prompts".into(),
@@ -263,24 +298,7 @@ impl Segmenter {
             tokens.extend_from_slice(&t.data);
         }
         let tokens = Tensor::new([prompts.len(), 2, self.cfg.decoder.embed_dim], tokens)?;
-        let s = self.cfg.encoder.image_size;
-        let out = self.executable(prompts.len())?.run(&[image, tokens])?;
-        let (masks, iou) = (&out[0], &out[1]);
-        let low = masks.shape.dims()[2];
-        let mut square = vec![0.0f32; s * s];
-        let mut full = vec![0.0f32; h * w];
-        let mut result = Vec::with_capacity(prompts.len());
-        for b in 0..prompts.len() {
-            let logits = &masks.data[b * MASKS * low * low..][..low * low];
-            resize_bilinear(logits, low, low, s, s, &mut square);
-            let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
-            resize_bilinear(&cropped, rh, rw, h, w, &mut full);
-            let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
-                image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
-            });
-            result.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
-        }
-        Ok(result)
+        Ok(([image, tokens], (rh, rw)))
     }
 }
 

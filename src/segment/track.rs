@@ -130,6 +130,11 @@ impl Tracker {
         self.objects.len()
     }
 
+    /// The prompts the next `step` segments with: one per object not lost.
+    pub fn next_prompts(&self) -> Vec<Prompt> {
+        self.objects.iter().filter(|o| !o.lost).map(|o| o.prompt).collect()
+    }
+
     /// Segments every object that is not lost in `frame`, and updates its prompt for the next step.
     pub fn step(&mut self, segmenter: &mut impl PromptSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
         if self.objects.is_empty() {
@@ -139,7 +144,7 @@ impl Tracker {
             });
         }
         let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
-        let prompts: Vec<Prompt> = active.iter().map(|&i| self.objects[i].prompt).collect();
+        let prompts = self.next_prompts();
         let segs = if prompts.is_empty() { Vec::new() } else { segmenter.segment(frame, &prompts)? };
         if segs.len() != prompts.len() {
             return Err(Error::Input {
