@@ -301,6 +301,16 @@ fn multiply_large(tx: u32, ty: u32) {
     }
 }
 
+// The tile row of row i (0..7) of thread row ty's block: two runs of four, 64 rows apart (as multiply_large).
+fn large_row(m0: u32, i: u32, ty: u32) -> u32 {
+    return m0 + (i / 4u) * 64u + ty * 4u + i % 4u;
+}
+
+// Its first four columns from n0 (half 0) or the four 64 on (half 1), for thread column tx.
+fn large_col(n0: u32, half: u32, tx: u32) -> u32 {
+    return n0 + half * 64u + tx * 4u;
+}
+
 // Row i (0..7) of the thread's block, its first four columns (half 0) or the four 64 on (half 1).
 fn large_acc(i: u32, half: u32) -> vec4<f32> {
     switch i {
@@ -332,10 +342,10 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         workgroupBarrier();
     }
     for (var i = 0u; i < 8u; i++) {
-        let row = m0 + (i / 4u) * 64u + lid3.y * 4u + i % 4u;
+        let row = large_row(m0, i, lid3.y);
         if (row >= p.m) { continue; }
         for (var half = 0u; half < 2u; half++) {
-            store_run(wid.z, row, n0 + half * 64u + lid3.x * 4u, large_acc(i, half));
+            store_run(wid.z, row, large_col(n0, half, lid3.x), large_acc(i, half));
         }
     }
 }
@@ -473,10 +483,10 @@ fn conv2d_gemm_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         workgroupBarrier();
     }
     for (var i = 0u; i < 8u; i++) {
-        let row = m0 + (i / 4u) * 64u + lid3.y * 4u + i % 4u;
+        let row = large_row(m0, i, lid3.y);
         if (row >= cv.o) { continue; }
         for (var half = 0u; half < 2u; half++) {
-            store_conv_run(wid.z, row, n0 + half * 64u + lid3.x * 4u, large_acc(i, half));
+            store_conv_run(wid.z, row, large_col(n0, half, lid3.x), large_acc(i, half));
         }
     }
 }

@@ -263,9 +263,7 @@ impl Segmenter {
         }
         Ok(result)
     }
-}
 
-impl Segmenter {
     /// [`Segmenter::segment`]'s device time per dispatch (or op, on the CPU) for `prompts` in `frame`, without its
     /// postprocessing: what `imitdiff bench --profile` reports as the segment stage.
     pub fn profile(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<DispatchTime>> {
