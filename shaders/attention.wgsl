@@ -5,9 +5,6 @@
 // Rows whose keys are all masked (-inf) produce zeros, as the CPU backend's softmax does.
 
 const MAX_HEAD_DIM: u32 = 128u; // src/graph/mod.rs MAX_HEAD_DIM
-const BLOCK_Q: u32 = 8u;        // queries of one head per workgroup
-const MAX_BLOCK_K: u32 = 64u;   // keys per tile: 64 up to head dim 32, 32 up to 64, 16 up to 128 (key_tile)
-const COLS: u32 = 16u;          // threads that share one query's output row
 const NEG_BIG: f32 = -3.4028235e38;
 
 struct AttentionParams {
@@ -20,9 +17,9 @@ struct AttentionParams {
     mask_batch_stride: u32, // 0: one mask for all batches
     lk1: u32,
     mask_head_stride: u32,  // 0: one mask for all heads
+    lane_shift: u32,        // log2 of the lanes of a row: ceil(head_dim / 4) rounded up to a power of two
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, d]
@@ -33,16 +30,39 @@ struct AttentionParams {
 @group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
 @group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, d]
 
-// Rows of the tiles are head_dim + 1 floats apart, so the threads of a score (one query, 16 keys) read different
-// banks. 14.4 KiB in all, under WebGPU's default 16 KiB.
-var<workgroup> tile_q: array<f32, 1032>;   // [BLOCK_Q][MAX_HEAD_DIM + 1], pre-scaled
-var<workgroup> tile_kv: array<f32, 2112>;  // [key_tile][head_dim + 1]: a tile's keys, then its values
-var<workgroup> weights: array<f32, 512>;   // [BLOCK_Q][MAX_BLOCK_K]: scores, then softmax weights
-var<workgroup> row_max: array<f32, 8>;     // running max of each query's scores
-var<workgroup> row_sum: array<f32, 8>;     // running sum of its weights
-var<workgroup> row_rescale: array<f32, 8>; // this tile's correction of the accumulators
+// FlashAttention-2's work split for one workgroup of 128 threads: a tile of T queries of one head against tiles of
+// T keys, with the online softmax, where T is 32, 16 or 8 for head dims up to 32, 64 and 128 (one entry point
+// each, so that T is a constant the compiler unrolls by). Both products are small register-blocked GEMMs through
+// workgroup memory, as a tiled matmul's: rows are stored as vec4s, `lanes` = 2^lane_shift of them (zero past the
+// head dim) plus one of padding, so that the threads of a score read different banks. A thread scores up to 4
+// queries x 2 keys (6 vec4 loads for 8 dot products) and accumulates up to 2 queries x one vec4 of the output (a
+// vec4 and 2 weights loaded for 8 FMAs); no per-thread array is sized to the maximum head dim. Per key tile: load
+// the keys; scores; the softmax's bookkeeping (a thread per query) while the values load over the keys; accumulate.
+// 14 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
+const TILE_VEC4S: u32 = 288u; // T * (lanes + 1) at most: 32 * 9, 16 * 17, 8 * 33
+var<workgroup> tile_q: array<vec4<f32>, TILE_VEC4S>;  // [T][lanes + 1], pre-scaled
+var<workgroup> tile_kv: array<vec4<f32>, TILE_VEC4S>; // [T][lanes + 1]: a tile's keys, then its values
+var<workgroup> weights: array<f32, 1024>;             // [T][T]: scores, then softmax weights
+var<workgroup> row_max: array<f32, 32>;               // running max of each query's scores
+var<workgroup> row_sum: array<f32, 32>;               // running sum of its weights
+var<workgroup> row_rescale: array<f32, 32>;           // this tile's correction of the accumulators
 
-// Element j of key (or value) `key` of this head: the two key segments read as one sequence.
+@compute @workgroup_size(128)
+fn attention_32(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    attend(32u, wid, lid);
+}
+
+@compute @workgroup_size(128)
+fn attention_16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    attend(16u, wid, lid);
+}
+
+@compute @workgroup_size(128)
+fn attention_8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    attend(8u, wid, lid);
+}
+
+// Element j of key (or value) `key` of this head: the two key segments read as one sequence; 0 past the keys.
 fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
     // Branches, not select(): select reads both of its operands, so every tile load would read keys and values.
     if (key < p.lk1) {
@@ -58,85 +78,104 @@ fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
     return 0.0;
 }
 
-// Keys per tile for a head dim: as many as the key tile holds (16 to 64), so that short heads (a ViT's 16 to 64
-// dims, TinyViT's 32) pass their keys in fewer tiles, each barrier shared by more work.
-fn key_tile(hd: u32) -> u32 {
-    if (hd <= 32u) { return 64u; }
-    if (hd <= 64u) { return 32u; }
-    return 16u;
+// Four consecutive columns (from 4 * lane) of row `row` of this head in `src`: the queries (pre-scaled, 0 past lq),
+// keys or values (0 past lk); 0 past the head dim.
+fn load_vec4(src: u32, batch: u32, row: u32, col0: u32, lane: u32) -> vec4<f32> {
+    var x = vec4<f32>(0.0);
+    for (var u = 0u; u < 4u; u++) {
+        let j = 4u * lane + u;
+        if (j < p.head_dim) {
+            if (src == 0u) {
+                if (row < p.lq) { x[u] = f32(q[(batch * p.lq + row) * p.d + col0 + j]) * p.scale; }
+            } else {
+                x[u] = load_kv(batch, row, col0 + j, src == 2u);
+            }
+        }
+    }
+    return x;
 }
 
-// FlashAttention-2's split for one workgroup: BLOCK_Q queries of one head against tiles of key_tile(head_dim) keys,
-// with the online softmax. The head dim is spread over threads instead of held in per-thread arrays sized to the
-// maximum: a score is one thread's dot product over the tiles in workgroup memory (each of the 128 threads takes
-// one query and every 16th key of the tile: 1, 2 or 4 scores), and each query's output row is split over COLS
-// threads, each accumulating at most MAX_HEAD_DIM / COLS = 8 columns. Per tile: load the keys; scores; softmax
-// bookkeeping (one thread per query) while the values load over the keys; accumulate.
-// Dispatch (ceil(lq / BLOCK_Q), heads, batch).
-@compute @workgroup_size(128)
-fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+// Rows t0 .. t0 + T of this head from `src` (0 queries, 1 keys, 2 values) into `tile`'s layout: T * lanes <= 256
+// vec4s, two per thread, with no division.
+fn load_tile(src: u32, t: u32, batch: u32, t0: u32, col0: u32, lid: u32) {
+    let lanes = 1u << p.lane_shift;
+    let ld = lanes + 1u;
+    for (var e = lid; e < t * lanes; e += 128u) {
+        let row = e >> p.lane_shift;
+        let lane = e & (lanes - 1u);
+        let x = load_vec4(src, batch, t0 + row, col0, lane);
+        if (src == 0u) { tile_q[row * ld + lane] = x; } else { tile_kv[row * ld + lane] = x; }
+    }
+}
+
+fn attend(t: u32, wid: vec3<u32>, lid: u32) {
     let head = wid.y;
     let batch = wid.z;
-    let q0 = wid.x * BLOCK_Q;
-    let hd = p.head_dim;
-    let ld = hd + 1u;
-    let col0 = head * hd;
-    for (var e = lid; e < BLOCK_Q * hd; e += 128u) {
-        let row = q0 + e / hd;
-        let x = select(0.0, f32(q[(batch * p.lq + row) * p.d + col0 + e % hd]), row < p.lq);
-        tile_q[(e / hd) * ld + e % hd] = x * p.scale;
-    }
-    if (lid < BLOCK_Q) {
+    let q0 = wid.x * t;
+    let col0 = head * p.head_dim;
+    let lanes = 1u << p.lane_shift;
+    let ld = lanes + 1u;
+    let used = (p.head_dim + 3u) / 4u; // vec4s of a row that hold the head dim
+    load_tile(0u, t, batch, q0, col0, lid);
+    if (lid < t) {
         row_max[lid] = NEG_BIG;
         row_sum[lid] = 0.0;
     }
-    let bk = key_tile(hd);
-    // Thread roles: scores (sq, sk + 16 j) of the tile; output row `oq`, columns oc, oc + COLS, ...
+    // Scores: queries sq + 8i (i < T / 8) against keys sk and sk + 16 (the second only when T is 32). At T = 8 the
+    // threads of sk >= 8 repeat those of sk - 8 and store nothing.
     let sq = lid / 16u;
     let sk = lid % 16u;
-    let oq = lid / COLS;
-    let oc = lid % COLS;
-    // The thread's (at most 8) output columns oc, oc + 16, ..., as named registers.
-    var a0 = 0.0;
-    var a1 = 0.0;
-    var a2 = 0.0;
-    var a3 = 0.0;
-    var a4 = 0.0;
-    var a5 = 0.0;
-    var a6 = 0.0;
-    var a7 = 0.0;
-    let score_row = min(q0 + sq, p.lq - 1u); // a row past lq scores as the last, and is never stored
-    for (var t0 = 0u; t0 < p.lk; t0 += bk) {
-        for (var e = lid; e < bk * hd; e += 128u) {
-            tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, false);
-        }
+    let kr = sk % t;
+    let rows = t / 8u;
+    let two_keys = t > 16u;
+    // Accumulation: queries oq and oq + 128 / lanes (when that is inside the tile), lane `oc` of the output row.
+    let oc = lid & (lanes - 1u);
+    let oq = lid >> p.lane_shift;
+    let oq2 = oq + (128u >> p.lane_shift);
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    for (var t0 = 0u; t0 < p.lk; t0 += t) {
+        load_tile(1u, t, batch, t0, col0, lid);
         workgroupBarrier();
-        for (var kk = sk; kk < bk; kk += 16u) {
-            let key = t0 + kk;
-            var s = NEG_BIG;
-            if (key < p.lk) {
-                var dot = 0.0;
-                for (var j = 0u; j < hd; j++) { dot += tile_q[sq * ld + j] * tile_kv[kk * ld + j]; }
-                if (p.has_mask == 1u) {
-                    dot += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + score_row * p.lk + key]);
-                }
-                s = max(dot, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
+        var s = array<f32, 8>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0); // [i][key]: query sq + 8i, key sk (+ 16)
+        for (var c = 0u; c < used; c++) {
+            let k0 = tile_kv[kr * ld + c];
+            var k1 = vec4<f32>(0.0);
+            if (two_keys) { k1 = tile_kv[(kr + 16u) * ld + c]; }
+            for (var i = 0u; i < rows; i++) {
+                let qv = tile_q[(sq + 8u * i) * ld + c];
+                s[2u * i] += dot(qv, k0);
+                if (two_keys) { s[2u * i + 1u] += dot(qv, k1); }
             }
-            weights[sq * MAX_BLOCK_K + kk] = s;
+        }
+        for (var i = 0u; i < rows; i++) {
+            for (var j = 0u; j < select(1u, 2u, two_keys); j++) {
+                let kk = sk + 16u * j;
+                let key = t0 + kk;
+                let row = sq + 8u * i;
+                var score = NEG_BIG;
+                if (key < p.lk) {
+                    var x = s[2u * i + j];
+                    if (p.has_mask == 1u) {
+                        let mrow = min(q0 + row, p.lq - 1u); // a row past lq scores as the last, never stored
+                        x += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + mrow * p.lk + key]);
+                    }
+                    score = max(x, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
+                }
+                if (kk < t) { weights[row * t + kk] = score; }
+            }
         }
         workgroupBarrier();
-        for (var e = lid; e < bk * hd; e += 128u) {
-            tile_kv[(e / hd) * ld + e % hd] = load_kv(batch, t0 + e / hd, col0 + e % hd, true);
-        }
-        if (lid < BLOCK_Q) {
+        load_tile(2u, t, batch, t0, col0, lid);
+        if (lid < t) {
             let m_old = row_max[lid];
             var m_new = m_old;
-            for (var kk = 0u; kk < bk; kk++) { m_new = max(m_new, weights[lid * MAX_BLOCK_K + kk]); }
+            for (var kk = 0u; kk < t; kk++) { m_new = max(m_new, weights[lid * t + kk]); }
             var sum = 0.0;
-            for (var kk = 0u; kk < bk; kk++) {
-                let sc = weights[lid * MAX_BLOCK_K + kk];
+            for (var kk = 0u; kk < t; kk++) {
+                let sc = weights[lid * t + kk];
                 let w = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
-                weights[lid * MAX_BLOCK_K + kk] = w;
+                weights[lid * t + kk] = w;
                 sum += w;
             }
             let correction = exp(m_old - m_new);
@@ -145,43 +184,33 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
             row_max[lid] = m_new;
         }
         workgroupBarrier();
-        let correction = row_rescale[oq];
-        a0 = accumulate(a0, correction, oq, oc, hd, ld, bk);
-        a1 = accumulate(a1, correction, oq, oc + COLS, hd, ld, bk);
-        a2 = accumulate(a2, correction, oq, oc + 2u * COLS, hd, ld, bk);
-        a3 = accumulate(a3, correction, oq, oc + 3u * COLS, hd, ld, bk);
-        a4 = accumulate(a4, correction, oq, oc + 4u * COLS, hd, ld, bk);
-        a5 = accumulate(a5, correction, oq, oc + 5u * COLS, hd, ld, bk);
-        a6 = accumulate(a6, correction, oq, oc + 6u * COLS, hd, ld, bk);
-        a7 = accumulate(a7, correction, oq, oc + 7u * COLS, hd, ld, bk);
+        if (oq < t) {
+            let second = oq2 < t; // the same for every thread: 128 / lanes rows or fewer make the tile
+            acc0 *= row_rescale[oq];
+            if (second) { acc1 *= row_rescale[oq2]; }
+            for (var kk = 0u; kk < t; kk++) {
+                let vv = tile_kv[kk * ld + oc];
+                acc0 += weights[oq * t + kk] * vv;
+                if (second) { acc1 += weights[oq2 * t + kk] * vv; }
+            }
+        }
         workgroupBarrier();
     }
-    let row = q0 + oq;
-    if (row < p.lq) {
-        let l = row_sum[oq];
-        let inv = select(1.0 / l, 0.0, l == 0.0);
-        let out = (batch * p.lq + row) * p.d + col0 + oc;
-        store_column(out, 0u, a0 * inv, oc, hd);
-        store_column(out, 1u, a1 * inv, oc, hd);
-        store_column(out, 2u, a2 * inv, oc, hd);
-        store_column(out, 3u, a3 * inv, oc, hd);
-        store_column(out, 4u, a4 * inv, oc, hd);
-        store_column(out, 5u, a5 * inv, oc, hd);
-        store_column(out, 6u, a6 * inv, oc, hd);
-        store_column(out, 7u, a7 * inv, oc, hd);
+    store_row(batch, q0, oq, acc0, col0, oc, t);
+    store_row(batch, q0, oq2, acc1, col0, oc, t);
+}
+
+// Lane `oc` of the output row of tile row `r`, normalised by the row's weight sum; rows whose keys were all
+// masked have none, and store zeros. Nothing for a row past the tile or past lq.
+fn store_row(batch: u32, q0: u32, r: u32, acc: vec4<f32>, col0: u32, oc: u32, t: u32) {
+    let row = q0 + r;
+    if (r >= t || row >= p.lq) { return; }
+    let l = row_sum[r];
+    let inv = select(1.0 / l, 0.0, l == 0.0);
+    for (var u = 0u; u < 4u; u++) {
+        let j = 4u * oc + u;
+        if (j < p.head_dim) { o[(batch * p.lq + row) * p.d + col0 + j] = S(acc[u] * inv); }
     }
-}
-
-// One output column c of query oq: the old sum rescaled, plus this tile's bk weights times its values.
-fn accumulate(a: f32, correction: f32, oq: u32, c: u32, hd: u32, ld: u32, bk: u32) -> f32 {
-    if (c >= hd) { return 0.0; }
-    var acc = a * correction;
-    for (var kk = 0u; kk < bk; kk++) { acc += weights[oq * MAX_BLOCK_K + kk] * tile_kv[kk * ld + c]; }
-    return acc;
-}
-
-fn store_column(out: u32, j: u32, value: f32, oc: u32, hd: u32) {
-    if (oc + j * COLS < hd) { o[out + j * COLS] = S(value); }
 }
 
 struct GroupedParams {

@@ -453,8 +453,7 @@ fn attention_family() {
             let (q, k, v) = (b.input(&[1, 20, 256], 1.0), b.input(&[1, 1, 256], 1.0), b.input(&[1, 1, 256], 1.0));
             b.g.attention(q, k, v, None, 2, 0.1)
         }),
-        // The key tiles: 64 keys up to head dim 32 (above: 70 keys in two), 32 up to 64 (here: 75 in three), 16 up
-        // to 128.
+        // Key tiles of 16 keys (head dims up to 64) and several of them, with a mask per head.
         case("attention head_dim 48 [1,21,96] over 75 keys, mask per head", TRANSCENDENTAL, |b| {
             let (q, k, v) = (b.input(&[1, 21, 96], 1.0), b.input(&[1, 75, 96], 1.0), b.input(&[1, 75, 96], 1.0));
             let mask = b.weight(&[1, 2, 21, 75], 1.0);
@@ -463,6 +462,21 @@ fn attention_family() {
         case("attention 130 queries over 17 keys", TRANSCENDENTAL, |b| {
             let (q, k, v) = (b.input(&[1, 130, 24], 1.0), b.input(&[1, 17, 24], 1.0), b.input(&[1, 17, 24], 1.0));
             b.g.attention(q, k, v, None, 1, 0.2)
+        }),
+        // Past the edge of one query tile at each tile size (32, 16 and 8 queries for head dims up to 32, 64 and
+        // 128), with head dims that leave part of the last vec4 of a row empty.
+        case("attention head_dim 6 [2,33,12] over 45 keys, 2 heads", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[2, 33, 12], 1.0), b.input(&[2, 45, 12], 1.0), b.input(&[2, 45, 12], 1.0));
+            b.g.attention(q, k, v, None, 2, 0.4)
+        }),
+        case("attention head_dim 62 [1,17,124] over 40 keys, 2 heads", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[1, 17, 124], 1.0), b.input(&[1, 40, 124], 1.0), b.input(&[1, 40, 124], 1.0));
+            b.g.attention(q, k, v, None, 2, 0.13)
+        }),
+        case("attention head_dim 97 [2,9,194] over 20 keys, shared mask", TRANSCENDENTAL, |b| {
+            let (q, k, v) = (b.input(&[2, 9, 194], 1.0), b.input(&[2, 20, 194], 1.0), b.input(&[2, 20, 194], 1.0));
+            let mask = b.weight(&[9, 20], 1.0);
+            b.g.attention(q, k, v, Some(mask), 2, 0.1)
         }),
     ];
     cases.push(case("attention over two key segments (70 + 2 keys), 4 heads", TRANSCENDENTAL, |b| {

@@ -279,6 +279,31 @@ fn large_tiles(m: usize, n: usize, batch: usize, large_from: usize) -> bool {
     m.div_ceil(128) * n.div_ceil(128) * batch >= large_from && 8 * padded(128) <= 9 * padded(64)
 }
 
+/// How attention.wgsl tiles one head: rows of `4 << lane_shift` columns in workgroup memory, and `queries` queries
+/// (and keys) a tile: 32, 16 or 8 for head dims up to 32, 64 and 128 (so that each tile fits its 288 vec4s), fewer
+/// when the head has fewer queries (the action head's 16), so that no workgroup computes rows that do not exist.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct AttentionTiling {
+    queries: usize,
+    lane_shift: u32,
+}
+
+impl AttentionTiling {
+    fn new(head_dim: usize, queries: usize) -> AttentionTiling {
+        let lanes = head_dim.div_ceil(4).next_power_of_two();
+        let widest = (256 / lanes).min(32);
+        AttentionTiling { queries: widest.min(queries.next_power_of_two().max(8)), lane_shift: lanes.trailing_zeros() }
+    }
+
+    fn entry(&self) -> &'static str {
+        match self.queries {
+            32 => "attention_32",
+            16 => "attention_16",
+            _ => "attention_8",
+        }
+    }
+}
+
 /// Rows up to which a linear takes few_rows.wgsl instead of the 64 x 64 tiles.
 const FEW_ROWS: usize = 16;
 
@@ -506,6 +531,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             let lk1 = shape(1).dims()[1];
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
+            let tiling = AttentionTiling::new(sq[2] / heads, sq[1]);
             let mask_strides = if has_mask { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
             let params = Params::default()
                 .u(sq[1])
@@ -517,6 +543,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
                 .u(mask_strides[0])
                 .u(lk1)
                 .u(mask_strides[1])
+                .u(tiling.lane_shift as usize)
                 .done();
             let (mask, k2, v2) = if *split {
                 (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
@@ -524,7 +551,8 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
                 (opt(node, 3), Bind::Dummy, Bind::Dummy)
             };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
-            one(k("attention.wgsl", "attention"), params, binds, grid(name, sq[1].div_ceil(8), *heads, sq[0])?)
+            let groups = grid(name, sq[1].div_ceil(tiling.queries), *heads, sq[0])?;
+            one(k("attention.wgsl", tiling.entry()), params, binds, groups)
         }
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
@@ -624,6 +652,29 @@ mod tests {
         g.output(c);
         let node = g.nodes.last().unwrap();
         lower(&g, node, tiles.large_from(false)).unwrap()[0].kernel.entry
+    }
+
+    #[test]
+    fn attention_tiles_shrink_with_the_head_dim_and_the_queries() {
+        let t = |hd, lq| {
+            let a = AttentionTiling::new(hd, lq);
+            (a.queries, 4usize << a.lane_shift)
+        };
+        // Rows of vec4s: one vec4 for head dim 4, up to 32 for 128; the tile holds T * (lanes + 1) <= 288 vec4s.
+        assert_eq!(t(4, 197), (32, 4));
+        assert_eq!(t(16, 197), (32, 16));
+        assert_eq!(t(32, 49), (32, 32));
+        assert_eq!(t(48, 197), (16, 64));
+        assert_eq!(t(64, 197), (16, 64));
+        assert_eq!(t(96, 197), (8, 128));
+        assert_eq!(t(128, 20), (8, 128));
+        // Few queries: the action head's 16, and one.
+        assert_eq!(t(16, 16), (16, 16));
+        assert_eq!(t(16, 1), (8, 16));
+        for hd in 1..=128 {
+            let (queries, width) = t(hd, 1000);
+            assert!(queries * (width / 4 + 1) <= 288 && queries * width / 4 <= 256, "head dim {hd}");
+        }
     }
 
     #[test]
