@@ -36,8 +36,20 @@ struct MatmulParams {
 @group(0) @binding(4) var<storage, read_write> c: array<S>;        // [batch, M, N]
 @group(0) @binding(5) var<storage, read_write> res: array<S>;      // [batch, M, N] (a dummy unless residual)
 
-var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE] : A[m0 + r, k0 + kk] at kk * 64 + r
-var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE] : B'[k0 + kk, n0 + c] at kk * 64 + c
+// k-major, as vec4s along the tile so that the product reads one per operand: A[m0 + r, k0 + kk] at
+// [kk * 16 + r / 4][r % 4], B'[k0 + kk, n0 + c] at [kk * 16 + c / 4][c % 4].
+const TILE_Q: u32 = 16u; // vec4s across a 64 tile
+var<workgroup> tile_a: array<vec4<f32>, 256>; // [TILE_K][TILE_Q]
+var<workgroup> tile_b: array<vec4<f32>, 256>; // [TILE_K][TILE_Q]
+
+// Element (kk, r) of a tile: the k-major scatter of a run along k.
+fn put_a(kk: u32, r: u32, x: f32) {
+    tile_a[kk * TILE_Q + r / 4u][r % 4u] = x;
+}
+
+fn put_b(kk: u32, c: u32, x: f32) {
+    tile_b[kk * TILE_Q + c / 4u][c % 4u] = x;
+}
 // The thread's 4 x 4 block of C, one vec4 per row: named registers, so no compiler has to unroll a loop or
 // promote an indexed array to keep them out of memory.
 var<private> acc0: vec4<f32>;
@@ -61,14 +73,12 @@ fn acc_row(i: u32) -> vec4<f32> {
     }
 }
 
-// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile: per k, four values of A and four
-// of B from workgroup memory feed 16 FMAs.
+// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile: per k, one vec4 of A and one of
+// B from workgroup memory feed 16 FMAs.
 fn multiply_tiles(tx: u32, ty: u32) {
     for (var kk = 0u; kk < TILE_K; kk++) {
-        let ra = vec4<f32>(tile_a[kk * TILE + ty * 4u], tile_a[kk * TILE + ty * 4u + 1u],
-                           tile_a[kk * TILE + ty * 4u + 2u], tile_a[kk * TILE + ty * 4u + 3u]);
-        let rb = vec4<f32>(tile_b[kk * TILE + tx * 4u], tile_b[kk * TILE + tx * 4u + 1u],
-                           tile_b[kk * TILE + tx * 4u + 2u], tile_b[kk * TILE + tx * 4u + 3u]);
+        let ra = tile_a[kk * TILE_Q + ty];
+        let rb = tile_b[kk * TILE_Q + tx];
         acc0 += ra.x * rb;
         acc1 += ra.y * rb;
         acc2 += ra.z * rb;
@@ -117,14 +127,14 @@ fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocatio
         for (var j = 0u; j < 4u; j++) {
             let k = k0 + lk + j;
             let row = m0 + lr;
-            tile_a[(lk + j) * TILE + lr] = select(0.0, f32(a[a_base + row * p.k + k]), row < p.m && k < p.k);
+            put_a(lk + j, lr, select(0.0, f32(a[a_base + row * p.k + k]), row < p.m && k < p.k));
             if (p.trans_b == 1u) {
                 let col = n0 + lr;
-                tile_b[(lk + j) * TILE + lr] = select(0.0, f32(b[b_base + col * p.k + k]), col < p.n && k < p.k);
+                put_b(lk + j, lr, select(0.0, f32(b[b_base + col * p.k + k]), col < p.n && k < p.k));
             } else {
                 let kb = k0 + bk;
                 let col = n0 + bc + j;
-                tile_b[bk * TILE + bc + j] = select(0.0, f32(b[b_base + kb * p.n + col]), col < p.n && kb < p.k);
+                put_b(bk, bc + j, select(0.0, f32(b[b_base + kb * p.n + col]), col < p.n && kb < p.k));
             }
         }
         workgroupBarrier();
@@ -152,18 +162,18 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
         let row = m0 + lr;
         var va = zero;
         if (row < p.m && k < p.k) { va = vec4<f32>(a4[(a_base + row * p.k + k) / 4u]); }
-        for (var j = 0u; j < 4u; j++) { tile_a[(lk + j) * TILE + lr] = va[j]; }
+        for (var j = 0u; j < 4u; j++) { put_a(lk + j, lr, va[j]); }
         if (p.trans_b == 1u) {
             let col = n0 + lr;
             var vb = zero;
             if (col < p.n && k < p.k) { vb = vec4<f32>(b4[(b_base + col * p.k + k) / 4u]); }
-            for (var j = 0u; j < 4u; j++) { tile_b[(lk + j) * TILE + lr] = vb[j]; }
+            for (var j = 0u; j < 4u; j++) { put_b(lk + j, lr, vb[j]); }
         } else {
             let kb = k0 + bk;
             let col = n0 + bc; // N % 4 == 0 here
             var vb = zero;
             if (col < p.n && kb < p.k) { vb = vec4<f32>(b4[(b_base + kb * p.n + col) / 4u]); }
-            for (var j = 0u; j < 4u; j++) { tile_b[bk * TILE + bc + j] = vb[j]; }
+            tile_b[bk * TILE_Q + bc / 4u] = vb;
         }
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
@@ -439,9 +449,8 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     let bc = (lid % 16u) * 4u;
     for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
         let wv = conv_weights(m0 + lr, k0 + lk, kdim);
-        for (var j = 0u; j < 4u; j++) { tile_a[(lk + j) * TILE + lr] = wv[j]; }
-        let xv = im2col_run(x_base, k0 + bk, n0 + bc);
-        for (var j = 0u; j < 4u; j++) { tile_b[bk * TILE + bc + j] = xv[j]; }
+        for (var j = 0u; j < 4u; j++) { put_a(lk + j, lr, wv[j]); }
+        tile_b[bk * TILE_Q + bc / 4u] = im2col_run(x_base, k0 + bk, n0 + bc);
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
         workgroupBarrier();
