@@ -461,6 +461,62 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     }
 }
 
+// A transposed convolution whose kernel is its stride, unpadded (SAM's 2x2 stride-2 upscaling): each output pixel
+// takes one tap of one input pixel, so it is the GEMM A . x[b] with A = [O*KH*KW, C] (rows (o, ky, kx)) and x[b]
+// = [C, H*W], on the 64 x 64 tiles, each result stored at output pixel (y * KH + ky, x * KW + kx). The weight
+// [C, O, KH, KW] is A transposed: its tile loads along m, as x's along n. Any shape (the loads are scalar).
+// Dispatch: (ceil(H*W / 64), ceil(O*KH*KW / 64), batch).
+@compute @workgroup_size(16, 16)
+fn conv_transpose2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+                         @builtin(local_invocation_index) lid: u32) {
+    let m0 = wid.y * TILE;
+    let n0 = wid.x * TILE;
+    let rows = cv.o * cv.kh * cv.kw;
+    let pixels = cv.h * cv.w;
+    let x_base = wid.z * cv.c * pixels;
+    clear_acc();
+    let kk = lid / 16u;
+    let run = (lid % 16u) * 4u; // four rows of A, four pixels of x
+    for (var k0 = 0u; k0 < cv.c; k0 += TILE_K) {
+        let k = k0 + kk;
+        var wv = vec4<f32>(0.0);
+        var xv = vec4<f32>(0.0);
+        if (k < cv.c) {
+            for (var j = 0u; j < 4u; j++) {
+                if (m0 + run + j < rows) { wv[j] = f32(a[k * rows + m0 + run + j]); }
+                if (n0 + run + j < pixels) { xv[j] = f32(b[x_base + k * pixels + n0 + run + j]); }
+            }
+        }
+        tile_a[kk * TILE_Q + run / 4u] = wv;
+        tile_b[kk * TILE_Q + run / 4u] = xv;
+        workgroupBarrier();
+        multiply_tiles(lid3.x, lid3.y);
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let row = m0 + lid3.y * 4u + i;
+        if (row < rows) { store_transposed_run(wid.z, row, n0 + lid3.x * 4u, acc_row(i)); }
+    }
+}
+
+// Four results of A's row `row` (output channel o, tap (ky, kx)) from input pixel col0 on, plus the bias, each at
+// its output pixel; the pixels past the map skipped.
+fn store_transposed_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
+    let taps = cv.kh * cv.kw;
+    let o = row / taps;
+    let ky = (row % taps) / cv.kw;
+    let kx = row % cv.kw;
+    for (var j = 0u; j < 4u; j++) {
+        let col = col0 + j;
+        if (col >= cv.h * cv.w) { continue; }
+        var v = v4[j];
+        if (cv.has_bias == 1u) { v += f32(bias[o]); }
+        let oy = (col / cv.w) * cv.stride_h + ky;
+        let ox = (col % cv.w) * cv.stride_w + kx;
+        c[((batch * cv.o + o) * cv.oh + oy) * cv.ow + ox] = S(v);
+    }
+}
+
 // The same convolution on the 128 x 128 tiles of matmul_vec4_128, for the large maps of high-resolution views: the
 // same registers, the next K step gathered while this one multiplies. Any shape (the loads are scalar).
 // Dispatch: (ceil(OH*OW / 128), ceil(O / 128), batch).

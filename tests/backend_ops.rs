@@ -299,8 +299,12 @@ fn conv_family() {
 #[test]
 fn conv_transpose_family() {
     // (name, x, w [C_in, C_out, kh, kw], stride, padding, bias)
-    let shapes: [(&str, [usize; 4], [usize; 4], [usize; 2], [usize; 2], bool); 4] = [
+    // Kernel = stride, unpadded, is a GEMM on the GPU: SAM's shape, one past 64 x 64 tiles in rows (O * 4 = 80)
+    // and pixels (117), with K = 70 ragged against the 16-deep steps, and a 3x3/3.
+    let shapes: [(&str, [usize; 4], [usize; 4], [usize; 2], [usize; 2], bool); 6] = [
         ("SAM's 2x2/2 upscaling", [1, 32, 16, 16], [32, 8, 2, 2], [2, 2], [0, 0], true),
+        ("2x2/2 past one tile", [2, 70, 9, 13], [70, 20, 2, 2], [2, 2], [0, 0], true),
+        ("3x3/3", [1, 5, 4, 5], [5, 6, 3, 3], [3, 3], [0, 0], false),
         ("3x3/2 pad 1", [2, 5, 7, 6], [5, 3, 3, 3], [2, 2], [1, 1], false),
         ("4x3 stride 3x1 pad 1x2", [1, 6, 5, 7], [6, 5, 4, 3], [3, 1], [1, 2], true),
         ("1x1 stride 1 (a matmul)", [2, 7, 9, 11], [7, 13, 1, 1], [1, 1], [0, 0], true),

@@ -446,6 +446,12 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             // The transposed weight is [C_in, C_out, kh, kw]: one group, cg = C_in, og = C_out.
             let has_bias = node.inputs.len() > 2;
             let params = conv_params(n, xs, od, [ws[2], ws[3]], *stride, *padding, [xs[1], ws[1]], has_bias, [0, 0]);
+            if [ws[2], ws[3]] == *stride && *padding == [0, 0] {
+                // One tap per output pixel: a GEMM of the weight's transpose by the input (matmul.wgsl).
+                let binds = vec![Bind::Tensor(node.inputs[1]), x, opt(node, 2), out];
+                let groups = grid(name, (xs[2] * xs[3]).div_ceil(64), (ws[1] * ws[2] * ws[3]).div_ceil(64), xs[0])?;
+                return one(k("matmul.wgsl", "conv_transpose2d_gemm"), params, binds, groups);
+            }
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             one(k("conv.wgsl", "conv_transpose2d"), params, binds, fold(name, n, 256)?)
         }
