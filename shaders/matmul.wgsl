@@ -1,11 +1,11 @@
 // Register-blocked tiled matmul: C[b] = A[b] . op(B[b]) (+ bias) then an optional activation.
 //
-// A workgroup of 16 x 16 threads computes a 64 x 64 tile of C; each thread keeps a 4 x 4 block of accumulators in
-// registers. K advances in steps of 16 through two workgroup tiles stored k-major, so the inner product reads
-// four consecutive rows of A and four consecutive columns of B per k. `matmul_vec4` loads the tiles with vec4
-// reads and needs K % 4 == 0 (and N % 4 == 0 when B is not transposed); `matmul_scalar` takes any shape.
+// A workgroup computes a 64 x 64 tile of C (8 x 8 threads) or a 128 x 128 one (16 x 16 threads); each thread
+// keeps an 8 x 8 block of accumulators in registers. K advances in steps of 16 through two workgroup tiles stored
+// k-major as vec4s, so the inner product reads two vec4s of A and two of B per k. `matmul_vec4` loads the tiles
+// with vec4 reads and needs K % 4 == 0 (and N % 4 == 0 when B is not transposed); `matmul_scalar` takes any shape.
 // Dispatch: (ceil(N / 64), ceil(M / 64), batch).
-//
+
 // Linear layers are trans_b = 1 with B the [N, K] weight and bias per column, and the residual the backends fold
 // into them added last; 1x1 convolutions are A = the [O, C] weight shared by the batch (a_batch_stride 0), B = the
 // [C, H*W] map, and bias per row.
@@ -50,39 +50,96 @@ fn put_a(kk: u32, r: u32, x: f32) {
 fn put_b(kk: u32, c: u32, x: f32) {
     tile_b[kk * TILE_Q + c / 4u][c % 4u] = x;
 }
-// The thread's 4 x 4 block of C, one vec4 per row: named registers, so no compiler has to unroll a loop or
+// The thread's 8 x 8 block of C, at both tile sizes (the classic SGEMM blocking, as in ORT WebGPU's and
+// llama.cpp's matmul tiles): rows ty*4..+3 and half a tile on, by columns tx*4..+3 and half a tile on. Row i's
+// first four columns are lo{i}, the other four hi{i}: named registers, so no compiler has to unroll a loop or
 // promote an indexed array to keep them out of memory.
-var<private> acc0: vec4<f32>;
-var<private> acc1: vec4<f32>;
-var<private> acc2: vec4<f32>;
-var<private> acc3: vec4<f32>;
+var<private> lo0: vec4<f32>;
+var<private> hi0: vec4<f32>;
+var<private> lo1: vec4<f32>;
+var<private> hi1: vec4<f32>;
+var<private> lo2: vec4<f32>;
+var<private> hi2: vec4<f32>;
+var<private> lo3: vec4<f32>;
+var<private> hi3: vec4<f32>;
+var<private> lo4: vec4<f32>;
+var<private> hi4: vec4<f32>;
+var<private> lo5: vec4<f32>;
+var<private> hi5: vec4<f32>;
+var<private> lo6: vec4<f32>;
+var<private> hi6: vec4<f32>;
+var<private> lo7: vec4<f32>;
+var<private> hi7: vec4<f32>;
 
-fn clear_acc() {
-    acc0 = vec4<f32>(0.0);
-    acc1 = vec4<f32>(0.0);
-    acc2 = vec4<f32>(0.0);
-    acc3 = vec4<f32>(0.0);
+fn clear_block() {
+    lo0 = vec4<f32>(0.0);
+    hi0 = vec4<f32>(0.0);
+    lo1 = vec4<f32>(0.0);
+    hi1 = vec4<f32>(0.0);
+    lo2 = vec4<f32>(0.0);
+    hi2 = vec4<f32>(0.0);
+    lo3 = vec4<f32>(0.0);
+    hi3 = vec4<f32>(0.0);
+    lo4 = vec4<f32>(0.0);
+    hi4 = vec4<f32>(0.0);
+    lo5 = vec4<f32>(0.0);
+    hi5 = vec4<f32>(0.0);
+    lo6 = vec4<f32>(0.0);
+    hi6 = vec4<f32>(0.0);
+    lo7 = vec4<f32>(0.0);
+    hi7 = vec4<f32>(0.0);
 }
 
-fn acc_row(i: u32) -> vec4<f32> {
+// One k step of the 8 x 8 block: rows a0 (four) and a1 (four, half a tile on) by columns b0 and b1.
+fn fma_block(a0: vec4<f32>, a1: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>) {
+    lo0 += a0.x * b0;
+    hi0 += a0.x * b1;
+    lo1 += a0.y * b0;
+    hi1 += a0.y * b1;
+    lo2 += a0.z * b0;
+    hi2 += a0.z * b1;
+    lo3 += a0.w * b0;
+    hi3 += a0.w * b1;
+    lo4 += a1.x * b0;
+    hi4 += a1.x * b1;
+    lo5 += a1.y * b0;
+    hi5 += a1.y * b1;
+    lo6 += a1.z * b0;
+    hi6 += a1.z * b1;
+    lo7 += a1.w * b0;
+    hi7 += a1.w * b1;
+}
+
+// The tile row of row i (0..7) of thread row ty's block: two runs of four, `span` (half the tile) apart.
+fn block_row(m0: u32, i: u32, ty: u32, span: u32) -> u32 {
+    return m0 + (i / 4u) * span + ty * 4u + i % 4u;
+}
+
+// Its first four columns from n0 (half 0) or the four `span` on (half 1), for thread column tx.
+fn block_col(n0: u32, half: u32, tx: u32, span: u32) -> u32 {
+    return n0 + half * span + tx * 4u;
+}
+
+// Row i (0..7) of the thread's block, its first four columns (half 0) or the four half a tile on (half 1).
+fn block_acc(i: u32, half: u32) -> vec4<f32> {
     switch i {
-        case 0u: { return acc0; }
-        case 1u: { return acc1; }
-        case 2u: { return acc2; }
-        default: { return acc3; }
+        case 0u: { return select(lo0, hi0, half == 1u); }
+        case 1u: { return select(lo1, hi1, half == 1u); }
+        case 2u: { return select(lo2, hi2, half == 1u); }
+        case 3u: { return select(lo3, hi3, half == 1u); }
+        case 4u: { return select(lo4, hi4, half == 1u); }
+        case 5u: { return select(lo5, hi5, half == 1u); }
+        case 6u: { return select(lo6, hi6, half == 1u); }
+        default: { return select(lo7, hi7, half == 1u); }
     }
 }
 
-// Thread (tx, ty) owns rows ty*4..ty*4+3 and columns tx*4..tx*4+3 of the tile: per k, one vec4 of A and one of
-// B from workgroup memory feed 16 FMAs.
+// Thread (tx, ty) of 8 x 8 multiplies the tiles into its block: per k, two vec4s of A and two of B from
+// workgroup memory feed 64 FMAs.
 fn multiply_tiles(tx: u32, ty: u32) {
     for (var kk = 0u; kk < TILE_K; kk++) {
-        let ra = tile_a[kk * TILE_Q + ty];
-        let rb = tile_b[kk * TILE_Q + tx];
-        acc0 += ra.x * rb;
-        acc1 += ra.y * rb;
-        acc2 += ra.z * rb;
-        acc3 += ra.w * rb;
+        let at = kk * TILE_Q;
+        fma_block(tile_a[at + ty], tile_a[at + 8u + ty], tile_b[at + tx], tile_b[at + 8u + tx]);
     }
 }
 
@@ -103,38 +160,36 @@ fn store_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
 }
 
 fn store_tile(batch: u32, m0: u32, n0: u32, tx: u32, ty: u32) {
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + ty * 4u + i;
-        if (row < p.m) { store_run(batch, row, n0 + tx * 4u, acc_row(i)); }
+    for (var i = 0u; i < 8u; i++) {
+        let row = block_row(m0, i, ty, TILE / 2u);
+        if (row >= p.m) { continue; }
+        for (var half = 0u; half < 2u; half++) {
+            store_run(batch, row, block_col(n0, half, tx, TILE / 2u), block_acc(i, half));
+        }
     }
 }
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(8, 8)
 fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                  @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
     let n0 = wid.x * TILE;
     let a_base = wid.z * p.a_batch_stride;
     let b_base = wid.z * p.b_batch_stride;
-    clear_acc();
-    // Loader coordinates: a 64-row x 16-k tile is 256 runs of 4 along k; a 16-k x 64-col tile is 256 runs of 4
-    // along n.
-    let lr = lid / 4u;
-    let lk = (lid % 4u) * 4u;
-    let bk = lid / 16u;
-    let bc = (lid % 16u) * 4u;
+    clear_block();
     for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
-        for (var j = 0u; j < 4u; j++) {
-            let k = k0 + lk + j;
-            let row = m0 + lr;
-            put_a(lk + j, lr, select(0.0, f32(a[a_base + row * p.k + k]), row < p.m && k < p.k));
+        // Each tile is 1024 values: 16 a thread, A (and a transposed B) along k, B along n.
+        for (var e = lid; e < 1024u; e += 64u) {
+            let r = e / TILE_K;
+            let kk = e % TILE_K;
+            let k = k0 + kk;
+            put_a(kk, r, select(0.0, f32(a[a_base + (m0 + r) * p.k + k]), m0 + r < p.m && k < p.k));
             if (p.trans_b == 1u) {
-                let col = n0 + lr;
-                put_b(lk + j, lr, select(0.0, f32(b[b_base + col * p.k + k]), col < p.n && k < p.k));
+                put_b(kk, r, select(0.0, f32(b[b_base + (n0 + r) * p.k + k]), n0 + r < p.n && k < p.k));
             } else {
-                let kb = k0 + bk;
-                let col = n0 + bc + j;
-                put_b(bk, bc + j, select(0.0, f32(b[b_base + kb * p.n + col]), col < p.n && kb < p.k));
+                let kb = k0 + e / TILE;
+                let col = n0 + e % TILE;
+                put_b(e / TILE, e % TILE, select(0.0, f32(b[b_base + kb * p.n + col]), col < p.n && kb < p.k));
             }
         }
         workgroupBarrier();
@@ -144,36 +199,35 @@ fn matmul_scalar(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocatio
     store_tile(wid.z, m0, n0, lid3.x, lid3.y);
 }
 
-@compute @workgroup_size(16, 16)
+// Each thread loads four vec4 runs of each operand a step: A (and a transposed B) along k, B along n.
+@compute @workgroup_size(8, 8)
 fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
     let n0 = wid.x * TILE;
     let a_base = wid.z * p.a_batch_stride;
     let b_base = wid.z * p.b_batch_stride;
-    clear_acc();
-    let lr = lid / 4u;
-    let lk = (lid % 4u) * 4u;
-    let bk = lid / 16u;
-    let bc = (lid % 16u) * 4u;
+    clear_block();
     let zero = vec4<f32>(0.0);
     for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
-        let k = k0 + lk; // K % 4 == 0, so k < K means all four are in range
-        let row = m0 + lr;
-        var va = zero;
-        if (row < p.m && k < p.k) { va = vec4<f32>(a4[(a_base + row * p.k + k) / 4u]); }
-        for (var j = 0u; j < 4u; j++) { put_a(lk + j, lr, va[j]); }
-        if (p.trans_b == 1u) {
-            let col = n0 + lr;
-            var vb = zero;
-            if (col < p.n && k < p.k) { vb = vec4<f32>(b4[(b_base + col * p.k + k) / 4u]); }
-            for (var j = 0u; j < 4u; j++) { put_b(lk + j, lr, vb[j]); }
-        } else {
-            let kb = k0 + bk;
-            let col = n0 + bc; // N % 4 == 0 here
-            var vb = zero;
-            if (col < p.n && kb < p.k) { vb = vec4<f32>(b4[(b_base + kb * p.n + col) / 4u]); }
-            tile_b[bk * TILE_Q + bc / 4u] = vb;
+        for (var e = lid; e < 256u; e += 64u) {
+            let r = e / 4u;
+            let kr = (e % 4u) * 4u;
+            let k = k0 + kr; // K % 4 == 0, so k < K means all four are in range
+            var va = zero;
+            if (m0 + r < p.m && k < p.k) { va = vec4<f32>(a4[(a_base + (m0 + r) * p.k + k) / 4u]); }
+            for (var j = 0u; j < 4u; j++) { put_a(kr + j, r, va[j]); }
+            if (p.trans_b == 1u) {
+                var vb = zero;
+                if (n0 + r < p.n && k < p.k) { vb = vec4<f32>(b4[(b_base + (n0 + r) * p.k + k) / 4u]); }
+                for (var j = 0u; j < 4u; j++) { put_b(kr + j, r, vb[j]); }
+            } else {
+                let kb = k0 + e / 16u;
+                let col = n0 + (e % 16u) * 4u; // N % 4 == 0 here
+                var vb = zero;
+                if (col < p.n && kb < p.k) { vb = vec4<f32>(b4[(b_base + kb * p.n + col) / 4u]); }
+                tile_b[e] = vb;
+            }
         }
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
@@ -182,11 +236,9 @@ fn matmul_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
     store_tile(wid.z, m0, n0, lid3.x, lid3.y);
 }
 
-// 128 x 128 tiles, for the products big enough to fill a GPU with them: the classic SGEMM blocking of 8 x 8
-// accumulators a thread (as in ORT WebGPU's and llama.cpp's larger matmul tiles), so each k step reads 16 values
-// from workgroup memory for 64 FMAs where the 64 x 64 tiles read 8 for 16. A thread owns rows ty*4..+3 and
-// 64+ty*4..+3 and the same two column runs of four, so the threads of a row read consecutive vec4s of workgroup
-// memory. The next K step's tiles are loaded into registers while this one's are multiplied (one barrier pair a
+// 128 x 128 tiles, for the products big enough to fill a GPU with them, on 16 x 16 threads of the same 8 x 8
+// blocks (rows ty*4..+3 and 64+ty*4..+3), so the threads of a row read consecutive vec4s of workgroup memory.
+// The next K step's tiles are loaded into registers while this one's are multiplied (one barrier pair a
 // step, 16 KiB of workgroup memory, WebGPU's default limit). Vec4 loads only: K % 4 == 0, and N % 4 == 0 when B is
 // not transposed. Dispatch: (ceil(N / 128), ceil(M / 128), batch).
 
@@ -195,47 +247,11 @@ const TILE_LQ: u32 = 32u; // vec4s across a 128 tile
 
 var<workgroup> tile_al: array<vec4<f32>, 512>; // [TILE_K][32]: A[m0 + 4q + i, k0 + kk] at [kk * 32 + q][i]
 var<workgroup> tile_bl: array<vec4<f32>, 512>; // [TILE_K][32]: B'[k0 + kk, n0 + 4q + j] at [kk * 32 + q][j]
-// Row i of the thread's block: lo{i} holds its first four columns, hi{i} the four 64 columns on.
-var<private> lo0: vec4<f32>;
-var<private> hi0: vec4<f32>;
-var<private> lo1: vec4<f32>;
-var<private> hi1: vec4<f32>;
-var<private> lo2: vec4<f32>;
-var<private> hi2: vec4<f32>;
-var<private> lo3: vec4<f32>;
-var<private> hi3: vec4<f32>;
-var<private> lo4: vec4<f32>;
-var<private> hi4: vec4<f32>;
-var<private> lo5: vec4<f32>;
-var<private> hi5: vec4<f32>;
-var<private> lo6: vec4<f32>;
-var<private> hi6: vec4<f32>;
-var<private> lo7: vec4<f32>;
-var<private> hi7: vec4<f32>;
 // The next step's A and B tiles, two vec4s of each a thread.
 var<private> next_a0: vec4<f32>;
 var<private> next_a1: vec4<f32>;
 var<private> next_b0: vec4<f32>;
 var<private> next_b1: vec4<f32>;
-
-fn clear_large() {
-    lo0 = vec4<f32>(0.0);
-    hi0 = vec4<f32>(0.0);
-    lo1 = vec4<f32>(0.0);
-    hi1 = vec4<f32>(0.0);
-    lo2 = vec4<f32>(0.0);
-    hi2 = vec4<f32>(0.0);
-    lo3 = vec4<f32>(0.0);
-    hi3 = vec4<f32>(0.0);
-    lo4 = vec4<f32>(0.0);
-    hi4 = vec4<f32>(0.0);
-    lo5 = vec4<f32>(0.0);
-    hi5 = vec4<f32>(0.0);
-    lo6 = vec4<f32>(0.0);
-    hi6 = vec4<f32>(0.0);
-    lo7 = vec4<f32>(0.0);
-    hi7 = vec4<f32>(0.0);
-}
 
 // Thread lid's share of the tiles at k0, from the storage buffers into the next_* registers: rows lid / 4 and
 // 64 + lid / 4 of A (and of B when transposed) at k0 + (lid % 4) * 4; else rows lid / 32 and 8 + lid / 32 of B at
@@ -288,50 +304,8 @@ fn store_large(lid: u32, trans_b: bool) {
 
 fn multiply_large(tx: u32, ty: u32) {
     for (var kk = 0u; kk < TILE_K; kk++) {
-        let a0 = tile_al[kk * TILE_LQ + ty];
-        let a1 = tile_al[kk * TILE_LQ + 16u + ty];
-        let b0 = tile_bl[kk * TILE_LQ + tx];
-        let b1 = tile_bl[kk * TILE_LQ + 16u + tx];
-        lo0 += a0.x * b0;
-        hi0 += a0.x * b1;
-        lo1 += a0.y * b0;
-        hi1 += a0.y * b1;
-        lo2 += a0.z * b0;
-        hi2 += a0.z * b1;
-        lo3 += a0.w * b0;
-        hi3 += a0.w * b1;
-        lo4 += a1.x * b0;
-        hi4 += a1.x * b1;
-        lo5 += a1.y * b0;
-        hi5 += a1.y * b1;
-        lo6 += a1.z * b0;
-        hi6 += a1.z * b1;
-        lo7 += a1.w * b0;
-        hi7 += a1.w * b1;
-    }
-}
-
-// The tile row of row i (0..7) of thread row ty's block: two runs of four, 64 rows apart (as multiply_large).
-fn large_row(m0: u32, i: u32, ty: u32) -> u32 {
-    return m0 + (i / 4u) * 64u + ty * 4u + i % 4u;
-}
-
-// Its first four columns from n0 (half 0) or the four 64 on (half 1), for thread column tx.
-fn large_col(n0: u32, half: u32, tx: u32) -> u32 {
-    return n0 + half * 64u + tx * 4u;
-}
-
-// Row i (0..7) of the thread's block, its first four columns (half 0) or the four 64 on (half 1).
-fn large_acc(i: u32, half: u32) -> vec4<f32> {
-    switch i {
-        case 0u: { return select(lo0, hi0, half == 1u); }
-        case 1u: { return select(lo1, hi1, half == 1u); }
-        case 2u: { return select(lo2, hi2, half == 1u); }
-        case 3u: { return select(lo3, hi3, half == 1u); }
-        case 4u: { return select(lo4, hi4, half == 1u); }
-        case 5u: { return select(lo5, hi5, half == 1u); }
-        case 6u: { return select(lo6, hi6, half == 1u); }
-        default: { return select(lo7, hi7, half == 1u); }
+        let at = kk * TILE_LQ;
+        fma_block(tile_al[at + ty], tile_al[at + 16u + ty], tile_bl[at + tx], tile_bl[at + 16u + tx]);
     }
 }
 
@@ -342,7 +316,7 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     let n0 = wid.x * TILE_L;
     let a_base = wid.z * p.a_batch_stride;
     let b_base = wid.z * p.b_batch_stride;
-    clear_large();
+    clear_block();
     load_large(lid, m0, n0, 0u, a_base, b_base);
     for (var k0 = 0u; k0 < p.k; k0 += TILE_K) {
         store_large(lid, p.trans_b == 1u);
@@ -352,10 +326,10 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         workgroupBarrier();
     }
     for (var i = 0u; i < 8u; i++) {
-        let row = large_row(m0, i, lid3.y);
+        let row = block_row(m0, i, lid3.y, TILE_L / 2u);
         if (row >= p.m) { continue; }
         for (var half = 0u; half < 2u; half++) {
-            store_run(wid.z, row, large_col(n0, half, lid3.x), large_acc(i, half));
+            store_run(wid.z, row, block_col(n0, half, lid3.x, TILE_L / 2u), block_acc(i, half));
         }
     }
 }
@@ -435,29 +409,33 @@ fn store_conv_run(batch: u32, row: u32, col0: u32, v4: vec4<f32>) {
     }
 }
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(8, 8)
 fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
     let n0 = wid.x * TILE;
     let x_base = wid.z * cv.c * cv.h * cv.w;
     let kdim = cv.c * cv.kh * cv.kw;
-    clear_acc();
-    let lr = lid / 4u;
-    let lk = (lid % 4u) * 4u;
-    let bk = lid / 16u;
-    let bc = (lid % 16u) * 4u;
+    clear_block();
     for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
-        let wv = conv_weights(m0 + lr, k0 + lk, kdim);
-        for (var j = 0u; j < 4u; j++) { put_a(lk + j, lr, wv[j]); }
-        tile_b[bk * TILE_Q + bc / 4u] = im2col_run(x_base, k0 + bk, n0 + bc);
+        // Four runs of four a thread: weights along k, im2col along the pixels.
+        for (var e = lid; e < 256u; e += 64u) {
+            let r = e / 4u;
+            let kr = (e % 4u) * 4u;
+            let wv = conv_weights(m0 + r, k0 + kr, kdim);
+            for (var j = 0u; j < 4u; j++) { put_a(kr + j, r, wv[j]); }
+            tile_b[e] = im2col_run(x_base, k0 + e / TILE_Q, n0 + (e % TILE_Q) * 4u);
+        }
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
         workgroupBarrier();
     }
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + lid3.y * 4u + i;
-        if (row < cv.o) { store_conv_run(wid.z, row, n0 + lid3.x * 4u, acc_row(i)); }
+    for (var i = 0u; i < 8u; i++) {
+        let row = block_row(m0, i, lid3.y, TILE / 2u);
+        if (row >= cv.o) { continue; }
+        for (var half = 0u; half < 2u; half++) {
+            store_conv_run(wid.z, row, block_col(n0, half, lid3.x, TILE / 2u), block_acc(i, half));
+        }
     }
 }
 
@@ -466,7 +444,7 @@ fn conv2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
 // = [C, H*W], on the 64 x 64 tiles, each result stored at output pixel (y * KH + ky, x * KW + kx). The weight
 // [C, O, KH, KW] is A transposed: its tile loads along m, as x's along n. Any shape (the loads are scalar).
 // Dispatch: (ceil(H*W / 64), ceil(O*KH*KW / 64), batch).
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(8, 8)
 fn conv_transpose2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
                          @builtin(local_invocation_index) lid: u32) {
     let m0 = wid.y * TILE;
@@ -474,28 +452,33 @@ fn conv_transpose2d_gemm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
     let rows = cv.o * cv.kh * cv.kw;
     let pixels = cv.h * cv.w;
     let x_base = wid.z * cv.c * pixels;
-    clear_acc();
-    let kk = lid / 16u;
-    let run = (lid % 16u) * 4u; // four rows of A, four pixels of x
+    clear_block();
     for (var k0 = 0u; k0 < cv.c; k0 += TILE_K) {
-        let k = k0 + kk;
-        var wv = vec4<f32>(0.0);
-        var xv = vec4<f32>(0.0);
-        if (k < cv.c) {
-            for (var j = 0u; j < 4u; j++) {
-                if (m0 + run + j < rows) { wv[j] = f32(a[k * rows + m0 + run + j]); }
-                if (n0 + run + j < pixels) { xv[j] = f32(b[x_base + k * pixels + n0 + run + j]); }
+        // Four runs of four a thread, of both operands: tile position e is k row e / 16, run e % 16.
+        for (var e = lid; e < 256u; e += 64u) {
+            let k = k0 + e / TILE_Q;
+            let run = (e % TILE_Q) * 4u;
+            var wv = vec4<f32>(0.0);
+            var xv = vec4<f32>(0.0);
+            if (k < cv.c) {
+                for (var j = 0u; j < 4u; j++) {
+                    if (m0 + run + j < rows) { wv[j] = f32(a[k * rows + m0 + run + j]); }
+                    if (n0 + run + j < pixels) { xv[j] = f32(b[x_base + k * pixels + n0 + run + j]); }
+                }
             }
+            tile_a[e] = wv;
+            tile_b[e] = xv;
         }
-        tile_a[kk * TILE_Q + run / 4u] = wv;
-        tile_b[kk * TILE_Q + run / 4u] = xv;
         workgroupBarrier();
         multiply_tiles(lid3.x, lid3.y);
         workgroupBarrier();
     }
-    for (var i = 0u; i < 4u; i++) {
-        let row = m0 + lid3.y * 4u + i;
-        if (row < rows) { store_transposed_run(wid.z, row, n0 + lid3.x * 4u, acc_row(i)); }
+    for (var i = 0u; i < 8u; i++) {
+        let row = block_row(m0, i, lid3.y, TILE / 2u);
+        if (row >= rows) { continue; }
+        for (var half = 0u; half < 2u; half++) {
+            store_transposed_run(wid.z, row, block_col(n0, half, lid3.x, TILE / 2u), block_acc(i, half));
+        }
     }
 }
 
@@ -538,7 +521,7 @@ fn conv2d_gemm_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     let n0 = wid.x * TILE_L;
     let x_base = wid.z * cv.c * cv.h * cv.w;
     let kdim = cv.c * cv.kh * cv.kw;
-    clear_large();
+    clear_block();
     load_conv_large(lid, m0, n0, 0u, x_base, kdim);
     for (var k0 = 0u; k0 < kdim; k0 += TILE_K) {
         store_large(lid, false);
@@ -548,10 +531,10 @@ fn conv2d_gemm_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         workgroupBarrier();
     }
     for (var i = 0u; i < 8u; i++) {
-        let row = large_row(m0, i, lid3.y);
+        let row = block_row(m0, i, lid3.y, TILE_L / 2u);
         if (row >= cv.o) { continue; }
         for (var half = 0u; half < 2u; half++) {
-            store_conv_run(wid.z, row, large_col(n0, half, lid3.x), large_acc(i, half));
+            store_conv_run(wid.z, row, block_col(n0, half, lid3.x, TILE_L / 2u), block_acc(i, half));
         }
     }
 }
