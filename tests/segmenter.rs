@@ -554,6 +554,19 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
             .sum();
         println!("GPU against CPU: actions rel L2 {e:.2e}, {differ} mask pixels differ");
         assert!(e <= 1e-3 && differ <= 12);
+        // The step counts the segmenter's submission (the front camera's) beside its own: the image and the two
+        // prompts' tokens go up, the masks and IoUs come back, all f32.
+        let with = on_gpu.step_stats();
+        on_gpu.reset();
+        let masks = g.objects[0].iter().map(|o| o.mask.clone()).collect();
+        on_gpu.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
+        let without = on_gpu.step_stats();
+        let (side, d) = (small_segmenter_config().encoder.image_size, 256);
+        let (up, down) = (3 * side * side + 2 * 2 * d, 2 * 4 * (side / 4) * (side / 4) + 2 * 4);
+        assert_eq!((without.submissions, with.submissions), (1, 2));
+        assert!(with.dispatches > without.dispatches + 50, "{with:?} against {without:?}");
+        assert_eq!(with.uploaded_bytes - without.uploaded_bytes, 4 * up as u64);
+        assert_eq!(with.read_back_bytes - without.read_back_bytes, 4 * down as u64);
     }
 }
 

@@ -71,14 +71,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let runs = measure(&mut subjects, &all, warmup, iters)?;
     for (subject, runs) in subjects.iter().zip(&runs) {
         stages.extend(stage_rows(&subject.name, runs));
-        let s = subject.policy.step_stats();
-        steps_moved.push(json!({
-            "backend": subject.name, "submissions": s.submissions, "dispatches": s.dispatches,
-            "uploaded_bytes": s.uploaded_bytes, "read_back_bytes": s.read_back_bytes,
-        }));
+        steps_moved.push(moved(subject));
     }
     // With a segmenter, the step a robot runs: frames in, each object's box at the first step, tracking after.
-    let mut from_boxes = Vec::new();
+    let (mut from_boxes, mut from_boxes_moved) = (Vec::new(), Vec::new());
     if let Some((first, later)) =
         subjects.first().filter(|s| s.policy.has_segmenter()).and_then(|s| boxes_then_tracking(&s.obs))
     {
@@ -93,6 +89,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let runs = measure(&mut subjects, &all, warmup, iters)?;
         for ((s, runs), obs) in subjects.iter_mut().zip(&runs).zip(given) {
             from_boxes.extend(stage_rows(&s.name, runs));
+            from_boxes_moved.push(moved(s));
             s.obs = obs;
             s.policy.reset();
         }
@@ -122,6 +119,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     });
     if !from_boxes.is_empty() {
         report["stages_from_boxes"] = json!(from_boxes);
+        report["control_step_from_boxes"] = json!(from_boxes_moved);
     }
     if as_json {
         println!("{}", serde_json::to_string_pretty(&report).expect("a JSON value serialises"));
@@ -132,12 +130,17 @@ pub fn run(args: BenchArgs) -> Result<()> {
             print_stages(&from_boxes);
         }
         println!(
-            "\n{:<44} {:>11} {:>10} {:>12} {:>12}",
+            "\n{:<52} {:>11} {:>10} {:>12} {:>12}",
             "one control step", "submissions", "dispatches", "uploaded", "read back"
         );
-        for s in &steps_moved {
+        let tracking = from_boxes_moved.iter().map(|s| {
+            let mut s = s.clone();
+            s["backend"] = json!(format!("{}, tracking", s["backend"].as_str().unwrap_or("")));
+            s
+        });
+        for s in steps_moved.iter().cloned().chain(tracking) {
             println!(
-                "{:<44} {:>11} {:>10} {:>10} B {:>10} B",
+                "{:<52} {:>11} {:>10} {:>10} B {:>10} B",
                 s["backend"].as_str().unwrap_or(""),
                 s["submissions"].as_u64().unwrap_or(0),
                 s["dispatches"].as_u64().unwrap_or(0),
@@ -157,6 +160,15 @@ pub fn run(args: BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// What the subject's last control step moved: submissions, dispatches, bytes up and back.
+fn moved(subject: &Subject) -> serde_json::Value {
+    let s = subject.policy.step_stats();
+    json!({
+        "backend": subject.name, "submissions": s.submissions, "dispatches": s.dispatches,
+        "uploaded_bytes": s.uploaded_bytes, "read_back_bytes": s.read_back_bytes,
+    })
 }
 
 /// The observation a benchmark runs on: `--obs`, else the policy's sample, else a synthetic one of its shapes.

@@ -274,8 +274,8 @@ impl Policy {
     pub fn timings(&self) -> StageTimings {
         self.timings
     }
-    /// Submissions, dispatches and bytes between host and device of the last successful `act` (zeros on the CPU
-    /// backend).
+    /// Submissions, dispatches and bytes between host and device of the last successful `act`, the segmenter's
+    /// included when it ran (one submission a camera it segments); zeros on the CPU backend.
     pub fn step_stats(&self) -> StepStats {
         self.stats
     }
@@ -336,6 +336,9 @@ impl Policy {
     pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
         let horizon = self.config.obs_horizon;
         let start = Instant::now();
+        if let Some(s) = self.segmenter.as_mut() {
+            s.take_stats(); // what a failed step's segmenter moved is not this step's
+        }
         let (segmented, trackers, objects) = self.segment(obs)?;
         let t0 = Instant::now();
         let segment = if segmented.iter().any(Option::is_some) { t0 - start } else { Duration::ZERO };
@@ -345,7 +348,7 @@ impl Policy {
         let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
         let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
         let perception_inputs = [lr, masks, hr];
-        let (out, timings, stats) = match &mut self.engine {
+        let (out, timings, mut stats) = match &mut self.engine {
             Engine::Cpu { perception, action_head, features } => {
                 let f_sem = perception.run(&perception_inputs)?.remove(0).data;
                 check_finite("perception", &f_sem)?;
@@ -381,6 +384,9 @@ impl Policy {
         advance(&mut self.states, state, horizon);
         self.trackers = trackers;
         self.timings = timings;
+        if let Some(s) = self.segmenter.as_mut() {
+            stats += s.take_stats();
+        }
         self.stats = stats;
         let c = &self.config;
         let h = &c.action_head;

@@ -13,7 +13,7 @@
 pub mod track;
 
 use crate::backend::cpu::layout::resize_bilinear;
-use crate::backend::gpu::Precision;
+use crate::backend::gpu::{Precision, StepStats};
 use crate::backend::DispatchTime;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -154,8 +154,10 @@ pub struct Segmenter {
     gpu: Option<Gpu>,
     /// How the GPU stores the segmenter's tensors.
     precision: Precision,
-    /// One executable per number of objects (the graph's shapes are static).
-    exes: HashMap<usize, Box<dyn Executable + Send>>,
+    /// One executable per number of objects (the graph's shapes are static), with its dispatches on a GPU.
+    exes: HashMap<usize, (Box<dyn Executable + Send>, usize)>,
+    /// What its runs on a GPU moved since [`Segmenter::take_stats`].
+    moved: StepStats,
 }
 
 impl Segmenter {
@@ -170,7 +172,8 @@ impl Segmenter {
     pub fn on(cfg: SegmenterConfig, weights: WeightFile, gpu: Option<Gpu>, precision: Precision) -> Result<Segmenter> {
         cfg.validate()?;
         let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
-        let mut seg = Segmenter { cfg, weights, prompts, gpu, precision, exes: HashMap::new() };
+        let mut seg =
+            Segmenter { cfg, weights, prompts, gpu, precision, exes: HashMap::new(), moved: StepStats::default() };
         seg.executable(1)?;
         Ok(seg)
     }
@@ -180,7 +183,7 @@ impl Segmenter {
     }
 
     pub fn backend_name(&self) -> String {
-        self.exes.values().next().map_or_else(|| "none".into(), |e| e.backend_name())
+        self.exes.values().next().map_or_else(|| "none".into(), |(e, _)| e.backend_name())
     }
 
     /// Image [1, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point)
@@ -202,13 +205,23 @@ impl Segmenter {
     fn executable(&mut self, objects: usize) -> Result<&mut Box<dyn Executable + Send>> {
         if !self.exes.contains_key(&objects) {
             let g = self.graph(objects)?;
-            let exe: Box<dyn Executable + Send> = match &self.gpu {
-                Some(gpu) => Box::new(gpu.load(g, GpuOptions { precision: self.precision, ..Default::default() })?),
-                None => Box::new(CpuExecutable::new(g)?),
+            let loaded: (Box<dyn Executable + Send>, usize) = match &self.gpu {
+                Some(gpu) => {
+                    let exe = gpu.load(g, GpuOptions { precision: self.precision, ..Default::default() })?;
+                    let dispatches = exe.dispatch_count();
+                    (Box::new(exe), dispatches)
+                }
+                None => (Box::new(CpuExecutable::new(g)?), 0),
             };
-            self.exes.insert(objects, exe);
+            self.exes.insert(objects, loaded);
         }
-        Ok(self.exes.get_mut(&objects).expect("inserted above"))
+        Ok(&mut self.exes.get_mut(&objects).expect("inserted above").0)
+    }
+
+    /// What the segmenter's runs moved and dispatched on the GPU since the last call (nothing on the CPU backend):
+    /// one submission a call of [`Segmenter::segment`], the image and prompt tokens up, the masks and IoUs back.
+    pub fn take_stats(&mut self) -> StepStats {
+        std::mem::take(&mut self.moved)
     }
 
     /// SAM's input for `frame`: [1, 3, S, S] normalised and zero-padded, and the resized frame's (height, width).
@@ -246,6 +259,15 @@ impl Segmenter {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
         let s = self.cfg.encoder.image_size;
         let out = self.executable(prompts.len())?.run(&inputs)?;
+        if self.gpu.is_some() {
+            let bytes = |ts: &[Tensor]| ts.iter().map(|t| self.precision.bytes() * t.data.len() as u64).sum::<u64>();
+            self.moved += StepStats {
+                submissions: 1,
+                dispatches: self.exes[&prompts.len()].1,
+                uploaded_bytes: bytes(&inputs),
+                read_back_bytes: bytes(&out),
+            };
+        }
         let (masks, iou) = (&out[0], &out[1]);
         let low = masks.shape.dims()[2];
         let mut square = vec![0.0f32; s * s];

@@ -22,15 +22,25 @@ pub struct FeatureRing {
     timestamps: Option<(wgpu::QuerySet, wgpu::Buffer)>,
 }
 
-/// What a step moved and ran.
+/// What a step moved and ran on the GPU: its perception and action head, and a policy's segmenter when it ran.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepStats {
     pub submissions: usize,
     pub dispatches: usize,
-    /// Host to device: the preprocessed frames, mask images, state and noise.
+    /// Host to device: the preprocessed frames, mask images, state and noise (and the segmenter's images and
+    /// prompt tokens).
     pub uploaded_bytes: u64,
-    /// Device to host: the chunk (and the timestamps).
+    /// Device to host: the chunk and the timestamps (and the segmenter's low-resolution masks and IoUs).
     pub read_back_bytes: u64,
+}
+
+impl std::ops::AddAssign for StepStats {
+    fn add_assign(&mut self, other: StepStats) {
+        self.submissions += other.submissions;
+        self.dispatches += other.dispatches;
+        self.uploaded_bytes += other.uploaded_bytes;
+        self.read_back_bytes += other.read_back_bytes;
+    }
 }
 
 pub struct StepOutput {
