@@ -335,7 +335,7 @@ fn matmul_vec4_128(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
 }
 
 // Implicit-GEMM convolution (groups = 1, NCHW): out[b] [O, OH*OW] = W [O, C*KH*KW] . im2col(x[b]) [C*KH*KW, OH*OW],
-// through the same 64 x 64 tiles and 4 x 4 register blocks as the matmul above. The im2col matrix is never
+// through the same 64 x 64 tiles and 8 x 8 register blocks as the matmul above. The im2col matrix is never
 // stored: each B tile is gathered from the input, k decoded into (channel, ky, kx) and the column into (oy, ox),
 // zero outside the padding. Covers the patchify, the ConvNeXt stem and downsamples and the 3x3 convolutions.
 // Dispatch: (ceil(OH*OW / 64), ceil(O / 64), batch).

@@ -233,9 +233,10 @@ fn matmul_desc(
     })
 }
 
-/// Which tiles the matmuls take (matmul.wgsl): 64 x 64 with 4 x 4 accumulators a thread, or 128 x 128 with 8 x 8.
-/// The larger tile halves the workgroup-memory reads per FMA but makes a quarter as many workgroups, so it pays
-/// only where the product has enough of them to keep every core of the device busy.
+/// Which tiles the matmuls take (matmul.wgsl): 64 x 64 on 64 threads or 128 x 128 on 256, both of 8 x 8
+/// accumulators a thread. The larger tile halves the global-memory reads per FMA (each value it loads feeds twice
+/// the rows or columns) but makes a quarter as many workgroups, so it pays only where the product has enough of
+/// them to keep every core of the device busy.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MatmulTiles {
     /// 128 x 128 for the products with enough such tiles for the device (`MatmulTiles::large_from`) and edges
