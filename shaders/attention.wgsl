@@ -18,8 +18,8 @@ struct AttentionParams {
     lk1: u32,
     mask_head_stride: u32,  // 0: one mask for all heads
     lane_shift: u32,        // log2 of the lanes of a row: ceil(head_dim / 4) rounded up to a power of two
-    _pad0: u32,
-    _pad1: u32,
+    splits: u32,            // 1, or (the few-query split) workgroups that share one query tile's keys
+    split_keys: u32,        // keys of each split, a multiple of the tile
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, d]
@@ -29,6 +29,9 @@ struct AttentionParams {
 @group(0) @binding(5) var<storage, read_write> o: array<S>;    // [batch, lq, d]
 @group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
 @group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, d]
+// The few-query split's partial results, f32 at every precision: per (batch, head, split) and query row of the
+// tile, the unnormalised output row (head_dim), then the row's running max and weight sum (a dummy unless split).
+@group(0) @binding(8) var<storage, read_write> partial: array<f32>;
 
 // FlashAttention-2's work split for one workgroup of 128 threads: a tile of T queries of one head against tiles of
 // T keys, with the online softmax, where T is 32, 16 or 8 for head dims up to 32, 64 and 128 (one entry point
@@ -39,6 +42,9 @@ struct AttentionParams {
 // vec4 and 2 weights loaded for 8 FMAs); no per-thread array is sized to the maximum head dim. Per key tile: load
 // the keys; scores; the softmax's bookkeeping (a thread per query) while the values load over the keys; accumulate.
 // 14 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
+// With p.splits > 1, the few-query split (flash-decoding's): a head with one tile of queries (the action head's 16)
+// and many keys would be one workgroup, so each of wid.x's splits takes `split_keys` of its keys and writes its
+// partial rows, and attention_combine merges them. Dispatch (splits, heads, batch).
 const TILE_VEC4S: u32 = 288u; // T * (lanes + 1) at most: 32 * 9, 16 * 17, 8 * 33
 var<workgroup> tile_q: array<vec4<f32>, TILE_VEC4S>;  // [T][lanes + 1], pre-scaled
 var<workgroup> tile_kv: array<vec4<f32>, TILE_VEC4S>; // [T][lanes + 1]: a tile's keys, then its values
@@ -111,7 +117,10 @@ fn load_tile(src: u32, t: u32, batch: u32, t0: u32, col0: u32, lid: u32) {
 fn attend(t: u32, wid: vec3<u32>, lid: u32) {
     let head = wid.y;
     let batch = wid.z;
-    let q0 = wid.x * t;
+    let split = p.splits > 1u;
+    let q0 = select(wid.x * t, 0u, split);
+    let k_begin = select(0u, wid.x * p.split_keys, split);
+    let k_end = select(p.lk, min(p.lk, k_begin + p.split_keys), split);
     let col0 = head * p.head_dim;
     let lanes = 1u << p.lane_shift;
     let ld = lanes + 1u;
@@ -134,7 +143,7 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
     let oq2 = oq + (128u >> p.lane_shift);
     var acc0 = vec4<f32>(0.0);
     var acc1 = vec4<f32>(0.0);
-    for (var t0 = 0u; t0 < p.lk; t0 += t) {
+    for (var t0 = k_begin; t0 < k_end; t0 += t) {
         load_tile(1u, t, batch, t0, col0, lid);
         workgroupBarrier();
         var s = array<f32, 8>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0); // [i][key]: query sq + 8i, key sk (+ 16)
@@ -196,8 +205,13 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
         }
         workgroupBarrier();
     }
-    store_row(batch, q0, oq, acc0, col0, oc, t);
-    store_row(batch, q0, oq2, acc1, col0, oc, t);
+    if (split) {
+        store_partial(wid, oq, acc0, oc, t);
+        store_partial(wid, oq2, acc1, oc, t);
+    } else {
+        store_row(batch, q0, oq, acc0, col0, oc, t);
+        store_row(batch, q0, oq2, acc1, col0, oc, t);
+    }
 }
 
 // Lane `oc` of the output row of tile row `r`, normalised by the row's weight sum; rows whose keys were all
@@ -211,6 +225,64 @@ fn store_row(batch: u32, q0: u32, r: u32, acc: vec4<f32>, col0: u32, oc: u32, t:
         let j = 4u * oc + u;
         if (j < p.head_dim) { o[(batch * p.lq + row) * p.d + col0 + j] = S(acc[u] * inv); }
     }
+}
+
+// Tile row r of split wid.x's partial result: lane oc of the unnormalised output row, and (lane 0) the row's max and
+// weight sum. Nothing for a row past the tile or past lq.
+fn store_partial(wid: vec3<u32>, r: u32, acc: vec4<f32>, oc: u32, t: u32) {
+    if (r >= t || r >= p.lq) { return; }
+    let stride = p.head_dim + 2u;
+    let at = ((((wid.z * p.d / p.head_dim + wid.y) * p.splits + wid.x) * t) + r) * stride;
+    for (var u = 0u; u < 4u; u++) {
+        let j = 4u * oc + u;
+        if (j < p.head_dim) { partial[at + j] = acc[u]; }
+    }
+    if (oc == 0u) {
+        partial[at + p.head_dim] = row_max[r];
+        partial[at + p.head_dim + 1u] = row_sum[r];
+    }
+}
+
+struct CombineParams {
+    n: u32,        // outputs: batch * lq * d
+    lq: u32,
+    d: u32,
+    head_dim: u32,
+    splits: u32,
+    tile: u32,     // query rows of each split's partial result
+    _pad0: u32,
+    _pad1: u32,
+}
+@group(0) @binding(0) var<uniform> cp: CombineParams;
+@group(0) @binding(1) var<storage, read_write> c_partial: array<f32>; // the splits' partial results
+@group(0) @binding(2) var<storage, read_write> c_out: array<S>;       // [batch, lq, d]
+
+// The few-query split's merge, one output a thread: each split's row rescaled by exp(its max - the overall max),
+// summed, and divided by the rescaled weight sums; a row whose keys were all masked has none, and stores zero.
+// 1-D dispatch, folded past 65535.
+@compute @workgroup_size(256)
+fn attention_combine(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                     @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= cp.n) { return; }
+    let col = i % cp.d;
+    let row = (i / cp.d) % cp.lq;
+    let batch = i / (cp.d * cp.lq);
+    let head = col / cp.head_dim;
+    let j = col % cp.head_dim;
+    let stride = cp.head_dim + 2u;
+    let first = ((batch * (cp.d / cp.head_dim) + head) * cp.splits) * cp.tile + row;
+    var m = NEG_BIG;
+    for (var s = 0u; s < cp.splits; s++) { m = max(m, c_partial[(first + s * cp.tile) * stride + cp.head_dim]); }
+    var sum = 0.0;
+    var acc = 0.0;
+    for (var s = 0u; s < cp.splits; s++) {
+        let at = (first + s * cp.tile) * stride;
+        let scale = exp(c_partial[at + cp.head_dim] - m);
+        sum += c_partial[at + cp.head_dim + 1u] * scale;
+        acc += c_partial[at + j] * scale;
+    }
+    c_out[i] = S(select(acc / sum, 0.0, sum == 0.0));
 }
 
 struct GroupedParams {

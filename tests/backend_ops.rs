@@ -70,13 +70,13 @@ fn check(cases: Vec<Case>) {
     check_runs(cases, false)
 }
 
-/// [`check`], and again with the matmuls and dense convolutions forced onto their 128 x 128 tiles (at f32 and f16),
-/// which the device's own rule gives only to products too big for these cases.
-fn check_with_large_tiles(cases: Vec<Case>) {
+/// [`check`], and again (at f32 and f16) with the matmuls and dense convolutions forced onto their 128 x 128 tiles and
+/// every few-query attention's keys split, which the device's own rules give only to work too big for these cases.
+fn check_forced(cases: Vec<Case>) {
     check_runs(cases, true)
 }
 
-fn check_runs(cases: Vec<Case>, large_tiles: bool) {
+fn check_runs(cases: Vec<Case>, forced: bool) {
     let gpu = common::gpu();
     let mut failures = Vec::new();
     for c in cases {
@@ -94,7 +94,7 @@ fn check_runs(cases: Vec<Case>, large_tiles: bool) {
             (Precision::F16, c.f16_threshold, false, auto),
             (Precision::F32, c.threshold, true, auto),
         ];
-        if large_tiles {
+        if forced {
             runs.extend([(Precision::F32, c.threshold, false, large), (Precision::F16, c.f16_threshold, false, large)]);
         }
         for (precision, threshold, workgroup_reductions, matmul_tiles) in runs {
@@ -105,14 +105,21 @@ fn check_runs(cases: Vec<Case>, large_tiles: bool) {
             if workgroup_reductions && !gpu.has_subgroups() {
                 continue; // the first run took them
             }
-            let options =
-                GpuOptions { poison: true, precision, workgroup_reductions, matmul_tiles, ..Default::default() };
+            let forced = matmul_tiles == large;
+            let options = GpuOptions {
+                poison: true,
+                precision,
+                workgroup_reductions,
+                matmul_tiles,
+                split_attention_keys: forced,
+                ..Default::default()
+            };
             let mut precision = precision.to_string();
             if workgroup_reductions {
                 precision += ", workgroup reductions";
             }
-            if matmul_tiles == large {
-                precision += ", 128 x 128 tiles";
+            if forced {
+                precision += ", 128 x 128 tiles, split keys";
             }
             let mut exe = gpu.load(c.graph.clone(), options).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             // Twice: the second run must not depend on what the first left behind.
@@ -237,7 +244,7 @@ fn matmul_family() {
         let y = b.g.linear(x, w, Some(bias), Some(Activation::Silu))?;
         b.g.add(y, r)
     }));
-    check_with_large_tiles(cases);
+    check_forced(cases);
 }
 
 #[test]
@@ -293,7 +300,7 @@ fn conv_family() {
             b.g.add(y, r)
         }));
     }
-    check_with_large_tiles(cases);
+    check_forced(cases);
 }
 
 #[test]
@@ -499,6 +506,20 @@ fn attention_family() {
         let (q, k, v) = (b.input(&[1, 1, 64], 1.0), b.input(&[1, 9, 64], 1.0), b.input(&[1, 9, 64], 1.0));
         b.g.attention(q, k, v, None, 4, 0.25)
     }));
+    // On the 128 x 128 tiles' run the few-query cases also split their keys (a key tile a split) and merge the
+    // splits: here a split's keys all masked for one query, and one query masked everywhere.
+    cases.push(case("few-query attention [1,4,32] over 50 keys, a split masked out", TRANSCENDENTAL, |b| {
+        let (q, k, v) = (b.input(&[1, 4, 32], 1.0), b.input(&[1, 50, 32], 1.0), b.input(&[1, 50, 32], 1.0));
+        let mut m = Tensor::randn([4, 50], 1.0, &mut b.rng);
+        for j in 0..50 {
+            if j < 20 {
+                m.data[50 + j] = f32::NEG_INFINITY;
+            }
+            m.data[3 * 50 + j] = f32::NEG_INFINITY;
+        }
+        let mask = b.g.weight("mask", m)?;
+        b.g.attention(q, k, v, Some(mask), 2, 0.25)
+    }));
     cases.push(case("few-query attention [3,13,96] over 29 + 2 keys, 3 heads", TRANSCENDENTAL, |b| {
         let q = b.input(&[3, 13, 96], 1.0);
         let (k, v) = (b.input(&[3, 29, 96], 1.0), b.input(&[3, 29, 96], 1.0));
@@ -519,7 +540,7 @@ fn attention_family() {
             },
         ));
     }
-    check(cases);
+    check_forced(cases);
 }
 
 #[test]

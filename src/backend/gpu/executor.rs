@@ -28,6 +28,9 @@ pub struct GpuOptions {
     pub workgroup_reductions: bool,
     /// The matmuls' tiles (64 x 64, or 128 x 128 for the big products).
     pub matmul_tiles: MatmulTiles,
+    /// Split the keys of every attention whose queries fit one tile (a key tile a split, merged after), where by
+    /// default only heads too few to fill the device split: lets one adapter test the split.
+    pub split_attention_keys: bool,
 }
 
 /// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
@@ -59,6 +62,8 @@ pub struct GpuExecutable {
     readback: wgpu::Buffer,
     output_offsets: Vec<u64>,
     poison: Option<wgpu::Buffer>,
+    /// Every op's scratch (`Bind::Scratch`), poisoned with the slabs.
+    scratch: wgpu::Buffer,
     // Kept alive for the bind groups.
     _uniforms: wgpu::Buffer,
     _dummy: wgpu::Buffer,
@@ -179,10 +184,31 @@ impl GpuExecutable {
         let large_from = options.matmul_tiles.large_from(super::is_software(gpu.info()));
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {
-            for d in kernels::lower(&graph, &graph.nodes[n], large_from)? {
+            for d in kernels::lower(&graph, &graph.nodes[n], large_from, options.split_attention_keys)? {
                 descs.push((n, d));
             }
         }
+        let scratch_bytes = descs
+            .iter()
+            .flat_map(|(_, d)| d.binds.iter().copied())
+            .filter_map(|b| match b {
+                Bind::Scratch(bytes) => Some(bytes),
+                _ => None,
+            })
+            .max()
+            .unwrap_or(0);
+        if scratch_bytes > gpu.limits().max_storage_buffer_binding_size as u64 {
+            return Err(Error::Device(format!(
+                "{}: {scratch_bytes} bytes of attention scratch exceed max_storage_buffer_binding_size",
+                gpu.info().name
+            )));
+        }
+        let scratch = storage_buffer(
+            device,
+            "scratch",
+            scratch_bytes,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+        );
         let ualign = gpu.limits().min_uniform_buffer_offset_alignment as u64;
         let mut uniform_bytes: Vec<u8> = Vec::new();
         let mut uniform_offsets = Vec::with_capacity(descs.len());
@@ -209,6 +235,7 @@ impl GpuExecutable {
             for (j, b) in d.binds.iter().enumerate() {
                 let (buffer, offset, size) = match *b {
                     Bind::Dummy => (&dummy, 0, 16),
+                    Bind::Scratch(bytes) => (&scratch, 0, bytes),
                     Bind::Tensor(t) => Self::locate(&graph, &plan, &slabs, &weights, precision, t),
                 };
                 entries.push(wgpu::BindGroupEntry {
@@ -277,6 +304,7 @@ impl GpuExecutable {
             output_offsets,
             poison,
             _uniforms: uniforms,
+            scratch,
             _dummy: dummy,
         })
     }
@@ -384,6 +412,8 @@ impl GpuExecutable {
             for (slab, &bytes) in self.slabs.iter().zip(&self.plan.slab_bytes) {
                 encoder.copy_buffer_to_buffer(poison, 0, slab, 0, align(bytes, 4));
             }
+            let scratch = self.scratch.size().min(poison.size());
+            encoder.copy_buffer_to_buffer(poison, 0, &self.scratch, 0, scratch);
         }
         for (k, (input, &id)) in inputs.iter().zip(&self.graph.inputs).enumerate() {
             // An input nobody reads has no placement.

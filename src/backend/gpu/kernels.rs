@@ -59,6 +59,9 @@ pub enum Bind {
     Tensor(TensorId),
     /// A small placeholder for an absent optional input (the kernel's flag says not to read it).
     Dummy,
+    /// This many bytes of f32 scratch that only the op's own dispatches use, one after the other (the few-query
+    /// attention's partial results): every op's scratch shares one buffer.
+    Scratch(u64),
 }
 
 #[derive(Clone, Debug)]
@@ -296,6 +299,23 @@ impl AttentionTiling {
         AttentionTiling { queries: widest.min(queries.next_power_of_two().max(8)), lane_shift: lanes.trailing_zeros() }
     }
 
+    /// Workgroups that share one head's keys (1: none): for a head whose queries fit one tile (the action head's
+    /// 16) when its `workgroups` (heads x batch) are fewer than fill the device (`fill`: the matmul tiles'
+    /// `large_from`), so that a large GPU is not left to a handful of workgroups each walking every key; at least
+    /// two key tiles a split, at most 32 splits. `forced` (for tests): a key tile a split, whatever the device.
+    fn key_splits(&self, queries: usize, keys: usize, workgroups: usize, fill: usize, forced: bool) -> usize {
+        let tiles = keys.div_ceil(self.queries);
+        if queries > self.queries || queries > 16 {
+            return 1;
+        }
+        let wanted = match forced {
+            true => tiles,
+            false if workgroups >= fill => 1,
+            false => fill.div_ceil(workgroups).min(tiles / 2),
+        };
+        wanted.clamp(1, 32)
+    }
+
     fn entry(&self) -> &'static str {
         match self.queries {
             32 => "attention_32",
@@ -346,8 +366,9 @@ fn copy_desc(
 }
 
 /// The dispatches that compute `node` (its matmuls on 128 x 128 tiles where they make `large_from` of them or more:
-/// [`MatmulTiles::large_from`]); none for a reshape, which aliases its input.
-pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDesc>> {
+/// [`MatmulTiles::large_from`]; a few-query attention's keys split where its heads make fewer workgroups than
+/// that, or always when `split_keys`); none for a reshape, which aliases its input.
+pub fn lower(g: &Graph, node: &Node, large_from: usize, split_keys: bool) -> Result<Vec<DispatchDesc>> {
     check_u32(node, g)?;
     let name = node.name.as_str();
     let shape = |i: usize| g.shape(node.inputs[i]);
@@ -539,6 +560,9 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
             let tiling = AttentionTiling::new(sq[2] / heads, sq[1]);
+            let splits = tiling.key_splits(sq[1], lk, heads * sq[0], large_from, split_keys);
+            let keys_a_split = lk.div_ceil(tiling.queries).div_ceil(splits) * tiling.queries;
+            let splits = lk.div_ceil(keys_a_split); // none empty
             let mask_strides = if has_mask { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
             let params = Params::default()
                 .u(sq[1])
@@ -551,15 +575,34 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize) -> Result<Vec<DispatchDe
                 .u(lk1)
                 .u(mask_strides[1])
                 .u(tiling.lane_shift as usize)
+                .u(splits)
+                .u(keys_a_split)
                 .done();
             let (mask, k2, v2) = if *split {
                 (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
             } else {
                 (opt(node, 3), Bind::Dummy, Bind::Dummy)
             };
-            let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
-            let groups = grid(name, sq[1].div_ceil(tiling.queries), *heads, sq[0])?;
-            one(k("attention.wgsl", tiling.entry()), params, binds, groups)
+            let (hd, kernel) = (sq[2] / heads, k("attention.wgsl", tiling.entry()));
+            let mut binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
+            if splits == 1 {
+                binds.push(Bind::Dummy);
+                return one(kernel, params, binds, grid(name, sq[1].div_ceil(tiling.queries), *heads, sq[0])?);
+            }
+            // Each split's rows of the query tile: the unnormalised output, its max and weight sum.
+            let scratch = Bind::Scratch((splits * sq[0] * heads * tiling.queries * (hd + 2) * 4) as u64);
+            binds.push(scratch);
+            let n = os.numel();
+            let combine = Params::default().u(n).u(sq[1]).u(sq[2]).u(hd).u(splits).u(tiling.queries).done();
+            Ok(vec![
+                DispatchDesc { kernel, params, binds, workgroups: grid(name, splits, *heads, sq[0])? },
+                DispatchDesc {
+                    kernel: k("attention.wgsl", "attention_combine"),
+                    params: combine,
+                    binds: vec![scratch, out],
+                    workgroups: fold(name, n, 256)?,
+                },
+            ])
         }
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
@@ -658,7 +701,7 @@ mod tests {
         let c = g.matmul(a, b, false).unwrap();
         g.output(c);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false)).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.large_from(false), false).unwrap()[0].kernel.entry
     }
 
     #[test]
@@ -682,6 +725,27 @@ mod tests {
             let (queries, width) = t(hd, 1000);
             assert!(queries * (width / 4 + 1) <= 288 && queries * width / 4 <= 256, "head dim {hd}");
         }
+    }
+
+    #[test]
+    fn few_query_heads_split_their_keys_when_they_cannot_fill_the_device() {
+        let splits =
+            |hd, lq, lk, workgroups, fill| AttentionTiling::new(hd, lq).key_splits(lq, lk, workgroups, fill, false);
+        let forced = |hd, lq, lk| AttentionTiling::new(hd, lq).key_splits(lq, lk, 4, 2, true);
+        // The paper-sized action head (8 heads of 64, 16 queries over 392 keys) on a hardware GPU: 25 key tiles,
+        // 12 splits of two or three.
+        assert_eq!(splits(64, 16, 392, 8, LARGE_TILE_GROUPS), 12);
+        // Enough workgroups already, more than one query tile, or too few keys: no split.
+        assert_eq!(splits(64, 16, 392, 256, LARGE_TILE_GROUPS), 1);
+        assert_eq!(splits(64, 17, 392, 8, LARGE_TILE_GROUPS), 1);
+        assert_eq!(splits(64, 16, 31, 8, LARGE_TILE_GROUPS), 1);
+        // A software adapter (one workgroup a host thread) has its two from the heads.
+        assert_eq!(splits(16, 16, 128, 4, 2), 1);
+        // Forced: a key tile a split, at most 32.
+        assert_eq!(forced(64, 16, 40), 3);
+        assert_eq!(forced(16, 1, 9), 2);
+        assert_eq!(forced(16, 16, 10_000), 32);
+        assert_eq!(forced(16, 17, 10_000), 1);
     }
 
     #[test]
@@ -715,7 +779,7 @@ mod tests {
         let y = g.conv2d(x, w, None, [k, k], [0, 0], 1).unwrap();
         g.output(y);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false)).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.large_from(false), false).unwrap()[0].kernel.entry
     }
 
     #[test]
