@@ -41,7 +41,7 @@ struct AttentionParams {
 // queries x 2 keys (6 vec4 loads for 8 dot products) and accumulates up to 2 queries x one vec4 of the output (a
 // vec4 and 2 weights loaded for 8 FMAs); no per-thread array is sized to the maximum head dim. Per key tile: load
 // the keys; scores; the softmax's bookkeeping (a thread per query) while the values load over the keys; accumulate.
-// 14 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
+// 13.4 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
 // With p.splits > 1, the few-query split (flash-decoding's): a head with one tile of queries (the action head's 16)
 // and many keys would be one workgroup, so each of wid.x's splits takes `split_keys` of its keys and writes its
 // partial rows, and attention_combine merges them. Dispatch (splits, heads, batch).
