@@ -5,7 +5,7 @@
 
 mod common;
 
-use imitdiff::backend::gpu::{MatmulTiles, Precision};
+use imitdiff::backend::gpu::{KeySplits, MatmulTiles, Precision};
 use imitdiff::graph::{Activation, Graph, Sinusoidal, TensorId};
 use imitdiff::tensor::{nmse, Rng, Tensor};
 use imitdiff::{CpuExecutable, Executable, GpuOptions, Result};
@@ -111,7 +111,7 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
                 precision,
                 workgroup_reductions,
                 matmul_tiles,
-                split_attention_keys: forced,
+                key_splits: if forced { KeySplits::Always } else { KeySplits::Auto },
                 ..Default::default()
             };
             let mut precision = precision.to_string();

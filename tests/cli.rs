@@ -205,6 +205,21 @@ fn bench_measures_each_gpu_precision_and_a_bad_override_is_named() {
 }
 
 #[test]
+fn a_bad_attention_split_override_is_named() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
+        .args(["run", "--backend", "gpu", "--obs", "weights/demo/sample/observation.json"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("IMITDIFF_ATTENTION_SPLITS", "sometimes")
+        .output()
+        .expect("the binary runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("IMITDIFF_ATTENTION_SPLITS") && stderr.contains("sometimes"), "{stderr}");
+}
+
+#[test]
 fn bench_profile_and_kernels_report_every_stage() {
     let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
     let (ok, stdout, stderr) = imitdiff(&["bench", "--policy", &tiny, "--backend", "cpu", "--profile", "--json"]);

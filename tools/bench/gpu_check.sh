@@ -11,10 +11,11 @@
 # `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on the
 # adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
 # paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it at f32 and f16 storage beside
-# PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py), its roofline (`bench --kernels --json`: every
-# kernel against the adapter's probed peaks) and profile; the roofline and bench of the shipped demo policy; the same
-# bench pair at the simulation preset; the real-world roofline at f16. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480),
-# and a failed step is recorded, not fatal.
+# PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py), the bench again with no
+# attention head splitting its keys (IMITDIFF_ATTENTION_SPLITS=never: the few-query split's baseline), its roofline
+# (`bench --kernels --json`: every kernel against the adapter's probed peaks) and profile; the roofline and bench of
+# the shipped demo policy; the same bench pair at the simulation preset; the real-world roofline at f16. Each step
+# has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480), and a failed step is recorded, not fatal.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD
@@ -109,6 +110,8 @@ run() {
     local run="--policy $work/real_world --backend gpu"
     step bench_real_world 120 "$bin/imitdiff" bench --json $run --gpu-precisions f32,f16 --iters 10 --warmup 3
     step torch_real_world 90 python3 tools/bench/bench_policy_torch.py "$work/real_world" --device cuda --iters 10
+    # The same step with no attention head splitting its keys: the baseline of the few-query split.
+    step bench_real_world_unsplit 60 env IMITDIFF_ATTENTION_SPLITS=never "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
     step kernels_real_world 60 "$bin/imitdiff" bench --kernels --json $run
     step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
     step kernels_demo 60 "$bin/imitdiff" bench --kernels --json --policy weights/demo --backend gpu

@@ -3,7 +3,7 @@
 //! the inputs into a staging buffer, records the whole graph into one command buffer (inputs copied into the
 //! arena, every dispatch in one compute pass, outputs copied out), submits once and reads back only the outputs.
 
-use super::kernels::{self, Bind, DispatchDesc, MatmulTiles};
+use super::kernels::{self, Bind, DispatchDesc, KeySplits, MatmulTiles};
 use super::{Gpu, Precision};
 use crate::backend::cpu::CpuExecutable;
 use crate::backend::{check_inputs, DispatchTime, Executable};
@@ -28,9 +28,9 @@ pub struct GpuOptions {
     pub workgroup_reductions: bool,
     /// The matmuls' tiles (64 x 64, or 128 x 128 for the big products).
     pub matmul_tiles: MatmulTiles,
-    /// Split the keys of every attention whose queries fit one tile (a key tile a split, merged after), where by
-    /// default only heads too few to fill the device split: lets one adapter test the split.
-    pub split_attention_keys: bool,
+    /// Which few-query attention heads split their keys across workgroups (by default, those too few to fill the
+    /// device; `IMITDIFF_ATTENTION_SPLITS` overrides the default).
+    pub key_splits: KeySplits,
 }
 
 /// Where a graph input comes from when runs are chained on the device ([`GpuExecutable::record`]).
@@ -182,9 +182,10 @@ impl GpuExecutable {
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
         let large_from = options.matmul_tiles.large_from(super::is_software(gpu.info()));
+        let key_splits = options.key_splits.overridden_by(std::env::var(kernels::KEY_SPLITS_ENV).ok().as_deref())?;
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {
-            for d in kernels::lower(&graph, &graph.nodes[n], large_from, options.split_attention_keys)? {
+            for d in kernels::lower(&graph, &graph.nodes[n], large_from, key_splits)? {
                 descs.push((n, d));
             }
         }

@@ -299,19 +299,18 @@ impl AttentionTiling {
         AttentionTiling { queries: widest.min(queries.next_power_of_two().max(8)), lane_shift: lanes.trailing_zeros() }
     }
 
-    /// Workgroups that share one head's keys (1: none): for a head whose queries fit one tile (the action head's
-    /// 16) when its `workgroups` (heads x batch) are fewer than fill the device (`fill`: the matmul tiles'
-    /// `large_from`), so that a large GPU is not left to a handful of workgroups each walking every key; at least
-    /// two key tiles a split, at most 32 splits. `forced` (for tests): a key tile a split, whatever the device.
-    fn key_splits(&self, queries: usize, keys: usize, workgroups: usize, fill: usize, forced: bool) -> usize {
+    /// Workgroups that share one head's keys (1: none), for a head whose queries fit one tile (the action head's
+    /// 16): on `KeySplits::Auto`'s rule, at most 32 splits.
+    fn key_splits(&self, queries: usize, keys: usize, workgroups: usize, fill: usize, rule: KeySplits) -> usize {
         let tiles = keys.div_ceil(self.queries);
         if queries > self.queries || queries > 16 {
             return 1;
         }
-        let wanted = match forced {
-            true => tiles,
-            false if workgroups >= fill => 1,
-            false => fill.div_ceil(workgroups).min(tiles / 2),
+        let wanted = match rule {
+            KeySplits::Always => tiles,
+            KeySplits::Never => 1,
+            KeySplits::Auto if workgroups >= fill => 1,
+            KeySplits::Auto => fill.div_ceil(workgroups).min(tiles / 2),
         };
         wanted.clamp(1, 32)
     }
@@ -321,6 +320,43 @@ impl AttentionTiling {
             32 => "attention_32",
             16 => "attention_16",
             _ => "attention_8",
+        }
+    }
+}
+
+/// Which attention heads split their keys across workgroups, each split's rows merged after (flash-decoding's
+/// split-K, attention.wgsl): only heads whose queries fit one tile (at most 16) can.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum KeySplits {
+    /// Where the heads x batch make fewer workgroups than fill the device (the matmul tiles' `large_from`), so
+    /// that a large GPU is not left to a handful of workgroups each walking every key: at least two key tiles a
+    /// split. `IMITDIFF_ATTENTION_SPLITS` (auto, never, always) overrides it.
+    #[default]
+    Auto,
+    /// No head: for comparing against the split on one device.
+    Never,
+    /// Every such head, a key tile a split, whatever the device: for tests.
+    Always,
+}
+
+/// The environment variable that overrides `KeySplits::Auto`.
+pub const KEY_SPLITS_ENV: &str = "IMITDIFF_ATTENTION_SPLITS";
+
+impl KeySplits {
+    /// `self`, or for Auto the variable's value (`value`: `IMITDIFF_ATTENTION_SPLITS`, unset or empty for none); a
+    /// value other than auto, never or always is an error naming the variable.
+    pub fn overridden_by(self, value: Option<&str>) -> Result<KeySplits> {
+        if self != KeySplits::Auto {
+            return Ok(self);
+        }
+        match value.map(str::trim).unwrap_or("") {
+            "" | "auto" => Ok(KeySplits::Auto),
+            "never" => Ok(KeySplits::Never),
+            "always" => Ok(KeySplits::Always),
+            other => Err(crate::error::Error::Config {
+                field: KEY_SPLITS_ENV.into(),
+                msg: format!("must be auto, never or always, got {other:?}"),
+            }),
         }
     }
 }
@@ -366,9 +402,9 @@ fn copy_desc(
 }
 
 /// The dispatches that compute `node` (its matmuls on 128 x 128 tiles where they make `large_from` of them or more:
-/// [`MatmulTiles::large_from`]; a few-query attention's keys split where its heads make fewer workgroups than
-/// that, or always when `split_keys`); none for a reshape, which aliases its input.
-pub fn lower(g: &Graph, node: &Node, large_from: usize, split_keys: bool) -> Result<Vec<DispatchDesc>> {
+/// [`MatmulTiles::large_from`]; a few-query attention's keys split as `key_splits` says); none for a reshape, which
+/// aliases its input.
+pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -> Result<Vec<DispatchDesc>> {
     check_u32(node, g)?;
     let name = node.name.as_str();
     let shape = |i: usize| g.shape(node.inputs[i]);
@@ -560,7 +596,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, split_keys: bool) -> Res
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
             let tiling = AttentionTiling::new(sq[2] / heads, sq[1]);
-            let splits = tiling.key_splits(sq[1], lk, heads * sq[0], large_from, split_keys);
+            let splits = tiling.key_splits(sq[1], lk, heads * sq[0], large_from, key_splits);
             let keys_a_split = lk.div_ceil(tiling.queries).div_ceil(splits) * tiling.queries;
             let splits = lk.div_ceil(keys_a_split); // none empty
             let mask_strides = if has_mask { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
@@ -701,7 +737,7 @@ mod tests {
         let c = g.matmul(a, b, false).unwrap();
         g.output(c);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false), false).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.large_from(false), KeySplits::Auto).unwrap()[0].kernel.entry
     }
 
     #[test]
@@ -729,9 +765,11 @@ mod tests {
 
     #[test]
     fn few_query_heads_split_their_keys_when_they_cannot_fill_the_device() {
-        let splits =
-            |hd, lq, lk, workgroups, fill| AttentionTiling::new(hd, lq).key_splits(lq, lk, workgroups, fill, false);
-        let forced = |hd, lq, lk| AttentionTiling::new(hd, lq).key_splits(lq, lk, 4, 2, true);
+        let rule = |hd, lq, lk, workgroups, fill, rule| {
+            AttentionTiling::new(hd, lq).key_splits(lq, lk, workgroups, fill, rule)
+        };
+        let splits = |hd, lq, lk, workgroups, fill| rule(hd, lq, lk, workgroups, fill, KeySplits::Auto);
+        let forced = |hd, lq, lk| rule(hd, lq, lk, 4, 2, KeySplits::Always);
         // The paper-sized action head (8 heads of 64, 16 queries over 392 keys) on a hardware GPU: 25 key tiles,
         // 12 splits of two or three.
         assert_eq!(splits(64, 16, 392, 8, LARGE_TILE_GROUPS), 12);
@@ -746,6 +784,15 @@ mod tests {
         assert_eq!(forced(16, 1, 9), 2);
         assert_eq!(forced(16, 16, 10_000), 32);
         assert_eq!(forced(16, 17, 10_000), 1);
+        assert_eq!(rule(64, 16, 392, 8, LARGE_TILE_GROUPS, KeySplits::Never), 1);
+        // The environment's override, of Auto only.
+        let env = |v| KeySplits::Auto.overridden_by(v);
+        assert_eq!(env(None).unwrap(), KeySplits::Auto);
+        assert_eq!(env(Some(" never")).unwrap(), KeySplits::Never);
+        assert_eq!(env(Some("always")).unwrap(), KeySplits::Always);
+        assert_eq!(KeySplits::Always.overridden_by(Some("never")).unwrap(), KeySplits::Always);
+        let e = env(Some("sometimes")).unwrap_err().to_string();
+        assert!(e.contains(KEY_SPLITS_ENV) && e.contains("sometimes"), "{e}");
     }
 
     #[test]
@@ -779,7 +826,7 @@ mod tests {
         let y = g.conv2d(x, w, None, [k, k], [0, 0], 1).unwrap();
         g.output(y);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false), false).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.large_from(false), KeySplits::Auto).unwrap()[0].kernel.entry
     }
 
     #[test]

@@ -8,7 +8,9 @@ pub mod probe;
 mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
-pub use kernels::{shader_source, MatmulTiles, LARGE_TILE_GROUPS, REDUCED, REDUCTIONS, SHADER_FILES};
+pub use kernels::{
+    shader_source, KeySplits, MatmulTiles, KEY_SPLITS_ENV, LARGE_TILE_GROUPS, REDUCED, REDUCTIONS, SHADER_FILES,
+};
 pub use precision::{Precision, PRECISION_ENV};
 pub use step::{FeatureRing, StepOutput, StepStats};
 
