@@ -40,8 +40,10 @@ struct AttentionParams {
 // head dim) plus one of padding, so that the threads of a score read different banks. A thread scores up to 4
 // queries x 2 keys (6 vec4 loads for 8 dot products) and accumulates up to 2 queries x one vec4 of the output (a
 // vec4 and 2 weights loaded for 8 FMAs); no per-thread array is sized to the maximum head dim. Per key tile: load
-// the keys; scores; the softmax's bookkeeping (a thread per query) while the values load over the keys; accumulate.
-// 13.4 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
+// the keys; scores; the softmax's bookkeeping while the values load over the keys; accumulate. The bookkeeping
+// takes every thread, 128 / T a query: each finds the query's new max from the scoring threads' partial maxes and
+// weighs its share of the tile's keys; each accumulating thread sums its query's weights itself.
+// 15.4 KiB of workgroup memory at every T, under WebGPU's default 16 KiB. Dispatch (ceil(lq / T), heads, batch).
 // With p.splits > 1, the few-query split (flash-decoding's): a head with one tile of queries (the action head's 16)
 // and many keys would be one workgroup, so each of wid.x's splits takes `split_keys` of its keys and writes its
 // partial rows, and attention_combine merges them. Dispatch (splits, heads, batch).
@@ -49,8 +51,8 @@ const TILE_VEC4S: u32 = 288u; // T * (lanes + 1) at most: 32 * 9, 16 * 17, 8 * 3
 var<workgroup> tile_q: array<vec4<f32>, TILE_VEC4S>;  // [T][lanes + 1], pre-scaled
 var<workgroup> tile_kv: array<vec4<f32>, TILE_VEC4S>; // [T][lanes + 1]: a tile's keys, then its values
 var<workgroup> weights: array<f32, 1024>;             // [T][T]: scores, then softmax weights
-var<workgroup> row_max: array<f32, 32>;               // running max of each query's scores
-var<workgroup> row_sum: array<f32, 32>;               // running sum of its weights
+var<workgroup> part_max: array<f32, 512>;             // [T][16]: each scoring thread's max of a query's scores
+var<workgroup> row_max: array<f32, 64>;               // [2][32]: each query's running max, by tile parity
 var<workgroup> row_rescale: array<f32, 32>;           // this tile's correction of the accumulators
 
 @compute @workgroup_size(128)
@@ -126,10 +128,8 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
     let ld = lanes + 1u;
     let used = (p.head_dim + 3u) / 4u; // vec4s of a row that hold the head dim
     load_tile(0u, t, batch, q0, col0, lid);
-    if (lid < t) {
-        row_max[lid] = NEG_BIG;
-        row_sum[lid] = 0.0;
-    }
+    if (lid < t) { row_max[lid] = NEG_BIG; }
+    var parity = 0u; // row_max[parity] holds the running max before this tile, the other half takes it after
     // Scores: queries sq + 8i (i < T / 8) against keys sk and sk + 16 (the second only when T is 32). At T = 8 the
     // threads of sk >= 8 repeat those of sk - 8 and store nothing.
     let sq = lid / 16u;
@@ -137,12 +137,19 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
     let kr = sk % t;
     let rows = t / 8u;
     let two_keys = t > 16u;
+    let parts = min(t, 16u); // scoring threads of a query that hold keys
+    // Bookkeeping: query br, keys bpart, bpart + 128 / T, ...
+    let per_query = 128u / t;
+    let br = lid / per_query;
+    let bpart = lid % per_query;
     // Accumulation: queries oq and oq + 128 / lanes (when that is inside the tile), lane `oc` of the output row.
     let oc = lid & (lanes - 1u);
     let oq = lid >> p.lane_shift;
     let oq2 = oq + (128u >> p.lane_shift);
     var acc0 = vec4<f32>(0.0);
     var acc1 = vec4<f32>(0.0);
+    var l0 = 0.0; // the weight sums of queries oq and oq2
+    var l1 = 0.0;
     for (var t0 = k_begin; t0 < k_end; t0 += t) {
         load_tile(1u, t, batch, t0, col0, lid);
         workgroupBarrier();
@@ -158,6 +165,7 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
             }
         }
         for (var i = 0u; i < rows; i++) {
+            var most = NEG_BIG;
             for (var j = 0u; j < select(1u, 2u, two_keys); j++) {
                 let kk = sk + 16u * j;
                 let key = t0 + kk;
@@ -172,54 +180,61 @@ fn attend(t: u32, wid: vec3<u32>, lid: u32) {
                     score = max(x, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
                 }
                 if (kk < t) { weights[row * t + kk] = score; }
+                most = max(most, score);
             }
+            if (sk < parts) { part_max[(sq + 8u * i) * 16u + sk] = most; }
         }
         workgroupBarrier();
         load_tile(2u, t, batch, t0, col0, lid);
-        if (lid < t) {
-            let m_old = row_max[lid];
-            var m_new = m_old;
-            for (var kk = 0u; kk < t; kk++) { m_new = max(m_new, weights[lid * t + kk]); }
-            var sum = 0.0;
-            for (var kk = 0u; kk < t; kk++) {
-                let sc = weights[lid * t + kk];
-                let w = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
-                weights[lid * t + kk] = w;
-                sum += w;
-            }
-            let correction = exp(m_old - m_new);
-            row_rescale[lid] = correction;
-            row_sum[lid] = row_sum[lid] * correction + sum;
-            row_max[lid] = m_new;
+        let m_old = row_max[parity * 32u + br];
+        var m_new = m_old;
+        for (var j = 0u; j < parts; j++) { m_new = max(m_new, part_max[br * 16u + j]); }
+        for (var kk = bpart; kk < t; kk += per_query) {
+            let sc = weights[br * t + kk];
+            weights[br * t + kk] = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
         }
+        if (bpart == 0u) {
+            row_rescale[br] = exp(m_old - m_new);
+            row_max[(1u - parity) * 32u + br] = m_new;
+        }
+        parity = 1u - parity;
         workgroupBarrier();
         if (oq < t) {
             let second = oq2 < t; // the same for every thread: 128 / lanes rows or fewer make the tile
             acc0 *= row_rescale[oq];
-            if (second) { acc1 *= row_rescale[oq2]; }
+            l0 *= row_rescale[oq];
+            if (second) {
+                acc1 *= row_rescale[oq2];
+                l1 *= row_rescale[oq2];
+            }
             for (var kk = 0u; kk < t; kk++) {
                 let vv = tile_kv[kk * ld + oc];
-                acc0 += weights[oq * t + kk] * vv;
-                if (second) { acc1 += weights[oq2 * t + kk] * vv; }
+                let w0 = weights[oq * t + kk];
+                acc0 += w0 * vv;
+                l0 += w0;
+                if (second) {
+                    let w1 = weights[oq2 * t + kk];
+                    acc1 += w1 * vv;
+                    l1 += w1;
+                }
             }
         }
         workgroupBarrier();
     }
     if (split) {
-        store_partial(wid, oq, acc0, oc, t);
-        store_partial(wid, oq2, acc1, oc, t);
+        store_partial(wid, oq, acc0, l0, parity, oc, t);
+        store_partial(wid, oq2, acc1, l1, parity, oc, t);
     } else {
-        store_row(batch, q0, oq, acc0, col0, oc, t);
-        store_row(batch, q0, oq2, acc1, col0, oc, t);
+        store_row(batch, q0, oq, acc0, l0, col0, oc, t);
+        store_row(batch, q0, oq2, acc1, l1, col0, oc, t);
     }
 }
 
 // Lane `oc` of the output row of tile row `r`, normalised by the row's weight sum; rows whose keys were all
 // masked have none, and store zeros. Nothing for a row past the tile or past lq.
-fn store_row(batch: u32, q0: u32, r: u32, acc: vec4<f32>, col0: u32, oc: u32, t: u32) {
+fn store_row(batch: u32, q0: u32, r: u32, acc: vec4<f32>, l: f32, col0: u32, oc: u32, t: u32) {
     let row = q0 + r;
     if (r >= t || row >= p.lq) { return; }
-    let l = row_sum[r];
     let inv = select(1.0 / l, 0.0, l == 0.0);
     for (var u = 0u; u < 4u; u++) {
         let j = 4u * oc + u;
@@ -229,7 +244,7 @@ fn store_row(batch: u32, q0: u32, r: u32, acc: vec4<f32>, col0: u32, oc: u32, t:
 
 // Tile row r of split wid.x's partial result: lane oc of the unnormalised output row, and (lane 0) the row's max and
 // weight sum. Nothing for a row past the tile or past lq.
-fn store_partial(wid: vec3<u32>, r: u32, acc: vec4<f32>, oc: u32, t: u32) {
+fn store_partial(wid: vec3<u32>, r: u32, acc: vec4<f32>, l: f32, parity: u32, oc: u32, t: u32) {
     if (r >= t || r >= p.lq) { return; }
     let stride = p.head_dim + 2u;
     let at = ((((wid.z * p.d / p.head_dim + wid.y) * p.splits + wid.x) * t) + r) * stride;
@@ -238,8 +253,8 @@ fn store_partial(wid: vec3<u32>, r: u32, acc: vec4<f32>, oc: u32, t: u32) {
         if (j < p.head_dim) { partial[at + j] = acc[u]; }
     }
     if (oc == 0u) {
-        partial[at + p.head_dim] = row_max[r];
-        partial[at + p.head_dim + 1u] = row_sum[r];
+        partial[at + p.head_dim] = row_max[parity * 32u + r];
+        partial[at + p.head_dim + 1u] = l;
     }
 }
 
@@ -303,12 +318,13 @@ struct GroupedParams {
 
 const GROUP_WG: u32 = 64u;
 var<workgroup> g_query: array<f32, 128>;   // [MAX_HEAD_DIM], pre-scaled
-var<workgroup> g_weight: array<f32, 64>;   // one chunk of GROUP_WG keys: scores, then weights
-var<workgroup> g_stats: array<f32, 2>;     // running max, this chunk's correction
+var<workgroup> g_score: array<f32, 64>;    // one chunk of GROUP_WG keys' scores
+var<workgroup> g_weight: array<f32, 64>;   // and their weights
 
 // One workgroup of 64 threads per (query, head), over the query's own group of keys in chunks of 64: a thread
-// scores one key of the chunk, one thread does the online softmax's bookkeeping, then each thread accumulates
-// its columns (c and c + 64) of the output. 1-D dispatch, folded past 65535.
+// scores one key of the chunk; every thread then finds the chunk's new max itself (the same reads for all) and
+// weighs its own key, so no thread walks the chunk alone; then each thread accumulates its columns (c and c + 64)
+// of the output and the weight sum. 1-D dispatch, folded past 65535.
 @compute @workgroup_size(64)
 fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                      @builtin(local_invocation_index) lid: u32) {
@@ -320,10 +336,10 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     let hd = gp.head_dim;
     let col0 = head * hd;
     for (var j = lid; j < hd; j += GROUP_WG) { g_query[j] = f32(gq[g * gp.d + col0 + j]) * gp.scale; }
-    if (lid == 0u) { g_stats[0] = NEG_BIG; }
     var acc0 = 0.0;
     var acc1 = 0.0;
     var l = 0.0;
+    var m = NEG_BIG;
     workgroupBarrier();
     for (var s0 = 0u; s0 < gp.keys; s0 += GROUP_WG) {
         let s = s0 + lid;
@@ -334,21 +350,14 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
             for (var j = 0u; j < hd; j++) { dot += g_query[j] * f32(gk[kbase + j]); }
             score = dot;
         }
-        g_weight[lid] = score;
+        g_score[lid] = score;
         workgroupBarrier();
-        if (lid == 0u) {
-            let m_old = g_stats[0];
-            var m_new = m_old;
-            for (var kk = 0u; kk < GROUP_WG; kk++) { m_new = max(m_new, g_weight[kk]); }
-            for (var kk = 0u; kk < GROUP_WG; kk++) {
-                let sc = g_weight[kk];
-                g_weight[kk] = select(exp(sc - m_new), 0.0, sc <= NEG_BIG);
-            }
-            g_stats[0] = m_new;
-            g_stats[1] = exp(m_old - m_new);
-        }
+        var m_new = m;
+        for (var kk = 0u; kk < GROUP_WG; kk++) { m_new = max(m_new, g_score[kk]); }
+        g_weight[lid] = select(exp(score - m_new), 0.0, score <= NEG_BIG);
+        let correction = exp(m - m_new);
+        m = m_new;
         workgroupBarrier();
-        let correction = g_stats[1];
         acc0 *= correction;
         acc1 *= correction;
         l *= correction;
