@@ -193,15 +193,7 @@ fn bench_measures_each_gpu_precision_and_a_bad_override_is_named() {
     assert!(steps[1]["backend"].as_str().unwrap().ends_with(", f16 storage)"), "{steps:?}");
     let up = |i: usize| steps[i]["uploaded_bytes"].as_u64().unwrap();
     assert_eq!(up(0), 2 * up(1), "f16 halves the upload");
-
-    let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
-        .args(["run", "--backend", "gpu", "--obs", "weights/demo/sample/observation.json"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .env("IMITDIFF_GPU_PRECISION", "f64")
-        .output()
-        .expect("the binary runs");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && stderr.contains("IMITDIFF_GPU_PRECISION") && stderr.contains("f64"), "{stderr}");
+    a_bad_variable_is_named("IMITDIFF_GPU_PRECISION", "f64");
 }
 
 #[test]
@@ -209,14 +201,19 @@ fn a_bad_attention_split_override_is_named() {
     if common::gpu().is_none() {
         return;
     }
+    a_bad_variable_is_named("IMITDIFF_ATTENTION_SPLITS", "sometimes");
+}
+
+/// `run` on the GPU with `var` set to `value` fails, naming both.
+fn a_bad_variable_is_named(var: &str, value: &str) {
     let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
         .args(["run", "--backend", "gpu", "--obs", "weights/demo/sample/observation.json"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .env("IMITDIFF_ATTENTION_SPLITS", "sometimes")
+        .env(var, value)
         .output()
         .expect("the binary runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && stderr.contains("IMITDIFF_ATTENTION_SPLITS") && stderr.contains("sometimes"), "{stderr}");
+    assert!(!out.status.success() && stderr.contains(var) && stderr.contains(value), "{stderr}");
 }
 
 #[test]
