@@ -108,7 +108,7 @@ fn check_decoder(file: &WeightFile, cfg: &SamDecoderConfig) {
         let embedding = g.input("image_embedding", [1, cfg.embed_dim, side, side]).unwrap();
         let prompt_tokens = g.input("prompts", tokens.shape.clone()).unwrap();
         let decoder = file.read("mask_decoder.", |r| MaskDecoder::declare(&mut g, &p, r)).unwrap();
-        let (masks, iou) = decoder.decode(&mut g, embedding, prompt_tokens).unwrap();
+        let (masks, iou) = decoder.decode(&mut g, embedding, prompt_tokens, &[tokens.shape.dims()[0]]).unwrap();
         g.output(masks);
         g.output(iou);
         let inputs = [file.get("decoder.image_embedding").unwrap(), tokens];
@@ -309,6 +309,57 @@ fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
     }
 }
 
+/// Frames segmented together (a step's cameras, one run and one GPU submission) give each frame what it gives alone:
+/// frames of different sizes, a box and a point, object counts 2 and 1.
+#[test]
+fn frames_segmented_together_match_each_alone_in_one_submission() {
+    let cfg = small_segmenter_config();
+    let (cpu, bytes) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
+    let front = test_frame();
+    let wrist = RgbImage::from_fn(48, 64, |x, y| image::Rgb([(x * 5) as u8, 255 - (y * 3) as u8, (x * y % 256) as u8]));
+    let front_prompts = as_prompts(&[[10.0, 5.0, 60.0, 40.0], [0.0, 0.0, 100.0, 60.0]]);
+    let wrist_prompts = vec![Prompt::Point([20.0, 30.0])];
+    let check = |mut seg: Segmenter, tolerance: f64| {
+        let alone = [seg.segment(&front, &front_prompts).unwrap(), seg.segment(&wrist, &wrist_prompts).unwrap()];
+        seg.take_stats();
+        let together = seg.segment_frames(&[(&front, &front_prompts), (&wrist, &wrist_prompts)]).unwrap();
+        let stats = seg.take_stats();
+        assert_eq!(together.iter().map(Vec::len).collect::<Vec<_>>(), [2, 1]);
+        for (a, t) in alone.iter().flatten().zip(together.iter().flatten()) {
+            let e = nmse(&t.logits, &a.logits).sqrt();
+            let differ = a.mask.pixels().zip(t.mask.pixels()).filter(|(p, q)| p != q).count();
+            println!(
+                "{}: together against alone, logits rel L2 {e:.2e}, {differ} mask pixels differ",
+                seg.backend_name()
+            );
+            assert_eq!(a.mask.dimensions(), t.mask.dimensions());
+            assert!(
+                e <= tolerance
+                    && differ <= 2
+                    && (a.iou - t.iou).abs() as f64 <= tolerance * a.iou.abs().max(1.0) as f64
+            );
+        }
+        stats
+    };
+    assert_eq!(check(cpu, 1e-5).submissions, 0, "the CPU backend moves nothing");
+    // A batch of frames is checked as one frame is, a culprit named by its frame.
+    let (mut cpu, _) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
+    let bad = as_prompts(&[[5.0, 5.0, 1.0, 9.0]]);
+    match cpu.segment_frames(&[(&front, &front_prompts), (&wrist, &bad)]) {
+        Err(Error::Input { name, msg }) => {
+            assert!(name == "frame 1 prompt 0" && msg.contains("x0 < x1"), "{name}: {msg}")
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(cpu.segment_frames(&[]), Err(Error::Input { .. })));
+    if common::gpu().is_none() {
+        return; // not CI, no adapter (under CI=true, common::gpu fails instead)
+    }
+    let file = WeightFile::from_bytes(&bytes, "random").unwrap();
+    let on_gpu = Segmenter::load(cfg, file, BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
+    assert_eq!(check(on_gpu, 1e-5).submissions, 1, "both frames in one submission");
+}
+
 /// A stand-in segmenter: one square object that moves 3 px right a step, found where a box overlaps it, for
 /// `visible` steps.
 struct MovingSquare {
@@ -452,6 +503,14 @@ fn the_real_segmenter_drives_the_tracker() {
         let c = out[0].prompt.coords();
         assert!(c.len() == 4 && c.iter().all(|v| v.is_finite()) && c[2] <= 100.0 && c[3] <= 60.0);
     }
+    // Masks found elsewhere (a policy's batch of cameras) must be one per prompt, each the frame's size.
+    let mut small = seg.segment(&frame, &tracker.next_prompts()).unwrap();
+    assert!(matches!(tracker.update(&frame, Vec::new()), Err(Error::Input { .. })));
+    small[0].mask = GrayImage::new(10, 10);
+    match tracker.update(&frame, small) {
+        Err(Error::Input { msg, .. }) => assert!(msg.contains("(10, 10) mask for a (100, 60) frame"), "{msg}"),
+        other => panic!("{other:?}"),
+    }
 }
 
 /// The tiny test policy with a random segmenter beside it, in a fresh directory.
@@ -567,6 +626,18 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
         assert!(with.dispatches > without.dispatches + 50, "{with:?} against {without:?}");
         assert_eq!(with.uploaded_bytes - without.uploaded_bytes, 4 * up as u64);
         assert_eq!(with.read_back_bytes - without.read_back_bytes, 4 * down as u64);
+        // Both cameras segmented: still one submission for the segmenter, both frames in it.
+        on_gpu.reset();
+        let both = observation([Masks::Prompts(as_prompts(&boxes)), Masks::Prompts(as_prompts(&boxes[..1]))]);
+        let out = on_gpu.act(&both).unwrap();
+        assert_eq!(out.objects.iter().map(Vec::len).collect::<Vec<_>>(), [2, 1]);
+        let stats = on_gpu.step_stats();
+        assert_eq!(stats.submissions, 2, "{stats:?}");
+        assert_eq!(stats.uploaded_bytes - without.uploaded_bytes, 4 * (2 * 3 * side * side + 3 * 2 * d) as u64);
+        assert_eq!(
+            stats.read_back_bytes - without.read_back_bytes,
+            4 * (3 * 4 * (side / 4) * (side / 4) + 3 * 4) as u64
+        );
     }
 }
 

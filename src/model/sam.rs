@@ -365,16 +365,32 @@ impl MaskDecoder {
     }
 
     /// Low-resolution mask logits [B, 4, 4 side, 4 side] and predicted IoUs [B, 4] for B objects' prompt tokens
-    /// `sparse` [B, N, D] on one image's embedding [1, D, side, side].
-    pub fn decode(&self, g: &mut Graph, image_embedding: TensorId, sparse: TensorId) -> Result<(TensorId, TensorId)> {
+    /// `sparse` [B, N, D] on F images' embeddings [F, D, side, side], where image f has `objects[f]` of the B
+    /// objects, in order (SAM's decoder sees one image; the images of one batch are each object's own).
+    pub fn decode(
+        &self,
+        g: &mut Graph,
+        image_embedding: TensorId,
+        sparse: TensorId,
+        objects: &[usize],
+    ) -> Result<(TensorId, TensorId)> {
         let (d, side) = (self.cfg.embed_dim, self.cfg.embedding_side);
         let (es, ss) = (g.shape(image_embedding).dims().to_vec(), g.shape(sparse).dims().to_vec());
-        if es != [1, d, side, side] || ss.len() != 3 || ss[2] != d || ss[0] == 0 {
+        let frames = objects.len();
+        if es != [frames, d, side, side] || ss.len() != 3 || ss[2] != d || ss[0] != objects.iter().sum::<usize>() {
             return Err(Error::Shape {
                 op: "mask_decoder".into(),
                 msg: format!(
-                    "needs an image embedding [1, {d}, {side}, {side}] and prompts [B, N, {d}], got {es:?} and {ss:?}"
+                    "needs image embeddings [{frames}, {d}, {side}, {side}] and prompts [{}, N, {d}] (objects by image \
+                     {objects:?}), got {es:?} and {ss:?}",
+                    objects.iter().sum::<usize>()
                 ),
+            });
+        }
+        if objects.contains(&0) {
+            return Err(Error::Shape {
+                op: "mask_decoder".into(),
+                msg: format!("every image needs an object, got {objects:?}"),
             });
         }
         let (b, heads, n) = (ss[0], self.cfg.heads, side * side);
@@ -383,12 +399,17 @@ impl MaskDecoder {
         let out_tokens: Vec<f32> = (0..b).flat_map(|_| self.output_tokens.data.iter().copied()).collect();
         let out_tokens = g.weight("output_tokens", Tensor::new([b, 1 + MASKS, d], out_tokens)?)?;
         let tokens = g.concat(&[out_tokens, sparse], 1)?;
-        // The image side per object: the embedding as tokens plus the no-mask embedding.
-        let image = g.reshape(image_embedding, [1, d, n])?;
+        // The image side per object: its image's embedding as tokens plus the no-mask embedding.
+        let image = g.reshape(image_embedding, [frames, d, n])?;
         let image = g.permute(image, &[0, 2, 1])?;
-        let no_mask: Vec<f32> = (0..b).flat_map(|_| self.no_mask.iter().copied()).collect();
-        let no_mask = g.weight("no_mask_embed", Tensor::new([b, 1, d], no_mask)?)?;
-        let mut keys = g.add(image, no_mask)?;
+        let mut keys = Vec::with_capacity(frames);
+        for (f, &count) in objects.iter().enumerate() {
+            let own = if frames == 1 { image } else { g.slice(image, 0, f, f + 1)? };
+            let no_mask: Vec<f32> = (0..count).flat_map(|_| self.no_mask.iter().copied()).collect();
+            let no_mask = g.weight("no_mask_embed", Tensor::new([count, 1, d], no_mask)?)?;
+            keys.push(g.add(own, no_mask)?);
+        }
+        let mut keys = if frames == 1 { keys[0] } else { g.concat(&keys, 0)? };
         let mut queries = tokens;
         let ln = |g: &mut Graph, x, p: Affine| g.layer_norm(x, Some(p.0), Some(p.1), LN_EPS);
         for (i, blk) in self.blocks.iter().enumerate() {

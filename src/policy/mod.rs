@@ -36,7 +36,7 @@ use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
-use crate::segment::{Segmenter, SegmenterConfig, TrackedObject, Tracker};
+use crate::segment::{FramePrompts, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker};
 use crate::tensor::{Rng, Tensor};
 use image::RgbImage;
 use std::collections::VecDeque;
@@ -401,6 +401,7 @@ impl Policy {
         let mut trackers = self.trackers.clone();
         let cams = obs.cameras.len();
         let (mut masks, mut objects) = (vec![None; cams], vec![Vec::new(); cams]);
+        let mut tracked = Vec::new(); // the cameras the segmenter's trackers take
         for (i, (cam, name)) in obs.cameras.iter().zip(&self.config.cameras).enumerate() {
             let prompts = match &cam.masks {
                 Masks::Prompts(p) => Some(p),
@@ -408,12 +409,12 @@ impl Policy {
                 Masks::Objects(_) | Masks::Image(_) => continue,
             };
             let input = |msg: String| Error::Input { name: format!("{name}.masks"), msg };
-            let Some(segmenter) = self.segmenter.as_mut() else {
+            if self.segmenter.is_none() {
                 return Err(input(format!(
                     "prompts and tracking need a segmenter ({SEGMENTER_CONFIG_FILE} in the policy's directory), and \
                      this policy has none: give masks"
                 )));
-            };
+            }
             preprocess::check_frame(name, &cam.frame, &self.budget)?;
             let tracker = &mut trackers[i];
             match prompts {
@@ -439,7 +440,21 @@ impl Policy {
                 }
                 None => {}
             }
-            let found = tracker.step(segmenter, &cam.frame)?;
+            tracked.push(i);
+        }
+        // Every segmented camera in one run of the segmenter (one GPU submission); a camera whose objects are all
+        // lost has nothing to segment.
+        let prompts: Vec<Vec<Prompt>> = trackers.iter().map(Tracker::next_prompts).collect();
+        let batch: Vec<usize> = tracked.iter().copied().filter(|&i| !prompts[i].is_empty()).collect();
+        let mut segs = vec![Vec::new(); cams];
+        if let (Some(segmenter), false) = (self.segmenter.as_mut(), batch.is_empty()) {
+            let frames: Vec<FramePrompts> = batch.iter().map(|&i| (&obs.cameras[i].frame, &prompts[i][..])).collect();
+            for (&i, found) in batch.iter().zip(segmenter.segment_frames(&frames)?) {
+                segs[i] = found;
+            }
+        }
+        for i in tracked {
+            let found = trackers[i].update(&obs.cameras[i].frame, std::mem::take(&mut segs[i]))?;
             masks[i] = Some(Masks::Objects(found.iter().map(|o| o.mask.clone()).collect()));
             objects[i] = found;
         }
@@ -454,14 +469,17 @@ impl Policy {
         let (segmented, _, _) = self.segment(obs)?;
         let mut segment = Vec::new();
         if let Some(segmenter) = self.segmenter.as_mut() {
-            for (i, cam) in obs.cameras.iter().enumerate().filter(|(i, _)| segmented[*i].is_some()) {
-                let prompts = match &cam.masks {
-                    Masks::Prompts(p) => p.clone(),
-                    _ => self.trackers[i].next_prompts(),
-                };
-                if !prompts.is_empty() {
-                    segment.extend(segmenter.profile(&cam.frame, &prompts)?);
-                }
+            let prompts: Vec<(usize, Vec<Prompt>)> = (obs.cameras.iter().enumerate())
+                .filter(|(i, _)| segmented[*i].is_some())
+                .map(|(i, cam)| match &cam.masks {
+                    Masks::Prompts(p) => (i, p.clone()),
+                    _ => (i, self.trackers[i].next_prompts()),
+                })
+                .filter(|(_, p)| !p.is_empty())
+                .collect();
+            let frames: Vec<FramePrompts> = prompts.iter().map(|(i, p)| (&obs.cameras[*i].frame, &p[..])).collect();
+            if !frames.is_empty() {
+                segment = segmenter.profile(&frames)?;
             }
         }
         let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;

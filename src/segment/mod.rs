@@ -31,8 +31,13 @@ pub use track::{PromptSegmenter, TrackStatus, TrackedObject, Tracker, TrackingCo
 /// SAM's pixel normalisation (ImageNet's, in 0..255 units).
 const PIXEL_MEAN: [f32; 3] = [123.675, 116.28, 103.53];
 const PIXEL_STD: [f32; 3] = [58.395, 57.12, 57.375];
-/// Objects one call may segment.
+/// Objects one call may segment in a frame.
 pub const MAX_OBJECTS: usize = 64;
+/// Frames one call may segment together.
+pub const MAX_FRAMES: usize = 16;
+
+/// One frame and the prompts of the objects to segment in it.
+pub type FramePrompts<'a> = (&'a RgbImage, &'a [Prompt]);
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -154,8 +159,8 @@ pub struct Segmenter {
     gpu: Option<Gpu>,
     /// How the GPU stores the segmenter's tensors.
     precision: Precision,
-    /// One executable per number of objects (the graph's shapes are static), with its dispatches on a GPU.
-    exes: HashMap<usize, (Box<dyn Executable + Send>, usize)>,
+    /// One executable per list of objects by frame (the graph's shapes are static), with its dispatches on a GPU.
+    exes: HashMap<Vec<usize>, (Box<dyn Executable + Send>, usize)>,
     /// What its runs on a GPU moved since [`Segmenter::take_stats`].
     moved: StepStats,
 }
@@ -174,7 +179,7 @@ impl Segmenter {
         let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
         let mut seg =
             Segmenter { cfg, weights, prompts, gpu, precision, exes: HashMap::new(), moved: StepStats::default() };
-        seg.executable(1)?;
+        seg.executable(&[1])?;
         Ok(seg)
     }
 
@@ -186,24 +191,24 @@ impl Segmenter {
         self.exes.values().next().map_or_else(|| "none".into(), |(e, _)| e.backend_name())
     }
 
-    /// Image [1, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point)
-    /// in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
-    fn graph(&self, objects: usize) -> Result<Graph> {
+    /// Images [F, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point;
+    /// frame f's `objects[f]` in turn) in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
+    fn graph(&self, objects: &[usize]) -> Result<Graph> {
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
         let mut g = Graph::new();
-        let image = g.input("image", [1, 3, s, s])?;
-        let prompts = g.input("prompts", [objects, 2, d])?;
+        let image = g.input("image", [objects.len(), 3, s, s])?;
+        let prompts = g.input("prompts", [objects.iter().sum(), 2, d])?;
         let encoder = self.weights.read("image_encoder.", |r| TinyVit::declare(&mut g, &self.cfg.encoder, r))?;
         let embedding = encoder.embed(&mut g, image)?;
         let decoder = self.weights.read("mask_decoder.", |r| MaskDecoder::declare(&mut g, &self.prompts, r))?;
-        let (masks, iou) = decoder.decode(&mut g, embedding, prompts)?;
+        let (masks, iou) = decoder.decode(&mut g, embedding, prompts, objects)?;
         g.output(masks);
         g.output(iou);
         Ok(g)
     }
 
-    fn executable(&mut self, objects: usize) -> Result<&mut Box<dyn Executable + Send>> {
-        if !self.exes.contains_key(&objects) {
+    fn executable(&mut self, objects: &[usize]) -> Result<&mut Box<dyn Executable + Send>> {
+        if !self.exes.contains_key(objects) {
             let g = self.graph(objects)?;
             let loaded: (Box<dyn Executable + Send>, usize) = match &self.gpu {
                 Some(gpu) => {
@@ -213,13 +218,14 @@ impl Segmenter {
                 }
                 None => (Box::new(CpuExecutable::new(g)?), 0),
             };
-            self.exes.insert(objects, loaded);
+            self.exes.insert(objects.to_vec(), loaded);
         }
-        Ok(&mut self.exes.get_mut(&objects).expect("inserted above").0)
+        Ok(&mut self.exes.get_mut(objects).expect("inserted above").0)
     }
 
     /// What the segmenter's runs moved and dispatched on the GPU since the last call (nothing on the CPU backend):
-    /// one submission a call of [`Segmenter::segment`], the image and prompt tokens up, the masks and IoUs back.
+    /// one submission a call of [`Segmenter::segment_frames`], the images and prompt tokens up, the masks and IoUs
+    /// back.
     pub fn take_stats(&mut self) -> StepStats {
         std::mem::take(&mut self.moved)
     }
@@ -255,15 +261,21 @@ impl Segmenter {
 
     /// The mask of each prompt's object in `frame` (SAM's single-mask output, the first mask token).
     pub fn segment(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<Segmentation>> {
-        let (inputs, (rh, rw)) = self.inputs(frame, prompts)?;
-        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        Ok(self.segment_frames(&[(frame, prompts)])?.remove(0))
+    }
+
+    /// [`Segmenter::segment`] of every frame's prompts in one run of the graph (one GPU submission): a control
+    /// step's cameras batched, so each dispatch covers them all.
+    pub fn segment_frames(&mut self, frames: &[FramePrompts]) -> Result<Vec<Vec<Segmentation>>> {
+        let (inputs, resized) = self.inputs(frames)?;
+        let objects: Vec<usize> = frames.iter().map(|(_, p)| p.len()).collect();
         let s = self.cfg.encoder.image_size;
-        let out = self.executable(prompts.len())?.run(&inputs)?;
+        let out = self.executable(&objects)?.run(&inputs)?;
         if self.gpu.is_some() {
             let bytes = |ts: &[Tensor]| ts.iter().map(|t| self.precision.bytes() * t.data.len() as u64).sum::<u64>();
             self.moved += StepStats {
                 submissions: 1,
-                dispatches: self.exes[&prompts.len()].1,
+                dispatches: self.exes[&objects].1,
                 uploaded_bytes: bytes(&inputs),
                 read_back_bytes: bytes(&out),
             };
@@ -271,54 +283,78 @@ impl Segmenter {
         let (masks, iou) = (&out[0], &out[1]);
         let low = masks.shape.dims()[2];
         let mut square = vec![0.0f32; s * s];
-        let mut full = vec![0.0f32; h * w];
-        let mut result = Vec::with_capacity(prompts.len());
-        for b in 0..prompts.len() {
-            let logits = &masks.data[b * MASKS * low * low..][..low * low];
-            resize_bilinear(logits, low, low, s, s, &mut square);
-            let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
-            resize_bilinear(&cropped, rh, rw, h, w, &mut full);
-            let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
-                image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
-            });
-            result.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
+        let mut b = 0; // the object's index in the batch
+        let mut result = Vec::with_capacity(frames.len());
+        for (&(frame, prompts), &(rh, rw)) in frames.iter().zip(&resized) {
+            let (w, h) = (frame.width() as usize, frame.height() as usize);
+            let mut full = vec![0.0f32; h * w];
+            let mut found = Vec::with_capacity(prompts.len());
+            for _ in prompts {
+                let logits = &masks.data[b * MASKS * low * low..][..low * low];
+                resize_bilinear(logits, low, low, s, s, &mut square);
+                let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
+                resize_bilinear(&cropped, rh, rw, h, w, &mut full);
+                let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
+                    image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
+                });
+                found.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
+                b += 1;
+            }
+            result.push(found);
         }
         Ok(result)
     }
 
-    /// [`Segmenter::segment`]'s device time per dispatch (or op, on the CPU) for `prompts` in `frame`, without its
-    /// postprocessing: what `imitdiff bench --profile` reports as the segment stage.
-    pub fn profile(&mut self, frame: &RgbImage, prompts: &[Prompt]) -> Result<Vec<DispatchTime>> {
-        let (inputs, _) = self.inputs(frame, prompts)?;
-        self.executable(prompts.len())?.profile(&inputs)
+    /// [`Segmenter::segment_frames`]' device time per dispatch (or op, on the CPU) for each frame's prompts, without
+    /// its postprocessing: what `imitdiff bench --profile` reports as the segment stage.
+    pub fn profile(&mut self, frames: &[FramePrompts]) -> Result<Vec<DispatchTime>> {
+        let (inputs, _) = self.inputs(frames)?;
+        let objects: Vec<usize> = frames.iter().map(|(_, p)| p.len()).collect();
+        self.executable(&objects)?.profile(&inputs)
     }
 
-    /// The graph's inputs for `prompts` in `frame` (image and prompt tokens), after checking them, and the resized
-    /// frame's (height, width).
-    fn inputs(&self, frame: &RgbImage, prompts: &[Prompt]) -> Result<([Tensor; 2], (usize, usize))> {
-        if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
+    /// The graph's inputs for each frame's prompts (images and prompt tokens), after checking them, and each
+    /// resized frame's (height, width).
+    fn inputs(&self, frames: &[FramePrompts]) -> Result<([Tensor; 2], Vec<(usize, usize)>)> {
+        if frames.is_empty() || frames.len() > MAX_FRAMES {
             return Err(Error::Input {
-                name: "prompts".into(),
-                msg: format!("give 1 to {MAX_OBJECTS} prompts, got {}", prompts.len()),
+                name: "frames".into(),
+                msg: format!("give 1 to {MAX_FRAMES} frames, got {}", frames.len()),
             });
         }
-        for (i, p) in prompts.iter().enumerate() {
-            p.check(frame.width(), frame.height()).map_err(|msg| Error::Input { name: format!("prompt {i}"), msg })?;
+        let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
+        let (mut images, mut tokens, mut resized) = (Vec::new(), Vec::new(), Vec::new());
+        for (f, &(frame, prompts)) in frames.iter().enumerate() {
+            // A single frame's culprits are named as they always were; a batch's by frame too.
+            let name = |what: String| if frames.len() == 1 { what } else { format!("frame {f} {what}") };
+            if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
+                return Err(Error::Input {
+                    name: name("prompts".into()),
+                    msg: format!("give 1 to {MAX_OBJECTS} prompts, got {}", prompts.len()),
+                });
+            }
+            for (i, p) in prompts.iter().enumerate() {
+                p.check(frame.width(), frame.height())
+                    .map_err(|msg| Error::Input { name: name(format!("prompt {i}")), msg })?;
+            }
+            let (image, (rh, rw)) = self.preprocess(frame)?;
+            images.extend_from_slice(&image.data);
+            resized.push((rh, rw));
+            let (w, h) = (frame.width() as usize, frame.height() as usize);
+            // Coordinates into the resized frame, as SAM's apply_boxes and apply_coords; each prompt is two tokens.
+            let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
+            for p in prompts {
+                let t = match p.scaled(sx, sy) {
+                    Prompt::Box(b) => self.prompts.embed_boxes(&[b])?,
+                    Prompt::Point(p) => self.prompts.embed_points(&[vec![(p, PointLabel::Foreground)]])?,
+                };
+                tokens.extend_from_slice(&t.data);
+            }
         }
-        let (image, (rh, rw)) = self.preprocess(frame)?;
-        let (w, h) = (frame.width() as usize, frame.height() as usize);
-        // Coordinates into the resized frame, as SAM's apply_boxes and apply_coords; each prompt is two tokens.
-        let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
-        let mut tokens = Vec::with_capacity(prompts.len() * 2 * self.cfg.decoder.embed_dim);
-        for p in prompts {
-            let t = match p.scaled(sx, sy) {
-                Prompt::Box(b) => self.prompts.embed_boxes(&[b])?,
-                Prompt::Point(p) => self.prompts.embed_points(&[vec![(p, PointLabel::Foreground)]])?,
-            };
-            tokens.extend_from_slice(&t.data);
-        }
-        let tokens = Tensor::new([prompts.len(), 2, self.cfg.decoder.embed_dim], tokens)?;
-        Ok(([image, tokens], (rh, rw)))
+        let objects = tokens.len() / (2 * d);
+        let images = Tensor::new([frames.len(), 3, s, s], images)?;
+        let tokens = Tensor::new([objects, 2, d], tokens)?;
+        Ok(([images, tokens], resized))
     }
 }
 

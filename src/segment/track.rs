@@ -130,6 +130,16 @@ impl Tracker {
         self.objects.len()
     }
 
+    fn check_started(&self) -> Result<()> {
+        if self.objects.is_empty() {
+            return Err(Error::Input {
+                name: "tracker".into(),
+                msg: "no objects: call start with their prompts".into(),
+            });
+        }
+        Ok(())
+    }
+
     /// The prompts the next `step` segments with: one per object not lost.
     pub fn next_prompts(&self) -> Vec<Prompt> {
         self.objects.iter().filter(|o| !o.lost).map(|o| o.prompt).collect()
@@ -137,19 +147,27 @@ impl Tracker {
 
     /// Segments every object that is not lost in `frame`, and updates its prompt for the next step.
     pub fn step(&mut self, segmenter: &mut impl PromptSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
-        if self.objects.is_empty() {
-            return Err(Error::Input {
-                name: "tracker".into(),
-                msg: "no objects: call start with their prompts".into(),
-            });
-        }
-        let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
+        self.check_started()?;
         let prompts = self.next_prompts();
         let segs = if prompts.is_empty() { Vec::new() } else { segmenter.segment(frame, &prompts)? };
-        if segs.len() != prompts.len() {
+        self.update(frame, segs)
+    }
+
+    /// [`Tracker::step`] with the segmentation done elsewhere (a policy segments all its cameras in one run):
+    /// `segs` are the masks of [`Tracker::next_prompts`] in `frame`.
+    pub fn update(&mut self, frame: &RgbImage, segs: Vec<Segmentation>) -> Result<Vec<TrackedObject>> {
+        self.check_started()?;
+        let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
+        if segs.len() != active.len() {
             return Err(Error::Input {
                 name: "segmenter".into(),
-                msg: format!("returned {} masks for {} prompts", segs.len(), prompts.len()),
+                msg: format!("returned {} masks for {} prompts", segs.len(), active.len()),
+            });
+        }
+        if let Some(seg) = segs.iter().find(|seg| seg.mask.dimensions() != frame.dimensions()) {
+            return Err(Error::Input {
+                name: "segmenter".into(),
+                msg: format!("returned a {:?} mask for a {:?} frame", seg.mask.dimensions(), frame.dimensions()),
             });
         }
         let empty = GrayImage::new(frame.width(), frame.height());
