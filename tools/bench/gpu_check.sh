@@ -8,13 +8,14 @@
 #   tools/bench/gpu_check.sh run       # there, from the repository root, carrying .gpu-check and .gl: writes
 #                                # $OUT/gpu_check.json (the whole record) and $OUT/gpu_check.log
 #
-# `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy) on the
-# adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
+# `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy,
+# segmenter) on the adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
 # paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it at f32 and f16 storage beside
 # PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py), the bench again with no
 # attention head splitting its keys (IMITDIFF_ATTENTION_SPLITS=never: the few-query split's baseline), its roofline
 # (`bench --kernels --json`: every kernel against the adapter's probed peaks) and profile; the roofline and bench of
-# the shipped demo policy; the same bench pair at the simulation preset; the real-world roofline at f16. Each step
+# the shipped demo policy; the shipped drawer-open policy's bench on the GPU and the CPU backend side by side (its
+# step from first-step boxes: the segmenter on both cameras, one batch); the same bench pair at the simulation preset; the real-world roofline at f16. Each step
 # has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480), and a failed step is recorded, not fatal.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -30,7 +31,7 @@ prepare() {
     cargo build --release --quiet
     cp target/release/imitdiff "$kit/bin/"
     cargo test --release --no-run --message-format=json --test backend_ops --test perception --test action_head \
-        --test policy 2>/dev/null | python3 -c '
+        --test policy --test segmenter 2>/dev/null | python3 -c '
 import json, shutil, sys
 for line in sys.stdin:
     m = json.loads(line)
@@ -101,7 +102,11 @@ run() {
     rm -f "$work/steps.jsonl"
     step info 30 "$bin/imitdiff" info
     cat "$work/info.out"
-    for t in backend_ops perception action_head policy; do
+    # The segmenter's CLI tests run the binary the test was built beside.
+    if [ ! -e "$root/target/release/imitdiff" ]; then
+        mkdir -p "$root/target/release" && ln -s "$root/$bin/imitdiff" "$root/target/release/imitdiff"
+    fi
+    for t in backend_ops perception action_head policy segmenter; do
         step "test_$t" 90 "$bin/$t" --test-threads 1
         grep -E '^test result|FAILED|panicked' "$work/test_$t.out"
     done
@@ -116,6 +121,7 @@ run() {
     step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
     step kernels_demo 60 "$bin/imitdiff" bench --kernels --json --policy weights/demo --backend gpu
     step bench_demo 60 "$bin/imitdiff" bench --json --policy weights/demo --backend gpu --iters 10 --warmup 3
+    step bench_drawer_open 60 "$bin/imitdiff" bench --json --policy weights/drawer-open --backend cpu,gpu --iters 10 --warmup 3
     step make_simulation 90 python3 tools/reference/make_policy.py --preset simulation --out "$work/simulation"
     step bench_simulation 90 "$bin/imitdiff" bench --json --policy "$work/simulation" --backend gpu --iters 10 --warmup 3
     step torch_simulation 90 python3 tools/bench/bench_policy_torch.py "$work/simulation" --device cuda --iters 10

@@ -19,7 +19,7 @@ def main():
     work, dest = sys.argv[1], sys.argv[2]
     with open(os.path.join(work, "steps.jsonl")) as f:
         record = {"steps": [json.loads(line) for line in f]}
-    for name in ["nvidia_smi", "info"] + [f"test_{t}" for t in ("backend_ops", "perception", "action_head", "policy")]:
+    for name in ["nvidia_smi", "info"] + [f"test_{t}" for t in ("backend_ops", "perception", "action_head", "policy", "segmenter")]:
         path = os.path.join(work, f"{name}.out")
         record[name] = open(path).read()[-4000:] if os.path.exists(path) else None
     for path in sorted(glob.glob(os.path.join(work, "*.out"))):
