@@ -352,6 +352,11 @@ fn frames_segmented_together_match_each_alone_in_one_submission() {
         other => panic!("{other:?}"),
     }
     assert!(matches!(cpu.segment_frames(&[]), Err(Error::Input { .. })));
+    let empty = RgbImage::new(0, 0);
+    match cpu.segment_frames(&[(&front, &front_prompts), (&empty, &wrist_prompts)]) {
+        Err(Error::Input { name, .. }) => assert!(name.starts_with("frame 1 "), "{name}"),
+        other => panic!("{other:?}"),
+    }
     if common::gpu().is_none() {
         return; // not CI, no adapter (under CI=true, common::gpu fails instead)
     }
