@@ -38,6 +38,8 @@ pub const MAX_FRAMES: usize = 16;
 
 /// One frame and the prompts of the objects to segment in it.
 pub type FramePrompts<'a> = (&'a RgbImage, &'a [Prompt]);
+/// A frame's (height, width) once its longest side is resized to the segmenter's input.
+type ResizedSide = (usize, usize);
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -315,7 +317,7 @@ impl Segmenter {
 
     /// The graph's inputs for each frame's prompts (images and prompt tokens), after checking them, and each
     /// resized frame's (height, width).
-    fn inputs(&self, frames: &[FramePrompts]) -> Result<([Tensor; 2], Vec<(usize, usize)>)> {
+    fn inputs(&self, frames: &[FramePrompts]) -> Result<([Tensor; 2], Vec<ResizedSide>)> {
         if frames.is_empty() || frames.len() > MAX_FRAMES {
             return Err(Error::Input {
                 name: "frames".into(),
