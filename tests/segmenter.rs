@@ -14,7 +14,7 @@ use imitdiff::model::weights::WeightFile;
 use imitdiff::policy::{BackendChoice, CameraObservation, Masks, Observation, Policy};
 use imitdiff::segment::track::bounding_box;
 use imitdiff::segment::{
-    Prompt, PromptSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig,
+    Prompt, PromptSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig, MAX_FRAMES,
 };
 use imitdiff::tensor::nmse;
 use imitdiff::{Error, Graph, Tensor};
@@ -352,6 +352,11 @@ fn frames_segmented_together_match_each_alone_in_one_submission() {
         other => panic!("{other:?}"),
     }
     assert!(matches!(cpu.segment_frames(&[]), Err(Error::Input { .. })));
+    let many = vec![(&front, &front_prompts[..]); MAX_FRAMES + 1];
+    match cpu.segment_frames(&many) {
+        Err(Error::Input { name, msg }) => assert!(name == "frames" && msg.contains("1 to 16 frames"), "{name}: {msg}"),
+        other => panic!("{other:?}"),
+    }
     let empty = RgbImage::new(0, 0);
     match cpu.segment_frames(&[(&front, &front_prompts), (&empty, &wrist_prompts)]) {
         Err(Error::Input { name, .. }) => assert!(name.starts_with("frame 1 "), "{name}"),
