@@ -204,6 +204,43 @@ fn a_bad_attention_split_override_is_named() {
     a_bad_variable_is_named("IMITDIFF_ATTENTION_SPLITS", "sometimes");
 }
 
+#[test]
+fn a_bad_loop_bounds_value_is_named() {
+    if common::gpu().is_none() {
+        return;
+    }
+    a_bad_variable_is_named("IMITDIFF_LOOP_BOUNDS", "sometimes");
+}
+
+/// The kernels built without wgpu's loop counters compute what they compute with them.
+#[test]
+fn kernels_without_loop_bounds_give_the_same_chunk() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let chunk = |bounds: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
+            .args(["run", "--backend", "gpu", "--seed", "3", "--obs", "weights/demo/sample/observation.json"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .env("IMITDIFF_LOOP_BOUNDS", bounds)
+            .output()
+            .expect("the binary runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let actions: Vec<f32> = v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|row| row.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<_>>())
+            .collect();
+        actions
+    };
+    let (on, off) = (chunk("on"), chunk("off"));
+    assert!(!on.is_empty() && on.iter().all(|x| x.is_finite()));
+    let e = imitdiff::tensor::nmse(&off, &on).sqrt();
+    assert!(e <= 1e-6, "relative L2 {e:.2e}");
+}
+
 /// `run` on the GPU with `var` set to `value` fails, naming both.
 fn a_bad_variable_is_named(var: &str, value: &str) {
     let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))

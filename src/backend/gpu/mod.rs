@@ -143,6 +143,25 @@ pub struct Gpu {
     pub(crate) failure: Arc<Mutex<Option<String>>>,
     /// Every pipeline built on this device, shared by all graphs loaded on it.
     pipelines: Arc<Mutex<PipelineCache>>,
+    /// Whether wgpu bounds the kernels' loops ([`LOOP_BOUNDS_ENV`]).
+    loop_bounds: bool,
+}
+
+/// The environment variable that builds the kernels without wgpu's loop bounding (`off`; `on`, the default, keeps
+/// it). wgpu gives every loop a 64-bit counter, so that no loop can run forever (undefined behaviour in the driver's
+/// compiler); the counter can also keep a driver from unrolling a kernel's fixed loops (gfx-rs/wgpu#7698). Every
+/// loop in shaders/ ends by construction (a constant trip count, or one the lowering computed from checked shapes),
+/// so the counters can go; bounds checks stay either way. `off` is for measuring on a GPU (tools/bench/gpu_check.sh)
+/// until a card shows which should be the default; on lavapipe the two are level.
+pub const LOOP_BOUNDS_ENV: &str = "IMITDIFF_LOOP_BOUNDS";
+
+/// [`LOOP_BOUNDS_ENV`]'s value (unset or empty: on); anything but on or off is an error naming the variable.
+fn loop_bounds_from_env() -> Result<bool> {
+    match std::env::var(LOOP_BOUNDS_ENV).unwrap_or_default().trim() {
+        "" | "on" => Ok(true),
+        "off" => Ok(false),
+        other => Err(Error::Config { field: LOOP_BOUNDS_ENV.into(), msg: format!("must be on or off, got {other:?}") }),
+    }
 }
 
 /// Pipelines by kernel, storage precision and reduction (true: by subgroups): each compiles once.
@@ -183,6 +202,7 @@ impl Gpu {
     /// cannot be opened, since it was asked for), else the best real GPU that opens (discrete, integrated,
     /// virtual), else the CPU backend with the reason.
     pub fn auto() -> Result<AutoChoice> {
+        loop_bounds_from_env()?; // a bad value is the caller's error, not a reason to fall back to the CPU
         if let Some(name) = adapter_from_env() {
             return Gpu::new(AdapterChoice::Named(name)).map(AutoChoice::Gpu);
         }
@@ -210,6 +230,7 @@ impl Gpu {
     }
 
     fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
+        let loop_bounds = loop_bounds_from_env()?;
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
         // Optional features, requested where offered: timestamps for `GpuExecutable::profile`, f16 for the f16
@@ -237,7 +258,7 @@ impl Gpu {
         }));
         let features = adapter.features();
         let enabled = device.features();
-        Ok(Gpu { device, queue, info, limits, features, enabled, failure, pipelines: Default::default() })
+        Ok(Gpu { device, queue, info, limits, features, enabled, failure, pipelines: Default::default(), loop_bounds })
     }
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
@@ -301,10 +322,20 @@ impl Gpu {
         cache
             .entry((kernel, precision, subgroups))
             .or_insert_with(|| {
-                let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                let desc = wgpu::ShaderModuleDescriptor {
                     label: Some(kernel.file),
                     source: wgpu::ShaderSource::Wgsl(kernels::shader_source(kernel.file, precision, subgroups).into()),
-                });
+                };
+                let module = if self.loop_bounds {
+                    self.device.create_shader_module(desc)
+                } else {
+                    let checks = wgpu::ShaderRuntimeChecks {
+                        force_loop_bounding: false,
+                        ..wgpu::ShaderRuntimeChecks::checked()
+                    };
+                    // SAFETY: every loop in shaders/ ends (LOOP_BOUNDS_ENV); bounds checks are kept.
+                    unsafe { self.device.create_shader_module_trusted(desc, checks) }
+                };
                 self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                     label: Some(kernel.entry),
                     layout: None,
