@@ -9,15 +9,16 @@
 #                                # $OUT/gpu_check.json (the whole record) and $OUT/gpu_check.log
 #
 # `run` does, in order: the adapter list; the GPU parity tests (backend ops, perception, action head, policy,
-# segmenter) on the adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a random policy of the
-# paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it at f32 and f16 storage beside
-# PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py), the bench again with no
-# attention head splitting its keys (IMITDIFF_ATTENTION_SPLITS=never: the few-query split's baseline), again with the
-# kernels built without wgpu's loop counters (IMITDIFF_LOOP_BOUNDS=off), its roofline
+# segmenter) on the adapter IMITDIFF_ADAPTER names (default nvidia) with CI=true, so a missing adapter fails them; a
+# random policy of the paper's real-world preset (tools/reference/make_policy.py), `imitdiff bench --json` on it at
+# f32 and f16 storage beside PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py),
+# the bench again with no attention head splitting its keys (IMITDIFF_ATTENTION_SPLITS=never: the few-query split's
+# baseline), again with the kernels built without wgpu's loop counters (IMITDIFF_LOOP_BOUNDS=off), its roofline
 # (`bench --kernels --json`: every kernel against the adapter's probed peaks) and profile; the roofline and bench of
 # the shipped demo policy; the shipped drawer-open policy's bench on the GPU and the CPU backend side by side (its
-# step from first-step boxes: the segmenter on both cameras, one batch); the same bench pair at the simulation preset; the real-world roofline at f16. Each step
-# has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480), and a failed step is recorded, not fatal.
+# step from first-step boxes: the segmenter on both cameras, one batch); the same bench pair at the simulation preset;
+# the real-world roofline at f16. Each step has its own timeout, none starts past GPU_CHECK_BUDGET seconds (480), and
+# a failed step is recorded, not fatal.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD

@@ -148,12 +148,12 @@ pub struct Gpu {
 }
 
 /// The environment variable that builds the kernels without wgpu's loop bounding (`off`; `on`, the default, keeps
-/// it). wgpu gives every loop a 64-bit counter, so that no loop can run forever (undefined behaviour in the driver's
-/// compiler); the counter can also keep a driver from unrolling a kernel's fixed loops (gfx-rs/wgpu#7698). Every
-/// loop in shaders/ ends by construction: each is a `for` whose counter runs to a constant, or rises by at most 256
-/// a step to a count the lowering computed from checked shapes (under 2^30 elements, a binding's most), so none
-/// wraps. The counters can go; bounds checks stay either way. `off` is for measuring on a GPU (tools/bench/gpu_check.sh)
-/// until a card shows which should be the default; on lavapipe the two are level.
+/// it). wgpu gives every loop a 64-bit counter, so that no loop can run forever (undefined behaviour in the
+/// driver's compiler); the counter can also keep a driver from unrolling a kernel's fixed loops (gfx-rs/wgpu#7698).
+/// Every loop in shaders/ ends by construction: each is a `for` whose counter runs to a constant, or rises by at
+/// most 256 a step to a count the lowering computed from checked shapes (under 2^30 elements, a binding's most), so
+/// none wraps. The counters can go; bounds checks stay either way. `off` is for measuring on a GPU
+/// (tools/bench/gpu_check.sh) until a card shows which should be the default; on lavapipe the two are level.
 pub const LOOP_BOUNDS_ENV: &str = "IMITDIFF_LOOP_BOUNDS";
 
 /// [`LOOP_BOUNDS_ENV`]'s value (unset or empty: on); anything but on or off is an error naming the variable.
