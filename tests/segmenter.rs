@@ -314,12 +314,12 @@ fn the_segmenter_gives_a_frame_sized_mask_per_box_alike_on_cpu_and_gpu() {
 #[test]
 fn frames_segmented_together_match_each_alone_in_one_submission() {
     let cfg = small_segmenter_config();
-    let (cpu, bytes) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
+    let (mut cpu, bytes) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
     let front = test_frame();
     let wrist = RgbImage::from_fn(48, 64, |x, y| image::Rgb([(x * 5) as u8, 255 - (y * 3) as u8, (x * y % 256) as u8]));
     let front_prompts = as_prompts(&[[10.0, 5.0, 60.0, 40.0], [0.0, 0.0, 100.0, 60.0]]);
     let wrist_prompts = vec![Prompt::Point([20.0, 30.0])];
-    let check = |mut seg: Segmenter, tolerance: f64| {
+    let check = |seg: &mut Segmenter, tolerance: f64| {
         let alone = [seg.segment(&front, &front_prompts).unwrap(), seg.segment(&wrist, &wrist_prompts).unwrap()];
         seg.take_stats();
         let together = seg.segment_frames(&[(&front, &front_prompts), (&wrist, &wrist_prompts)]).unwrap();
@@ -339,11 +339,19 @@ fn frames_segmented_together_match_each_alone_in_one_submission() {
                     && (a.iou - t.iou).abs() as f64 <= tolerance * a.iou.abs().max(1.0) as f64
             );
         }
-        stats
+        // More than MAX_FRAMES frames run as several batches (one submission each), each frame still its own.
+        let many = vec![(&front, &front_prompts[..]); MAX_FRAMES + 1];
+        let all = seg.segment_frames(&many).unwrap();
+        let batches = seg.take_stats();
+        assert_eq!(all.len(), MAX_FRAMES + 1);
+        for (a, t) in alone[0].iter().zip(&all[MAX_FRAMES]) {
+            assert!(nmse(&t.logits, &a.logits).sqrt() <= tolerance);
+        }
+        (stats, batches)
     };
-    assert_eq!(check(cpu, 1e-5).submissions, 0, "the CPU backend moves nothing");
+    let (stats, batches) = check(&mut cpu, 1e-5);
+    assert_eq!((stats.submissions, batches.submissions), (0, 0), "the CPU backend moves nothing");
     // A batch of frames is checked as one frame is, a culprit named by its frame.
-    let (mut cpu, _) = random_weights(|w| Segmenter::load(cfg.clone(), w, BackendChoice::Cpu));
     let bad = as_prompts(&[[5.0, 5.0, 1.0, 9.0]]);
     match cpu.segment_frames(&[(&front, &front_prompts), (&wrist, &bad)]) {
         Err(Error::Input { name, msg }) => {
@@ -352,9 +360,10 @@ fn frames_segmented_together_match_each_alone_in_one_submission() {
         other => panic!("{other:?}"),
     }
     assert!(matches!(cpu.segment_frames(&[]), Err(Error::Input { .. })));
-    let many = vec![(&front, &front_prompts[..]); MAX_FRAMES + 1];
+    let mut many = vec![(&front, &front_prompts[..]); MAX_FRAMES + 1];
+    many.push((&wrist, &bad));
     match cpu.segment_frames(&many) {
-        Err(Error::Input { name, msg }) => assert!(name == "frames" && msg.contains("1 to 16 frames"), "{name}: {msg}"),
+        Err(Error::Input { name, .. }) => assert_eq!(name, "frame 17 prompt 0", "named past the first batch"),
         other => panic!("{other:?}"),
     }
     let empty = RgbImage::new(0, 0);
@@ -366,8 +375,10 @@ fn frames_segmented_together_match_each_alone_in_one_submission() {
         return; // not CI, no adapter (under CI=true, common::gpu fails instead)
     }
     let file = WeightFile::from_bytes(&bytes, "random").unwrap();
-    let on_gpu = Segmenter::load(cfg, file, BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
-    assert_eq!(check(on_gpu, 1e-5).submissions, 1, "both frames in one submission");
+    let mut on_gpu = Segmenter::load(cfg, file, BackendChoice::Gpu(AdapterChoice::Auto)).unwrap();
+    let (stats, batches) = check(&mut on_gpu, 1e-5);
+    assert_eq!(stats.submissions, 1, "both frames in one submission");
+    assert_eq!(batches.submissions, 2, "MAX_FRAMES + 1 frames in two");
 }
 
 /// A stand-in segmenter: one square object that moves 3 px right a step, found where a box overlaps it, for

@@ -36,7 +36,7 @@ use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
-use crate::segment::{FramePrompts, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker, MAX_FRAMES};
+use crate::segment::{FramePrompts, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker};
 use crate::tensor::{Rng, Tensor};
 use image::RgbImage;
 use std::collections::VecDeque;
@@ -442,18 +442,15 @@ impl Policy {
             }
             tracked.push(i);
         }
-        // The segmented cameras in one run of the segmenter (one GPU submission; one per MAX_FRAMES cameras); a
-        // camera whose objects are all lost has nothing to segment.
+        // The segmented cameras as one batch of the segmenter (one GPU submission); a camera whose objects are all
+        // lost has nothing to segment.
         let prompts: Vec<Vec<Prompt>> = trackers.iter().map(Tracker::next_prompts).collect();
         let batch: Vec<usize> = tracked.iter().copied().filter(|&i| !prompts[i].is_empty()).collect();
         let mut segs = vec![Vec::new(); cams];
-        if let Some(segmenter) = self.segmenter.as_mut() {
-            for batch in batch.chunks(MAX_FRAMES) {
-                let frames: Vec<FramePrompts> =
-                    batch.iter().map(|&i| (&obs.cameras[i].frame, &prompts[i][..])).collect();
-                for (&i, found) in batch.iter().zip(segmenter.segment_frames(&frames)?) {
-                    segs[i] = found;
-                }
+        if let (Some(segmenter), false) = (self.segmenter.as_mut(), batch.is_empty()) {
+            let frames: Vec<FramePrompts> = batch.iter().map(|&i| (&obs.cameras[i].frame, &prompts[i][..])).collect();
+            for (&i, found) in batch.iter().zip(segmenter.segment_frames(&frames)?) {
+                segs[i] = found;
             }
         }
         for i in tracked {
@@ -480,9 +477,9 @@ impl Policy {
                 })
                 .filter(|(_, p)| !p.is_empty())
                 .collect();
-            for batch in prompts.chunks(MAX_FRAMES) {
-                let frames: Vec<FramePrompts> = batch.iter().map(|(i, p)| (&obs.cameras[*i].frame, &p[..])).collect();
-                segment.extend(segmenter.profile(&frames)?);
+            let frames: Vec<FramePrompts> = prompts.iter().map(|(i, p)| (&obs.cameras[*i].frame, &p[..])).collect();
+            if !frames.is_empty() {
+                segment = segmenter.profile(&frames)?;
             }
         }
         let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;

@@ -33,7 +33,7 @@ const PIXEL_MEAN: [f32; 3] = [123.675, 116.28, 103.53];
 const PIXEL_STD: [f32; 3] = [58.395, 57.12, 57.375];
 /// Objects one call may segment in a frame.
 pub const MAX_OBJECTS: usize = 64;
-/// Frames one call may segment together.
+/// Frames one run of the graph segments together (one GPU submission); more run as several.
 pub const MAX_FRAMES: usize = 16;
 
 /// One frame and the prompts of the objects to segment in it.
@@ -266,11 +266,21 @@ impl Segmenter {
         Ok(self.segment_frames(&[(frame, prompts)])?.remove(0))
     }
 
-    /// [`Segmenter::segment`] of every frame's prompts in one run of the graph (one GPU submission): a control
-    /// step's cameras batched, so each dispatch covers them all.
+    /// [`Segmenter::segment`] of every frame's prompts, up to [`MAX_FRAMES`] frames a run of the graph (one GPU
+    /// submission): a control step's cameras batched, so each dispatch covers them all.
     pub fn segment_frames(&mut self, frames: &[FramePrompts]) -> Result<Vec<Vec<Segmentation>>> {
+        check_frames(frames)?;
+        let mut result = Vec::with_capacity(frames.len());
+        for batch in frames.chunks(MAX_FRAMES) {
+            result.extend(self.segment_batch(batch)?);
+        }
+        Ok(result)
+    }
+
+    /// One run of the graph for at most [`MAX_FRAMES`] checked frames.
+    fn segment_batch(&mut self, frames: &[FramePrompts]) -> Result<Vec<Vec<Segmentation>>> {
         let (inputs, resized) = self.inputs(frames)?;
-        let objects: Vec<usize> = frames.iter().map(|(_, p)| p.len()).collect();
+        let objects = object_counts(frames);
         let s = self.cfg.encoder.image_size;
         let out = self.executable(&objects)?.run(&inputs)?;
         if self.gpu.is_some() {
@@ -310,35 +320,21 @@ impl Segmenter {
     /// [`Segmenter::segment_frames`]' device time per dispatch (or op, on the CPU) for each frame's prompts, without
     /// its postprocessing: what `imitdiff bench --profile` reports as the segment stage.
     pub fn profile(&mut self, frames: &[FramePrompts]) -> Result<Vec<DispatchTime>> {
-        let (inputs, _) = self.inputs(frames)?;
-        let objects: Vec<usize> = frames.iter().map(|(_, p)| p.len()).collect();
-        self.executable(&objects)?.profile(&inputs)
+        check_frames(frames)?;
+        let mut times = Vec::new();
+        for batch in frames.chunks(MAX_FRAMES) {
+            let (inputs, _) = self.inputs(batch)?;
+            times.extend(self.executable(&object_counts(batch))?.profile(&inputs)?);
+        }
+        Ok(times)
     }
 
-    /// The graph's inputs for each frame's prompts (images and prompt tokens), after checking them, and each
-    /// resized frame's (height, width).
+    /// The graph's inputs for checked frames' prompts (images and prompt tokens), and each resized frame's
+    /// (height, width).
     fn inputs(&self, frames: &[FramePrompts]) -> Result<([Tensor; 2], Vec<ResizedSide>)> {
-        if frames.is_empty() || frames.len() > MAX_FRAMES {
-            return Err(Error::Input {
-                name: "frames".into(),
-                msg: format!("give 1 to {MAX_FRAMES} frames, got {}", frames.len()),
-            });
-        }
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
         let (mut images, mut tokens, mut resized) = (Vec::new(), Vec::new(), Vec::new());
-        for (f, &(frame, prompts)) in frames.iter().enumerate() {
-            // A single frame's culprits are named as they always were; a batch's by frame too.
-            let name = |what: String| if frames.len() == 1 { what } else { format!("frame {f} {what}") };
-            if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
-                return Err(Error::Input {
-                    name: name("prompts".into()),
-                    msg: format!("give 1 to {MAX_OBJECTS} prompts, got {}", prompts.len()),
-                });
-            }
-            for (i, p) in prompts.iter().enumerate() {
-                p.check(frame.width(), frame.height())
-                    .map_err(|msg| Error::Input { name: name(format!("prompt {i}")), msg })?;
-            }
+        for &(frame, prompts) in frames {
             let (image, (rh, rw)) = self.preprocess(frame)?;
             images.extend_from_slice(&image.data);
             resized.push((rh, rw));
@@ -358,6 +354,33 @@ impl Segmenter {
         let tokens = Tensor::new([objects, 2, d], tokens)?;
         Ok(([images, tokens], resized))
     }
+}
+
+/// Why `frames` cannot be segmented, if they cannot: no frames, or a frame whose prompts are too few, too many or
+/// not inside it. A single frame's culprits are named as they always were, a batch's by frame too.
+fn check_frames(frames: &[FramePrompts]) -> Result<()> {
+    if frames.is_empty() {
+        return Err(Error::Input { name: "frames".into(), msg: "give at least one frame".into() });
+    }
+    for (f, &(frame, prompts)) in frames.iter().enumerate() {
+        let name = |what: String| if frames.len() == 1 { what } else { format!("frame {f} {what}") };
+        if prompts.is_empty() || prompts.len() > MAX_OBJECTS {
+            return Err(Error::Input {
+                name: name("prompts".into()),
+                msg: format!("give 1 to {MAX_OBJECTS} prompts, got {}", prompts.len()),
+            });
+        }
+        for (i, p) in prompts.iter().enumerate() {
+            p.check(frame.width(), frame.height())
+                .map_err(|msg| Error::Input { name: name(format!("prompt {i}")), msg })?;
+        }
+    }
+    Ok(())
+}
+
+/// Each frame's number of objects: what an executable is keyed by.
+fn object_counts(frames: &[FramePrompts]) -> Vec<usize> {
+    frames.iter().map(|(_, p)| p.len()).collect()
 }
 
 impl PromptSegmenter for Segmenter {
