@@ -5,9 +5,9 @@
 
 struct UnaryParams {
     n: u32,        // elements
-    act: u32,      // activation code, 0 = scale, 255 = clamp
+    act: u32,      // activation code, 0 = scale, 255 = clamp, 254 = step x > lo, 253 = step x >= lo
     factor: f32,   // scale factor for act 0
-    lo: f32,       // clamp bounds for act 255
+    lo: f32,       // clamp bounds for act 255, the threshold for 253 and 254
     hi: f32,
     _pad0: u32,
     _pad1: u32,
@@ -22,8 +22,13 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32) {
     let i = (wid.y * nwg.x + wid.x) * WG + lid;
     if (i >= up.n) { return; }
+    let x = f32(ux[i]);
     if (up.act == 255u) {
-        uy[i] = S(clamp(f32(ux[i]), up.lo, up.hi));
+        uy[i] = S(clamp(x, up.lo, up.hi));
+    } else if (up.act == 254u) {
+        uy[i] = S(select(0.0, 1.0, x > up.lo));
+    } else if (up.act == 253u) {
+        uy[i] = S(select(0.0, 1.0, x >= up.lo));
     } else {
         uy[i] = S(activate(f32(ux[i]), up.act, up.factor));
     }

@@ -65,6 +65,38 @@ fn upsample_nearest(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     upy[i] = upx[(plane * upp.h + sy) * upp.w + sx];
 }
 
+// Grey dilation by a diamond: the largest input within `radius` steps (|dy| + |dx| <= radius) inside the plane;
+// a binary mask grown by `radius` pixels. One thread an output; the radius is at most 64 (MAX_DILATE_RADIUS).
+struct DilateParams {
+    n: u32,   // elements = planes * h * w
+    h: u32,
+    w: u32,
+    radius: u32,
+}
+@group(0) @binding(0) var<uniform> dlp: DilateParams;
+@group(0) @binding(1) var<storage, read_write> dlx: array<S>; // [planes, h, w]
+@group(0) @binding(2) var<storage, read_write> dly: array<S>; // [planes, h, w]
+
+@compute @workgroup_size(256)
+fn dilate(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= dlp.n) { return; }
+    let x = i32(i % dlp.w);
+    let y = i32((i / dlp.w) % dlp.h);
+    let base = (i / (dlp.w * dlp.h)) * dlp.h * dlp.w;
+    let r = i32(dlp.radius);
+    var m = f32(dlx[i]);
+    for (var yy = max(y - r, 0); yy <= min(y + r, i32(dlp.h) - 1); yy++) {
+        let reach = r - abs(yy - y);
+        let row = base + u32(yy) * dlp.w;
+        for (var xx = max(x - reach, 0); xx <= min(x + reach, i32(dlp.w) - 1); xx++) {
+            m = max(m, f32(dlx[row + u32(xx)]));
+        }
+    }
+    dly[i] = S(m);
+}
+
 // Bilinear resize (up or down), PyTorch's align_corners=False: source = (dst + 0.5) * in / out - 0.5, clamped at
 // 0, between the two nearest source pixels (the second clamped to the edge). Shares UpsampleParams' layout.
 @group(0) @binding(0) var<uniform> rbp: UpsampleParams;

@@ -59,6 +59,14 @@ impl Builder {
         self.inputs.push(t);
         id
     }
+    /// An input of seeded values on a grid of `step`, within +-`range`: every one exact in f16 (for ops that compare).
+    fn grid_input(&mut self, dims: &[usize], step: f32, range: f32) -> TensorId {
+        let t = Tensor::randn(dims, range / 2.0, &mut self.rng);
+        let data = t.data.iter().map(|v| ((v / step).round() * step).clamp(-range, range)).collect();
+        let id = self.g.input(&format!("in{}", self.inputs.len()), dims).unwrap();
+        self.inputs.push(Tensor::new(dims, data).unwrap());
+        id
+    }
     fn weight(&mut self, dims: &[usize], std: f32) -> TensorId {
         let t = Tensor::randn(dims, std, &mut self.rng);
         let n = self.g.tensors.len();
@@ -383,6 +391,15 @@ fn norm_and_elementwise_family() {
             let x = b.input(&[2, 999], 2.0);
             b.g.clamp(x, -1.0, 1.0)
         }),
+        // Values on a grid of 1/8, many exactly at the threshold, so equality is tested and f16 rounds nothing.
+        case("step [3,517] x > 0.25", ARITH, |b| {
+            let x = b.grid_input(&[3, 517], 0.125, 2.0);
+            b.g.step(x, 0.25, false)
+        }),
+        case("step [3,517] x >= 0.25", ARITH, |b| {
+            let x = b.grid_input(&[3, 517], 0.125, 2.0);
+            b.g.step(x, 0.25, true)
+        }),
         case("scale [1001] x -0.37", ARITH, |b| {
             let x = b.input(&[1001], 1.0);
             b.g.scale(x, -0.37)
@@ -565,6 +582,23 @@ fn layout_family() {
         case("resize_bilinear [1,2,64,48] -> [256,192] (SAM's 4x)", ARITH, |b| {
             let x = b.input(&[1, 2, 64, 48], 1.0);
             b.g.resize_bilinear(x, [256, 192])
+        }),
+        case("dilate [2,3,13,11] radius 2", ARITH, |b| {
+            let x = b.input(&[2, 3, 13, 11], 1.0);
+            b.g.dilate(x, 2)
+        }),
+        case("dilate a mask [1,2,40,37] radius 3 (the tracker's growth)", ARITH, |b| {
+            let x = b.input(&[1, 2, 40, 37], 1.0);
+            let mask = b.g.step(x, 1.5, false)?;
+            b.g.dilate(mask, 3)
+        }),
+        case("dilate [1,1,5,7] radius 9 (past the map)", ARITH, |b| {
+            let x = b.input(&[1, 1, 5, 7], 1.0);
+            b.g.dilate(x, 9)
+        }),
+        case("dilate [1,2,6,6] radius 0 (a copy)", ARITH, |b| {
+            let x = b.input(&[1, 2, 6, 6], 1.0);
+            b.g.dilate(x, 0)
         }),
         case("permute [2,3,4,5] -> [0,2,3,1]", ARITH, |b| {
             let x = b.input(&[2, 3, 4, 5], 1.0);

@@ -7,9 +7,10 @@ mod common;
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::model::weights::WeightFile;
-use imitdiff::policy::preprocess::{CLIP_MEAN, CLIP_STD};
+use imitdiff::policy::preprocess::{compose_mask, declare_mask_image, push_clip_tensor, CLIP_MEAN, CLIP_STD};
+use imitdiff::policy::MaskStyle;
 use imitdiff::tensor::nmse;
-use imitdiff::{BackendChoice, CameraObservation, Error, Masks, Observation, Policy, Tensor};
+use imitdiff::{BackendChoice, CameraObservation, Error, Executable, Masks, Observation, Policy, Tensor};
 use std::path::{Path, PathBuf};
 
 fn tiny_dir() -> PathBuf {
@@ -77,6 +78,78 @@ fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
     let (_, masks, _) = Policy::load(&dir, BackendChoice::Cpu).unwrap().preprocess(&observation(&f, 1)).unwrap();
     let black: Vec<f32> = (0..3).flat_map(|c| vec![-CLIP_MEAN[c] / CLIP_STD[c]; 32 * 32]).collect();
     assert_eq!(masks.data, [black.clone(), black].concat());
+}
+
+/// A camera's frame [3, h, w] (0..1) and masks [objects, 1, h, w] (0 / 1) as a segmenter stage takes them.
+fn frame_and_masks(frame: &RgbImage, masks: &[GrayImage]) -> [Tensor; 2] {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let planes = (0..3).flat_map(|c| frame.pixels().map(move |p| p[c] as f32 / 255.0)).collect();
+    let on = masks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32)).collect();
+    [Tensor::new([3, h, w], planes).unwrap(), Tensor::new([masks.len(), 1, h, w], on).unwrap()]
+}
+
+/// The mask image of `style` composed in a graph ([`declare_mask_image`], as a segmenter stage composes it) on
+/// the CPU backend and, where there is one, on the GPU adapter.
+fn mask_image_in_graph(style: MaskStyle, inputs: &[Tensor; 2], side: usize) -> Vec<(String, Vec<f32>)> {
+    let mut g = imitdiff::Graph::new();
+    let frame = g.input("frame", inputs[0].shape.clone()).unwrap();
+    let masks = g.input("masks", inputs[1].shape.clone()).unwrap();
+    let image = declare_mask_image(&mut g, style, frame, masks, side).unwrap().expect("a style with masks");
+    g.output(image);
+    let mut out = vec![("cpu".to_string(), imitdiff::CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap())];
+    if let Some(gpu) = common::gpu() {
+        let options = imitdiff::GpuOptions { poison: true, ..Default::default() };
+        out.push(("gpu".to_string(), gpu.load(g, options).unwrap().run(inputs).unwrap()));
+    }
+    out.into_iter().map(|(name, mut t)| (name, t.remove(0).data)).collect()
+}
+
+#[test]
+fn mask_images_composed_in_a_graph_match_the_host_and_torch() {
+    let f = fixture();
+    let obs = observation(&f, 1);
+    for (style, key) in
+        [(MaskStyle::ColorCoded, "expected.masks.obs1"), (MaskStyle::MaskedFrame, "expected.masks_masked_frame.obs1")]
+    {
+        let want = get(&f, key);
+        let side = want.shape.dims()[2];
+        let per_camera = 3 * side * side;
+        for (i, cam) in obs.cameras.iter().enumerate() {
+            let Masks::Objects(masks) = &cam.masks else { unreachable!() };
+            let mut host = Vec::new();
+            let composed = compose_mask("cam", &cam.frame, &cam.masks, style).unwrap();
+            push_clip_tensor(&composed, side, &mut host);
+            let want = &want.data[i * per_camera..][..per_camera];
+            for (backend, got) in mask_image_in_graph(style, &frame_and_masks(&cam.frame, masks), side) {
+                let (to_torch, to_host) = (rel_l2(&got, want), rel_l2(&got, &host));
+                println!("{style:?} camera {i} {backend}: rel L2 {to_torch:.1e} to torch, {to_host:.1e} to the host");
+                assert!(to_torch < 1e-5 && to_host < 1e-6, "{style:?} camera {i} on {backend}");
+            }
+        }
+    }
+    // Up and down, from a frame that is not square, with overlapping masks in both styles.
+    let mut rng = imitdiff::tensor::Rng::new(7);
+    let noise = Tensor::randn([23 * 37 * 3], 1.0, &mut rng);
+    let frame = RgbImage::from_raw(37, 23, noise.data.iter().map(|v| (v.abs() * 90.0).min(255.0) as u8).collect());
+    let frame = frame.unwrap();
+    let masks: Vec<GrayImage> = (0..3)
+        .map(|k| {
+            GrayImage::from_fn(37, 23, |x, y| {
+                imitdiff::image::Luma([if (x + 2 * y + 5 * k) % 7 < 3 { 255 } else { 0 }])
+            })
+        })
+        .collect();
+    let given = Masks::Objects(masks.clone());
+    for style in [MaskStyle::ColorCoded, MaskStyle::MaskedFrame] {
+        for side in [48, 16] {
+            let mut host = Vec::new();
+            push_clip_tensor(&compose_mask("cam", &frame, &given, style).unwrap(), side, &mut host);
+            for (backend, got) in mask_image_in_graph(style, &frame_and_masks(&frame, &masks), side) {
+                let e = rel_l2(&got, &host);
+                assert!(e < 1e-6, "{style:?} to {side} on {backend}: rel L2 {e:.2e} to the host");
+            }
+        }
+    }
 }
 
 #[test]
@@ -163,11 +236,11 @@ fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
     let s = policy.step_stats();
     assert_eq!(s.submissions, 1);
     assert!(s.dispatches > 50, "{s:?}");
-    // Up: the frames, mask images, state and noise as f32; down: the chunk and at most the four timestamps of its
-    // two passes.
+    // Up: the frames, mask images, state and noise as f32; down: the chunk and at most the six timestamps of its
+    // three passes (the segmenter stage's, not run here, perception's and the action head's).
     assert_eq!(s.uploaded_bytes, 4 * uploaded_values(policy.config()));
     let down = 4 * chunk.actions.len() as u64;
-    assert!(s.read_back_bytes == down || s.read_back_bytes == down + 32, "{s:?}");
+    assert!(s.read_back_bytes == down || s.read_back_bytes == down + 48, "{s:?}");
     let cpu = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
     assert_eq!(cpu.step_stats().submissions, 0);
 }

@@ -12,12 +12,12 @@ use imitdiff::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderCon
 use imitdiff::model::tiny_vit::{TinyVit, TinyVitConfig};
 use imitdiff::model::weights::WeightFile;
 use imitdiff::policy::{BackendChoice, CameraObservation, Masks, Observation, Policy};
-use imitdiff::segment::track::bounding_box;
+use imitdiff::segment::track::{bounding_box, declare_choice};
 use imitdiff::segment::{
     Prompt, PromptSegmenter, Segmentation, Segmenter, SegmenterConfig, TrackStatus, Tracker, TrackingConfig, MAX_FRAMES,
 };
 use imitdiff::tensor::nmse;
-use imitdiff::{Error, Graph, Tensor};
+use imitdiff::{CpuExecutable, Error, Executable, GpuOptions, Graph, Tensor};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/segmenter.safetensors");
 
@@ -590,7 +590,10 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     given.set_seed(3);
     let masks = first.objects[0].iter().map(|o| o.mask.clone()).collect();
     let same = given.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
-    assert_eq!(same.actions, first.actions);
+    // Within rounding: the step composed its mask image in the segmenter's graph (the resize as two matmuls),
+    // the fresh policy on the host.
+    let e = nmse(&same.actions, &first.actions).sqrt();
+    assert!(e <= 1e-5, "actions rel L2 {e:.2e}");
     assert_eq!(given.timings().segment, std::time::Duration::ZERO, "masks given: nothing segmented");
     assert!(same.objects.iter().all(Vec::is_empty));
     // ... and not alike without them.
@@ -634,31 +637,33 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
             .sum();
         println!("GPU against CPU: actions rel L2 {e:.2e}, {differ} mask pixels differ");
         assert!(e <= 1e-3 && differ <= 12);
-        // The step counts the segmenter's submission (the front camera's) beside its own: the image and the two
-        // prompts' tokens go up, the masks and IoUs come back, all f32.
+        // The segmenter runs in the step's one submission. Up go SAM's image, the two prompts' tokens, the frame,
+        // the trackers' thresholds and fallback masks, and the other camera's mask image, where perception took
+        // both cameras' mask images; back come the grown masks, the choices and the IoUs. All f32.
         let with = on_gpu.step_stats();
         on_gpu.reset();
         let masks = g.objects[0].iter().map(|o| o.mask.clone()).collect();
         on_gpu.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
         let without = on_gpu.step_stats();
-        let (side, d) = (small_segmenter_config().encoder.image_size, 256);
-        let (up, down) = (3 * side * side + 2 * 2 * d, 2 * 4 * (side / 4) * (side / 4) + 2 * 4);
-        assert_eq!((without.submissions, with.submissions), (1, 2));
+        let (side, d, lr) =
+            (small_segmenter_config().encoder.image_size, 256, on_gpu.config().perception.vit.image_size);
+        let hw = 60 * 100;
+        let sam = 3 * side * side;
+        let up =
+            |objects: usize, cams: usize| cams * (sam + 3 * hw) + objects * (2 * d + 1 + hw) + (2 - cams) * 3 * lr * lr;
+        assert_eq!((without.submissions, with.submissions), (1, 1));
         assert!(with.dispatches > without.dispatches + 50, "{with:?} against {without:?}");
-        assert_eq!(with.uploaded_bytes - without.uploaded_bytes, 4 * up as u64);
-        assert_eq!(with.read_back_bytes - without.read_back_bytes, 4 * down as u64);
-        // Both cameras segmented: still one submission for the segmenter, both frames in it.
+        assert_eq!(with.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(2, 1) as u64);
+        assert_eq!(with.read_back_bytes - without.read_back_bytes, 4 * 2 * (hw + 2) as u64);
+        // Both cameras segmented: still one submission, both frames in the segmenter's batch.
         on_gpu.reset();
         let both = observation([Masks::Prompts(as_prompts(&boxes)), Masks::Prompts(as_prompts(&boxes[..1]))]);
         let out = on_gpu.act(&both).unwrap();
         assert_eq!(out.objects.iter().map(Vec::len).collect::<Vec<_>>(), [2, 1]);
         let stats = on_gpu.step_stats();
-        assert_eq!(stats.submissions, 2, "{stats:?}");
-        assert_eq!(stats.uploaded_bytes - without.uploaded_bytes, 4 * (2 * 3 * side * side + 3 * 2 * d) as u64);
-        assert_eq!(
-            stats.read_back_bytes - without.read_back_bytes,
-            4 * (3 * 4 * (side / 4) * (side / 4) + 3 * 4) as u64
-        );
+        assert_eq!(stats.submissions, 1, "{stats:?}");
+        assert_eq!(stats.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(3, 2) as u64);
+        assert_eq!(stats.read_back_bytes - without.read_back_bytes, 4 * 3 * (hw + 2) as u64);
     }
 }
 
@@ -863,4 +868,74 @@ fn the_shipped_segmenter_finds_the_sample_observations_objects() {
         }
     }
     assert!(checked >= 2, "the sample shows {checked} objects");
+}
+
+/// The tracker's choice in a graph (a policy's segmenter stage) against the tracker on the host: the same masks
+/// grown, the same ones taken, held and lost, over steps with sure, unsure, empty and NaN results.
+#[test]
+fn the_trackers_choice_in_a_graph_matches_the_host_on_both_backends() {
+    let (w, h, objects) = (40u32, 30u32, 4usize);
+    let frame = RgbImage::new(w, h);
+    let cfg = TrackingConfig { hold_steps: 1, grow_masks: 2, ..Default::default() };
+    let mut g = Graph::new();
+    let dims = [objects, 1, h as usize, w as usize];
+    let logits = g.input("logits", dims).unwrap();
+    let iou = g.input("iou", [objects, 1]).unwrap();
+    let thresholds = g.input("thresholds", [objects, 1]).unwrap();
+    let fallbacks = g.input("fallbacks", dims).unwrap();
+    let (grown, taken, shown) = declare_choice(&mut g, logits, iou, thresholds, fallbacks, cfg.grow_masks).unwrap();
+    for t in [grown, taken, shown] {
+        g.output(t);
+    }
+    let mut exes: Vec<(&str, Box<dyn Executable>)> = vec![("cpu", Box::new(CpuExecutable::new(g.clone()).unwrap()))];
+    if let Some(gpu) = common::gpu() {
+        exes.push(("gpu", Box::new(gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap())));
+    }
+    for (backend, exe) in &mut exes {
+        let mut tracker = Tracker::new(cfg.clone()).unwrap();
+        tracker.start(&vec![Prompt::Box([2.0, 2.0, 20.0, 20.0]); objects]);
+        let mut rng = imitdiff::tensor::Rng::new(11);
+        let mut statuses = Vec::new();
+        for step in 0..5 {
+            // Object 1 unsure from step 1, object 2 empty at steps 1 and 2, object 3 unsure at step 3.
+            let ious = [0.9, if step == 0 { 0.9 } else { 0.3 }, 0.8, if step == 3 { -0.5 } else { 0.7 }];
+            let noise = Tensor::randn(dims, 1.0, &mut rng);
+            let segs: Vec<Segmentation> = (0..objects)
+                .map(|k| {
+                    let mut logits = noise.data[k * (w * h) as usize..][..(w * h) as usize].to_vec();
+                    logits.iter_mut().for_each(|v| *v = if k == 2 && (1..3).contains(&step) { -1.0 } else { *v - 1.2 });
+                    let on = logits.iter().map(|&v| if v > 0.0 { 255 } else { 0 }).collect();
+                    Segmentation { mask: GrayImage::from_raw(w, h, on).unwrap(), logits, iou: ious[k] }
+                })
+                .collect();
+            let as_01 = |ms: &[GrayImage]| -> Vec<f32> {
+                ms.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32)).collect()
+            };
+            let inputs = [
+                Tensor::new(dims, segs.iter().flat_map(|s| s.logits.clone()).collect()).unwrap(),
+                Tensor::new([objects, 1], ious.to_vec()).unwrap(),
+                Tensor::new([objects, 1], tracker.thresholds()).unwrap(),
+                Tensor::new(dims, as_01(&tracker.fallbacks(w, h))).unwrap(),
+            ];
+            let out = exe.run(&inputs).unwrap();
+            let pixels = (w * h) as usize;
+            let found = (0..objects)
+                .map(|k| {
+                    let on = out[0].data[k * pixels..][..pixels].iter().map(|&v| if v > 0.5 { 255 } else { 0 });
+                    (GrayImage::from_raw(w, h, on.collect()).unwrap(), ious[k], out[1].data[k] > 0.5)
+                })
+                .collect();
+            let mut on_host = tracker.clone();
+            let want = on_host.update(&frame, segs).unwrap();
+            let got = tracker.record(&frame, found).unwrap();
+            assert_eq!(got, want, "{backend}, step {step}");
+            let shown: Vec<GrayImage> = want.iter().map(|o| o.mask.clone()).collect();
+            assert_eq!(out[2].data, as_01(&shown), "{backend}, step {step}: the masks shown");
+            statuses.push(got.iter().map(|o| o.status.name()).collect::<Vec<_>>());
+        }
+        // Every kind of outcome came up: held (objects 1 and 3 unsure, object 2 empty), then lost.
+        assert_eq!(statuses[1], ["tracked", "held", "held", "tracked"], "{backend}");
+        assert_eq!(statuses[2], ["tracked", "lost", "lost", "tracked"], "{backend}");
+        assert_eq!(statuses[3], ["tracked", "lost", "lost", "held"], "{backend}");
+    }
 }

@@ -10,6 +10,9 @@ pub mod planner;
 use crate::error::{shape_err, unsupported, Result};
 use crate::tensor::{Shape, Tensor, MAX_ELEMENTS, MAX_RANK};
 
+/// Largest radius of [`Op::Dilate`]: its kernel visits (2 r + 1)^2 / 2 pixels per output.
+pub const MAX_DILATE_RADIUS: usize = 64;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct TensorId(pub usize);
 
@@ -111,6 +114,16 @@ pub enum Op {
         lo: f32,
         hi: f32,
     },
+    /// 1 where x > threshold (x >= threshold when `inclusive`), else 0: a mask from logits, a flag from a score.
+    Step {
+        threshold: f32,
+        inclusive: bool,
+    },
+    /// NCHW grey dilation by a diamond: each output is the largest input within `radius` steps (up, down, left,
+    /// right) of it, inside the map; a binary mask grown by `radius` pixels.
+    Dilate {
+        radius: usize,
+    },
     /// Over the last dim.
     Softmax,
     /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
@@ -172,6 +185,8 @@ impl Op {
             Op::Mul => "mul",
             Op::Scale(_) => "scale",
             Op::Clamp { .. } => "clamp",
+            Op::Step { .. } => "step",
+            Op::Dilate { .. } => "dilate",
             Op::Softmax => "softmax",
             Op::Attention { .. } => "attention",
             Op::GroupedAttention { .. } => "grouped_attention",
@@ -544,6 +559,28 @@ impl Graph {
         }
         let s = self.shape(x).clone();
         self.push(Op::Clamp { lo, hi }, vec![x], s)
+    }
+    /// 1 where x > threshold (x >= threshold when `inclusive`), else 0.
+    pub fn step(&mut self, x: TensorId, threshold: f32, inclusive: bool) -> Result<TensorId> {
+        if !threshold.is_finite() {
+            return unsupported("step", format!("threshold {threshold} must be finite"));
+        }
+        let s = self.shape(x).clone();
+        self.push(Op::Step { threshold, inclusive }, vec![x], s)
+    }
+    /// The largest value within `radius` steps of each pixel of an NCHW map ([`Op::Dilate`]).
+    pub fn dilate(&mut self, x: TensorId, radius: usize) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if s.rank() != 4 || radius > MAX_DILATE_RADIUS {
+            return shape_err(
+                "dilate",
+                format!(
+                    "needs an NCHW map and a radius up to {MAX_DILATE_RADIUS}, got {} by {radius}",
+                    self.describe(&[x])
+                ),
+            );
+        }
+        self.push(Op::Dilate { radius }, vec![x], s)
     }
     pub fn mul(&mut self, a: TensorId, b: TensorId) -> Result<TensorId> {
         self.binary(Op::Mul, a, b)

@@ -36,9 +36,13 @@ use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
-use crate::segment::{FramePrompts, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker};
+use crate::segment::track::declare_choice;
+use crate::segment::{
+    frame_shapes, FramePrompts, FrameShape, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker, MAX_OBJECTS,
+};
 use crate::tensor::{Rng, Tensor};
-use image::RgbImage;
+use image::{GrayImage, RgbImage};
+use std::collections::HashMap;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -119,13 +123,15 @@ impl ActionChunk {
     }
 }
 
-/// Wall time of each stage of the last [`Policy::act`]. On a GPU, where both stages are one submission,
-/// `perception` is its device time (from timestamp queries; zero on an adapter without them) and `action_head` the
-/// rest of the step: the action head, the transfers and the wait.
+/// Wall time of each stage of the last [`Policy::act`]. On a GPU, where the stages are one submission, `segment`
+/// and `perception` are their device times (from timestamp queries; zero on an adapter without them) and
+/// `action_head` the rest of the step: the action head, the transfers and the wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StageTimings {
-    /// The segmenter and trackers, for the cameras whose observation carries prompts or asks for tracking (zero
-    /// where every camera brings its masks).
+    /// The segmenter stage (the segmenter, the trackers' choice and the mask images it composes), for the cameras
+    /// whose observation carries prompts or asks for tracking (zero where every camera brings its masks). SAM's input
+    /// images are made in `preprocess`; the host's last part of tracking (each mask's box, after the networks) is in
+    /// no stage.
     pub segment: Duration,
     pub preprocess: Duration,
     pub perception: Duration,
@@ -141,9 +147,22 @@ impl StageTimings {
 /// The stages on their backend. On the GPU a control step is one submission ([`FeatureRing::step`]): F_sem stays
 /// on the device, in the ring, and only the chunk comes back.
 /// Each keeps the F_sem of the history's observations, oldest first: on the host, or as slots of the GPU's ring.
+/// Each also keeps a segmenter stage per [`StageKey`] a step has needed: the graph's shapes are static.
 enum Engine {
-    Cpu { perception: CpuExecutable, action_head: CpuExecutable, features: VecDeque<Vec<f32>> },
-    Gpu { gpu: Gpu, perception: GpuExecutable, action_head: GpuExecutable, ring: FeatureRing, slots: VecDeque<usize> },
+    Cpu {
+        perception: CpuExecutable,
+        action_head: CpuExecutable,
+        features: VecDeque<Vec<f32>>,
+        stages: HashMap<StageKey, CpuExecutable>,
+    },
+    Gpu {
+        gpu: Gpu,
+        perception: GpuExecutable,
+        action_head: GpuExecutable,
+        ring: FeatureRing,
+        slots: VecDeque<usize>,
+        stages: HashMap<StageKey, GpuExecutable>,
+    },
 }
 
 /// The history's entries one step sees, oldest first, once `new` joins it: an episode's first step (an empty
@@ -163,6 +182,27 @@ fn advance<T: Clone>(history: &mut VecDeque<T>, new: T, horizon: usize) {
         history.push_back(new);
         history.pop_front();
     }
+}
+
+/// What a segmenter stage's graph is built for: the segmented cameras, in the config's order, with their frames'
+/// shapes.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct StageKey {
+    cameras: Vec<(usize, FrameShape)>,
+}
+
+/// A checked observation as a step's inputs.
+struct PreparedStep {
+    /// Every camera's frame at the low and high resolutions, CLIP-normalised.
+    lr: Tensor,
+    hr: Tensor,
+    /// The mask images composed on the host: of every camera without a stage, else of the cameras the stage does
+    /// not compose, in order.
+    given: Tensor,
+    /// The segmented cameras.
+    segmented: Vec<usize>,
+    /// The segmenter stage's key and inputs, when a camera is segmented.
+    stage: Option<(StageKey, Vec<Tensor>)>,
 }
 
 pub struct Policy {
@@ -275,7 +315,7 @@ impl Policy {
         self.timings
     }
     /// Submissions, dispatches and bytes between host and device of the last successful `act`, the segmenter's
-    /// included when it ran (one submission a camera it segments); zeros on the CPU backend.
+    /// included when it ran (in the same submission); zeros on the CPU backend.
     pub fn step_stats(&self) -> StepStats {
         self.stats
     }
@@ -335,58 +375,69 @@ impl Policy {
     /// inject the noise of a PyTorch run this way).
     pub fn act_with_noise(&mut self, obs: &Observation, noise: &Tensor) -> Result<ActionChunk> {
         let horizon = self.config.obs_horizon;
-        let start = Instant::now();
-        if let Some(s) = self.segmenter.as_mut() {
-            s.take_stats(); // what a failed step's segmenter moved is not this step's
-        }
-        let (segmented, trackers, objects) = self.segment(obs)?;
         let t0 = Instant::now();
-        let segment = if segmented.iter().any(Option::is_some) { t0 - start } else { Duration::ZERO };
-        let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;
+        let mut trackers = self.trackers.clone();
+        let step = self.prepare(obs, &mut trackers)?;
+        if let Some((key, _)) = &step.stage {
+            self.stage_executable(key)?;
+        }
         let state = self.normalized_state(obs)?;
         let t1 = Instant::now();
         let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
         let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
-        let perception_inputs = [lr, masks, hr];
-        let (out, timings, mut stats) = match &mut self.engine {
-            Engine::Cpu { perception, action_head, features } => {
-                let f_sem = perception.run(&perception_inputs)?.remove(0).data;
-                check_finite("perception", &f_sem)?;
+        let cameras = step.segmented.clone();
+        let (out, segmented, timings, stats) = match &mut self.engine {
+            Engine::Cpu { perception, action_head, features, stages } => {
+                let (masks, segmented) = match &step.stage {
+                    Some((key, inputs)) => {
+                        let mut out = stages.get_mut(key).expect("built by prepare").run(inputs)?;
+                        (out.remove(0), out)
+                    }
+                    None => (step.given.clone(), Vec::new()),
+                };
                 let t2 = Instant::now();
+                let segment = if step.stage.is_some() { t2 - t1 } else { Duration::ZERO };
+                let f_sem = perception.run(&[step.lr, masks, step.hr])?.remove(0).data;
+                check_finite("perception", &f_sem)?;
+                let t3 = Instant::now();
                 let memory: Vec<&[f32]> = window(features, &f_sem, horizon).into_iter().map(|f| &f[..]).collect();
                 let h = &self.config.action_head;
                 let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], memory.concat())?;
                 let out = action_head.run(&[memory, proprio, noise.clone()])?.remove(0);
                 check_finite("action_head", &out.data)?;
-                let t3 = Instant::now();
+                let t4 = Instant::now();
                 advance(features, f_sem, horizon);
-                let timings = StageTimings { segment, preprocess: t1 - t0, perception: t2 - t1, action_head: t3 - t2 };
-                (out.data, timings, StepStats::default())
+                let timings = StageTimings { segment, preprocess: t1 - t0, perception: t3 - t2, action_head: t4 - t3 };
+                (out.data, segmented, timings, StepStats::default())
             }
-            Engine::Gpu { perception, action_head, ring, slots, .. } => {
+            Engine::Gpu { perception, action_head, ring, slots, stages, .. } => {
                 let slot = ring.free_slot(slots.make_contiguous());
                 let memory: Vec<usize> = window(slots, &slot, horizon).into_iter().copied().collect();
                 let head_inputs = [proprio, noise.clone()];
-                let step = ring.step(perception, action_head, &perception_inputs, slot, &memory, &head_inputs)?;
+                let stage = step.stage.as_ref().map(|(key, inputs)| (&stages[key], &inputs[..]));
+                let perception_inputs = match stage {
+                    Some(_) => vec![step.lr, step.hr], // the mask images come from the stage
+                    None => vec![step.lr, step.given, step.hr],
+                };
+                let out = ring.step(stage, perception, action_head, &perception_inputs, slot, &memory, &head_inputs)?;
                 // Perception's F_sem is not read back: a non-finite value there shows in the chunk.
-                check_finite("perception and action_head (one GPU submission)", &step.chunk)?;
+                check_finite("segmenter, perception and action_head (one GPU submission)", &out.chunk)?;
                 advance(slots, slot, horizon);
                 let wall = t1.elapsed();
-                let perception = step.device_times.map_or(Duration::ZERO, |(p, _)| p.min(wall));
-                let timings = StageTimings { segment, preprocess: t1 - t0, perception, action_head: wall - perception };
-                (step.chunk, timings, step.stats)
+                let [segment, perception, _] = out.device_times.unwrap_or_default().map(|t| t.min(wall));
+                let head = wall.saturating_sub(segment + perception);
+                let timings = StageTimings { segment, preprocess: t1 - t0, perception, action_head: head };
+                (out.chunk, out.segmented, timings, out.stats)
             }
         };
         // A finite network output can still overflow when unnormalised (an output of 1e35 times a range of 2).
         let actions = self.config.normalization.action.unnormalize(&out);
         check_finite("unnormalised actions", &actions)?;
-        // Nothing below can fail: the history takes the new step only once the whole step has succeeded.
+        let objects = record_choices(obs, &cameras, segmented, &mut trackers)?;
+        // Nothing below can fail: the history and the trackers take the new step only once it has succeeded.
         advance(&mut self.states, state, horizon);
         self.trackers = trackers;
         self.timings = timings;
-        if let Some(s) = self.segmenter.as_mut() {
-            stats += s.take_stats();
-        }
         self.stats = stats;
         let c = &self.config;
         let h = &c.action_head;
@@ -394,14 +445,127 @@ impl Policy {
         Ok(ActionChunk { actions, chunk_len, action_dim, execute, objects })
     }
 
-    /// The masks of every camera whose observation carries boxes or asks for tracking, from the segmenter, with
-    /// the trackers as they will be if the step succeeds (the policy's own change only then) and what they found.
-    #[allow(clippy::type_complexity)]
-    fn segment(&mut self, obs: &Observation) -> Result<(Vec<Option<Masks>>, Vec<Tracker>, Vec<Vec<TrackedObject>>)> {
-        let mut trackers = self.trackers.clone();
-        let cams = obs.cameras.len();
-        let (mut masks, mut objects) = (vec![None; cams], vec![Vec::new(); cams]);
-        let mut tracked = Vec::new(); // the cameras the segmenter's trackers take
+    /// Checks an observation and makes a step's inputs: the frames, the mask images given (or composed) on the
+    /// host, and the segmenter stage's key and inputs for the cameras whose observation carries prompts or asks for
+    /// tracking (their trackers, started on prompts, in `trackers`).
+    fn prepare(&self, obs: &Observation, trackers: &mut [Tracker]) -> Result<PreparedStep> {
+        let c = &self.config;
+        if obs.cameras.len() != c.cameras.len() {
+            return Err(Error::Input {
+                name: "observation.cameras".into(),
+                msg: format!(
+                    "{} cameras given, the policy takes {} ({:?})",
+                    obs.cameras.len(),
+                    c.cameras.len(),
+                    c.cameras
+                ),
+            });
+        }
+        if obs.state.len() != c.state_dim {
+            return Err(Error::Input {
+                name: "observation.state".into(),
+                msg: format!("{} values given, the policy takes state_dim = {}", obs.state.len(), c.state_dim),
+            });
+        }
+        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input {
+                name: "observation.state".into(),
+                msg: format!("element {i} is {}", obs.state[i]),
+            });
+        }
+        let segmented = self.start_tracking(obs, trackers)?;
+        // Composed on the device: a segmented camera's mask image, unless the style ignores the masks.
+        let on_device = |i: usize| segmented.contains(&i) && c.mask_style != MaskStyle::None;
+        let (lr, hr) = (c.perception.vit.image_size, c.perception.hr_image_size);
+        let (mut lr_data, mut given_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
+        let mut given = 0;
+        for (i, (name, cam)) in c.cameras.iter().zip(&obs.cameras).enumerate() {
+            preprocess::check_frame(name, &cam.frame, &self.budget)?;
+            preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
+            preprocess::push_clip_tensor(&cam.frame, hr, &mut hr_data);
+            if on_device(i) {
+                continue;
+            }
+            let masks = if segmented.contains(&i) { &Masks::Objects(Vec::new()) } else { &cam.masks };
+            if let Masks::Objects(objects) = masks {
+                if objects.len() > self.budget.max_masks {
+                    return Err(Error::Input {
+                        name: format!("{name}.masks"),
+                        msg: format!(
+                            "{} masks given, more than max_masks {} (Budget)",
+                            objects.len(),
+                            self.budget.max_masks
+                        ),
+                    });
+                }
+            }
+            let mask = preprocess::compose_mask(name, &cam.frame, masks, c.mask_style)?;
+            preprocess::push_clip_tensor(&mask, lr, &mut given_data);
+            given += 1;
+        }
+        let cams = c.cameras.len();
+        let step = PreparedStep {
+            lr: Tensor::new([cams, 3, lr, lr], lr_data)?,
+            given: Tensor::new([given, 3, lr, lr], given_data)?,
+            hr: Tensor::new([cams, 3, hr, hr], hr_data)?,
+            segmented: segmented.clone(),
+            stage: None,
+        };
+        if segmented.is_empty() {
+            return Ok(step);
+        }
+        let segmenter = self.segmenter.as_ref().expect("start_tracking checked");
+        let prompts: Vec<Vec<Prompt>> = segmented.iter().map(|&i| trackers[i].next_prompts()).collect();
+        let frames: Vec<FramePrompts> =
+            segmented.iter().zip(&prompts).map(|(&i, p)| (&obs.cameras[i].frame, &p[..])).collect();
+        let key = StageKey { cameras: segmented.iter().copied().zip(frame_shapes(&frames)).collect() };
+        let mut inputs = segmenter.inputs(&frames)?.to_vec();
+        for &i in &segmented {
+            let frame = &obs.cameras[i].frame;
+            let (w, h) = frame.dimensions();
+            let planes = (0..3).flat_map(|ch| frame.pixels().map(move |p| p[ch] as f32 / 255.0)).collect();
+            let thresholds = trackers[i].thresholds();
+            let fallbacks = trackers[i].fallbacks(w, h);
+            let fallback_data = fallbacks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32));
+            let objects = thresholds.len();
+            inputs.push(Tensor::new([3, h as usize, w as usize], planes)?);
+            inputs.push(Tensor::new([objects, 1], thresholds)?);
+            inputs.push(Tensor::new([objects, 1, h as usize, w as usize], fallback_data.collect())?);
+        }
+        if given > 0 {
+            inputs.push(step.given.clone());
+        }
+        Ok(PreparedStep { stage: Some((key, inputs)), ..step })
+    }
+
+    /// Builds the segmenter stage's executable for `key` on the policy's backend, once.
+    fn stage_executable(&mut self, key: &StageKey) -> Result<()> {
+        let built = match &self.engine {
+            Engine::Cpu { stages, .. } => stages.contains_key(key),
+            Engine::Gpu { stages, .. } => stages.contains_key(key),
+        };
+        if built {
+            return Ok(());
+        }
+        let segmenter = self.segmenter.as_ref().expect("a stage needs a segmenter");
+        let graph = stage_graph(&self.config, segmenter, key)?;
+        check_activations("segmenter", &graph, &self.budget)?;
+        match &mut self.engine {
+            Engine::Cpu { stages, .. } => {
+                stages.insert(key.clone(), CpuExecutable::new(graph)?);
+            }
+            Engine::Gpu { gpu, stages, perception, .. } => {
+                let options = GpuOptions { precision: perception.precision(), ..Default::default() };
+                stages.insert(key.clone(), gpu.load(graph, options)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// The cameras whose observation carries prompts or asks for tracking, after checking them; a camera with
+    /// prompts starts its tracker in `trackers`.
+    fn start_tracking(&self, obs: &Observation, trackers: &mut [Tracker]) -> Result<Vec<usize>> {
+        let mut segmented = Vec::new();
         for (i, (cam, name)) in obs.cameras.iter().zip(&self.config.cameras).enumerate() {
             let prompts = match &cam.masks {
                 Masks::Prompts(p) => Some(p),
@@ -418,10 +582,10 @@ impl Policy {
             preprocess::check_frame(name, &cam.frame, &self.budget)?;
             let tracker = &mut trackers[i];
             match prompts {
-                Some(p) if p.is_empty() || p.len() > self.budget.max_masks => {
+                Some(p) if p.is_empty() || p.len() > self.budget.max_masks.min(MAX_OBJECTS) => {
                     return Err(input(format!(
-                        "give 1 to max_masks {} prompts, got {}",
-                        self.budget.max_masks,
+                        "give 1 to {} prompts, got {}",
+                        self.budget.max_masks.min(MAX_OBJECTS),
                         p.len()
                     )))
                 }
@@ -440,59 +604,43 @@ impl Policy {
                 }
                 None => {}
             }
-            tracked.push(i);
+            segmented.push(i);
         }
-        // The segmented cameras as one batch of the segmenter (one GPU submission); a camera whose objects are all
-        // lost has nothing to segment.
-        let prompts: Vec<Vec<Prompt>> = trackers.iter().map(Tracker::next_prompts).collect();
-        let batch: Vec<usize> = tracked.iter().copied().filter(|&i| !prompts[i].is_empty()).collect();
-        let mut segs = vec![Vec::new(); cams];
-        if let (Some(segmenter), false) = (self.segmenter.as_mut(), batch.is_empty()) {
-            let frames: Vec<FramePrompts> = batch.iter().map(|&i| (&obs.cameras[i].frame, &prompts[i][..])).collect();
-            for (&i, found) in batch.iter().zip(segmenter.segment_frames(&frames)?) {
-                segs[i] = found;
-            }
-        }
-        for i in tracked {
-            let found = trackers[i].update(&obs.cameras[i].frame, std::mem::take(&mut segs[i]))?;
-            masks[i] = Some(Masks::Objects(found.iter().map(|o| o.mask.clone()).collect()));
-            objects[i] = found;
-        }
-        Ok((masks, trackers, objects))
+        Ok(segmented)
     }
 
-    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of the segmenter (for each camera
-    /// that brings prompts or asks for tracking, on the prompts its step would use; empty when every camera brings
-    /// masks), of perception, then of the action head (on a history of this observation alone), with its time. The
-    /// policy's history, trackers and noise generator are left as they were.
+    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of the segmenter stage (when a camera
+    /// brings prompts or asks for tracking), of perception, then of the action head (on a history of this
+    /// observation alone), with its time. The policy's history, trackers and noise generator are left as they
+    /// were.
     pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 3]> {
-        let (segmented, _, _) = self.segment(obs)?;
-        let mut segment = Vec::new();
-        if let Some(segmenter) = self.segmenter.as_mut() {
-            let prompts: Vec<(usize, Vec<Prompt>)> = (obs.cameras.iter().enumerate())
-                .filter(|(i, _)| segmented[*i].is_some())
-                .map(|(i, cam)| match &cam.masks {
-                    Masks::Prompts(p) => (i, p.clone()),
-                    _ => (i, self.trackers[i].next_prompts()),
-                })
-                .filter(|(_, p)| !p.is_empty())
-                .collect();
-            let frames: Vec<FramePrompts> = prompts.iter().map(|(i, p)| (&obs.cameras[*i].frame, &p[..])).collect();
-            if !frames.is_empty() {
-                segment = segmenter.profile(&frames)?;
-            }
+        let step = self.prepare(obs, &mut self.trackers.clone())?;
+        if let Some((key, _)) = &step.stage {
+            self.stage_executable(key)?;
         }
-        let (lr, masks, hr) = self.preprocess_with(obs, &segmented)?;
         let state = self.normalized_state(obs)?;
         let horizon = self.config.obs_horizon;
         let h = &self.config.action_head;
         let proprio = Tensor::new([1, h.proprio_dim], state.repeat(horizon))?;
         let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
-        let inputs = [lr, masks, hr];
-        let (perception, action_head): (&mut dyn Executable, &mut dyn Executable) = match &mut self.engine {
-            Engine::Cpu { perception, action_head, .. } => (perception, action_head),
-            Engine::Gpu { perception, action_head, .. } => (perception, action_head),
+        let (stage, perception, action_head): (Option<&mut dyn Executable>, &mut dyn Executable, &mut dyn Executable) =
+            match &mut self.engine {
+                Engine::Cpu { perception, action_head, stages, .. } => {
+                    let stage =
+                        step.stage.as_ref().map(|(k, _)| stages.get_mut(k).expect("built") as &mut dyn Executable);
+                    (stage, perception, action_head)
+                }
+                Engine::Gpu { perception, action_head, stages, .. } => {
+                    let stage =
+                        step.stage.as_ref().map(|(k, _)| stages.get_mut(k).expect("built") as &mut dyn Executable);
+                    (stage, perception, action_head)
+                }
+            };
+        let (segment, masks) = match (stage, &step.stage) {
+            (Some(stage), Some((_, inputs))) => (stage.profile(inputs)?, stage.run(inputs)?.remove(0)),
+            _ => (Vec::new(), step.given.clone()),
         };
+        let inputs = [step.lr, masks, step.hr];
         let times = perception.profile(&inputs)?;
         let f_sem = perception.run(&inputs)?.remove(0);
         check_finite("perception", &f_sem.data)?;
@@ -520,67 +668,23 @@ impl Policy {
         }
     }
 
-    /// The perception graph's inputs for one observation, after checking it: low-res frames, mask images and
-    /// high-res frames, each [cameras, 3, side, side], CLIP-normalised.
+    /// The perception graph's inputs for one observation whose cameras all bring their masks, after checking it:
+    /// low-res frames, mask images and high-res frames, each [cameras, 3, side, side], CLIP-normalised.
     pub fn preprocess(&self, obs: &Observation) -> Result<(Tensor, Tensor, Tensor)> {
-        self.preprocess_with(obs, &[])
-    }
-
-    /// [`Policy::preprocess`], with the masks of `segmented` (by camera, where `Some`) in place of the
-    /// observation's.
-    fn preprocess_with(&self, obs: &Observation, segmented: &[Option<Masks>]) -> Result<(Tensor, Tensor, Tensor)> {
-        let c = &self.config;
-        if obs.cameras.len() != c.cameras.len() {
+        let mut trackers = self.trackers.clone();
+        if let Some(cam) = obs
+            .cameras
+            .iter()
+            .zip(&self.config.cameras)
+            .find_map(|(c, name)| matches!(c.masks, Masks::Prompts(_) | Masks::Track).then_some(name))
+        {
             return Err(Error::Input {
-                name: "observation.cameras".into(),
-                msg: format!(
-                    "{} cameras given, the policy takes {} ({:?})",
-                    obs.cameras.len(),
-                    c.cameras.len(),
-                    c.cameras
-                ),
+                name: format!("{cam}.masks"),
+                msg: "prompts and tracking are resolved by a step (act), not by preprocess".into(),
             });
         }
-        if obs.state.len() != c.state_dim {
-            return Err(Error::Input {
-                name: "observation.state".into(),
-                msg: format!("{} values given, the policy takes state_dim = {}", obs.state.len(), c.state_dim),
-            });
-        }
-        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input {
-                name: "observation.state".into(),
-                msg: format!("element {i} is {}", obs.state[i]),
-            });
-        }
-        let (lr, hr) = (c.perception.vit.image_size, c.perception.hr_image_size);
-        let cams = c.cameras.len();
-        let (mut lr_data, mut mask_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
-        for (i, (name, cam)) in c.cameras.iter().zip(&obs.cameras).enumerate() {
-            preprocess::check_frame(name, &cam.frame, &self.budget)?;
-            let masks = segmented.get(i).and_then(Option::as_ref).unwrap_or(&cam.masks);
-            if let Masks::Objects(objects) = masks {
-                if objects.len() > self.budget.max_masks {
-                    return Err(Error::Input {
-                        name: format!("{name}.masks"),
-                        msg: format!(
-                            "{} masks given, more than max_masks {} (Budget)",
-                            objects.len(),
-                            self.budget.max_masks
-                        ),
-                    });
-                }
-            }
-            let mask = preprocess::compose_mask(name, &cam.frame, masks, c.mask_style)?;
-            preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
-            preprocess::push_clip_tensor(&mask, lr, &mut mask_data);
-            preprocess::push_clip_tensor(&cam.frame, hr, &mut hr_data);
-        }
-        Ok((
-            Tensor::new([cams, 3, lr, lr], lr_data)?,
-            Tensor::new([cams, 3, lr, lr], mask_data)?,
-            Tensor::new([cams, 3, hr, hr], hr_data)?,
-        ))
+        let step = self.prepare(obs, &mut trackers)?;
+        Ok((step.lr, step.given, step.hr))
     }
 
     /// Destroys the GPU device under the policy, as a driver reset would; for tests of device loss.
@@ -590,6 +694,75 @@ impl Policy {
             gpu.device.destroy();
         }
     }
+}
+
+/// A step's segmenter stage: the segmenter on the segmented cameras' frames, the tracker's choice for each
+/// ([`declare_choice`]), and every camera's mask image for perception. Inputs: the segmenter's image and prompts;
+/// per segmented camera its frame [3, h, w] (0..1), thresholds [objects, 1] and fallbacks [objects, 1, h, w]
+/// ([`Tracker::thresholds`], [`Tracker::fallbacks`]); then the mask images composed on the host, if any. Outputs:
+/// every camera's mask image [cameras, 3, side, side], then per segmented camera its grown masks, choices and IoUs.
+fn stage_graph(config: &PolicyConfig, segmenter: &Segmenter, key: &StageKey) -> Result<Graph> {
+    let mut g = Graph::new();
+    let shapes: Vec<FrameShape> = key.cameras.iter().map(|c| c.1).collect();
+    let found = segmenter.declare(&mut g, &shapes)?;
+    let grow = segmenter.config().tracking.grow_masks;
+    let side = config.perception.vit.image_size;
+    let (mut composed, mut results) = (vec![None; config.cameras.len()], Vec::new());
+    for (&(cam, f), (logits, iou)) in key.cameras.iter().zip(found) {
+        let name = &config.cameras[cam];
+        let frame = g.input(&format!("{name}.frame"), [3, f.height, f.width])?;
+        let thresholds = g.input(&format!("{name}.thresholds"), [f.objects, 1])?;
+        let fallbacks = g.input(&format!("{name}.fallbacks"), [f.objects, 1, f.height, f.width])?;
+        let (grown, taken, shown) = declare_choice(&mut g, logits, iou, thresholds, fallbacks, grow)?;
+        results.extend([grown, taken, iou]);
+        composed[cam] = preprocess::declare_mask_image(&mut g, config.mask_style, frame, shown, side)?;
+    }
+    let given = composed.iter().filter(|c| c.is_none()).count();
+    let given = (given > 0).then(|| g.input("given_mask_images", [given, 3, side, side])).transpose()?;
+    let mut next = 0; // the next camera's image among those given
+    let mut images = Vec::with_capacity(composed.len());
+    for c in composed {
+        images.push(match (c, given) {
+            (Some(image), _) => image,
+            (None, Some(given)) => {
+                next += 1;
+                g.slice(given, 0, next - 1, next)?
+            }
+            (None, None) => unreachable!("counted above"),
+        });
+    }
+    let images = g.concat(&images, 0)?;
+    g.output(images);
+    for r in results {
+        g.output(r);
+    }
+    Ok(g)
+}
+
+/// The trackers' part of a step once it has succeeded: each of the segmented `cameras`' objects from the stage's
+/// outputs (grown masks, choices and IoUs by camera), recorded in `trackers`; empty for the other cameras.
+fn record_choices(
+    obs: &Observation,
+    cameras: &[usize],
+    outputs: Vec<Tensor>,
+    trackers: &mut [Tracker],
+) -> Result<Vec<Vec<TrackedObject>>> {
+    let mut objects = vec![Vec::new(); obs.cameras.len()];
+    for (&i, out) in cameras.iter().zip(outputs.chunks_exact(3)) {
+        let frame = &obs.cameras[i].frame;
+        let (w, h) = frame.dimensions();
+        let (grown, taken, iou) = (&out[0], &out[1], &out[2]);
+        let pixels = (w * h) as usize;
+        let found = (0..taken.data.len())
+            .map(|k| {
+                let on = grown.data[k * pixels..][..pixels].iter().map(|&v| if v > 0.5 { 255 } else { 0 }).collect();
+                let mask = GrayImage::from_raw(w, h, on).expect("the frame's size");
+                (mask, iou.data[k], taken.data[k] > 0.5)
+            })
+            .collect();
+        objects[i] = trackers[i].record(frame, found)?;
+    }
+    Ok(objects)
 }
 
 /// The graph's intermediates, after the planner's reuse, against `budget.max_activation_bytes`.
@@ -666,7 +839,7 @@ fn gpu_precision(config: &PolicyConfig, gpu: &Gpu) -> Result<Precision> {
 fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
     let Some(gpu) = open_gpu(backend)? else {
         let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
-        return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new() });
+        return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new(), stages: HashMap::new() });
     };
     let options = GpuOptions { precision: gpu_precision(config, &gpu)?, ..Default::default() };
     let perception = gpu.load(perception, options.clone())?;
@@ -674,7 +847,7 @@ fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph,
     let slot_bytes = perception.output_range(0).2;
     let chunk_bytes = action_head.output_range(0).2;
     let ring = FeatureRing::new(&gpu, slot_bytes, config.obs_horizon, chunk_bytes)?;
-    Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new() })
+    Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new(), stages: HashMap::new() })
 }
 
 fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph> {

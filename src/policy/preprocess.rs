@@ -8,8 +8,10 @@
 
 use crate::budget::Budget;
 use crate::error::{Error, Result};
+use crate::graph::{Graph, TensorId};
 use crate::policy::config::MaskStyle;
 use crate::segment::Prompt;
+use crate::tensor::Tensor;
 use image::imageops::{self, FilterType};
 use image::{GrayImage, Rgb32FImage, RgbImage};
 
@@ -125,4 +127,100 @@ pub fn push_clip_tensor(img: &RgbImage, side: usize, out: &mut Vec<f32>) {
     for c in 0..3 {
         out.extend(raw.chunks_exact(3).map(|p| (p[c] - CLIP_MEAN[c]) / CLIP_STD[c]));
     }
+}
+
+/// [`compose_mask`] of objects' masks, then [`push_clip_tensor`], in a graph: `frame` [3, h, w] (0..1) and `masks`
+/// [objects, 1, h, w] (0 / 1) to the mask image [1, 3, side, side]; None for [`MaskStyle::None`], whose image is
+/// black whatever the masks.
+pub fn declare_mask_image(
+    g: &mut Graph,
+    style: MaskStyle,
+    frame: TensorId,
+    masks: TensorId,
+    side: usize,
+) -> Result<Option<TensorId>> {
+    g.set_scope("mask_image");
+    let d = g.shape(masks).dims().to_vec();
+    let image = match style {
+        MaskStyle::None => return Ok(None),
+        // The frame under the masks' union.
+        MaskStyle::MaskedFrame => {
+            let any = g.mean(masks, 0)?; // [1, h, w]
+            let union = g.step(any, 0.0, false)?;
+            g.mul(frame, union)?
+        }
+        // Each object in its colour, a later object over an earlier one: image + mask * (colour - image).
+        MaskStyle::ColorCoded => {
+            let mut image = None;
+            for k in 0..d[0] {
+                let mask = g.slice(masks, 0, k, k + 1)?;
+                let mask = g.reshape(mask, [1, d[2], d[3]])?;
+                let rgb = PALETTE[k % PALETTE.len()].map(|c| c as f32 / 255.0).to_vec();
+                let colour = g.weight(&format!("colour{k}"), Tensor::new([3, 1, 1], rgb)?)?;
+                image = Some(match image {
+                    None => g.mul(mask, colour)?,
+                    Some(before) => {
+                        let change = g.axpby(1.0, colour, -1.0, before)?;
+                        let change = g.mul(mask, change)?;
+                        g.add(before, change)?
+                    }
+                });
+            }
+            image.expect("at least one object")
+        }
+    };
+    let image = declare_clip_tensor(g, image, side)?;
+    Ok(Some(g.reshape(image, [1, 3, side, side])?))
+}
+
+/// [`push_clip_tensor`] in a graph: `x` [3, h, w] with values in 0..1 resized to [3, side, side] by the same
+/// triangle filter (as two matmuls with its weights: the rows, then the columns) and CLIP-normalised.
+pub fn declare_clip_tensor(g: &mut Graph, x: TensorId, side: usize) -> Result<TensorId> {
+    let d = g.shape(x).dims().to_vec();
+    let (h, w) = (d[1], d[2]);
+    let resized = if (h, w) == (side, side) {
+        x
+    } else {
+        let columns = g.weight("resize_columns", triangle_weights(w, side)?)?;
+        let rows = g.weight("resize_rows", triangle_weights(h, side)?)?;
+        let across = g.matmul(x, columns, true)?; // [3, h, side]
+        let across = g.permute(across, &[0, 2, 1])?;
+        let down = g.matmul(across, rows, true)?; // [3, side (x), side (y)]
+        g.permute(down, &[0, 2, 1])?
+    };
+    let inv_std = g.weight("clip_inv_std", Tensor::new([3, 1, 1], CLIP_STD.map(|s| 1.0 / s).to_vec())?)?;
+    let shift =
+        g.weight("clip_shift", Tensor::new([3, 1, 1], (0..3).map(|c| -CLIP_MEAN[c] / CLIP_STD[c]).collect())?)?;
+    let scaled = g.mul(resized, inv_std)?;
+    g.add(scaled, shift)
+}
+
+/// The image crate's triangle filter from `len` pixels to `out` as a matrix [out, len]: the weights of `imageops::resize`'s horizontal and vertical
+/// passes (support 1, widened by the ratio when shrinking, normalised to sum 1).
+fn triangle_weights(len: usize, out: usize) -> Result<Tensor> {
+    let ratio = len as f32 / out as f32;
+    let sratio = ratio.max(1.0);
+    let support = sratio; // the triangle's support is 1
+    let mut m = vec![0.0f32; len * out];
+    for o in 0..out {
+        let centre = (o as f32 + 0.5) * ratio;
+        let left = ((centre - support).floor() as i64).clamp(0, len as i64 - 1) as usize;
+        let right = ((centre + support).ceil() as i64).clamp(left as i64 + 1, len as i64) as usize;
+        let centre = centre - 0.5;
+        let ws: Vec<f32> = (left..right)
+            .map(|i| {
+                let x = ((i as f32 - centre) / sratio).abs();
+                if x < 1.0 {
+                    1.0 - x
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let sum: f32 = ws.iter().sum();
+        for (i, wt) in (left..right).zip(ws) {
+            m[o * len + i] = wt / sum;
+        }
+    }
+    Tensor::new([out, len], m)
 }

@@ -3,8 +3,9 @@
 //!
 //! A frame goes through SAM's preprocessing on the host (the longest side resized to the model's input, SAM's pixel
 //! mean and std, zero padding to the square), then one graph on the segmenter's backend runs the image encoder and
-//! the mask decoder for every object's prompt; the low-resolution masks come back and are upsampled to the frame as
-//! SAM does (to the input square, the padding cropped, to the frame), then thresholded at 0.
+//! the mask decoder for every object's prompt and upsamples the low-resolution masks to the frame as SAM does (to
+//! the input square, the padding cropped, to the frame); the host thresholds them at 0. A policy adds the tracker's
+//! choice and the mask image to the same graph ([`track::declare_choice`]), so its step stays on the device.
 //!
 //! Not like SAM: the frame is resized with the runtime's bilinear rule (PyTorch's align_corners=False, no
 //! antialiasing), where SAM resizes through PIL; the masks match SAM's for SAM's own preprocessed input
@@ -16,8 +17,8 @@ use crate::backend::cpu::layout::resize_bilinear;
 use crate::backend::gpu::{Precision, StepStats};
 use crate::backend::DispatchTime;
 use crate::error::{Error, Result};
-use crate::graph::Graph;
-use crate::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig, MASKS};
+use crate::graph::{Graph, TensorId};
+use crate::model::sam::{MaskDecoder, PointLabel, PromptEncoder, SamDecoderConfig};
 use crate::model::tiny_vit::{TinyVit, TinyVitConfig, EMBED_DIM};
 use crate::model::weights::WeightFile;
 use crate::policy::{open_gpu, BackendChoice};
@@ -35,6 +36,14 @@ const PIXEL_STD: [f32; 3] = [58.395, 57.12, 57.375];
 pub const MAX_OBJECTS: usize = 64;
 /// Frames one run of the graph segments together (one GPU submission); more run as several.
 pub const MAX_FRAMES: usize = 16;
+
+/// One frame's part of a segmenter graph: its size and its number of objects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct FrameShape {
+    pub width: usize,
+    pub height: usize,
+    pub objects: usize,
+}
 
 /// One frame and the prompts of the objects to segment in it.
 pub type FramePrompts<'a> = (&'a RgbImage, &'a [Prompt]);
@@ -161,8 +170,8 @@ pub struct Segmenter {
     gpu: Option<Gpu>,
     /// How the GPU stores the segmenter's tensors.
     precision: Precision,
-    /// One executable per list of objects by frame (the graph's shapes are static), with its dispatches on a GPU.
-    exes: HashMap<Vec<usize>, (Box<dyn Executable + Send>, usize)>,
+    /// One executable per list of frame shapes (the graph's shapes are static), with its dispatches on a GPU.
+    exes: HashMap<Vec<FrameShape>, (Box<dyn Executable + Send>, usize)>,
     /// What its runs on a GPU moved since [`Segmenter::take_stats`].
     moved: StepStats,
 }
@@ -179,9 +188,10 @@ impl Segmenter {
     pub fn on(cfg: SegmenterConfig, weights: WeightFile, gpu: Option<Gpu>, precision: Precision) -> Result<Segmenter> {
         cfg.validate()?;
         let prompts = weights.read("prompt_encoder.", |r| PromptEncoder::declare(&cfg.decoder, r))?;
-        let mut seg =
+        let seg =
             Segmenter { cfg, weights, prompts, gpu, precision, exes: HashMap::new(), moved: StepStats::default() };
-        seg.executable(&[1])?;
+        let side = seg.cfg.encoder.image_size;
+        seg.graph(&[FrameShape { width: side, height: side, objects: 1 }])?; // every weight checked
         Ok(seg)
     }
 
@@ -190,28 +200,64 @@ impl Segmenter {
     }
 
     pub fn backend_name(&self) -> String {
-        self.exes.values().next().map_or_else(|| "none".into(), |(e, _)| e.backend_name())
+        match &self.gpu {
+            Some(gpu) => format!("gpu ({})", gpu.info().name),
+            None => "cpu".into(),
+        }
     }
 
-    /// Images [F, 3, S, S] and prompts [objects, 2, 256] (a box's two corners, or a point and SAM's padding point;
-    /// frame f's `objects[f]` in turn) in; masks [objects, 4, S/4, S/4] and IoUs [objects, 4] out.
-    fn graph(&self, objects: &[usize]) -> Result<Graph> {
+    /// Declares the segmenter on `g` for frames of `shapes`: inputs `image` [F, 3, S, S] and `prompts`
+    /// [objects, 2, 256] (a box's two corners, or a point and SAM's padding point; frame f's objects in turn), as
+    /// [`Segmenter::inputs`] makes them. Per frame, the first mask token's logits upsampled to the frame as SAM
+    /// postprocesses them (to the input square, the padding cropped, to the frame) [objects, 1, h, w], and its IoU
+    /// prediction [objects, 1].
+    pub fn declare(&self, g: &mut Graph, shapes: &[FrameShape]) -> Result<Vec<(TensorId, TensorId)>> {
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
-        let mut g = Graph::new();
-        let image = g.input("image", [objects.len(), 3, s, s])?;
+        let objects: Vec<usize> = shapes.iter().map(|f| f.objects).collect();
+        let image = g.input("image", [shapes.len(), 3, s, s])?;
         let prompts = g.input("prompts", [objects.iter().sum(), 2, d])?;
-        let encoder = self.weights.read("image_encoder.", |r| TinyVit::declare(&mut g, &self.cfg.encoder, r))?;
-        let embedding = encoder.embed(&mut g, image)?;
-        let decoder = self.weights.read("mask_decoder.", |r| MaskDecoder::declare(&mut g, &self.prompts, r))?;
-        let (masks, iou) = decoder.decode(&mut g, embedding, prompts, objects)?;
-        g.output(masks);
-        g.output(iou);
+        let encoder = self.weights.read("image_encoder.", |r| TinyVit::declare(g, &self.cfg.encoder, r))?;
+        let embedding = encoder.embed(g, image)?;
+        let decoder = self.weights.read("mask_decoder.", |r| MaskDecoder::declare(g, &self.prompts, r))?;
+        let (masks, iou) = decoder.decode(g, embedding, prompts, &objects)?;
+        g.set_scope("segmenter.postprocess");
+        let mut first = 0; // the frame's first object in the batch
+        let mut out = Vec::with_capacity(shapes.len());
+        for f in shapes {
+            let (rh, rw) = self.resized_side(f.height, f.width);
+            let own = g.slice(masks, 0, first, first + f.objects)?;
+            let logits = g.slice(own, 1, 0, 1)?;
+            let square = g.resize_bilinear(logits, [s, s])?;
+            let cropped = g.slice(square, 2, 0, rh)?;
+            let cropped = g.slice(cropped, 3, 0, rw)?;
+            let logits = g.resize_bilinear(cropped, [f.height, f.width])?;
+            let own_iou = g.slice(iou, 0, first, first + f.objects)?;
+            out.push((logits, g.slice(own_iou, 1, 0, 1)?));
+            first += f.objects;
+        }
+        Ok(out)
+    }
+
+    /// SAM's ResizeLongestSide.get_preprocess_shape: a frame's (height, width) once its longest side is the
+    /// segmenter's input side.
+    fn resized_side(&self, h: usize, w: usize) -> ResizedSide {
+        let scale = self.cfg.encoder.image_size as f64 / h.max(w) as f64;
+        (((h as f64 * scale) + 0.5) as usize, ((w as f64 * scale) + 0.5) as usize)
+    }
+
+    /// [`Segmenter::declare`]'s graph with its logits and IoUs as outputs, frame by frame.
+    fn graph(&self, shapes: &[FrameShape]) -> Result<Graph> {
+        let mut g = Graph::new();
+        for (logits, iou) in self.declare(&mut g, shapes)? {
+            g.output(logits);
+            g.output(iou);
+        }
         Ok(g)
     }
 
-    fn executable(&mut self, objects: &[usize]) -> Result<&mut Box<dyn Executable + Send>> {
-        if !self.exes.contains_key(objects) {
-            let g = self.graph(objects)?;
+    fn executable(&mut self, shapes: &[FrameShape]) -> Result<&mut Box<dyn Executable + Send>> {
+        if !self.exes.contains_key(shapes) {
+            let g = self.graph(shapes)?;
             let loaded: (Box<dyn Executable + Send>, usize) = match &self.gpu {
                 Some(gpu) => {
                     let exe = gpu.load(g, GpuOptions { precision: self.precision, ..Default::default() })?;
@@ -220,9 +266,9 @@ impl Segmenter {
                 }
                 None => (Box::new(CpuExecutable::new(g)?), 0),
             };
-            self.exes.insert(objects.to_vec(), loaded);
+            self.exes.insert(shapes.to_vec(), loaded);
         }
-        Ok(&mut self.exes.get_mut(objects).expect("inserted above").0)
+        Ok(&mut self.exes.get_mut(shapes).expect("inserted above").0)
     }
 
     /// What the segmenter's runs moved and dispatched on the GPU since the last call (nothing on the CPU backend):
@@ -239,9 +285,7 @@ impl Segmenter {
         if w == 0 || h == 0 {
             return Err(Error::Input { name: "frame".into(), msg: "is empty".into() });
         }
-        // SAM's ResizeLongestSide.get_preprocess_shape.
-        let scale = s as f64 / h.max(w) as f64;
-        let (rh, rw) = (((h as f64 * scale) + 0.5) as usize, ((w as f64 * scale) + 0.5) as usize);
+        let (rh, rw) = self.resized_side(h, w);
         let mut planes = vec![0.0f32; 3 * h * w];
         for (i, px) in frame.pixels().enumerate() {
             for c in 0..3 {
@@ -279,65 +323,49 @@ impl Segmenter {
 
     /// One run of the graph for at most [`MAX_FRAMES`] checked frames.
     fn segment_batch(&mut self, frames: &[FramePrompts]) -> Result<Vec<Vec<Segmentation>>> {
-        let (inputs, resized) = self.inputs(frames)?;
-        let objects = object_counts(frames);
-        let s = self.cfg.encoder.image_size;
-        let out = self.executable(&objects)?.run(&inputs)?;
+        let inputs = self.inputs(frames)?;
+        let shapes = frame_shapes(frames);
+        let out = self.executable(&shapes)?.run(&inputs)?;
         if self.gpu.is_some() {
             let bytes = |ts: &[Tensor]| ts.iter().map(|t| self.precision.bytes() * t.data.len() as u64).sum::<u64>();
             self.moved += StepStats {
                 submissions: 1,
-                dispatches: self.exes[&objects].1,
+                dispatches: self.exes[&shapes].1,
                 uploaded_bytes: bytes(&inputs),
                 read_back_bytes: bytes(&out),
             };
         }
-        let (masks, iou) = (&out[0], &out[1]);
-        let low = masks.shape.dims()[2];
-        let mut square = vec![0.0f32; s * s];
-        let mut b = 0; // the object's index in the batch
-        let mut result = Vec::with_capacity(frames.len());
-        for (&(frame, prompts), &(rh, rw)) in frames.iter().zip(&resized) {
-            let (w, h) = (frame.width() as usize, frame.height() as usize);
-            let mut full = vec![0.0f32; h * w];
-            let mut found = Vec::with_capacity(prompts.len());
-            for _ in prompts {
-                let logits = &masks.data[b * MASKS * low * low..][..low * low];
-                resize_bilinear(logits, low, low, s, s, &mut square);
-                let cropped: Vec<f32> = (0..rh).flat_map(|y| square[y * s..y * s + rw].iter().copied()).collect();
-                resize_bilinear(&cropped, rh, rw, h, w, &mut full);
-                let mask = GrayImage::from_fn(w as u32, h as u32, |x, y| {
-                    image::Luma([if full[y as usize * w + x as usize] > 0.0 { 255 } else { 0 }])
-                });
-                found.push(Segmentation { mask, logits: full.clone(), iou: iou.data[b * MASKS] });
-                b += 1;
-            }
-            result.push(found);
-        }
-        Ok(result)
+        let segmentation = |(logits, iou): (&Tensor, &Tensor), f: &FrameShape| {
+            (0..f.objects)
+                .map(|k| {
+                    let logits = logits.data[k * f.height * f.width..][..f.height * f.width].to_vec();
+                    let on = logits.iter().map(|&v| if v > 0.0 { 255 } else { 0 }).collect();
+                    let mask = GrayImage::from_raw(f.width as u32, f.height as u32, on).expect("the frame's size");
+                    Segmentation { mask, logits, iou: iou.data[k] }
+                })
+                .collect()
+        };
+        Ok(out.chunks_exact(2).zip(&shapes).map(|(o, f)| segmentation((&o[0], &o[1]), f)).collect())
     }
 
-    /// [`Segmenter::segment_frames`]' device time per dispatch (or op, on the CPU) for each frame's prompts, without
-    /// its postprocessing: what `imitdiff bench --profile` reports as the segment stage.
+    /// [`Segmenter::segment_frames`]' device time per dispatch (or op, on the CPU) for each frame's prompts.
     pub fn profile(&mut self, frames: &[FramePrompts]) -> Result<Vec<DispatchTime>> {
         check_frames(frames)?;
         let mut times = Vec::new();
         for batch in frames.chunks(MAX_FRAMES) {
-            let (inputs, _) = self.inputs(batch)?;
-            times.extend(self.executable(&object_counts(batch))?.profile(&inputs)?);
+            let inputs = self.inputs(batch)?;
+            times.extend(self.executable(&frame_shapes(batch))?.profile(&inputs)?);
         }
         Ok(times)
     }
 
-    /// The graph's inputs for checked frames' prompts (images and prompt tokens), and each resized frame's
-    /// (height, width).
-    fn inputs(&self, frames: &[FramePrompts]) -> Result<([Tensor; 2], Vec<ResizedSide>)> {
+    /// The inputs of [`Segmenter::declare`]'s graph for checked frames' prompts: the images and prompt tokens.
+    pub fn inputs(&self, frames: &[FramePrompts]) -> Result<[Tensor; 2]> {
         let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
-        let (mut images, mut tokens, mut resized) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut images, mut tokens) = (Vec::new(), Vec::new());
         for &(frame, prompts) in frames {
             let (image, (rh, rw)) = self.preprocess(frame)?;
             images.extend_from_slice(&image.data);
-            resized.push((rh, rw));
             let (w, h) = (frame.width() as usize, frame.height() as usize);
             // Coordinates into the resized frame, as SAM's apply_boxes and apply_coords; each prompt is two tokens.
             let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
@@ -352,7 +380,7 @@ impl Segmenter {
         let objects = tokens.len() / (2 * d);
         let images = Tensor::new([frames.len(), 3, s, s], images)?;
         let tokens = Tensor::new([objects, 2, d], tokens)?;
-        Ok(([images, tokens], resized))
+        Ok([images, tokens])
     }
 }
 
@@ -378,9 +406,11 @@ fn check_frames(frames: &[FramePrompts]) -> Result<()> {
     Ok(())
 }
 
-/// Each frame's number of objects: what an executable is keyed by.
-fn object_counts(frames: &[FramePrompts]) -> Vec<usize> {
-    frames.iter().map(|(_, p)| p.len()).collect()
+/// Each frame's shape: what an executable is keyed by.
+pub fn frame_shapes(frames: &[FramePrompts]) -> Vec<FrameShape> {
+    let shape =
+        |(f, p): &FramePrompts| FrameShape { width: f.width() as usize, height: f.height() as usize, objects: p.len() };
+    frames.iter().map(shape).collect()
 }
 
 impl PromptSegmenter for Segmenter {

@@ -4,9 +4,17 @@
 //! good mask for up to `hold_steps` steps and is then reported lost, never silently. An object with no good mask yet
 //! takes any mask that is not empty: there is nothing to hold, and its first prompt (a detector's or an operator's)
 //! is the best guide it has. `reset` (or `start`) begins a new episode.
+//!
+//! A lost object is still segmented at every step, from its last prompt, and the result ignored: the segmenter's
+//! graph keeps its shapes for the whole episode, so losing an object never builds a new one in mid-episode.
+//!
+//! The choice is one rule in two forms: [`Tracker::update`] on the host, and [`declare_choice`] in a policy's
+//! graph, so a step on a GPU takes or holds its masks on the device; [`Tracker::record`] then applies the device's
+//! choice. Both take a mask when it is not empty and its predicted IoU is at least [`Tracker::thresholds`].
 
 use super::{BoxPrompt, Prompt, Segmentation};
 use crate::error::{Error, Result};
+use crate::graph::{Graph, TensorId};
 use image::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
 
@@ -140,73 +148,146 @@ impl Tracker {
         Ok(())
     }
 
-    /// The prompts the next `step` segments with: one per object not lost.
+    /// The prompts the next `step` segments with, one per object (a lost object's last one).
     pub fn next_prompts(&self) -> Vec<Prompt> {
-        self.objects.iter().filter(|o| !o.lost).map(|o| o.prompt).collect()
+        self.objects.iter().map(|o| o.prompt).collect()
     }
 
-    /// Segments every object that is not lost in `frame`, and updates its prompt for the next step.
+    /// Per object, the least predicted IoU at which its next mask is taken (if not empty): any finite one
+    /// (-f32::MAX) while it has no good mask to hold, `min_iou` once it has, none but +inf (f32::MAX) once it is
+    /// lost (and a lost object's result is ignored). Finite, as a graph's inputs must be.
+    pub fn thresholds(&self) -> Vec<f32> {
+        let threshold = |o: &ObjectState| match (o.lost, &o.last_good) {
+            (true, _) => f32::MAX,
+            (false, None) => -f32::MAX,
+            (false, Some(_)) => self.cfg.min_iou,
+        };
+        self.objects.iter().map(threshold).collect()
+    }
+
+    /// Per object, the mask it shows if its next mask is not taken: its last good one while it may still hold it
+    /// (empty if it has none), else empty.
+    pub fn fallbacks(&self, width: u32, height: u32) -> Vec<GrayImage> {
+        let empty = || GrayImage::new(width, height);
+        let fallback = |o: &ObjectState| match &o.last_good {
+            Some(m) if !o.lost && o.missed < self.cfg.hold_steps && m.dimensions() == (width, height) => m.clone(),
+            _ => empty(),
+        };
+        self.objects.iter().map(fallback).collect()
+    }
+
+    /// Segments every object in `frame` (lost ones too, their results ignored) and updates its prompt for the next
+    /// step.
     pub fn step(&mut self, segmenter: &mut impl PromptSegmenter, frame: &RgbImage) -> Result<Vec<TrackedObject>> {
         self.check_started()?;
-        let prompts = self.next_prompts();
-        let segs = if prompts.is_empty() { Vec::new() } else { segmenter.segment(frame, &prompts)? };
+        let segs = segmenter.segment(frame, &self.next_prompts())?;
         self.update(frame, segs)
     }
 
-    /// [`Tracker::step`] with the segmentation done elsewhere (a policy segments all its cameras in one run):
-    /// `segs` are the masks of [`Tracker::next_prompts`] in `frame`.
+    /// [`Tracker::step`] with the segmentation done elsewhere: `segs` are the masks of [`Tracker::next_prompts`] in
+    /// `frame`, as the segmenter gives them (not grown).
     pub fn update(&mut self, frame: &RgbImage, segs: Vec<Segmentation>) -> Result<Vec<TrackedObject>> {
-        self.check_started()?;
-        let active: Vec<usize> = (0..self.objects.len()).filter(|&i| !self.objects[i].lost).collect();
-        if segs.len() != active.len() {
-            return Err(Error::Input {
-                name: "segmenter".into(),
-                msg: format!("returned {} masks for {} prompts", segs.len(), active.len()),
-            });
-        }
-        if let Some(seg) = segs.iter().find(|seg| seg.mask.dimensions() != frame.dimensions()) {
-            return Err(Error::Input {
-                name: "segmenter".into(),
-                msg: format!("returned a {:?} mask for a {:?} frame", seg.mask.dimensions(), frame.dimensions()),
-            });
-        }
-        let empty = GrayImage::new(frame.width(), frame.height());
-        let mut out: Vec<TrackedObject> = self
-            .objects
-            .iter()
-            .map(|o| TrackedObject { mask: empty.clone(), iou: 0.0, status: TrackStatus::Lost, prompt: o.prompt })
+        self.check_count(segs.len())?;
+        let thresholds = self.thresholds();
+        let found = segs
+            .into_iter()
+            .zip(thresholds)
+            .map(|(mut seg, threshold)| {
+                grow(&mut seg.mask, self.cfg.grow_masks);
+                let taken = seg.iou >= threshold && seg.mask.as_raw().iter().any(|&p| p > 0);
+                (seg.mask, seg.iou, taken)
+            })
             .collect();
-        for (&i, mut seg) in active.iter().zip(segs) {
-            grow(&mut seg.mask, self.cfg.grow_masks);
-            let o = &mut self.objects[i];
-            let taken = seg.iou.is_finite() && (seg.iou >= self.cfg.min_iou || o.last_good.is_none());
-            match bounding_box(&seg.mask).filter(|_| taken) {
+        self.record(frame, found)
+    }
+
+    /// Applies a step's choice made elsewhere ([`declare_choice`] on a policy's device): per object, its mask grown,
+    /// its predicted IoU, and whether the mask was taken.
+    pub fn record(&mut self, frame: &RgbImage, found: Vec<(GrayImage, f32, bool)>) -> Result<Vec<TrackedObject>> {
+        self.check_count(found.len())?;
+        if let Some((mask, ..)) = found.iter().find(|(mask, ..)| mask.dimensions() != frame.dimensions()) {
+            return Err(Error::Input {
+                name: "segmenter".into(),
+                msg: format!("returned a {:?} mask for a {:?} frame", mask.dimensions(), frame.dimensions()),
+            });
+        }
+        let (w, h) = frame.dimensions();
+        let fallbacks = self.fallbacks(w, h);
+        let mut out = Vec::with_capacity(found.len());
+        for ((o, (mask, iou, taken)), fallback) in self.objects.iter_mut().zip(found).zip(fallbacks) {
+            let lost =
+                TrackedObject { mask: GrayImage::new(w, h), iou: 0.0, status: TrackStatus::Lost, prompt: o.prompt };
+            if o.lost {
+                out.push(lost);
+                continue;
+            }
+            match bounding_box(&mask).filter(|_| taken) {
                 Some(b) => {
-                    o.prompt = Prompt::Box(widen(b, self.cfg.box_margin, frame.width() as f32, frame.height() as f32));
+                    let prompt = o.prompt;
+                    o.prompt = Prompt::Box(widen(b, self.cfg.box_margin, w as f32, h as f32));
                     o.missed = 0;
-                    o.last_good = Some(seg.mask.clone());
-                    out[i] =
-                        TrackedObject { mask: seg.mask, iou: seg.iou, status: TrackStatus::Tracked, ..out[i].clone() };
+                    o.last_good = Some(mask.clone());
+                    out.push(TrackedObject { mask, iou, status: TrackStatus::Tracked, prompt });
                 }
                 None => {
                     o.missed += 1;
                     if o.missed > self.cfg.hold_steps {
                         o.lost = true;
-                        out[i].iou = seg.iou;
+                        out.push(TrackedObject { iou, ..lost });
                     } else {
-                        let mask = o.last_good.clone().unwrap_or_else(|| empty.clone());
-                        out[i] = TrackedObject {
-                            mask,
-                            iou: seg.iou,
-                            status: TrackStatus::Held { missed: o.missed },
-                            ..out[i].clone()
-                        };
+                        let status = TrackStatus::Held { missed: o.missed };
+                        out.push(TrackedObject { mask: fallback, iou, status, prompt: o.prompt });
                     }
                 }
             }
         }
         Ok(out)
     }
+
+    fn check_count(&self, found: usize) -> Result<()> {
+        self.check_started()?;
+        if found != self.objects.len() {
+            return Err(Error::Input {
+                name: "segmenter".into(),
+                msg: format!("returned {found} masks for {} prompts", self.objects.len()),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The tracker's choice for one camera's objects, in a graph: `logits` [objects, 1, h, w] (the segmenter's, at
+/// the frame's size), `iou` [objects, 1], and the inputs `thresholds` [objects, 1] and `fallbacks`
+/// [objects, 1, h, w] ([`Tracker::thresholds`], [`Tracker::fallbacks`] as 0 / 1). Each mask is thresholded at 0 and
+/// grown by `grow` pixels; it is taken where it is not empty and its IoU is at least its threshold. Returns the
+/// grown masks, the choice (1 taken, 0 not) [objects, 1], and the masks shown [objects, 1, h, w] (0 / 1).
+pub fn declare_choice(
+    g: &mut Graph,
+    logits: TensorId,
+    iou: TensorId,
+    thresholds: TensorId,
+    fallbacks: TensorId,
+    grow: u32,
+) -> Result<(TensorId, TensorId, TensorId)> {
+    let d = g.shape(logits).dims().to_vec();
+    g.set_scope("segmenter.tracker");
+    let mask = g.step(logits, 0.0, false)?;
+    let grown = if grow == 0 { mask } else { g.dilate(mask, grow as usize)? };
+    // Not empty: the mean of a 0 / 1 mask is above 0.
+    let pixels = g.reshape(grown, [d[0], d[1] * d[2] * d[3]])?;
+    let filled = g.mean(pixels, 1)?;
+    let filled = g.reshape(filled, [d[0], 1])?;
+    let filled = g.step(filled, 0.0, false)?;
+    // iou - threshold >= 0 exactly when iou >= threshold (NaN is neither).
+    let margin = g.axpby(1.0, iou, -1.0, thresholds)?;
+    let sure = g.step(margin, 0.0, true)?;
+    let taken = g.mul(filled, sure)?;
+    // fallback + taken * (grown - fallback)
+    let change = g.axpby(1.0, grown, -1.0, fallbacks)?;
+    let taken_map = g.reshape(taken, [d[0], 1, 1, 1])?;
+    let change = g.mul(taken_map, change)?;
+    let shown = g.add(fallbacks, change)?;
+    Ok((grown, taken, shown))
 }
 
 /// `mask` dilated `pixels` times by a 3 x 3 cross: every pixel within `pixels` steps (up, down, left, right) of a

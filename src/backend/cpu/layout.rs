@@ -41,6 +41,27 @@ pub fn upsample_nearest(x: &[f32], h: usize, w: usize, oh: usize, ow: usize, out
     });
 }
 
+/// x [planes, h, w] -> out [planes, h, w]: each output the largest input within `radius` steps (|dy| + |dx| <=
+/// radius) inside the plane.
+pub fn dilate(x: &[f32], h: usize, w: usize, radius: usize, out: &mut [f32]) {
+    let r = radius as isize;
+    out.par_chunks_mut(h * w).enumerate().for_each(|(p, o)| {
+        let src = &x[p * h * w..(p + 1) * h * w];
+        for (i, d) in o.iter_mut().enumerate() {
+            let (y, x) = ((i / w) as isize, (i % w) as isize);
+            let mut m = f32::NEG_INFINITY;
+            for dy in (-r).max(-y)..=r.min(h as isize - 1 - y) {
+                let reach = r - dy.abs();
+                let row = &src[(y + dy) as usize * w..][..w];
+                for v in &row[(x - reach).max(0) as usize..=(x + reach).min(w as isize - 1) as usize] {
+                    m = m.max(*v);
+                }
+            }
+            *d = m;
+        }
+    });
+}
+
 /// PyTorch's bilinear taps along one axis (align_corners=False, as `upsample_bilinear2d`'s CPU kernel computes
 /// them in f32): for each output index, the two source indices and the second one's weight.
 fn bilinear_taps(out: usize, len: usize) -> Vec<(usize, usize, f32)> {

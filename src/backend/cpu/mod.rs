@@ -443,6 +443,18 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
         Op::Mul => elementwise::binary(ins[0], shape(0), ins[1], shape(1), os, |a, b| a * b, out),
         Op::Scale(f) => elementwise::map(ins[0], |x| x * f, out),
         Op::Clamp { lo, hi } => elementwise::map(ins[0], |x| x.clamp(*lo, *hi), out),
+        Op::Step { threshold, inclusive } => {
+            let t = *threshold;
+            if *inclusive {
+                elementwise::map(ins[0], |x| (x >= t) as u8 as f32, out)
+            } else {
+                elementwise::map(ins[0], |x| (x > t) as u8 as f32, out)
+            }
+        }
+        Op::Dilate { radius } => {
+            let xs = shape(0).dims();
+            layout::dilate(ins[0], xs[2], xs[3], *radius, out)
+        }
         Op::Softmax => elementwise::softmax(ins[0], os.last(), out),
         Op::Attention { heads, scale, split } => {
             use attention::KeySegment;

@@ -78,6 +78,9 @@ const DW_IN: usize = 48;
 
 /// Code of clamp in the unary kernel (past every `Activation` code, so a new activation never takes it).
 const CLAMP: usize = 255;
+/// Codes of the step functions in the unary kernel: x > threshold, and x >= threshold.
+const STEP: usize = 254;
+const STEP_INCLUSIVE: usize = 253;
 
 /// Most workgroups per dispatch dimension (WebGPU's default max_compute_workgroups_per_dimension).
 pub const MAX_GROUPS: usize = 65535;
@@ -560,6 +563,18 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
             let n = os.numel();
             let params = Params::default().u(n).u(CLAMP).f(1.0).f(*lo).f(*hi).done();
             one(k("elementwise.wgsl", "unary"), params, vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Step { threshold, inclusive } => {
+            let n = os.numel();
+            let code = if *inclusive { STEP_INCLUSIVE } else { STEP };
+            let params = Params::default().u(n).u(code).f(1.0).f(*threshold).f(0.0).done();
+            one(k("elementwise.wgsl", "unary"), params, vec![x, out], fold(name, n, 256)?)
+        }
+        Op::Dilate { radius } => {
+            let xs = shape(0).dims();
+            let n = os.numel();
+            let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(*radius).done();
+            one(k("layout.wgsl", "dilate"), params, vec![x, out], fold(name, n, 256)?)
         }
         Op::Add { .. } | Op::Mul => {
             let (alpha, beta) = match node.op {

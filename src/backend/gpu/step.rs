@@ -1,7 +1,8 @@
-//! One control step of a policy on the GPU as one submission: perception of the new observation, its F_sem kept on
-//! the device in a ring of observations, the action head over the last `horizon` of them, and only the action
-//! chunk read back. The host uploads the preprocessed frames, the state and the noise, and reads the chunk: F_sem
-//! never crosses the bus.
+//! One control step of a policy on the GPU as one submission: the segmenter stage where the step segments (its
+//! mask images feeding perception on the device), perception of the new observation, its F_sem kept on the device
+//! in a ring of observations, the action head over the last `horizon` of them, and only the action chunk (and the
+//! segmenter's masks) read back. The host uploads the preprocessed frames, the state and the noise: F_sem and the
+//! mask images never cross the bus.
 
 use super::executor::{decode, decode_values, submit_and_read, GpuExecutable, Input};
 use super::Gpu;
@@ -17,7 +18,8 @@ pub struct FeatureRing {
     slot_bytes: u64,
     slots: usize,
     chunk_bytes: u64,
-    /// The chunk, then (with timestamps) the four pass timestamps.
+    /// The chunk, the pass timestamps (with timestamp queries), then the segmenter stage's outputs after its
+    /// first; grown when a stage needs more.
     readback: wgpu::Buffer,
     timestamps: Option<(wgpu::QuerySet, wgpu::Buffer)>,
 }
@@ -46,12 +48,21 @@ impl std::ops::AddAssign for StepStats {
 pub struct StepOutput {
     /// The action head's output, normalised.
     pub chunk: Vec<f32>,
-    /// Device time of perception and of the action head, where the adapter has timestamp queries.
-    pub device_times: Option<(Duration, Duration)>,
+    /// The segmenter stage's outputs after its first (which perception read on the device).
+    pub segmented: Vec<Tensor>,
+    /// Device time of the segmenter stage (zero without one), of perception and of the action head, where the
+    /// adapter has timestamp queries.
+    pub device_times: Option<[Duration; 3]>,
     pub stats: StepStats,
 }
 
-const TIMESTAMP_BYTES: u64 = 4 * 8;
+/// The segmenter stage of a step: its executable and host inputs. Its first output is perception's second input
+/// (the mask images); the rest are read back.
+pub type SegmentStage<'a> = (&'a GpuExecutable, &'a [Tensor]);
+
+/// Three passes, two timestamps each.
+const TIMESTAMPS: u32 = 6;
+const TIMESTAMP_BYTES: u64 = TIMESTAMPS as u64 * 8;
 
 impl FeatureRing {
     /// A ring for F_sem of `slot_bytes` and `horizon` observations, and the readback of a `chunk_bytes` chunk.
@@ -72,7 +83,7 @@ impl FeatureRing {
             let set = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: Some("step timestamps"),
                 ty: wgpu::QueryType::Timestamp,
-                count: 4,
+                count: TIMESTAMPS,
             });
             let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("step timestamps"),
@@ -82,12 +93,7 @@ impl FeatureRing {
             });
             (set, resolve)
         });
-        let readback = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("chunk"),
-            size: chunk_bytes.div_ceil(8) * 8 + TIMESTAMP_BYTES,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let readback = readback_buffer(gpu, chunk_bytes.div_ceil(8) * 8 + TIMESTAMP_BYTES);
         Ok(FeatureRing { gpu: gpu.clone(), buffer, slot_bytes, slots, chunk_bytes, readback, timestamps })
     }
 
@@ -97,12 +103,15 @@ impl FeatureRing {
         (0..self.slots).find(|s| !history.contains(s)).expect("one slot more than the horizon")
     }
 
-    /// One control step: perception writes the new observation's F_sem into `slot` (from [`Self::free_slot`]),
-    /// and the action head reads its memory from the slots of `memory`, oldest first, the new one included;
-    /// `perception_inputs` are the perception graph's, `head_inputs` the action head's after its memory (the
-    /// state history and the noise).
+    /// One control step: the segmenter stage if any, then perception writes the new observation's F_sem into
+    /// `slot` (from [`Self::free_slot`]), and the action head reads its memory from the slots of `memory`, oldest
+    /// first, the new one included. `perception_inputs` are the perception graph's: the mask images are the
+    /// stage's first output where there is a stage, else given with the rest. `head_inputs` are the action head's
+    /// after its memory (the state history and the noise).
+    #[allow(clippy::too_many_arguments)]
     pub fn step(
-        &self,
+        &mut self,
+        segment: Option<SegmentStage>,
         perception: &GpuExecutable,
         head: &GpuExecutable,
         perception_inputs: &[Tensor],
@@ -110,13 +119,31 @@ impl FeatureRing {
         memory: &[usize],
         head_inputs: &[Tensor],
     ) -> Result<StepOutput> {
-        let gpu = &self.gpu;
+        let gpu = self.gpu.clone();
         let (f_sem, f_offset, f_bytes) = perception.output_range(0);
         if f_bytes != self.slot_bytes {
             return Err(Error::Device(format!(
                 "F_sem of {f_bytes} bytes for a ring of {} byte slots",
                 self.slot_bytes
             )));
+        }
+        let (chunk, c_offset, c_bytes) = head.output_range(0);
+        if c_bytes != self.chunk_bytes {
+            return Err(Error::Device(format!("a chunk of {c_bytes} bytes for a readback of {}", self.chunk_bytes)));
+        }
+        // The readback: the chunk, the timestamps, then the stage's outputs, each at a multiple of 8 bytes.
+        let stamps_at = c_bytes.div_ceil(8) * 8;
+        let mut read = vec![(chunk, c_offset, c_bytes, 0)];
+        let mut at = stamps_at + TIMESTAMP_BYTES;
+        if let Some((stage, _)) = segment {
+            for k in 1..stage.graph().outputs.len() {
+                let (buffer, offset, bytes) = stage.output_range(k);
+                read.push((buffer, offset, bytes, at));
+                at += bytes.div_ceil(8) * 8;
+            }
+        }
+        if self.readback.size() < at {
+            self.readback = readback_buffer(&gpu, at);
         }
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
@@ -127,41 +154,68 @@ impl FeatureRing {
                 end_of_pass_write_index: Some(first + 1),
             })
         };
-        let host: Vec<Input> = perception_inputs.iter().map(Input::Host).collect();
-        perception.record(&mut encoder, &host, pass_times(0))?;
+        let mut host: Vec<Input> = perception_inputs.iter().map(Input::Host).collect();
+        if let Some((stage, inputs)) = segment {
+            let inputs: Vec<Input> = inputs.iter().map(Input::Host).collect();
+            stage.record(&mut encoder, &inputs, pass_times(0))?;
+            host.insert(1, Input::Device(vec![stage.output_range(0)]));
+        }
+        perception.record(&mut encoder, &host, pass_times(2))?;
         encoder.copy_buffer_to_buffer(f_sem, f_offset, &self.buffer, slot as u64 * self.slot_bytes, f_bytes);
         let memory = memory.iter().map(|&s| (&self.buffer, s as u64 * self.slot_bytes, self.slot_bytes)).collect();
         let mut inputs = vec![Input::Device(memory)];
         inputs.extend(head_inputs.iter().map(Input::Host));
-        head.record(&mut encoder, &inputs, pass_times(2))?;
-        let (chunk, c_offset, c_bytes) = head.output_range(0);
-        if c_bytes != self.chunk_bytes {
-            return Err(Error::Device(format!("a chunk of {c_bytes} bytes for a readback of {}", self.chunk_bytes)));
+        head.record(&mut encoder, &inputs, pass_times(4))?;
+        for &(buffer, offset, bytes, to) in &read {
+            encoder.copy_buffer_to_buffer(buffer, offset, &self.readback, to, bytes);
         }
-        encoder.copy_buffer_to_buffer(chunk, c_offset, &self.readback, 0, c_bytes);
-        let stamps_at = c_bytes.div_ceil(8) * 8;
         if let Some((set, resolve)) = &self.timestamps {
-            encoder.resolve_query_set(set, 0..4, resolve, 0);
+            encoder.resolve_query_set(set, 0..TIMESTAMPS, resolve, 0);
             encoder.copy_buffer_to_buffer(resolve, 0, &self.readback, stamps_at, TIMESTAMP_BYTES);
         }
-        let bytes = submit_and_read(gpu, encoder, scope, &self.readback)?;
-        let chunk_len = head.graph().shape(head.graph().outputs[0]).numel();
-        let chunk = decode_values(&bytes, chunk_len, head.precision());
+        let bytes = submit_and_read(&gpu, encoder, scope, &self.readback)?;
+        let values = |exe: &GpuExecutable, k: usize, at: u64| {
+            let shape = exe.graph().shape(exe.graph().outputs[k]).clone();
+            let data = decode_values(&bytes[at as usize..], shape.numel(), exe.precision());
+            Tensor { shape, data }
+        };
+        let chunk = values(head, 0, 0).data;
+        let segmented = match segment {
+            Some((stage, _)) => (1..stage.graph().outputs.len()).map(|k| values(stage, k, read[k].3)).collect(),
+            None => Vec::new(),
+        };
         let device_times = self.timestamps.as_ref().map(|_| {
             let t: Vec<u64> = decode(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
             let ns = gpu.queue.get_timestamp_period() as f64;
             let span = |a: u64, b: u64| Duration::from_secs_f64(b.saturating_sub(a) as f64 * ns * 1e-9);
-            (span(t[0], t[1]), span(t[2], t[3]))
+            let segment_time = if segment.is_some() { span(t[0], t[1]) } else { Duration::ZERO };
+            [segment_time, span(t[2], t[3]), span(t[4], t[5])]
         });
-        let uploaded: u64 = (perception_inputs.iter().map(|t| perception.precision().bytes() * t.data.len() as u64))
-            .chain(head_inputs.iter().map(|t| head.precision().bytes() * t.data.len() as u64))
-            .sum();
+        let bytes_of = |exe: &GpuExecutable, ts: &[Tensor]| -> u64 {
+            ts.iter().map(|t| exe.precision().bytes() * t.data.len() as u64).sum()
+        };
+        let (mut uploaded, mut dispatches) = (0, perception.dispatch_count() + head.dispatch_count());
+        if let Some((stage, inputs)) = segment {
+            uploaded += bytes_of(stage, inputs);
+            dispatches += stage.dispatch_count();
+        }
+        uploaded += bytes_of(perception, perception_inputs) + bytes_of(head, head_inputs);
+        let read_back: u64 = read.iter().map(|r| r.2).sum();
         let stats = StepStats {
             submissions: 1,
-            dispatches: perception.dispatch_count() + head.dispatch_count(),
+            dispatches,
             uploaded_bytes: uploaded,
-            read_back_bytes: c_bytes + if self.timestamps.is_some() { TIMESTAMP_BYTES } else { 0 },
+            read_back_bytes: read_back + if self.timestamps.is_some() { TIMESTAMP_BYTES } else { 0 },
         };
-        Ok(StepOutput { chunk, device_times, stats })
+        Ok(StepOutput { chunk, segmented, device_times, stats })
     }
+}
+
+fn readback_buffer(gpu: &Gpu, size: u64) -> wgpu::Buffer {
+    gpu.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("step readback"),
+        size,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
 }
