@@ -430,10 +430,12 @@ fn the_tracker_follows_an_object_holds_its_last_mask_then_reports_it_lost() {
                 Prompt::Box([(10 + 3 * (step - 1)) as f32 - 5.0, 15.0, (30 + 3 * (step - 1)) as f32 + 5.0, 45.0])
             );
         }
-        // The second box never holds the object: held with an empty mask, then lost and no longer prompted.
+        // The second box never holds the object: held with an empty mask, then lost. A lost object is still
+        // prompted with its last prompt (so the segmenter's graph keeps its shapes), and its result ignored.
         let want = if step < 2 { TrackStatus::Held { missed: step + 1 } } else { TrackStatus::Lost };
         assert_eq!(out[1].status, want, "step {step}");
         assert!(bounding_box(&out[1].mask).is_none());
+        assert_eq!(tracker.next_prompts()[1], Prompt::Box([100.0, 0.0, 119.0, 10.0]), "step {step}");
     }
     // The square is gone: its last mask is kept for 2 steps, then it is lost.
     let last = bounding_box(&tracker.step(&mut seg, &frame).unwrap()[0].mask);

@@ -69,7 +69,7 @@ pub enum TrackStatus {
     Tracked,
     /// This step's mask was not taken (`missed` steps in a row); the mask is the last good one.
     Held { missed: usize },
-    /// Missed for more than `hold_steps`: no longer prompted; the mask is empty.
+    /// Missed for more than `hold_steps`: the mask is empty, and what the segmenter finds is ignored.
     Lost,
 }
 
