@@ -647,12 +647,8 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
         let masks = g.objects[0].iter().map(|o| o.mask.clone()).collect();
         on_gpu.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
         let without = on_gpu.step_stats();
-        let (side, d, lr) =
-            (small_segmenter_config().encoder.image_size, 256, on_gpu.config().perception.vit.image_size);
-        let hw = 60 * 100;
-        let sam = 3 * side * side;
-        let up =
-            |objects: usize, cams: usize| cams * (sam + 3 * hw) + objects * (2 * d + 1 + hw) + (2 - cams) * 3 * lr * lr;
+        let (d, lr, hw) = (256, on_gpu.config().perception.vit.image_size, 60 * 100);
+        let up = |objects: usize, cams: usize| cams * 3 * hw + objects * (2 * d + 1 + hw) + (2 - cams) * 3 * lr * lr;
         assert_eq!((without.submissions, with.submissions), (1, 1));
         assert!(with.dispatches > without.dispatches + 50, "{with:?} against {without:?}");
         assert_eq!(with.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(2, 1) as u64);

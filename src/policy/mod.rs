@@ -31,14 +31,15 @@ use crate::backend::{DispatchTime, Executable};
 use crate::budget::{read_capped, Budget};
 use crate::diffusion::Sampler;
 use crate::error::{Error, Result};
-use crate::graph::Graph;
+use crate::graph::{Graph, TensorId};
 use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
 use crate::segment::track::declare_choice;
 use crate::segment::{
-    frame_shapes, FramePrompts, FrameShape, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker, MAX_OBJECTS,
+    frame_shapes, frame_tensor, FramePrompts, FrameShape, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker,
+    MAX_OBJECTS,
 };
 use crate::tensor::{Rng, Tensor};
 use image::{GrayImage, RgbImage};
@@ -221,6 +222,10 @@ pub struct Policy {
     segmenter: Option<Segmenter>,
     trackers: Vec<Tracker>,
 }
+
+/// Segmenter stages a policy keeps built (one per list of segmented cameras with their frame sizes and object
+/// counts); past it they are all dropped and rebuilt as steps need them.
+const MAX_STAGES: usize = 8;
 
 /// Largest magnitude a normalised state feature may have: the network was trained on [-1, 1], and a state ten
 /// thousand ranges away from its limits is a unit or sensor error, not an observation.
@@ -519,16 +524,15 @@ impl Policy {
         let frames: Vec<FramePrompts> =
             segmented.iter().zip(&prompts).map(|(&i, p)| (&obs.cameras[i].frame, &p[..])).collect();
         let key = StageKey { cameras: segmented.iter().copied().zip(frame_shapes(&frames)).collect() };
-        let mut inputs = segmenter.inputs(&frames)?.to_vec();
+        let mut inputs = vec![segmenter.prompt_tokens(&frames)?];
         for &i in &segmented {
             let frame = &obs.cameras[i].frame;
             let (w, h) = frame.dimensions();
-            let planes = (0..3).flat_map(|ch| frame.pixels().map(move |p| p[ch] as f32 / 255.0)).collect();
             let thresholds = trackers[i].thresholds();
             let fallbacks = trackers[i].fallbacks(w, h);
             let fallback_data = fallbacks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32));
             let objects = thresholds.len();
-            inputs.push(Tensor::new([3, h as usize, w as usize], planes)?);
+            inputs.push(frame_tensor(frame));
             inputs.push(Tensor::new([objects, 1], thresholds)?);
             inputs.push(Tensor::new([objects, 1, h as usize, w as usize], fallback_data.collect())?);
         }
@@ -550,13 +554,21 @@ impl Policy {
         let segmenter = self.segmenter.as_ref().expect("a stage needs a segmenter");
         let graph = stage_graph(&self.config, segmenter, key)?;
         check_activations("segmenter", &graph, &self.budget)?;
+        // Frames whose sizes keep changing would otherwise keep a stage (and its weights) for every size.
         match &mut self.engine {
             Engine::Cpu { stages, .. } => {
+                if stages.len() >= MAX_STAGES {
+                    stages.clear();
+                }
                 stages.insert(key.clone(), CpuExecutable::new(graph)?);
             }
             Engine::Gpu { gpu, stages, perception, .. } => {
                 let options = GpuOptions { precision: perception.precision(), ..Default::default() };
-                stages.insert(key.clone(), gpu.load(graph, options)?);
+                let stage = gpu.load(graph, options)?;
+                if stages.len() >= MAX_STAGES {
+                    stages.clear();
+                }
+                stages.insert(key.clone(), stage);
             }
         }
         Ok(())
@@ -697,22 +709,29 @@ impl Policy {
 }
 
 /// A step's segmenter stage: the segmenter on the segmented cameras' frames, the tracker's choice for each
-/// ([`declare_choice`]), and every camera's mask image for perception. Inputs: the segmenter's image and prompts;
-/// per segmented camera its frame [3, h, w] (0..1), thresholds [objects, 1] and fallbacks [objects, 1, h, w]
+/// ([`declare_choice`]), and every camera's mask image for perception. Inputs: the segmenter's prompt tokens; per
+/// segmented camera its frame [3, h, w] (0..1; SAM's input and the masked frame are made from it on the device),
+/// thresholds [objects, 1] and fallbacks [objects, 1, h, w]
 /// ([`Tracker::thresholds`], [`Tracker::fallbacks`]); then the mask images composed on the host, if any. Outputs:
 /// every camera's mask image [cameras, 3, side, side], then per segmented camera its grown masks, choices and IoUs.
 fn stage_graph(config: &PolicyConfig, segmenter: &Segmenter, key: &StageKey) -> Result<Graph> {
     let mut g = Graph::new();
-    let shapes: Vec<FrameShape> = key.cameras.iter().map(|c| c.1).collect();
-    let found = segmenter.declare(&mut g, &shapes)?;
-    let grow = segmenter.config().tracking.grow_masks;
-    let side = config.perception.vit.image_size;
-    let (mut composed, mut results) = (vec![None; config.cameras.len()], Vec::new());
-    for (&(cam, f), (logits, iou)) in key.cameras.iter().zip(found) {
+    let objects = key.cameras.iter().map(|c| c.1.objects).sum::<usize>();
+    let prompts = g.input("prompts", [objects, 2, segmenter.config().decoder.embed_dim])?;
+    let mut cameras = Vec::with_capacity(key.cameras.len());
+    for &(cam, f) in &key.cameras {
         let name = &config.cameras[cam];
         let frame = g.input(&format!("{name}.frame"), [3, f.height, f.width])?;
         let thresholds = g.input(&format!("{name}.thresholds"), [f.objects, 1])?;
         let fallbacks = g.input(&format!("{name}.fallbacks"), [f.objects, 1, f.height, f.width])?;
+        cameras.push((cam, (frame, f), thresholds, fallbacks));
+    }
+    let frames: Vec<(TensorId, FrameShape)> = cameras.iter().map(|c| c.1).collect();
+    let found = segmenter.declare(&mut g, &frames, prompts)?;
+    let grow = segmenter.config().tracking.grow_masks;
+    let side = config.perception.vit.image_size;
+    let (mut composed, mut results) = (vec![None; config.cameras.len()], Vec::new());
+    for ((cam, (frame, _), thresholds, fallbacks), (logits, iou)) in cameras.into_iter().zip(found) {
         let (grown, taken, shown) = declare_choice(&mut g, logits, iou, thresholds, fallbacks, grow)?;
         results.extend([grown, taken, iou]);
         composed[cam] = preprocess::declare_mask_image(&mut g, config.mask_style, frame, shown, side)?;

@@ -1,10 +1,11 @@
 //! Segment and track the task objects on the runtime: MobileSAM (`model::tiny_vit`, `model::sam`) prompted with one
 //! box or one point per object, and a tracker that turns each step's mask into the next step's box prompt (`track`).
 //!
-//! A frame goes through SAM's preprocessing on the host (the longest side resized to the model's input, SAM's pixel
-//! mean and std, zero padding to the square), then one graph on the segmenter's backend runs the image encoder and
-//! the mask decoder for every object's prompt and upsamples the low-resolution masks to the frame as SAM does (to
-//! the input square, the padding cropped, to the frame); the host thresholds them at 0. A policy adds the tracker's
+//! One graph on the segmenter's backend takes the frames as they are and does all of it: SAM's preprocessing (the
+//! longest side resized to the model's input, SAM's pixel mean and std, zero padding to the square), the image
+//! encoder, the mask decoder for every object's prompt (its tokens made on the host), and the upsampling of the
+//! low-resolution masks to the frame as SAM does (to the input square, the padding cropped, to the frame); the host
+//! thresholds them at 0. A policy adds the tracker's
 //! choice and the mask image to the same graph ([`track::declare_choice`]), so its step stays on the device.
 //!
 //! Not like SAM: the frame is resized with the runtime's bilinear rule (PyTorch's align_corners=False, no
@@ -13,7 +14,6 @@
 
 pub mod track;
 
-use crate::backend::cpu::layout::resize_bilinear;
 use crate::backend::gpu::{Precision, StepStats};
 use crate::backend::DispatchTime;
 use crate::error::{Error, Result};
@@ -36,6 +36,9 @@ const PIXEL_STD: [f32; 3] = [58.395, 57.12, 57.375];
 pub const MAX_OBJECTS: usize = 64;
 /// Frames one run of the graph segments together (one GPU submission); more run as several.
 pub const MAX_FRAMES: usize = 16;
+
+/// Executables a `Segmenter` keeps built (one per list of frame shapes); past it they are all dropped.
+const MAX_EXECUTABLES: usize = 8;
 
 /// One frame's part of a segmenter graph: its size and its number of objects.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -206,36 +209,68 @@ impl Segmenter {
         }
     }
 
-    /// Declares the segmenter on `g` for frames of `shapes`: inputs `image` [F, 3, S, S] and `prompts`
-    /// [objects, 2, 256] (a box's two corners, or a point and SAM's padding point; frame f's objects in turn), as
-    /// [`Segmenter::inputs`] makes them. Per frame, the first mask token's logits upsampled to the frame as SAM
-    /// postprocesses them (to the input square, the padding cropped, to the frame) [objects, 1, h, w], and its IoU
-    /// prediction [objects, 1].
-    pub fn declare(&self, g: &mut Graph, shapes: &[FrameShape]) -> Result<Vec<(TensorId, TensorId)>> {
-        let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
-        let objects: Vec<usize> = shapes.iter().map(|f| f.objects).collect();
-        let image = g.input("image", [shapes.len(), 3, s, s])?;
-        let prompts = g.input("prompts", [objects.iter().sum(), 2, d])?;
+    /// Declares the segmenter on `g` for `frames` (each a [3, h, w] tensor of `g` with values in 0..1, as
+    /// [`frame_tensor`] makes it, and its shape) and `prompts` [objects, 2, 256] (a box's two corners, or a point
+    /// and SAM's padding point; frame f's objects in turn, as [`Segmenter::prompt_tokens`] makes them). Per frame,
+    /// the first mask token's logits upsampled to the frame as SAM postprocesses them (to the input square, the
+    /// padding cropped, to the frame) [objects, 1, h, w], and its IoU prediction [objects, 1].
+    pub fn declare(
+        &self,
+        g: &mut Graph,
+        frames: &[(TensorId, FrameShape)],
+        prompts: TensorId,
+    ) -> Result<Vec<(TensorId, TensorId)>> {
+        let s = self.cfg.encoder.image_size;
+        let objects: Vec<usize> = frames.iter().map(|f| f.1.objects).collect();
+        g.set_scope("segmenter.preprocess");
+        let images =
+            frames.iter().map(|&(frame, shape)| self.declare_input(g, frame, shape)).collect::<Result<Vec<_>>>()?;
+        let image = if images.len() == 1 { images[0] } else { g.concat(&images, 0)? };
         let encoder = self.weights.read("image_encoder.", |r| TinyVit::declare(g, &self.cfg.encoder, r))?;
         let embedding = encoder.embed(g, image)?;
         let decoder = self.weights.read("mask_decoder.", |r| MaskDecoder::declare(g, &self.prompts, r))?;
         let (masks, iou) = decoder.decode(g, embedding, prompts, &objects)?;
         g.set_scope("segmenter.postprocess");
         let mut first = 0; // the frame's first object in the batch
-        let mut out = Vec::with_capacity(shapes.len());
-        for f in shapes {
+        let mut out = Vec::with_capacity(frames.len());
+        for &(_, f) in frames {
             let (rh, rw) = self.resized_side(f.height, f.width);
             let own = g.slice(masks, 0, first, first + f.objects)?;
             let logits = g.slice(own, 1, 0, 1)?;
             let square = g.resize_bilinear(logits, [s, s])?;
-            let cropped = g.slice(square, 2, 0, rh)?;
-            let cropped = g.slice(cropped, 3, 0, rw)?;
+            let cropped = if rh < s { g.slice(square, 2, 0, rh)? } else { square };
+            let cropped = if rw < s { g.slice(cropped, 3, 0, rw)? } else { cropped };
             let logits = g.resize_bilinear(cropped, [f.height, f.width])?;
             let own_iou = g.slice(iou, 0, first, first + f.objects)?;
             out.push((logits, g.slice(own_iou, 1, 0, 1)?));
             first += f.objects;
         }
         Ok(out)
+    }
+
+    /// SAM's preprocessing of one frame [3, h, w] (0..1) in a graph: the longest side resized to the input side
+    /// S (bilinear), SAM's pixel mean and std, zero padding to [1, 3, S, S].
+    fn declare_input(&self, g: &mut Graph, frame: TensorId, shape: FrameShape) -> Result<TensorId> {
+        let s = self.cfg.encoder.image_size;
+        let (h, w) = (shape.height, shape.width);
+        let (rh, rw) = self.resized_side(h, w);
+        let x = g.reshape(frame, [1, 3, h, w])?;
+        let x = if (rh, rw) == (h, w) { x } else { g.resize_bilinear(x, [rh, rw])? };
+        // (255 x - mean) / std: SAM's statistics are in 0..255 units.
+        let scale = g.weight("pixel_scale", Tensor::new([3, 1, 1], PIXEL_STD.map(|d| 255.0 / d).to_vec())?)?;
+        let shift = (0..3).map(|c| -PIXEL_MEAN[c] / PIXEL_STD[c]).collect();
+        let shift = g.weight("pixel_shift", Tensor::new([3, 1, 1], shift)?)?;
+        let x = g.mul(x, scale)?;
+        let mut x = g.add(x, shift)?;
+        if rw < s {
+            let zeros = g.weight("padding", Tensor::new([1, 3, rh, s - rw], vec![0.0; 3 * rh * (s - rw)])?)?;
+            x = g.concat(&[x, zeros], 3)?;
+        }
+        if rh < s {
+            let zeros = g.weight("padding", Tensor::new([1, 3, s - rh, s], vec![0.0; 3 * (s - rh) * s])?)?;
+            x = g.concat(&[x, zeros], 2)?;
+        }
+        Ok(x)
     }
 
     /// SAM's ResizeLongestSide.get_preprocess_shape: a frame's (height, width) once its longest side is the
@@ -245,10 +280,16 @@ impl Segmenter {
         (((h as f64 * scale) + 0.5) as usize, ((w as f64 * scale) + 0.5) as usize)
     }
 
-    /// [`Segmenter::declare`]'s graph with its logits and IoUs as outputs, frame by frame.
+    /// [`Segmenter::declare`]'s graph with its logits and IoUs as outputs, frame by frame. Inputs: each frame, then
+    /// the prompt tokens.
     fn graph(&self, shapes: &[FrameShape]) -> Result<Graph> {
         let mut g = Graph::new();
-        for (logits, iou) in self.declare(&mut g, shapes)? {
+        let frames = (shapes.iter().enumerate())
+            .map(|(f, &shape)| Ok((g.input(&format!("frame{f}"), [3, shape.height, shape.width])?, shape)))
+            .collect::<Result<Vec<_>>>()?;
+        let objects = shapes.iter().map(|f| f.objects).sum::<usize>();
+        let prompts = g.input("prompts", [objects, 2, self.cfg.decoder.embed_dim])?;
+        for (logits, iou) in self.declare(&mut g, &frames, prompts)? {
             g.output(logits);
             g.output(iou);
         }
@@ -266,43 +307,34 @@ impl Segmenter {
                 }
                 None => (Box::new(CpuExecutable::new(g)?), 0),
             };
+            if self.exes.len() >= MAX_EXECUTABLES {
+                self.exes.clear(); // frames whose sizes keep changing would otherwise keep one for every size
+            }
             self.exes.insert(shapes.to_vec(), loaded);
         }
         Ok(&mut self.exes.get_mut(shapes).expect("inserted above").0)
     }
 
     /// What the segmenter's runs moved and dispatched on the GPU since the last call (nothing on the CPU backend):
-    /// one submission a call of [`Segmenter::segment_frames`], the images and prompt tokens up, the masks and IoUs
+    /// one submission a batch of [`Segmenter::segment_frames`], the frames and prompt tokens up, the logits and IoUs
     /// back.
     pub fn take_stats(&mut self) -> StepStats {
         std::mem::take(&mut self.moved)
     }
 
-    /// SAM's input for `frame`: [1, 3, S, S] normalised and zero-padded, and the resized frame's (height, width).
+    /// SAM's input for `frame`, as the segmenter's graph makes it (on the CPU backend): [1, 3, S, S] normalised
+    /// and zero-padded, and the resized frame's (height, width).
     pub fn preprocess(&self, frame: &RgbImage) -> Result<(Tensor, (usize, usize))> {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
-        let s = self.cfg.encoder.image_size;
         if w == 0 || h == 0 {
             return Err(Error::Input { name: "frame".into(), msg: "is empty".into() });
         }
-        let (rh, rw) = self.resized_side(h, w);
-        let mut planes = vec![0.0f32; 3 * h * w];
-        for (i, px) in frame.pixels().enumerate() {
-            for c in 0..3 {
-                planes[c * h * w + i] = px[c] as f32;
-            }
-        }
-        let mut resized = vec![0.0f32; 3 * rh * rw];
-        resize_bilinear(&planes, h, w, rh, rw, &mut resized);
-        let mut image = vec![0.0f32; 3 * s * s];
-        for c in 0..3 {
-            for y in 0..rh {
-                for x in 0..rw {
-                    image[(c * s + y) * s + x] = (resized[(c * rh + y) * rw + x] - PIXEL_MEAN[c]) / PIXEL_STD[c];
-                }
-            }
-        }
-        Ok((Tensor::new([1, 3, s, s], image)?, (rh, rw)))
+        let mut g = Graph::new();
+        let input = g.input("frame", [3, h, w])?;
+        let image = self.declare_input(&mut g, input, FrameShape { width: w, height: h, objects: 1 })?;
+        g.output(image);
+        let image = CpuExecutable::new(g)?.run(&[frame_tensor(frame)])?.remove(0);
+        Ok((image, self.resized_side(h, w)))
     }
 
     /// The mask of each prompt's object in `frame` (SAM's single-mask output, the first mask token).
@@ -359,14 +391,20 @@ impl Segmenter {
         Ok(times)
     }
 
-    /// The inputs of [`Segmenter::declare`]'s graph for checked frames' prompts: the images and prompt tokens.
-    pub fn inputs(&self, frames: &[FramePrompts]) -> Result<[Tensor; 2]> {
-        let (s, d) = (self.cfg.encoder.image_size, self.cfg.decoder.embed_dim);
-        let (mut images, mut tokens) = (Vec::new(), Vec::new());
+    /// The inputs of [`Segmenter::graph`] for checked frames' prompts: each frame, then the prompt tokens.
+    fn inputs(&self, frames: &[FramePrompts]) -> Result<Vec<Tensor>> {
+        let mut inputs: Vec<Tensor> = frames.iter().map(|(frame, _)| frame_tensor(frame)).collect();
+        inputs.push(self.prompt_tokens(frames)?);
+        Ok(inputs)
+    }
+
+    /// The prompt tokens [objects, 2, 256] of checked frames' prompts, frame by frame, for [`Segmenter::declare`].
+    pub fn prompt_tokens(&self, frames: &[FramePrompts]) -> Result<Tensor> {
+        let d = self.cfg.decoder.embed_dim;
+        let mut tokens = Vec::new();
         for &(frame, prompts) in frames {
-            let (image, (rh, rw)) = self.preprocess(frame)?;
-            images.extend_from_slice(&image.data);
             let (w, h) = (frame.width() as usize, frame.height() as usize);
+            let (rh, rw) = self.resized_side(h, w);
             // Coordinates into the resized frame, as SAM's apply_boxes and apply_coords; each prompt is two tokens.
             let (sx, sy) = (rw as f32 / w as f32, rh as f32 / h as f32);
             for p in prompts {
@@ -378,10 +416,15 @@ impl Segmenter {
             }
         }
         let objects = tokens.len() / (2 * d);
-        let images = Tensor::new([frames.len(), 3, s, s], images)?;
-        let tokens = Tensor::new([objects, 2, d], tokens)?;
-        Ok([images, tokens])
+        Tensor::new([objects, 2, d], tokens)
     }
+}
+
+/// A frame as the segmenter's graph takes it: [3, h, w], each channel's pixels in 0..1.
+pub fn frame_tensor(frame: &RgbImage) -> Tensor {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let planes = (0..3).flat_map(|c| frame.pixels().map(move |p| p[c] as f32 / 255.0)).collect();
+    Tensor::new([3, h, w], planes).expect("3 planes of the frame's pixels")
 }
 
 /// Why `frames` cannot be segmented, if they cannot: no frames, or a frame whose prompts are too few, too many or

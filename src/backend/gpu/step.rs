@@ -29,10 +29,10 @@ pub struct FeatureRing {
 pub struct StepStats {
     pub submissions: usize,
     pub dispatches: usize,
-    /// Host to device: the preprocessed frames, mask images, state and noise (and the segmenter's images and
-    /// prompt tokens).
+    /// Host to device: the preprocessed frames, mask images, state and noise (and, with a segmenter stage, the
+    /// frames at their own size, the prompt tokens and the trackers' thresholds and fallback masks).
     pub uploaded_bytes: u64,
-    /// Device to host: the chunk and the timestamps (and the segmenter's low-resolution masks and IoUs).
+    /// Device to host: the chunk and the timestamps (and the segmenter's masks, choices and IoUs).
     pub read_back_bytes: u64,
 }
 
