@@ -937,3 +937,35 @@ fn the_trackers_choice_in_a_graph_matches_the_host_on_both_backends() {
         assert_eq!(statuses[3], ["tracked", "lost", "lost", "held"], "{backend}");
     }
 }
+
+/// A policy keeps a segmenter stage per list of frame shapes, at most 8: frames of ten sizes in turn, then the
+/// first size again, are each segmented and tracked, and a size seen before gives what it gave then.
+#[test]
+fn frames_of_many_sizes_each_get_a_stage_within_the_bound() {
+    let dir = policy_with_segmenter("many-sizes");
+    let mut policy = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();
+    let frame = |w: u32, h: u32| RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 5) as u8, (y * 7) as u8, 90]));
+    let step = |policy: &mut Policy, w: u32, masks: Masks| {
+        let cameras = vec![
+            CameraObservation { frame: frame(w, 40), masks },
+            CameraObservation { frame: test_frame(), masks: Masks::Objects(vec![]) },
+        ];
+        policy.act(&Observation { cameras, state: vec![0.0; 5] }).unwrap()
+    };
+    let start = |policy: &mut Policy, w: u32| {
+        policy.reset();
+        policy.set_seed(5);
+        let first = step(policy, w, Masks::Prompts(as_prompts(&[[2.0, 2.0, 30.0, 30.0]])));
+        let next = step(policy, w, Masks::Track);
+        assert_eq!((first.objects[0].len(), next.objects[0].len()), (1, 1));
+        assert_eq!(first.objects[0][0].mask.dimensions(), (w, 40));
+        (first, next)
+    };
+    let (first, next) = start(&mut policy, 50);
+    for w in 51..60 {
+        start(&mut policy, w);
+    }
+    let (again, again_next) = start(&mut policy, 50);
+    assert_eq!((again.actions, again_next.actions), (first.actions, next.actions));
+    assert_eq!(again.objects, first.objects);
+}
