@@ -97,6 +97,46 @@ fn dilate(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     dly[i] = S(m);
 }
 
+// Triangle-filter resampling of the middle axis of [outer, len, inner] to [outer, size, inner]: the image crate's
+// `imageops::resize` with FilterType::Triangle along one axis (support 1, widened by the ratio when shrinking,
+// weights normalised to sum 1), its taps computed as src/backend/cpu/layout.rs's triangle_taps computes them. Both
+// axes in turn are antialiased bilinear resizing. One thread an output; taps at most 2 * ratio + 3.
+struct ResampleParams {
+    n: u32,      // output elements = outer * size * inner
+    len: u32,
+    size: u32,
+    inner: u32,
+}
+@group(0) @binding(0) var<uniform> rsp: ResampleParams;
+@group(0) @binding(1) var<storage, read_write> rsx: array<S>; // [outer, len, inner]
+@group(0) @binding(2) var<storage, read_write> rsy: array<S>; // [outer, size, inner]
+
+@compute @workgroup_size(256)
+fn resample(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= rsp.n) { return; }
+    let j = i % rsp.inner;
+    let o = (i / rsp.inner) % rsp.size;
+    let base = (i / (rsp.inner * rsp.size)) * rsp.len * rsp.inner + j;
+    let ratio = f32(rsp.len) / f32(rsp.size);
+    let support = max(ratio, 1.0);
+    let centre = (f32(o) + 0.5) * ratio;
+    let left = clamp(i32(floor(centre - support)), 0, i32(rsp.len) - 1);
+    let right = clamp(i32(ceil(centre + support)), left + 1, i32(rsp.len));
+    let c = centre - 0.5;
+    var sum = 0.0;
+    for (var t = left; t < right; t++) {
+        sum += max(1.0 - abs((f32(t) - c) / support), 0.0);
+    }
+    var acc = 0.0;
+    for (var t = left; t < right; t++) {
+        let w = max(1.0 - abs((f32(t) - c) / support), 0.0) / sum;
+        acc += f32(rsx[base + u32(t) * rsp.inner]) * w;
+    }
+    rsy[i] = S(acc);
+}
+
 // Bilinear resize (up or down), PyTorch's align_corners=False: source = (dst + 0.5) * in / out - 0.5, clamped at
 // 0, between the two nearest source pixels (the second clamped to the edge). Shares UpsampleParams' layout.
 @group(0) @binding(0) var<uniform> rbp: UpsampleParams;

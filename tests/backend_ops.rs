@@ -600,6 +600,22 @@ fn layout_family() {
             let x = b.input(&[1, 2, 6, 6], 1.0);
             b.g.dilate(x, 0)
         }),
+        case("resize_antialiased [2,3,37,23] -> [16,9] (down, non-integer)", ARITH, |b| {
+            let x = b.input(&[2, 3, 37, 23], 1.0);
+            b.g.resize_antialiased(x, [16, 9])
+        }),
+        case("resize_antialiased [1,3,13,7] -> [40,21] (up)", ARITH, |b| {
+            let x = b.input(&[1, 3, 13, 7], 1.0);
+            b.g.resize_antialiased(x, [40, 21])
+        }),
+        case("resize_antialiased [1,3,480,64] -> [64,64] (7.5x down, rows only)", ARITH, |b| {
+            let x = b.input(&[1, 3, 480, 64], 1.0);
+            b.g.resize_antialiased(x, [64, 64])
+        }),
+        case("resample [1,2,9,31] axis 3 -> 1", ARITH, |b| {
+            let x = b.input(&[1, 2, 9, 31], 1.0);
+            b.g.resample(x, 3, 1)
+        }),
         case("permute [2,3,4,5] -> [0,2,3,1]", ARITH, |b| {
             let x = b.input(&[2, 3, 4, 5], 1.0);
             b.g.permute(x, &[0, 2, 3, 1])

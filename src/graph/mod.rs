@@ -150,6 +150,14 @@ pub enum Op {
     ResizeBilinear {
         size: [usize; 2],
     },
+    /// Resampling of one axis (2 or 3) of an NCHW map to `size` by the image crate's triangle filter (its
+    /// `imageops::resize` with `FilterType::Triangle`: support 1, widened by the ratio when shrinking, weights
+    /// normalised to sum 1); both axes, rows first, are antialiased bilinear resizing, as PyTorch's
+    /// interpolate(mode="bilinear", antialias=True).
+    Resample {
+        axis: usize,
+        size: usize,
+    },
     /// A view with the same elements; costs nothing (the output aliases the input's storage).
     Reshape,
     Permute {
@@ -192,6 +200,7 @@ impl Op {
             Op::GroupedAttention { .. } => "grouped_attention",
             Op::UpsampleNearest { .. } => "upsample_nearest",
             Op::ResizeBilinear { .. } => "resize_bilinear",
+            Op::Resample { .. } => "resample",
             Op::Reshape => "reshape",
             Op::Permute { .. } => "permute",
             Op::Concat { .. } => "concat",
@@ -704,6 +713,35 @@ impl Graph {
             );
         }
         self.push(Op::ResizeBilinear { size }, vec![x], Shape::new([s.dims()[0], s.dims()[1], size[0], size[1]]))
+    }
+
+    /// One axis (2 or 3) of an NCHW map resampled to `size` by the triangle filter ([`Op::Resample`]).
+    pub fn resample(&mut self, x: TensorId, axis: usize, size: usize) -> Result<TensorId> {
+        let s = self.shape(x).clone();
+        if s.rank() != 4 || !(axis == 2 || axis == 3) || size == 0 || s.numel() == 0 {
+            return shape_err(
+                "resample",
+                format!(
+                    "needs a non-empty NCHW map, axis 2 or 3 and a positive size, got {} axis {axis} to {size}",
+                    self.describe(&[x])
+                ),
+            );
+        }
+        let mut out = s.dims().to_vec();
+        out[axis] = size;
+        self.push(Op::Resample { axis, size }, vec![x], Shape::new(out))
+    }
+
+    /// An NCHW map resized to `size` by the image crate's triangle filter, rows first (antialiased bilinear, as
+    /// PyTorch's interpolate(mode="bilinear", antialias=True)); an axis already at its size is left alone.
+    pub fn resize_antialiased(&mut self, x: TensorId, size: [usize; 2]) -> Result<TensorId> {
+        let mut y = x;
+        for (axis, side) in [(2, size[0]), (3, size[1])] {
+            if self.shape(y).rank() != 4 || self.shape(y).dims()[axis] != side {
+                y = self.resample(y, axis, side)?;
+            }
+        }
+        Ok(y)
     }
 
     pub fn reshape(&mut self, x: TensorId, shape: impl Into<Shape>) -> Result<TensorId> {

@@ -174,53 +174,15 @@ pub fn declare_mask_image(
 }
 
 /// [`push_clip_tensor`] in a graph: `x` [3, h, w] with values in 0..1 resized to [3, side, side] by the same
-/// triangle filter (as two matmuls with its weights: the rows, then the columns) and CLIP-normalised.
+/// triangle filter ([`Graph::resize_antialiased`]) and CLIP-normalised.
 pub fn declare_clip_tensor(g: &mut Graph, x: TensorId, side: usize) -> Result<TensorId> {
     let d = g.shape(x).dims().to_vec();
-    let (h, w) = (d[1], d[2]);
-    let resized = if (h, w) == (side, side) {
-        x
-    } else {
-        let columns = g.weight("resize_columns", triangle_weights(w, side)?)?;
-        let rows = g.weight("resize_rows", triangle_weights(h, side)?)?;
-        let across = g.matmul(x, columns, true)?; // [3, h, side]
-        let across = g.permute(across, &[0, 2, 1])?;
-        let down = g.matmul(across, rows, true)?; // [3, side (x), side (y)]
-        g.permute(down, &[0, 2, 1])?
-    };
+    let x = g.reshape(x, [1, d[0], d[1], d[2]])?;
+    let resized = g.resize_antialiased(x, [side, side])?;
+    let resized = g.reshape(resized, [d[0], side, side])?;
     let inv_std = g.weight("clip_inv_std", Tensor::new([3, 1, 1], CLIP_STD.map(|s| 1.0 / s).to_vec())?)?;
     let shift =
         g.weight("clip_shift", Tensor::new([3, 1, 1], (0..3).map(|c| -CLIP_MEAN[c] / CLIP_STD[c]).collect())?)?;
     let scaled = g.mul(resized, inv_std)?;
     g.add(scaled, shift)
-}
-
-/// The image crate's triangle filter from `len` pixels to `out` as a matrix [out, len]: the weights of `imageops::resize`'s horizontal and vertical
-/// passes (support 1, widened by the ratio when shrinking, normalised to sum 1).
-fn triangle_weights(len: usize, out: usize) -> Result<Tensor> {
-    let ratio = len as f32 / out as f32;
-    let sratio = ratio.max(1.0);
-    let support = sratio; // the triangle's support is 1
-    let mut m = vec![0.0f32; len * out];
-    for o in 0..out {
-        let centre = (o as f32 + 0.5) * ratio;
-        let left = ((centre - support).floor() as i64).clamp(0, len as i64 - 1) as usize;
-        let right = ((centre + support).ceil() as i64).clamp(left as i64 + 1, len as i64) as usize;
-        let centre = centre - 0.5;
-        let ws: Vec<f32> = (left..right)
-            .map(|i| {
-                let x = ((i as f32 - centre) / sratio).abs();
-                if x < 1.0 {
-                    1.0 - x
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let sum: f32 = ws.iter().sum();
-        for (i, wt) in (left..right).zip(ws) {
-            m[o * len + i] = wt / sum;
-        }
-    }
-    Tensor::new([out, len], m)
 }

@@ -62,6 +62,40 @@ pub fn dilate(x: &[f32], h: usize, w: usize, radius: usize, out: &mut [f32]) {
     });
 }
 
+/// The image crate's triangle-filter taps from `len` pixels to `out` (`imageops::resize`'s horizontal and vertical
+/// passes: support 1, widened by the ratio when shrinking, normalised to sum 1): for each output index, its first
+/// source index and the weights from there. WGSL's `resample` computes the same in the same order.
+pub fn triangle_taps(len: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
+    let ratio = len as f32 / out as f32;
+    let support = ratio.max(1.0);
+    (0..out)
+        .map(|o| {
+            let centre = (o as f32 + 0.5) * ratio;
+            let left = ((centre - support).floor() as i64).clamp(0, len as i64 - 1) as usize;
+            let right = ((centre + support).ceil() as i64).clamp(left as i64 + 1, len as i64) as usize;
+            let centre = centre - 0.5;
+            let ws: Vec<f32> = (left..right).map(|i| (1.0 - ((i as f32 - centre) / support).abs()).max(0.0)).collect();
+            let sum: f32 = ws.iter().sum();
+            (left, ws.into_iter().map(|w| w / sum).collect())
+        })
+        .collect()
+}
+
+/// x [outer, len, inner] -> out [outer, size, inner] by the triangle filter along the middle axis.
+pub fn resample(x: &[f32], len: usize, inner: usize, size: usize, out: &mut [f32]) {
+    let taps = triangle_taps(len, size);
+    out.par_chunks_mut(size * inner).enumerate().for_each(|(p, o)| {
+        let src = &x[p * len * inner..(p + 1) * len * inner];
+        for ((left, ws), line) in taps.iter().zip(o.chunks_exact_mut(inner)) {
+            line.fill(0.0);
+            for (k, w) in ws.iter().enumerate() {
+                let row = &src[(left + k) * inner..][..inner];
+                line.iter_mut().zip(row).for_each(|(d, &v)| *d += v * w);
+            }
+        }
+    });
+}
+
 /// PyTorch's bilinear taps along one axis (align_corners=False, as `upsample_bilinear2d`'s CPU kernel computes
 /// them in f32): for each output index, the two source indices and the second one's weight.
 fn bilinear_taps(out: usize, len: usize) -> Vec<(usize, usize, f32)> {

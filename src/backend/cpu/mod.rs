@@ -476,6 +476,11 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             let xs = shape(0).dims();
             layout::upsample_nearest(ins[0], xs[2], xs[3], size[0], size[1], out)
         }
+        Op::Resample { axis, size } => {
+            let d = shape(0).dims();
+            let inner = if *axis == 2 { d[3] } else { 1 };
+            layout::resample(ins[0], d[*axis], inner, *size, out)
+        }
         Op::ResizeBilinear { size } => {
             let xs = shape(0).dims();
             layout::resize_bilinear(ins[0], xs[2], xs[3], size[0], size[1], out)

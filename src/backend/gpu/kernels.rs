@@ -668,6 +668,13 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
             let params = Params::default().u(n).u(xs[2]).u(xs[3]).u(size[0]).u(size[1]).done();
             one(k("layout.wgsl", "upsample_nearest"), params, vec![x, out], fold(name, n, 256)?)
         }
+        Op::Resample { axis, size } => {
+            let d = shape(0).dims();
+            let inner = if *axis == 2 { d[3] } else { 1 };
+            let n = os.numel();
+            let params = Params::default().u(n).u(d[*axis]).u(*size).u(inner).done();
+            one(k("layout.wgsl", "resample"), params, vec![x, out], fold(name, n, 256)?)
+        }
         Op::ResizeBilinear { size } => {
             let xs = shape(0).dims();
             let n = os.numel();
