@@ -741,14 +741,18 @@ fn stage_graph(config: &PolicyConfig, segmenter: &Segmenter, key: &StageKey) -> 
     let mut next = 0; // the next camera's image among those given
     let mut images = Vec::with_capacity(composed.len());
     for c in composed {
-        images.push(match (c, given) {
+        let image = match (c, given) {
             (Some(image), _) => image,
             (None, Some(given)) => {
                 next += 1;
                 g.slice(given, 0, next - 1, next)?
             }
-            (None, None) => unreachable!("counted above"),
-        });
+            (None, None) => {
+                let msg = "a camera's mask image is neither composed nor given".into();
+                return Err(Error::Config { field: "segmenter".into(), msg });
+            }
+        };
+        images.push(image);
     }
     let images = g.concat(&images, 0)?;
     g.output(images);

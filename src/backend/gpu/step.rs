@@ -184,6 +184,8 @@ impl FeatureRing {
             Some((stage, _)) => (1..stage.graph().outputs.len()).map(|k| values(stage, k, read[k].3)).collect(),
             None => Vec::new(),
         };
+        // Without a stage its two queries were not written this step (wgpu resolves them as 0, or as an earlier
+        // step's times), and are not read.
         let device_times = self.timestamps.as_ref().map(|_| {
             let t: Vec<u64> = decode(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
             let ns = gpu.queue.get_timestamp_period() as f64;
