@@ -1,5 +1,7 @@
 //! Host-side preprocessing of one camera: the RGB semantic-mask image, resizing to the low and high resolutions,
-//! and CLIP's per-channel normalisation, into the NCHW f32 layout the perception graph reads.
+//! and CLIP's per-channel normalisation, into the NCHW f32 layout the perception graph reads. A segmenter stage
+//! composes and resizes the mask images of the cameras it segments in its graph instead ([`declare_mask_image`]),
+//! by the same rules.
 //!
 //! Resizing is a separable triangle filter (antialiased bilinear: the image crate's `Triangle`, which matches
 //! `torch.nn.functional.interpolate(mode="bilinear", antialias=True)`) on f32 pixels, so nothing is rounded to
@@ -166,7 +168,10 @@ pub fn declare_mask_image(
                     }
                 });
             }
-            image.expect("at least one object")
+            image.ok_or_else(|| Error::Shape {
+                op: "mask_image".into(),
+                msg: "needs at least one object's mask".into(),
+            })?
         }
     };
     let image = declare_clip_tensor(g, image, side)?;
