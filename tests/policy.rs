@@ -83,9 +83,8 @@ fn preprocessing_matches_torch_antialiased_resize_and_mask_composition() {
 /// A camera's frame [3, h, w] (0..1) and masks [objects, 1, h, w] (0 / 1) as a segmenter stage takes them.
 fn frame_and_masks(frame: &RgbImage, masks: &[GrayImage]) -> [Tensor; 2] {
     let (w, h) = (frame.width() as usize, frame.height() as usize);
-    let planes = (0..3).flat_map(|c| frame.pixels().map(move |p| p[c] as f32 / 255.0)).collect();
     let on = masks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32)).collect();
-    [Tensor::new([3, h, w], planes).unwrap(), Tensor::new([masks.len(), 1, h, w], on).unwrap()]
+    [imitdiff::segment::frame_tensor(frame), Tensor::new([masks.len(), 1, h, w], on).unwrap()]
 }
 
 /// The mask image of `style` composed in a graph ([`declare_mask_image`], as a segmenter stage composes it) on

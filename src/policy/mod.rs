@@ -36,6 +36,7 @@ use crate::model::action_head::ActionHead;
 use crate::model::dit::{DitConfig, MemoryForm};
 use crate::model::perception::Perception;
 use crate::model::weights::WeightFile;
+use crate::segment::insert_bounded;
 use crate::segment::track::declare_choice;
 use crate::segment::{
     frame_shapes, frame_tensor, FramePrompts, FrameShape, Prompt, Segmenter, SegmenterConfig, TrackedObject, Tracker,
@@ -148,7 +149,8 @@ impl StageTimings {
 /// The stages on their backend. On the GPU a control step is one submission ([`FeatureRing::step`]): F_sem stays
 /// on the device, in the ring, and only the chunk comes back.
 /// Each keeps the F_sem of the history's observations, oldest first: on the host, or as slots of the GPU's ring.
-/// Each also keeps a segmenter stage per [`StageKey`] a step has needed: the graph's shapes are static.
+/// Each also keeps a segmenter stage per [`StageKey`] a step has needed (the graph's shapes are static), at most
+/// `segment::MAX_BUILT`.
 enum Engine {
     Cpu {
         perception: CpuExecutable,
@@ -222,10 +224,6 @@ pub struct Policy {
     segmenter: Option<Segmenter>,
     trackers: Vec<Tracker>,
 }
-
-/// Segmenter stages a policy keeps built (one per list of segmented cameras with their frame sizes and object
-/// counts); past it they are all dropped and rebuilt as steps need them.
-const MAX_STAGES: usize = 8;
 
 /// Largest magnitude a normalised state feature may have: the network was trained on [-1, 1], and a state ten
 /// thousand ranges away from its limits is a unit or sensor error, not an observation.
@@ -554,21 +552,11 @@ impl Policy {
         let segmenter = self.segmenter.as_ref().expect("a stage needs a segmenter");
         let graph = stage_graph(&self.config, segmenter, key)?;
         check_activations("segmenter", &graph, &self.budget)?;
-        // Frames whose sizes keep changing would otherwise keep a stage (and its weights) for every size.
         match &mut self.engine {
-            Engine::Cpu { stages, .. } => {
-                if stages.len() >= MAX_STAGES {
-                    stages.clear();
-                }
-                stages.insert(key.clone(), CpuExecutable::new(graph)?);
-            }
+            Engine::Cpu { stages, .. } => insert_bounded(stages, key.clone(), CpuExecutable::new(graph)?),
             Engine::Gpu { gpu, stages, perception, .. } => {
                 let options = GpuOptions { precision: perception.precision(), ..Default::default() };
-                let stage = gpu.load(graph, options)?;
-                if stages.len() >= MAX_STAGES {
-                    stages.clear();
-                }
-                stages.insert(key.clone(), stage);
+                insert_bounded(stages, key.clone(), gpu.load(graph, options)?);
             }
         }
         Ok(())

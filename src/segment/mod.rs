@@ -37,8 +37,17 @@ pub const MAX_OBJECTS: usize = 64;
 /// Frames one run of the graph segments together (one GPU submission); more run as several.
 pub const MAX_FRAMES: usize = 16;
 
-/// Executables a `Segmenter` keeps built (one per list of frame shapes); past it they are all dropped.
-const MAX_EXECUTABLES: usize = 8;
+/// Executables a cache keeps built for frame shapes (a `Segmenter`'s, a policy's segmenter stages); past it they
+/// are all dropped and rebuilt as needed, so frames whose sizes keep changing cannot pile them up.
+pub(crate) const MAX_BUILT: usize = 8;
+
+/// Inserts into a cache of [`MAX_BUILT`] executables, emptying it first when full.
+pub(crate) fn insert_bounded<K: std::hash::Hash + Eq, V>(cache: &mut HashMap<K, V>, key: K, value: V) {
+    if cache.len() >= MAX_BUILT {
+        cache.clear();
+    }
+    cache.insert(key, value);
+}
 
 /// One frame's part of a segmenter graph: its size and its number of objects.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -307,10 +316,7 @@ impl Segmenter {
                 }
                 None => (Box::new(CpuExecutable::new(g)?), 0),
             };
-            if self.exes.len() >= MAX_EXECUTABLES {
-                self.exes.clear(); // frames whose sizes keep changing would otherwise keep one for every size
-            }
-            self.exes.insert(shapes.to_vec(), loaded);
+            insert_bounded(&mut self.exes, shapes.to_vec(), loaded);
         }
         Ok(&mut self.exes.get_mut(shapes).expect("inserted above").0)
     }
@@ -322,8 +328,8 @@ impl Segmenter {
         std::mem::take(&mut self.moved)
     }
 
-    /// SAM's input for `frame`, as the segmenter's graph makes it (on the CPU backend): [1, 3, S, S] normalised
-    /// and zero-padded, and the resized frame's (height, width).
+    /// SAM's input for `frame`, as the segmenter's graph makes it: [1, 3, S, S] normalised and zero-padded, and
+    /// the resized frame's (height, width). For inspection: each call builds and runs that part alone on the CPU.
     pub fn preprocess(&self, frame: &RgbImage) -> Result<(Tensor, (usize, usize))> {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
         if w == 0 || h == 0 {

@@ -293,19 +293,16 @@ pub fn declare_choice(
 /// `mask` dilated `pixels` times by a 3 x 3 cross: every pixel within `pixels` steps (up, down, left, right) of a
 /// set one is set.
 fn grow(mask: &mut GrayImage, pixels: u32) {
+    if pixels == 0 {
+        return;
+    }
+    // The graph's `dilate` kernel (a diamond of radius `pixels` is that many crosses), so both forms grow alike.
     let (w, h) = (mask.width() as usize, mask.height() as usize);
-    for _ in 0..pixels {
-        let before = mask.clone();
-        let set = |x: usize, y: usize| before.as_raw()[y * w + x] > 0;
-        for (p, out) in mask.as_mut().iter_mut().enumerate() {
-            let (x, y) = (p % w, p / w);
-            let near = set(x, y)
-                || (x > 0 && set(x - 1, y))
-                || (x + 1 < w && set(x + 1, y))
-                || (y > 0 && set(x, y - 1))
-                || (y + 1 < h && set(x, y + 1));
-            *out = if near { 255 } else { 0 };
-        }
+    let on: Vec<f32> = mask.as_raw().iter().map(|&v| (v > 0) as u8 as f32).collect();
+    let mut grown = vec![0.0; on.len()];
+    crate::backend::cpu::layout::dilate(&on, h, w, pixels as usize, &mut grown);
+    for (p, g) in mask.as_mut().iter_mut().zip(grown) {
+        *p = if g > 0.0 { 255 } else { 0 };
     }
 }
 
