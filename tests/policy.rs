@@ -7,7 +7,9 @@ mod common;
 use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::model::weights::WeightFile;
-use imitdiff::policy::preprocess::{compose_mask, declare_mask_image, push_clip_tensor, CLIP_MEAN, CLIP_STD};
+use imitdiff::policy::preprocess::{
+    compose_mask, declare_clip_images, declare_mask_image, push_clip_tensor, CLIP_MEAN, CLIP_STD,
+};
 use imitdiff::policy::MaskStyle;
 use imitdiff::tensor::nmse;
 use imitdiff::{BackendChoice, CameraObservation, Error, Executable, Masks, Observation, Policy, Tensor};
@@ -151,6 +153,57 @@ fn mask_images_composed_in_a_graph_match_the_host_and_torch() {
     }
 }
 
+/// Frames resized and CLIP-normalised in a graph ([`declare_clip_images`], as the input stage makes perception's
+/// frames) on the CPU backend and, where there is one, on the GPU adapter (outputs poisoned first).
+fn clip_images_in_graph(frames: &[RgbImage], side: usize) -> Vec<(String, Vec<f32>)> {
+    let mut g = imitdiff::Graph::new();
+    let inputs: Vec<Tensor> = frames.iter().map(imitdiff::segment::frame_tensor).collect();
+    let ids: Vec<_> =
+        inputs.iter().enumerate().map(|(i, t)| g.input(&format!("f{i}"), t.shape.clone()).unwrap()).collect();
+    let images = declare_clip_images(&mut g, &ids, side).unwrap();
+    g.output(images);
+    let mut out = vec![("cpu".to_string(), imitdiff::CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap())];
+    if let Some(gpu) = common::gpu() {
+        let options = imitdiff::GpuOptions { poison: true, ..Default::default() };
+        out.push(("gpu".to_string(), gpu.load(g, options).unwrap().run(&inputs).unwrap()));
+    }
+    out.into_iter().map(|(name, mut t)| (name, t.remove(0).data)).collect()
+}
+
+#[test]
+fn frames_resized_in_a_graph_match_the_host_and_torch_on_both_backends() {
+    let f = fixture();
+    let frames: Vec<RgbImage> = observation(&f, 1).cameras.into_iter().map(|c| c.frame).collect();
+    for key in ["expected.lr_frames.obs1", "expected.hr_frames.obs1"] {
+        let want = get(&f, key);
+        let side = want.shape.dims()[2];
+        let mut host = Vec::new();
+        frames.iter().for_each(|frame| push_clip_tensor(frame, side, &mut host));
+        for (backend, got) in clip_images_in_graph(&frames, side) {
+            let (to_torch, to_host) = (rel_l2(&got, &want.data), rel_l2(&got, &host));
+            println!("{key} {backend}: rel L2 {to_torch:.1e} to torch, {to_host:.1e} to the host");
+            assert!(to_torch < 1e-5 && to_host < 1e-6, "{key} on {backend}");
+        }
+    }
+    // Cameras of different sizes (not square, and one already at a side: only normalised), down and up.
+    let mut rng = imitdiff::tensor::Rng::new(11);
+    let frame = |w: u32, h: u32, rng: &mut imitdiff::tensor::Rng| {
+        let noise = Tensor::randn([(w * h * 3) as usize], 1.0, rng);
+        RgbImage::from_raw(w, h, noise.data.iter().map(|v| (v.abs() * 90.0).min(255.0) as u8).collect()).unwrap()
+    };
+    let frames = [frame(37, 23, &mut rng), frame(37, 23, &mut rng), frame(48, 48, &mut rng), frame(5, 61, &mut rng)];
+    for side in [48, 16, 97] {
+        let mut host = Vec::new();
+        frames.iter().for_each(|frame| push_clip_tensor(frame, side, &mut host));
+        for (backend, got) in clip_images_in_graph(&frames, side) {
+            assert_eq!(got.len(), host.len());
+            assert!(got.iter().all(|v| v.is_finite()), "{side} on {backend}");
+            let e = rel_l2(&got, &host);
+            assert!(e < 1e-6, "to {side} on {backend}: rel L2 {e:.2e} to the host");
+        }
+    }
+}
+
 #[test]
 fn actions_match_pytorch_for_ctm_and_edm_with_stacked_observations() {
     for (backend, limit) in backends() {
@@ -183,11 +236,13 @@ fn actions_match_pytorch(policy: &mut Policy, limit: f64) {
     assert!(e <= limit, "{name} edm act1: relative L2 {e:.3e} > {limit:.0e}");
 }
 
-/// Values a control step uploads: the frames and mask images at both resolutions, the stacked state, the noise.
-fn uploaded_values(c: &imitdiff::PolicyConfig) -> u64 {
-    let (cams, lr, hr) = (c.cameras.len(), c.perception.vit.image_size, c.perception.hr_image_size);
+/// Values a control step given masks uploads: each camera's frame at its own size and its mask image (composed on
+/// the host) at the low resolution, the stacked state, the noise. The frames are resized on the device.
+fn uploaded_values(c: &imitdiff::PolicyConfig, obs: &Observation) -> u64 {
+    let lr = c.perception.vit.image_size;
+    let pixels: u32 = obs.cameras.iter().map(|cam| cam.frame.width() * cam.frame.height()).sum();
     let h = &c.action_head;
-    (cams * 3 * (2 * lr * lr + hr * hr) + h.proprio_dim + h.chunk_len * h.action_dim) as u64
+    (3 * pixels as usize + obs.cameras.len() * 3 * lr * lr + h.proprio_dim + h.chunk_len * h.action_dim) as u64
 }
 
 #[test]
@@ -236,8 +291,8 @@ fn a_gpu_control_step_is_one_submission_that_reads_back_only_the_chunk() {
     assert_eq!(s.submissions, 1);
     assert!(s.dispatches > 50, "{s:?}");
     // Up: the frames, mask images, state and noise as f32; down: the chunk and at most the six timestamps of its
-    // three passes (the segmenter stage's, not run here, perception's and the action head's).
-    assert_eq!(s.uploaded_bytes, 4 * uploaded_values(policy.config()));
+    // three passes (the input stage's, perception's and the action head's).
+    assert_eq!(s.uploaded_bytes, 4 * uploaded_values(policy.config(), &obs));
     let down = 4 * chunk.actions.len() as u64;
     assert!(s.read_back_bytes == down || s.read_back_bytes == down + 48, "{s:?}");
     let cpu = Policy::load(tiny_dir(), BackendChoice::Cpu).unwrap();
@@ -262,7 +317,8 @@ fn f16_storage_from_the_config_matches_pytorch_within_its_limit_and_halves_the_u
     actions_match_pytorch(&mut policy, F16_ACTIONS);
     // The sampler switch kept the precision, and a step uploads f16.
     assert!(policy.backend_name().contains("f16"), "{}", policy.backend_name());
-    assert_eq!(policy.step_stats().uploaded_bytes, 2 * uploaded_values(policy.config()));
+    let obs = observation(&fixture(), 0);
+    assert_eq!(policy.step_stats().uploaded_bytes, 2 * uploaded_values(policy.config(), &obs));
 }
 
 #[test]

@@ -67,16 +67,18 @@ fn a_policy_profiles_its_stages_and_leaves_its_history_and_trackers_alone() {
     for backend in backends {
         let mut policy = Policy::load(&dir, backend).unwrap();
         let before = policy.act(&obs).unwrap();
-        let [segment, perception, head] = policy.profile(&obs).unwrap();
-        assert!(segment.is_empty(), "the observation brings its masks");
+        let [inputs, perception, head] = policy.profile(&obs).unwrap();
+        // The observation brings its masks: the input stage resizes and normalises the frames, and segments nothing.
+        assert!(inputs.iter().any(|t| t.kernel.contains("resample")), "{inputs:?}");
+        assert!(!inputs.iter().any(|t| t.kernel.contains("attention")), "{inputs:?}");
         assert!(perception.iter().any(|t| t.kernel.contains("attention")));
         assert!(!head.is_empty());
         // A first step from boxes profiles the segmenter too, and starts no tracker.
         let mut boxed = obs.clone();
         boxed.cameras[0].masks = imitdiff::Masks::Prompts(vec![imitdiff::segment::Prompt::Box([8.0, 8.0, 40.0, 30.0])]);
-        let [segment, ..] = policy.profile(&boxed).unwrap();
-        assert!(segment.iter().any(|t| t.kernel.contains("attention")), "{}", policy.backend_name());
-        assert!(segment.iter().all(|t| t.seconds.is_finite() && t.seconds >= 0.0));
+        let [inputs, ..] = policy.profile(&boxed).unwrap();
+        assert!(inputs.iter().any(|t| t.kernel.contains("attention")), "{}", policy.backend_name());
+        assert!(inputs.iter().all(|t| t.seconds.is_finite() && t.seconds >= 0.0));
         let mut tracking = obs.clone();
         tracking.cameras[0].masks = imitdiff::Masks::Track;
         assert!(policy.profile(&tracking).is_err(), "nothing is tracked yet");

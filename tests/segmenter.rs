@@ -592,8 +592,7 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
     given.set_seed(3);
     let masks = first.objects[0].iter().map(|o| o.mask.clone()).collect();
     let same = given.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
-    // Within rounding: the step composed its mask image in the segmenter's graph (the resize as two matmuls),
-    // the fresh policy on the host.
+    // Within rounding: the step composed its mask image in its input stage's graph, the fresh policy on the host.
     let e = nmse(&same.actions, &first.actions).sqrt();
     assert!(e <= 1e-5, "actions rel L2 {e:.2e}");
     assert_eq!(given.timings().segment, std::time::Duration::ZERO, "masks given: nothing segmented");
@@ -639,19 +638,20 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
             .sum();
         println!("GPU against CPU: actions rel L2 {e:.2e}, {differ} mask pixels differ");
         assert!(e <= 1e-3 && differ <= 12);
-        // The segmenter runs in the step's one submission. Up go SAM's image, the two prompts' tokens, the frame,
-        // the trackers' thresholds and fallback masks, and the other camera's mask image, where perception took
-        // both cameras' mask images; back come the grown masks, the choices and the IoUs. All f32.
+        // The segmenter runs in the step's one submission, in its input stage. Up go the two prompts' tokens and the
+        // tracker's thresholds and fallback masks in place of the camera's mask image (both steps upload both
+        // frames, the other camera's mask image, the state and the noise); back come the grown masks, the choices
+        // and the IoUs. All f32.
         let with = on_gpu.step_stats();
         on_gpu.reset();
         let masks = g.objects[0].iter().map(|o| o.mask.clone()).collect();
         on_gpu.act(&observation([Masks::Objects(masks), Masks::Objects(vec![])])).unwrap();
         let without = on_gpu.step_stats();
         let (d, lr, hw) = (256, on_gpu.config().perception.vit.image_size, 60 * 100);
-        let up = |objects: usize, cams: usize| cams * 3 * hw + objects * (2 * d + 1 + hw) + (2 - cams) * 3 * lr * lr;
+        let up = |objects: usize| objects * (2 * d + 1 + hw);
         assert_eq!((without.submissions, with.submissions), (1, 1));
         assert!(with.dispatches > without.dispatches + 50, "{with:?} against {without:?}");
-        assert_eq!(with.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(2, 1) as u64);
+        assert_eq!(with.uploaded_bytes + 4 * (3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(2) as u64);
         assert_eq!(with.read_back_bytes - without.read_back_bytes, 4 * 2 * (hw + 2) as u64);
         // Both cameras segmented: still one submission, both frames in the segmenter's batch.
         on_gpu.reset();
@@ -660,7 +660,7 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
         assert_eq!(out.objects.iter().map(Vec::len).collect::<Vec<_>>(), [2, 1]);
         let stats = on_gpu.step_stats();
         assert_eq!(stats.submissions, 1, "{stats:?}");
-        assert_eq!(stats.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(3, 2) as u64);
+        assert_eq!(stats.uploaded_bytes + 4 * (2 * 3 * lr * lr) as u64 - without.uploaded_bytes, 4 * up(3) as u64);
         assert_eq!(stats.read_back_bytes - without.read_back_bytes, 4 * 3 * (hw + 2) as u64);
     }
 }

@@ -140,8 +140,11 @@ typedef struct ImitdiffObject {
 
 // Wall time of each stage of the last successful act, in milliseconds.
 typedef struct ImitdiffTimings {
-  // The segmenter and trackers (zero where every camera brings its masks).
+  // The input stage where it segments: the segmenter and trackers with the frames' resizing (zero where every
+  // camera brings its masks).
   double segment_ms;
+  // The host's checks and conversions, and the input stage (the frames resized on the backend) where nothing is
+  // segmented.
   double preprocess_ms;
   double perception_ms;
   double action_head_ms;

@@ -116,8 +116,11 @@ pub struct ImitdiffChunkInfo {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ImitdiffTimings {
-    /// The segmenter and trackers (zero where every camera brings its masks).
+    /// The input stage where it segments: the segmenter and trackers with the frames' resizing (zero where every
+    /// camera brings its masks).
     pub segment_ms: f64,
+    /// The host's checks and conversions, and the input stage (the frames resized on the backend) where nothing is
+    /// segmented.
     pub preprocess_ms: f64,
     pub perception_ms: f64,
     pub action_head_ms: f64,

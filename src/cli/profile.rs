@@ -8,7 +8,7 @@ use imitdiff::{BackendChoice, Observation, Policy, Result};
 use serde_json::{json, Value};
 use std::path::Path;
 
-const STAGES: [&str; 3] = ["segment", "perception", "action_head"];
+const STAGES: [&str; 3] = ["inputs", "perception", "action_head"];
 const RUNS: usize = 3;
 /// Rows of the printed roofline table per stage (the JSON has them all).
 const SHOWN: usize = 20;

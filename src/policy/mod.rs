@@ -1,17 +1,21 @@
 //! A policy: a directory (`config.json` + `model.safetensors`) loaded onto a backend, acting on observations.
 //!
 //! One control step ([`Policy::act`]):
-//! 1. preprocess (host): per camera, the RGB semantic-mask image, resizing to the low and high resolutions, CLIP
-//!    normalisation ([`preprocess`]); the state normalised to [-1, 1] with the dataset limits;
+//! 1. the input stage (one graph from the frames at their own sizes, on the policy's backend): per camera, the
+//!    frame resized to the low and high resolutions and CLIP-normalised, and its RGB semantic-mask image
+//!    ([`preprocess`]); where a camera brings prompts or asks for tracking, the segmenter, the tracker's choice and
+//!    that camera's mask image too. The host checks the observation, makes each frame planar f32, composes the mask
+//!    images of the masks given, and normalises the state to [-1, 1] with the dataset limits;
 //! 2. perception (one graph, all cameras batched) -> F_sem of the current observation;
 //! 3. the action head (one graph: memory K/V once, then the whole sampler loop) on the last `obs_horizon`
 //!    observations, stacked oldest first (an episode's first step repeats its first observation, as Diffusion
 //!    Policy pads) -> the normalised chunk, unnormalised with the action limits.
 //!
-//! The stages are two graphs, so the perception of an observation is computed once however many steps it stays in
+//! The stages are three graphs, so the perception of an observation is computed once however many steps it stays in
 //! the history. On the CPU backend they run one after the other, F_sem kept on the host. On a GPU a control step is
-//! one submission: perception, its F_sem copied into a ring of the last observations on the device, the action head
-//! reading its memory from the ring, and only the chunk read back ([`FeatureRing`]).
+//! one submission: the input stage, perception reading its outputs, its F_sem copied into a ring of the last
+//! observations on the device, the action head reading its memory from the ring, and only the chunk (and a
+//! segmenter's masks) read back ([`FeatureRing`]).
 //!
 //! Weights: `perception.*` (src/model/perception.rs keys), `action_head.*` (the network the configured sampler
 //! runs) and optionally `teacher.*` (an EDM teacher beside a CTM student, same config with `student = false`),
@@ -125,16 +129,17 @@ impl ActionChunk {
     }
 }
 
-/// Wall time of each stage of the last [`Policy::act`]. On a GPU, where the stages are one submission, `segment`
-/// and `perception` are their device times (from timestamp queries; zero on an adapter without them) and
+/// Wall time of each stage of the last [`Policy::act`]. On a GPU, where the stages are one submission, the input
+/// stage and `perception` are their device times (from timestamp queries; zero on an adapter without them) and
 /// `action_head` the rest of the step: the action head, the transfers and the wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StageTimings {
-    /// The segmenter stage (the segmenter, the trackers' choice and the mask images it composes), for the cameras
-    /// whose observation carries prompts or asks for tracking (zero where every camera brings its masks). SAM's input
-    /// images are made in `preprocess`; the host's last part of tracking (each mask's box, after the networks) is in
-    /// no stage.
+    /// The input stage where it segments (some camera's observation carries prompts or asks for tracking): the
+    /// segmenter, the trackers' choice and the frames' resizing and mask images, one graph. Zero where every camera
+    /// brings its masks. The host's last part of tracking (each mask's box, after the networks) is in no stage.
     pub segment: Duration,
+    /// The host's checks and conversions (and its mask images of masks given), plus the input stage where it does
+    /// not segment: the frames resized and CLIP-normalised on the backend.
     pub preprocess: Duration,
     pub perception: Duration,
     pub action_head: Duration,
@@ -149,14 +154,14 @@ impl StageTimings {
 /// The stages on their backend. On the GPU a control step is one submission ([`FeatureRing::step`]): F_sem stays
 /// on the device, in the ring, and only the chunk comes back.
 /// Each keeps the F_sem of the history's observations, oldest first: on the host, or as slots of the GPU's ring.
-/// Each also keeps a segmenter stage per [`StageKey`] a step has needed (the graph's shapes are static), at most
+/// Each also keeps an input stage per [`InputKey`] a step has needed (the graph's shapes are static), at most
 /// `segment::MAX_BUILT`.
 enum Engine {
     Cpu {
         perception: CpuExecutable,
         action_head: CpuExecutable,
         features: VecDeque<Vec<f32>>,
-        stages: HashMap<StageKey, CpuExecutable>,
+        inputs: HashMap<InputKey, CpuExecutable>,
     },
     Gpu {
         gpu: Gpu,
@@ -164,7 +169,7 @@ enum Engine {
         action_head: GpuExecutable,
         ring: FeatureRing,
         slots: VecDeque<usize>,
-        stages: HashMap<StageKey, GpuExecutable>,
+        inputs: HashMap<InputKey, GpuExecutable>,
     },
 }
 
@@ -187,25 +192,21 @@ fn advance<T: Clone>(history: &mut VecDeque<T>, new: T, horizon: usize) {
     }
 }
 
-/// What a segmenter stage's graph is built for: the segmented cameras, in the config's order, with their frames'
-/// shapes.
+/// What an input stage's graph is built for: every camera's frame size, in the config's order, and the cameras
+/// it segments with their objects.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
-struct StageKey {
-    cameras: Vec<(usize, FrameShape)>,
+struct InputKey {
+    /// Per camera, (width, height).
+    frames: Vec<(usize, usize)>,
+    segmented: Vec<(usize, FrameShape)>,
 }
 
-/// A checked observation as a step's inputs.
+/// A checked observation as a step's inputs: the input stage's key and inputs ([`input_graph`]).
 struct PreparedStep {
-    /// Every camera's frame at the low and high resolutions, CLIP-normalised.
-    lr: Tensor,
-    hr: Tensor,
-    /// The mask images composed on the host: of every camera without a stage, else of the cameras the stage does
-    /// not compose, in order.
-    given: Tensor,
+    key: InputKey,
+    inputs: Vec<Tensor>,
     /// The segmented cameras.
     segmented: Vec<usize>,
-    /// The segmenter stage's key and inputs, when a camera is segmented.
-    stage: Option<(StageKey, Vec<Tensor>)>,
 }
 
 pub struct Policy {
@@ -381,26 +382,27 @@ impl Policy {
         let t0 = Instant::now();
         let mut trackers = self.trackers.clone();
         let step = self.prepare(obs, &mut trackers)?;
-        if let Some((key, _)) = &step.stage {
-            self.stage_executable(key)?;
-        }
+        self.input_executable(&step.key)?;
         let state = self.normalized_state(obs)?;
         let t1 = Instant::now();
         let states: Vec<&[f32]> = window(&self.states, &state, horizon).into_iter().map(|s| &s[..]).collect();
         let proprio = Tensor::new([1, self.config.action_head.proprio_dim], states.concat())?;
         let cameras = step.segmented.clone();
+        // The input stage's time is the segmenter's where it segments, else preprocessing's.
+        let split = |stage: Duration, host: Duration| {
+            if cameras.is_empty() {
+                (Duration::ZERO, host + stage)
+            } else {
+                (stage, host)
+            }
+        };
         let (out, segmented, timings, stats) = match &mut self.engine {
-            Engine::Cpu { perception, action_head, features, stages } => {
-                let (masks, segmented) = match &step.stage {
-                    Some((key, inputs)) => {
-                        let mut out = stages.get_mut(key).expect("built by prepare").run(inputs)?;
-                        (out.remove(0), out)
-                    }
-                    None => (step.given.clone(), Vec::new()),
-                };
+            Engine::Cpu { perception, action_head, features, inputs } => {
+                let mut out = inputs.get_mut(&step.key).expect("built above").run(&step.inputs)?;
+                let segmented = out.split_off(3);
                 let t2 = Instant::now();
-                let segment = if step.stage.is_some() { t2 - t1 } else { Duration::ZERO };
-                let f_sem = perception.run(&[step.lr, masks, step.hr])?.remove(0).data;
+                let (segment, preprocess) = split(t2 - t1, t1 - t0);
+                let f_sem = perception.run(&out)?.remove(0).data;
                 check_finite("perception", &f_sem)?;
                 let t3 = Instant::now();
                 let memory: Vec<&[f32]> = window(features, &f_sem, horizon).into_iter().map(|f| &f[..]).collect();
@@ -410,26 +412,23 @@ impl Policy {
                 check_finite("action_head", &out.data)?;
                 let t4 = Instant::now();
                 advance(features, f_sem, horizon);
-                let timings = StageTimings { segment, preprocess: t1 - t0, perception: t3 - t2, action_head: t4 - t3 };
+                let timings = StageTimings { segment, preprocess, perception: t3 - t2, action_head: t4 - t3 };
                 (out.data, segmented, timings, StepStats::default())
             }
-            Engine::Gpu { perception, action_head, ring, slots, stages, .. } => {
+            Engine::Gpu { perception, action_head, ring, slots, inputs, .. } => {
                 let slot = ring.free_slot(slots.make_contiguous());
                 let memory: Vec<usize> = window(slots, &slot, horizon).into_iter().copied().collect();
                 let head_inputs = [proprio, noise.clone()];
-                let stage = step.stage.as_ref().map(|(key, inputs)| (&stages[key], &inputs[..]));
-                let perception_inputs = match stage {
-                    Some(_) => vec![step.lr, step.hr], // the mask images come from the stage
-                    None => vec![step.lr, step.given, step.hr],
-                };
-                let out = ring.step(stage, perception, action_head, &perception_inputs, slot, &memory, &head_inputs)?;
+                let stage = (&inputs[&step.key], &step.inputs[..]);
+                let out = ring.step(stage, perception, action_head, slot, &memory, &head_inputs)?;
                 // Perception's F_sem is not read back: a non-finite value there shows in the chunk.
-                check_finite("segmenter, perception and action_head (one GPU submission)", &out.chunk)?;
+                check_finite("input stage, perception and action_head (one GPU submission)", &out.chunk)?;
                 advance(slots, slot, horizon);
                 let wall = t1.elapsed();
-                let [segment, perception, _] = out.device_times.unwrap_or_default().map(|t| t.min(wall));
-                let head = wall.saturating_sub(segment + perception);
-                let timings = StageTimings { segment, preprocess: t1 - t0, perception, action_head: head };
+                let [stage, perception, _] = out.device_times.unwrap_or_default().map(|t| t.min(wall));
+                let head = wall.saturating_sub(stage + perception);
+                let (segment, preprocess) = split(stage, t1 - t0);
+                let timings = StageTimings { segment, preprocess, perception, action_head: head };
                 (out.chunk, out.segmented, timings, out.stats)
             }
         };
@@ -448,9 +447,9 @@ impl Policy {
         Ok(ActionChunk { actions, chunk_len, action_dim, execute, objects })
     }
 
-    /// Checks an observation and makes a step's inputs: the frames, the mask images given (or composed) on the
-    /// host, and the segmenter stage's key and inputs for the cameras whose observation carries prompts or asks for
-    /// tracking (their trackers, started on prompts, in `trackers`).
+    /// Checks an observation and makes its input stage's key and inputs ([`input_graph`]): the frames, the mask
+    /// images composed on the host of the masks given, and for the cameras whose observation carries prompts or
+    /// asks for tracking the segmenter's (their trackers, started on prompts, in `trackers`).
     fn prepare(&self, obs: &Observation, trackers: &mut [Tracker]) -> Result<PreparedStep> {
         let c = &self.config;
         if obs.cameras.len() != c.cameras.len() {
@@ -477,16 +476,12 @@ impl Policy {
             });
         }
         let segmented = self.start_tracking(obs, trackers)?;
-        // Composed on the device: a segmented camera's mask image, unless the style ignores the masks.
-        let on_device = |i: usize| segmented.contains(&i) && c.mask_style != MaskStyle::None;
-        let (lr, hr) = (c.perception.vit.image_size, c.perception.hr_image_size);
-        let (mut lr_data, mut given_data, mut hr_data) = (Vec::new(), Vec::new(), Vec::new());
-        let mut given = 0;
+        let lr = c.perception.vit.image_size;
+        let (mut frames, mut given_data) = (Vec::new(), Vec::new());
         for (i, (name, cam)) in c.cameras.iter().zip(&obs.cameras).enumerate() {
             preprocess::check_frame(name, &cam.frame, &self.budget)?;
-            preprocess::push_clip_tensor(&cam.frame, lr, &mut lr_data);
-            preprocess::push_clip_tensor(&cam.frame, hr, &mut hr_data);
-            if on_device(i) {
+            frames.push(frame_tensor(&cam.frame));
+            if composed_on_device(c, &segmented, i) {
                 continue;
             }
             let masks = if segmented.contains(&i) { &Masks::Objects(Vec::new()) } else { &cam.masks };
@@ -504,59 +499,52 @@ impl Policy {
             }
             let mask = preprocess::compose_mask(name, &cam.frame, masks, c.mask_style)?;
             preprocess::push_clip_tensor(&mask, lr, &mut given_data);
-            given += 1;
         }
-        let cams = c.cameras.len();
-        let step = PreparedStep {
-            lr: Tensor::new([cams, 3, lr, lr], lr_data)?,
-            given: Tensor::new([given, 3, lr, lr], given_data)?,
-            hr: Tensor::new([cams, 3, hr, hr], hr_data)?,
-            segmented: segmented.clone(),
-            stage: None,
-        };
-        if segmented.is_empty() {
-            return Ok(step);
+        let sizes = obs.cameras.iter().map(|cam| (cam.frame.width() as usize, cam.frame.height() as usize)).collect();
+        let given = given_data.len() / (3 * lr * lr);
+        let given = (given > 0).then(|| Tensor::new([given, 3, lr, lr], given_data)).transpose()?;
+        let mut inputs = Vec::new();
+        let mut key = InputKey { frames: sizes, segmented: Vec::new() };
+        if let Some(segmenter) = self.segmenter.as_ref().filter(|_| !segmented.is_empty()) {
+            let prompts: Vec<Vec<Prompt>> = segmented.iter().map(|&i| trackers[i].next_prompts()).collect();
+            let framed: Vec<FramePrompts> =
+                segmented.iter().zip(&prompts).map(|(&i, p)| (&obs.cameras[i].frame, &p[..])).collect();
+            key.segmented = segmented.iter().copied().zip(frame_shapes(&framed)).collect();
+            inputs.push(segmenter.prompt_tokens(&framed)?);
         }
-        let segmenter = self.segmenter.as_ref().expect("start_tracking checked");
-        let prompts: Vec<Vec<Prompt>> = segmented.iter().map(|&i| trackers[i].next_prompts()).collect();
-        let frames: Vec<FramePrompts> =
-            segmented.iter().zip(&prompts).map(|(&i, p)| (&obs.cameras[i].frame, &p[..])).collect();
-        let key = StageKey { cameras: segmented.iter().copied().zip(frame_shapes(&frames)).collect() };
-        let mut inputs = vec![segmenter.prompt_tokens(&frames)?];
-        for &i in &segmented {
-            let frame = &obs.cameras[i].frame;
-            let (w, h) = frame.dimensions();
-            let thresholds = trackers[i].thresholds();
-            let fallbacks = trackers[i].fallbacks(w, h);
-            let fallback_data = fallbacks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32));
-            let objects = thresholds.len();
-            inputs.push(frame_tensor(frame));
-            inputs.push(Tensor::new([objects, 1], thresholds)?);
-            inputs.push(Tensor::new([objects, 1, h as usize, w as usize], fallback_data.collect())?);
+        for (i, frame) in frames.into_iter().enumerate() {
+            inputs.push(frame);
+            if segmented.contains(&i) {
+                let frame = &obs.cameras[i].frame;
+                let (w, h) = frame.dimensions();
+                let thresholds = trackers[i].thresholds();
+                let fallbacks = trackers[i].fallbacks(w, h);
+                let fallback_data = fallbacks.iter().flat_map(|m| m.as_raw().iter().map(|&v| (v > 0) as u8 as f32));
+                let objects = thresholds.len();
+                inputs.push(Tensor::new([objects, 1], thresholds)?);
+                inputs.push(Tensor::new([objects, 1, h as usize, w as usize], fallback_data.collect())?);
+            }
         }
-        if given > 0 {
-            inputs.push(step.given.clone());
-        }
-        Ok(PreparedStep { stage: Some((key, inputs)), ..step })
+        inputs.extend(given);
+        Ok(PreparedStep { key, inputs, segmented })
     }
 
-    /// Builds the segmenter stage's executable for `key` on the policy's backend, once.
-    fn stage_executable(&mut self, key: &StageKey) -> Result<()> {
+    /// Builds the input stage's executable for `key` on the policy's backend, once.
+    fn input_executable(&mut self, key: &InputKey) -> Result<()> {
         let built = match &self.engine {
-            Engine::Cpu { stages, .. } => stages.contains_key(key),
-            Engine::Gpu { stages, .. } => stages.contains_key(key),
+            Engine::Cpu { inputs, .. } => inputs.contains_key(key),
+            Engine::Gpu { inputs, .. } => inputs.contains_key(key),
         };
         if built {
             return Ok(());
         }
-        let segmenter = self.segmenter.as_ref().expect("a stage needs a segmenter");
-        let graph = stage_graph(&self.config, segmenter, key)?;
-        check_activations("segmenter", &graph, &self.budget)?;
+        let graph = input_graph(&self.config, self.segmenter.as_ref(), key)?;
+        check_activations("input stage", &graph, &self.budget)?;
         match &mut self.engine {
-            Engine::Cpu { stages, .. } => insert_bounded(stages, key.clone(), CpuExecutable::new(graph)?),
-            Engine::Gpu { gpu, stages, perception, .. } => {
+            Engine::Cpu { inputs, .. } => insert_bounded(inputs, key.clone(), CpuExecutable::new(graph)?),
+            Engine::Gpu { gpu, inputs, perception, .. } => {
                 let options = GpuOptions { precision: perception.precision(), ..Default::default() };
-                insert_bounded(stages, key.clone(), gpu.load(graph, options)?);
+                insert_bounded(inputs, key.clone(), gpu.load(graph, options)?);
             }
         }
         Ok(())
@@ -609,44 +597,36 @@ impl Policy {
         Ok(segmented)
     }
 
-    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of the segmenter stage (when a camera
-    /// brings prompts or asks for tracking), of perception, then of the action head (on a history of this
-    /// observation alone), with its time. The policy's history, trackers and noise generator are left as they
-    /// were.
+    /// Where one control step's time goes: every dispatch (GPU) or op (CPU) of the input stage (with the
+    /// segmenter when a camera brings prompts or asks for tracking), of perception, then of the action head (on a
+    /// history of this observation alone), with its time. The policy's history, trackers and noise generator are
+    /// left as they were.
     pub fn profile(&mut self, obs: &Observation) -> Result<[Vec<DispatchTime>; 3]> {
         let step = self.prepare(obs, &mut self.trackers.clone())?;
-        if let Some((key, _)) = &step.stage {
-            self.stage_executable(key)?;
-        }
+        self.input_executable(&step.key)?;
         let state = self.normalized_state(obs)?;
         let horizon = self.config.obs_horizon;
         let h = &self.config.action_head;
         let proprio = Tensor::new([1, h.proprio_dim], state.repeat(horizon))?;
         let noise = Tensor::randn([self.sampler.noise_slices(), 1, h.chunk_len, h.action_dim], 1.0, &mut Rng::new(0));
-        let (stage, perception, action_head): (Option<&mut dyn Executable>, &mut dyn Executable, &mut dyn Executable) =
+        let (stage, perception, action_head): (&mut dyn Executable, &mut dyn Executable, &mut dyn Executable) =
             match &mut self.engine {
-                Engine::Cpu { perception, action_head, stages, .. } => {
-                    let stage =
-                        step.stage.as_ref().map(|(k, _)| stages.get_mut(k).expect("built") as &mut dyn Executable);
-                    (stage, perception, action_head)
+                Engine::Cpu { perception, action_head, inputs, .. } => {
+                    (inputs.get_mut(&step.key).expect("built"), perception, action_head)
                 }
-                Engine::Gpu { perception, action_head, stages, .. } => {
-                    let stage =
-                        step.stage.as_ref().map(|(k, _)| stages.get_mut(k).expect("built") as &mut dyn Executable);
-                    (stage, perception, action_head)
+                Engine::Gpu { perception, action_head, inputs, .. } => {
+                    (inputs.get_mut(&step.key).expect("built"), perception, action_head)
                 }
             };
-        let (segment, masks) = match (stage, &step.stage) {
-            (Some(stage), Some((_, inputs))) => (stage.profile(inputs)?, stage.run(inputs)?.remove(0)),
-            _ => (Vec::new(), step.given.clone()),
-        };
-        let inputs = [step.lr, masks, step.hr];
+        let stage_times = stage.profile(&step.inputs)?;
+        let mut inputs = stage.run(&step.inputs)?;
+        inputs.truncate(3);
         let times = perception.profile(&inputs)?;
         let f_sem = perception.run(&inputs)?.remove(0);
         check_finite("perception", &f_sem.data)?;
         let memory = Tensor::new([1, h.cameras * h.tokens_per_camera, h.feature_dim], f_sem.data.repeat(horizon))?;
         let head = action_head.profile(&[memory, proprio, noise])?;
-        Ok([segment, times, head])
+        Ok([stage_times, times, head])
     }
 
     /// The state mapped to [-1, 1] by the policy's limits. A state that lands past [`MAX_NORMALIZED_STATE`]
@@ -669,9 +649,9 @@ impl Policy {
     }
 
     /// The perception graph's inputs for one observation whose cameras all bring their masks, after checking it:
-    /// low-res frames, mask images and high-res frames, each [cameras, 3, side, side], CLIP-normalised.
+    /// low-res frames, mask images and high-res frames, each [cameras, 3, side, side], CLIP-normalised; the input
+    /// stage's graph run on the CPU backend, whatever the policy's backend.
     pub fn preprocess(&self, obs: &Observation) -> Result<(Tensor, Tensor, Tensor)> {
-        let mut trackers = self.trackers.clone();
         if let Some(cam) = obs
             .cameras
             .iter()
@@ -683,8 +663,10 @@ impl Policy {
                 msg: "prompts and tracking are resolved by a step (act), not by preprocess".into(),
             });
         }
-        let step = self.prepare(obs, &mut trackers)?;
-        Ok((step.lr, step.given, step.hr))
+        let step = self.prepare(obs, &mut self.trackers.clone())?;
+        let mut out = CpuExecutable::new(input_graph(&self.config, None, &step.key)?)?.run(&step.inputs)?.into_iter();
+        let mut next = || out.next().expect("the input stage's first three outputs");
+        Ok((next(), next(), next()))
     }
 
     /// Destroys the GPU device under the policy, as a driver reset would; for tests of device loss.
@@ -696,36 +678,61 @@ impl Policy {
     }
 }
 
-/// A step's segmenter stage: the segmenter on the segmented cameras' frames, the tracker's choice for each
-/// ([`declare_choice`]), and every camera's mask image for perception. Inputs: the segmenter's prompt tokens; per
-/// segmented camera its frame [3, h, w] (0..1; SAM's input and the masked frame are made from it on the device),
-/// thresholds [objects, 1] and fallbacks [objects, 1, h, w]
-/// ([`Tracker::thresholds`], [`Tracker::fallbacks`]); then the mask images composed on the host, if any. Outputs:
-/// every camera's mask image [cameras, 3, side, side], then per segmented camera its grown masks, choices and IoUs.
-fn stage_graph(config: &PolicyConfig, segmenter: &Segmenter, key: &StageKey) -> Result<Graph> {
+/// Whether a camera's mask image is composed in the input stage: a segmented camera's, unless the style ignores the
+/// masks. The host composes the others.
+fn composed_on_device(config: &PolicyConfig, segmented: &[usize], camera: usize) -> bool {
+    segmented.contains(&camera) && config.mask_style != MaskStyle::None
+}
+
+/// A step's input stage: from the frames as they come to perception's three inputs, and for the cameras it segments
+/// the segmenter, the tracker's choice for each ([`declare_choice`]) and their mask images. Inputs: the segmenter's
+/// prompt tokens where it segments; per camera its frame [3, h, w] (0..1), and for a segmented camera then its
+/// thresholds [objects, 1] and fallbacks [objects, 1, h, w] ([`Tracker::thresholds`], [`Tracker::fallbacks`]);
+/// then the mask images composed on the host, if any. Outputs: every camera's frame at the low resolution, its mask
+/// image, its frame at the high resolution (each [cameras, 3, side, side], CLIP-normalised), then per segmented
+/// camera its grown masks, choices and IoUs.
+fn input_graph(config: &PolicyConfig, segmenter: Option<&Segmenter>, key: &InputKey) -> Result<Graph> {
     let mut g = Graph::new();
-    let objects = key.cameras.iter().map(|c| c.1.objects).sum::<usize>();
-    let prompts = g.input("prompts", [objects, 2, segmenter.config().decoder.embed_dim])?;
-    let mut cameras = Vec::with_capacity(key.cameras.len());
-    for &(cam, f) in &key.cameras {
+    let objects = key.segmented.iter().map(|c| c.1.objects).sum::<usize>();
+    let segmenter = match (segmenter, objects) {
+        (_, 0) => None,
+        (Some(s), _) => Some(s),
+        (None, _) => {
+            let msg = "a camera to segment, and no segmenter".into();
+            return Err(Error::Config { field: "segmenter".into(), msg });
+        }
+    };
+    let prompts = segmenter.map(|s| g.input("prompts", [objects, 2, s.config().decoder.embed_dim])).transpose()?;
+    let (mut frames, mut segmented) = (Vec::new(), Vec::new());
+    for (cam, &(width, height)) in key.frames.iter().enumerate() {
         let name = &config.cameras[cam];
-        let frame = g.input(&format!("{name}.frame"), [3, f.height, f.width])?;
-        let thresholds = g.input(&format!("{name}.thresholds"), [f.objects, 1])?;
-        let fallbacks = g.input(&format!("{name}.fallbacks"), [f.objects, 1, f.height, f.width])?;
-        cameras.push((cam, (frame, f), thresholds, fallbacks));
+        let frame = g.input(&format!("{name}.frame"), [3, height, width])?;
+        frames.push(frame);
+        if let Some(&(_, f)) = key.segmented.iter().find(|s| s.0 == cam) {
+            let thresholds = g.input(&format!("{name}.thresholds"), [f.objects, 1])?;
+            let fallbacks = g.input(&format!("{name}.fallbacks"), [f.objects, 1, f.height, f.width])?;
+            segmented.push((cam, (frame, f), thresholds, fallbacks));
+        }
     }
-    let frames: Vec<(TensorId, FrameShape)> = cameras.iter().map(|c| c.1).collect();
-    let found = segmenter.declare(&mut g, &frames, prompts)?;
-    let grow = segmenter.config().tracking.grow_masks;
     let side = config.perception.vit.image_size;
-    let (mut composed, mut results) = (vec![None; config.cameras.len()], Vec::new());
-    for ((cam, (frame, _), thresholds, fallbacks), (logits, iou)) in cameras.into_iter().zip(found) {
-        let (grown, taken, shown) = declare_choice(&mut g, logits, iou, thresholds, fallbacks, grow)?;
-        results.extend([grown, taken, iou]);
-        composed[cam] = preprocess::declare_mask_image(&mut g, config.mask_style, frame, shown, side)?;
+    let mut composed = vec![None; config.cameras.len()];
+    let mut results = Vec::new();
+    if let (Some(segmenter), Some(prompts)) = (segmenter, prompts) {
+        let framed: Vec<(TensorId, FrameShape)> = segmented.iter().map(|c| c.1).collect();
+        let found = segmenter.declare(&mut g, &framed, prompts)?;
+        let grow = segmenter.config().tracking.grow_masks;
+        for ((cam, (frame, _), thresholds, fallbacks), (logits, iou)) in segmented.into_iter().zip(found) {
+            let (grown, taken, shown) = declare_choice(&mut g, logits, iou, thresholds, fallbacks, grow)?;
+            results.extend([grown, taken, iou]);
+            // None where the style ignores the masks: then the host composes (black) images, as for the others.
+            composed[cam] = preprocess::declare_mask_image(&mut g, config.mask_style, frame, shown, side)?;
+        }
     }
     let given = composed.iter().filter(|c| c.is_none()).count();
     let given = (given > 0).then(|| g.input("given_mask_images", [given, 3, side, side])).transpose()?;
+    g.set_scope("frames");
+    let lr = preprocess::declare_clip_images(&mut g, &frames, side)?;
+    let hr = preprocess::declare_clip_images(&mut g, &frames, config.perception.hr_image_size)?;
     let mut next = 0; // the next camera's image among those given
     let mut images = Vec::with_capacity(composed.len());
     for c in composed {
@@ -737,15 +744,17 @@ fn stage_graph(config: &PolicyConfig, segmenter: &Segmenter, key: &StageKey) -> 
             }
             (None, None) => {
                 let msg = "a camera's mask image is neither composed nor given".into();
-                return Err(Error::Config { field: "segmenter".into(), msg });
+                return Err(Error::Config { field: "input stage".into(), msg });
             }
         };
         images.push(image);
     }
-    let images = g.concat(&images, 0)?;
-    g.output(images);
-    for r in results {
-        g.output(r);
+    let images = match given {
+        Some(given) if next == images.len() => given, // every mask image given: passed through, no copy
+        _ => g.concat(&images, 0)?,
+    };
+    for out in [lr, images, hr].into_iter().chain(results) {
+        g.output(out);
     }
     Ok(g)
 }
@@ -850,7 +859,7 @@ fn gpu_precision(config: &PolicyConfig, gpu: &Gpu) -> Result<Precision> {
 fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
     let Some(gpu) = open_gpu(backend)? else {
         let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
-        return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new(), stages: HashMap::new() });
+        return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new(), inputs: HashMap::new() });
     };
     let options = GpuOptions { precision: gpu_precision(config, &gpu)?, ..Default::default() };
     let perception = gpu.load(perception, options.clone())?;
@@ -858,7 +867,7 @@ fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph,
     let slot_bytes = perception.output_range(0).2;
     let chunk_bytes = action_head.output_range(0).2;
     let ring = FeatureRing::new(&gpu, slot_bytes, config.obs_horizon, chunk_bytes)?;
-    Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new(), stages: HashMap::new() })
+    Ok(Engine::Gpu { gpu, perception, action_head, ring, slots: VecDeque::new(), inputs: HashMap::new() })
 }
 
 fn perception_graph(config: &PolicyConfig, weights: &WeightFile) -> Result<Graph> {

@@ -174,20 +174,41 @@ pub fn declare_mask_image(
             })?
         }
     };
-    let image = declare_clip_tensor(g, image, side)?;
-    Ok(Some(g.reshape(image, [1, 3, side, side])?))
+    let d = g.shape(image).dims().to_vec();
+    let image = g.reshape(image, [1, d[0], d[1], d[2]])?;
+    Ok(Some(declare_clip_tensor(g, image, side)?))
 }
 
-/// [`push_clip_tensor`] in a graph: `x` [3, h, w] with values in 0..1 resized to [3, side, side] by the same
+/// [`push_clip_tensor`] in a graph: `x` [n, 3, h, w] with values in 0..1 resized to [n, 3, side, side] by the same
 /// triangle filter ([`Graph::resize_antialiased`]) and CLIP-normalised.
 pub fn declare_clip_tensor(g: &mut Graph, x: TensorId, side: usize) -> Result<TensorId> {
-    let d = g.shape(x).dims().to_vec();
-    let x = g.reshape(x, [1, d[0], d[1], d[2]])?;
     let resized = g.resize_antialiased(x, [side, side])?;
-    let resized = g.reshape(resized, [d[0], side, side])?;
-    let inv_std = g.weight("clip_inv_std", Tensor::new([3, 1, 1], CLIP_STD.map(|s| 1.0 / s).to_vec())?)?;
-    let shift =
-        g.weight("clip_shift", Tensor::new([3, 1, 1], (0..3).map(|c| -CLIP_MEAN[c] / CLIP_STD[c]).collect())?)?;
+    let inv_std = g.weight("clip_inv_std", Tensor::new([1, 3, 1, 1], CLIP_STD.map(|s| 1.0 / s).to_vec())?)?;
+    let shift = (0..3).map(|c| -CLIP_MEAN[c] / CLIP_STD[c]).collect();
+    let shift = g.weight("clip_shift", Tensor::new([1, 3, 1, 1], shift)?)?;
     let scaled = g.mul(resized, inv_std)?;
     g.add(scaled, shift)
+}
+
+/// [`push_clip_tensor`] of every camera's frame in a graph: `frames`, each [3, h, w] (0..1), to
+/// [frames, 3, side, side]. Neighbouring frames of one size are resized as one batch.
+pub fn declare_clip_images(g: &mut Graph, frames: &[TensorId], side: usize) -> Result<TensorId> {
+    let mut images = Vec::new();
+    let mut rest = frames;
+    while let Some(&first) = rest.first() {
+        let size = g.shape(first).clone();
+        let run = rest.iter().take_while(|&&f| *g.shape(f) == size).count();
+        let d = size.dims().to_vec();
+        let mut batch = Vec::with_capacity(run);
+        for &f in &rest[..run] {
+            batch.push(g.reshape(f, [1, d[0], d[1], d[2]])?);
+        }
+        let batch = if run == 1 { batch[0] } else { g.concat(&batch, 0)? };
+        images.push(declare_clip_tensor(g, batch, side)?);
+        rest = &rest[run..];
+    }
+    match images.len() {
+        1 => Ok(images[0]),
+        _ => g.concat(&images, 0),
+    }
 }

@@ -12,7 +12,7 @@ pub use kernels::{
     shader_source, KeySplits, MatmulTiles, KEY_SPLITS_ENV, LARGE_TILE_GROUPS, REDUCED, REDUCTIONS, SHADER_FILES,
 };
 pub use precision::{Precision, PRECISION_ENV};
-pub use step::{FeatureRing, SegmentStage, StepOutput, StepStats};
+pub use step::{FeatureRing, InputStage, StepOutput, StepStats};
 
 use crate::error::{Error, Result};
 use crate::graph::planner::PlanLimits;

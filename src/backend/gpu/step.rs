@@ -1,8 +1,8 @@
-//! One control step of a policy on the GPU as one submission: the segmenter stage where the step segments (its
-//! mask images feeding perception on the device), perception of the new observation, its F_sem kept on the device
-//! in a ring of observations, the action head over the last `horizon` of them, and only the action chunk (and the
-//! segmenter's masks) read back. The host uploads the preprocessed frames, the state and the noise: F_sem and the
-//! mask images never cross the bus.
+//! One control step of a policy on the GPU as one submission: the input stage (the frames resized and normalised,
+//! the mask images, and the segmenter where the step segments), perception of its outputs, the new observation's
+//! F_sem kept on the device in a ring of observations, the action head over the last `horizon` of them, and only
+//! the action chunk (and the segmenter's masks) read back. The host uploads the frames at their own sizes, the
+//! state and the noise: the resized frames, the mask images the stage composes and F_sem never cross the bus.
 
 use super::executor::{decode, decode_values, submit_and_read, GpuExecutable, Input};
 use super::Gpu;
@@ -18,19 +18,19 @@ pub struct FeatureRing {
     slot_bytes: u64,
     slots: usize,
     chunk_bytes: u64,
-    /// The chunk, the pass timestamps (with timestamp queries), then the segmenter stage's outputs after its
-    /// first; grown when a stage needs more.
+    /// The chunk, the pass timestamps (with timestamp queries), then the input stage's outputs after perception's
+    /// three; grown when a stage needs more.
     readback: wgpu::Buffer,
     timestamps: Option<(wgpu::QuerySet, wgpu::Buffer)>,
 }
 
-/// What a step moved and ran on the GPU: its perception and action head, and a policy's segmenter when it ran.
+/// What a step moved and ran on the GPU: its input stage, perception and action head.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepStats {
     pub submissions: usize,
     pub dispatches: usize,
-    /// Host to device: the preprocessed frames, mask images, state and noise (and, with a segmenter stage, the
-    /// frames at their own size, the prompt tokens and the trackers' thresholds and fallback masks).
+    /// Host to device: the frames at their own sizes, the mask images composed on the host, the state and the noise
+    /// (and, where the step segments, the prompt tokens and the trackers' thresholds and fallback masks).
     pub uploaded_bytes: u64,
     /// Device to host: the chunk and the timestamps (and the segmenter's masks, choices and IoUs).
     pub read_back_bytes: u64,
@@ -48,17 +48,20 @@ impl std::ops::AddAssign for StepStats {
 pub struct StepOutput {
     /// The action head's output, normalised.
     pub chunk: Vec<f32>,
-    /// The segmenter stage's outputs after its first (which perception read on the device).
+    /// The input stage's outputs after perception's three (the segmenter's, where the step segments).
     pub segmented: Vec<Tensor>,
-    /// Device time of the segmenter stage (zero without one), of perception and of the action head, where the
-    /// adapter has timestamp queries.
+    /// Device time of the input stage, of perception and of the action head, where the adapter has timestamp
+    /// queries.
     pub device_times: Option<[Duration; 3]>,
     pub stats: StepStats,
 }
 
-/// The segmenter stage of a step: its executable and host inputs. Its first output is perception's second input
-/// (the mask images); the rest are read back.
-pub type SegmentStage<'a> = (&'a GpuExecutable, &'a [Tensor]);
+/// The input stage of a step: its executable and host inputs. Its first three outputs are perception's inputs; the
+/// rest are read back.
+pub type InputStage<'a> = (&'a GpuExecutable, &'a [Tensor]);
+
+/// Perception's inputs: the frames at the low resolution, the mask images, the frames at the high resolution.
+const PERCEPTION_INPUTS: usize = 3;
 
 /// Three passes, two timestamps each.
 const TIMESTAMPS: u32 = 6;
@@ -103,18 +106,15 @@ impl FeatureRing {
         (0..self.slots).find(|s| !history.contains(s)).expect("one slot more than the horizon")
     }
 
-    /// One control step: the segmenter stage if any, then perception writes the new observation's F_sem into
+    /// One control step: the input stage, then perception on its outputs writes the new observation's F_sem into
     /// `slot` (from [`Self::free_slot`]), and the action head reads its memory from the slots of `memory`, oldest
-    /// first, the new one included. `perception_inputs` are the perception graph's: the mask images are the
-    /// stage's first output where there is a stage, else given with the rest. `head_inputs` are the action head's
-    /// after its memory (the state history and the noise).
-    #[allow(clippy::too_many_arguments)]
+    /// first, the new one included. `head_inputs` are the action head's after its memory (the state history and the
+    /// noise).
     pub fn step(
         &mut self,
-        segment: Option<SegmentStage>,
+        (stage, stage_inputs): InputStage,
         perception: &GpuExecutable,
         head: &GpuExecutable,
-        perception_inputs: &[Tensor],
         slot: usize,
         memory: &[usize],
         head_inputs: &[Tensor],
@@ -135,12 +135,11 @@ impl FeatureRing {
         let stamps_at = c_bytes.div_ceil(8) * 8;
         let mut read = vec![(chunk, c_offset, c_bytes, 0)];
         let mut at = stamps_at + TIMESTAMP_BYTES;
-        if let Some((stage, _)) = segment {
-            for k in 1..stage.graph().outputs.len() {
-                let (buffer, offset, bytes) = stage.output_range(k);
-                read.push((buffer, offset, bytes, at));
-                at += bytes.div_ceil(8) * 8;
-            }
+        let read_from_stage = PERCEPTION_INPUTS..stage.graph().outputs.len();
+        for k in read_from_stage.clone() {
+            let (buffer, offset, bytes) = stage.output_range(k);
+            read.push((buffer, offset, bytes, at));
+            at += bytes.div_ceil(8) * 8;
         }
         if self.readback.size() < at {
             self.readback = readback_buffer(&gpu, at);
@@ -154,13 +153,11 @@ impl FeatureRing {
                 end_of_pass_write_index: Some(first + 1),
             })
         };
-        let mut host: Vec<Input> = perception_inputs.iter().map(Input::Host).collect();
-        if let Some((stage, inputs)) = segment {
-            let inputs: Vec<Input> = inputs.iter().map(Input::Host).collect();
-            stage.record(&mut encoder, &inputs, pass_times(0))?;
-            host.insert(1, Input::Device(vec![stage.output_range(0)]));
-        }
-        perception.record(&mut encoder, &host, pass_times(2))?;
+        let host: Vec<Input> = stage_inputs.iter().map(Input::Host).collect();
+        stage.record(&mut encoder, &host, pass_times(0))?;
+        let on_device: Vec<Input> =
+            (0..PERCEPTION_INPUTS).map(|k| Input::Device(vec![stage.output_range(k)])).collect();
+        perception.record(&mut encoder, &on_device, pass_times(2))?;
         encoder.copy_buffer_to_buffer(f_sem, f_offset, &self.buffer, slot as u64 * self.slot_bytes, f_bytes);
         let memory = memory.iter().map(|&s| (&self.buffer, s as u64 * self.slot_bytes, self.slot_bytes)).collect();
         let mut inputs = vec![Input::Device(memory)];
@@ -180,28 +177,18 @@ impl FeatureRing {
             Tensor { shape, data }
         };
         let chunk = values(head, 0, 0).data;
-        let segmented = match segment {
-            Some((stage, _)) => (1..stage.graph().outputs.len()).map(|k| values(stage, k, read[k].3)).collect(),
-            None => Vec::new(),
-        };
-        // Without a stage its two queries were not written this step (wgpu resolves them as 0, or as an earlier
-        // step's times), and are not read.
+        let segmented = read_from_stage.zip(&read[1..]).map(|(k, r)| values(stage, k, r.3)).collect();
         let device_times = self.timestamps.as_ref().map(|_| {
             let t: Vec<u64> = decode(&bytes[stamps_at as usize..(stamps_at + TIMESTAMP_BYTES) as usize]);
             let ns = gpu.queue.get_timestamp_period() as f64;
             let span = |a: u64, b: u64| Duration::from_secs_f64(b.saturating_sub(a) as f64 * ns * 1e-9);
-            let segment_time = if segment.is_some() { span(t[0], t[1]) } else { Duration::ZERO };
-            [segment_time, span(t[2], t[3]), span(t[4], t[5])]
+            [span(t[0], t[1]), span(t[2], t[3]), span(t[4], t[5])]
         });
         let bytes_of = |exe: &GpuExecutable, ts: &[Tensor]| -> u64 {
             ts.iter().map(|t| exe.precision().bytes() * t.data.len() as u64).sum()
         };
-        let (mut uploaded, mut dispatches) = (0, perception.dispatch_count() + head.dispatch_count());
-        if let Some((stage, inputs)) = segment {
-            uploaded += bytes_of(stage, inputs);
-            dispatches += stage.dispatch_count();
-        }
-        uploaded += bytes_of(perception, perception_inputs) + bytes_of(head, head_inputs);
+        let dispatches = stage.dispatch_count() + perception.dispatch_count() + head.dispatch_count();
+        let uploaded = bytes_of(stage, stage_inputs) + bytes_of(head, head_inputs);
         let read_back: u64 = read.iter().map(|r| r.2).sum();
         let stats = StepStats {
             submissions: 1,
