@@ -160,7 +160,7 @@ fn clip_images_in_graph(frames: &[RgbImage], side: usize) -> Vec<(String, Vec<f3
     let inputs: Vec<Tensor> = frames.iter().map(imitdiff::segment::frame_tensor).collect();
     let ids: Vec<_> =
         inputs.iter().enumerate().map(|(i, t)| g.input(&format!("f{i}"), t.shape.clone()).unwrap()).collect();
-    let images = declare_clip_images(&mut g, &ids, side).unwrap();
+    let [images] = declare_clip_images(&mut g, &ids, [side]).unwrap();
     g.output(images);
     let mut out = vec![("cpu".to_string(), imitdiff::CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap())];
     if let Some(gpu) = common::gpu() {

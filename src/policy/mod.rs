@@ -731,8 +731,7 @@ fn input_graph(config: &PolicyConfig, segmenter: Option<&Segmenter>, key: &Input
     let given = composed.iter().filter(|c| c.is_none()).count();
     let given = (given > 0).then(|| g.input("given_mask_images", [given, 3, side, side])).transpose()?;
     g.set_scope("frames");
-    let lr = preprocess::declare_clip_images(&mut g, &frames, side)?;
-    let hr = preprocess::declare_clip_images(&mut g, &frames, config.perception.hr_image_size)?;
+    let [lr, hr] = preprocess::declare_clip_images(&mut g, &frames, [side, config.perception.hr_image_size])?;
     let mut next = 0; // the next camera's image among those given
     let mut images = Vec::with_capacity(composed.len());
     for c in composed {

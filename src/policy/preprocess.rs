@@ -190,10 +190,14 @@ pub fn declare_clip_tensor(g: &mut Graph, x: TensorId, side: usize) -> Result<Te
     g.add(scaled, shift)
 }
 
-/// [`push_clip_tensor`] of every camera's frame in a graph: `frames`, each [3, h, w] (0..1), to
-/// [frames, 3, side, side]. Neighbouring frames of one size are resized as one batch.
-pub fn declare_clip_images(g: &mut Graph, frames: &[TensorId], side: usize) -> Result<TensorId> {
-    let mut images = Vec::new();
+/// [`push_clip_tensor`] of every camera's frame in a graph, at each of `sides`: `frames`, each [3, h, w] (0..1), to
+/// one [frames, 3, side, side] per side. Neighbouring frames of one size are resized as one batch.
+pub fn declare_clip_images<const N: usize>(
+    g: &mut Graph,
+    frames: &[TensorId],
+    sides: [usize; N],
+) -> Result<[TensorId; N]> {
+    let mut images: [Vec<TensorId>; N] = std::array::from_fn(|_| Vec::new());
     let mut rest = frames;
     while let Some(&first) = rest.first() {
         let size = g.shape(first).clone();
@@ -204,11 +208,14 @@ pub fn declare_clip_images(g: &mut Graph, frames: &[TensorId], side: usize) -> R
             batch.push(g.reshape(f, [1, d[0], d[1], d[2]])?);
         }
         let batch = if run == 1 { batch[0] } else { g.concat(&batch, 0)? };
-        images.push(declare_clip_tensor(g, batch, side)?);
+        for (side, images) in sides.iter().zip(&mut images) {
+            images.push(declare_clip_tensor(g, batch, *side)?);
+        }
         rest = &rest[run..];
     }
-    match images.len() {
-        1 => Ok(images[0]),
-        _ => g.concat(&images, 0),
+    let mut out = Vec::with_capacity(N);
+    for images in &images {
+        out.push(if images.len() == 1 { images[0] } else { g.concat(images, 0)? });
     }
+    Ok(out.try_into().expect("one image batch per side"))
 }

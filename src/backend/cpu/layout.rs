@@ -86,6 +86,13 @@ pub fn resample(x: &[f32], len: usize, inner: usize, size: usize, out: &mut [f32
     let taps = triangle_taps(len, size);
     out.par_chunks_mut(size * inner).enumerate().for_each(|(p, o)| {
         let src = &x[p * len * inner..(p + 1) * len * inner];
+        if inner == 1 {
+            // Along the last axis each output is one short dot product (the same sum, in the same order).
+            for ((left, ws), d) in taps.iter().zip(o.iter_mut()) {
+                *d = ws.iter().zip(&src[*left..]).fold(0.0, |acc, (w, v)| acc + v * w);
+            }
+            return;
+        }
         for ((left, ws), line) in taps.iter().zip(o.chunks_exact_mut(inner)) {
             line.fill(0.0);
             for (k, w) in ws.iter().enumerate() {
