@@ -15,7 +15,7 @@ pub mod segment;
 pub mod tensor;
 
 pub use backend::cpu::simd::Tier as CpuTier;
-pub use backend::cpu::CpuExecutable;
+pub use backend::cpu::{CpuExecutable, Precision as CpuPrecision};
 pub use backend::gpu::{Gpu, GpuExecutable, GpuOptions};
 pub use backend::Executable;
 pub use budget::Budget;

@@ -197,6 +197,31 @@ fn bench_measures_each_gpu_precision_and_a_bad_override_is_named() {
 }
 
 #[test]
+fn bench_measures_each_cpu_precision_and_a_bad_override_is_named() {
+    let tiny = Path::new("tests/fixtures/tiny_policy").display().to_string();
+    let args = ["bench", "--policy", &tiny, "--backend", "cpu", "--cpu-precisions", "f32,bf16"];
+    let (ok, stdout, stderr) = imitdiff(&[&args[..], &["--iters", "1", "--warmup", "0", "--json"]].concat());
+    if !imitdiff::CpuPrecision::Bf16.runs_here() {
+        assert!(!ok && stderr.contains("AVX512-BF16"), "{stderr}");
+    } else {
+        assert!(ok, "{stderr}");
+        let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        let steps = r["control_step"].as_array().unwrap();
+        assert_eq!(steps.len(), 2, "{steps:?}");
+        assert!(!steps[0]["backend"].as_str().unwrap().contains("bf16"), "{steps:?}");
+        assert!(steps[1]["backend"].as_str().unwrap().ends_with(", bf16)"), "{steps:?}");
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_imitdiff"))
+        .args(["run", "--backend", "cpu", "--obs", "weights/demo/sample/observation.json"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("IMITDIFF_CPU_PRECISION", "bf17")
+        .output()
+        .expect("the binary runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("IMITDIFF_CPU_PRECISION") && stderr.contains("bf17"), "{stderr}");
+}
+
+#[test]
 fn a_bad_attention_split_override_is_named() {
     if common::gpu().is_none() {
         return;

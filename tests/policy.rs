@@ -321,6 +321,25 @@ fn f16_storage_from_the_config_matches_pytorch_within_its_limit_and_halves_the_u
     assert_eq!(policy.step_stats().uploaded_bytes, 2 * uploaded_values(policy.config(), &obs));
 }
 
+/// Relative L2 bound of the CPU's bf16 GEMMs' actions against PyTorch's f32 run: the GEMMs' operands rounded to 8
+/// significant bits, sums in f32.
+const BF16_ACTIONS: f64 = 2e-2;
+
+#[test]
+fn bf16_gemms_from_the_config_match_pytorch_within_their_limit_or_fall_back_to_f32() {
+    let dir = edited_policy("bf16", |c| c["cpu_precision"] = serde_json::json!("bf16"));
+    let mut policy = Policy::load(&dir, BackendChoice::Cpu).unwrap();
+    if !imitdiff::CpuPrecision::Bf16.runs_here() {
+        // Without AVX512-BF16 the config's bf16 falls back to f32 (with a logged note), as f16 does on the GPU.
+        assert!(!policy.backend_name().contains("bf16"), "{}", policy.backend_name());
+        return actions_match_pytorch(&mut policy, 1e-4);
+    }
+    assert!(policy.backend_name().ends_with(", bf16)"), "{}", policy.backend_name());
+    actions_match_pytorch(&mut policy, BF16_ACTIONS);
+    // The sampler switch kept the precision.
+    assert!(policy.backend_name().ends_with(", bf16)"), "{}", policy.backend_name());
+}
+
 #[test]
 fn same_seed_same_actions_on_every_backend() {
     let obs = observation(&fixture(), 0);

@@ -148,6 +148,25 @@ pub struct BenchArgs {
     #[arg(long, value_name = "PRECISION[,PRECISION]", value_parser = parse_precisions)]
     #[arg(conflicts_with_all = ["profile", "kernels"])]
     pub gpu_precisions: Option<GpuPrecisions>,
+    /// Measure the CPU backend once per GEMM precision (at each tier of --cpu-tiers), taking turns in this run: f32,
+    /// bf16 or f32,bf16; bf16 needs a CPU with AVX512-BF16. Without it, the policy config's cpu_precision (or
+    /// IMITDIFF_CPU_PRECISION's).
+    #[arg(long, value_name = "PRECISION[,PRECISION]", value_parser = parse_cpu_precisions)]
+    #[arg(conflicts_with_all = ["profile", "kernels"])]
+    pub cpu_precisions: Option<CpuPrecisions>,
+}
+
+/// `--cpu-precisions`, one value.
+#[derive(Clone)]
+pub struct CpuPrecisions(pub Vec<imitdiff::CpuPrecision>);
+
+fn parse_cpu_precisions(s: &str) -> Result<CpuPrecisions, String> {
+    let precisions: Vec<imitdiff::CpuPrecision> =
+        s.split(',').map(|p| p.parse().map_err(|e: imitdiff::Error| e.to_string())).collect::<Result<_, _>>()?;
+    match precisions.iter().find(|p| !p.runs_here()) {
+        Some(p) => Err(format!("{p} needs a CPU with AVX512-BF16, which this one lacks")),
+        None => Ok(CpuPrecisions(precisions)),
+    }
 }
 
 /// `--gpu-precisions`, one value.

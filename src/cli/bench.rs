@@ -12,7 +12,9 @@ use imitdiff::diffusion::Sampler;
 use imitdiff::image::{GrayImage, RgbImage};
 use imitdiff::segment::track::bounding_box;
 use imitdiff::segment::Prompt;
-use imitdiff::{BackendChoice, CameraObservation, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng};
+use imitdiff::{
+    BackendChoice, CameraObservation, CpuPrecision, Gpu, Masks, Observation, Policy, PolicyConfig, Result, Rng,
+};
 use serde_json::json;
 use std::path::Path;
 use std::time::Duration;
@@ -37,26 +39,39 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let obs_for = |policy: &Policy| observation_for(policy, &dir, obs_path.as_deref());
         return crate::cli::profile::run(&dir, &obs_for, backends, args.kernels, as_json);
     }
-    // The CPU backend once per tier asked for (each loaded after its tier is forced, as its weights are arranged
-    // for the tier), a GPU once per precision asked for (fixed when its graphs load), anything else once.
-    let runs: Vec<(BackendChoice, Option<imitdiff::CpuTier>, Option<Precision>)> = backends
+    // The CPU backend once per tier and GEMM precision asked for (each loaded after its tier is forced, as its
+    // weights are arranged for the tier), a GPU once per precision asked for (both fixed when the graphs load),
+    // anything else once.
+    let cpu_tiers: Vec<Option<imitdiff::CpuTier>> = match &args.cpu_tiers {
+        Some(tiers) => tiers.0.iter().copied().map(Some).collect(),
+        None => vec![None],
+    };
+    let cpu_precisions: Vec<Option<CpuPrecision>> = match &args.cpu_precisions {
+        Some(precisions) => precisions.0.iter().copied().map(Some).collect(),
+        None => vec![None],
+    };
+    let runs: Vec<(BackendChoice, Option<imitdiff::CpuTier>, Option<Precision>, Option<CpuPrecision>)> = backends
         .into_iter()
-        .flat_map(|b| match (&b, &args.cpu_tiers, &args.gpu_precisions) {
-            (BackendChoice::Cpu, Some(tiers), _) => {
-                tiers.0.iter().map(|&t| (BackendChoice::Cpu, Some(t), None)).collect()
+        .flat_map(|b| match (&b, &args.gpu_precisions) {
+            (BackendChoice::Cpu, _) => cpu_tiers
+                .iter()
+                .flat_map(|&t| cpu_precisions.iter().map(move |&p| (BackendChoice::Cpu, t, None, p)))
+                .collect(),
+            (BackendChoice::Gpu(_) | BackendChoice::Auto, Some(precisions)) => {
+                precisions.0.iter().map(|&p| (b.clone(), None, Some(p), None)).collect()
             }
-            (BackendChoice::Gpu(_) | BackendChoice::Auto, _, Some(precisions)) => {
-                precisions.0.iter().map(|&p| (b.clone(), None, Some(p))).collect()
-            }
-            _ => vec![(b, None, None)],
+            _ => vec![(b, None, None, None)],
         })
         .collect();
     let mut subjects = Vec::new();
-    for (backend, tier, precision) in runs {
+    for (backend, tier, precision, cpu_precision) in runs {
         if let Some(tier) = tier {
             tier.force()?;
         }
         if let Some(precision) = precision {
+            precision.force();
+        }
+        if let Some(precision) = cpu_precision {
             precision.force();
         }
         eprintln!("loading {} on {backend:?} ...", dir.display());

@@ -1,8 +1,9 @@
 //! `imitdiff info` (the adapters and what each backend choice takes) and `imitdiff selftest`.
 
+use imitdiff::backend::cpu::precision::PRECISION_ENV as CPU_PRECISION_ENV;
 use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, Precision, ADAPTER_ENV, PRECISION_ENV};
 use imitdiff::graph::{Activation, Graph};
-use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
+use imitdiff::{CpuExecutable, CpuPrecision, Executable, Gpu, GpuOptions, Rng, Tensor};
 
 pub fn info() -> imitdiff::Result<()> {
     let all = adapters();
@@ -43,6 +44,12 @@ pub fn info() -> imitdiff::Result<()> {
     let (tier, detected) = (imitdiff::CpuTier::current(), imitdiff::CpuTier::detected());
     let forced = if tier == detected { String::new() } else { format!(" (IMITDIFF_CPU; the CPU runs {detected})") };
     println!("cpu backend: {} threads, SIMD tier {tier}{forced}", rayon::current_num_threads());
+    let bf16 = if CpuPrecision::Bf16.runs_here() { "f32, bf16" } else { "f32 (no AVX512-BF16)" };
+    println!("cpu gemm precisions: {bf16}");
+    match CpuPrecision::forced()? {
+        Some(p) => println!("cpu precision: {p} ({}), whatever the policy config says", CPU_PRECISION_ENV),
+        None => println!("cpu precision: each policy config's cpu_precision (f32 unless it says bf16)"),
+    }
     Ok(())
 }
 

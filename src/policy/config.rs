@@ -44,10 +44,19 @@ pub struct PolicyConfig {
     /// arithmetic) on adapters with SHADER_F16; `IMITDIFF_GPU_PRECISION` overrides it. The CPU backend ignores it.
     #[serde(default, skip_serializing_if = "is_f32")]
     pub gpu_precision: crate::backend::gpu::Precision,
+    /// How the CPU backend multiplies in its linears' and convolutions' GEMMs: `f32` (the default) or `bf16`
+    /// (operands rounded to bf16, f32 sums) on CPUs with AVX512-BF16; `IMITDIFF_CPU_PRECISION` overrides it. The
+    /// GPU backend ignores it.
+    #[serde(default, skip_serializing_if = "is_cpu_f32")]
+    pub cpu_precision: crate::backend::cpu::Precision,
 }
 
 fn is_f32(p: &crate::backend::gpu::Precision) -> bool {
     *p == crate::backend::gpu::Precision::F32
+}
+
+fn is_cpu_f32(p: &crate::backend::cpu::Precision) -> bool {
+    *p == crate::backend::cpu::Precision::F32
 }
 
 fn one() -> usize {

@@ -27,7 +27,7 @@ pub mod preprocess;
 pub use config::{EndEffector, Limits, MaskStyle, Normalization, PolicyConfig};
 pub use preprocess::Masks;
 
-use crate::backend::cpu::CpuExecutable;
+use crate::backend::cpu::{CpuExecutable, Precision as CpuPrecision};
 use crate::backend::gpu::{
     AdapterChoice, AutoChoice, FeatureRing, Gpu, GpuExecutable, GpuOptions, Precision, StepStats,
 };
@@ -354,7 +354,9 @@ impl Policy {
         let graph = action_head_graph(&self.config, &self.weights, &sampler)?;
         check_activations("action_head", &graph, &self.budget)?;
         match &mut self.engine {
-            Engine::Cpu { action_head, .. } => *action_head = CpuExecutable::new(graph)?,
+            Engine::Cpu { action_head, .. } => {
+                *action_head = CpuExecutable::with_precision(graph, action_head.precision())?
+            }
             Engine::Gpu { gpu, action_head, .. } => {
                 let options = GpuOptions { precision: action_head.precision(), ..Default::default() };
                 *action_head = gpu.load(graph, options)?
@@ -855,9 +857,25 @@ fn gpu_precision(config: &PolicyConfig, gpu: &Gpu) -> Result<Precision> {
     Ok(Precision::F32)
 }
 
+/// The precision of the policy's GEMMs on the CPU backend: a forced one ([`CpuPrecision::forced`], which fails on a
+/// CPU that cannot run it), else the config's `cpu_precision` where this CPU runs it, else f32 with a logged note.
+fn cpu_precision(config: &PolicyConfig) -> Result<CpuPrecision> {
+    if let Some(forced) = CpuPrecision::forced()? {
+        return Ok(forced);
+    }
+    let wanted = config.cpu_precision;
+    if wanted.runs_here() {
+        return Ok(wanted);
+    }
+    log::warn!("this CPU lacks AVX512-BF16: the policy's cpu_precision {wanted} falls back to f32");
+    Ok(CpuPrecision::F32)
+}
+
 fn open_engine(config: &PolicyConfig, backend: BackendChoice, perception: Graph, action_head: Graph) -> Result<Engine> {
     let Some(gpu) = open_gpu(backend)? else {
-        let (perception, action_head) = (CpuExecutable::new(perception)?, CpuExecutable::new(action_head)?);
+        let precision = cpu_precision(config)?;
+        let perception = CpuExecutable::with_precision(perception, precision)?;
+        let action_head = CpuExecutable::with_precision(action_head, precision)?;
         return Ok(Engine::Cpu { perception, action_head, features: VecDeque::new(), inputs: HashMap::new() });
     };
     let options = GpuOptions { precision: gpu_precision(config, &gpu)?, ..Default::default() };

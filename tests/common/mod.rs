@@ -31,9 +31,13 @@ pub fn gpu() -> Option<&'static Gpu> {
 /// and activation rounded to 11 significant bits, arithmetic in f32.
 pub const F16_MODEL: f64 = 5e-3;
 
-/// Runs `g` on the CPU backend and, when there is an adapter, on the GPU (arena poisoned with NaN) at f32 and, where
-/// the adapter has SHADER_F16, f16 storage, and checks every output against the reference implementation's:
-/// relative L2 at most `cpu_limit`, `gpu_limit` and [`F16_MODEL`].
+/// Relative L2 bound of a whole model's outputs with the CPU's bf16 GEMMs against the f32 reference: the GEMMs'
+/// operands rounded to 8 significant bits, sums in f32.
+pub const BF16_MODEL: f64 = 1e-2;
+
+/// Runs `g` on the CPU backend at f32 and with bf16 GEMMs and, when there is an adapter, on the GPU (arena poisoned
+/// with NaN) at f32 and, where the adapter has SHADER_F16, f16 storage, and checks every output against the
+/// reference implementation's: relative L2 at most `cpu_limit`, [`BF16_MODEL`], `gpu_limit` and [`F16_MODEL`].
 pub fn check_against_reference(
     name: &str,
     g: imitdiff::Graph,
@@ -54,6 +58,9 @@ pub fn check_against_reference(
     };
     let cpu = imitdiff::CpuExecutable::new(g.clone()).unwrap().run(inputs).unwrap();
     compare("cpu", &cpu, cpu_limit);
+    // The bf16 GEMMs run everywhere (as plain Rust where the CPU lacks AVX512-BF16).
+    let bf16 = imitdiff::CpuExecutable::with_precision(g.clone(), imitdiff::CpuPrecision::Bf16);
+    compare("cpu bf16", &bf16.unwrap().run(inputs).unwrap(), BF16_MODEL);
     if let Some(gpu) = gpu() {
         let options = imitdiff::GpuOptions { poison: true, ..Default::default() };
         let got = gpu.load(g.clone(), options.clone()).unwrap().run(inputs).unwrap();

@@ -3,6 +3,7 @@
 
 use super::matmul::{gemm_into, gemm_ptr, SharedOut, View};
 use super::simd::{self, Tier};
+use super::{bf16, Precision};
 use gemm::Parallelism;
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
@@ -102,17 +103,22 @@ pub fn conv_transpose2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShap
 }
 
 pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    conv2d_at(Precision::F32, x, w, bias, s, out)
+}
+
+/// `conv2d` with its im2col GEMMs at `precision` (depthwise and Winograd convolutions stay f32).
+pub fn conv2d_at(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     if s.groups == s.c && s.o == s.c {
         return depthwise(Tier::current(), x, w, bias, s, out);
     }
     if winograd_fits(s) {
         return winograd(x, &winograd_filters(w, s), bias, s, out);
     }
-    im2col_gemm(x, w, bias, s, out)
+    im2col_gemm(precision, x, w, bias, s, out)
 }
 
 /// Any convolution as im2col + GEMM per group (1x1 ones straight as GEMMs).
-fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+fn im2col_gemm(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
     // Start from the bias (or zero): the GEMMs accumulate into `out`.
     out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
@@ -131,6 +137,11 @@ fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &
             };
             let dst = &mut out[(n * s.o + g * og) * plane..(n * s.o + (g + 1) * og) * plane];
             let wg = &w[g * og * kdim..];
+            if precision == Precision::Bf16 {
+                let src = bf16::PackedB::new(kdim, plane, src, View::row_major(plane));
+                bf16::gemm(og, plane, kdim, wg, View::row_major(kdim), &src, dst, plane, true);
+                continue;
+            }
             if plane >= 2 * PIXEL_BLOCK && rayon::current_num_threads() > 1 {
                 pixel_blocks(og, plane, kdim, wg, src, dst);
                 continue;
@@ -621,7 +632,7 @@ mod tests {
             let bias = bias.then_some(b.data.as_slice());
             let mut want = vec![f32::NAN; xs[0] * o * s.ho * s.wo];
             let mut got = want.clone();
-            super::im2col_gemm(&x.data, &w.data, bias, &s, &mut want);
+            super::im2col_gemm(super::Precision::F32, &x.data, &w.data, bias, &s, &mut want);
             super::winograd(&x.data, &super::winograd_filters(&w.data, &s), bias, &s, &mut got);
             let e = crate::tensor::nmse(&got, &want);
             assert!(e < 1e-12, "x {xs:?} pad {pad}: nmse {e:.2e}");

@@ -1,5 +1,6 @@
-//! The CPU backend: every op in plain Rust, multithreaded with rayon, f32. It is the reference that every GPU
-//! kernel is tested against, and the fallback on machines without an adapter.
+//! The CPU backend: every op in plain Rust, multithreaded with rayon, f32 (the GEMMs of linears and convolutions
+//! optionally with bf16 operands: [`Precision`]). It is the reference that every GPU kernel is tested against, and
+//! the fallback on machines without an adapter.
 //!
 //! Tensors are freed after their last reader, as the plan's lifetimes say, and their buffers reused by later ops.
 //! In debug builds (the tests) every output starts as NaN, so an element a kernel forgets to write shows up in
@@ -45,16 +46,19 @@ macro_rules! multiversion {
 
 // The kernels are public so that benchmarks (and users) can time them without graph overhead.
 pub mod attention;
+pub mod bf16;
 pub mod conv;
 pub mod elementwise;
 pub mod few_rows;
 pub mod layout;
 pub mod matmul;
 pub mod norm;
+pub mod precision;
 pub mod probe;
 pub mod simd;
 
 pub use elementwise::{activation, broadcast_strides, erf};
+pub use precision::Precision;
 
 use super::{check_inputs, DispatchTime, Executable};
 use crate::error::Result;
@@ -67,6 +71,7 @@ pub struct CpuExecutable {
     /// Weights are read from the graph itself, never copied.
     graph: Graph,
     plan: Plan,
+    precision: Precision,
     /// Weights arranged at load for the kernel that reads them (linears, few-row matmuls, Winograd), by tensor id.
     prepared_weights: Vec<Option<PreparedWeight>>,
     /// `IMITDIFF_PROFILE=1`: print the time spent per op kind after every run; `=shapes`: per kind and input shapes.
@@ -87,6 +92,8 @@ enum PreparedWeight {
     BatchStrips(Arc<Vec<Vec<f32>>>),
     /// `conv::winograd_filters` of a constant 3x3 convolution weight that `conv::winograd` runs.
     Winograd(Arc<Vec<f32>>),
+    /// A linear weight rounded to bf16 pairs for `bf16::gemm`, at [`Precision::Bf16`].
+    Bf16(Arc<bf16::PackedB>),
 }
 
 /// Rows from which a weight-streaming pass (all rows at once, `few_rows`) beats gemm here; below, the 16-row pass
@@ -143,6 +150,12 @@ enum Profile {
 
 impl CpuExecutable {
     pub fn new(graph: Graph) -> Result<Self> {
+        Self::with_precision(graph, Precision::F32)
+    }
+
+    /// The graph with its linears' and convolutions' GEMMs at `precision`. Bf16 runs on any CPU, at speed only on
+    /// one with AVX512-BF16 ([`Precision::runs_here`]; a policy takes it only there).
+    pub fn with_precision(graph: Graph, precision: Precision) -> Result<Self> {
         simd::from_env()?; // a bad IMITDIFF_CPU is an error here, not silently the detected tier
         let graph = super::fuse_epilogues(super::fold_constants(graph));
         // The CPU has no binding limit; the plan is used for order and lifetimes.
@@ -165,8 +178,12 @@ impl CpuExecutable {
             .map(|i| {
                 let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
+                // A streamed weight stays f32 at bf16 too: at 16 rows the bf16 GEMM was no faster than the f32
+                // stream (`examples/bf16_probe.rs`) and the paper-sized head's samplers up to 1.1x slower.
                 Some(if streamed(range, n, k) {
                     PreparedWeight::Strips(Arc::new(few_rows::strip_columns(&w.data, n, k)))
+                } else if precision == Precision::Bf16 {
+                    PreparedWeight::Bf16(Arc::new(bf16::PackedB::linear_weight(&w.data, n, k)))
                 } else {
                     PreparedWeight::Blocks(Arc::new(matmul::block_columns(&w.data, n, k)))
                 })
@@ -214,7 +231,7 @@ impl CpuExecutable {
             Ok("" | "0") | Err(_) => Profile::Off,
             Ok(_) => Profile::ByKind,
         };
-        Ok(CpuExecutable { graph, plan, prepared_weights, profile, pool: BufferPool::default() })
+        Ok(CpuExecutable { graph, plan, precision, prepared_weights, profile, pool: BufferPool::default() })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -223,6 +240,10 @@ impl CpuExecutable {
 
     pub fn plan(&self) -> &Plan {
         &self.plan
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Runs and keeps every tensor, for debug comparisons: index by tensor id.
@@ -308,6 +329,16 @@ impl CpuExecutable {
                         conv::winograd(ins[0], u, bias(node, &ins), &s, &mut out);
                         epilogue(node, *act, &ins, &mut out);
                     }
+                    (Op::Linear { act, .. }, Some(PreparedWeight::Bf16(w))) => {
+                        let d = dims(1);
+                        bf16::linear(ins[0], w, bias(node, &ins), *act, d[1], d[0], &mut out);
+                        add_residual(node, &ins, &mut out);
+                    }
+                    (Op::Conv2d { stride, padding, groups, act, .. }, None) if self.precision == Precision::Bf16 => {
+                        let s = conv::ConvShape::new(dims(0), dims(1), *stride, *padding, *groups);
+                        conv::conv2d_at(self.precision, ins[0], ins[1], bias(node, &ins), &s, &mut out);
+                        epilogue(node, *act, &ins, &mut out);
+                    }
                     _ => run_node(g, node, &ins, &mut out),
                 }
                 Arc::new(out)
@@ -369,7 +400,8 @@ impl Executable for CpuExecutable {
     }
 
     fn backend_name(&self) -> String {
-        format!("cpu ({} threads, {})", rayon::current_num_threads(), simd::Tier::current())
+        let precision = if self.precision == Precision::F32 { String::new() } else { format!(", {}", self.precision) };
+        format!("cpu ({} threads, {}{precision})", rayon::current_num_threads(), simd::Tier::current())
     }
 
     fn profile(&mut self, inputs: &[Tensor]) -> Result<Vec<DispatchTime>> {

@@ -1,0 +1,86 @@
+//! The arithmetic precision of the CPU backend's GEMMs (f32, or bf16 operands with f32 sums on CPUs with
+//! AVX512-BF16), and the process-wide override of the policies' configured one. It mirrors the GPU's storage
+//! precision: opt-in, in the policy config or the environment, the f32 path unchanged.
+
+use super::bf16;
+use crate::error::{Error, Result};
+
+/// How the GEMMs of linears and convolutions multiply: `F32`, or `Bf16` (both operands rounded to bf16, products
+/// summed in f32: [`bf16`]). Attention, norms and the other ops compute in f32 either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32 = 0,
+    Bf16 = 1,
+}
+
+/// Environment variable that overrides the policy config's `cpu_precision`: `f32` or `bf16`.
+pub const PRECISION_ENV: &str = "IMITDIFF_CPU_PRECISION";
+
+/// The process-wide override: 0 not read yet, 1 none, 2 f32, 3 bf16.
+static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+impl Precision {
+    /// Whether this CPU runs `self` at speed (bf16 needs AVX512-BF16; elsewhere its kernel is plain Rust, which
+    /// the tests use and a policy does not).
+    pub fn runs_here(self) -> bool {
+        self == Precision::F32 || bf16::available()
+    }
+
+    /// The precision forced on every policy loaded from now on ([`Precision::force`], else `IMITDIFF_CPU_PRECISION`),
+    /// or None to take each policy's config. A bad variable, or bf16 on a CPU without AVX512-BF16, is an error
+    /// naming it.
+    pub fn forced() -> Result<Option<Precision>> {
+        use std::sync::atomic::Ordering;
+        match FORCED.load(Ordering::Relaxed) {
+            1 => Ok(None),
+            2 => Ok(Some(Precision::F32)),
+            3 => Ok(Some(Precision::Bf16)),
+            _ => {
+                let value = std::env::var(PRECISION_ENV).unwrap_or_default();
+                let value = value.trim();
+                let named = |msg| Error::Config { field: PRECISION_ENV.into(), msg };
+                let forced = if value.is_empty() {
+                    None
+                } else {
+                    let p = value.parse::<Precision>().map_err(|e| match e {
+                        Error::Config { msg, .. } => named(msg),
+                        e => e,
+                    })?;
+                    if !p.runs_here() {
+                        return Err(named(format!("{p} needs a CPU with AVX512-BF16, which this one lacks")));
+                    }
+                    Some(p)
+                };
+                FORCED.store(forced.map_or(1, |p| p as u8 + 2), Ordering::Relaxed);
+                Ok(forced)
+            }
+        }
+    }
+
+    /// Overrides every policy config's `cpu_precision` from now on (as the benchmark does to compare the two).
+    pub fn force(self) {
+        FORCED.store(self as u8 + 2, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Precision> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(Error::Config { field: "cpu precision".into(), msg: format!("`{s}` is not one of f32, bf16") }),
+        }
+    }
+}
