@@ -497,17 +497,22 @@ impl WithSimd for DepthwisePlane<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        // Up to 8 registers of columns, fewer where the row is narrower; where a row takes only one or two (a
-        // 16-wide ConvNeXt plane on AVX2), several output rows at a time, so that eight sums still run side by side.
+        // Up to 8 registers of columns, fewer where the row is narrower; where a row takes four or fewer (a 16-wide
+        // ConvNeXt plane on AVX2, a 56-wide one on AVX-512), several output rows at a time, so that eight or more
+        // sums run side by side; at stride 1 across, with two to four registers, each input row loaded once for all
+        // the output rows it reaches (`depthwise_shared_rows`; with one register that was slower than
+        // `depthwise_row_groups`, 0.8 of its rate on AVX-512).
         // The stride is a type parameter so that the stride-1 loops hold no branch: with one inside, LLVM kept the
         // sums on the stack, a store and a reload of each at every kernel row.
         match (self.s.wo.div_ceil(S::F32_LANES), self.s.stride[1] == 1) {
             (1, true) => depthwise_row_groups::<S, 1, 8, false>(simd, self),
             (1, false) => depthwise_row_groups::<S, 1, 8, true>(simd, self),
-            (2, true) => depthwise_row_groups::<S, 2, 4, false>(simd, self),
+            (2, true) => depthwise_shared_rows::<S, 2, 4>(simd, self),
             (2, false) => depthwise_row_groups::<S, 2, 4, true>(simd, self),
-            (3 | 4, true) => depthwise_rows::<S, 4, false>(simd, self),
-            (3 | 4, false) => depthwise_rows::<S, 4, true>(simd, self),
+            // Four rows of sums take 16 registers: AVX-512 has 32, AVX2 16.
+            (3 | 4, true) if S::F32_LANES >= 16 => depthwise_shared_rows::<S, 4, 4>(simd, self),
+            (3 | 4, true) => depthwise_shared_rows::<S, 4, 2>(simd, self),
+            (3 | 4, false) => depthwise_row_groups::<S, 4, 2, true>(simd, self),
             (_, true) => depthwise_rows::<S, 8, false>(simd, self),
             (_, false) => depthwise_rows::<S, 8, true>(simd, self),
         }
@@ -551,7 +556,7 @@ fn depthwise_rows<S: Simd, const R: usize, const STRIDED: bool>(simd: S, p: Dept
     }
 }
 
-/// Planes whose rows take at most two registers: `ROWS` output rows at a time, each one block of `R` registers
+/// Planes whose rows take at most four registers: `ROWS` output rows at a time, each one block of `R` registers
 /// (the whole row). The last group is computed whole, its rows past the plane's end repeating the last row, and only
 /// the real rows are stored.
 #[inline(always)]
@@ -587,6 +592,43 @@ fn depthwise_row_groups<S: Simd, const R: usize, const ROWS: usize, const STRIDE
             }
         }
         for (j, acc) in acc.iter().enumerate().take(s.ho - oy0) {
+            store_block(simd, acc, &mut p.dst[(oy0 + j) * s.wo..(oy0 + j + 1) * s.wo]);
+        }
+    }
+}
+
+/// Stride-1 planes (across) whose rows take at most four registers: `ROWS` output rows at a time, each row of the
+/// input loaded once per tap column and applied to every output row it reaches, so that one load feeds up to ROWS
+/// multiply-adds per register (with a load per multiply-add, a 56-wide ConvNeXt plane ran at 0.75 of PyTorch's
+/// rate on AVX-512).
+#[inline(always)]
+fn depthwise_shared_rows<S: Simd, const R: usize, const ROWS: usize>(simd: S, p: DepthwisePlane) {
+    let (s, lanes, sy) = (p.s, S::F32_LANES, p.s.stride[0]);
+    assert!(s.wo <= R * lanes && s.stride[1] == 1 && p.padded.len() >= (s.kh + (s.ho - 1) * sy) * p.pw);
+    // The copy is wide enough for a whole block past the row's end (see `depthwise`).
+    assert!(s.wo - 1 + DW_BLOCK_MAX + s.kw <= p.pw);
+    for oy0 in (0..s.ho).step_by(ROWS) {
+        let real = ROWS.min(s.ho - oy0);
+        let mut acc = [[simd.splat_f32s(p.bias); R]; ROWS];
+        for y in oy0 * sy..(oy0 + real - 1) * sy + s.kh {
+            let row = &p.padded[y * p.pw..][..p.pw];
+            for kx in 0..s.kw {
+                // SAFETY: kx + R * lanes <= pw (asserted above): the lanes lie inside `row`.
+                let x: [S::f32s; R] =
+                    std::array::from_fn(|r| unsafe { simd::load::<S>(row.as_ptr().add(kx + r * lanes)) });
+                for (j, acc) in acc.iter_mut().enumerate().take(real) {
+                    // Output row oy0 + j takes this input row at kernel row ky, if it reaches it at all.
+                    let ky = y.wrapping_sub((oy0 + j) * sy);
+                    if ky < s.kh {
+                        let w = simd.splat_f32s(p.k[ky * s.kw + kx]);
+                        for (a, x) in acc.iter_mut().zip(x) {
+                            *a = simd.mul_add_e_f32s(w, x, *a);
+                        }
+                    }
+                }
+            }
+        }
+        for (j, acc) in acc.iter().enumerate().take(real) {
             store_block(simd, acc, &mut p.dst[(oy0 + j) * s.wo..(oy0 + j + 1) * s.wo]);
         }
     }
@@ -642,20 +684,25 @@ mod tests {
     #[test]
     fn the_depthwise_kernel_is_right_on_every_tier() {
         let mut rng = Rng::new(4);
-        // (channels, h, w, kernel, stride, padding): widths below, at and past a block, strides 1 and 2, and rows of
-        // one or two registers in groups of rows with a partial last group (h 9 and 12).
-        for (c, h, w, k, st, pad) in [
-            (3, 9, 7, 3, 1, 1),
-            (2, 13, 150, 7, 1, 3),
-            (4, 11, 37, 3, 2, 1),
-            (1, 5, 300, 5, 2, 2),
-            (3, 12, 20, 3, 2, 1),
-            (2, 9, 16, 7, 1, 3),
+        // (channels, h, w, kernel, [stride down, across], padding): widths below, at and past a block, strides 1 and
+        // 2, and rows of one to four registers of every tier in groups of rows with a partial last group, the
+        // shared-row loops also under a vertical stride.
+        for (c, h, w, k, [sy, sx], pad) in [
+            (3, 9, 7, 3, [1, 1], 1),
+            (2, 13, 150, 7, [1, 1], 3),
+            (4, 11, 37, 3, [2, 2], 1),
+            (1, 5, 300, 5, [2, 2], 2),
+            (3, 12, 20, 3, [2, 2], 1),
+            (2, 9, 16, 7, [1, 1], 3),
+            (2, 10, 56, 7, [1, 1], 3),
+            (3, 7, 28, 3, [1, 1], 1),
+            (2, 6, 45, 5, [1, 1], 2),
+            (2, 11, 40, 3, [2, 1], 1),
         ] {
             let x = Tensor::randn([1, c, h, w], 1.0, &mut rng).data;
             let wt = Tensor::randn([c, 1, k, k], 1.0, &mut rng).data;
             let b = Tensor::randn([c], 1.0, &mut rng).data;
-            let s = ConvShape::new(&[1, c, h, w], &[c, 1, k, k], [st, st], [pad, pad], c);
+            let s = ConvShape::new(&[1, c, h, w], &[c, 1, k, k], [sy, sx], [pad, pad], c);
             for tier in Tier::available() {
                 let mut out = vec![f32::NAN; c * s.ho * s.wo];
                 depthwise(tier, &x, &wt, Some(&b), &s, &mut out);
@@ -666,8 +713,8 @@ mod tests {
                             for ky in 0..k {
                                 for kx in 0..k {
                                     let (iy, ix) = (
-                                        (oy * st + ky) as isize - pad as isize,
-                                        (ox * st + kx) as isize - pad as isize,
+                                        (oy * sy + ky) as isize - pad as isize,
+                                        (ox * sx + kx) as isize - pad as isize,
                                     );
                                     if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
                                         let xv = x[(ch * h + iy as usize) * w + ix as usize] as f64;
@@ -678,7 +725,7 @@ mod tests {
                             let got = out[(ch * s.ho + oy) * s.wo + ox] as f64;
                             assert!(
                                 (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
-                                "{tier} {c}x{h}x{w} k{k}/{st}: {got} vs {want}"
+                                "{tier} {c}x{h}x{w} k{k}/{sy}x{sx}: {got} vs {want}"
                             );
                         }
                     }
