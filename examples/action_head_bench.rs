@@ -10,7 +10,7 @@ use imitdiff::diffusion::Sampler;
 use imitdiff::model::action_head::ActionHead;
 use imitdiff::model::dit::DitConfig;
 use imitdiff::model::weights::WeightFile;
-use imitdiff::{CpuExecutable, Executable, Gpu, GpuOptions, Rng, Tensor};
+use imitdiff::{CpuExecutable, CpuPrecision, Executable, Gpu, GpuOptions, Rng, Tensor};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -38,7 +38,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let graph = ActionHead::build(cfg, &sampler, 1, &file, &format!("{net}."))?;
         let mut exe: Box<dyn Executable> = match &gpu {
             Some(g) => Box::new(g.load(graph, GpuOptions::default())?),
-            None => Box::new(CpuExecutable::new(graph)?),
+            // At IMITDIFF_CPU_PRECISION's GEMM precision, if set.
+            None => Box::new(CpuExecutable::with_precision(graph, CpuPrecision::forced()?.unwrap_or_default())?),
         };
         let load_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut rng = Rng::new(0);

@@ -41,8 +41,8 @@ fn main() {
         }
         println!();
     }
-    // 1x1 convolutions of the ConvNeXt at the real-world preset's 448 px (stage 3: 28 x 28, two cameras).
-    for (c, o, side) in [(512usize, 2048usize, 28usize), (2048, 512, 28), (256, 1024, 56)] {
+    // 1x1 convolutions of the ConvNeXt at the real-world preset's 448 px (stages 3, 2 and 1: 28 to 112 px, two cameras).
+    for (c, o, side) in [(512usize, 2048usize, 28usize), (2048, 512, 28), (256, 1024, 56), (128, 512, 112)] {
         let x: Vec<f32> = (0..2 * c * side * side).map(value).collect();
         let w: Vec<f32> = (0..o * c).map(value).collect();
         let s = conv::ConvShape::new(&[2, c, side, side], &[o, c, 1, 1], [1, 1], [0, 0], 1);

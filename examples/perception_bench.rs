@@ -5,7 +5,7 @@
 
 use imitdiff::model::perception::{Perception, PerceptionConfig};
 use imitdiff::model::weights::WeightFile;
-use imitdiff::{CpuExecutable, Executable, Graph, Rng, Tensor};
+use imitdiff::{CpuExecutable, CpuPrecision, Executable, Graph, Rng, Tensor};
 use std::time::Instant;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -33,7 +33,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let p = file.read("", |r| Perception::declare(&mut g, &cfg, r))?;
             let out = p.forward(&mut g, lr, masks, hr)?;
             g.output(out);
-            let mut exe = CpuExecutable::new(g)?;
+            // At IMITDIFF_CPU_PRECISION's GEMM precision, if set.
+            let mut exe = CpuExecutable::with_precision(g, CpuPrecision::forced()?.unwrap_or_default())?;
             let load_ms = t0.elapsed().as_secs_f64() * 1e3;
             let mut rng = Rng::new(0);
             let inputs = vec![

@@ -11,8 +11,12 @@ own (tools/reference/action_head_ref.py) calling that runtime, so every peer run
 like any single-network export, it projects the memory keys and values again in every evaluation, where imitdiff's
 graph computes them once per control step.
 
+Where the CPU has AVX512-BF16, imitdiff runs a second time with its bf16 GEMMs (IMITDIFF_CPU_PRECISION=bf16), and
+its ratio is taken against OpenVINO at its default precision where that is bf16; the f32 subjects are compared
+with the f32 peers only.
+
 Every peer's output is checked against PyTorch eager's (relative L2, printed in the table; the run fails above
---max-rel-l2). imitdiff's outputs are checked against the same reference modules by tests/perception.rs and
+--max-rel-l2, or --max-rel-l2-low for OpenVINO at a lower default precision). imitdiff's outputs are checked against the same reference modules by tests/perception.rs and
 tests/action_head.rs. The subjects take turns: --rounds rounds, each subject once per round per workload in an
 order that rotates between rounds, and every ratio is the median of the rounds' ratios (this machine is shared
 and its speed drifts within minutes, so only times taken side by side compare).
@@ -124,12 +128,12 @@ def perception_subjects(preset, args, tmp, ov_core, ov_default):
     export(model, inputs, ["lr", "masks", "hr"], onnx)
     peers = open_peers(onnx, ["lr", "masks", "hr"], args.threads, ov_core, ov_default)
 
-    def imitdiff(reps):
+    def imitdiff(reps, precision):
         out = subprocess.run([exe, "run", weights, config, str(c), str(reps)], capture_output=True, text=True,
-                             check=True)
+                             check=True, env=dict(os.environ, IMITDIFF_CPU_PRECISION=precision))
         return json.loads(out.stdout)["median_ms"]
 
-    subjects = {"imitdiff CPU": (imitdiff, None)}
+    subjects = {name: (lambda reps, p=precision: imitdiff(reps, p), None) for name, precision in imitdiff_subjects()}
 
     def eager():
         with torch.inference_mode():
@@ -168,13 +172,13 @@ def head_subjects(specs, args, tmp, ov_core, ov_default):
     exe = os.path.join(ROOT, "target", "release", "examples", "action_head_bench")
     cache = {"round": 0}  # main() sets the round
 
-    def imitdiff(workload, reps):
+    def imitdiff(workload, reps, precision):
         # One process times every head workload of a round (each its own median over reps), so the weights load once.
-        key = (cache["round"], reps)
+        key = (cache["round"], reps, precision)
         if key not in cache:
             spec_args = [f"{k}:{s}" for _, k, s in specs.values()]
             out = subprocess.run([exe, weights, config, "cpu", str(reps), *spec_args], capture_output=True, text=True,
-                                 check=True)
+                                 check=True, env=dict(os.environ, IMITDIFF_CPU_PRECISION=precision))
             cache[key] = [json.loads(line)["median_ms"] for line in out.stdout.splitlines() if line.startswith("{")]
         return cache[key][list(specs).index(workload)]
 
@@ -183,13 +187,28 @@ def head_subjects(specs, args, tmp, ov_core, ov_default):
         net = NET_OF[kind]
         with torch.inference_mode():
             eager = lambda k=kind, s=steps, m=nets[net]: sample(k, s, m)
-            subjects = {"imitdiff CPU": (lambda reps, w=workload: imitdiff(w, reps), None),
-                        "PyTorch eager": (lambda reps, e=eager: timed(e, reps), eager())}
+            subjects = {name: (lambda reps, w=workload, p=precision: imitdiff(w, reps, p), None)
+                        for name, precision in imitdiff_subjects()}
+            subjects["PyTorch eager"] = (lambda reps, e=eager: timed(e, reps), eager())
             for name, peer in peer_nets[net].items():
                 run = lambda k=kind, s=steps, p=peer: sample(k, s, p)
                 subjects[name] = (lambda reps, r=run: timed(r, reps), run())
         result[workload] = subjects
     return result, cache
+
+
+def has_bf16():
+    """Whether this CPU runs imitdiff's bf16 GEMMs (AVX512-BF16)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and "avx512_bf16" in line.split() for line in f)
+    except OSError:
+        return False
+
+
+def imitdiff_subjects():
+    """(subject, IMITDIFF_CPU_PRECISION) for each precision imitdiff runs at on this CPU."""
+    return [("imitdiff CPU", "f32")] + ([("imitdiff CPU bf16", "bf16")] if has_bf16() else [])
 
 
 def cpu_name():
@@ -212,6 +231,8 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="threads for every subject")
     ap.add_argument("--max-rel-l2", type=float, default=1e-4, help="fail when a peer's output is further from "
                                                                    "PyTorch eager's than this")
+    ap.add_argument("--max-rel-l2-low", type=float, default=5e-2, help="the same for OpenVINO at its default "
+                                                                       "precision where that is below f32")
     ap.add_argument("--out", default=None, help="also write the table to this Markdown file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -234,13 +255,16 @@ def main():
     workloads = {n: workloads[n] for n in args.workloads}
 
     subjects = list(next(iter(workloads.values())))
+    ours = [s for s in subjects if s.startswith("imitdiff")]
+    low = f"OpenVINO {ov_default}" if ov_default != "f32" else None  # OpenVINO at its lower default precision
+    peers = [s for s in subjects if s not in ours and s != low]  # the f32 peers
     errors = {}
     for name, subs in workloads.items():
         want = subs["PyTorch eager"][1]
         for sub, (_, out) in subs.items():
             if out is not None and sub != "PyTorch eager":
                 errors[(name, sub)] = rel_l2(out, want)
-    bad = {k: v for k, v in errors.items() if not v <= args.max_rel_l2}
+    bad = {k: v for k, v in errors.items() if not v <= (args.max_rel_l2_low if k[1] == low else args.max_rel_l2)}
     times = {(n, s): [] for n in workloads for s in subjects}
     for r in range(args.rounds):
         head_cache["round"] = r  # a fresh imitdiff head process each round
@@ -252,24 +276,32 @@ def main():
                 log(f"round {r + 1}/{args.rounds}: {name}: {sub} ...")
                 times[(name, sub)].append(subs[sub][0](reps))
     med = statistics.median
-    peers = [s for s in subjects if s != "imitdiff CPU"]
-    head = "| workload | " + " | ".join(f"{s} (ms)" for s in subjects) + " | imitdiff / fastest peer | peers' rel. L2 |"
-    lines = [head, "|---" * (len(subjects) + 3) + "|"]
+    bf16 = "imitdiff CPU bf16" in ours
+    extra = ([f"imitdiff bf16 / {low or 'fastest f32 peer'}"] if bf16 else []) + ["f32 peers' rel. L2"]
+    extra += [f"{low} rel. L2"] if low else []
+    head = ("| workload | " + " | ".join(f"{s} (ms)" for s in subjects) + " | imitdiff / fastest f32 peer | " +
+            " | ".join(extra) + " |")
+    lines = [head, "|---" * (len(subjects) + 2 + len(extra)) + "|"]
     for name in workloads:
         cols = [med(times[(name, s)]) for s in subjects]
         # The ratio of each round against that round's fastest peer, then the median over rounds.
-        ratios, winners = [], []
+        ratios, winners, low_ratios = [], [], []
         for r in range(args.rounds):
             fastest = min(peers, key=lambda s: times[(name, s)][r])
             winners.append(fastest)
             ratios.append(times[(name, "imitdiff CPU")][r] / times[(name, fastest)][r])
+            if bf16:
+                low_ratios.append(times[(name, "imitdiff CPU bf16")][r] / times[(name, low or fastest)][r])
         winner = max(set(winners), key=winners.count)
         err = max(errors[(name, s)] for s in peers if (name, s) in errors)
-        lines.append(f"| {WORKLOADS[name][0]} | " + " | ".join(f"{c:.1f}" for c in cols) +
-                     f" | {med(ratios):.2f} (vs {winner}) | <= {err:.1e} |")
+        row = f"| {WORKLOADS[name][0]} | " + " | ".join(f"{c:.1f}" for c in cols) + f" | {med(ratios):.2f} (vs {winner})"
+        row += f" | {med(low_ratios):.2f}" if bf16 else ""
+        row += f" | <= {err:.1e}" + (f" | {errors[(name, low)]:.1e}" if low else "") + " |"
+        lines.append(row)
     lines.append("")
-    lines.append(f"{cpu_name()}, {args.threads} threads for every subject, f32 (OpenVINO's default precision on this "
-                 f"CPU: {ov_default}); torch {torch.__version__}, onnxruntime {ort.__version__}, openvino "
+    bf16_note = "; imitdiff CPU bf16: its GEMMs with bf16 operands and f32 sums" if bf16 else ""
+    lines.append(f"{cpu_name()}, {args.threads} threads for every subject, f32 unless named (OpenVINO's default "
+                 f"precision on this CPU: {ov_default}{bf16_note}); torch {torch.__version__}, onnxruntime {ort.__version__}, openvino "
                  f"{ov.__version__.split('-')[0]}; random weights; medians over {args.rounds} rounds of {args.reps} "
                  f"runs a subject (DDPM 100 and real-world perception: {max(1, args.reps - 1)}), ratios the median of "
                  f"the rounds' ratios against the round's fastest peer; imitdiff / fastest peer < 1 means imitdiff is "

@@ -128,8 +128,27 @@ fn fast_pairs() -> Option<FastPairs> {
     None
 }
 
-/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= MR, cols <= NR) = a_panel b_panel (+ c), over kcp
-/// k pairs.
+/// What a product's sums start from: zero, c's values, or a bias per row of c (a convolution's output channels) or
+/// per column (a linear's outputs).
+#[derive(Clone, Copy)]
+pub enum Start<'a> {
+    Zero,
+    Accumulate,
+    RowBias(&'a [f32]),
+    ColumnBias(&'a [f32]),
+}
+
+/// [`Start`] for one tile: its bias as a pointer to the tile's first row's or column's.
+#[derive(Clone, Copy)]
+enum TileStart {
+    Zero,
+    Accumulate,
+    Rows(*const f32),
+    Columns(*const f32),
+}
+
+/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= MR, cols <= NR) = a_panel b_panel + the start,
+/// over kcp k pairs.
 type Kernel = unsafe fn(
     kcp: usize,
     a: *const u32,
@@ -138,25 +157,15 @@ type Kernel = unsafe fn(
     ldc: usize,
     rows: usize,
     cols: usize,
-    accumulate: bool,
+    start: TileStart,
 );
 
-/// c [m, n] (row stride `ldc`) = a [m, k] b (+ c when `accumulate`), a read through `av` and rounded to bf16 as it is
-/// packed. Blocks of MC rows (and, where they are fewer than the threads, ranges of B's panels too) are split
-/// across threads. On a CPU without AVX512-BF16 the same arithmetic runs as plain Rust (the tests use it).
+/// c [m, n] (row stride `ldc`) = `start` + a [m, k] b, a read through `av` and rounded to bf16 as it is packed.
+/// Blocks of up to MC rows (and, where they are fewer than the threads, ranges of B's panels too) are split across
+/// threads. On a CPU without AVX512-BF16 the same arithmetic runs as plain Rust (the tests use it).
 #[allow(clippy::too_many_arguments)]
-pub fn gemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    av: View,
-    b: &PackedB,
-    c: &mut [f32],
-    ldc: usize,
-    accumulate: bool,
-) {
-    gemm_with(kernel(), m, n, k, a, av, b, c, ldc, accumulate)
+pub fn gemm(m: usize, n: usize, k: usize, a: &[f32], av: View, b: &PackedB, c: &mut [f32], ldc: usize, start: Start) {
+    gemm_with(kernel(), m, n, k, a, av, b, c, ldc, start)
 }
 
 fn kernel() -> Kernel {
@@ -178,31 +187,45 @@ fn gemm_with(
     b: &PackedB,
     c: &mut [f32],
     ldc: usize,
-    accumulate: bool,
+    start: Start,
 ) {
     assert!(b.k == k && b.n == n, "packed B is [{}, {}], the product needs [{k}, {n}]", b.k, b.n);
     if m == 0 || n == 0 {
         return;
     }
     assert!(ldc >= n && c.len() >= (m - 1) * ldc + n);
+    match start {
+        Start::RowBias(bias) => assert!(bias.len() >= m),
+        Start::ColumnBias(bias) => assert!(bias.len() >= n),
+        Start::Zero | Start::Accumulate => {}
+    }
     if k == 0 {
-        if !accumulate {
-            c.chunks_mut(ldc).take(m).for_each(|row| row[..n].fill(0.0));
+        for (i, row) in c.chunks_mut(ldc).take(m).enumerate() {
+            match start {
+                Start::Zero => row[..n].fill(0.0),
+                Start::Accumulate => {}
+                Start::RowBias(bias) => row[..n].fill(bias[i]),
+                Start::ColumnBias(bias) => row[..n].copy_from_slice(&bias[..n]),
+            }
         }
         return;
     }
     assert!(a.len() > (m - 1) * av.rs as usize + (k - 1) * av.cs as usize);
-    let (kp, panels, row_blocks) = (k.div_ceil(2), n.div_ceil(NR), m.div_ceil(MC));
     let threads = if m * n * k >= PARALLEL_MIN_MACS { rayon::current_num_threads() } else { 1 };
-    // Two tasks per thread at least, so that an uneven split costs little; with few row blocks (the action head's
-    // 16 rows), ranges of panels too.
+    // Row blocks of at most MC rows, as many as a multiple of the threads (2048 rows on 2 threads: 12 blocks of 180
+    // rows, not 10 of 192 and one of 128); where they are fewer than two per thread (the action head's 16 rows),
+    // ranges of panels too.
+    let blocks = m.div_ceil(MC);
+    let blocks = if blocks > 1 { blocks.next_multiple_of(threads) } else { 1 };
+    let mc = m.div_ceil(blocks).next_multiple_of(MR);
+    let (kp, panels, row_blocks) = (k.div_ceil(2), n.div_ceil(NR), m.div_ceil(mc));
     let chunks = (2 * threads).div_ceil(row_blocks).clamp(1, panels);
     let per_chunk = panels.div_ceil(chunks);
     let dst = SharedOut(c.as_mut_ptr());
     let task = |t: usize, packed: &mut Vec<u32>| {
         let dst = dst; // the whole Send wrapper, not its raw pointer field
         let (rb, chunk) = (t / chunks, t % chunks);
-        let rows = rb * MC..(rb * MC + MC).min(m);
+        let rows = rb * mc..(rb * mc + mc).min(m);
         let cols = chunk * per_chunk * NR..((chunk + 1) * per_chunk * NR).min(n);
         for kb in (0..kp).step_by(KCP) {
             let kcp = KCP.min(kp - kb);
@@ -210,8 +233,17 @@ fn gemm_with(
             for j0 in cols.clone().step_by(NR) {
                 let bp = &b.data[(j0 / NR) * kp * NR + kb * NR..];
                 for (p, i0) in rows.clone().step_by(MR).enumerate() {
+                    // The first block of k starts from `start`, the later ones from the sums so far.
+                    let start = match start {
+                        _ if kb > 0 => TileStart::Accumulate,
+                        Start::Zero => TileStart::Zero,
+                        Start::Accumulate => TileStart::Accumulate,
+                        Start::RowBias(bias) => TileStart::Rows(bias[i0..].as_ptr()),
+                        Start::ColumnBias(bias) => TileStart::Columns(bias[j0..].as_ptr()),
+                    };
                     // SAFETY: the panels hold kcp x MR and kcp x NR pairs; the tile [i0, i0 + MR) x [j0, j0 + NR)
-                    // clipped to m x n lies inside c (asserted above) and belongs to this task alone.
+                    // clipped to m x n lies inside c (asserted above) and belongs to this task alone; a bias holds
+                    // the tile's rows or columns (asserted above).
                     unsafe {
                         kernel(
                             kcp,
@@ -221,7 +253,7 @@ fn gemm_with(
                             ldc,
                             MR.min(rows.end - i0),
                             NR.min(n - j0),
-                            accumulate || kb > 0,
+                            start,
                         )
                     }
                 }
@@ -248,10 +280,8 @@ pub fn linear(
     out: &mut [f32],
 ) {
     let rows = out.len() / n.max(1);
-    if let Some(b) = bias {
-        out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
-    }
-    gemm(rows, n, k, x, View::row_major(k), w, out, n, bias.is_some());
+    let start = bias.map_or(Start::Zero, Start::ColumnBias);
+    gemm(rows, n, k, x, View::row_major(k), w, out, n, start);
     if let Some(act) = act {
         super::elementwise::apply_activation(out, act);
     }
@@ -267,7 +297,7 @@ unsafe fn portable_kernel(
     ldc: usize,
     rows: usize,
     cols: usize,
-    accumulate: bool,
+    start: TileStart,
 ) {
     let f = |bits: u32| f32::from_bits(bits << 16);
     // SAFETY: the caller's contract (see `Kernel`).
@@ -276,20 +306,27 @@ unsafe fn portable_kernel(
         for j in 0..cols {
             // SAFETY: row r < rows and column j < cols of the tile lie inside c.
             let out = unsafe { &mut *c.add(r * ldc + j) };
-            let mut acc = if accumulate { *out } else { 0.0 };
+            let mut acc = 0.0;
             for q in 0..kcp {
                 let (x, y) = (a[q * MR + r], b[q * NR + j]);
                 acc += f(x >> 16) * f(y >> 16);
                 acc += f(x & 0xffff) * f(y & 0xffff);
             }
-            *out = acc;
+            // SAFETY: a bias pointer addresses the tile's rows or columns (the caller's contract).
+            *out = acc
+                + match start {
+                    TileStart::Zero => 0.0,
+                    TileStart::Accumulate => *out,
+                    TileStart::Rows(bias) => unsafe { *bias.add(r) },
+                    TileStart::Columns(bias) => unsafe { *bias.add(j) },
+                };
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{MR, NR};
+    use super::{TileStart, MR, NR};
     use std::arch::x86_64::*;
 
     /// See `FastPairs::interleaved`; only called where `fast_pairs` found the features.
@@ -346,7 +383,7 @@ mod avx512 {
         ldc: usize,
         rows: usize,
         cols: usize,
-        accumulate: bool,
+        start: TileStart,
     ) {
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
         // SAFETY (the whole body): the caller's contract (see `Kernel`).
@@ -365,8 +402,13 @@ mod avx512 {
             for (r, acc) in acc.iter().enumerate().take(rows) {
                 for (h, (&sum, &mask)) in acc.iter().zip(&masks).enumerate() {
                     let p = c.add(r * ldc + 16 * h);
-                    let sum = if accumulate { _mm512_add_ps(sum, _mm512_maskz_loadu_ps(mask, p)) } else { sum };
-                    _mm512_mask_storeu_ps(p, mask, sum);
+                    let from = match start {
+                        TileStart::Zero => _mm512_setzero_ps(),
+                        TileStart::Accumulate => _mm512_maskz_loadu_ps(mask, p),
+                        TileStart::Rows(bias) => _mm512_set1_ps(*bias.add(r)),
+                        TileStart::Columns(bias) => _mm512_maskz_loadu_ps(mask, bias.add(16 * h)),
+                    };
+                    _mm512_mask_storeu_ps(p, mask, _mm512_add_ps(sum, from));
                 }
             }
         }
@@ -407,14 +449,22 @@ mod tests {
             let b: Vec<f32> = (0..k * n).map(|_| rand()).collect();
             let want = reference(m, n, k, &a, &b);
             let packed = PackedB::new(k, n, &b, View::row_major(n));
+            let row_bias: Vec<f32> = (0..m).map(|i| i as f32 * 0.5).collect();
+            let column_bias: Vec<f32> = (0..n).map(|j| j as f32 * -0.25).collect();
             for (name, kernel) in &kernels {
-                for accumulate in [false, true] {
+                let starts = [
+                    ("zero", Start::Zero),
+                    ("accumulate", Start::Accumulate),
+                    ("row bias", Start::RowBias(&row_bias)),
+                    ("column bias", Start::ColumnBias(&column_bias)),
+                ];
+                for (start_name, start) in starts {
                     let ldc = n + 3; // a row stride wider than the row: the gap must stay untouched
                     let mut c = vec![f32::NAN; m * ldc];
                     for i in 0..m {
-                        c[i * ldc..i * ldc + n].fill(if accumulate { 1.0 } else { f32::NAN });
+                        c[i * ldc..i * ldc + n].fill(if start_name == "accumulate" { 1.0 } else { f32::NAN });
                     }
-                    gemm_with(*kernel, m, n, k, &a, View::row_major(k), &packed, &mut c, ldc, accumulate);
+                    gemm_with(*kernel, m, n, k, &a, View::row_major(k), &packed, &mut c, ldc, start);
                     for i in 0..m {
                         for j in 0..ldc {
                             let got = c[i * ldc + j];
@@ -422,11 +472,17 @@ mod tests {
                                 assert!(got.is_nan(), "{name} wrote past the row at {m}x{n}x{k}");
                                 continue;
                             }
-                            let want = want[i * n + j] + if accumulate { 1.0 } else { 0.0 };
+                            let from = match start {
+                                Start::Zero => 0.0,
+                                Start::Accumulate => 1.0,
+                                Start::RowBias(b) => b[i] as f64,
+                                Start::ColumnBias(b) => b[j] as f64,
+                            };
+                            let want = want[i * n + j] + from;
                             let tol = 1e-5 * (k as f64).sqrt().max(1.0);
                             assert!(
                                 (got as f64 - want).abs() <= tol,
-                                "{name} {m}x{n}x{k} accumulate {accumulate} [{i}, {j}]: {got} against {want}"
+                                "{name} {m}x{n}x{k} from {start_name} [{i}, {j}]: {got} against {want}"
                             );
                         }
                     }

@@ -120,8 +120,10 @@ pub fn conv2d_at(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]
 /// Any convolution as im2col + GEMM per group (1x1 ones straight as GEMMs).
 fn im2col_gemm(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let plane = s.ho * s.wo;
-    // Start from the bias (or zero): the GEMMs accumulate into `out`.
-    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
+    // Start from the bias (or zero): the f32 GEMMs accumulate into `out`; the bf16 one starts from the bias itself.
+    if precision == Precision::F32 {
+        out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| p.fill(bias.map_or(0.0, |b| b[i % s.o])));
+    }
     let (cg, og) = (s.c / s.groups, s.o / s.groups);
     let kdim = cg * s.kh * s.kw;
     let direct = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0];
@@ -139,7 +141,8 @@ fn im2col_gemm(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]>,
             let wg = &w[g * og * kdim..];
             if precision == Precision::Bf16 {
                 let src = bf16::PackedB::new(kdim, plane, src, View::row_major(plane));
-                bf16::gemm(og, plane, kdim, wg, View::row_major(kdim), &src, dst, plane, true);
+                let start = bias.map_or(bf16::Start::Zero, |b| bf16::Start::RowBias(&b[g * og..(g + 1) * og]));
+                bf16::gemm(og, plane, kdim, wg, View::row_major(kdim), &src, dst, plane, start);
                 continue;
             }
             if plane >= 2 * PIXEL_BLOCK && rayon::current_num_threads() > 1 {
