@@ -666,6 +666,47 @@ fn a_policy_with_a_segmenter_tracks_from_boxes_and_acts_on_its_masks() {
 }
 
 #[test]
+fn a_policy_with_a_segmenter_at_bf16_segments_and_acts_as_at_f32_within_rounding() {
+    let dir = policy_with_segmenter("bf16");
+    let config = dir.path().join("config.json");
+    let mut edited: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+    edited["cpu_precision"] = serde_json::json!("bf16");
+    let bf16_dir = tempfile::Builder::new().prefix("imitdiff-test-bf16-edited-").tempdir().unwrap();
+    for f in ["model.safetensors", "segmenter.json", "segmenter.safetensors"] {
+        std::fs::copy(dir.path().join(f), bf16_dir.path().join(f)).unwrap();
+    }
+    std::fs::write(bf16_dir.path().join("config.json"), edited.to_string()).unwrap();
+    let boxes = vec![[10.0, 5.0, 60.0, 40.0], [30.0, 10.0, 90.0, 50.0]];
+    let mut runs = Vec::new();
+    for d in [dir.path(), bf16_dir.path()] {
+        let mut policy = Policy::load(d, BackendChoice::Cpu).unwrap();
+        policy.set_seed(3);
+        let first = policy.act(&observation([Masks::Prompts(as_prompts(&boxes)), Masks::Objects(vec![])])).unwrap();
+        let next = policy.act(&observation([Masks::Track, Masks::Objects(vec![])])).unwrap();
+        runs.push((policy.backend_name(), first, next));
+    }
+    if !imitdiff::CpuPrecision::Bf16.runs_here() {
+        // The config's bf16 fell back to f32: both runs are the same.
+        assert!(!runs[1].0.contains("bf16"), "{}", runs[1].0);
+        return;
+    }
+    assert!(runs[1].0.ends_with(", bf16)"), "{}", runs[1].0);
+    for (step, (f32_step, bf16_step)) in [(&runs[0].1, &runs[1].1), (&runs[0].2, &runs[1].2)].into_iter().enumerate() {
+        let e = nmse(&bf16_step.actions, &f32_step.actions).sqrt();
+        let (differ, set): (usize, usize) = bf16_step.objects[0]
+            .iter()
+            .zip(&f32_step.objects[0])
+            .map(|(a, b)| {
+                let differ = a.mask.pixels().zip(b.mask.pixels()).filter(|(p, q)| p != q).count();
+                (differ, b.mask.pixels().filter(|p| p[0] > 0).count())
+            })
+            .fold((0, 0), |(d, s), (a, b)| (d + a, s + b));
+        println!("step {step}: bf16 against f32: actions rel L2 {e:.2e}, {differ} of {set} mask pixels differ");
+        assert!(e <= 2e-2 && differ * 50 <= set.max(50), "step {step}: rel L2 {e:.2e}, {differ} of {set} differ");
+    }
+}
+
+#[test]
 fn a_policy_with_a_segmenter_tracks_from_points_and_refuses_bad_ones() {
     let dir = policy_with_segmenter("tracks-from-points");
     let mut policy = Policy::load(dir.path(), BackendChoice::Cpu).unwrap();

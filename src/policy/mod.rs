@@ -543,7 +543,11 @@ impl Policy {
         let graph = input_graph(&self.config, self.segmenter.as_ref(), key)?;
         check_activations("input stage", &graph, &self.budget)?;
         match &mut self.engine {
-            Engine::Cpu { inputs, .. } => insert_bounded(inputs, key.clone(), CpuExecutable::new(graph)?),
+            Engine::Cpu { inputs, perception, .. } => {
+                // The segmenter's GEMMs at the policy's precision, as on the GPU.
+                let exe = CpuExecutable::with_precision(graph, perception.precision())?;
+                insert_bounded(inputs, key.clone(), exe)
+            }
             Engine::Gpu { gpu, inputs, perception, .. } => {
                 let options = GpuOptions { precision: perception.precision(), ..Default::default() };
                 insert_bounded(inputs, key.clone(), gpu.load(graph, options)?);
