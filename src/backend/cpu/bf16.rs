@@ -169,11 +169,16 @@ pub fn gemm(m: usize, n: usize, k: usize, a: &[f32], av: View, b: &PackedB, c: &
 }
 
 fn kernel() -> Kernel {
+    native().unwrap_or(portable_kernel)
+}
+
+/// The AVX512-BF16 micro-kernel, where the CPU runs it.
+fn native() -> Option<Kernel> {
     #[cfg(target_arch = "x86_64")]
     if available() {
-        return avx512::kernel;
+        return Some(avx512::kernel);
     }
-    portable_kernel
+    None
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -438,11 +443,8 @@ mod tests {
             state = state.wrapping_mul(1664525).wrapping_add(1013904223);
             (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        let mut kernels: Vec<(&str, Kernel)> = vec![("portable", portable_kernel)];
-        #[cfg(target_arch = "x86_64")]
-        if available() {
-            kernels.push(("avx512bf16", avx512::kernel));
-        }
+        let kernels: Vec<(&str, Kernel)> =
+            [("portable", portable_kernel as Kernel)].into_iter().chain(native().map(|k| ("avx512bf16", k))).collect();
         // Odd k, k past one block, rows past one block and panel, single rows and columns.
         for (m, n, k) in [(1, 1, 1), (4, 5, 0), (13, 33, 7), (5, 70, 301), (200, 40, 260), (16, 64, 64), (3, 17, 2)] {
             let a: Vec<f32> = (0..m * k).map(|_| rand()).collect();
