@@ -322,7 +322,7 @@ fn f16_storage_from_the_config_matches_pytorch_within_its_limit_and_halves_the_u
 }
 
 /// Relative L2 bound of the CPU's bf16 GEMMs' actions against PyTorch's f32 run: the GEMMs' operands rounded to 8
-/// significant bits, sums in f32; CTM gives 1.2e-3 and 1.6e-3, EDM Heun 4 4.4e-3.
+/// significant bits, sums in f32; CTM gives 2.2e-3 and 2.1e-3, EDM Heun 4 1.0e-2.
 const BF16_ACTIONS: f64 = 2e-2;
 
 #[test]

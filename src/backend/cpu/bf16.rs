@@ -14,12 +14,21 @@ use rayon::prelude::*;
 
 /// Columns of a B panel: two registers of 16 pairs.
 const NR: usize = 32;
-/// Rows of an A panel: 12 rows x 2 registers of sums.
+/// Rows of an A panel: 12 rows x 2 registers of sums; 8 for products of at most 16 rows (the action head's
+/// queries), which 12-row panels would pad by half.
 const MR: usize = 12;
+const MR_FEW: usize = 8;
 /// k pairs per block: a panel's block of B is KCP x NR x 4 bytes = 16 KiB (in L1 while the A panels pass over it).
 const KCP: usize = 128;
 /// Rows per block of A: MC x KCP x 4 bytes = 96 KiB (in L2 while the B panels pass under it).
 const MC: usize = 16 * MR;
+
+/// A micro-kernel and the rows of the A panels it reads.
+#[derive(Clone, Copy)]
+struct Tile {
+    mr: usize,
+    kernel: Kernel,
+}
 
 /// Whether this CPU has the instructions the bf16 kernel needs (AVX512-F and AVX512-BF16).
 pub fn available() -> bool {
@@ -79,33 +88,43 @@ impl PackedB {
     }
 }
 
-/// Rows `rows` of a [m, k] (through `av`), k pairs [kb, kb + kcp), as [MR-row panels][kcp][MR], zero past m and k.
-fn pack_a(a: &[f32], av: View, k: usize, rows: std::ops::Range<usize>, kb: usize, kcp: usize, out: &mut Vec<u32>) {
+/// Rows `rows` of a [m, k] (through `av`), k pairs [kb, kb + kcp), as [mr-row panels][kcp][mr], zero past m and k.
+#[allow(clippy::too_many_arguments)]
+fn pack_a(
+    a: &[f32],
+    av: View,
+    k: usize,
+    rows: std::ops::Range<usize>,
+    kb: usize,
+    kcp: usize,
+    mr: usize,
+    out: &mut Vec<u32>,
+) {
     let (rs, cs) = (av.rs as usize, av.cs as usize);
-    let panels = rows.len().div_ceil(MR);
+    let panels = rows.len().div_ceil(mr);
     out.clear();
-    out.resize(panels * kcp * MR, 0);
+    out.resize(panels * kcp * mr, 0);
     let at = |i: usize, kk: usize| if i < rows.end && kk < k { a[i * rs + kk * cs] } else { 0.0 };
     // Where rows are contiguous, 16 pairs of a row at a time (all but the last few pairs of a row that ends in the
     // block), then the rest one by one.
     let (fast, mut pairs) = (fast_pairs().filter(|_| cs == 1), [0u32; 16]);
-    for (p, panel) in out.chunks_exact_mut(kcp * MR).enumerate() {
-        let i0 = rows.start + p * MR;
-        for r in 0..MR.min(rows.end.saturating_sub(i0)) {
+    for (p, panel) in out.chunks_exact_mut(kcp * mr).enumerate() {
+        let i0 = rows.start + p * mr;
+        for r in 0..mr.min(rows.end.saturating_sub(i0)) {
             let row = &a[(i0 + r) * rs..];
             let mut q = 0;
             if let Some(fast) = fast {
                 while q + 16 <= kcp && 2 * (kb + q + 16) <= k {
                     (fast.consecutive)(&row[2 * (kb + q)..][..32], &mut pairs);
                     for (j, &v) in pairs.iter().enumerate() {
-                        panel[(q + j) * MR + r] = v;
+                        panel[(q + j) * mr + r] = v;
                     }
                     q += 16;
                 }
             }
             for q in q..kcp {
                 let kk = 2 * (kb + q);
-                panel[q * MR + r] = pair(at(i0 + r, kk), at(i0 + r, kk + 1));
+                panel[q * mr + r] = pair(at(i0 + r, kk), at(i0 + r, kk + 1));
             }
         }
     }
@@ -147,8 +166,8 @@ enum TileStart {
     Columns(*const f32),
 }
 
-/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= MR, cols <= NR) = a_panel b_panel + the start,
-/// over kcp k pairs.
+/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= its tile's mr, cols <= NR) = a_panel b_panel +
+/// the start, over kcp k pairs.
 type Kernel = unsafe fn(
     kcp: usize,
     a: *const u32,
@@ -165,25 +184,31 @@ type Kernel = unsafe fn(
 /// threads. On a CPU without AVX512-BF16 the same arithmetic runs as plain Rust (the tests use it).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(m: usize, n: usize, k: usize, a: &[f32], av: View, b: &PackedB, c: &mut [f32], ldc: usize, start: Start) {
-    gemm_with(kernel(), m, n, k, a, av, b, c, ldc, start)
+    let few = m <= 2 * MR_FEW;
+    let tile = native(few).unwrap_or(if few { portable_tile::<MR_FEW>() } else { portable_tile::<MR>() });
+    gemm_with(tile, m, n, k, a, av, b, c, ldc, start)
 }
 
-fn kernel() -> Kernel {
-    native().unwrap_or(portable_kernel)
+fn portable_tile<const R: usize>() -> Tile {
+    Tile { mr: R, kernel: portable_kernel::<R> }
 }
 
-/// The AVX512-BF16 micro-kernel, where the CPU runs it.
-fn native() -> Option<Kernel> {
+/// The AVX512-BF16 micro-kernel (`few`: the 8-row one), where the CPU runs it.
+fn native(few: bool) -> Option<Tile> {
     #[cfg(target_arch = "x86_64")]
     if available() {
-        return Some(avx512::kernel);
+        return Some(match few {
+            true => Tile { mr: MR_FEW, kernel: avx512::kernel::<MR_FEW> },
+            false => Tile { mr: MR, kernel: avx512::kernel::<MR> },
+        });
     }
+    let _ = few;
     None
 }
 
 #[allow(clippy::too_many_arguments)]
 fn gemm_with(
-    kernel: Kernel,
+    tile: Tile,
     m: usize,
     n: usize,
     k: usize,
@@ -222,7 +247,11 @@ fn gemm_with(
     // ranges of panels too.
     let blocks = m.div_ceil(MC);
     let blocks = if blocks > 1 { blocks.next_multiple_of(threads) } else { 1 };
-    let mc = m.div_ceil(blocks).next_multiple_of(MR);
+    let Tile { mr, kernel } = tile;
+    // k pairs per block. A few rows are packed whole, so that each panel of B streams from memory front to back
+    // once (a weight applied to the action head's 16 queries), not in blocks KCP apart.
+    let block = if m <= 2 * MR_FEW { k.div_ceil(2) } else { KCP };
+    let mc = m.div_ceil(blocks).next_multiple_of(mr);
     let (kp, panels, row_blocks) = (k.div_ceil(2), n.div_ceil(NR), m.div_ceil(mc));
     let chunks = (2 * threads).div_ceil(row_blocks).clamp(1, panels);
     let per_chunk = panels.div_ceil(chunks);
@@ -232,12 +261,12 @@ fn gemm_with(
         let (rb, chunk) = (t / chunks, t % chunks);
         let rows = rb * mc..(rb * mc + mc).min(m);
         let cols = chunk * per_chunk * NR..((chunk + 1) * per_chunk * NR).min(n);
-        for kb in (0..kp).step_by(KCP) {
-            let kcp = KCP.min(kp - kb);
-            pack_a(a, av, k, rows.clone(), kb, kcp, packed);
+        for kb in (0..kp).step_by(block) {
+            let kcp = block.min(kp - kb);
+            pack_a(a, av, k, rows.clone(), kb, kcp, mr, packed);
             for j0 in cols.clone().step_by(NR) {
                 let bp = &b.data[(j0 / NR) * kp * NR + kb * NR..];
-                for (p, i0) in rows.clone().step_by(MR).enumerate() {
+                for (p, i0) in rows.clone().step_by(mr).enumerate() {
                     // The first block of k starts from `start`, the later ones from the sums so far.
                     let start = match start {
                         _ if kb > 0 => TileStart::Accumulate,
@@ -252,11 +281,11 @@ fn gemm_with(
                     unsafe {
                         kernel(
                             kcp,
-                            packed.as_ptr().add(p * kcp * MR),
+                            packed.as_ptr().add(p * kcp * mr),
                             bp.as_ptr(),
                             dst.0.add(i0 * ldc + j0),
                             ldc,
-                            MR.min(rows.end - i0),
+                            mr.min(rows.end - i0),
                             NR.min(n - j0),
                             start,
                         )
@@ -294,7 +323,7 @@ pub fn linear(
 
 /// The micro-kernel in plain Rust, as `vdpbf16ps` sums a pair: the high halves' product, then the low halves'.
 #[allow(clippy::too_many_arguments)]
-unsafe fn portable_kernel(
+unsafe fn portable_kernel<const MR: usize>(
     kcp: usize,
     a: *const u32,
     b: *const u32,
@@ -331,7 +360,7 @@ unsafe fn portable_kernel(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{TileStart, MR, NR};
+    use super::{TileStart, NR};
     use std::arch::x86_64::*;
 
     /// See `FastPairs::interleaved`; only called where `fast_pairs` found the features.
@@ -377,10 +406,11 @@ mod avx512 {
         unsafe { body(x.as_ptr(), out.as_mut_ptr()) }
     }
 
-    /// The micro-kernel (see `Kernel`): MR x 2 registers of sums, one `vdpbf16ps` per register and k pair.
+    /// The micro-kernel (see `Kernel`) for panels of MR rows: MR x 2 registers of sums, one `vdpbf16ps` per
+    /// register and k pair.
     #[target_feature(enable = "avx512f,avx512bf16")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn kernel(
+    pub unsafe fn kernel<const MR: usize>(
         kcp: usize,
         a: *const u32,
         b: *const u32,
@@ -437,14 +467,19 @@ mod tests {
     }
 
     #[test]
-    fn both_kernels_match_the_rounded_product_at_awkward_shapes() {
+    fn every_kernel_matches_the_rounded_product_at_awkward_shapes() {
         let mut state = 7u32;
         let mut rand = move || {
             state = state.wrapping_mul(1664525).wrapping_add(1013904223);
             (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        let kernels: Vec<(&str, Kernel)> =
-            [("portable", portable_kernel as Kernel)].into_iter().chain(native().map(|k| ("avx512bf16", k))).collect();
+        // Both tiles, each in plain Rust and, where the CPU runs it, AVX512-BF16.
+        let kernels: Vec<(&str, Tile)> =
+            [("portable 12", portable_tile::<MR>()), ("portable 8", portable_tile::<MR_FEW>())]
+                .into_iter()
+                .chain(native(false).map(|t| ("avx512bf16 12", t)))
+                .chain(native(true).map(|t| ("avx512bf16 8", t)))
+                .collect();
         // Odd k, k past one block, rows past one block and panel, single rows and columns.
         for (m, n, k) in [(1, 1, 1), (4, 5, 0), (13, 33, 7), (5, 70, 301), (200, 40, 260), (16, 64, 64), (3, 17, 2)] {
             let a: Vec<f32> = (0..m * k).map(|_| rand()).collect();
@@ -453,7 +488,7 @@ mod tests {
             let packed = PackedB::new(k, n, &b, View::row_major(n));
             let row_bias: Vec<f32> = (0..m).map(|i| i as f32 * 0.5).collect();
             let column_bias: Vec<f32> = (0..n).map(|j| j as f32 * -0.25).collect();
-            for (name, kernel) in &kernels {
+            for (name, tile) in &kernels {
                 let starts = [
                     ("zero", Start::Zero),
                     ("accumulate", Start::Accumulate),
@@ -466,7 +501,7 @@ mod tests {
                     for i in 0..m {
                         c[i * ldc..i * ldc + n].fill(if start_name == "accumulate" { 1.0 } else { f32::NAN });
                     }
-                    gemm_with(*kernel, m, n, k, &a, View::row_major(k), &packed, &mut c, ldc, start);
+                    gemm_with(*tile, m, n, k, &a, View::row_major(k), &packed, &mut c, ldc, start);
                     for i in 0..m {
                         for j in 0..ldc {
                             let got = c[i * ldc + j];
@@ -504,8 +539,8 @@ mod tests {
         let (mut fast, mut plain) = (Vec::new(), Vec::new());
         // a [n, k] = bt row-major, or b read transposed.
         for kb in [0, 16] {
-            pack_a(&bt, View::row_major(k), k, 3..n, kb, 21, &mut fast);
-            pack_a(&b, View::transposed(n), k, 3..n, kb, 21, &mut plain);
+            pack_a(&bt, View::row_major(k), k, 3..n, kb, 21, MR, &mut fast);
+            pack_a(&b, View::transposed(n), k, 3..n, kb, 21, MR, &mut plain);
             assert_eq!(fast, plain);
         }
     }

@@ -94,6 +94,8 @@ enum PreparedWeight {
     Winograd(Arc<Vec<f32>>),
     /// A linear weight rounded to bf16 pairs for `bf16::gemm`, at [`Precision::Bf16`].
     Bf16(Arc<bf16::PackedB>),
+    /// `BatchStrips` at [`Precision::Bf16`]: each batch's b packed for `bf16::gemm`.
+    BatchBf16(Arc<Vec<bf16::PackedB>>),
 }
 
 /// Rows from which a weight-streaming pass (all rows at once, `few_rows`) beats gemm here; below, the 16-row pass
@@ -178,12 +180,10 @@ impl CpuExecutable {
             .map(|i| {
                 let (range, TensorKind::Weight(w)) = (row_range[i]?, &graph.tensors[i].kind) else { return None };
                 let (n, k) = (w.shape.dims()[0], w.shape.dims()[1]);
-                // A streamed weight stays f32 at bf16 too: at 16 rows the bf16 GEMM was no faster than the f32
-                // stream (`examples/bf16_probe.rs`) and the paper-sized head's samplers up to 1.1x slower.
-                Some(if streamed(range, n, k) {
-                    PreparedWeight::Strips(Arc::new(few_rows::strip_columns(&w.data, n, k)))
-                } else if precision == Precision::Bf16 {
+                Some(if precision == Precision::Bf16 {
                     PreparedWeight::Bf16(Arc::new(bf16::PackedB::linear_weight(&w.data, n, k)))
+                } else if streamed(range, n, k) {
+                    PreparedWeight::Strips(Arc::new(few_rows::strip_columns(&w.data, n, k)))
                 } else {
                     PreparedWeight::Blocks(Arc::new(matmul::block_columns(&w.data, n, k)))
                 })
@@ -205,16 +205,23 @@ impl CpuExecutable {
             {
                 continue;
             }
-            let per_batch = (0..batch)
-                .map(|i| {
-                    let bi = &w.data[i * k * n..(i + 1) * k * n];
-                    // few_rows takes PyTorch's [N, K] layout.
-                    let nk: Vec<f32> =
-                        if trans_b { bi.to_vec() } else { (0..n * k).map(|j| bi[(j % k) * n + j / k]).collect() };
-                    few_rows::strip_columns(&nk, n, k)
-                })
-                .collect();
-            prepared_weights[node.inputs[1].0] = Some(PreparedWeight::BatchStrips(Arc::new(per_batch)));
+            // few_rows and bf16's linear weights take PyTorch's [N, K] layout.
+            let nk = |i: usize| -> Vec<f32> {
+                let bi = &w.data[i * k * n..(i + 1) * k * n];
+                if trans_b {
+                    bi.to_vec()
+                } else {
+                    (0..n * k).map(|j| bi[(j % k) * n + j / k]).collect()
+                }
+            };
+            prepared_weights[node.inputs[1].0] = Some(match precision {
+                Precision::Bf16 => PreparedWeight::BatchBf16(Arc::new(
+                    (0..batch).map(|i| bf16::PackedB::linear_weight(&nk(i), n, k)).collect(),
+                )),
+                Precision::F32 => PreparedWeight::BatchStrips(Arc::new(
+                    (0..batch).map(|i| few_rows::strip_columns(&nk(i), n, k)).collect(),
+                )),
+            });
         }
         // A convolution weight Winograd runs: its filters transformed once.
         for node in &graph.nodes {
@@ -323,6 +330,17 @@ impl CpuExecutable {
                             .zip(ins[0].par_chunks(m * k))
                             .zip(ws.par_iter())
                             .for_each(|((o, a), w)| few_rows::linear(tier, a, w, None, None, k, n, o));
+                    }
+                    (Op::MatMul { .. }, Some(PreparedWeight::BatchBf16(ws))) => {
+                        let (k, n) = (dims(0)[dims(0).len() - 1], g.shape(node.output).dim(-1));
+                        let m = ins[0].len() / (ws.len() * k);
+                        use rayon::prelude::*;
+                        out.par_chunks_mut(m * n).zip(ins[0].par_chunks(m * k)).zip(ws.par_iter()).for_each(
+                            |((o, a), w)| {
+                                let a_view = matmul::View::row_major(k);
+                                bf16::gemm(m, n, k, a, a_view, w, o, n, bf16::Start::Zero)
+                            },
+                        );
                     }
                     (Op::Conv2d { stride, padding, groups, act, .. }, Some(PreparedWeight::Winograd(u))) => {
                         let s = conv::ConvShape::new(dims(0), dims(1), *stride, *padding, *groups);
