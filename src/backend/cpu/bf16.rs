@@ -2,12 +2,13 @@
 //! with both operands rounded to bf16 as they are packed and their products summed in f32 by `vdpbf16ps`, two k at a
 //! time. A weight takes half the bytes to stream and an instruction does twice the multiply-adds of an f32 FMA; the
 //! error is bf16's rounding of the operands (8 bits of mantissa), never of the sums. Everything else (attention,
-//! norms, Winograd and depthwise convolutions, and the few-row linears that `few_rows` streams) stays f32.
+//! norms, Winograd and depthwise convolutions) stays f32.
 //!
 //! The blocking is the usual one for a register-tiled GEMM (Goto's; oneDNN's brgemm for avx512_core_bf16 has the
 //! same micro-kernel): B packed into panels of NR columns, [k pairs][NR] (a weight once at load), A packed per block
 //! of MC rows and KCP k pairs, [MR-row panels][k pairs][MR]; the micro-kernel keeps MR x NR sums in 24 of the 32
-//! registers and, per k pair, loads two registers of B and broadcasts one pair of each A row.
+//! registers and, per k pair, loads two registers of B and broadcasts one pair of each A row. At most 16 rows (the
+//! action head's queries) take 8-row panels with all of k in one block, so that each weight streams once.
 
 use super::matmul::{SharedOut, View, PARALLEL_MIN_MACS};
 use rayon::prelude::*;
