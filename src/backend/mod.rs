@@ -7,6 +7,47 @@ use crate::error::{Error, Result};
 use crate::graph::{Graph, Op, OpCost, TensorId, TensorKind};
 use crate::tensor::Tensor;
 
+/// A process-wide override of a setting that each policy's config chooses (the GPU's storage precision, the CPU's
+/// GEMM precision): none, or a value forced from code or read once from an environment variable. The value is kept
+/// as its enum index.
+pub(crate) struct Override {
+    var: &'static str,
+    /// 0 not read yet, 1 none, 2 + index forced.
+    state: std::sync::atomic::AtomicU8,
+}
+
+impl Override {
+    pub(crate) const fn new(var: &'static str) -> Override {
+        Override { var, state: std::sync::atomic::AtomicU8::new(0) }
+    }
+
+    /// The forced value's index: the one `force` set, else the variable's, read the first time through `parse`
+    /// (its error, if any, named after the variable), else None.
+    pub(crate) fn get(&self, parse: impl FnOnce(&str) -> Result<u8>) -> Result<Option<u8>> {
+        use std::sync::atomic::Ordering;
+        match self.state.load(Ordering::Relaxed) {
+            0 => {
+                let value = std::env::var(self.var).unwrap_or_default();
+                let forced = match value.trim() {
+                    "" => None,
+                    value => Some(parse(value).map_err(|e| match e {
+                        Error::Config { msg, .. } => Error::Config { field: self.var.into(), msg },
+                        e => e,
+                    })?),
+                };
+                self.state.store(forced.map_or(1, |i| i + 2), Ordering::Relaxed);
+                Ok(forced)
+            }
+            1 => Ok(None),
+            state => Ok(Some(state - 2)),
+        }
+    }
+
+    pub(crate) fn force(&self, index: u8) {
+        self.state.store(index + 2, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
 /// A graph loaded onto a backend, ready to run many times.
 pub trait Executable {
     /// Runs the graph on `inputs`, given in the order the graph declared them, and returns its outputs in the order

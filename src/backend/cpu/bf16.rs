@@ -167,9 +167,10 @@ enum TileStart {
     Columns(*const f32),
 }
 
-/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= its tile's mr, cols <= NR) = a_panel b_panel +
-/// the start, over kcp k pairs.
-type Kernel = unsafe fn(
+/// One micro-kernel call: c [rows, cols] (row stride ldc; rows <= its tile's mr, cols <= NR) = a b + start, a the
+/// A panel [kcp][mr] and b the B panel's block [kcp][NR], over kcp k pairs.
+#[derive(Clone, Copy)]
+struct TileCall {
     kcp: usize,
     a: *const u32,
     b: *const u32,
@@ -178,7 +179,11 @@ type Kernel = unsafe fn(
     rows: usize,
     cols: usize,
     start: TileStart,
-);
+}
+
+/// # Safety
+/// The call's pointers address what [`TileCall`] says.
+type Kernel = unsafe fn(TileCall);
 
 /// c [m, n] (row stride `ldc`) = `start` + a [m, k] b, a read through `av` and rounded to bf16 as it is packed.
 /// Blocks of up to MC rows (and, where they are fewer than the threads, ranges of B's panels too) are split across
@@ -280,16 +285,16 @@ fn gemm_with(
                     // clipped to m x n lies inside c (asserted above) and belongs to this task alone; a bias holds
                     // the tile's rows or columns (asserted above).
                     unsafe {
-                        kernel(
+                        kernel(TileCall {
                             kcp,
-                            packed.as_ptr().add(p * kcp * mr),
-                            bp.as_ptr(),
-                            dst.0.add(i0 * ldc + j0),
+                            a: packed.as_ptr().add(p * kcp * mr),
+                            b: bp.as_ptr(),
+                            c: dst.0.add(i0 * ldc + j0),
                             ldc,
-                            mr.min(rows.end - i0),
-                            NR.min(n - j0),
+                            rows: mr.min(rows.end - i0),
+                            cols: NR.min(n - j0),
                             start,
-                        )
+                        })
                     }
                 }
             }
@@ -323,17 +328,8 @@ pub fn linear(
 }
 
 /// The micro-kernel in plain Rust, as `vdpbf16ps` sums a pair: the high halves' product, then the low halves'.
-#[allow(clippy::too_many_arguments)]
-unsafe fn portable_kernel<const MR: usize>(
-    kcp: usize,
-    a: *const u32,
-    b: *const u32,
-    c: *mut f32,
-    ldc: usize,
-    rows: usize,
-    cols: usize,
-    start: TileStart,
-) {
+unsafe fn portable_kernel<const MR: usize>(t: TileCall) {
+    let TileCall { kcp, a, b, c, ldc, rows, cols, start } = t;
     let f = |bits: u32| f32::from_bits(bits << 16);
     // SAFETY: the caller's contract (see `Kernel`).
     let (a, b) = unsafe { (std::slice::from_raw_parts(a, kcp * MR), std::slice::from_raw_parts(b, kcp * NR)) };
@@ -361,7 +357,7 @@ unsafe fn portable_kernel<const MR: usize>(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{TileStart, NR};
+    use super::{TileCall, TileStart, NR};
     use std::arch::x86_64::*;
 
     /// See `FastPairs::interleaved`; only called where `fast_pairs` found the features.
@@ -410,17 +406,8 @@ mod avx512 {
     /// The micro-kernel (see `Kernel`) for panels of MR rows: MR x 2 registers of sums, one `vdpbf16ps` per
     /// register and k pair.
     #[target_feature(enable = "avx512f,avx512bf16")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn kernel<const MR: usize>(
-        kcp: usize,
-        a: *const u32,
-        b: *const u32,
-        c: *mut f32,
-        ldc: usize,
-        rows: usize,
-        cols: usize,
-        start: TileStart,
-    ) {
+    pub unsafe fn kernel<const MR: usize>(t: TileCall) {
+        let TileCall { kcp, a, b, c, ldc, rows, cols, start } = t;
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
         // SAFETY (the whole body): the caller's contract (see `Kernel`).
         unsafe {

@@ -18,8 +18,7 @@ pub enum Precision {
 /// Environment variable that overrides the policy config's `cpu_precision`: `f32` or `bf16`.
 pub const PRECISION_ENV: &str = "IMITDIFF_CPU_PRECISION";
 
-/// The process-wide override: 0 not read yet, 1 none, 2 f32, 3 bf16.
-static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+static FORCED: crate::backend::Override = crate::backend::Override::new(PRECISION_ENV);
 
 impl Precision {
     /// Whether this CPU runs `self` at speed (bf16 needs AVX512-BF16; elsewhere its kernel is plain Rust, which
@@ -32,36 +31,22 @@ impl Precision {
     /// or None to take each policy's config. A bad variable, or bf16 on a CPU without AVX512-BF16, is an error
     /// naming it.
     pub fn forced() -> Result<Option<Precision>> {
-        use std::sync::atomic::Ordering;
-        match FORCED.load(Ordering::Relaxed) {
-            1 => Ok(None),
-            2 => Ok(Some(Precision::F32)),
-            3 => Ok(Some(Precision::Bf16)),
-            _ => {
-                let value = std::env::var(PRECISION_ENV).unwrap_or_default();
-                let value = value.trim();
-                let named = |msg| Error::Config { field: PRECISION_ENV.into(), msg };
-                let forced = if value.is_empty() {
-                    None
-                } else {
-                    let p = value.parse::<Precision>().map_err(|e| match e {
-                        Error::Config { msg, .. } => named(msg),
-                        e => e,
-                    })?;
-                    if !p.runs_here() {
-                        return Err(named(format!("{p} needs a CPU with AVX512-BF16, which this one lacks")));
-                    }
-                    Some(p)
-                };
-                FORCED.store(forced.map_or(1, |p| p as u8 + 2), Ordering::Relaxed);
-                Ok(forced)
+        let forced = FORCED.get(|value| {
+            let p = value.parse::<Precision>()?;
+            match p.runs_here() {
+                true => Ok(p as u8),
+                false => Err(Error::Config {
+                    field: "cpu precision".into(),
+                    msg: format!("{p} needs a CPU with AVX512-BF16, which this one lacks"),
+                }),
             }
-        }
+        })?;
+        Ok(forced.map(|i| if i == Precision::Bf16 as u8 { Precision::Bf16 } else { Precision::F32 }))
     }
 
     /// Overrides every policy config's `cpu_precision` from now on (as the benchmark does to compare the two).
     pub fn force(self) {
-        FORCED.store(self as u8 + 2, std::sync::atomic::Ordering::Relaxed);
+        FORCED.force(self as u8);
     }
 }
 

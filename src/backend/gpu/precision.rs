@@ -35,38 +35,19 @@ impl Precision {
 /// Environment variable that overrides the policy config's `gpu_precision`: `f32` or `f16`.
 pub const PRECISION_ENV: &str = "IMITDIFF_GPU_PRECISION";
 
-/// The process-wide override: 0 not read yet, 1 none, 2 f32, 3 f16.
-static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+static FORCED: crate::backend::Override = crate::backend::Override::new(PRECISION_ENV);
 
 impl Precision {
     /// The precision forced on every policy loaded from now on ([`Precision::force`], else `IMITDIFF_GPU_PRECISION`),
     /// or None to take each policy's config. A bad variable is an error naming it.
     pub fn forced() -> Result<Option<Precision>> {
-        use std::sync::atomic::Ordering;
-        match FORCED.load(Ordering::Relaxed) {
-            1 => Ok(None),
-            2 => Ok(Some(Precision::F32)),
-            3 => Ok(Some(Precision::F16)),
-            _ => {
-                let value = std::env::var(PRECISION_ENV).unwrap_or_default();
-                let value = value.trim();
-                let forced = if value.is_empty() {
-                    None
-                } else {
-                    Some(value.parse::<Precision>().map_err(|e| match e {
-                        Error::Config { msg, .. } => Error::Config { field: PRECISION_ENV.into(), msg },
-                        e => e,
-                    })?)
-                };
-                FORCED.store(forced.map_or(1, |p| p as u8 + 2), Ordering::Relaxed);
-                Ok(forced)
-            }
-        }
+        let forced = FORCED.get(|value| value.parse::<Precision>().map(|p| p as u8))?;
+        Ok(forced.map(|i| if i == Precision::F16 as u8 { Precision::F16 } else { Precision::F32 }))
     }
 
     /// Overrides every policy config's `gpu_precision` from now on (as the benchmark does to compare the two).
     pub fn force(self) {
-        FORCED.store(self as u8 + 2, std::sync::atomic::Ordering::Relaxed);
+        FORCED.force(self as u8);
     }
 }
 
