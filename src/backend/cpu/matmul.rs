@@ -123,6 +123,9 @@ unsafe impl Sync for SharedOut {}
 const FEW_ROWS: usize = 64;
 /// Output columns per weight block (see `block_columns`): narrow enough that a 768-wide layer splits over threads.
 const COL_BLOCK: usize = 128;
+/// Rows from which a linear runs by chunks of ROW_CHUNK rows (see `linear`); 256 to 1024 were alike.
+const ROW_CHUNKS_FROM: usize = 4096;
+const ROW_CHUNK: usize = 512;
 
 /// A linear weight [N, K] (PyTorch's layout) rearranged for `linear`: blocks of 128 output columns, each block
 /// [K, width] row-major and contiguous. Row-major lets gemm pack it fast; contiguous blocks keep a thread's part in
@@ -158,38 +161,47 @@ pub fn linear(
     }
     // Column blocks on separate threads, each block's gemm single-threaded, when there are few rows (gemm's own
     // threading splits too little) or blocks enough to keep every thread busy (measured faster than gemm's own
-    // threading for the ViT's 260-row layers too); otherwise one block at a time, gemm threading inside.
+    // threading for the ViT's 260-row layers too); otherwise one block at a time, gemm threading inside. Many rows
+    // go a chunk at a time through every block on one thread, so the chunk stays in cache: with each block's gemm
+    // streaming all the rows, the fusion's 25088-row linears took 1.12-1.14x the time (2 Zen 5 cores).
     let threads = rayon::current_num_threads();
     let by_blocks =
         (rows < FEW_ROWS || n.div_ceil(COL_BLOCK) >= 2 * threads) && threads > 1 && rows * n * k >= PARALLEL_MIN_MACS;
+    let by_row_chunks = rows >= ROW_CHUNKS_FROM && threads > 1;
     let dst = SharedOut(out.as_mut_ptr());
-    let block = |j: usize| {
+    // Rows [r0, r0 + count) of block j.
+    let product = |j: usize, r0: usize, count: usize, par: Parallelism| {
         let dst = dst;
         let (j0, cols) = (j * COL_BLOCK, COL_BLOCK.min(n - j * COL_BLOCK));
-        let par = if by_blocks { Parallelism::None } else { parallelism(rows, cols, k) };
-        // SAFETY: block j owns columns [j0, j0 + cols) of every output row and its weight block holds k x cols;
-        // x, w and out hold rows x k, k x n and rows x n elements.
+        // SAFETY: block j owns columns [j0, j0 + cols) of the output and its weight block holds k x cols; each
+        // caller writes its own rows of it; x, w and out hold rows x k, k x n and rows x n elements.
         unsafe {
             let w = w.as_ptr().add(j0 * k);
             gemm_ptr(
-                rows,
+                count,
                 cols,
                 k,
-                x.as_ptr(),
+                x.as_ptr().add(r0 * k),
                 View::row_major(k),
                 w,
                 View::row_major(cols),
-                dst.0.add(j0),
+                dst.0.add(r0 * n + j0),
                 n,
                 bias.is_some(),
                 par,
             )
         }
     };
-    if by_blocks {
-        (0..n.div_ceil(COL_BLOCK)).into_par_iter().for_each(block);
+    let blocks = n.div_ceil(COL_BLOCK);
+    if by_row_chunks {
+        (0..rows.div_ceil(ROW_CHUNK)).into_par_iter().for_each(|c| {
+            let (r0, count) = (c * ROW_CHUNK, ROW_CHUNK.min(rows - c * ROW_CHUNK));
+            (0..blocks).for_each(|j| product(j, r0, count, Parallelism::None));
+        });
+    } else if by_blocks {
+        (0..blocks).into_par_iter().for_each(|j| product(j, 0, rows, Parallelism::None));
     } else {
-        (0..n.div_ceil(COL_BLOCK)).for_each(block);
+        (0..blocks).for_each(|j| product(j, 0, rows, parallelism(rows, COL_BLOCK.min(n - j * COL_BLOCK), k)));
     }
     if let Some(act) = act {
         apply_activation(out, act);
@@ -236,5 +248,32 @@ pub fn matmul(
         out.par_chunks_mut(m * n).enumerate().for_each(|(i, c)| {
             gemm_into(m, n, k, &a[i * m * k..], View::row_major(k), &b[i * b_step..], bv, c, false, Parallelism::None);
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::tensor::{Rng, Tensor};
+
+    #[test]
+    fn linear_is_right_in_each_of_its_splits() {
+        let mut rng = Rng::new(5);
+        // Few rows (by column blocks), a middling count (gemm's own threading of each block), and rows past
+        // ROW_CHUNKS_FROM with a ragged last chunk; ragged column blocks throughout.
+        for rows in [16, 300, super::ROW_CHUNKS_FROM + 37] {
+            let (k, n) = (33, 200);
+            let x = Tensor::randn([rows, k], 1.0, &mut rng).data;
+            let w = Tensor::randn([n, k], 1.0, &mut rng).data;
+            let b = Tensor::randn([n], 1.0, &mut rng).data;
+            let mut out = vec![f32::NAN; rows * n];
+            super::linear(&x, &super::block_columns(&w, n, k), Some(&b), None, k, n, &mut out);
+            for r in 0..rows {
+                for j in 0..n {
+                    let want = b[j] as f64 + (0..k).map(|i| x[r * k + i] as f64 * w[j * k + i] as f64).sum::<f64>();
+                    let got = out[r * n + j] as f64;
+                    assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{rows} rows [{r}, {j}]: {got} vs {want}");
+                }
+            }
+        }
     }
 }
