@@ -32,8 +32,8 @@ pub fn gpu() -> Option<&'static Gpu> {
 pub const F16_MODEL: f64 = 5e-3;
 
 /// Relative L2 bound of a whole model's outputs with the CPU's bf16 GEMMs against the f32 reference: the GEMMs'
-/// operands rounded to 8 significant bits, sums in f32. Measured: F_sem and the action head 1.5e-4 to 2.2e-3, single
-/// ops up to 2.2e-3, TinyViT 8.2e-3, the mask decoder 7.0e-3 to 9.0e-3.
+/// operands rounded to 8 significant bits, sums in f32. Measured: F_sem, the FPN and the action head 1.5e-4 to
+/// 2.6e-3, single ops up to 2.2e-3, TinyViT 8.7e-3, the mask decoder 7.0e-3 to 9.0e-3.
 pub const BF16_MODEL: f64 = 2e-2;
 
 /// Runs `g` on the CPU backend at f32 and with bf16 GEMMs and, when there is an adapter, on the GPU (arena poisoned

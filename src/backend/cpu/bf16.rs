@@ -2,7 +2,7 @@
 //! with both operands rounded to bf16 as they are packed and their products summed in f32 by `vdpbf16ps`, two k at a
 //! time. A weight takes half the bytes to stream and an instruction does twice the multiply-adds of an f32 FMA; the
 //! error is bf16's rounding of the operands (8 bits of mantissa), never of the sums. Everything else (attention,
-//! norms, Winograd and depthwise convolutions) stays f32.
+//! norms, depthwise convolutions) stays f32.
 //!
 //! The blocking is the usual one for a register-tiled GEMM (Goto's; oneDNN's brgemm for avx512_core_bf16 has the
 //! same micro-kernel): B packed into panels of NR columns, [k pairs][NR] (a weight once at load), A packed per block

@@ -106,13 +106,13 @@ pub fn conv2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &m
     conv2d_at(Precision::F32, x, w, bias, s, out)
 }
 
-/// `conv2d` with its im2col GEMMs at `precision` (depthwise and Winograd convolutions stay f32).
+/// `conv2d` with its GEMMs (im2col's and Winograd's) at `precision`; depthwise convolutions stay f32.
 pub fn conv2d_at(precision: Precision, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     if s.groups == s.c && s.o == s.c {
         return depthwise(Tier::current(), x, w, bias, s, out);
     }
     if winograd_fits(s) {
-        return winograd(x, &winograd_filters(w, s), bias, s, out);
+        return winograd_at(precision, x, &winograd_filters(w, s), bias, s, out);
     }
     im2col_gemm(precision, x, w, bias, s, out)
 }
@@ -189,6 +189,11 @@ pub fn winograd_fits(s: &ConvShape) -> bool {
 /// fewer multiply-adds than im2col's [O, 9C] x [9C, pixels]. The transforms are O(C * pixels) and take only adds
 /// and halvings, so the rounding stays close to the direct sum's (larger tiles' transforms would not).
 pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
+    winograd_at(Precision::F32, x, u, bias, s, out)
+}
+
+/// `winograd` with its 16 GEMMs at `precision`.
+pub fn winograd_at(precision: Precision, x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
     let (c, o) = (s.c, s.o);
     let (th, tw) = (s.ho.div_ceil(2), s.wo.div_ceil(2));
     assert_eq!(u.len(), 16 * o * c, "U of winograd_filters");
@@ -214,18 +219,26 @@ pub fn winograd(x: &[f32], u: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: 
                 winograd_input(xn, s, &tiles, v);
                 // M_e [O, nt] = U_e [O, C] V_e [C, nt]: the 16 GEMMs split across threads, one thread each.
                 m.par_chunks_mut(o * block).zip(v.par_chunks(c * block)).enumerate().for_each(|(e, (me, ve))| {
-                    gemm_into(
-                        o,
-                        nt,
-                        c,
-                        &u[e * o * c..(e + 1) * o * c],
-                        View::row_major(c),
-                        ve,
-                        View { rs: block as isize, cs: 1 },
-                        &mut me[..o * nt],
-                        false,
-                        Parallelism::None,
-                    )
+                    let (ue, ve_view) = (&u[e * o * c..(e + 1) * o * c], View { rs: block as isize, cs: 1 });
+                    match precision {
+                        Precision::F32 => gemm_into(
+                            o,
+                            nt,
+                            c,
+                            ue,
+                            View::row_major(c),
+                            ve,
+                            ve_view,
+                            &mut me[..o * nt],
+                            false,
+                            Parallelism::None,
+                        ),
+                        Precision::Bf16 => {
+                            let ve = bf16::PackedB::new(c, nt, ve, ve_view);
+                            let me = &mut me[..o * nt];
+                            bf16::gemm(o, nt, c, ue, View::row_major(c), &ve, me, nt, bf16::Start::Zero)
+                        }
+                    }
                 });
                 winograd_output(m, bias, s, &tiles, yn);
             }

@@ -344,7 +344,7 @@ impl CpuExecutable {
                     }
                     (Op::Conv2d { stride, padding, groups, act, .. }, Some(PreparedWeight::Winograd(u))) => {
                         let s = conv::ConvShape::new(dims(0), dims(1), *stride, *padding, *groups);
-                        conv::winograd(ins[0], u, bias(node, &ins), &s, &mut out);
+                        conv::winograd_at(self.precision, ins[0], u, bias(node, &ins), &s, &mut out);
                         epilogue(node, *act, &ins, &mut out);
                     }
                     (Op::Linear { act, .. }, Some(PreparedWeight::Bf16(w))) => {
