@@ -529,7 +529,7 @@ impl WithSimd for DepthwisePlane<'_> {
         // ConvNeXt plane on AVX2, a 56-wide one on AVX-512), several output rows at a time, so that eight or more
         // sums run side by side; at stride 1 across, with two to four registers, each input row loaded once for all
         // the output rows it reaches (`depthwise_shared_rows`; with one register that was slower than
-        // `depthwise_row_groups`, 0.8 of its rate on AVX-512).
+        // `depthwise_row_groups`, 0.6-0.8 of its rate on AVX-512).
         // The stride is a type parameter so that the stride-1 loops hold no branch: with one inside, LLVM kept the
         // sums on the stack, a store and a reload of each at every kernel row.
         match (self.s.wo.div_ceil(S::F32_LANES), self.s.stride[1] == 1) {
