@@ -24,7 +24,7 @@ struct MatmulParams {
     bias_mode: u32,       // 0 none, 1 one per column (n), 2 one per row (m)
     act: u32,             // activation code (common.wgsl)
     residual: u32,        // 1: add r after the activation (a residual add folded into a linear)
-    _pad1: u32,
+    row_groups: u32,      // matmul_subgroup only: the workgroup's groups of rows (matmul_subgroup.wgsl)
     _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: MatmulParams;
@@ -359,7 +359,7 @@ struct ConvParams {
     has_bias: u32,
     act: u32,        // activation code (common.wgsl) after the bias: dense convolutions only
     residual: u32,   // 1: add r last (an add folded into a dense convolution)
-    _pad0: u32,
+    row_groups: u32, // conv2d_gemm_subgroup only: the workgroup's groups of rows (matmul_subgroup.wgsl)
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> cv: ConvParams;

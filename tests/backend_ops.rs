@@ -79,7 +79,8 @@ fn check(cases: Vec<Case>) {
 }
 
 /// [`check`], and again (at f32 and f16) with the matmuls and dense convolutions forced onto their 128 x 128 tiles and
-/// every few-query attention's keys split, which the device's own rules give only to work too big for these cases.
+/// every few-query attention's keys split, which the device's own rules give only to work too big for these cases,
+/// and where the device runs it, with every matmul on the subgroup kernel.
 fn check_forced(cases: Vec<Case>) {
     check_runs(cases, true)
 }
@@ -94,9 +95,9 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
             assert!(w.data.iter().all(|v| v.is_finite()), "{}: the CPU reference has non-finite values", c.name);
         }
         let Some(gpu) = gpu else { continue };
-        // f32, f16, and f32 with the workgroup-memory reductions where the adapter would take subgroups; then
-        // both precisions on the large tiles where asked.
-        let (auto, large) = (MatmulTiles::Auto, MatmulTiles::Large);
+        // f32, f16, and f32 with no subgroup operations where the adapter would take them; then both precisions
+        // on the large tiles and on the subgroup matmul where asked.
+        let (auto, large, subgroup) = (MatmulTiles::Auto, MatmulTiles::Large, MatmulTiles::Subgroup);
         let mut runs = vec![
             (Precision::F32, c.threshold, false, auto),
             (Precision::F16, c.f16_threshold, false, auto),
@@ -104,6 +105,12 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
         ];
         if forced {
             runs.extend([(Precision::F32, c.threshold, false, large), (Precision::F16, c.f16_threshold, false, large)]);
+            if gpu.has_subgroup_matmul() {
+                runs.extend([
+                    (Precision::F32, c.threshold, false, subgroup),
+                    (Precision::F16, c.f16_threshold, false, subgroup),
+                ]);
+            }
         }
         for (precision, threshold, workgroup_reductions, matmul_tiles) in runs {
             if !gpu.supports(precision) {
@@ -124,7 +131,10 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
             };
             let mut precision = precision.to_string();
             if workgroup_reductions {
-                precision += ", workgroup reductions";
+                precision += ", no subgroup operations";
+            }
+            if matmul_tiles == subgroup {
+                precision += ", subgroup matmul";
             }
             if forced {
                 precision += ", 128 x 128 tiles, split keys";
@@ -832,7 +842,7 @@ fn activations_and_adds_fold_into_the_dense_convolutions_that_feed_them() {
         );
     }
     let Some(gpu) = common::gpu() else { return };
-    for tiles in [MatmulTiles::Small, MatmulTiles::Large] {
+    for tiles in [MatmulTiles::Small, MatmulTiles::Large, MatmulTiles::Subgroup] {
         let opts = GpuOptions { poison: true, matmul_tiles: tiles, ..Default::default() };
         let out = gpu.load(g.clone(), opts).unwrap().run(&inputs).unwrap();
         for k in 0..5 {

@@ -1,8 +1,10 @@
 //! Every WGSL file in shaders/ parses and validates with naga (the same version wgpu compiles with), with no
-//! device needed, at every storage precision and, for the kernels that end in a reduction, with both reductions:
-//! the source is assembled exactly as the runtime does.
+//! device needed, at every storage precision and, for the files whose module differs on a device with subgroups,
+//! both with and without them: the source is assembled exactly as the runtime does.
 
-use imitdiff::backend::gpu::{shader_source, Precision, REDUCED, REDUCTIONS, SHADER_FILES};
+use imitdiff::backend::gpu::{
+    has_subgroup_variant, shader_source, Precision, REDUCTIONS, SHADER_FILES, SUBGROUP_EXTENSIONS,
+};
 use std::path::Path;
 
 #[test]
@@ -18,10 +20,10 @@ fn every_shader_validates_with_naga() {
         let name = path.file_name().unwrap().to_str().unwrap();
         let embedded = SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s);
         assert_eq!(embedded, Some(std::fs::read_to_string(&path).unwrap().as_str()), "{name} in SHADER_FILES");
-        if name == "common.wgsl" || REDUCTIONS.contains(&name) {
+        if name == "common.wgsl" || REDUCTIONS.contains(&name) || SUBGROUP_EXTENSIONS.iter().any(|(_, e)| *e == name) {
             continue; // validated as parts of the other files
         }
-        let reductions: &[bool] = if REDUCED.contains(&name) { &[false, true] } else { &[false] };
+        let reductions: &[bool] = if has_subgroup_variant(name) { &[false, true] } else { &[false] };
         for precision in [Precision::F32, Precision::F16] {
             for &subgroups in reductions {
                 let what = format!("{name} ({precision}{})", if subgroups { ", subgroups" } else { "" });

@@ -1,7 +1,10 @@
 //! `imitdiff info` (the adapters and what each backend choice takes) and `imitdiff selftest`.
 
 use imitdiff::backend::cpu::precision::PRECISION_ENV as CPU_PRECISION_ENV;
-use imitdiff::backend::gpu::{adapters, AdapterChoice, AutoChoice, Precision, ADAPTER_ENV, PRECISION_ENV};
+use imitdiff::backend::gpu::{
+    adapters, is_software, AdapterChoice, AutoChoice, MatmulTiles, Precision, ADAPTER_ENV, PRECISION_ENV,
+    SUBGROUP_MATMUL_ENV,
+};
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, CpuPrecision, Executable, Gpu, GpuOptions, Rng, Tensor};
 
@@ -33,6 +36,25 @@ pub fn info() -> imitdiff::Result<()> {
             println!("adapter features: {:?}", gpu.adapter_features());
             let f16 = if gpu.supports(Precision::F16) { "f32, f16" } else { "f32 (no SHADER_F16)" };
             println!("storage precisions: {f16}");
+            let info = gpu.info();
+            let env = std::env::var(SUBGROUP_MATMUL_ENV).ok();
+            let max = gpu.has_subgroup_matmul().then_some(info.subgroup_max_size);
+            let rule = MatmulTiles::Auto.rule(is_software(info), max, env.as_deref())?;
+            let sizes = match (info.subgroup_min_size, info.subgroup_max_size) {
+                (min, max) if min == max => format!("{min}"),
+                (min, max) => format!("{min}-{max}"),
+            };
+            let kernels = match (rule.subgroup.is_some(), max.is_some()) {
+                (true, _) => format!("the subgroup kernels where they suit the product (subgroups of {sizes} threads)"),
+                (false, true) if env.is_some_and(|v| v.trim() == "off") => {
+                    format!("the tiles ({SUBGROUP_MATMUL_ENV}=off)")
+                }
+                (false, true) => {
+                    format!("the tiles (the subgroup kernels on software adapters, or {SUBGROUP_MATMUL_ENV}=on)")
+                }
+                (false, false) => "the tiles (the subgroup kernels need subgroups of 8 threads or more)".to_string(),
+            };
+            println!("matmuls and dense convolutions: {kernels}");
         }
         Err(e) => println!("gpu: none ({e})"),
     }

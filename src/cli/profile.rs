@@ -69,15 +69,20 @@ pub fn run(
     Ok(())
 }
 
-/// The GPU's square f32 matmuls (`gpu::probe::square_matmul_sides`) on both tile sizes, against its FMA peak.
+/// The GPU's square f32 matmuls (`gpu::probe::square_matmul_sides`) on both tile sizes and, where the device runs
+/// it, the subgroup kernel, against its FMA peak.
 fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
+    let mut kernels: Vec<(gpu::MatmulTiles, &str)> = TILES.to_vec();
+    if g.has_subgroup_matmul() {
+        kernels.push((gpu::MatmulTiles::Subgroup, "subgroup"));
+    }
     let mut rows = Vec::new();
     for &n in gpu::probe::square_matmul_sides(g) {
-        for (tiles, side) in TILES {
-            eprintln!("  [{}] square matmul {n} on {side} x {side} tiles ...", g.info().name);
+        for &(tiles, kernel) in &kernels {
+            eprintln!("  [{}] square matmul {n}, {kernel} ...", g.info().name);
             let seconds = gpu::probe::square_matmul_seconds(g, n, tiles)?;
             let flops = 2.0 * (n as f64).powi(3);
-            let mut row = tile_row(format!("{n} x {n} x {n}"), side, seconds, flops, peaks);
+            let mut row = tile_row(format!("{n} x {n} x {n}"), kernel, seconds, flops, peaks);
             row["n"] = json!(n);
             rows.push(row);
         }
@@ -89,22 +94,20 @@ fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
 fn reference_convs(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     let (channels, map) = gpu::probe::reference_conv(g);
     let mut rows = Vec::new();
-    for (tiles, side) in TILES {
-        eprintln!(
-            "  [{}] 3x3 conv of {channels} channels at {map} x {map} on {side} x {side} tiles ...",
-            g.info().name
-        );
+    for (tiles, kernel) in TILES {
+        eprintln!("  [{}] 3x3 conv of {channels} channels at {map} x {map}, {kernel} ...", g.info().name);
         let seconds = gpu::probe::conv3x3_seconds(g, channels, map, tiles)?;
         let flops = 2.0 * (channels * channels * 9 * map * map) as f64;
-        rows.push(tile_row(format!("{channels} ch, {map} x {map}"), side, seconds, flops, peaks));
+        rows.push(tile_row(format!("{channels} ch, {map} x {map}"), kernel, seconds, flops, peaks));
     }
     Ok(rows)
 }
 
 /// The two tile sizes of the GPU's matmuls and dense convolutions, by their side.
-const TILES: [(gpu::MatmulTiles, usize); 2] = [(gpu::MatmulTiles::Small, 64), (gpu::MatmulTiles::Large, 128)];
+const TILES: [(gpu::MatmulTiles, &str); 2] =
+    [(gpu::MatmulTiles::Small, "64 x 64"), (gpu::MatmulTiles::Large, "128 x 128")];
 
-fn tile_row(shape: String, tile: usize, seconds: f64, flops: f64, peaks: Peaks) -> Value {
+fn tile_row(shape: String, tile: &str, seconds: f64, flops: f64, peaks: Peaks) -> Value {
     let gflops = flops / seconds * 1e-9;
     json!({"shape": shape, "tile": tile, "ms": seconds * 1e3, "gflops": gflops, "of_peak_flops": gflops / peaks.gflops})
 }
@@ -113,13 +116,13 @@ fn print_tile_rows(title: &str, rows: &[Value]) {
     if rows.is_empty() {
         return;
     }
-    println!("{title:<20} {:>6} {:>10} {:>9} {:>7}", "tile", "ms", "GFLOP/s", "%FMA");
+    println!("{title:<20} {:>10} {:>10} {:>9} {:>7}", "kernel", "ms", "GFLOP/s", "%FMA");
     for r in rows {
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:<20} {:>6} {:>10.3} {:>9.2} {:>6.1}%",
+            "{:<20} {:>10} {:>10.3} {:>9.2} {:>6.1}%",
             r["shape"].as_str().unwrap_or(""),
-            r["tile"].as_u64().unwrap_or(0),
+            r["tile"].as_str().unwrap_or(""),
             f("ms"),
             f("gflops"),
             100.0 * f("of_peak_flops")

@@ -24,7 +24,8 @@ pub struct GpuOptions {
     /// How weights and activations are stored on the device; kernels accumulate in f32 at either. Inputs and
     /// outputs stay f32 on the host side: the executable converts them.
     pub precision: Precision,
-    /// Reduce through workgroup memory even where the adapter has subgroups (so that one adapter tests both).
+    /// No subgroup operations even where the adapter has them: reductions through workgroup memory, no subgroup
+    /// matmul (so that one adapter tests both).
     pub workgroup_reductions: bool,
     /// The matmuls' tiles (64 x 64, or 128 x 128 for the big products).
     pub matmul_tiles: MatmulTiles,
@@ -181,11 +182,14 @@ impl GpuExecutable {
         let dummy = storage_buffer(device, "dummy", 16, wgpu::BufferUsages::STORAGE);
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
-        let large_from = options.matmul_tiles.large_from(super::is_software(gpu.info()));
+        let subgroups = gpu.has_subgroups() && !options.workgroup_reductions;
+        let subgroup_max = (subgroups && gpu.has_subgroup_matmul()).then_some(gpu.info().subgroup_max_size);
+        let env = std::env::var(kernels::SUBGROUP_MATMUL_ENV).ok();
+        let rule = options.matmul_tiles.rule(super::is_software(gpu.info()), subgroup_max, env.as_deref())?;
         let key_splits = options.key_splits.overridden_by(std::env::var(kernels::KEY_SPLITS_ENV).ok().as_deref())?;
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {
-            for d in kernels::lower(&graph, &graph.nodes[n], large_from, key_splits)? {
+            for d in kernels::lower(&graph, &graph.nodes[n], rule, key_splits)? {
                 descs.push((n, d));
             }
         }
@@ -223,7 +227,7 @@ impl GpuExecutable {
         // Pipelines come from the device's cache; bind groups are built here, once.
         let mut dispatches = Vec::with_capacity(descs.len());
         for (i, (node, d)) in descs.iter().enumerate() {
-            let pipeline = gpu.pipeline(d.kernel, precision, gpu.has_subgroups() && !options.workgroup_reductions);
+            let pipeline = gpu.pipeline(d.kernel, precision, subgroups);
             let param_size = (d.params.len() * 4) as u64;
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,

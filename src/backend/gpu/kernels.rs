@@ -9,12 +9,13 @@ use crate::tensor::{Shape, MAX_RANK};
 
 /// Every kernel file, embedded at build time. The precision's header and common.wgsl are prepended to each of the
 /// others; a file in `REDUCED` is followed by one of the reduction files.
-pub const SHADER_FILES: [(&str, &str); 11] = [
+pub const SHADER_FILES: [(&str, &str); 12] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
     ("norm.wgsl", include_str!("../../../shaders/norm.wgsl")),
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
+    ("matmul_subgroup.wgsl", include_str!("../../../shaders/matmul_subgroup.wgsl")),
     ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
     ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
     ("probe.wgsl", include_str!("../../../shaders/probe.wgsl")),
@@ -30,17 +31,30 @@ pub const REDUCED: [&str; 1] = ["few_rows.wgsl"];
 /// The reduction files: parts of a `REDUCED` kernel's module, never modules of their own.
 pub const REDUCTIONS: [&str; 2] = ["reduce_workgroup.wgsl", "reduce_subgroup.wgsl"];
 
-/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file, and for a
-/// `REDUCED` file its reduction (by subgroups when `subgroups`; ignored elsewhere). wgpu's WGSL takes the subgroup
-/// builtins without `enable subgroups;` (which naga does not parse yet) on a device opened with SUBGROUP.
+/// Kernels that need subgroup operations, each file appended to the one it extends when that is compiled for a
+/// device with them: (file, its extension).
+pub const SUBGROUP_EXTENSIONS: [(&str, &str); 1] = [("matmul.wgsl", "matmul_subgroup.wgsl")];
+
+/// Whether a kernel file's module differs on a device with subgroups (its reduction, or an extension).
+pub fn has_subgroup_variant(file: &str) -> bool {
+    REDUCED.contains(&file) || SUBGROUP_EXTENSIONS.iter().any(|(f, _)| *f == file)
+}
+
+/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file, for a
+/// `REDUCED` file its reduction (by subgroups when `subgroups`), and with `subgroups` its `SUBGROUP_EXTENSIONS`.
+/// wgpu's WGSL takes the subgroup builtins without `enable subgroups;` (which naga does not parse yet) on a device
+/// opened with SUBGROUP.
 pub fn shader_source(file: &str, precision: Precision, subgroups: bool) -> String {
     let get = |name: &str| SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s).expect("known shader file");
-    let module = format!("{}{}\n{}", precision.header(), get("common.wgsl"), get(file));
-    if !REDUCED.contains(&file) {
-        return module;
+    let mut module = format!("{}{}\n{}", precision.header(), get("common.wgsl"), get(file));
+    if REDUCED.contains(&file) {
+        let reduction = if subgroups { "reduce_subgroup.wgsl" } else { "reduce_workgroup.wgsl" };
+        module = format!("{module}\n{}", get(reduction));
     }
-    let reduction = if subgroups { "reduce_subgroup.wgsl" } else { "reduce_workgroup.wgsl" };
-    format!("{module}\n{}", get(reduction))
+    for (_, extension) in SUBGROUP_EXTENSIONS.iter().filter(|(f, _)| subgroups && *f == file) {
+        module = format!("{module}\n{}", get(extension));
+    }
+    module
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -118,6 +132,9 @@ impl Params {
         self.pad().0
     }
 }
+
+/// Where matmul.wgsl's ConvParams holds the subgroup convolution's row groups (conv.wgsl's padding there).
+const CONV_ROW_GROUPS: usize = 18;
 
 /// conv.wgsl's ConvParams: `n` output elements, input x [N, C, H, W], output [N, O, OH, OW], the window, stride and
 /// padding, the input and output channels of a group, whether there is a bias, and the epilogue (activation code,
@@ -207,8 +224,11 @@ fn matmul_desc(
     act: usize,
     residual: bool,
     binds: Vec<Bind>,
-    large_from: usize,
+    rule: MatmulRule,
 ) -> Result<DispatchDesc> {
+    let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
+    let row_groups =
+        rule.subgroup.filter(|_| vec4).and_then(|max| subgroup_row_groups(m, n, batch, max, rule.large_from));
     let params = Params::default()
         .u(m)
         .u(n)
@@ -220,14 +240,18 @@ fn matmul_desc(
         .u(bias_mode)
         .u(act)
         .u(residual as usize)
+        .u(row_groups.unwrap_or(1))
         .done();
     // At most 16 rows against a [N, K] matrix (the action head's linears): few_rows.wgsl, two columns a workgroup.
     if trans_b && batch == 1 && m <= FEW_ROWS && kdim % 4 == 0 {
         let workgroups = fold(name, n.div_ceil(2), 1)?;
         return Ok(DispatchDesc { kernel: k("few_rows.wgsl", "linear_few_rows"), params, binds, workgroups });
     }
-    let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
-    if vec4 && large_tiles(m, n, batch, large_from) {
+    if let Some(g) = row_groups {
+        let workgroups = grid(name, n.div_ceil(256 / g), m.div_ceil(16 * g), batch)?;
+        return Ok(DispatchDesc { kernel: k("matmul.wgsl", "matmul_subgroup"), params, binds, workgroups });
+    }
+    if vec4 && large_tiles(m, n, batch, rule.large_from) {
         let workgroups = grid(name, n.div_ceil(128), m.div_ceil(128), batch)?;
         return Ok(DispatchDesc { kernel: k("matmul.wgsl", "matmul_vec4_128"), params, binds, workgroups });
     }
@@ -239,14 +263,17 @@ fn matmul_desc(
     })
 }
 
-/// Which tiles the matmuls take (matmul.wgsl): 64 x 64 on 64 threads or 128 x 128 on 256, both of 8 x 8
-/// accumulators a thread. The larger tile halves the global-memory reads per FMA (each value it loads feeds twice
-/// the rows or columns) but makes a quarter as many workgroups, so it pays only where the product has enough of
-/// them to keep every core of the device busy.
+/// Which tiles the matmuls and dense convolutions take (matmul.wgsl): 64 x 64 on 64 threads or 128 x 128 on 256,
+/// both of 8 x 8 accumulators a thread, or, on a device with subgroups of 8 threads or more, the subgroup kernels
+/// (matmul_subgroup.wgsl: 16 x 4 accumulators a thread, tiles of 16 x 256 to 128 x 32 on 64 threads, no workgroup
+/// memory). The larger tile halves the global-memory reads per FMA (each value it loads feeds twice the rows or
+/// columns) but makes a quarter as many workgroups, so it pays only where the product has enough of them to keep
+/// every core of the device busy.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MatmulTiles {
     /// 128 x 128 for the products with enough such tiles for the device (`MatmulTiles::large_from`) and edges
-    /// that waste little of them, 64 x 64 for the rest.
+    /// that waste little of them, 64 x 64 for the rest; on a software adapter that runs them, the subgroup kernels
+    /// for the products they suit (`MatmulTiles::rule`, `subgroup_row_groups`).
     #[default]
     Auto,
     /// 64 x 64 everywhere.
@@ -254,12 +281,30 @@ pub enum MatmulTiles {
     /// 128 x 128 wherever the shape allows (K % 4 == 0, and N % 4 == 0 when B is not transposed; every dense
     /// convolution), however small the product: for tests and benchmarks.
     Large,
+    /// The subgroup kernels for every matmul whose shape allows it (as `Large`) and every dense convolution, where
+    /// the device runs them (else as `Large`): for tests and benchmarks.
+    Subgroup,
 }
 
 /// The 128 x 128 tiles a product needs before `MatmulTiles::Auto` gives it them on a hardware GPU: about two a
 /// compute unit on a large one (an H100 has 132 SMs, a Radeon 7900 96 CUs), a guess until `bench --kernels`'s square
 /// matmuls measure both tiles on real cards.
 pub const LARGE_TILE_GROUPS: usize = 256;
+
+/// The environment variable that gives `MatmulTiles::Auto` the subgroup kernel on every adapter that runs it
+/// (`on`), on none (`off`), or on software adapters only (`auto`, the default): for measuring it on a card
+/// (tools/bench/gpu_check.sh).
+pub const SUBGROUP_MATMUL_ENV: &str = "IMITDIFF_SUBGROUP_MATMUL";
+
+/// How the lowering picks a matmul's kernel on one device: [`MatmulTiles::rule`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MatmulRule {
+    /// The 128 x 128 tiles a product (or dense convolution) needs to take them (`MatmulTiles::large_from`).
+    pub large_from: usize,
+    /// The device's largest subgroup where the matmuls take the subgroup kernel (those it suits:
+    /// `subgroup_row_groups`); None where they do not.
+    pub subgroup: Option<u32>,
+}
 
 impl MatmulTiles {
     /// How many 128 x 128 tiles a product needs to take them on an adapter (`software`: one that runs on the CPU).
@@ -268,11 +313,54 @@ impl MatmulTiles {
     pub fn large_from(self, software: bool) -> usize {
         match self {
             MatmulTiles::Small => usize::MAX,
-            MatmulTiles::Large => 0,
+            MatmulTiles::Large | MatmulTiles::Subgroup => 0,
             MatmulTiles::Auto if software => std::thread::available_parallelism().map_or(1, |n| n.get()),
             MatmulTiles::Auto => LARGE_TILE_GROUPS,
         }
     }
+
+    /// The rule on an adapter (`software`: one that runs on the CPU) whose largest subgroup is `subgroup_max`
+    /// threads where it runs the subgroup kernel (`Gpu::has_subgroup_matmul`), None where it does not. `Auto` takes
+    /// the subgroup kernel on software adapters, where it is measured faster than the tiles (docs/benchmarks.md);
+    /// on hardware GPUs the tiles stay until a card measures both (`bench --kernels` times both there), unless
+    /// `env` (`IMITDIFF_SUBGROUP_MATMUL`'s value: auto, on or off; unset or empty is auto) says otherwise.
+    pub fn rule(self, software: bool, subgroup_max: Option<u32>, env: Option<&str>) -> Result<MatmulRule> {
+        let wanted = match env.map(str::trim).unwrap_or("") {
+            "" | "auto" => software,
+            "on" => true,
+            "off" => false,
+            other => {
+                return Err(crate::error::Error::Config {
+                    field: SUBGROUP_MATMUL_ENV.into(),
+                    msg: format!("must be auto, on or off, got {other:?}"),
+                })
+            }
+        };
+        let subgroup = match self {
+            MatmulTiles::Subgroup => subgroup_max,
+            MatmulTiles::Auto => subgroup_max.filter(|_| wanted),
+            MatmulTiles::Small | MatmulTiles::Large => None,
+        };
+        Ok(MatmulRule { large_from: self.large_from(software), subgroup })
+    }
+}
+
+/// The row groups G of the subgroup kernel's workgroup for an [m, n] product (`batch` of them; matmul_subgroup.wgsl):
+/// of those whose groups keep at least `max_subgroup` threads (64 / G), the one whose 16G x 256 / G tiles pad the
+/// product least (the fewest groups on a tie). None where that still adds more than an eighth to the work of the
+/// 64 x 64 tiles' or makes fewer than `from` tiles (both waived when `from` is 0: forced).
+fn subgroup_row_groups(m: usize, n: usize, batch: usize, max_subgroup: u32, from: usize) -> Option<usize> {
+    let padded = |rows: usize, cols: usize| m.div_ceil(rows) * rows * n.div_ceil(cols) * cols;
+    let g = [1, 2, 4, 8]
+        .into_iter()
+        .filter(|g| 64 / g >= max_subgroup as usize)
+        .min_by_key(|g| padded(16 * g, 256 / g))
+        .unwrap_or(1);
+    if from == 0 {
+        return Some(g);
+    }
+    let tiles = m.div_ceil(16 * g) * n.div_ceil(256 / g) * batch;
+    (8 * padded(16 * g, 256 / g) <= 9 * padded(64, 64) && tiles >= from).then_some(g)
 }
 
 /// Whether an [m, n] product (`batch` of them) takes the 128 x 128 tiles: `large_from` of them or more, unless
@@ -404,10 +492,9 @@ fn copy_desc(
     })
 }
 
-/// The dispatches that compute `node` (its matmuls on 128 x 128 tiles where they make `large_from` of them or more:
-/// [`MatmulTiles::large_from`]; a few-query attention's keys split as `key_splits` says); none for a reshape, which
-/// aliases its input.
-pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -> Result<Vec<DispatchDesc>> {
+/// The dispatches that compute `node` (its matmuls' kernels as `rule` says: [`MatmulTiles::rule`]; a few-query
+/// attention's keys split as `key_splits` says); none for a reshape, which aliases its input.
+pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) -> Result<Vec<DispatchDesc>> {
     check_u32(node, g)?;
     let name = node.name.as_str();
     let shape = |i: usize| g.shape(node.inputs[i]);
@@ -436,7 +523,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
                 act.map_or(0, |a| a as usize),
                 residual.is_some(),
                 binds,
-                large_from,
+                rule,
             )?])
         }
         Op::MatMul { trans_b } => {
@@ -445,7 +532,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
             let batch = sa.numel() / (m * kd);
             let b_stride = if sb.rank() > 2 { kd * n } else { 0 };
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Dummy, out, Bind::Dummy];
-            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, large_from)?])
+            Ok(vec![matmul_desc(name, batch, m, n, kd, [m * kd, b_stride], *trans_b, 0, 0, false, binds, rule)?])
         }
         Op::Conv2d { stride, padding, groups, act, residual } => {
             let (xs, ws) = (shape(0).dims(), shape(1).dims());
@@ -468,7 +555,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
                     act,
                     *residual,
                     binds,
-                    large_from,
+                    rule,
                 )?]);
             }
             let n = os.numel();
@@ -477,11 +564,19 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
             let groups_io = [ws[1], ws[0] / groups];
             let params = conv_params(n, xs, od, window, *stride, *padding, groups_io, bias.is_some(), epilogue);
             if *groups == 1 {
-                // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B; the large tiles on
-                // the same rule as a matmul's.
+                // The implicit GEMM: the weight is A ([O, C*KH*KW]), the input the gathered B; the subgroup kernel
+                // and the large tiles on the same rules as a matmul's.
                 let binds = vec![Bind::Tensor(node.inputs[1]), x, tensor_or_dummy(bias), out, tensor_or_dummy(r)];
                 let pixels = od[2] * od[3];
-                let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], large_from) {
+                let row_groups =
+                    rule.subgroup.and_then(|max| subgroup_row_groups(ws[0], pixels, xs[0], max, rule.large_from));
+                if let Some(g) = row_groups {
+                    let mut params = params;
+                    params[CONV_ROW_GROUPS] = g as u32;
+                    let workgroups = grid(name, pixels.div_ceil(256 / g), ws[0].div_ceil(16 * g), xs[0])?;
+                    return one(k("matmul.wgsl", "conv2d_gemm_subgroup"), params, binds, workgroups);
+                }
+                let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], rule.large_from) {
                     true => ("conv2d_gemm_128", 128),
                     false => ("conv2d_gemm", 64),
                 };
@@ -611,7 +706,7 @@ pub fn lower(g: &Graph, node: &Node, large_from: usize, key_splits: KeySplits) -
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
             let tiling = AttentionTiling::new(sq[2] / heads, sq[1]);
-            let splits = tiling.key_splits(sq[1], lk, heads * sq[0], large_from, key_splits);
+            let splits = tiling.key_splits(sq[1], lk, heads * sq[0], rule.large_from, key_splits);
             let keys_a_split = lk.div_ceil(tiling.queries).div_ceil(splits) * tiling.queries;
             let splits = lk.div_ceil(keys_a_split); // none empty
             let mask_strides = if has_mask { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
@@ -759,7 +854,7 @@ mod tests {
         let c = g.matmul(a, b, false).unwrap();
         g.output(c);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false), KeySplits::Auto).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.rule(false, None, None).unwrap(), KeySplits::Auto).unwrap()[0].kernel.entry
     }
 
     #[test]
@@ -839,6 +934,68 @@ mod tests {
         assert_eq!(Small.large_from(true), usize::MAX);
     }
 
+    #[test]
+    fn the_subgroup_matmul_takes_the_products_its_tiles_suit() {
+        // The least padding, each group a whole subgroup: 16 x 256 tiles for the ViT-B's 768 columns, 64 x 64 for
+        // the demo's 64 on 8-thread subgroups, 32 x 128 on 32-thread ones, 128 x 32 for ConvNeXt-Base's 28 x 28
+        // maps (784 columns, 512 or 2048 rows).
+        let groups = |m, n, max| subgroup_row_groups(m, n, 1, max, 2);
+        assert_eq!(groups(197, 768, 8), Some(1));
+        assert_eq!(groups(260, 64, 8), Some(4));
+        assert_eq!(groups(260, 20, 8), Some(8));
+        assert_eq!(groups(12544, 128, 32), Some(2));
+        assert_eq!(groups(512, 784, 8), Some(8));
+        assert_eq!(groups(2048, 784, 32), Some(2));
+        assert_eq!(groups(260, 300, 8), Some(4));
+        // More than an eighth of padding over the 64 x 64 tiles, or too few tiles: the tiles instead.
+        assert_eq!(groups(260, 64, 32), None);
+        assert_eq!(subgroup_row_groups(16, 256, 1, 8, 2), None);
+        // Forced: any shape, grouped the same way.
+        assert_eq!(subgroup_row_groups(300, 20, 1, 8, 0), Some(8));
+        // Auto takes it on software adapters with it; the others only when asked.
+        use MatmulTiles::*;
+        let rule = |tiles: MatmulTiles, software, max, env| tiles.rule(software, max, env).unwrap();
+        assert_eq!(rule(Auto, true, Some(8), None).subgroup, Some(8));
+        assert_eq!(rule(Auto, false, Some(32), None).subgroup, None);
+        assert_eq!(rule(Large, true, Some(8), None).subgroup, None);
+        assert_eq!(rule(Subgroup, false, Some(32), None), MatmulRule { large_from: 0, subgroup: Some(32) });
+        assert_eq!(rule(Subgroup, false, None, None).subgroup, None);
+        // The environment's override, of Auto only, and never on a device without the kernel.
+        assert_eq!(rule(Auto, false, Some(32), Some(" on")).subgroup, Some(32));
+        assert_eq!(rule(Auto, true, Some(8), Some("off")).subgroup, None);
+        assert_eq!(rule(Auto, true, None, Some("on")).subgroup, None);
+        assert_eq!(rule(Small, true, Some(8), Some("on")).subgroup, None);
+        let e = Auto.rule(true, Some(8), Some("yes")).unwrap_err().to_string();
+        assert!(e.contains(SUBGROUP_MATMUL_ENV) && e.contains("yes"), "{e}");
+        let kernel = |m, k, n, trans_b| {
+            let mut g = Graph::new();
+            let a = g.input("a", [m, k]).unwrap();
+            let b = g.input("b", if trans_b { [n, k] } else { [k, n] }).unwrap();
+            let c = g.matmul(a, b, trans_b).unwrap();
+            g.output(c);
+            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(8), None), KeySplits::Auto).unwrap();
+            (d[0].kernel.entry, d[0].params[10], d[0].workgroups)
+        };
+        assert_eq!(kernel(260, 64, 64, false), ("matmul_subgroup", 4, [1, 5, 1]));
+        assert_eq!(kernel(197, 64, 768, true), ("matmul_subgroup", 1, [3, 13, 1]));
+        // Vec4 loads only.
+        assert_eq!(kernel(197, 63, 768, true).0, "matmul_scalar");
+        // Dense convolutions on the same rule, any shape: ConvNeXt-Base's stem at 448 px (128 outputs over 112 x 112
+        // pixels of two views), and the demo's 3x3 FPN convolutions (16 outputs, 16 x 16 pixels: too few tiles
+        // for the two host threads in 16 x 256 ones, so the 64 x 64 tiles).
+        let conv = |batch, c, hw, o, kernel, stride| {
+            let mut g = Graph::new();
+            let x = g.input("x", [batch, c, hw, hw]).unwrap();
+            let w = g.input("w", [o, c, kernel, kernel]).unwrap();
+            let y = g.conv2d(x, w, None, [stride, stride], [kernel / 2 * (stride == 1) as usize; 2], 1).unwrap();
+            g.output(y);
+            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(8), None), KeySplits::Auto).unwrap();
+            (d[0].kernel.entry, d[0].params[CONV_ROW_GROUPS], d[0].workgroups)
+        };
+        assert_eq!(conv(2, 3, 448, 128, 4, 4), ("conv2d_gemm_subgroup", 1, [49, 8, 2]));
+        assert_eq!(conv(1, 16, 16, 16, 3, 1), ("conv2d_gemm", 0, [4, 1, 1]));
+    }
+
     /// The kernel `lower` picks for a [batch, c, h, w] input under an [o, c, k, k] convolution (stride k, no padding)
     /// on `tiles` on a hardware GPU.
     fn conv_kernel(batch: usize, c: usize, hw: usize, o: usize, k: usize, tiles: MatmulTiles) -> &'static str {
@@ -848,7 +1005,7 @@ mod tests {
         let y = g.conv2d(x, w, None, [k, k], [0, 0], 1).unwrap();
         g.output(y);
         let node = g.nodes.last().unwrap();
-        lower(&g, node, tiles.large_from(false), KeySplits::Auto).unwrap()[0].kernel.entry
+        lower(&g, node, tiles.rule(false, None, None).unwrap(), KeySplits::Auto).unwrap()[0].kernel.entry
     }
 
     #[test]

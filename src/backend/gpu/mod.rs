@@ -9,7 +9,8 @@ mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
 pub use kernels::{
-    shader_source, KeySplits, MatmulTiles, KEY_SPLITS_ENV, LARGE_TILE_GROUPS, REDUCED, REDUCTIONS, SHADER_FILES,
+    has_subgroup_variant, shader_source, KeySplits, MatmulRule, MatmulTiles, KEY_SPLITS_ENV, LARGE_TILE_GROUPS,
+    REDUCED, REDUCTIONS, SHADER_FILES, SUBGROUP_EXTENSIONS, SUBGROUP_MATMUL_ENV,
 };
 pub use precision::{Precision, PRECISION_ENV};
 pub use step::{FeatureRing, InputStage, StepOutput, StepStats};
@@ -287,6 +288,11 @@ impl Gpu {
         self.enabled.contains(wgpu::Features::SUBGROUP)
     }
 
+    /// Whether the device runs matmul_subgroup.wgsl (subgroup operations, in subgroups of 8 threads or more).
+    pub fn has_subgroup_matmul(&self) -> bool {
+        self.has_subgroups() && self.info.subgroup_min_size >= 8
+    }
+
     /// Whether the device can time dispatches with timestamp queries.
     pub fn has_timestamps(&self) -> bool {
         self.enabled.contains(wgpu::Features::TIMESTAMP_QUERY)
@@ -318,7 +324,7 @@ impl Gpu {
     /// The pipeline of a kernel at a storage precision, compiled on first use ([`shader_source`]); `subgroups`
     /// picks the subgroup reduction of a `kernels::REDUCED` kernel (the device must have them).
     pub(crate) fn pipeline(&self, kernel: Kernel, precision: Precision, subgroups: bool) -> wgpu::ComputePipeline {
-        let subgroups = subgroups && kernels::REDUCED.contains(&kernel.file);
+        let subgroups = subgroups && kernels::has_subgroup_variant(kernel.file);
         let mut cache = self.pipelines.lock().unwrap_or_else(|p| p.into_inner());
         cache
             .entry((kernel, precision, subgroups))
