@@ -69,16 +69,11 @@ pub fn run(
     Ok(())
 }
 
-/// The GPU's square f32 matmuls (`gpu::probe::square_matmul_sides`) on both tile sizes and, where the device runs
-/// it, the subgroup kernel, against its FMA peak.
+/// The GPU's square f32 matmuls (`gpu::probe::square_matmul_sides`) on each of its kernels, against its FMA peak.
 fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
-    let mut kernels: Vec<(gpu::MatmulTiles, &str)> = TILES.to_vec();
-    if g.has_subgroup_matmul() {
-        kernels.push((gpu::MatmulTiles::Subgroup, "subgroup"));
-    }
     let mut rows = Vec::new();
     for &n in gpu::probe::square_matmul_sides(g) {
-        for &(tiles, kernel) in &kernels {
+        for (tiles, kernel) in kernels(g) {
             eprintln!("  [{}] square matmul {n}, {kernel} ...", g.info().name);
             let seconds = gpu::probe::square_matmul_seconds(g, n, tiles)?;
             let flops = 2.0 * (n as f64).powi(3);
@@ -90,11 +85,11 @@ fn square_matmuls(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     Ok(rows)
 }
 
-/// The GPU's reference 3x3 convolution (`gpu::probe::reference_conv`) on both tile sizes, against its FMA peak.
+/// The GPU's reference 3x3 convolution (`gpu::probe::reference_conv`) on each of its kernels, against its FMA peak.
 fn reference_convs(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     let (channels, map) = gpu::probe::reference_conv(g);
     let mut rows = Vec::new();
-    for (tiles, kernel) in TILES {
+    for (tiles, kernel) in kernels(g) {
         eprintln!("  [{}] 3x3 conv of {channels} channels at {map} x {map}, {kernel} ...", g.info().name);
         let seconds = gpu::probe::conv3x3_seconds(g, channels, map, tiles)?;
         let flops = 2.0 * (channels * channels * 9 * map * map) as f64;
@@ -103,9 +98,15 @@ fn reference_convs(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
     Ok(rows)
 }
 
-/// The two tile sizes of the GPU's matmuls and dense convolutions, by their side.
-const TILES: [(gpu::MatmulTiles, &str); 2] =
-    [(gpu::MatmulTiles::Small, "64 x 64"), (gpu::MatmulTiles::Large, "128 x 128")];
+/// The kernels of the GPU's matmuls and dense convolutions: the two tile sizes, and the subgroup kernels where the
+/// device runs them.
+fn kernels(g: &imitdiff::Gpu) -> Vec<(gpu::MatmulTiles, &'static str)> {
+    let mut kernels = vec![(gpu::MatmulTiles::Small, "64 x 64"), (gpu::MatmulTiles::Large, "128 x 128")];
+    if g.has_subgroup_matmul() {
+        kernels.push((gpu::MatmulTiles::Subgroup, "subgroup"));
+    }
+    kernels
+}
 
 fn tile_row(shape: String, tile: &str, seconds: f64, flops: f64, peaks: Peaks) -> Value {
     let gflops = flops / seconds * 1e-9;
