@@ -20,6 +20,10 @@ struct AttentionParams {
     lane_shift: u32,        // log2 of the lanes of a row: ceil(head_dim / 4) rounded up to a power of two
     splits: u32,            // 1, or (the few-query split) workgroups that share one query tile's keys
     split_keys: u32,        // keys of each split, a multiple of the tile
+    sg_blocks: u32,         // attention_subgroup only: the subgroups of a workgroup that take query blocks
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
 @group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, d]
@@ -307,7 +311,7 @@ struct GroupedParams {
     d: u32,
     head_dim: u32,
     scale: f32,
-    _pad0: u32,
+    sg_blocks: u32,  // grouped_attention_subgroup only: the subgroups of a workgroup that take a (query, head)
     _pad1: u32,
 }
 @group(0) @binding(0) var<uniform> gp: GroupedParams;

@@ -92,6 +92,44 @@ fn conv_transpose2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     y[i] = S(s);
 }
 
+// Depthwise at stride 1 with no workgroup memory, for software adapters (kernels.rs): a thread computes a run of four
+// outputs along a row, sliding its input window along each kernel row in a vec4 (one new load a tap), so that each
+// input a thread reads feeds up to four outputs; neighbouring threads' overlapping reads come from cache.
+// p.n counts the runs (batch * channels * oh * ceil(ow / 4)). 1-D dispatch, folded past 65535.
+@compute @workgroup_size(256)
+fn depthwise_conv2d_runs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                         @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (i >= p.n) { return; }
+    let runs = (p.ow + 3u) / 4u;
+    let ox0 = (i % runs) * 4u;
+    let oy = (i / runs) % p.oh;
+    let plane = i / (runs * p.oh); // batch * c + channel
+    let ch = plane % p.c;
+    var acc = vec4<f32>(select(0.0, f32(bias[ch]), p.has_bias == 1u));
+    // Unsigned arithmetic: a position in the padding wraps around and fails `< h` / `< w`.
+    let ix0 = ox0 - p.pad_w;
+    for (var ky = 0u; ky < p.kh; ky++) {
+        let iy = oy + ky - p.pad_h;
+        if (iy >= p.h) { continue; }
+        let row = (plane * p.h + iy) * p.w;
+        var win = vec4<f32>(0.0);
+        for (var j = 0u; j < 4u; j++) {
+            if (ix0 + j < p.w) { win[j] = f32(x[row + ix0 + j]); }
+        }
+        let w_row = (ch * p.kh + ky) * p.kw;
+        for (var kx = 0u; kx < p.kw; kx++) {
+            acc += f32(wt[w_row + kx]) * win;
+            let next = ix0 + kx + 4u;
+            win = vec4<f32>(win.yzw, select(0.0, f32(x[row + min(next, p.w - 1u)]), next < p.w));
+        }
+    }
+    let at = (plane * p.oh + oy) * p.ow + ox0;
+    for (var j = 0u; j < 4u; j++) {
+        if (ox0 + j < p.ow) { y[at + j] = S(acc[j]); }
+    }
+}
+
 const DW_TILE: u32 = 16u;   // outputs per side of a workgroup's tile
 const DW_IN: u32 = 48u;     // largest input tile side, (DW_TILE - 1) * stride + kernel (kernels.rs checks it)
 var<workgroup> dw_in: array<f32, 2304>; // [in_h][in_w] of one channel, zero outside the padding

@@ -50,46 +50,6 @@ fn put_a(kk: u32, r: u32, x: f32) {
 fn put_b(kk: u32, c: u32, x: f32) {
     tile_b[kk * TILE_Q + c / 4u][c % 4u] = x;
 }
-// The thread's 8 x 8 block of C, at both tile sizes (the classic SGEMM blocking, as in ORT WebGPU's and
-// llama.cpp's matmul tiles): rows ty*4..+3 and half a tile on, by columns tx*4..+3 and half a tile on. Row i's
-// first four columns are lo{i}, the other four hi{i}: named registers, so no compiler has to unroll a loop or
-// promote an indexed array to keep them out of memory.
-var<private> lo0: vec4<f32>;
-var<private> hi0: vec4<f32>;
-var<private> lo1: vec4<f32>;
-var<private> hi1: vec4<f32>;
-var<private> lo2: vec4<f32>;
-var<private> hi2: vec4<f32>;
-var<private> lo3: vec4<f32>;
-var<private> hi3: vec4<f32>;
-var<private> lo4: vec4<f32>;
-var<private> hi4: vec4<f32>;
-var<private> lo5: vec4<f32>;
-var<private> hi5: vec4<f32>;
-var<private> lo6: vec4<f32>;
-var<private> hi6: vec4<f32>;
-var<private> lo7: vec4<f32>;
-var<private> hi7: vec4<f32>;
-
-fn clear_block() {
-    lo0 = vec4<f32>(0.0);
-    hi0 = vec4<f32>(0.0);
-    lo1 = vec4<f32>(0.0);
-    hi1 = vec4<f32>(0.0);
-    lo2 = vec4<f32>(0.0);
-    hi2 = vec4<f32>(0.0);
-    lo3 = vec4<f32>(0.0);
-    hi3 = vec4<f32>(0.0);
-    lo4 = vec4<f32>(0.0);
-    hi4 = vec4<f32>(0.0);
-    lo5 = vec4<f32>(0.0);
-    hi5 = vec4<f32>(0.0);
-    lo6 = vec4<f32>(0.0);
-    hi6 = vec4<f32>(0.0);
-    lo7 = vec4<f32>(0.0);
-    hi7 = vec4<f32>(0.0);
-}
-
 // One k step of the 8 x 8 block: rows a0 (four) and a1 (four, half a tile on) by columns b0 and b1.
 fn fma_block(a0: vec4<f32>, a1: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>) {
     lo0 += a0.x * b0;
@@ -118,20 +78,6 @@ fn block_row(m0: u32, i: u32, ty: u32, span: u32) -> u32 {
 // Its first four columns from n0 (half 0) or the four `span` on (half 1), for thread column tx.
 fn block_col(n0: u32, half: u32, tx: u32, span: u32) -> u32 {
     return n0 + half * span + tx * 4u;
-}
-
-// Row i (0..7) of the thread's block, its first four columns (half 0) or the four half a tile on (half 1).
-fn block_acc(i: u32, half: u32) -> vec4<f32> {
-    switch i {
-        case 0u: { return select(lo0, hi0, half == 1u); }
-        case 1u: { return select(lo1, hi1, half == 1u); }
-        case 2u: { return select(lo2, hi2, half == 1u); }
-        case 3u: { return select(lo3, hi3, half == 1u); }
-        case 4u: { return select(lo4, hi4, half == 1u); }
-        case 5u: { return select(lo5, hi5, half == 1u); }
-        case 6u: { return select(lo6, hi6, half == 1u); }
-        default: { return select(lo7, hi7, half == 1u); }
-    }
 }
 
 // Thread (tx, ty) of 8 x 8 multiplies the tiles into its block: per k, two vec4s of A and two of B from

@@ -1,59 +1,19 @@
-// matmul.wgsl's subgroup matmul, appended to it on a device with SUBGROUP whose subgroups have 8 threads or more
-// (kernels::SUBGROUP_PARTS): the same C = A . op(B) (+ bias, activation, residual) with no workgroup memory and no
-// barriers. It is the design of Intel's subgroup SGEMM (cl_intel_subgroups' sub_group_broadcast, as in clBLAST's
-// and oneDNN's gen9 GEMMs): operands are shared through registers, not through workgroup memory.
+// matmul.wgsl's subgroup matmul, appended to it after block_subgroup.wgsl on a device whose subgroups have 8
+// threads or more (kernels::SUBGROUP_EXTENSIONS): the same C = A . op(B) (+ bias, activation, residual) with no
+// workgroup memory and no barriers. It is the design of Intel's subgroup SGEMM (cl_intel_subgroups'
+// sub_group_broadcast, as in clBLAST's and oneDNN's gen9 GEMMs): operands are shared through registers, not through
+// workgroup memory.
 //
 // A workgroup of 64 threads is G = p.row_groups groups (1, 2, 4 or 8) of 64 / G threads, each a whole number of
 // subgroups; group g computes rows m0 + 16g..+15 of C over 256 / G columns, so the workgroup's tile is 16G x 256 / G
 // (16 x 256 for wide products, 64 x 64 for 64 columns). Thread t of a group owns columns 4t..+3 of its 16 rows, in
-// the 16 vec4 accumulators of matmul.wgsl's block (rows 0-7 in lo0-lo7, rows 8-15 in hi0-hi7). K advances four at a
-// time. Each thread reads the four k rows of B at its columns, and one vec4 of A along k for each of rows
-// lane % 8 and 8 + lane % 8; row r's vec4 then comes from lane r % 8 by subgroupBroadcast (whose lane must be a
-// constant, hence the 16 written out). Lanes past the eighth read the same A again, from cache. Every thread runs
-// the whole loop, its columns past N reading zeros, so each broadcast has every lane of the subgroup. Threads are
-// placed by subgroup and lane, never by local index, so no subgroup spans two groups whatever the driver's order.
+// block.wgsl's accumulators. K advances four at a time. Each thread reads the four k rows of B at its columns, and
+// one vec4 of A along k for each of rows lane % 8 and 8 + lane % 8; block_subgroup.wgsl broadcasts row r's from
+// lane r % 8. Lanes past the eighth read the same A again, from cache. Every thread runs the whole loop, its
+// columns past N reading zeros, so each broadcast has every lane of the subgroup. Threads are placed by subgroup
+// and lane, never by local index, so no subgroup spans two groups whatever the driver's order.
 // Vec4 loads only: K % 4 == 0, and N % 4 == 0 when B is not transposed.
 // Dispatch: (ceil(N / (256 / G)), ceil(M / 16G), batch).
-
-const SG_ROWS: u32 = 16u;
-
-// Row r's four k values of A for r = 0..7 (from a_lo of lane r) and 8..15 (a_hi of lane r - 8), each against the
-// four k rows of B at the thread's columns.
-fn fma_broadcast_rows(a_lo: vec4<f32>, a_hi: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>,
-                      b3: vec4<f32>) {
-    var r = subgroupBroadcast(a_lo, 0u);
-    lo0 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 1u);
-    lo1 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 2u);
-    lo2 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 3u);
-    lo3 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 4u);
-    lo4 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 5u);
-    lo5 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 6u);
-    lo6 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_lo, 7u);
-    lo7 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 0u);
-    hi0 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 1u);
-    hi1 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 2u);
-    hi2 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 3u);
-    hi3 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 4u);
-    hi4 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 5u);
-    hi5 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 6u);
-    hi6 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-    r = subgroupBroadcast(a_hi, 7u);
-    hi7 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
-}
 
 // Four values of A's row `row` along k from k (zero past M).
 fn a_run(a_base: u32, row: u32, k: u32) -> vec4<f32> {

@@ -80,7 +80,7 @@ fn check(cases: Vec<Case>) {
 
 /// [`check`], and again (at f32 and f16) with the matmuls and dense convolutions forced onto their 128 x 128 tiles and
 /// every few-query attention's keys split, which the device's own rules give only to work too big for these cases,
-/// and where the device runs it, with every matmul on the subgroup kernel.
+/// and with the barrier-free kernels wherever they run (the subgroup ones where the device has them).
 fn check_forced(cases: Vec<Case>) {
     check_runs(cases, true)
 }
@@ -96,8 +96,8 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
         }
         let Some(gpu) = gpu else { continue };
         // f32, f16, and f32 with no subgroup operations where the adapter would take them; then both precisions
-        // on the large tiles and on the subgroup matmul where asked.
-        let (auto, large, subgroup) = (MatmulTiles::Auto, MatmulTiles::Large, MatmulTiles::Subgroup);
+        // on the large tiles and on the barrier-free kernels where asked.
+        let (auto, large, barrier_free) = (MatmulTiles::Auto, MatmulTiles::Large, MatmulTiles::BarrierFree);
         let mut runs = vec![
             (Precision::F32, c.threshold, false, auto),
             (Precision::F16, c.f16_threshold, false, auto),
@@ -105,12 +105,10 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
         ];
         if forced {
             runs.extend([(Precision::F32, c.threshold, false, large), (Precision::F16, c.f16_threshold, false, large)]);
-            if gpu.has_subgroup_matmul() {
-                runs.extend([
-                    (Precision::F32, c.threshold, false, subgroup),
-                    (Precision::F16, c.f16_threshold, false, subgroup),
-                ]);
-            }
+            runs.extend([
+                (Precision::F32, c.threshold, false, barrier_free),
+                (Precision::F16, c.f16_threshold, false, barrier_free),
+            ]);
         }
         for (precision, threshold, workgroup_reductions, matmul_tiles) in runs {
             if !gpu.supports(precision) {
@@ -133,8 +131,8 @@ fn check_runs(cases: Vec<Case>, forced: bool) {
             if workgroup_reductions {
                 precision += ", no subgroup operations";
             }
-            if matmul_tiles == subgroup {
-                precision += ", subgroup matmul";
+            if matmul_tiles == barrier_free {
+                precision += ", barrier-free";
             }
             if forced {
                 precision += ", 128 x 128 tiles, split keys";
@@ -842,7 +840,7 @@ fn activations_and_adds_fold_into_the_dense_convolutions_that_feed_them() {
         );
     }
     let Some(gpu) = common::gpu() else { return };
-    for tiles in [MatmulTiles::Small, MatmulTiles::Large, MatmulTiles::Subgroup] {
+    for tiles in [MatmulTiles::Small, MatmulTiles::Large, MatmulTiles::BarrierFree] {
         let opts = GpuOptions { poison: true, matmul_tiles: tiles, ..Default::default() };
         let out = gpu.load(g.clone(), opts).unwrap().run(&inputs).unwrap();
         for k in 0..5 {

@@ -230,6 +230,14 @@ fn a_bad_attention_split_override_is_named() {
 }
 
 #[test]
+fn a_bad_barrier_free_value_is_named() {
+    if common::gpu().is_none() {
+        return;
+    }
+    a_bad_variable_is_named("IMITDIFF_BARRIER_FREE", "sometimes");
+}
+
+#[test]
 fn a_bad_loop_bounds_value_is_named() {
     if common::gpu().is_none() {
         return;

@@ -108,7 +108,7 @@ fn probed_peaks_are_positive_and_finite() {
     let p = gpu::probe::peaks(gpu).unwrap();
     assert!(p.gflops.is_finite() && p.gflops > 0.01 && p.gbps.is_finite() && p.gbps > 0.01, "gpu {p:?}");
     // bench --kernels's square matmuls and 3x3 convolution, on both tiles and the subgroup kernel (small sizes).
-    for tiles in [gpu::MatmulTiles::Small, gpu::MatmulTiles::Large, gpu::MatmulTiles::Subgroup] {
+    for tiles in [gpu::MatmulTiles::Small, gpu::MatmulTiles::Large, gpu::MatmulTiles::BarrierFree] {
         let s = gpu::probe::square_matmul_seconds(gpu, 96, tiles).unwrap();
         assert!(s.is_finite() && s > 0.0, "{tiles:?}: {s} s");
         let s = gpu::probe::conv3x3_seconds(gpu, 16, 20, tiles).unwrap();

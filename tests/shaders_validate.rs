@@ -2,9 +2,7 @@
 //! device needed, at every storage precision and, for the files whose module differs on a device with subgroups,
 //! both with and without them: the source is assembled exactly as the runtime does.
 
-use imitdiff::backend::gpu::{
-    has_subgroup_variant, shader_source, Precision, REDUCTIONS, SHADER_FILES, SUBGROUP_EXTENSIONS,
-};
+use imitdiff::backend::gpu::{has_subgroup_variant, is_part, shader_source, Precision, SHADER_FILES};
 use std::path::Path;
 
 #[test]
@@ -20,7 +18,7 @@ fn every_shader_validates_with_naga() {
         let name = path.file_name().unwrap().to_str().unwrap();
         let embedded = SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s);
         assert_eq!(embedded, Some(std::fs::read_to_string(&path).unwrap().as_str()), "{name} in SHADER_FILES");
-        if name == "common.wgsl" || REDUCTIONS.contains(&name) || SUBGROUP_EXTENSIONS.iter().any(|(_, e)| *e == name) {
+        if is_part(name) {
             continue; // validated as parts of the other files
         }
         let reductions: &[bool] = if has_subgroup_variant(name) { &[false, true] } else { &[false] };

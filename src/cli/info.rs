@@ -2,8 +2,8 @@
 
 use imitdiff::backend::cpu::precision::PRECISION_ENV as CPU_PRECISION_ENV;
 use imitdiff::backend::gpu::{
-    adapters, is_software, AdapterChoice, AutoChoice, MatmulTiles, Precision, ADAPTER_ENV, PRECISION_ENV,
-    SUBGROUP_MATMUL_ENV,
+    adapters, is_software, AdapterChoice, AutoChoice, MatmulTiles, Precision, SubgroupSizes, ADAPTER_ENV,
+    BARRIER_FREE_ENV, PRECISION_ENV,
 };
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, CpuPrecision, Executable, Gpu, GpuOptions, Rng, Tensor};
@@ -37,24 +37,24 @@ pub fn info() -> imitdiff::Result<()> {
             let f16 = if gpu.supports(Precision::F16) { "f32, f16" } else { "f32 (no SHADER_F16)" };
             println!("storage precisions: {f16}");
             let info = gpu.info();
-            let env = std::env::var(SUBGROUP_MATMUL_ENV).ok();
-            let max = gpu.has_subgroup_matmul().then_some(info.subgroup_max_size);
-            let rule = MatmulTiles::Auto.rule(is_software(info), max, env.as_deref())?;
-            let sizes = match (info.subgroup_min_size, info.subgroup_max_size) {
-                (min, max) if min == max => format!("{min}"),
-                (min, max) => format!("{min}-{max}"),
+            let env = std::env::var(BARRIER_FREE_ENV).ok();
+            let sizes = SubgroupSizes { min: info.subgroup_min_size, max: info.subgroup_max_size };
+            let subgroups = gpu.has_subgroup_kernels().then_some(sizes);
+            let rule = MatmulTiles::Auto.rule(is_software(info), subgroups, env.as_deref())?;
+            let why = match env.as_deref().map(str::trim) {
+                Some(v) if !v.is_empty() && v != "auto" => format!("{BARRIER_FREE_ENV}={v}"),
+                _ if rule.barrier_free => "a software adapter".to_string(),
+                _ => format!("a hardware GPU; {BARRIER_FREE_ENV}=on to try the barrier-free ones"),
             };
-            let kernels = match (rule.subgroup.is_some(), max.is_some()) {
-                (true, _) => format!("the subgroup kernels where they suit the product (subgroups of {sizes} threads)"),
-                (false, true) if env.is_some_and(|v| v.trim() == "off") => {
-                    format!("the tiles ({SUBGROUP_MATMUL_ENV}=off)")
-                }
-                (false, true) => {
-                    format!("the tiles (the subgroup kernels on software adapters, or {SUBGROUP_MATMUL_ENV}=on)")
-                }
-                (false, false) => "the tiles (the subgroup kernels need subgroups of 8 threads or more)".to_string(),
+            let subgroup = match (rule.barrier_free, subgroups.is_some()) {
+                (false, _) => String::new(),
+                (true, true) if sizes.min == sizes.max => format!(", the subgroup ones in subgroups of {}", sizes.min),
+                (true, true) => format!(", the subgroup ones in subgroups of {}-{}", sizes.min, sizes.max),
+                (true, false) => ", no subgroup ones (they need subgroups of 8 threads or more)".to_string(),
             };
-            println!("matmuls and dense convolutions: {kernels}");
+            let kernels =
+                if rule.barrier_free { "barrier-free where they suit the work" } else { "workgroup-memory tiles" };
+            println!("kernels: {kernels}{subgroup} ({why})");
         }
         Err(e) => println!("gpu: none ({e})"),
     }

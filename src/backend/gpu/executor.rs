@@ -183,9 +183,10 @@ impl GpuExecutable {
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
         let subgroups = gpu.has_subgroups() && !options.workgroup_reductions;
-        let subgroup_max = (subgroups && gpu.has_subgroup_matmul()).then_some(gpu.info().subgroup_max_size);
-        let env = std::env::var(kernels::SUBGROUP_MATMUL_ENV).ok();
-        let rule = options.matmul_tiles.rule(super::is_software(gpu.info()), subgroup_max, env.as_deref())?;
+        let sizes = kernels::SubgroupSizes { min: gpu.info().subgroup_min_size, max: gpu.info().subgroup_max_size };
+        let sizes = (subgroups && gpu.has_subgroup_kernels()).then_some(sizes);
+        let env = std::env::var(kernels::BARRIER_FREE_ENV).ok();
+        let rule = options.matmul_tiles.rule(super::is_software(gpu.info()), sizes, env.as_deref())?;
         let key_splits = options.key_splits.overridden_by(std::env::var(kernels::KEY_SPLITS_ENV).ok().as_deref())?;
         let mut descs: Vec<(usize, DispatchDesc)> = Vec::new();
         for &n in &plan.order {

@@ -9,15 +9,18 @@ use crate::tensor::{Shape, MAX_RANK};
 
 /// Every kernel file, embedded at build time. The precision's header and common.wgsl are prepended to each of the
 /// others; a file in `REDUCED` is followed by one of the reduction files.
-pub const SHADER_FILES: [(&str, &str); 12] = [
+pub const SHADER_FILES: [(&str, &str); 15] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
     ("norm.wgsl", include_str!("../../../shaders/norm.wgsl")),
+    ("block.wgsl", include_str!("../../../shaders/block.wgsl")),
+    ("block_subgroup.wgsl", include_str!("../../../shaders/block_subgroup.wgsl")),
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
     ("matmul_subgroup.wgsl", include_str!("../../../shaders/matmul_subgroup.wgsl")),
     ("conv.wgsl", include_str!("../../../shaders/conv.wgsl")),
     ("attention.wgsl", include_str!("../../../shaders/attention.wgsl")),
+    ("attention_subgroup.wgsl", include_str!("../../../shaders/attention_subgroup.wgsl")),
     ("probe.wgsl", include_str!("../../../shaders/probe.wgsl")),
     ("few_rows.wgsl", include_str!("../../../shaders/few_rows.wgsl")),
     ("reduce_workgroup.wgsl", include_str!("../../../shaders/reduce_workgroup.wgsl")),
@@ -31,30 +34,47 @@ pub const REDUCED: [&str; 1] = ["few_rows.wgsl"];
 /// The reduction files: parts of a `REDUCED` kernel's module, never modules of their own.
 pub const REDUCTIONS: [&str; 2] = ["reduce_workgroup.wgsl", "reduce_subgroup.wgsl"];
 
-/// Kernels that need subgroup operations, each file appended to the one it extends when that is compiled for a
-/// device with them: (file, its extension).
-pub const SUBGROUP_EXTENSIONS: [(&str, &str); 1] = [("matmul.wgsl", "matmul_subgroup.wgsl")];
+/// Parts of a file's module that come before it (after common.wgsl): (file, parts).
+pub const PREPENDED: [(&str, &[&str]); 1] = [("matmul.wgsl", &["block.wgsl"])];
+
+/// Kernels that need subgroup operations, appended to a file's module when it is compiled for a device with them:
+/// (file, parts, in order).
+pub const SUBGROUP_EXTENSIONS: [(&str, &[&str]); 2] = [
+    ("matmul.wgsl", &["block_subgroup.wgsl", "matmul_subgroup.wgsl"]),
+    ("attention.wgsl", &["block.wgsl", "block_subgroup.wgsl", "attention_subgroup.wgsl"]),
+];
+
+/// Files that are parts of other files' modules, never modules of their own.
+pub fn is_part(file: &str) -> bool {
+    file == "common.wgsl"
+        || REDUCTIONS.contains(&file)
+        || PREPENDED.iter().chain(&SUBGROUP_EXTENSIONS).any(|(_, parts)| parts.contains(&file))
+}
 
 /// Whether a kernel file's module differs on a device with subgroups (its reduction, or an extension).
 pub fn has_subgroup_variant(file: &str) -> bool {
     REDUCED.contains(&file) || SUBGROUP_EXTENSIONS.iter().any(|(f, _)| *f == file)
 }
 
-/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, the file, for a
-/// `REDUCED` file its reduction (by subgroups when `subgroups`), and with `subgroups` its `SUBGROUP_EXTENSIONS`.
-/// wgpu's WGSL takes the subgroup builtins without `enable subgroups;` (which naga does not parse yet) on a device
-/// opened with SUBGROUP.
+/// The source of one kernel file as the device compiles it: the precision's header, common.wgsl, its `PREPENDED`
+/// parts, the file, for a `REDUCED` file its reduction (by subgroups when `subgroups`), and with `subgroups` its
+/// `SUBGROUP_EXTENSIONS`. wgpu's WGSL takes the subgroup builtins without `enable subgroups;` (which naga does not
+/// parse yet) on a device opened with SUBGROUP.
 pub fn shader_source(file: &str, precision: Precision, subgroups: bool) -> String {
     let get = |name: &str| SHADER_FILES.iter().find(|(f, _)| *f == name).map(|(_, s)| *s).expect("known shader file");
-    let mut module = format!("{}{}\n{}", precision.header(), get("common.wgsl"), get(file));
+    let parts = |table: &[(&str, &[&str])]| -> Vec<&str> {
+        table.iter().filter(|(f, _)| *f == file).flat_map(|(_, parts)| parts.iter().map(|p| get(p))).collect()
+    };
+    let mut module = vec![precision.header(), get("common.wgsl")];
+    module.extend(parts(&PREPENDED));
+    module.push(get(file));
     if REDUCED.contains(&file) {
-        let reduction = if subgroups { "reduce_subgroup.wgsl" } else { "reduce_workgroup.wgsl" };
-        module = format!("{module}\n{}", get(reduction));
+        module.push(get(if subgroups { "reduce_subgroup.wgsl" } else { "reduce_workgroup.wgsl" }));
     }
-    for (_, extension) in SUBGROUP_EXTENSIONS.iter().filter(|(f, _)| subgroups && *f == file) {
-        module = format!("{module}\n{}", get(extension));
+    if subgroups {
+        module.extend(parts(&SUBGROUP_EXTENSIONS));
     }
-    module
+    module.join("\n")
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -227,8 +247,15 @@ fn matmul_desc(
     rule: MatmulRule,
 ) -> Result<DispatchDesc> {
     let vec4 = kdim % 4 == 0 && (trans_b || n % 4 == 0);
-    let row_groups =
-        rule.subgroup.filter(|_| vec4).and_then(|max| subgroup_row_groups(m, n, batch, max, rule.large_from));
+    let few_rows = trans_b && batch == 1 && m <= FEW_ROWS && kdim % 4 == 0;
+    let row_groups = match few_rows {
+        true if !rule.barrier_free => None,
+        // However few its tiles: few_rows.wgsl's workgroups would be no more.
+        true => rule.subgroup.map(|sg| subgroup_row_groups(m, n, batch, sg.max, 0).unwrap_or(1)),
+        false => {
+            rule.subgroup.filter(|_| vec4).and_then(|sg| subgroup_row_groups(m, n, batch, sg.max, rule.large_from))
+        }
+    };
     let params = Params::default()
         .u(m)
         .u(n)
@@ -243,7 +270,7 @@ fn matmul_desc(
         .u(row_groups.unwrap_or(1))
         .done();
     // At most 16 rows against a [N, K] matrix (the action head's linears): few_rows.wgsl, two columns a workgroup.
-    if trans_b && batch == 1 && m <= FEW_ROWS && kdim % 4 == 0 {
+    if few_rows && row_groups.is_none() {
         let workgroups = fold(name, n.div_ceil(2), 1)?;
         return Ok(DispatchDesc { kernel: k("few_rows.wgsl", "linear_few_rows"), params, binds, workgroups });
     }
@@ -263,27 +290,28 @@ fn matmul_desc(
     })
 }
 
-/// Which tiles the matmuls and dense convolutions take (matmul.wgsl): 64 x 64 on 64 threads or 128 x 128 on 256,
-/// both of 8 x 8 accumulators a thread, or, on a device with subgroups of 8 threads or more, the subgroup kernels
-/// (matmul_subgroup.wgsl: 16 x 4 accumulators a thread, tiles of 16 x 256 to 128 x 32 on 64 threads, no workgroup
-/// memory). The larger tile halves the global-memory reads per FMA (each value it loads feeds twice the rows or
-/// columns) but makes a quarter as many workgroups, so it pays only where the product has enough of them to keep
-/// every core of the device busy.
+/// Which kernels the matmuls, dense convolutions, attention and depthwise convolutions take. The tiles
+/// (matmul.wgsl): 64 x 64 on 64 threads or 128 x 128 on 256, both of 8 x 8 accumulators a thread; the larger tile
+/// halves the global-memory reads per FMA (each value it loads feeds twice the rows or columns) but makes a quarter
+/// as many workgroups, so it pays only where the product has enough of them to keep every core of the device busy.
+/// Or the barrier-free kernels, with no workgroup memory: on a device with subgroups of 8 threads or more the
+/// subgroup matmul, implicit-GEMM convolution and attention (matmul_subgroup.wgsl, attention_subgroup.wgsl: 16 x 4
+/// accumulators a thread, operands shared by subgroupBroadcast), and conv.wgsl's depthwise runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MatmulTiles {
     /// 128 x 128 for the products with enough such tiles for the device (`MatmulTiles::large_from`) and edges
-    /// that waste little of them, 64 x 64 for the rest; on a software adapter that runs them, the subgroup kernels
-    /// for the products they suit (`MatmulTiles::rule`, `subgroup_row_groups`).
+    /// that waste little of them, 64 x 64 for the rest; on a software adapter the barrier-free kernels for the work
+    /// they suit (`MatmulTiles::rule`).
     #[default]
     Auto,
-    /// 64 x 64 everywhere.
+    /// 64 x 64 everywhere, and the workgroup-memory kernels (few_rows.wgsl, the depthwise tile).
     Small,
     /// 128 x 128 wherever the shape allows (K % 4 == 0, and N % 4 == 0 when B is not transposed; every dense
-    /// convolution), however small the product: for tests and benchmarks.
+    /// convolution), however small the product, and the workgroup-memory kernels: for tests and benchmarks.
     Large,
-    /// The subgroup kernels for every matmul whose shape allows it (as `Large`) and every dense convolution, where
-    /// the device runs them (else as `Large`): for tests and benchmarks.
-    Subgroup,
+    /// The barrier-free kernels wherever the device runs them, however small the product (else as `Large`): for
+    /// tests and benchmarks.
+    BarrierFree,
 }
 
 /// The 128 x 128 tiles a product needs before `MatmulTiles::Auto` gives it them on a hardware GPU: about two a
@@ -291,19 +319,32 @@ pub enum MatmulTiles {
 /// matmuls measure both tiles on real cards.
 pub const LARGE_TILE_GROUPS: usize = 256;
 
-/// The environment variable that gives `MatmulTiles::Auto` the subgroup kernel on every adapter that runs it
-/// (`on`), on none (`off`), or on software adapters only (`auto`, the default): for measuring it on a card
+/// The environment variable that gives `MatmulTiles::Auto` the barrier-free kernels on every adapter (`on`), on none
+/// (`off`), or on software adapters only (`auto`, the default): for measuring them on a card
 /// (tools/bench/gpu_check.sh).
-pub const SUBGROUP_MATMUL_ENV: &str = "IMITDIFF_SUBGROUP_MATMUL";
+pub const BARRIER_FREE_ENV: &str = "IMITDIFF_BARRIER_FREE";
 
-/// How the lowering picks a matmul's kernel on one device: [`MatmulTiles::rule`].
+/// How the lowering picks kernels on one device: [`MatmulTiles::rule`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MatmulRule {
     /// The 128 x 128 tiles a product (or dense convolution) needs to take them (`MatmulTiles::large_from`).
     pub large_from: usize,
-    /// The device's largest subgroup where the matmuls take the subgroup kernel (those it suits:
-    /// `subgroup_row_groups`); None where they do not.
-    pub subgroup: Option<u32>,
+    /// Whether the barrier-free kernels go where the workgroup-memory ones would, for the work they suit. Linears of
+    /// at most 16 rows then take the subgroup matmul (few_rows.wgsl splits K across a workgroup to fill a GPU's many
+    /// cores) and depthwise convolutions at stride 1 conv.wgsl's runs of four outputs (not its tiles in workgroup
+    /// memory). Chosen on software adapters, whose few threads each run whole workgroups as coroutines that switch
+    /// at every barrier.
+    pub barrier_free: bool,
+    /// The device's subgroup sizes where barrier-free kernels include the subgroup ones (the products, convolutions
+    /// and heads they suit: `subgroup_row_groups`, `attention_subgroup_fits`); None where they do not.
+    pub subgroup: Option<SubgroupSizes>,
+}
+
+/// The smallest and largest subgroup an adapter runs (`wgpu::AdapterInfo::subgroup_min_size`, `_max_size`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SubgroupSizes {
+    pub min: u32,
+    pub max: u32,
 }
 
 impl MatmulTiles {
@@ -313,35 +354,36 @@ impl MatmulTiles {
     pub fn large_from(self, software: bool) -> usize {
         match self {
             MatmulTiles::Small => usize::MAX,
-            MatmulTiles::Large | MatmulTiles::Subgroup => 0,
+            MatmulTiles::Large | MatmulTiles::BarrierFree => 0,
             MatmulTiles::Auto if software => std::thread::available_parallelism().map_or(1, |n| n.get()),
             MatmulTiles::Auto => LARGE_TILE_GROUPS,
         }
     }
 
-    /// The rule on an adapter (`software`: one that runs on the CPU) whose largest subgroup is `subgroup_max`
-    /// threads where it runs the subgroup kernel (`Gpu::has_subgroup_matmul`), None where it does not. `Auto` takes
-    /// the subgroup kernel on software adapters, where it is measured faster than the tiles (docs/benchmarks.md);
-    /// on hardware GPUs the tiles stay until a card measures both (`bench --kernels` times both there), unless
-    /// `env` (`IMITDIFF_SUBGROUP_MATMUL`'s value: auto, on or off; unset or empty is auto) says otherwise.
-    pub fn rule(self, software: bool, subgroup_max: Option<u32>, env: Option<&str>) -> Result<MatmulRule> {
+    /// The rule on an adapter (`software`: one that runs on the CPU) with subgroups of `subgroups` threads where it
+    /// runs the subgroup kernels (`Gpu::has_subgroup_kernels`), None where it does not. `Auto` takes the
+    /// barrier-free kernels on software adapters, where they are measured faster (docs/benchmarks.md); on hardware
+    /// GPUs the workgroup-memory ones stay until a card measures both (`bench --kernels` times both matmuls there),
+    /// unless `env` (`IMITDIFF_BARRIER_FREE`'s value: auto, on or off; unset or empty is auto) says otherwise.
+    pub fn rule(self, software: bool, subgroups: Option<SubgroupSizes>, env: Option<&str>) -> Result<MatmulRule> {
         let wanted = match env.map(str::trim).unwrap_or("") {
             "" | "auto" => software,
             "on" => true,
             "off" => false,
             other => {
                 return Err(crate::error::Error::Config {
-                    field: SUBGROUP_MATMUL_ENV.into(),
+                    field: BARRIER_FREE_ENV.into(),
                     msg: format!("must be auto, on or off, got {other:?}"),
                 })
             }
         };
-        let subgroup = match self {
-            MatmulTiles::Subgroup => subgroup_max,
-            MatmulTiles::Auto => subgroup_max.filter(|_| wanted),
-            MatmulTiles::Small | MatmulTiles::Large => None,
+        let barrier_free = match self {
+            MatmulTiles::BarrierFree => true,
+            MatmulTiles::Auto => wanted,
+            MatmulTiles::Small | MatmulTiles::Large => false,
         };
-        Ok(MatmulRule { large_from: self.large_from(software), subgroup })
+        let subgroup = subgroups.filter(|_| barrier_free);
+        Ok(MatmulRule { large_from: self.large_from(software), barrier_free, subgroup })
     }
 }
 
@@ -372,6 +414,15 @@ fn large_tiles(m: usize, n: usize, batch: usize, large_from: usize) -> bool {
     }
     let padded = |t: usize| m.div_ceil(t) * t * n.div_ceil(t) * t;
     m.div_ceil(128) * n.div_ceil(128) * batch >= large_from && 8 * padded(128) <= 9 * padded(64)
+}
+
+/// Where AttentionParams holds attention_subgroup's query blocks a workgroup.
+const ATTENTION_SG_BLOCKS: usize = 12;
+
+/// Whether attention_subgroup.wgsl takes heads of `head_dim` on subgroups of at least `min_subgroup` threads: its
+/// lanes own four output columns each, and head_dim % 4 == 0.
+fn attention_subgroup_fits(head_dim: usize, min_subgroup: u32) -> bool {
+    head_dim % 4 == 0 && head_dim <= 4 * min_subgroup as usize
 }
 
 /// How attention.wgsl tiles one head: rows of `4 << lane_shift` columns in workgroup memory, and `queries` queries
@@ -569,7 +620,7 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 let binds = vec![Bind::Tensor(node.inputs[1]), x, tensor_or_dummy(bias), out, tensor_or_dummy(r)];
                 let pixels = od[2] * od[3];
                 let row_groups =
-                    rule.subgroup.and_then(|max| subgroup_row_groups(ws[0], pixels, xs[0], max, rule.large_from));
+                    rule.subgroup.and_then(|sg| subgroup_row_groups(ws[0], pixels, xs[0], sg.max, rule.large_from));
                 if let Some(g) = row_groups {
                     let mut params = params;
                     params[CONV_ROW_GROUPS] = g as u32;
@@ -590,6 +641,12 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let binds = vec![x, Bind::Tensor(node.inputs[1]), opt(node, 2), out];
             let depthwise = *groups == xs[1] && ws[0] == xs[1];
             let fits = |s: usize, k: usize| (DW_TILE - 1) * s + k <= DW_IN;
+            if depthwise && *stride == [1, 1] && rule.barrier_free {
+                let runs = xs[0] * xs[1] * od[2] * od[3].div_ceil(4);
+                let mut params = params;
+                params[0] = runs as u32;
+                return one(k("conv.wgsl", "depthwise_conv2d_runs"), params, binds, fold(name, runs, 256)?);
+            }
             if depthwise && fits(stride[0], ws[2]) && fits(stride[1], ws[3]) {
                 let workgroups = grid(name, od[3].div_ceil(DW_TILE), od[2].div_ceil(DW_TILE), xs[0] * xs[1])?;
                 return one(k("conv.wgsl", "depthwise_conv2d"), params, binds, workgroups);
@@ -723,6 +780,7 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 .u(tiling.lane_shift as usize)
                 .u(splits)
                 .u(keys_a_split)
+                .u(0)
                 .done();
             let (mask, k2, v2) = if *split {
                 (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
@@ -731,6 +789,14 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             };
             let (hd, kernel) = (sq[2] / heads, k("attention.wgsl", tiling.entry()));
             let mut binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
+            if let Some(sg) = rule.subgroup.filter(|sg| splits == 1 && attention_subgroup_fits(hd, sg.min)) {
+                // A block of 16 queries a subgroup, as many subgroups a workgroup as the largest size leaves.
+                let blocks = (64 / sg.max.min(64)) as usize;
+                let mut params = params;
+                params[ATTENTION_SG_BLOCKS] = blocks as u32; // binds no scratch
+                let workgroups = grid(name, sq[1].div_ceil(16 * blocks), *heads, sq[0])?;
+                return one(k("attention.wgsl", "attention_subgroup"), params, binds, workgroups);
+            }
             if splits == 1 {
                 binds.push(Bind::Dummy);
                 return one(kernel, params, binds, grid(name, sq[1].div_ceil(tiling.queries), *heads, sq[0])?);
@@ -753,9 +819,16 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
         Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
             let n = sk[0] * sk[1] * heads;
-            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(sk[3] / heads).f(*scale).done();
+            let hd = sk[3] / heads;
+            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(hd).f(*scale);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
-            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 1)?)
+            if let Some(sg) = rule.subgroup.filter(|sg| attention_subgroup_fits(hd, sg.min)) {
+                // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves.
+                let blocks = (64 / sg.max.min(64)) as usize;
+                let kernel = k("attention.wgsl", "grouped_attention_subgroup");
+                return one(kernel, params.u(blocks).done(), binds, fold(name, n.div_ceil(blocks), 1)?);
+            }
+            one(k("attention.wgsl", "grouped_attention"), params.done(), binds, fold(name, n, 1)?)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
@@ -934,6 +1007,8 @@ mod tests {
         assert_eq!(Small.large_from(true), usize::MAX);
     }
 
+    const SG8: SubgroupSizes = SubgroupSizes { min: 8, max: 8 };
+
     #[test]
     fn the_subgroup_matmul_takes_the_products_its_tiles_suit() {
         // The least padding, each group a whole subgroup: 16 x 256 tiles for the ViT-B's 768 columns, 64 x 64 for
@@ -954,29 +1029,44 @@ mod tests {
         assert_eq!(subgroup_row_groups(300, 20, 1, 8, 0), Some(8));
         // Auto takes it on software adapters with it; the others only when asked.
         use MatmulTiles::*;
-        let rule = |tiles: MatmulTiles, software, max, env| tiles.rule(software, max, env).unwrap();
-        assert_eq!(rule(Auto, true, Some(8), None).subgroup, Some(8));
-        assert_eq!(rule(Auto, false, Some(32), None).subgroup, None);
-        assert_eq!(rule(Large, true, Some(8), None).subgroup, None);
-        assert_eq!(rule(Subgroup, false, Some(32), None), MatmulRule { large_from: 0, subgroup: Some(32) });
-        assert_eq!(rule(Subgroup, false, None, None).subgroup, None);
+        let rule = |tiles: MatmulTiles, software, sizes, env| tiles.rule(software, sizes, env).unwrap();
+        const SG32: SubgroupSizes = SubgroupSizes { min: 32, max: 32 };
+        assert_eq!(rule(Auto, true, Some(SG8), None).subgroup, Some(SG8));
+        assert_eq!(rule(Auto, false, Some(SG32), None).subgroup, None);
+        assert_eq!(rule(Large, true, Some(SG8), None).subgroup, None);
+        let forced = MatmulRule { large_from: 0, barrier_free: true, subgroup: Some(SG32) };
+        assert_eq!(rule(BarrierFree, false, Some(SG32), None), forced);
+        assert_eq!(rule(BarrierFree, false, None, None).subgroup, None);
+        assert!(rule(BarrierFree, false, None, None).barrier_free);
+        assert!(!rule(Large, true, Some(SG8), None).barrier_free);
         // The environment's override, of Auto only, and never on a device without the kernel.
-        assert_eq!(rule(Auto, false, Some(32), Some(" on")).subgroup, Some(32));
-        assert_eq!(rule(Auto, true, Some(8), Some("off")).subgroup, None);
+        assert_eq!(rule(Auto, false, Some(SG32), Some(" on")).subgroup, Some(SG32));
+        assert_eq!(rule(Auto, true, Some(SG8), Some("off")).subgroup, None);
         assert_eq!(rule(Auto, true, None, Some("on")).subgroup, None);
-        assert_eq!(rule(Small, true, Some(8), Some("on")).subgroup, None);
-        let e = Auto.rule(true, Some(8), Some("yes")).unwrap_err().to_string();
-        assert!(e.contains(SUBGROUP_MATMUL_ENV) && e.contains("yes"), "{e}");
+        assert_eq!(rule(Small, true, Some(SG8), Some("on")).subgroup, None);
+        let e = Auto.rule(true, Some(SG8), Some("yes")).unwrap_err().to_string();
+        assert!(e.contains(BARRIER_FREE_ENV) && e.contains("yes"), "{e}");
         let kernel = |m, k, n, trans_b| {
             let mut g = Graph::new();
             let a = g.input("a", [m, k]).unwrap();
             let b = g.input("b", if trans_b { [n, k] } else { [k, n] }).unwrap();
             let c = g.matmul(a, b, trans_b).unwrap();
             g.output(c);
-            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(8), None), KeySplits::Auto).unwrap();
+            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(SG8), None), KeySplits::Auto).unwrap();
             (d[0].kernel.entry, d[0].params[10], d[0].workgroups)
         };
         assert_eq!(kernel(260, 64, 64, false), ("matmul_subgroup", 4, [1, 5, 1]));
+        // The action head's 16-row linears on a software adapter (one workgroup of 16 x 256), on a card few_rows.
+        assert_eq!(kernel(16, 64, 64, true), ("matmul_subgroup", 1, [1, 1, 1]));
+        let on_card = rule(Auto, false, Some(SG32), None);
+        let mut g = Graph::new();
+        let (x, w) = (g.input("x", [16, 64]).unwrap(), g.input("w", [64, 64]).unwrap());
+        let y = g.linear(x, w, None, None).unwrap();
+        g.output(y);
+        assert_eq!(
+            lower(&g, g.nodes.last().unwrap(), on_card, KeySplits::Auto).unwrap()[0].kernel.entry,
+            "linear_few_rows"
+        );
         assert_eq!(kernel(197, 64, 768, true), ("matmul_subgroup", 1, [3, 13, 1]));
         // Vec4 loads only.
         assert_eq!(kernel(197, 63, 768, true).0, "matmul_scalar");
@@ -989,11 +1079,24 @@ mod tests {
             let w = g.input("w", [o, c, kernel, kernel]).unwrap();
             let y = g.conv2d(x, w, None, [stride, stride], [kernel / 2 * (stride == 1) as usize; 2], 1).unwrap();
             g.output(y);
-            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(8), None), KeySplits::Auto).unwrap();
+            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(SG8), None), KeySplits::Auto).unwrap();
             (d[0].kernel.entry, d[0].params[CONV_ROW_GROUPS], d[0].workgroups)
         };
         assert_eq!(conv(2, 3, 448, 128, 4, 4), ("conv2d_gemm_subgroup", 1, [49, 8, 2]));
         assert_eq!(conv(1, 16, 16, 16, 3, 1), ("conv2d_gemm", 0, [4, 1, 1]));
+        // Depthwise at stride 1: runs of four outputs where barrier-free, the workgroup-memory tile elsewhere.
+        let depthwise = |rule: MatmulRule, stride| {
+            let mut g = Graph::new();
+            let x = g.input("x", [2, 16, 32, 32]).unwrap();
+            let w = g.input("w", [16, 1, 7, 7]).unwrap();
+            let y = g.conv2d(x, w, None, [stride, stride], [3, 3], 16).unwrap();
+            g.output(y);
+            let d = lower(&g, g.nodes.last().unwrap(), rule, KeySplits::Auto).unwrap();
+            (d[0].kernel.entry, d[0].params[0], d[0].workgroups)
+        };
+        assert_eq!(depthwise(rule(Auto, true, None, None), 1), ("depthwise_conv2d_runs", 2 * 16 * 32 * 8, [32, 1, 1]));
+        assert_eq!(depthwise(rule(Auto, false, None, None), 1).0, "depthwise_conv2d");
+        assert_eq!(depthwise(rule(Auto, true, None, None), 2).0, "depthwise_conv2d");
     }
 
     /// The kernel `lower` picks for a [batch, c, h, w] input under an [o, c, k, k] convolution (stride k, no padding)

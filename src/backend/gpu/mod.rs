@@ -9,8 +9,8 @@ mod step;
 
 pub use executor::{GpuExecutable, GpuOptions, Input};
 pub use kernels::{
-    has_subgroup_variant, shader_source, KeySplits, MatmulRule, MatmulTiles, KEY_SPLITS_ENV, LARGE_TILE_GROUPS,
-    REDUCED, REDUCTIONS, SHADER_FILES, SUBGROUP_EXTENSIONS, SUBGROUP_MATMUL_ENV,
+    has_subgroup_variant, is_part, shader_source, KeySplits, MatmulRule, MatmulTiles, SubgroupSizes, BARRIER_FREE_ENV,
+    KEY_SPLITS_ENV, LARGE_TILE_GROUPS, PREPENDED, REDUCED, REDUCTIONS, SHADER_FILES, SUBGROUP_EXTENSIONS,
 };
 pub use precision::{Precision, PRECISION_ENV};
 pub use step::{FeatureRing, InputStage, StepOutput, StepStats};
@@ -288,8 +288,9 @@ impl Gpu {
         self.enabled.contains(wgpu::Features::SUBGROUP)
     }
 
-    /// Whether the device runs matmul_subgroup.wgsl (subgroup operations, in subgroups of 8 threads or more).
-    pub fn has_subgroup_matmul(&self) -> bool {
+    /// Whether the device runs the subgroup kernels (matmul_subgroup.wgsl, attention_subgroup.wgsl: subgroup
+    /// operations, in subgroups of 8 threads or more).
+    pub fn has_subgroup_kernels(&self) -> bool {
         self.has_subgroups() && self.info.subgroup_min_size >= 8
     }
 

@@ -1,0 +1,267 @@
+// attention.wgsl's subgroup kernel, appended to it after block.wgsl and block_subgroup.wgsl on a device whose
+// subgroups have 8 threads or more (kernels::SUBGROUP_EXTENSIONS): FlashAttention-2's one pass over the keys with
+// the online softmax, for 16 queries of one head a subgroup, with no workgroup memory and no barriers. Both
+// products are block_subgroup.wgsl's broadcast step, as in the subgroup matmul:
+// - scores, a block of 32 keys at a time: lanes 0-7 hold four keys each (lanes past the eighth repeat lane % 8's),
+//   16 queries x those keys in block.wgsl's accumulators; the queries' rows come from lanes r % 8 along the head
+//   dim, each lane reads its keys' rows and transposes them;
+// - each query's block max by subgroupMax, the scores made weights in place, the running output and sum rescaled;
+// - output: lane l < head_dim / 4 owns columns 4l..+3 of the 16 rows (o0-o15); the weights of keys 4j..+3 come
+//   from lane j by subgroupShuffle, against the four value rows at the lane's columns; every lane sums the weights.
+// Needs head_dim % 4 == 0 and head_dim <= 4 x the smallest subgroup, and no key split (kernels.rs keeps the tiled
+// kernel otherwise). A workgroup of 64 threads gives its first p.sg_blocks subgroups (64 / the largest subgroup)
+// a block of 16 queries each. Dispatch: (ceil(lq / (16 sg_blocks)), heads, batch).
+
+const SG_KEYS: u32 = 32u;
+
+var<private> o0: vec4<f32>;
+var<private> o1: vec4<f32>;
+var<private> o2: vec4<f32>;
+var<private> o3: vec4<f32>;
+var<private> o4: vec4<f32>;
+var<private> o5: vec4<f32>;
+var<private> o6: vec4<f32>;
+var<private> o7: vec4<f32>;
+var<private> o8: vec4<f32>;
+var<private> o9: vec4<f32>;
+var<private> o10: vec4<f32>;
+var<private> o11: vec4<f32>;
+var<private> o12: vec4<f32>;
+var<private> o13: vec4<f32>;
+var<private> o14: vec4<f32>;
+var<private> o15: vec4<f32>;
+var<private> query_max: array<f32, 16>;
+var<private> query_sum: array<f32, 16>;
+
+// Four columns from col of query `row` (scaled; zero past lq).
+fn query_run(batch: u32, row: u32, col: u32) -> vec4<f32> {
+    var x = vec4<f32>(0.0);
+    if (row >= p.lq) { return x; }
+    let at = (batch * p.lq + row) * p.d + col;
+    for (var u = 0u; u < 4u; u++) { x[u] = f32(q[at + u]); }
+    return x * p.scale;
+}
+
+// Four columns from col of key (or value) `key`, the two key segments read as one sequence; zero past lk.
+fn key_run(batch: u32, key: u32, col: u32, values: bool) -> vec4<f32> {
+    var x = vec4<f32>(0.0);
+    if (key < p.lk1) {
+        let at = (batch * p.lk1 + key) * p.d + col;
+        for (var u = 0u; u < 4u; u++) { x[u] = select(f32(k[at + u]), f32(v[at + u]), values); }
+    } else if (key < p.lk) {
+        let at = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
+        for (var u = 0u; u < 4u; u++) { x[u] = select(f32(k2[at + u]), f32(v2[at + u]), values); }
+    }
+    return x;
+}
+
+// Row r's scores x at keys key0..+3 made weights: the mask added, keys past lk at NEG_BIG, the block's max taken
+// over the subgroup, the row's running max, sum and output o rescaled to it.
+fn softmax_row(x: vec4<f32>, batch: u32, head: u32, q0: u32, r: u32, key0: u32, o: ptr<private, vec4<f32>>)
+    -> vec4<f32> {
+    var s = vec4<f32>(NEG_BIG);
+    let mrow = min(q0 + r, p.lq - 1u); // a row past lq scores as the last, never stored
+    for (var u = 0u; u < 4u; u++) {
+        let key = key0 + u;
+        if (key < p.lk) {
+            var score = x[u];
+            if (p.has_mask == 1u) {
+                score += f32(mask[batch * p.mask_batch_stride + head * p.mask_head_stride + mrow * p.lk + key]);
+            }
+            s[u] = max(score, NEG_BIG); // -inf from the mask stays finite, so exp() below gives 0, not NaN
+        }
+    }
+    let m_new = max(query_max[r], subgroupMax(max(max(s.x, s.y), max(s.z, s.w))));
+    let rescale = exp(query_max[r] - m_new);
+    query_max[r] = m_new;
+    query_sum[r] *= rescale;
+    *o *= rescale;
+    return select(exp(s - m_new), vec4<f32>(0.0), s <= vec4<f32>(NEG_BIG));
+}
+
+// The weights of keys 4j..+3 (lane j's) against their value rows v0..v3 at the thread's columns, into every row's
+// output and weight sum.
+fn accumulate_values(j: u32, v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>) {
+    var w = subgroupShuffle(lo0, j);
+    o0 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[0] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo1, j);
+    o1 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[1] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo2, j);
+    o2 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[2] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo3, j);
+    o3 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[3] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo4, j);
+    o4 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[4] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo5, j);
+    o5 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[5] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo6, j);
+    o6 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[6] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo7, j);
+    o7 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[7] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi0, j);
+    o8 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[8] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi1, j);
+    o9 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[9] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi2, j);
+    o10 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[10] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi3, j);
+    o11 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[11] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi4, j);
+    o12 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[12] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi5, j);
+    o13 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[13] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi6, j);
+    o14 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[14] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(hi7, j);
+    o15 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    query_sum[15] += w.x + w.y + w.z + w.w;
+}
+
+// Row r's output at the thread's columns from col, normalised by its weight sum (zeros for a row whose keys were
+// all masked); nothing past lq or the head dim.
+fn store_query(batch: u32, row: u32, col: u32, cols: u32, x: vec4<f32>, sum: f32) {
+    if (row >= p.lq) { return; }
+    let inv = select(1.0 / sum, 0.0, sum == 0.0);
+    for (var u = 0u; u < cols; u++) { o[(batch * p.lq + row) * p.d + col + u] = S(x[u] * inv); }
+}
+
+@compute @workgroup_size(64)
+fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+                      @builtin(subgroup_invocation_id) lane: u32) {
+    let head = wid.y;
+    let batch = wid.z;
+    let q0 = (wid.x * p.sg_blocks + sg) * SG_ROWS;
+    if (sg >= p.sg_blocks || q0 >= p.lq) { return; } // whole subgroups
+    let col0 = head * p.head_dim;
+    let key_lane = lane % 8u;
+    let out_col = 4u * lane; // the thread's output columns in the head, if below head_dim
+    clear_block();
+    for (var r = 0u; r < 16u; r++) {
+        query_max[r] = NEG_BIG;
+        query_sum[r] = 0.0;
+    }
+    o0 = vec4<f32>(0.0); o1 = o0; o2 = o0; o3 = o0; o4 = o0; o5 = o0; o6 = o0; o7 = o0;
+    o8 = o0; o9 = o0; o10 = o0; o11 = o0; o12 = o0; o13 = o0; o14 = o0; o15 = o0;
+    for (var k0 = 0u; k0 < p.lk; k0 += SG_KEYS) {
+        let key0 = k0 + 4u * key_lane;
+        clear_block();
+        for (var c = 0u; c < p.head_dim; c += 4u) {
+            let a_lo = query_run(batch, q0 + key_lane, col0 + c);
+            let a_hi = query_run(batch, q0 + 8u + key_lane, col0 + c);
+            let t0 = key_run(batch, key0, col0 + c, false);
+            let t1 = key_run(batch, key0 + 1u, col0 + c, false);
+            let t2 = key_run(batch, key0 + 2u, col0 + c, false);
+            let t3 = key_run(batch, key0 + 3u, col0 + c, false);
+            fma_broadcast_rows(a_lo, a_hi, vec4<f32>(t0.x, t1.x, t2.x, t3.x), vec4<f32>(t0.y, t1.y, t2.y, t3.y),
+                               vec4<f32>(t0.z, t1.z, t2.z, t3.z), vec4<f32>(t0.w, t1.w, t2.w, t3.w));
+        }
+        lo0 = softmax_row(lo0, batch, head, q0, 0u, key0, &o0);
+        lo1 = softmax_row(lo1, batch, head, q0, 1u, key0, &o1);
+        lo2 = softmax_row(lo2, batch, head, q0, 2u, key0, &o2);
+        lo3 = softmax_row(lo3, batch, head, q0, 3u, key0, &o3);
+        lo4 = softmax_row(lo4, batch, head, q0, 4u, key0, &o4);
+        lo5 = softmax_row(lo5, batch, head, q0, 5u, key0, &o5);
+        lo6 = softmax_row(lo6, batch, head, q0, 6u, key0, &o6);
+        lo7 = softmax_row(lo7, batch, head, q0, 7u, key0, &o7);
+        hi0 = softmax_row(hi0, batch, head, q0, 8u, key0, &o8);
+        hi1 = softmax_row(hi1, batch, head, q0, 9u, key0, &o9);
+        hi2 = softmax_row(hi2, batch, head, q0, 10u, key0, &o10);
+        hi3 = softmax_row(hi3, batch, head, q0, 11u, key0, &o11);
+        hi4 = softmax_row(hi4, batch, head, q0, 12u, key0, &o12);
+        hi5 = softmax_row(hi5, batch, head, q0, 13u, key0, &o13);
+        hi6 = softmax_row(hi6, batch, head, q0, 14u, key0, &o14);
+        hi7 = softmax_row(hi7, batch, head, q0, 15u, key0, &o15);
+        let col = col0 + min(out_col, p.head_dim); // lanes past the head dim read zeros
+        for (var j = 0u; j < 8u; j++) {
+            let key = k0 + 4u * j;
+            var v0 = vec4<f32>(0.0);
+            var v1 = v0;
+            var v2 = v0;
+            var v3 = v0;
+            if (out_col < p.head_dim) {
+                v0 = key_run(batch, key, col, true);
+                v1 = key_run(batch, key + 1u, col, true);
+                v2 = key_run(batch, key + 2u, col, true);
+                v3 = key_run(batch, key + 3u, col, true);
+            }
+            accumulate_values(j, v0, v1, v2, v3);
+        }
+    }
+    if (out_col >= p.head_dim) { return; }
+    let cols = min(4u, p.head_dim - out_col);
+    let col = col0 + out_col;
+    store_query(batch, q0, col, cols, o0, query_sum[0]);
+    store_query(batch, q0 + 1u, col, cols, o1, query_sum[1]);
+    store_query(batch, q0 + 2u, col, cols, o2, query_sum[2]);
+    store_query(batch, q0 + 3u, col, cols, o3, query_sum[3]);
+    store_query(batch, q0 + 4u, col, cols, o4, query_sum[4]);
+    store_query(batch, q0 + 5u, col, cols, o5, query_sum[5]);
+    store_query(batch, q0 + 6u, col, cols, o6, query_sum[6]);
+    store_query(batch, q0 + 7u, col, cols, o7, query_sum[7]);
+    store_query(batch, q0 + 8u, col, cols, o8, query_sum[8]);
+    store_query(batch, q0 + 9u, col, cols, o9, query_sum[9]);
+    store_query(batch, q0 + 10u, col, cols, o10, query_sum[10]);
+    store_query(batch, q0 + 11u, col, cols, o11, query_sum[11]);
+    store_query(batch, q0 + 12u, col, cols, o12, query_sum[12]);
+    store_query(batch, q0 + 13u, col, cols, o13, query_sum[13]);
+    store_query(batch, q0 + 14u, col, cols, o14, query_sum[14]);
+    store_query(batch, q0 + 15u, col, cols, o15, query_sum[15]);
+}
+
+// The fusion's grouped attention (attention.wgsl's grouped_attention: each query over its own group of keys) with
+// the head dim split across a subgroup, as llama.cpp's Vulkan flash attention splits it: lane l holds columns
+// 4l..+3 of the query, each key's score is the subgroupAdd of the lanes' partial dot products, and the online
+// softmax runs on every lane alike. A subgroup per (query, head), the first gp.sg_blocks of a workgroup's. Needs
+// head_dim % 4 == 0 and head_dim <= 4 x the smallest subgroup. 1-D dispatch over ceil(n / sg_blocks), folded.
+@compute @workgroup_size(64)
+fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                              @builtin(subgroup_id) sg: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let i = (wid.y * nwg.x + wid.x) * gp.sg_blocks + sg;
+    if (sg >= gp.sg_blocks || i >= gp.n) { return; } // whole subgroups
+    let head = i % gp.heads;
+    let g = i / gp.heads;
+    let col = head * gp.head_dim + 4u * lane;
+    let mine = 4u * lane < gp.head_dim;
+    var query = vec4<f32>(0.0);
+    if (mine) {
+        for (var u = 0u; u < 4u; u++) { query[u] = f32(gq[g * gp.d + col + u]) * gp.scale; }
+    }
+    var acc = vec4<f32>(0.0);
+    var l = 0.0;
+    var m = NEG_BIG;
+    for (var s = 0u; s < gp.keys; s++) {
+        let at = (g * gp.keys + s) * gp.d + col;
+        var key = vec4<f32>(0.0);
+        var value = vec4<f32>(0.0);
+        if (mine) {
+            for (var u = 0u; u < 4u; u++) {
+                key[u] = f32(gk[at + u]);
+                value[u] = f32(gv[at + u]);
+            }
+        }
+        let score = subgroupAdd(dot(query, key));
+        let m_new = max(m, score);
+        let correction = exp(m - m_new);
+        let w = exp(score - m_new);
+        acc = acc * correction + w * value;
+        l = l * correction + w;
+        m = m_new;
+    }
+    if (!mine) { return; }
+    for (var u = 0u; u < 4u; u++) { go[g * gp.d + col + u] = S(acc[u] / l); }
+}
