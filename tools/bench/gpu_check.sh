@@ -14,7 +14,8 @@
 # f32 and f16 storage beside PyTorch CUDA eager on the same weights and samplers (tools/bench/bench_policy_torch.py),
 # the bench again with no attention head splitting its keys (IMITDIFF_ATTENTION_SPLITS=never: the few-query split's
 # baseline), again with the kernels built without wgpu's loop counters (IMITDIFF_LOOP_BOUNDS=off), again with the
-# matmuls on the subgroup kernel where it suits them (IMITDIFF_SUBGROUP_MATMUL=on; a card keeps the tiles), its roofline
+# barrier-free kernels (IMITDIFF_BARRIER_FREE=on: the subgroup matmul, attention and the rest; a card keeps the
+# workgroup-memory ones), its roofline
 # (`bench --kernels --json`: every kernel against the adapter's probed peaks) and profile; the roofline and bench of
 # the shipped demo policy; the shipped drawer-open policy's bench on the GPU and the CPU backend side by side (its
 # step from first-step boxes: the segmenter on both cameras, one batch); the same bench pair at the simulation preset;
@@ -122,8 +123,8 @@ run() {
     step bench_real_world_unsplit 60 env IMITDIFF_ATTENTION_SPLITS=never "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
     # And with the kernels built without wgpu's loop counters, which can keep a driver from unrolling.
     step bench_real_world_unbounded 60 env IMITDIFF_LOOP_BOUNDS=off "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
-    # And with the subgroup matmul, which Auto gives software adapters only until a card measures it.
-    step bench_real_world_subgroup 60 env IMITDIFF_SUBGROUP_MATMUL=on "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
+    # And with the barrier-free kernels, which Auto gives software adapters only until a card measures them.
+    step bench_real_world_barrier_free 60 env IMITDIFF_BARRIER_FREE=on "$bin/imitdiff" bench --json $run --iters 10 --warmup 3
     step kernels_real_world 60 "$bin/imitdiff" bench --kernels --json $run
     step profile_real_world 60 "$bin/imitdiff" bench --profile --json $run
     step kernels_demo 60 "$bin/imitdiff" bench --kernels --json --policy weights/demo --backend gpu

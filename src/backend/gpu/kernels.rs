@@ -9,11 +9,12 @@ use crate::tensor::{Shape, MAX_RANK};
 
 /// Every kernel file, embedded at build time. The precision's header and common.wgsl are prepended to each of the
 /// others; a file in `REDUCED` is followed by one of the reduction files.
-pub const SHADER_FILES: [(&str, &str); 15] = [
+pub const SHADER_FILES: [(&str, &str); 16] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
     ("layout.wgsl", include_str!("../../../shaders/layout.wgsl")),
     ("norm.wgsl", include_str!("../../../shaders/norm.wgsl")),
+    ("norm_subgroup.wgsl", include_str!("../../../shaders/norm_subgroup.wgsl")),
     ("block.wgsl", include_str!("../../../shaders/block.wgsl")),
     ("block_subgroup.wgsl", include_str!("../../../shaders/block_subgroup.wgsl")),
     ("matmul.wgsl", include_str!("../../../shaders/matmul.wgsl")),
@@ -39,9 +40,10 @@ pub const PREPENDED: [(&str, &[&str]); 1] = [("matmul.wgsl", &["block.wgsl"])];
 
 /// Kernels that need subgroup operations, appended to a file's module when it is compiled for a device with them:
 /// (file, parts, in order).
-pub const SUBGROUP_EXTENSIONS: [(&str, &[&str]); 2] = [
+pub const SUBGROUP_EXTENSIONS: [(&str, &[&str]); 3] = [
     ("matmul.wgsl", &["block_subgroup.wgsl", "matmul_subgroup.wgsl"]),
     ("attention.wgsl", &["block.wgsl", "block_subgroup.wgsl", "attention_subgroup.wgsl"]),
+    ("norm.wgsl", &["norm_subgroup.wgsl"]),
 ];
 
 /// Files that are parts of other files' modules, never modules of their own.
@@ -671,7 +673,11 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
         Op::LayerNorm { eps } => {
             let n = os.last();
             let rows = os.numel() / n;
-            let lanes = row_lanes(n);
+            // Barrier-free: a row's lanes within one subgroup, summed by shuffles.
+            let (entry, lanes) = match rule.subgroup {
+                Some(sg) => ("layer_norm_subgroup", row_lanes(n).min(sg.min as usize)),
+                None => ("layer_norm", row_lanes(n)),
+            };
             let params = Params::default()
                 .u(rows)
                 .u(n)
@@ -681,7 +687,7 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 .u(lanes)
                 .done();
             let binds = vec![x, opt(node, 1), opt(node, 2), out];
-            one(k("norm.wgsl", "layer_norm"), params, binds, fold(name, rows, 256 / lanes)?)
+            one(k("norm.wgsl", entry), params, binds, fold(name, rows, 256 / lanes)?)
         }
         Op::LayerNorm2d { eps } => {
             let d = os.dims();
@@ -1097,6 +1103,18 @@ mod tests {
         assert_eq!(depthwise(rule(Auto, true, None, None), 1), ("depthwise_conv2d_runs", 2 * 16 * 32 * 8, [32, 1, 1]));
         assert_eq!(depthwise(rule(Auto, false, None, None), 1).0, "depthwise_conv2d");
         assert_eq!(depthwise(rule(Auto, true, None, None), 2).0, "depthwise_conv2d");
+        // Layer norms: a row's lanes within the smallest subgroup where barrier-free (row_lanes elsewhere).
+        let norm = |rule: MatmulRule, n| {
+            let mut g = Graph::new();
+            let x = g.input("x", [3, n]).unwrap();
+            let y = g.layer_norm(x, None, None, 1e-5).unwrap();
+            g.output(y);
+            let d = lower(&g, g.nodes.last().unwrap(), rule, KeySplits::Auto).unwrap();
+            (d[0].kernel.entry, d[0].params[5])
+        };
+        assert_eq!(norm(rule(Auto, true, Some(SG8), None), 768), ("layer_norm_subgroup", 8));
+        assert_eq!(norm(rule(Auto, true, Some(SG8), None), 20), ("layer_norm_subgroup", 4));
+        assert_eq!(norm(rule(Auto, false, Some(SG32), None), 768), ("layer_norm", 128));
     }
 
     /// The kernel `lower` picks for a [batch, c, h, w] input under an [o, c, k, k] convolution (stride k, no padding)
