@@ -1,7 +1,7 @@
-// NCHW convolutions that are not GEMMs: the depthwise kernel (ConvNeXt's 7x7), tiled through workgroup memory,
-// a direct kernel for whatever else (grouped convolutions, a depthwise window too large for the tile), and the
-// transposed convolution. Dense convolutions go through matmul.wgsl: 1x1 as a matmul, the rest as an implicit GEMM
-// (conv2d_gemm).
+// NCHW convolutions that are not GEMMs: the depthwise kernel (ConvNeXt's 7x7), tiled through workgroup memory (or,
+// barrier-free, by runs of four outputs), a direct kernel for whatever else (grouped convolutions, a depthwise window
+// too large for the tile), and the transposed convolution. Dense convolutions go through matmul.wgsl: 1x1 as a
+// matmul, the rest as an implicit GEMM (conv2d_gemm).
 
 struct ConvParams {
     n: u32,          // output elements = batch * o * oh * ow
@@ -92,7 +92,7 @@ fn conv_transpose2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     y[i] = S(s);
 }
 
-// Depthwise at stride 1 with no workgroup memory, for software adapters (kernels.rs): a thread computes a run of four
+// Depthwise at stride 1 with no workgroup memory, a barrier-free kernel (kernels.rs): a thread computes a run of four
 // outputs along a row, sliding its input window along each kernel row in a vec4 (one new load a tap), so that each
 // input a thread reads feeds up to four outputs; neighbouring threads' overlapping reads come from cache.
 // p.n counts the runs (batch * channels * oh * ceil(ow / 4)). 1-D dispatch, folded past 65535.

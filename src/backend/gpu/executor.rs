@@ -24,10 +24,11 @@ pub struct GpuOptions {
     /// How weights and activations are stored on the device; kernels accumulate in f32 at either. Inputs and
     /// outputs stay f32 on the host side: the executable converts them.
     pub precision: Precision,
-    /// No subgroup operations even where the adapter has them: reductions through workgroup memory, no subgroup
-    /// matmul (so that one adapter tests both).
+    /// No subgroup operations even where the adapter has them: reductions through workgroup memory, none of the
+    /// subgroup kernels (so that one adapter tests both).
     pub workgroup_reductions: bool,
-    /// The matmuls' tiles (64 x 64, or 128 x 128 for the big products).
+    /// Which kernels the matmuls, convolutions, attention and layer norms take: the tiles in workgroup memory, or
+    /// the barrier-free ones (`MatmulTiles`).
     pub matmul_tiles: MatmulTiles,
     /// Which few-query attention heads split their keys across workgroups (by default, those too few to fill the
     /// device; `IMITDIFF_ATTENTION_SPLITS` overrides the default).

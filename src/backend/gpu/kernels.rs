@@ -7,8 +7,8 @@ use crate::error::{unsupported, Result};
 use crate::graph::{Graph, Node, Op, TensorId};
 use crate::tensor::{Shape, MAX_RANK};
 
-/// Every kernel file, embedded at build time. The precision's header and common.wgsl are prepended to each of the
-/// others; a file in `REDUCED` is followed by one of the reduction files.
+/// Every kernel file, embedded at build time: the modules, and the parts `shader_source` assembles them with
+/// (common.wgsl before each, `PREPENDED`, a `REDUCED` file's reduction, the `SUBGROUP_EXTENSIONS`).
 pub const SHADER_FILES: [(&str, &str); 16] = [
     ("common.wgsl", include_str!("../../../shaders/common.wgsl")),
     ("elementwise.wgsl", include_str!("../../../shaders/elementwise.wgsl")),
@@ -252,8 +252,8 @@ fn matmul_desc(
     let few_rows = trans_b && batch == 1 && m <= FEW_ROWS && kdim % 4 == 0;
     let row_groups = match few_rows {
         true if !rule.barrier_free => None,
-        // However few its tiles: few_rows.wgsl's workgroups would be no more.
-        true => rule.subgroup.map(|sg| subgroup_row_groups(m, n, batch, sg.max, 0).unwrap_or(1)),
+        // However few its tiles: on a software adapter's few threads, few_rows.wgsl's many workgroups buy nothing.
+        true => rule.subgroup.and_then(|sg| subgroup_row_groups(m, n, batch, sg.max, 0)),
         false => {
             rule.subgroup.filter(|_| vec4).and_then(|sg| subgroup_row_groups(m, n, batch, sg.max, rule.large_from))
         }

@@ -236,7 +236,7 @@ impl Gpu {
         let info = adapter.get_info();
         let limits = required_limits(&info.name, &adapter.limits())?;
         // Optional features, requested where offered: timestamps for `GpuExecutable::profile`, f16 for the f16
-        // storage tier, subgroups for the reductions of `kernels::REDUCED` kernels.
+        // storage tier, subgroups for the reductions of `kernels::REDUCED` kernels and the subgroup kernels.
         let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
         let features = adapter.features() & wanted;
         let desc = wgpu::DeviceDescriptor {
@@ -273,7 +273,7 @@ impl Gpu {
     }
 
     /// What the adapter offers; the runtime requires none of these (SHADER_F16 enables the f16 tier, SUBGROUP the
-    /// subgroup reductions).
+    /// subgroup reductions and kernels).
     pub fn adapter_features(&self) -> wgpu::Features {
         self.features
     }
@@ -288,8 +288,8 @@ impl Gpu {
         self.enabled.contains(wgpu::Features::SUBGROUP)
     }
 
-    /// Whether the device runs the subgroup kernels (matmul_subgroup.wgsl, attention_subgroup.wgsl: subgroup
-    /// operations, in subgroups of 8 threads or more).
+    /// Whether the device runs the subgroup kernels (matmul_subgroup.wgsl, attention_subgroup.wgsl,
+    /// norm_subgroup.wgsl: subgroup operations, in subgroups of 8 threads or more).
     pub fn has_subgroup_kernels(&self) -> bool {
         self.has_subgroups() && self.info.subgroup_min_size >= 8
     }
@@ -323,7 +323,8 @@ impl Gpu {
     }
 
     /// The pipeline of a kernel at a storage precision, compiled on first use ([`shader_source`]); `subgroups`
-    /// picks the subgroup reduction of a `kernels::REDUCED` kernel (the device must have them).
+    /// picks the subgroup reduction of a `kernels::REDUCED` kernel and adds a file's `SUBGROUP_EXTENSIONS` (the
+    /// device must have them).
     pub(crate) fn pipeline(&self, kernel: Kernel, precision: Precision, subgroups: bool) -> wgpu::ComputePipeline {
         let subgroups = subgroups && kernels::has_subgroup_variant(kernel.file);
         let mut cache = self.pipelines.lock().unwrap_or_else(|p| p.into_inner());
