@@ -43,14 +43,23 @@ fn query_run(batch: u32, row: u32, col: u32) -> vec4<f32> {
 }
 
 // Four columns from col of key (or value) `key`, the two key segments read as one sequence; zero past lk.
+// Branches, not select(), which would read keys and values both.
 fn key_run(batch: u32, key: u32, col: u32, values: bool) -> vec4<f32> {
     var x = vec4<f32>(0.0);
     if (key < p.lk1) {
         let at = (batch * p.lk1 + key) * p.d + col;
-        for (var u = 0u; u < 4u; u++) { x[u] = select(f32(k[at + u]), f32(v[at + u]), values); }
+        if (values) {
+            for (var u = 0u; u < 4u; u++) { x[u] = f32(v[at + u]); }
+        } else {
+            for (var u = 0u; u < 4u; u++) { x[u] = f32(k[at + u]); }
+        }
     } else if (key < p.lk) {
         let at = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
-        for (var u = 0u; u < 4u; u++) { x[u] = select(f32(k2[at + u]), f32(v2[at + u]), values); }
+        if (values) {
+            for (var u = 0u; u < 4u; u++) { x[u] = f32(v2[at + u]); }
+        } else {
+            for (var u = 0u; u < 4u; u++) { x[u] = f32(k2[at + u]); }
+        }
     }
     return x;
 }
