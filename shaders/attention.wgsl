@@ -21,7 +21,7 @@ struct AttentionParams {
     splits: u32,            // 1, or (the few-query split) workgroups that share one query tile's keys
     split_keys: u32,        // keys of each split, a multiple of the tile
     sg_blocks: u32,         // attention_subgroup only: the subgroups of a workgroup that take query blocks
-    _pad0: u32,
+    wide: u32,              // attention_subgroup only: 1 for 8 queries a subgroup, two column runs a thread
     _pad1: u32,
     _pad2: u32,
 }

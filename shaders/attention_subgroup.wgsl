@@ -8,9 +8,11 @@
 // - each query's block max by subgroupMax, the scores made weights in place, the running output and sum rescaled;
 // - output: lane l < head_dim / 4 owns columns 4l..+3 of the 16 rows (o0-o15); the weights of keys 4j..+3 come
 //   from lane j by subgroupShuffle, against the four value rows at the lane's columns; every lane sums the weights.
-// Needs head_dim % 4 == 0 and head_dim <= 4 x the smallest subgroup, and no key split (kernels.rs keeps the tiled
-// kernel otherwise). A workgroup of 64 threads gives its first p.sg_blocks subgroups (64 / the largest subgroup)
-// a block of 16 queries each. Dispatch: (ceil(lq / (16 sg_blocks)), heads, batch).
+// Heads up to 8 x the smallest subgroup wide take the wide form (p.wide): 8 queries a subgroup, each lane owning
+// two runs of four columns, 4l..+3 and 4(l + subgroup size)..+3 (o0-o7 and o8-o15), so that the registers stay
+// the same. Needs head_dim % 4 == 0 and no key split (kernels.rs keeps the tiled kernel otherwise). A workgroup of
+// 64 threads gives its first p.sg_blocks subgroups (64 / the largest subgroup) a block of queries each.
+// Dispatch: (ceil(lq / (16 or 8 x sg_blocks)), heads, batch).
 
 const SG_KEYS: u32 = 32u;
 
@@ -30,6 +32,7 @@ var<private> o12: vec4<f32>;
 var<private> o13: vec4<f32>;
 var<private> o14: vec4<f32>;
 var<private> o15: vec4<f32>;
+var<private> spare: vec4<f32>; // softmax_row's second output where a row has one: rescaled, never read
 var<private> query_max: array<f32, 16>;
 var<private> query_sum: array<f32, 16>;
 
@@ -65,9 +68,9 @@ fn key_run(batch: u32, key: u32, col: u32, values: bool) -> vec4<f32> {
 }
 
 // Row r's scores x at keys key0..+3 made weights: the mask added, keys past lk at NEG_BIG, the block's max taken
-// over the subgroup, the row's running max, sum and output o rescaled to it.
-fn softmax_row(x: vec4<f32>, batch: u32, head: u32, q0: u32, r: u32, key0: u32, o: ptr<private, vec4<f32>>)
-    -> vec4<f32> {
+// over the subgroup, the row's running max, sum and outputs o and o2 rescaled to it.
+fn softmax_row(x: vec4<f32>, batch: u32, head: u32, q0: u32, r: u32, key0: u32, o: ptr<private, vec4<f32>>,
+               o2: ptr<private, vec4<f32>>) -> vec4<f32> {
     var s = vec4<f32>(NEG_BIG);
     let mrow = min(q0 + r, p.lq - 1u); // a row past lq scores as the last, never stored
     for (var u = 0u; u < 4u; u++) {
@@ -85,6 +88,7 @@ fn softmax_row(x: vec4<f32>, batch: u32, head: u32, q0: u32, r: u32, key0: u32, 
     query_max[r] = m_new;
     query_sum[r] *= rescale;
     *o *= rescale;
+    *o2 *= rescale;
     return select(exp(s - m_new), vec4<f32>(0.0), s <= vec4<f32>(NEG_BIG));
 }
 
@@ -141,6 +145,51 @@ fn accumulate_values(j: u32, v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: ve
     query_sum[15] += w.x + w.y + w.z + w.w;
 }
 
+// The wide form's: the weights of keys 4j..+3 of rows 0-7 against their value rows at both of the thread's column
+// runs (v0..v3, u0..u3).
+fn accumulate_values_wide(j: u32, v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>, u0: vec4<f32>,
+                          u1: vec4<f32>, u2: vec4<f32>, u3: vec4<f32>) {
+    var w = subgroupShuffle(lo0, j);
+    o0 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o8 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[0] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo1, j);
+    o1 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o9 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[1] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo2, j);
+    o2 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o10 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[2] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo3, j);
+    o3 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o11 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[3] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo4, j);
+    o4 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o12 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[4] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo5, j);
+    o5 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o13 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[5] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo6, j);
+    o6 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o14 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[6] += w.x + w.y + w.z + w.w;
+    w = subgroupShuffle(lo7, j);
+    o7 += w.x * v0 + w.y * v1 + w.z * v2 + w.w * v3;
+    o15 += w.x * u0 + w.y * u1 + w.z * u2 + w.w * u3;
+    query_sum[7] += w.x + w.y + w.z + w.w;
+}
+
+// Four values rows from key at the head's column col (zeros past the head dim).
+fn value_rows(batch: u32, key: u32, col0: u32, col: u32, rows: ptr<function, array<vec4<f32>, 4>>) {
+    for (var u = 0u; u < 4u; u++) { (*rows)[u] = vec4<f32>(0.0); }
+    if (col >= p.head_dim) { return; }
+    for (var u = 0u; u < 4u; u++) { (*rows)[u] = key_run(batch, key + u, col0 + col, true); }
+}
+
 // Row r's output at the thread's columns from col, normalised by its weight sum (zeros for a row whose keys were
 // all masked); nothing past lq or the head dim.
 fn store_query(batch: u32, row: u32, col: u32, cols: u32, x: vec4<f32>, sum: f32) {
@@ -151,14 +200,16 @@ fn store_query(batch: u32, row: u32, col: u32, cols: u32, x: vec4<f32>, sum: f32
 
 @compute @workgroup_size(64)
 fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
-                      @builtin(subgroup_invocation_id) lane: u32) {
+                      @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
     let head = wid.y;
     let batch = wid.z;
-    let q0 = (wid.x * p.sg_blocks + sg) * SG_ROWS;
+    let wide = p.wide == 1u;
+    let q0 = (wid.x * p.sg_blocks + sg) * select(SG_ROWS, 8u, wide);
     if (sg >= p.sg_blocks || q0 >= p.lq) { return; } // whole subgroups
     let col0 = head * p.head_dim;
     let key_lane = lane % 8u;
     let out_col = 4u * lane; // the thread's output columns in the head, if below head_dim
+    let out_col2 = 4u * (lane + sg_size); // and, in the wide form, its second run
     clear_block();
     for (var r = 0u; r < 16u; r++) {
         query_max[r] = NEG_BIG;
@@ -171,49 +222,84 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
         clear_block();
         for (var c = 0u; c < p.head_dim; c += 4u) {
             let a_lo = query_run(batch, q0 + key_lane, col0 + c);
-            let a_hi = query_run(batch, q0 + 8u + key_lane, col0 + c);
             let t0 = key_run(batch, key0, col0 + c, false);
             let t1 = key_run(batch, key0 + 1u, col0 + c, false);
             let t2 = key_run(batch, key0 + 2u, col0 + c, false);
             let t3 = key_run(batch, key0 + 3u, col0 + c, false);
-            fma_broadcast_rows(a_lo, a_hi, vec4<f32>(t0.x, t1.x, t2.x, t3.x), vec4<f32>(t0.y, t1.y, t2.y, t3.y),
-                               vec4<f32>(t0.z, t1.z, t2.z, t3.z), vec4<f32>(t0.w, t1.w, t2.w, t3.w));
+            let b0 = vec4<f32>(t0.x, t1.x, t2.x, t3.x);
+            let b1 = vec4<f32>(t0.y, t1.y, t2.y, t3.y);
+            let b2 = vec4<f32>(t0.z, t1.z, t2.z, t3.z);
+            let b3 = vec4<f32>(t0.w, t1.w, t2.w, t3.w);
+            if (wide) {
+                fma_broadcast_8rows(a_lo, b0, b1, b2, b3);
+            } else {
+                fma_broadcast_rows(a_lo, query_run(batch, q0 + 8u + key_lane, col0 + c), b0, b1, b2, b3);
+            }
         }
-        lo0 = softmax_row(lo0, batch, head, q0, 0u, key0, &o0);
-        lo1 = softmax_row(lo1, batch, head, q0, 1u, key0, &o1);
-        lo2 = softmax_row(lo2, batch, head, q0, 2u, key0, &o2);
-        lo3 = softmax_row(lo3, batch, head, q0, 3u, key0, &o3);
-        lo4 = softmax_row(lo4, batch, head, q0, 4u, key0, &o4);
-        lo5 = softmax_row(lo5, batch, head, q0, 5u, key0, &o5);
-        lo6 = softmax_row(lo6, batch, head, q0, 6u, key0, &o6);
-        lo7 = softmax_row(lo7, batch, head, q0, 7u, key0, &o7);
-        hi0 = softmax_row(hi0, batch, head, q0, 8u, key0, &o8);
-        hi1 = softmax_row(hi1, batch, head, q0, 9u, key0, &o9);
-        hi2 = softmax_row(hi2, batch, head, q0, 10u, key0, &o10);
-        hi3 = softmax_row(hi3, batch, head, q0, 11u, key0, &o11);
-        hi4 = softmax_row(hi4, batch, head, q0, 12u, key0, &o12);
-        hi5 = softmax_row(hi5, batch, head, q0, 13u, key0, &o13);
-        hi6 = softmax_row(hi6, batch, head, q0, 14u, key0, &o14);
-        hi7 = softmax_row(hi7, batch, head, q0, 15u, key0, &o15);
-        let col = col0 + min(out_col, p.head_dim); // lanes past the head dim read zeros
+        if (wide) {
+            lo0 = softmax_row(lo0, batch, head, q0, 0u, key0, &o0, &o8);
+            lo1 = softmax_row(lo1, batch, head, q0, 1u, key0, &o1, &o9);
+            lo2 = softmax_row(lo2, batch, head, q0, 2u, key0, &o2, &o10);
+            lo3 = softmax_row(lo3, batch, head, q0, 3u, key0, &o3, &o11);
+            lo4 = softmax_row(lo4, batch, head, q0, 4u, key0, &o4, &o12);
+            lo5 = softmax_row(lo5, batch, head, q0, 5u, key0, &o5, &o13);
+            lo6 = softmax_row(lo6, batch, head, q0, 6u, key0, &o6, &o14);
+            lo7 = softmax_row(lo7, batch, head, q0, 7u, key0, &o7, &o15);
+        } else {
+            lo0 = softmax_row(lo0, batch, head, q0, 0u, key0, &o0, &spare);
+            lo1 = softmax_row(lo1, batch, head, q0, 1u, key0, &o1, &spare);
+            lo2 = softmax_row(lo2, batch, head, q0, 2u, key0, &o2, &spare);
+            lo3 = softmax_row(lo3, batch, head, q0, 3u, key0, &o3, &spare);
+            lo4 = softmax_row(lo4, batch, head, q0, 4u, key0, &o4, &spare);
+            lo5 = softmax_row(lo5, batch, head, q0, 5u, key0, &o5, &spare);
+            lo6 = softmax_row(lo6, batch, head, q0, 6u, key0, &o6, &spare);
+            lo7 = softmax_row(lo7, batch, head, q0, 7u, key0, &o7, &spare);
+            hi0 = softmax_row(hi0, batch, head, q0, 8u, key0, &o8, &spare);
+            hi1 = softmax_row(hi1, batch, head, q0, 9u, key0, &o9, &spare);
+            hi2 = softmax_row(hi2, batch, head, q0, 10u, key0, &o10, &spare);
+            hi3 = softmax_row(hi3, batch, head, q0, 11u, key0, &o11, &spare);
+            hi4 = softmax_row(hi4, batch, head, q0, 12u, key0, &o12, &spare);
+            hi5 = softmax_row(hi5, batch, head, q0, 13u, key0, &o13, &spare);
+            hi6 = softmax_row(hi6, batch, head, q0, 14u, key0, &o14, &spare);
+            hi7 = softmax_row(hi7, batch, head, q0, 15u, key0, &o15, &spare);
+        }
+        // Lanes past the head dim read zeros.
         for (var j = 0u; j < 8u; j++) {
             let key = k0 + 4u * j;
-            var v0 = vec4<f32>(0.0);
-            var v1 = v0;
-            var v2 = v0;
-            var v3 = v0;
-            if (out_col < p.head_dim) {
-                v0 = key_run(batch, key, col, true);
-                v1 = key_run(batch, key + 1u, col, true);
-                v2 = key_run(batch, key + 2u, col, true);
-                v3 = key_run(batch, key + 3u, col, true);
+            var v: array<vec4<f32>, 4>;
+            value_rows(batch, key, col0, out_col, &v);
+            if (wide) {
+                var u: array<vec4<f32>, 4>;
+                value_rows(batch, key, col0, out_col2, &u);
+                accumulate_values_wide(j, v[0], v[1], v[2], v[3], u[0], u[1], u[2], u[3]);
+            } else {
+                accumulate_values(j, v[0], v[1], v[2], v[3]);
             }
-            accumulate_values(j, v0, v1, v2, v3);
         }
     }
-    if (out_col >= p.head_dim) { return; }
-    let cols = min(4u, p.head_dim - out_col);
     let col = col0 + out_col;
+    let cols = min(4u, p.head_dim - min(out_col, p.head_dim));
+    if (wide) {
+        let col2 = col0 + out_col2;
+        let cols2 = min(4u, p.head_dim - min(out_col2, p.head_dim));
+        store_query(batch, q0, col, cols, o0, query_sum[0]);
+        store_query(batch, q0, col2, cols2, o8, query_sum[0]);
+        store_query(batch, q0 + 1u, col, cols, o1, query_sum[1]);
+        store_query(batch, q0 + 1u, col2, cols2, o9, query_sum[1]);
+        store_query(batch, q0 + 2u, col, cols, o2, query_sum[2]);
+        store_query(batch, q0 + 2u, col2, cols2, o10, query_sum[2]);
+        store_query(batch, q0 + 3u, col, cols, o3, query_sum[3]);
+        store_query(batch, q0 + 3u, col2, cols2, o11, query_sum[3]);
+        store_query(batch, q0 + 4u, col, cols, o4, query_sum[4]);
+        store_query(batch, q0 + 4u, col2, cols2, o12, query_sum[4]);
+        store_query(batch, q0 + 5u, col, cols, o5, query_sum[5]);
+        store_query(batch, q0 + 5u, col2, cols2, o13, query_sum[5]);
+        store_query(batch, q0 + 6u, col, cols, o6, query_sum[6]);
+        store_query(batch, q0 + 6u, col2, cols2, o14, query_sum[6]);
+        store_query(batch, q0 + 7u, col, cols, o7, query_sum[7]);
+        store_query(batch, q0 + 7u, col2, cols2, o15, query_sum[7]);
+        return;
+    }
     store_query(batch, q0, col, cols, o0, query_sum[0]);
     store_query(batch, q0 + 1u, col, cols, o1, query_sum[1]);
     store_query(batch, q0 + 2u, col, cols, o2, query_sum[2]);

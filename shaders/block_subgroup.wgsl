@@ -42,3 +42,23 @@ fn fma_broadcast_rows(a_lo: vec4<f32>, a_hi: vec4<f32>, b0: vec4<f32>, b1: vec4<
     hi7 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
 }
 
+// The same for 8 rows, from a_lo of lanes 0-7 into lo0-lo7.
+fn fma_broadcast_8rows(a_lo: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) {
+    var r = subgroupBroadcast(a_lo, 0u);
+    lo0 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 1u);
+    lo1 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 2u);
+    lo2 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 3u);
+    lo3 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 4u);
+    lo4 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 5u);
+    lo5 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 6u);
+    lo6 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+    r = subgroupBroadcast(a_lo, 7u);
+    lo7 += r.x * b0 + r.y * b1 + r.z * b2 + r.w * b3;
+}
+

@@ -515,6 +515,14 @@ fn attention_family() {
             b.g.attention(q, k, v, Some(mask), 2, 0.1)
         }),
     ];
+    // ViT-B's heads of 64 (the subgroup attention's wide form on 8-thread subgroups: 8 queries a subgroup, two
+    // column runs a thread) past several query blocks, over two key segments.
+    cases.push(case("attention head_dim 64 [2,27,128] over 40 + 3 keys, 2 heads", TRANSCENDENTAL, |b| {
+        let q = b.input(&[2, 27, 128], 1.0);
+        let (k, v) = (b.input(&[2, 40, 128], 1.0), b.input(&[2, 40, 128], 1.0));
+        let (k2, v2) = (b.weight(&[2, 3, 128], 1.0), b.weight(&[2, 3, 128], 1.0));
+        b.g.attention_split(q, (k, v), (k2, v2), 2, 0.125)
+    }));
     cases.push(case("attention over two key segments (70 + 2 keys), 4 heads", TRANSCENDENTAL, |b| {
         let q = b.input(&[2, 19, 64], 1.0);
         let (k, v) = (b.input(&[2, 70, 64], 1.0), b.input(&[2, 70, 64], 1.0));

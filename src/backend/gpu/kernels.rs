@@ -422,9 +422,9 @@ fn large_tiles(m: usize, n: usize, batch: usize, large_from: usize) -> bool {
 const ATTENTION_SG_BLOCKS: usize = 12;
 
 /// Whether attention_subgroup.wgsl takes heads of `head_dim` on subgroups of at least `min_subgroup` threads: its
-/// lanes own four output columns each, and head_dim % 4 == 0.
+/// lanes own four output columns each (eight in the wide form), and head_dim % 4 == 0.
 fn attention_subgroup_fits(head_dim: usize, min_subgroup: u32) -> bool {
-    head_dim % 4 == 0 && head_dim <= 4 * min_subgroup as usize
+    head_dim % 4 == 0 && head_dim <= 8 * min_subgroup as usize
 }
 
 /// How attention.wgsl tiles one head: rows of `4 << lane_shift` columns in workgroup memory, and `queries` queries
@@ -796,11 +796,15 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let (hd, kernel) = (sq[2] / heads, k("attention.wgsl", tiling.entry()));
             let mut binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
             if let Some(sg) = rule.subgroup.filter(|sg| splits == 1 && attention_subgroup_fits(hd, sg.min)) {
-                // A block of 16 queries a subgroup, as many subgroups a workgroup as the largest size leaves.
+                // A block of 16 queries a subgroup (8 in the wide form, for heads past four columns a lane), as many
+                // subgroups a workgroup as the largest size leaves.
                 let blocks = (64 / sg.max.min(64)) as usize;
+                let wide = hd > 4 * sg.min as usize;
                 let mut params = params;
                 params[ATTENTION_SG_BLOCKS] = blocks as u32; // binds no scratch
-                let workgroups = grid(name, sq[1].div_ceil(16 * blocks), *heads, sq[0])?;
+                params[ATTENTION_SG_BLOCKS + 1] = wide as u32;
+                let rows = if wide { 8 } else { 16 };
+                let workgroups = grid(name, sq[1].div_ceil(rows * blocks), *heads, sq[0])?;
                 return one(k("attention.wgsl", "attention_subgroup"), params, binds, workgroups);
             }
             if splits == 1 {
@@ -828,7 +832,8 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let hd = sk[3] / heads;
             let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(hd).f(*scale);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
-            if let Some(sg) = rule.subgroup.filter(|sg| attention_subgroup_fits(hd, sg.min)) {
+            // Four columns a lane: head dims up to 4x the smallest subgroup.
+            if let Some(sg) = rule.subgroup.filter(|sg| hd % 4 == 0 && hd <= 4 * sg.min as usize) {
                 // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves.
                 let blocks = (64 / sg.max.min(64)) as usize;
                 let kernel = k("attention.wgsl", "grouped_attention_subgroup");
@@ -1103,6 +1108,20 @@ mod tests {
         assert_eq!(depthwise(rule(Auto, true, None, None), 1), ("depthwise_conv2d_runs", 2 * 16 * 32 * 8, [32, 1, 1]));
         assert_eq!(depthwise(rule(Auto, false, None, None), 1).0, "depthwise_conv2d");
         assert_eq!(depthwise(rule(Auto, true, None, None), 2).0, "depthwise_conv2d");
+        // Attention: 16 queries a subgroup up to head dim 32 on 8-thread subgroups, 8 (the wide form) up to 64,
+        // the tiled kernel past it; 41 queries fit one workgroup of 8 subgroups either way.
+        let attention = |hd: usize| {
+            let mut g = Graph::new();
+            let q = g.input("q", [1, 41, 2 * hd]).unwrap();
+            let kv = g.input("kv", [1, 30, 2 * hd]).unwrap();
+            let y = g.attention(q, kv, kv, None, 2, 0.1).unwrap();
+            g.output(y);
+            let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(SG8), None), KeySplits::Auto).unwrap();
+            (d[0].kernel.entry, d[0].params[ATTENTION_SG_BLOCKS..ATTENTION_SG_BLOCKS + 2].to_vec(), d[0].workgroups)
+        };
+        assert_eq!(attention(32), ("attention_subgroup", vec![8, 0], [1, 2, 1]));
+        assert_eq!(attention(64), ("attention_subgroup", vec![8, 1], [1, 2, 1]));
+        assert_eq!(attention(96).0, "attention_8");
         // Layer norms: a row's lanes within the smallest subgroup where barrier-free (row_lanes elsewhere).
         let norm = |rule: MatmulRule, n| {
             let mut g = Graph::new();
