@@ -57,7 +57,9 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     var rem = i;
     var ia = 0u;
     var ib = 0u;
+    // From the innermost dim out, until the rest of the index is 0 (kernels.rs collapses the dims it can).
     for (var d = 5i; d >= 0i; d--) {
+        if (rem == 0u) { break; }
         let size = bp.dims[d / 4][d % 4];
         let c = rem % size;
         rem = rem / size;

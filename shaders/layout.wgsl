@@ -27,7 +27,9 @@ fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     var rem = i;
     var si = cp.src_offset;
     var di = cp.dst_offset;
+    // From the innermost dim out, until the rest of the index is 0 (kernels.rs collapses the dims it can).
     for (var d = 5i; d >= 0i; d--) {
+        if (rem == 0u) { break; }
         let size = cp.dims[d / 4][d % 4];
         let c = rem % size;
         rem = rem / size;

@@ -518,6 +518,34 @@ fn strides_of(s: &Shape) -> Vec<usize> {
     s.strides()
 }
 
+/// `dims` with the neighbouring dims that every operand walks as one merged (an outer stride equal to the inner one
+/// times the inner size; broadcast zeros merge with zeros) and the dims of size 1 dropped, each operand's `strides`
+/// to match: so that the index loops of the elementwise and copy kernels, which stop once the rest of the index is
+/// 0, run over as few dims as the layout has ([2, 3, 128, 128] against a per-channel [1, 3, 1, 1]: three).
+fn collapse_dims<const K: usize>(dims: &[usize], strides: [&[usize]; K]) -> (Vec<usize>, [Vec<usize>; K]) {
+    let (mut merged, mut out): (Vec<usize>, [Vec<usize>; K]) = (Vec::new(), std::array::from_fn(|_| Vec::new()));
+    for d in (0..dims.len()).rev() {
+        if dims[d] == 1 {
+            continue;
+        }
+        if let Some(inner) = merged.last_mut() {
+            if (0..K).all(|j| strides[j][d] == out[j].last().copied().unwrap_or(0) * *inner) {
+                *inner *= dims[d];
+                continue;
+            }
+        }
+        merged.push(dims[d]);
+        for j in 0..K {
+            out[j].push(strides[j][d]);
+        }
+    }
+    merged.reverse();
+    for s in &mut out {
+        s.reverse();
+    }
+    (merged, out)
+}
+
 fn copy_desc(
     name: &str,
     src: TensorId,
@@ -529,6 +557,7 @@ fn copy_desc(
     dst_offset: usize,
 ) -> Result<DispatchDesc> {
     let n: usize = dims.iter().product();
+    let (dims, [src_strides, dst_strides]) = collapse_dims(dims, [src_strides, dst_strides]);
     Ok(DispatchDesc {
         kernel: k("layout.wgsl", "copy_strided"),
         params: Params::default()
@@ -536,9 +565,9 @@ fn copy_desc(
             .u(src_offset)
             .u(dst_offset)
             .pad()
-            .six(dims, 1)
-            .six(src_strides, 0)
-            .six(dst_strides, 0)
+            .six(&dims, 1)
+            .six(&src_strides, 0)
+            .six(&dst_strides, 0)
             .done(),
         binds: vec![Bind::Tensor(src), Bind::Tensor(dst)],
         workgroups: fold(name, n, 256)?,
@@ -742,12 +771,13 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let n = os.numel();
             let sa = crate::backend::cpu::broadcast_strides(shape(0), os);
             let sb = crate::backend::cpu::broadcast_strides(shape(1), os);
+            let (dims, [sa, sb]) = collapse_dims(os.dims(), [&sa, &sb]);
             let params = Params::default()
                 .u(n)
                 .u((node.op == Op::Mul) as usize)
                 .f(alpha)
                 .f(beta)
-                .six(os.dims(), 1)
+                .six(&dims, 1)
                 .six(&sa, 0)
                 .six(&sb, 0)
                 .done();
@@ -939,6 +969,21 @@ mod tests {
         g.output(c);
         let node = g.nodes.last().unwrap();
         lower(&g, node, tiles.rule(false, None, None).unwrap(), KeySplits::Auto).unwrap()[0].kernel.entry
+    }
+
+    #[test]
+    fn index_loops_run_over_the_collapsed_dims() {
+        // The input stage's CLIP normalisation: a per-channel [1, 3, 1, 1] against [2, 3, 128, 128].
+        let (dims, [a, b]) = collapse_dims(&[2, 3, 128, 128], [&[49152, 16384, 128, 1], &[0, 1, 0, 0]]);
+        assert_eq!((dims, a, b), (vec![2, 3, 16384], vec![49152, 16384, 1], vec![0, 1, 0]));
+        // Same shapes: one dim; size-1 dims dropped; a transpose keeps its dims.
+        let (dims, [a, b]) = collapse_dims(&[1, 4, 1, 5], [&[20, 5, 5, 1], &[20, 5, 5, 1]]);
+        assert_eq!((dims, a, b), (vec![20], vec![1], vec![1]));
+        let (dims, [a, b]) = collapse_dims(&[3, 4], [&[4, 1], &[1, 3]]);
+        assert_eq!((dims, a, b), (vec![3, 4], vec![4, 1], vec![1, 3]));
+        // A single element.
+        let (dims, [a]) = collapse_dims(&[1, 1], [&[1, 1]]);
+        assert!(dims.is_empty() && a.is_empty());
     }
 
     #[test]
