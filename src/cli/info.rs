@@ -2,8 +2,8 @@
 
 use imitdiff::backend::cpu::precision::PRECISION_ENV as CPU_PRECISION_ENV;
 use imitdiff::backend::gpu::{
-    adapters, is_software, AdapterChoice, AutoChoice, MatmulTiles, Precision, SubgroupSizes, ADAPTER_ENV,
-    BARRIER_FREE_ENV, PRECISION_ENV,
+    adapters, is_software, AdapterChoice, AutoChoice, MatmulTiles, Precision, ADAPTER_ENV, BARRIER_FREE_ENV,
+    PRECISION_ENV,
 };
 use imitdiff::graph::{Activation, Graph};
 use imitdiff::{CpuExecutable, CpuPrecision, Executable, Gpu, GpuOptions, Rng, Tensor};
@@ -38,19 +38,18 @@ pub fn info() -> imitdiff::Result<()> {
             println!("storage precisions: {f16}");
             let info = gpu.info();
             let env = std::env::var(BARRIER_FREE_ENV).ok();
-            let sizes = SubgroupSizes { min: info.subgroup_min_size, max: info.subgroup_max_size };
-            let subgroups = gpu.has_subgroup_kernels().then_some(sizes);
+            let subgroups = gpu.subgroup_kernel_sizes();
             let rule = MatmulTiles::Auto.rule(is_software(info), subgroups, env.as_deref())?;
             let why = match env.as_deref().map(str::trim) {
                 Some(v) if !v.is_empty() && v != "auto" => format!("{BARRIER_FREE_ENV}={v}"),
                 _ if rule.barrier_free => "a software adapter".to_string(),
                 _ => format!("a hardware GPU; {BARRIER_FREE_ENV}=on to try the barrier-free ones"),
             };
-            let subgroup = match (rule.barrier_free, subgroups.is_some()) {
+            let subgroup = match (rule.barrier_free, subgroups) {
                 (false, _) => String::new(),
-                (true, true) if sizes.min == sizes.max => format!(", the subgroup ones in subgroups of {}", sizes.min),
-                (true, true) => format!(", the subgroup ones in subgroups of {}-{}", sizes.min, sizes.max),
-                (true, false) => ", no subgroup ones (they need subgroups of 8 threads or more)".to_string(),
+                (true, Some(s)) if s.min == s.max => format!(", the subgroup ones in subgroups of {}", s.min),
+                (true, Some(s)) => format!(", the subgroup ones in subgroups of {}-{}", s.min, s.max),
+                (true, None) => ", no subgroup ones (they need subgroups of 8 threads or more)".to_string(),
             };
             let kernels =
                 if rule.barrier_free { "barrier-free where they suit the work" } else { "workgroup-memory tiles" };

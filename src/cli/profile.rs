@@ -102,7 +102,7 @@ fn reference_convs(g: &imitdiff::Gpu, peaks: Peaks) -> Result<Vec<Value>> {
 /// device runs them.
 fn kernels(g: &imitdiff::Gpu) -> Vec<(gpu::MatmulTiles, &'static str)> {
     let mut kernels = vec![(gpu::MatmulTiles::Small, "64 x 64"), (gpu::MatmulTiles::Large, "128 x 128")];
-    if g.has_subgroup_kernels() {
+    if g.subgroup_kernel_sizes().is_some() {
         kernels.push((gpu::MatmulTiles::BarrierFree, "subgroup"));
     }
     kernels

@@ -184,8 +184,7 @@ impl GpuExecutable {
 
         // Lower every op; collect params into one uniform buffer at aligned offsets.
         let subgroups = gpu.has_subgroups() && !options.workgroup_reductions;
-        let sizes = kernels::SubgroupSizes { min: gpu.info().subgroup_min_size, max: gpu.info().subgroup_max_size };
-        let sizes = (subgroups && gpu.has_subgroup_kernels()).then_some(sizes);
+        let sizes = gpu.subgroup_kernel_sizes().filter(|_| subgroups);
         let env = std::env::var(kernels::BARRIER_FREE_ENV).ok();
         let rule = options.matmul_tiles.rule(super::is_software(gpu.info()), sizes, env.as_deref())?;
         let key_splits = options.key_splits.overridden_by(std::env::var(kernels::KEY_SPLITS_ENV).ok().as_deref())?;

@@ -363,7 +363,7 @@ impl MatmulTiles {
     }
 
     /// The rule on an adapter (`software`: one that runs on the CPU) with subgroups of `subgroups` threads where it
-    /// runs the subgroup kernels (`Gpu::has_subgroup_kernels`), None where it does not. `Auto` takes the
+    /// runs the subgroup kernels (`Gpu::subgroup_kernel_sizes`), None where it does not. `Auto` takes the
     /// barrier-free kernels on software adapters, where they are measured faster (docs/benchmarks.md); on hardware
     /// GPUs the workgroup-memory ones stay until a card measures both (`bench --kernels` times both matmuls there),
     /// unless `env` (`IMITDIFF_BARRIER_FREE`'s value: auto, on or off; unset or empty is auto) says otherwise.

@@ -288,10 +288,11 @@ impl Gpu {
         self.enabled.contains(wgpu::Features::SUBGROUP)
     }
 
-    /// Whether the device runs the subgroup kernels (matmul_subgroup.wgsl, attention_subgroup.wgsl,
-    /// norm_subgroup.wgsl: subgroup operations, in subgroups of 8 threads or more).
-    pub fn has_subgroup_kernels(&self) -> bool {
-        self.has_subgroups() && self.info.subgroup_min_size >= 8
+    /// The device's subgroup sizes where it runs the subgroup kernels (matmul_subgroup.wgsl,
+    /// attention_subgroup.wgsl, norm_subgroup.wgsl: subgroup operations, in subgroups of 8 threads or more).
+    pub fn subgroup_kernel_sizes(&self) -> Option<kernels::SubgroupSizes> {
+        let sizes = kernels::SubgroupSizes { min: self.info.subgroup_min_size, max: self.info.subgroup_max_size };
+        (self.has_subgroups() && sizes.min >= 8).then_some(sizes)
     }
 
     /// Whether the device can time dispatches with timestamp queries.
