@@ -22,17 +22,24 @@ struct AttentionParams {
     split_keys: u32,        // keys of each split, a multiple of the tile
     sg_blocks: u32,         // attention_subgroup only: the subgroups of a workgroup that take query blocks
     wide: u32,              // attention_subgroup only: 1 for 8 queries a subgroup, two column runs a thread
-    _pad1: u32,
-    _pad2: u32,
+    // Where q, k and v sit in their rows (graph::AttentionCols): rows q_stride (q) and kv_stride (k, v, k2, v2)
+    // wide, the head's d columns from q_col, k_col and v_col. Dense: d, d, 0, 0, 0; one linear's packed q | k | v
+    // binds it as q, k and v, read in place.
+    q_stride: u32,
+    kv_stride: u32,
+    q_col: u32,
+    k_col: u32,
+    v_col: u32,
+    _pad: u32,
 }
 @group(0) @binding(0) var<uniform> p: AttentionParams;
-@group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, d]
-@group(0) @binding(2) var<storage, read_write> k: array<S>;    // [batch, lk, d]
-@group(0) @binding(3) var<storage, read_write> v: array<S>;    // [batch, lk, d]
+@group(0) @binding(1) var<storage, read_write> q: array<S>;    // [batch, lq, q_stride]
+@group(0) @binding(2) var<storage, read_write> k: array<S>;    // [batch, lk, kv_stride]
+@group(0) @binding(3) var<storage, read_write> v: array<S>;    // [batch, lk, kv_stride]
 @group(0) @binding(4) var<storage, read_write> mask: array<S>; // [(batch,) (heads,) lq, lk] (dummy if none)
 @group(0) @binding(5) var<storage, read_write> o: array<S>;    // [batch, lq, d]
-@group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, d] (dummy if lk == lk1)
-@group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, d]
+@group(0) @binding(6) var<storage, read_write> k2: array<S>;   // [batch, lk - lk1, kv_stride] (dummy if lk == lk1)
+@group(0) @binding(7) var<storage, read_write> v2: array<S>;   // [batch, lk - lk1, kv_stride]
 // The few-query split's partial results, f32 at every precision: per (batch, head, split) and query row of the
 // tile, the unnormalised output row (head_dim), then the row's running max and weight sum (a dummy unless split).
 @group(0) @binding(8) var<storage, read_write> partial: array<f32>;
@@ -77,13 +84,14 @@ fn attention_8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
 // Element j of key (or value) `key` of this head: the two key segments read as one sequence; 0 past the keys.
 fn load_kv(batch: u32, key: u32, col: u32, values: bool) -> f32 {
     // Branches, not select(): select reads both of its operands, so every tile load would read keys and values.
+    let c = col + select(p.k_col, p.v_col, values);
     if (key < p.lk1) {
-        let i = (batch * p.lk1 + key) * p.d + col;
+        let i = (batch * p.lk1 + key) * p.kv_stride + c;
         if (values) { return f32(v[i]); }
         return f32(k[i]);
     }
     if (key < p.lk) {
-        let i = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
+        let i = (batch * (p.lk - p.lk1) + key - p.lk1) * p.kv_stride + c;
         if (values) { return f32(v2[i]); }
         return f32(k2[i]);
     }
@@ -98,7 +106,7 @@ fn load_vec4(src: u32, batch: u32, row: u32, col0: u32, lane: u32) -> vec4<f32> 
         let j = 4u * lane + u;
         if (j < p.head_dim) {
             if (src == 0u) {
-                if (row < p.lq) { x[u] = f32(q[(batch * p.lq + row) * p.d + col0 + j]) * p.scale; }
+                if (row < p.lq) { x[u] = f32(q[(batch * p.lq + row) * p.q_stride + p.q_col + col0 + j]) * p.scale; }
             } else {
                 x[u] = load_kv(batch, row, col0 + j, src == 2u);
             }
@@ -312,12 +320,16 @@ struct GroupedParams {
     head_dim: u32,
     scale: f32,
     sg_blocks: u32,  // grouped_attention_subgroup only: the subgroups of a workgroup that take a (query, head)
+    kv_stride: u32,  // the width of gk's and gv's rows: d dense, more when packed, k and v from k_col and v_col
+    k_col: u32,
+    v_col: u32,
     _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> gp: GroupedParams;
 @group(0) @binding(1) var<storage, read_write> gq: array<S>; // [batch * groups, d]
-@group(0) @binding(2) var<storage, read_write> gk: array<S>; // [batch * groups, keys, d]
-@group(0) @binding(3) var<storage, read_write> gv: array<S>; // [batch * groups, keys, d]
+@group(0) @binding(2) var<storage, read_write> gk: array<S>; // [batch * groups, keys, kv_stride]
+@group(0) @binding(3) var<storage, read_write> gv: array<S>; // [batch * groups, keys, kv_stride]
 @group(0) @binding(4) var<storage, read_write> go: array<S>; // [batch * groups, d]
 
 const GROUP_WG: u32 = 64u;
@@ -349,7 +361,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         let s = s0 + lid;
         var score = NEG_BIG;
         if (s < gp.keys) {
-            let kbase = (g * gp.keys + s) * gp.d + col0;
+            let kbase = (g * gp.keys + s) * gp.kv_stride + gp.k_col + col0;
             var dot = 0.0;
             for (var j = 0u; j < hd; j++) { dot += g_query[j] * f32(gk[kbase + j]); }
             score = dot;
@@ -368,7 +380,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         let n_keys = min(GROUP_WG, gp.keys - s0);
         for (var kk = 0u; kk < n_keys; kk++) {
             let w = g_weight[kk];
-            let vbase = (g * gp.keys + s0 + kk) * gp.d + col0;
+            let vbase = (g * gp.keys + s0 + kk) * gp.kv_stride + gp.v_col + col0;
             l += w;
             if (lid < hd) { acc0 += w * f32(gv[vbase + lid]); }
             if (lid + GROUP_WG < hd) { acc1 += w * f32(gv[vbase + lid + GROUP_WG]); }

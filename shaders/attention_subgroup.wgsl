@@ -40,7 +40,7 @@ var<private> query_sum: array<f32, 16>;
 fn query_run(batch: u32, row: u32, col: u32) -> vec4<f32> {
     var x = vec4<f32>(0.0);
     if (row >= p.lq) { return x; }
-    let at = (batch * p.lq + row) * p.d + col;
+    let at = (batch * p.lq + row) * p.q_stride + p.q_col + col;
     for (var u = 0u; u < 4u; u++) { x[u] = f32(q[at + u]); }
     return x * p.scale;
 }
@@ -49,15 +49,16 @@ fn query_run(batch: u32, row: u32, col: u32) -> vec4<f32> {
 // Branches, not select(), which would read keys and values both.
 fn key_run(batch: u32, key: u32, col: u32, values: bool) -> vec4<f32> {
     var x = vec4<f32>(0.0);
+    let c = col + select(p.k_col, p.v_col, values);
     if (key < p.lk1) {
-        let at = (batch * p.lk1 + key) * p.d + col;
+        let at = (batch * p.lk1 + key) * p.kv_stride + c;
         if (values) {
             for (var u = 0u; u < 4u; u++) { x[u] = f32(v[at + u]); }
         } else {
             for (var u = 0u; u < 4u; u++) { x[u] = f32(k[at + u]); }
         }
     } else if (key < p.lk) {
-        let at = (batch * (p.lk - p.lk1) + key - p.lk1) * p.d + col;
+        let at = (batch * (p.lk - p.lk1) + key - p.lk1) * p.kv_stride + c;
         if (values) {
             for (var u = 0u; u < 4u; u++) { x[u] = f32(v2[at + u]); }
         } else {
@@ -340,13 +341,13 @@ fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
     var l = 0.0;
     var m = NEG_BIG;
     for (var s = 0u; s < gp.keys; s++) {
-        let at = (g * gp.keys + s) * gp.d + col;
+        let at = (g * gp.keys + s) * gp.kv_stride + col;
         var key = vec4<f32>(0.0);
         var value = vec4<f32>(0.0);
         if (mine) {
             for (var u = 0u; u < 4u; u++) {
-                key[u] = f32(gk[at + u]);
-                value[u] = f32(gv[at + u]);
+                key[u] = f32(gk[at + gp.k_col + u]);
+                value[u] = f32(gv[at + gp.v_col + u]);
             }
         }
         let score = subgroupAdd(dot(query, key));

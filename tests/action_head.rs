@@ -132,7 +132,7 @@ fn memory_keys_and_values_are_computed_once_whatever_the_step_count() {
     assert_eq!(count(&one), count(&many));
     let depth = fx.nets["edm"].depth;
     let kv = many.nodes.iter().filter(|n| n.name.starts_with("action_head.memory.layers")).count();
-    assert_eq!(kv, 2 * depth, "one key and one value projection per layer");
+    assert_eq!(kv, depth, "one packed key | value projection per layer");
     assert!(many.nodes.iter().any(|n| n.name.starts_with("action_head.eval34/")), "35 evaluations were unrolled");
     assert!(!many.nodes.iter().any(|n| n.name.starts_with("action_head.eval35/")));
     // The paper-sized head (2 x 196 F_sem tokens, width 512, 16 actions) attends in the tokens' own basis up to

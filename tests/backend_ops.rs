@@ -559,6 +559,44 @@ fn attention_family() {
         let (k2, v2) = (b.weight(&[3, 2, 96], 1.0), b.weight(&[3, 2, 96], 1.0));
         b.g.attention_split(q, (k, v), (k2, v2), 3, 0.2)
     }));
+    // One linear's packed output read in place (graph::AttentionCols): q | k | v, k | v, per head bias, head dims
+    // that leave columns of a vec4 to the next run, the few-query path, both key segments, the wide form.
+    cases.push(case("packed qkv attention [2,37,3x48] 3 heads", TRANSCENDENTAL, |b| {
+        let qkv = b.input(&[2, 37, 144], 1.0);
+        b.g.attention_qkv(qkv, None, 3, 0.25)
+    }));
+    cases.push(case("packed qkv window attention [6,49,3x80] per-head bias", TRANSCENDENTAL, |b| {
+        let qkv = b.input(&[6, 49, 240], 1.0);
+        let bias = b.weight(&[1, 5, 49, 49], 1.0);
+        b.g.attention_qkv(qkv, Some(bias), 5, 0.25)
+    }));
+    cases.push(case("packed qkv attention head_dim 6 [2,33,3x12] 2 heads", TRANSCENDENTAL, |b| {
+        let qkv = b.input(&[2, 33, 36], 1.0);
+        b.g.attention_qkv(qkv, None, 2, 0.4)
+    }));
+    cases.push(case("packed kv attention [2,19,64] over [2,70,2x64], shared mask", TRANSCENDENTAL, |b| {
+        let (q, kv) = (b.input(&[2, 19, 64], 1.0), b.input(&[2, 70, 128], 1.0));
+        let mask = b.weight(&[19, 70], 1.0);
+        b.g.attention_kv(q, kv, Some(mask), 2, 1.0 / 32f32.sqrt())
+    }));
+    cases.push(case("packed few-query attention [1,16,128] over [1,37,2x128]", TRANSCENDENTAL, |b| {
+        let (q, kv) = (b.input(&[1, 16, 128], 1.0), b.input(&[1, 37, 256], 1.0));
+        b.g.attention_kv(q, kv, None, 2, 1.0 / 8.0)
+    }));
+    cases.push(case("packed qkv few-query attention [2,16,3x64] 4 heads", TRANSCENDENTAL, |b| {
+        let qkv = b.input(&[2, 16, 192], 1.0);
+        b.g.attention_qkv(qkv, None, 4, 0.25)
+    }));
+    cases.push(case("packed kv segments [2,16,64] over 129 + 2 keys, 2 heads", TRANSCENDENTAL, |b| {
+        let q = b.input(&[2, 16, 64], 1.0);
+        let (kv, kv2) = (b.weight(&[2, 129, 128], 1.0), b.input(&[2, 2, 128], 1.0));
+        b.g.attention_split_kv(q, kv, kv2, 2, 0.125)
+    }));
+    cases.push(case("packed kv segments head_dim 64 [2,27,128] over 40 + 3 keys", TRANSCENDENTAL, |b| {
+        let q = b.input(&[2, 27, 128], 1.0);
+        let (kv, kv2) = (b.input(&[2, 40, 256], 1.0), b.weight(&[2, 3, 256], 1.0));
+        b.g.attention_split_kv(q, kv, kv2, 2, 0.125)
+    }));
     // Key counts past one 64-key chunk (70, 130) and head dims past one 64-thread workgroup (128).
     for (bsz, g, s, d, heads) in
         [(2, 12, 9, 32, 4), (1, 5, 16, 64, 1), (3, 7, 4, 12, 3), (1, 3, 70, 128, 1), (2, 4, 130, 96, 2)]
@@ -572,6 +610,12 @@ fn attention_family() {
                 b.g.grouped_attention(q, k, v, heads, 1.0 / ((d / heads) as f32).sqrt())
             },
         ));
+    }
+    for (bsz, g, s, d, heads) in [(2, 12, 9, 32, 4), (1, 3, 70, 128, 1), (1, 5, 7, 12, 3)] {
+        cases.push(case(&format!("grouped attention q[{bsz},{g},{d}] packed kv[..,{s},2x{d}]"), TRANSCENDENTAL, |b| {
+            let (q, kv) = (b.input(&[bsz, g, d], 1.0), b.input(&[bsz, g, s, 2 * d], 1.0));
+            b.g.grouped_attention_kv(q, kv, heads, 1.0 / ((d / heads) as f32).sqrt())
+        }));
     }
     check_forced(cases);
 }
@@ -698,6 +742,48 @@ fn split_attention_equals_attention_over_the_concatenation() {
         .collect();
     let out = CpuExecutable::new(g).unwrap().run(&inputs).unwrap();
     assert!(nmse(&out[0].data, &out[1].data) < 1e-12, "nmse {}", nmse(&out[0].data, &out[1].data));
+}
+
+/// Packed attention against dense attention over the packed columns, sliced out: q | k | v, k | v with a mask,
+/// two packed key segments, grouped k | v. On the CPU and, where there is one, the GPU adapter.
+#[test]
+fn packed_attention_equals_attention_over_the_sliced_columns() {
+    let mut g = Graph::new();
+    let d = 24;
+    let qkv = g.input("qkv", [2, 11, 3 * d]).unwrap();
+    let kv = g.input("kv", [2, 7, 2 * d]).unwrap();
+    let kv2 = g.input("kv2", [2, 3, 2 * d]).unwrap();
+    let grouped = g.input("grouped", [2, 11, 5, 2 * d]).unwrap();
+    let mask = g.input("mask", [11, 7]).unwrap();
+    let cols = |g: &mut Graph, t, axis, i: usize| g.slice(t, axis, i * d, (i + 1) * d).unwrap();
+    let (q, k, v) = (cols(&mut g, qkv, 2, 0), cols(&mut g, qkv, 2, 1), cols(&mut g, qkv, 2, 2));
+    let (k1, v1) = (cols(&mut g, kv, 2, 0), cols(&mut g, kv, 2, 1));
+    let (k2, v2) = (cols(&mut g, kv2, 2, 0), cols(&mut g, kv2, 2, 1));
+    let (gk, gv) = (cols(&mut g, grouped, 3, 0), cols(&mut g, grouped, 3, 1));
+    let pairs = [
+        (g.attention_qkv(qkv, None, 3, 0.3).unwrap(), g.attention(q, k, v, None, 3, 0.3).unwrap()),
+        (g.attention_kv(q, kv, Some(mask), 2, 0.3).unwrap(), g.attention(q, k1, v1, Some(mask), 2, 0.3).unwrap()),
+        (g.attention_split_kv(q, kv, kv2, 2, 0.3).unwrap(), g.attention_split(q, (k1, v1), (k2, v2), 2, 0.3).unwrap()),
+        (g.grouped_attention_kv(q, grouped, 4, 0.3).unwrap(), g.grouped_attention(q, gk, gv, 4, 0.3).unwrap()),
+    ];
+    for (packed, sliced) in pairs {
+        g.output(packed);
+        g.output(sliced);
+    }
+    let mut rng = Rng::new(6);
+    let inputs: Vec<Tensor> = g.inputs.iter().map(|&i| Tensor::randn(g.shape(i).dims(), 1.0, &mut rng)).collect();
+    let compare = |backend: &str, out: &[Tensor]| {
+        for (i, pair) in out.chunks(2).enumerate() {
+            assert!(pair[0].data.iter().all(|x| x.is_finite()), "{backend} pair {i}: not finite");
+            let e = nmse(&pair[0].data, &pair[1].data);
+            assert!(e < 1e-12, "{backend} pair {i}: packed against sliced nmse {e}");
+        }
+    };
+    compare("cpu", &CpuExecutable::new(g.clone()).unwrap().run(&inputs).unwrap());
+    if let Some(gpu) = common::gpu() {
+        let out = gpu.load(g, GpuOptions { poison: true, ..Default::default() }).unwrap().run(&inputs).unwrap();
+        compare("gpu", &out);
+    }
 }
 
 #[test]

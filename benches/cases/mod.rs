@@ -104,7 +104,16 @@ pub fn cases() -> Vec<Case> {
     }
     for (lq, lk, d, heads) in ATTENTIONS {
         let (q, k, v) = (randn(&[1, lq, d], &mut rng), randn(&[1, lk, d], &mut rng), randn(&[1, lk, d], &mut rng));
-        let shape = attention::AttentionShape { lq, lk, d, heads, scale: 0.125, mask_strides: [0, 0] };
+        let shape = attention::AttentionShape {
+            lq,
+            lk,
+            d,
+            heads,
+            scale: 0.125,
+            mask_strides: [0, 0],
+            q_stride: d,
+            kv_stride: d,
+        };
         let mut out = vec![0.0; lq * d];
         cases.push(Case {
             family: "attention",

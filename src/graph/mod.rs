@@ -128,18 +128,20 @@ pub enum Op {
     Softmax,
     /// Fused multi-head attention with an online softmax. q [B, Lq, D], k and v [B, Lk, D], optional additive mask
     /// [Lq, Lk], [B, Lq, Lk], or per head [1, H, Lq, Lk] or [B, H, Lq, Lk] (TinyViT's learned attention biases);
-    /// D = heads * head_dim. With `split`, the keys come in two segments, inputs
+    /// D = heads * head_dim, the output's width. With `split`, the keys come in two segments, inputs
     /// q, k, v, k2, v2 (no mask): attention over their concatenation without materialising it.
     Attention {
         heads: usize,
         scale: f32,
         split: bool,
+        cols: AttentionCols,
     },
     /// Patch-grouped attention: query g of batch b attends only to its own group of S keys.
     /// q [B, G, D], k and v [B, G, S, D].
     GroupedAttention {
         heads: usize,
         scale: f32,
+        cols: AttentionCols,
     },
     /// NCHW nearest upsampling with PyTorch's legacy rule src = floor(dst * in / out).
     UpsampleNearest {
@@ -211,6 +213,16 @@ impl Op {
     }
 }
 
+/// Where an attention's q, k and v start in their inputs' rows: D columns from these, each row as wide as its
+/// input's last dim. One linear's packed output (q | k | v, or k | v) is read in place, so a projection is one
+/// product, not three. Both key segments of a split attention share k's and v's. Dense inputs are all 0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct AttentionCols {
+    pub q: usize,
+    pub k: usize,
+    pub v: usize,
+}
+
 /// The element strides of an attention mask (checked by `Graph::attention`) between batches and between heads:
 /// [Lq, Lk] none, [B, Lq, Lk] Lq * Lk between batches, [1, H, Lq, Lk] Lq * Lk between heads, [B, H, Lq, Lk] both.
 pub fn attention_mask_strides(mask: &[usize]) -> [usize; 2] {
@@ -236,7 +248,11 @@ impl Graph {
     pub fn cost(&self, node: &Node) -> OpCost {
         let numel = |t: TensorId| self.shape(t).numel() as u64;
         let out = numel(node.output);
-        let bytes = 4 * (node.inputs.iter().map(|&t| numel(t)).sum::<u64>() + out);
+        // Each input once: a packed attention names one tensor as q, k and v.
+        let mut inputs = node.inputs.clone();
+        inputs.sort_unstable_by_key(|t| t.0);
+        inputs.dedup();
+        let bytes = 4 * (inputs.iter().map(|&t| numel(t)).sum::<u64>() + out);
         let dims = |i: usize| self.shape(node.inputs[i]).dims().to_vec();
         let flops = match &node.op {
             Op::Linear { .. } => 2 * out * dims(1)[1] as u64,
@@ -603,6 +619,7 @@ impl Graph {
         self.push(Op::Softmax, vec![x], s)
     }
 
+    /// Attention of q over (k, v), all [B, L, D] (Op::Attention).
     pub fn attention(
         &mut self,
         q: TensorId,
@@ -612,20 +629,112 @@ impl Graph {
         heads: usize,
         scale: f32,
     ) -> Result<TensorId> {
+        let d = self.shape(q).last();
+        self.attention_at(q, (k, v), None, mask, AttentionCols::default(), d, heads, scale)
+    }
+
+    /// Self-attention over one linear's packed output qkv [B, L, 3D] (q | k | v, torch's in_proj order), read in
+    /// place.
+    pub fn attention_qkv(
+        &mut self,
+        qkv: TensorId,
+        mask: Option<TensorId>,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let d = self.shape(qkv).last() / 3;
+        self.attention_at(qkv, (qkv, qkv), None, mask, AttentionCols { q: 0, k: d, v: 2 * d }, d, heads, scale)
+    }
+
+    /// Attention of q [B, Lq, D] over one linear's packed output kv [B, Lk, 2D] (k | v), read in place.
+    pub fn attention_kv(
+        &mut self,
+        q: TensorId,
+        kv: TensorId,
+        mask: Option<TensorId>,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let d = self.shape(q).last();
+        self.attention_at(q, (kv, kv), None, mask, AttentionCols { q: 0, k: 0, v: d }, d, heads, scale)
+    }
+
+    /// Attention over the keys (k, v) followed by (k2, v2), as if they were concatenated along the tokens.
+    pub fn attention_split(
+        &mut self,
+        q: TensorId,
+        (k, v): (TensorId, TensorId),
+        (k2, v2): (TensorId, TensorId),
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let d = self.shape(q).last();
+        self.attention_at(q, (k, v), Some((k2, v2)), None, AttentionCols::default(), d, heads, scale)
+    }
+
+    /// `attention_split` over two packed segments kv and kv2 [B, Lk_i, 2D] (k | v each).
+    pub fn attention_split_kv(
+        &mut self,
+        q: TensorId,
+        kv: TensorId,
+        kv2: TensorId,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        let d = self.shape(q).last();
+        self.attention_at(q, (kv, kv), Some((kv2, kv2)), None, AttentionCols { q: 0, k: 0, v: d }, d, heads, scale)
+    }
+
+    /// Every attention: q, k and v as `d` columns of their inputs' rows from `cols`, an optional second key
+    /// segment (k2, v2) read at k's and v's columns, an optional mask (none with two segments).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_at(
+        &mut self,
+        q: TensorId,
+        (k, v): (TensorId, TensorId),
+        second: Option<(TensorId, TensorId)>,
+        mask: Option<TensorId>,
+        cols: AttentionCols,
+        d: usize,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
         let mut ins = vec![q, k, v];
+        if let Some((k2, v2)) = second {
+            ins.extend([k2, v2]);
+        }
         ins.extend(mask);
-        let (sq, sk, sv) = (self.shape(q).clone(), self.shape(k).clone(), self.shape(v).clone());
-        if sq.rank() != 3 || sk.rank() != 3 || sk != sv || sq.dims()[0] != sk.dims()[0] || sq.dims()[2] != sk.dims()[2]
-        {
+        let (sq, sk) = (self.shape(q).clone(), self.shape(k).clone());
+        let batch = sq.dims().first().copied().unwrap_or(0);
+        // Keys and values of one segment: [B, Lk, W] alike, W wide enough for both runs of d columns.
+        let segment = |k: TensorId, v: TensorId| {
+            let (a, b) = (self.shape(k), self.shape(v));
+            a == b && a.rank() == 3 && a.dims()[0] == batch && a.last() == sk.last()
+        };
+        // Rows exactly as wide as their runs: q's ends with q's unless q is packed with k and v.
+        let fits = sq.rank() == 3
+            && d > 0
+            && (cols.q + d == sq.last() || (q == k && cols.q + d <= sq.last()))
+            && segment(k, v)
+            && second.is_none_or(|(k2, v2)| segment(k2, v2))
+            && cols.k.max(cols.v) + d == sk.last();
+        if !fits {
+            let packed = if cols == AttentionCols::default() {
+                String::new()
+            } else {
+                format!(" (q from column {}, k from {}, v from {})", cols.q, cols.k, cols.v)
+            };
+            let keys = if second.is_some() { "two segments k, v [B, Lk_i, D]" } else { "k and v [B, Lk, D]" };
             return shape_err(
                 "attention",
-                format!("q [B, Lq, D], k and v [B, Lk, D] needed, got {}", self.describe(&ins)),
+                format!("q [B, Lq, D] and {keys} needed{packed}, D = {d}, got {}", self.describe(&ins)),
             );
         }
-        let (b, lq, d, lk) = (sq.dims()[0], sq.dims()[1], sq.dims()[2], sk.dims()[1]);
+        let (lq, lk) = (sq.dims()[1], sk.dims()[1]);
         check_heads("attention", d, heads)?;
         if let Some(m) = mask {
             let ms = self.shape(m).dims();
+            let b = batch;
             let fits = ms == [lq, lk] || ms == [b, lq, lk] || ms == [1, heads, lq, lk] || ms == [b, heads, lq, lk];
             if !fits {
                 return shape_err(
@@ -638,39 +747,33 @@ impl Graph {
                 );
             }
         }
-        self.push(Op::Attention { heads, scale, split: false }, ins, sq)
+        let op = Op::Attention { heads, scale, split: second.is_some(), cols };
+        self.push(op, ins, Shape::new([batch, lq, d]))
     }
 
-    /// Attention over the keys (k, v) followed by (k2, v2), as if they were concatenated along the tokens.
-    pub fn attention_split(
-        &mut self,
-        q: TensorId,
-        (k, v): (TensorId, TensorId),
-        (k2, v2): (TensorId, TensorId),
-        heads: usize,
-        scale: f32,
-    ) -> Result<TensorId> {
-        let ins = vec![q, k, v, k2, v2];
-        let sq = self.shape(q).clone();
-        let fits = |t: TensorId, u: TensorId| {
-            let (a, b) = (self.shape(t), self.shape(u));
-            a == b && a.rank() == 3 && sq.rank() == 3 && a.dims()[0] == sq.dims()[0] && a.dims()[2] == sq.dims()[2]
-        };
-        if !fits(k, v) || !fits(k2, v2) {
-            return shape_err(
-                "attention",
-                format!("q [B, Lq, D] and two segments k, v [B, Lk_i, D] needed, got {}", self.describe(&ins)),
-            );
-        }
-        check_heads("attention", sq.dims()[2], heads)?;
-        self.push(Op::Attention { heads, scale, split: true }, ins, sq)
-    }
-
+    /// Patch-grouped attention of q [B, G, D] over k and v [B, G, S, D] (Op::GroupedAttention).
     pub fn grouped_attention(
         &mut self,
         q: TensorId,
         k: TensorId,
         v: TensorId,
+        heads: usize,
+        scale: f32,
+    ) -> Result<TensorId> {
+        self.grouped_attention_at(q, (k, v), AttentionCols::default(), heads, scale)
+    }
+
+    /// `grouped_attention` over one linear's packed output kv [B, G, S, 2D] (k | v), read in place.
+    pub fn grouped_attention_kv(&mut self, q: TensorId, kv: TensorId, heads: usize, scale: f32) -> Result<TensorId> {
+        let d = self.shape(q).last();
+        self.grouped_attention_at(q, (kv, kv), AttentionCols { q: 0, k: 0, v: d }, heads, scale)
+    }
+
+    fn grouped_attention_at(
+        &mut self,
+        q: TensorId,
+        (k, v): (TensorId, TensorId),
+        cols: AttentionCols,
         heads: usize,
         scale: f32,
     ) -> Result<TensorId> {
@@ -681,15 +784,14 @@ impl Graph {
             && sk == sv
             && sk.dims()[0] == sq.dims()[0]
             && sk.dims()[1] == sq.dims()[1]
-            && sk.dims()[3] == sq.dims()[2];
+            && cols.q == 0
+            && cols.k.max(cols.v) + sq.last() == sk.last();
         if !ok {
-            return shape_err(
-                "grouped_attention",
-                format!("q [B, G, D], k and v [B, G, S, D] needed, got {}", self.describe(&ins)),
-            );
+            let kv = if cols.v > 0 { "kv [B, G, S, 2D]" } else { "k and v [B, G, S, D]" };
+            return shape_err("grouped_attention", format!("q [B, G, D], {kv} needed, got {}", self.describe(&ins)));
         }
         check_heads("grouped_attention", sq.dims()[2], heads)?;
-        self.push(Op::GroupedAttention { heads, scale }, ins, sq)
+        self.push(Op::GroupedAttention { heads, scale, cols }, ins, sq)
     }
 
     pub fn upsample_nearest(&mut self, x: TensorId, size: [usize; 2]) -> Result<TensorId> {

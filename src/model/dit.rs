@@ -12,7 +12,9 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, Sinusoidal, TensorId};
-use crate::model::layers::{attention_params, linear_params, norm_params, self_attention, Affine};
+use crate::model::layers::{
+    in_proj, linear_params, norm_params, rows_of, self_attention, self_attention_params, Affine,
+};
 use crate::model::weights::WeightReader;
 use crate::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -83,8 +85,12 @@ struct Block {
     norm1: Affine,
     norm2: Affine,
     norm3: Affine,
-    sa: [Affine; 4], // q, k, v, out
-    ca: [Affine; 4],
+    sa: [Affine; 2], // in_proj (q | k | v), out_proj
+    ca_q: Affine,
+    /// The cross-attention's in_proj [3D, D] / [3D]: its k and v rows become weights in the memory's form
+    /// ([`Dit::memory`]).
+    ca_in: (Tensor, Tensor),
+    ca_out: Affine,
     linear1: Affine,
     linear2: Affine,
 }
@@ -135,20 +141,21 @@ impl MemoryForm {
     }
 }
 
-/// The static memory tokens [B, static_tokens, D] and, in the projected form, their per-block cross-attention
-/// keys and values, [B, static_tokens, D] each.
+/// The static memory tokens [B, static_tokens, D] and what each block's cross-attention reads of them.
 pub struct Memory {
     tokens: TensorId,
-    kv: Option<Vec<(TensorId, TensorId)>>,
+    blocks: Vec<BlockMemory>,
     batch: usize,
 }
 
-/// What one evaluation's cross-attention reads: the per-block keys and values, or (absorbed) all the tokens,
-/// [static; time], as they are and transposed.
+/// One block's cross-attention memory in its form.
 #[derive(Clone, Copy)]
-enum Cross<'a> {
-    Projected(&'a [(TensorId, TensorId)]),
-    Absorbed(TensorId, TensorId),
+enum BlockMemory {
+    /// The static tokens' keys and values, packed k | v [B, static_tokens, 2D], and their projection (for the
+    /// time tokens).
+    Projected { kv: TensorId, proj: Affine },
+    /// W_k [D, D] and (W_v, b_v), for attention in the tokens' own basis (b_k drops out of the softmax).
+    Absorbed { wk: TensorId, wv: Affine },
 }
 
 const LN_EPS: f32 = 1e-5;
@@ -181,12 +188,15 @@ impl Dit {
         let mut blocks = Vec::new();
         for i in 0..cfg.depth {
             let p = format!("decoder.layers.{i}");
+            let ca_in = in_proj(r, &format!("{p}.multihead_attn"), d)?;
             blocks.push(Block {
                 norm1: norm_params(g, r, &format!("{p}.norm1"), d)?,
                 norm2: norm_params(g, r, &format!("{p}.norm2"), d)?,
                 norm3: norm_params(g, r, &format!("{p}.norm3"), d)?,
-                sa: attention_params(g, r, &format!("{p}.self_attn"), d)?,
-                ca: attention_params(g, r, &format!("{p}.multihead_attn"), d)?,
+                sa: self_attention_params(g, r, &format!("{p}.self_attn"), d)?,
+                ca_q: rows_of(g, &format!("{p}.multihead_attn.q"), &ca_in, 0, d)?,
+                ca_in,
+                ca_out: linear_params(g, r, &format!("{p}.multihead_attn.out_proj"), d, d)?,
                 linear1: linear_params(g, r, &format!("{p}.linear1"), cfg.mlp_ratio * d, d)?,
                 linear2: linear_params(g, r, &format!("{p}.linear2"), d, cfg.mlp_ratio * d)?,
             });
@@ -235,20 +245,23 @@ impl Dit {
         let p = g.linear(p, self.proprio[1].0, Some(self.proprio[1].1), None)?;
         let p = g.reshape(p, [b, 1, d])?;
         let tokens = g.concat(&[cond, p], 1)?;
-        let kv = match form {
-            MemoryForm::Absorbed => None,
-            MemoryForm::Projected => {
-                let mut kv = Vec::new();
-                for (i, blk) in self.blocks.iter().enumerate() {
-                    g.set_scope(format!("action_head.memory.layers.{i}"));
-                    let k = g.linear(tokens, blk.ca[1].0, Some(blk.ca[1].1), None)?;
-                    let v = g.linear(tokens, blk.ca[2].0, Some(blk.ca[2].1), None)?;
-                    kv.push((k, v));
+        let mut blocks = Vec::new();
+        for (i, blk) in self.blocks.iter().enumerate() {
+            g.set_scope(format!("action_head.memory.layers.{i}"));
+            let name = |which: &str| format!("decoder.layers.{i}.multihead_attn.{which}");
+            blocks.push(match form {
+                MemoryForm::Projected => {
+                    // Keys and values in one product, read in place by the attention.
+                    let proj = rows_of(g, &name("kv"), &blk.ca_in, d, 3 * d)?;
+                    BlockMemory::Projected { kv: g.linear(tokens, proj.0, Some(proj.1), None)?, proj }
                 }
-                Some(kv)
-            }
-        };
-        Ok(Memory { tokens, kv, batch: b })
+                MemoryForm::Absorbed => BlockMemory::Absorbed {
+                    wk: rows_of(g, &name("k"), &blk.ca_in, d, 2 * d)?.0,
+                    wv: rows_of(g, &name("v"), &blk.ca_in, 2 * d, 3 * d)?,
+                },
+            });
+        }
+        Ok(Memory { tokens, blocks, batch: b })
     }
 
     fn time_token(&self, g: &mut Graph, mlp: &[Affine; 2], value: f32, batch: usize, tag: &str) -> Result<TensorId> {
@@ -291,14 +304,9 @@ impl Dit {
         }
         let time = if time.len() == 1 { time[0] } else { g.concat(&time, 1)? };
         // The absorbed form attends to all the memory tokens at once, [static; time], and every block reads them
-        // both as they are and transposed (gemm runs this faster than the transposed view of X per block).
-        let cross = match &mem.kv {
-            Some(kv) => Cross::Projected(kv),
-            None => {
-                let x = g.concat(&[mem.tokens, time], 1)?;
-                Cross::Absorbed(x, g.permute(x, &[0, 2, 1])?)
-            }
-        };
+        // both as they are and transposed (gemm runs this faster than the transposed view of X per block): built
+        // once, by the first block.
+        let mut absorbed = None;
         let scale = 1.0 / ((d / c.heads) as f32).sqrt();
         let h = g.linear(x, self.input_emb.0, Some(self.input_emb.1), None)?;
         let mut h = g.add(h, self.pos_emb)?;
@@ -309,16 +317,25 @@ impl Dit {
             let sa = self_attention(g, a, &blk.sa, c.heads)?;
             h = g.add(h, sa)?;
             let a = g.layer_norm(h, Some(blk.norm2.0), Some(blk.norm2.1), LN_EPS)?;
-            let q = lin(g, a, blk.ca[0], None)?;
-            let ca = match cross {
-                Cross::Projected(kv) => {
-                    let (kt, vt) = (lin(g, time, blk.ca[1], None)?, lin(g, time, blk.ca[2], None)?);
+            let q = lin(g, a, blk.ca_q, None)?;
+            let ca = match mem.blocks[i] {
+                BlockMemory::Projected { kv, proj } => {
                     // Memory = [static tokens; time tokens]: two key segments, so the static ones are never copied.
-                    g.attention_split(q, kv[i], (kt, vt), c.heads, scale)?
+                    let kv_time = lin(g, time, proj, None)?;
+                    g.attention_split_kv(q, kv, kv_time, c.heads, scale)?
                 }
-                Cross::Absorbed(x, xt) => absorbed_attention(g, q, (x, xt), blk.ca[1].0, blk.ca[2], c.heads, scale)?,
+                BlockMemory::Absorbed { wk, wv } => {
+                    let x = match absorbed {
+                        Some(x) => x,
+                        None => {
+                            let x = g.concat(&[mem.tokens, time], 1)?;
+                            *absorbed.insert((x, g.permute(x, &[0, 2, 1])?))
+                        }
+                    };
+                    absorbed_attention(g, q, x, wk, wv, c.heads, scale)?
+                }
             };
-            let ca = lin(g, ca, blk.ca[3], None)?;
+            let ca = lin(g, ca, blk.ca_out, None)?;
             h = g.add(h, ca)?;
             let a = g.layer_norm(h, Some(blk.norm3.0), Some(blk.norm3.1), LN_EPS)?;
             let f = lin(g, a, blk.linear1, Some(Activation::GeluErf))?;

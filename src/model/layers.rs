@@ -14,18 +14,34 @@ pub fn linear_params(g: &mut Graph, r: &mut WeightReader, name: &str, out: usize
     Ok((w, b))
 }
 
-/// Splits torch's packed in_proj [3D, D] / [3D] into q, k and v linears (rows q | k | v).
-pub fn attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 4]> {
-    let w = r.take(&format!("{name}.in_proj_weight"), &[3 * d, d])?;
-    let b = r.take(&format!("{name}.in_proj_bias"), &[3 * d])?;
-    let mut parts = Vec::new();
-    for (i, which) in ["q", "k", "v"].iter().enumerate() {
-        let wi = Tensor::new([d, d], w.data[i * d * d..(i + 1) * d * d].to_vec())?;
-        let bi = Tensor::new([d], b.data[i * d..(i + 1) * d].to_vec())?;
-        parts.push((g.weight(&format!("{name}.{which}.weight"), wi)?, g.weight(&format!("{name}.{which}.bias"), bi)?));
-    }
-    let out = linear_params(g, r, &format!("{name}.out_proj"), d, d)?;
-    Ok([parts[0], parts[1], parts[2], out])
+/// torch.nn.MultiheadAttention's in_proj [3D, D] / [3D], rows q | k | v.
+pub fn in_proj(r: &mut WeightReader, name: &str, d: usize) -> Result<(Tensor, Tensor)> {
+    Ok((r.take(&format!("{name}.in_proj_weight"), &[3 * d, d])?, r.take(&format!("{name}.in_proj_bias"), &[3 * d])?))
+}
+
+/// Rows [from, to) of a weight [rows, cols] and of its bias, as one linear.
+pub fn rows_of(g: &mut Graph, name: &str, (w, b): &(Tensor, Tensor), from: usize, to: usize) -> Result<Affine> {
+    let cols = w.shape.last();
+    let wr = Tensor::new([to - from, cols], w.data[from * cols..to * cols].to_vec())?;
+    let br = Tensor::new([to - from], b.data[from..to].to_vec())?;
+    Ok((g.weight(&format!("{name}.weight"), wr)?, g.weight(&format!("{name}.bias"), br)?))
+}
+
+/// Self-attention's weights: in_proj whole, one linear whose q | k | v the attention reads in place
+/// (`self_attention`), and out_proj.
+pub fn self_attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 2]> {
+    let (w, b) = in_proj(r, name, d)?;
+    let qkv = (g.weight(&format!("{name}.in_proj_weight"), w)?, g.weight(&format!("{name}.in_proj_bias"), b)?);
+    Ok([qkv, linear_params(g, r, &format!("{name}.out_proj"), d, d)?])
+}
+
+/// Cross-attention's weights: q's rows of in_proj (the queries come from another input), its k | v rows as one
+/// linear whose output the attention reads in place (`Graph::attention_kv`), and out_proj.
+pub fn cross_attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 3]> {
+    let packed = in_proj(r, name, d)?;
+    let q = rows_of(g, &format!("{name}.q"), &packed, 0, d)?;
+    let kv = rows_of(g, &format!("{name}.kv"), &packed, d, 3 * d)?;
+    Ok([q, kv, linear_params(g, r, &format!("{name}.out_proj"), d, d)?])
 }
 
 pub fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<Affine> {
@@ -34,11 +50,11 @@ pub fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) ->
     Ok((w, b))
 }
 
-/// torch.nn.MultiheadAttention on x attending to itself: q, k, v projections, fused attention, out projection.
-pub fn self_attention(g: &mut Graph, x: TensorId, p: &[Affine; 4], heads: usize) -> Result<TensorId> {
+/// torch.nn.MultiheadAttention on x attending to itself: one packed q | k | v projection, fused attention reading
+/// it in place, out projection.
+pub fn self_attention(g: &mut Graph, x: TensorId, p: &[Affine; 2], heads: usize) -> Result<TensorId> {
     let d = g.shape(x).last();
-    let lin = |g: &mut Graph, p: Affine| g.linear(x, p.0, Some(p.1), None);
-    let (q, k, v) = (lin(g, p[0])?, lin(g, p[1])?, lin(g, p[2])?);
-    let a = g.attention(q, k, v, None, heads, 1.0 / ((d / heads) as f32).sqrt())?;
-    g.linear(a, p[3].0, Some(p[3].1), None)
+    let qkv = g.linear(x, p[0].0, Some(p[0].1), None)?;
+    let a = g.attention_qkv(qkv, None, heads, 1.0 / ((d / heads) as f32).sqrt())?;
+    g.linear(a, p[1].0, Some(p[1].1), None)
 }

@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};
 use crate::model::convnext::{ConvNext, ConvNextConfig};
 use crate::model::fpn::{Fpn, FpnConfig};
-use crate::model::layers::{attention_params, linear_params, norm_params, Affine};
+use crate::model::layers::{cross_attention_params, linear_params, norm_params, Affine};
 use crate::model::vit::{Vit, VitConfig};
 use crate::model::weights::WeightReader;
 use serde::{Deserialize, Serialize};
@@ -123,7 +123,7 @@ impl PerceptionConfig {
 struct CrossBlock {
     norm_q: Affine,
     norm_kv: Affine,
-    attn: [Affine; 4],
+    attn: [Affine; 3], // q, k | v, out
     norm_mlp: Affine,
     mlp: [Affine; 2],
 }
@@ -133,7 +133,7 @@ impl CrossBlock {
         Ok(CrossBlock {
             norm_q: norm_params(g, r, &format!("{name}.norm_q"), d)?,
             norm_kv: norm_params(g, r, &format!("{name}.norm_kv"), d)?,
-            attn: attention_params(g, r, &format!("{name}.attn"), d)?,
+            attn: cross_attention_params(g, r, &format!("{name}.attn"), d)?,
             norm_mlp: norm_params(g, r, &format!("{name}.norm_mlp"), d)?,
             mlp: [
                 linear_params(g, r, &format!("{name}.mlp.0"), hidden, d)?,
@@ -148,15 +148,15 @@ impl CrossBlock {
         let lin = |g: &mut Graph, t, p: Affine, act| g.linear(t, p.0, Some(p.1), act);
         let q = g.layer_norm(x, Some(self.norm_q.0), Some(self.norm_q.1), LN_EPS)?;
         let kvn = g.layer_norm(kv, Some(self.norm_kv.0), Some(self.norm_kv.1), LN_EPS)?;
-        let (q, k, v) =
-            (lin(g, q, self.attn[0], None)?, lin(g, kvn, self.attn[1], None)?, lin(g, kvn, self.attn[2], None)?);
+        // k and v in one product, read in place.
+        let (q, kv) = (lin(g, q, self.attn[0], None)?, lin(g, kvn, self.attn[1], None)?);
         let scale = 1.0 / ((d / heads) as f32).sqrt();
         let a = if g.shape(kv).rank() == 4 {
-            g.grouped_attention(q, k, v, heads, scale)?
+            g.grouped_attention_kv(q, kv, heads, scale)?
         } else {
-            g.attention(q, k, v, None, heads, scale)?
+            g.attention_kv(q, kv, None, heads, scale)?
         };
-        let a = lin(g, a, self.attn[3], None)?;
+        let a = lin(g, a, self.attn[2], None)?;
         let x = g.add(x, a)?;
         let m = g.layer_norm(x, Some(self.norm_mlp.0), Some(self.norm_mlp.1), LN_EPS)?;
         let m = lin(g, m, self.mlp[0], Some(Activation::GeluErf))?;

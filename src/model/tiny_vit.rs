@@ -13,9 +13,10 @@
 //! - Neck: 1x1 to 256 channels, LayerNorm2d, 3x3, LayerNorm2d (no biases, eps 1e-6): the image embedding
 //!   [B, 256, S/16, S/16].
 //!
-//! At load: BatchNorm folds into its convolution (eps 1e-5), each attention's packed qkv (per head: q, k, v) splits
-//! into q, k and v linears, and `attention_biases` [heads, window^2] are gathered into the additive mask
-//! [1, heads, window^2, window^2] that the attention op takes.
+//! At load: BatchNorm folds into its convolution (eps 1e-5), each attention's qkv (packed per head: q, k, v) is
+//! reordered to q | k | v across heads, one linear whose output the attention reads in place, and
+//! `attention_biases` [heads, window^2] are gathered into the additive mask [1, heads, window^2, window^2] that the
+//! attention op takes.
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};
@@ -139,9 +140,8 @@ struct Merge {
 
 struct Block {
     norm: Affine,
-    q: Affine,
-    k: Affine,
-    v: Affine,
+    /// q | k | v, each with the heads side by side.
+    qkv: Affine,
     proj: Affine,
     /// [1, heads, window^2, window^2].
     bias: TensorId,
@@ -187,23 +187,22 @@ fn conv_bn(g: &mut Graph, r: &mut WeightReader, name: &str, w: [usize; 4]) -> Re
     ))
 }
 
-/// `name.qkv` [3 c, c], packed per head as (q, k, v), as three [c, c] linears with heads side by side.
-fn split_qkv(g: &mut Graph, r: &mut WeightReader, name: &str, c: usize, heads: usize) -> Result<[Affine; 3]> {
+/// `name.qkv` [3 c, c], packed per head as (q, k, v), reordered to q | k | v with the heads side by side in each.
+fn reorder_qkv(g: &mut Graph, r: &mut WeightReader, name: &str, c: usize, heads: usize) -> Result<Affine> {
     let w = r.take(&format!("{name}.qkv.weight"), &[3 * c, c])?;
     let b = r.take(&format!("{name}.qkv.bias"), &[3 * c])?;
     let hd = c / heads;
-    let part = |g: &mut Graph, which: usize, label: &str| -> Result<Affine> {
-        let mut wp = Vec::with_capacity(c * c);
-        let mut bp = Vec::with_capacity(c);
+    let mut wp = Vec::with_capacity(3 * c * c);
+    let mut bp = Vec::with_capacity(3 * c);
+    for which in 0..3 {
         for h in 0..heads {
             let row0 = h * 3 * hd + which * hd;
             wp.extend_from_slice(&w.data[row0 * c..(row0 + hd) * c]);
             bp.extend_from_slice(&b.data[row0..row0 + hd]);
         }
-        let wt = g.weight(&format!("{name}.{label}.weight"), Tensor::new([c, c], wp)?)?;
-        Ok((wt, g.weight(&format!("{name}.{label}.bias"), Tensor::new([c], bp)?)?))
-    };
-    Ok([part(g, 0, "q")?, part(g, 1, "k")?, part(g, 2, "v")?])
+    }
+    let wt = g.weight(&format!("{name}.qkv.weight"), Tensor::new([3 * c, c], wp)?)?;
+    Ok((wt, g.weight(&format!("{name}.qkv.bias"), Tensor::new([3 * c], bp)?)?))
 }
 
 /// `attention_biases` [heads, ws^2] gathered into [1, heads, ws^2, ws^2]: the bias of positions p1, p2 of a
@@ -248,12 +247,9 @@ impl TinyVit {
                 }
                 let (heads, ws) = (cfg.num_heads[i], cfg.window_sizes[i]);
                 let hidden = (c as f32 * cfg.mlp_ratio) as usize;
-                let [q, k, v] = split_qkv(g, r, &format!("{b}.attn"), c, heads)?;
                 stage.blocks.push(Block {
                     norm: norm_params(g, r, &format!("{b}.attn.norm"), c)?,
-                    q,
-                    k,
-                    v,
+                    qkv: reorder_qkv(g, r, &format!("{b}.attn"), c, heads)?,
                     proj: linear_params(g, r, &format!("{b}.attn.proj"), c, c)?,
                     bias: attention_bias(g, r, &format!("{b}.attn"), heads, ws)?,
                     local_conv: conv_bn(g, r, &format!("{b}.local_conv"), [c, 1, 3, 3])?,
@@ -374,9 +370,8 @@ impl TinyVit {
         let w = g.permute(w, &[0, 1, 3, 2, 4, 5])?;
         let w = g.reshape(w, [b * nw * nw, ws * ws, c])?;
         let h = g.layer_norm(w, Some(blk.norm.0), Some(blk.norm.1), LN_EPS)?;
-        let lin = |g: &mut Graph, p: Affine| g.linear(h, p.0, Some(p.1), None);
-        let (q, k, v) = (lin(g, blk.q)?, lin(g, blk.k)?, lin(g, blk.v)?);
-        let a = g.attention(q, k, v, Some(blk.bias), heads, 1.0 / ((c / heads) as f32).sqrt())?;
+        let qkv = g.linear(h, blk.qkv.0, Some(blk.qkv.1), None)?;
+        let a = g.attention_qkv(qkv, Some(blk.bias), heads, 1.0 / ((c / heads) as f32).sqrt())?;
         let a = g.linear(a, blk.proj.0, Some(blk.proj.1), None)?;
         // Windows back to the map, the padding cropped.
         let a = g.reshape(a, [b, nw, nw, ws, ws, c])?;

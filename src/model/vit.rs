@@ -7,7 +7,7 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};
-use crate::model::layers::{attention_params, linear_params, norm_params, self_attention, Affine};
+use crate::model::layers::{linear_params, norm_params, self_attention, self_attention_params, Affine};
 use crate::model::weights::WeightReader;
 use crate::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -89,7 +89,7 @@ impl VitConfig {
 
 struct Block {
     ln_1: Affine,
-    attn: [Affine; 4],
+    attn: [Affine; 2], // in_proj (q | k | v), out_proj
     ln_2: Affine,
     c_fc: Affine,
     c_proj: Affine,
@@ -135,7 +135,7 @@ impl Vit {
             let b = format!("transformer.resblocks.{i}");
             blocks.push(Block {
                 ln_1: norm_params(g, r, &format!("{b}.ln_1"), d)?,
-                attn: attention_params(g, r, &format!("{b}.attn"), d)?,
+                attn: self_attention_params(g, r, &format!("{b}.attn"), d)?,
                 ln_2: norm_params(g, r, &format!("{b}.ln_2"), d)?,
                 c_fc: linear_params(g, r, &format!("{b}.mlp.c_fc"), cfg.hidden(), d)?,
                 c_proj: linear_params(g, r, &format!("{b}.mlp.c_proj"), d, cfg.hidden())?,

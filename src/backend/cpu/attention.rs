@@ -15,22 +15,34 @@ pub struct AttentionShape {
     pub scale: f32,
     /// The mask's strides between batches and between heads (`graph::attention_mask_strides`).
     pub mask_strides: [usize; 2],
+    /// The row widths of q's and of the keys' and values' inputs: d when dense, more when packed
+    /// (`graph::AttentionCols`; the slices then start at their columns).
+    pub q_stride: usize,
+    pub kv_stride: usize,
 }
 
-/// One block of keys with its values, [B, len, D] each. Attention over several segments is attention over their
-/// concatenation, without building it (the action head's static memory plus its per-step time tokens).
+impl AttentionShape {
+    /// Whether every slice holds its rows: `rows` rows of `stride`, the last one read up to d.
+    fn holds(&self, len: usize, rows: usize, stride: usize) -> bool {
+        rows == 0 || len >= (rows - 1) * stride + self.d
+    }
+}
+
+/// One block of keys with its values, [B, len, D] each (rows kv_stride apart). Attention over several segments is
+/// attention over their concatenation, without building it (the action head's static memory plus its per-step time
+/// tokens).
 pub struct KeySegment<'a> {
     pub k: &'a [f32],
     pub v: &'a [f32],
     pub len: usize,
 }
 
-/// q [B, Lq, D] over the keys of every segment (Lk in all) -> out [B, Lq, D]; head h uses columns
+/// q [B, Lq, D] (rows q_stride apart) over the keys of every segment (Lk in all) -> out [B, Lq, D]; head h uses columns
 /// [h * dh, (h + 1) * dh). Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by gemm, all
 /// through strides.
 pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
-    let batch = q.len() / (s.lq * s.d);
+    let batch = out.len() / (s.lq * s.d);
     if few_queries_applies(s, mask.is_some()) {
         return few_queries(Tier::current(), q, segments, s, out);
     }
@@ -40,12 +52,12 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
         .into_par_iter()
         .map(|bh| {
             let (b, h) = (bh / s.heads, bh % s.heads);
-            let qb = &q[b * s.lq * s.d + h * dh..];
+            let qb = &q[b * s.lq * s.q_stride + h * dh..];
             let mut scores = vec![0.0f32; s.lq * s.lk];
             let mut col = 0;
             for seg in segments {
-                let kb = &seg.k[b * seg.len * s.d + h * dh..];
-                let k_transposed = View { rs: 1, cs: s.d as isize };
+                let kb = &seg.k[b * seg.len * s.kv_stride + h * dh..];
+                let k_transposed = View { rs: 1, cs: s.kv_stride as isize };
                 // Columns [col, col + len) of the score rows.
                 let dst = View { rs: s.lk as isize, cs: 1 };
                 gemm_view(
@@ -53,7 +65,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
                     seg.len,
                     dh,
                     qb,
-                    View::row_major(s.d),
+                    View::row_major(s.q_stride),
                     kb,
                     k_transposed,
                     &mut scores[col..],
@@ -78,7 +90,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
             let mut o = vec![0.0f32; s.lq * dh];
             let mut col = 0;
             for (i, seg) in segments.iter().enumerate() {
-                let vb = &seg.v[b * seg.len * s.d + h * dh..];
+                let vb = &seg.v[b * seg.len * s.kv_stride + h * dh..];
                 let pv = View { rs: s.lk as isize, cs: 1 };
                 gemm_view(
                     s.lq,
@@ -87,7 +99,7 @@ pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &A
                     &p[col..],
                     pv,
                     vb,
-                    View::row_major(s.d),
+                    View::row_major(s.kv_stride),
                     &mut o,
                     View::row_major(dh),
                     i > 0,
@@ -123,11 +135,12 @@ fn few_queries_applies(s: &AttentionShape, masked: bool) -> bool {
 /// key is ever transposed. On `tier` (the tests run each).
 fn few_queries(tier: Tier, q: &[f32], segments: &[KeySegment], s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
-    let batch = q.len() / (s.lq * s.d);
-    assert!(q.len() == batch * s.lq * s.d && s.lq <= FEW_QUERIES && dh.is_multiple_of(16));
+    let batch = out.len() / (s.lq * s.d);
+    assert!(s.holds(q.len(), batch * s.lq, s.q_stride) && s.lq <= FEW_QUERIES && dh.is_multiple_of(16));
     assert_eq!(segments.iter().map(|seg| seg.len).sum::<usize>(), s.lk);
     for seg in segments {
-        assert!(seg.k.len() >= batch * seg.len * s.d && seg.v.len() >= batch * seg.len * s.d);
+        let rows = batch * seg.len;
+        assert!(s.holds(seg.k.len(), rows, s.kv_stride) && s.holds(seg.v.len(), rows, s.kv_stride));
     }
     let heads: Vec<Vec<f32>> = (0..batch * s.heads)
         .into_par_iter()
@@ -183,7 +196,7 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize>(simd: S, t: FewQue
     // q_h transposed, [dh, 16].
     let mut qt = vec![0.0f32; dh * 16];
     for i in 0..s.lq {
-        for (dd, &x) in q[(b * s.lq + i) * s.d + h * dh..][..dh].iter().enumerate() {
+        for (dd, &x) in q[(b * s.lq + i) * s.q_stride + h * dh..][..dh].iter().enumerate() {
             qt[dd * 16 + i] = x;
         }
     }
@@ -194,14 +207,14 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize>(simd: S, t: FewQue
     let scale = simd.splat_f32s(s.scale);
     let mut col = 0;
     for seg in segments {
-        let kb = &seg.k[b * seg.len * s.d + h * dh..];
+        let kb = &seg.k[b * seg.len * s.kv_stride + h * dh..];
         for j0 in (0..seg.len).step_by(KB) {
             let n = (seg.len - j0).min(KB);
-            let keys: [&[f32]; KB] = std::array::from_fn(|r| &kb[(j0 + r.min(n - 1)) * s.d..][..dh]);
+            let keys: [&[f32]; KB] = std::array::from_fn(|r| &kb[(j0 + r.min(n - 1)) * s.kv_stride..][..dh]);
             // The keys come from L3 (the action head's memory is computed once, then read by every evaluation),
-            // a row of dh floats every s.d: prefetch the next block's.
+            // a row of dh floats every kv_stride: prefetch the next block's.
             for r in 0..KB.min(seg.len.saturating_sub(j0 + KB)) {
-                prefetch_row(&kb[(j0 + KB + r) * s.d..][..dh]);
+                prefetch_row(&kb[(j0 + KB + r) * s.kv_stride..][..dh]);
             }
             let mut acc = [[simd.splat_f32s(0.0); Q]; KB];
             for dd in 0..dh {
@@ -248,15 +261,15 @@ fn few_queries_head<S: Simd, const KB: usize, const Q: usize>(simd: S, t: FewQue
         let mut acc = [[simd.splat_f32s(0.0); Q]; KB];
         let mut col = 0;
         for seg in segments {
-            let vb = &seg.v[b * seg.len * s.d + h * dh + d0..];
+            let vb = &seg.v[b * seg.len * s.kv_stride + h * dh + d0..];
             for j in 0..seg.len {
                 if d0 == 0 && j + 8 < seg.len {
                     // The first pass brings each value row (dh floats, strided like the keys) in whole.
-                    prefetch_row(&vb[(j + 8) * s.d..][..dh]);
+                    prefetch_row(&vb[(j + 8) * s.kv_stride..][..dh]);
                 }
                 let p: [S::f32s; Q] =
                     std::array::from_fn(|c| unsafe { simd::load::<S>(st.as_ptr().add((col + j) * 16 + c * lanes)) });
-                for (acc, &v) in acc.iter_mut().zip(&vb[j * s.d..][..KB]) {
+                for (acc, &v) in acc.iter_mut().zip(&vb[j * s.kv_stride..][..KB]) {
                     let v = simd.splat_f32s(v);
                     for (a, p) in acc.iter_mut().zip(&p) {
                         *a = simd.mul_add_e_f32s(v, *p, *a);
@@ -314,33 +327,38 @@ fn exp<S: Simd>(simd: S, x: S::f32s) -> S::f32s {
     simd.select_f32s(simd.equal_f32s(x, x), simd.mul_f32s(p, pow2), x)
 }
 
+/// The shape of a grouped attention: S keys a group, D = heads * head_dim, and the row width of the keys' and
+/// values' input (D when dense, more when packed: the slices then start at their columns).
+pub struct GroupedShape {
+    pub keys: usize,
+    pub d: usize,
+    pub kv_stride: usize,
+    pub heads: usize,
+    pub scale: f32,
+}
+
 /// q [B, G, D], k and v [B, G, S, D] -> out [B, G, D]: query g attends only to the S keys of group g.
-pub fn grouped_attention(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    s_keys: usize,
-    d: usize,
-    heads: usize,
-    scale: f32,
-    out: &mut [f32],
-) {
-    let dh = d / heads;
+pub fn grouped_attention(q: &[f32], k: &[f32], v: &[f32], s: &GroupedShape, out: &mut [f32]) {
+    let (d, keys, stride) = (s.d, s.keys, s.kv_stride);
+    let dh = d / s.heads;
     out.par_chunks_mut(d).enumerate().for_each(|(g, o)| {
-        let kg = &k[g * s_keys * d..(g + 1) * s_keys * d];
-        let vg = &v[g * s_keys * d..(g + 1) * s_keys * d];
-        let mut scores = vec![0.0f32; s_keys];
-        let mut p = vec![0.0f32; s_keys];
-        for h in 0..heads {
+        // Key (or value) j of head h: the same columns of k's and of v's slice.
+        let row = |j: usize, h: usize| {
+            let at = (g * keys + j) * stride + h * dh;
+            at..at + dh
+        };
+        let mut scores = vec![0.0f32; keys];
+        let mut p = vec![0.0f32; keys];
+        for h in 0..s.heads {
             let qh = &q[g * d + h * dh..][..dh];
             for (j, sc) in scores.iter_mut().enumerate() {
-                *sc = qh.iter().zip(&kg[j * d + h * dh..][..dh]).map(|(a, b)| a * b).sum::<f32>() * scale;
+                *sc = qh.iter().zip(&k[row(j, h)]).map(|(a, b)| a * b).sum::<f32>() * s.scale;
             }
             softmax_row(&scores, &mut p);
             let oh = &mut o[h * dh..(h + 1) * dh];
             oh.fill(0.0);
             for (j, &pj) in p.iter().enumerate() {
-                oh.iter_mut().zip(&vg[j * d + h * dh..][..dh]).for_each(|(o, v)| *o += pj * v);
+                oh.iter_mut().zip(&v[row(j, h)]).for_each(|(o, v)| *o += pj * v);
             }
         }
     });
@@ -403,7 +421,16 @@ mod tests {
         let mut rng = Rng::new(12);
         let (lq, heads, dh, lens) = (13, 2, 32, [11usize, 6]);
         let d = heads * dh;
-        let s = AttentionShape { lq, lk: lens.iter().sum(), d, heads, scale: 0.2, mask_strides: [0, 0] };
+        let s = AttentionShape {
+            lq,
+            lk: lens.iter().sum(),
+            d,
+            heads,
+            scale: 0.2,
+            mask_strides: [0, 0],
+            q_stride: d,
+            kv_stride: d,
+        };
         let q = Tensor::randn([lq * d], 1.0, &mut rng).data;
         let segs: Vec<_> = lens
             .iter()
@@ -461,6 +488,8 @@ mod tests {
                     heads: *heads,
                     scale: 1.0 / (*dh as f32).sqrt(),
                     mask_strides: [0, 0],
+                    q_stride: d,
+                    kv_stride: d,
                 };
                 let q = Tensor::randn([batch * lq * d], 1.0, &mut rng).data;
                 let segs: Vec<_> = lens

@@ -506,21 +506,33 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             layout::dilate(ins[0], xs[2], xs[3], *radius, out)
         }
         Op::Softmax => elementwise::softmax(ins[0], os.last(), out),
-        Op::Attention { heads, scale, split } => {
+        Op::Attention { heads, scale, split, cols } => {
             use attention::KeySegment;
-            let seg = |i: usize| KeySegment { k: ins[i], v: ins[i + 1], len: shape(i).dims()[1] };
+            // Packed inputs are read from their columns on, rows as wide as the input.
+            let seg = |i: usize| KeySegment { k: &ins[i][cols.k..], v: &ins[i + 1][cols.v..], len: shape(i).dims()[1] };
             let (segments, mask) =
                 if *split { (vec![seg(1), seg(3)], None) } else { (vec![seg(1)], ins.get(3).copied()) };
             let sq = shape(0).dims();
             let lk = segments.iter().map(|s| s.len).sum::<usize>();
             let mask_strides =
                 if mask.is_some() { crate::graph::attention_mask_strides(shape(3).dims()) } else { [0, 0] };
-            let s = attention::AttentionShape { lq: sq[1], lk, d: sq[2], heads: *heads, scale: *scale, mask_strides };
-            attention::attention(ins[0], &segments, mask, &s, out)
+            let s = attention::AttentionShape {
+                lq: sq[1],
+                lk,
+                d: os.last(),
+                heads: *heads,
+                scale: *scale,
+                mask_strides,
+                q_stride: sq[2],
+                kv_stride: shape(1).last(),
+            };
+            attention::attention(&ins[0][cols.q..], &segments, mask, &s, out)
         }
-        Op::GroupedAttention { heads, scale } => {
+        Op::GroupedAttention { heads, scale, cols } => {
             let sk = shape(1).dims();
-            attention::grouped_attention(ins[0], ins[1], ins[2], sk[2], sk[3], *heads, *scale, out)
+            let s =
+                attention::GroupedShape { keys: sk[2], d: os.last(), kv_stride: sk[3], heads: *heads, scale: *scale };
+            attention::grouped_attention(ins[0], &ins[1][cols.k..], &ins[2][cols.v..], &s, out)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();

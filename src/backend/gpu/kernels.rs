@@ -793,12 +793,13 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let rows = os.numel() / n;
             one(k("norm.wgsl", "softmax"), Params::default().u(rows).u(n).done(), vec![x, out], fold(name, rows, 1)?)
         }
-        Op::Attention { heads, scale, split } => {
+        Op::Attention { heads, scale, split, cols } => {
             let sq = shape(0).dims();
+            let d = os.last();
             let lk1 = shape(1).dims()[1];
             let lk = if *split { lk1 + shape(3).dims()[1] } else { lk1 };
             let has_mask = !split && node.inputs.len() > 3;
-            let tiling = AttentionTiling::new(sq[2] / heads, sq[1]);
+            let tiling = AttentionTiling::new(d / heads, sq[1]);
             let splits = tiling.key_splits(sq[1], lk, heads * sq[0], rule.large_from, key_splits);
             let keys_a_split = lk.div_ceil(tiling.queries).div_ceil(splits) * tiling.queries;
             let splits = lk.div_ceil(keys_a_split); // none empty
@@ -806,8 +807,8 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let params = Params::default()
                 .u(sq[1])
                 .u(lk)
-                .u(sq[2])
-                .u(sq[2] / heads)
+                .u(d)
+                .u(d / heads)
                 .f(*scale)
                 .u(has_mask as usize)
                 .u(mask_strides[0])
@@ -817,13 +818,19 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 .u(splits)
                 .u(keys_a_split)
                 .u(0)
+                .u(0)
+                .u(sq[2])
+                .u(shape(1).last())
+                .u(cols.q)
+                .u(cols.k)
+                .u(cols.v)
                 .done();
             let (mask, k2, v2) = if *split {
                 (Bind::Dummy, Bind::Tensor(node.inputs[3]), Bind::Tensor(node.inputs[4]))
             } else {
                 (opt(node, 3), Bind::Dummy, Bind::Dummy)
             };
-            let (hd, kernel) = (sq[2] / heads, k("attention.wgsl", tiling.entry()));
+            let (hd, kernel) = (d / heads, k("attention.wgsl", tiling.entry()));
             let mut binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), mask, out, k2, v2];
             if let Some(sg) = rule.subgroup.filter(|sg| splits == 1 && attention_subgroup_fits(hd, sg.min)) {
                 // A block of 16 queries a subgroup (8 in the wide form, for heads past four columns a lane), as many
@@ -845,7 +852,7 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
             let scratch = Bind::Scratch((splits * sq[0] * heads * tiling.queries * (hd + 2) * 4) as u64);
             binds.push(scratch);
             let n = os.numel();
-            let combine = Params::default().u(n).u(sq[1]).u(sq[2]).u(hd).u(splits).u(tiling.queries).done();
+            let combine = Params::default().u(n).u(sq[1]).u(d).u(hd).u(splits).u(tiling.queries).done();
             Ok(vec![
                 DispatchDesc { kernel, params, binds, workgroups: grid(name, splits, *heads, sq[0])? },
                 DispatchDesc {
@@ -856,20 +863,32 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 },
             ])
         }
-        Op::GroupedAttention { heads, scale } => {
+        Op::GroupedAttention { heads, scale, cols } => {
             let sk = shape(1).dims();
-            let n = sk[0] * sk[1] * heads;
-            let hd = sk[3] / heads;
-            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(hd).f(*scale);
+            let (n, d) = (sk[0] * sk[1] * heads, os.last());
+            let hd = d / heads;
+            // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves; four columns a
+            // lane: head dims up to 4x the smallest subgroup.
+            let subgroup = rule.subgroup.filter(|sg| hd % 4 == 0 && hd <= 4 * sg.min as usize);
+            let blocks = subgroup.map_or(1, |sg| (64 / sg.max.min(64)) as usize);
+            let params = Params::default()
+                .u(n)
+                .u(*heads)
+                .u(sk[2])
+                .u(d)
+                .u(hd)
+                .f(*scale)
+                .u(blocks)
+                .u(sk[3])
+                .u(cols.k)
+                .u(cols.v)
+                .done();
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
-            // Four columns a lane: head dims up to 4x the smallest subgroup.
-            if let Some(sg) = rule.subgroup.filter(|sg| hd % 4 == 0 && hd <= 4 * sg.min as usize) {
-                // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves.
-                let blocks = (64 / sg.max.min(64)) as usize;
+            if subgroup.is_some() {
                 let kernel = k("attention.wgsl", "grouped_attention_subgroup");
-                return one(kernel, params.u(blocks).done(), binds, fold(name, n.div_ceil(blocks), 1)?);
+                return one(kernel, params, binds, fold(name, n.div_ceil(blocks), 1)?);
             }
-            one(k("attention.wgsl", "grouped_attention"), params.done(), binds, fold(name, n, 1)?)
+            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 1)?)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
