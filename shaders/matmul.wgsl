@@ -35,6 +35,9 @@ struct MatmulParams {
 @group(0) @binding(3) var<storage, read_write> bias: array<S>;     // [N] or [M] (a dummy when bias_mode 0)
 @group(0) @binding(4) var<storage, read_write> c: array<S>;        // [batch, M, N]
 @group(0) @binding(5) var<storage, read_write> res: array<S>;      // [batch, M, N] (a dummy unless residual)
+@group(0) @binding(3) var<storage, read_write> bias4: array<vec4<S>>; // bias, c and res four at a time
+@group(0) @binding(4) var<storage, read_write> c4: array<vec4<S>>;
+@group(0) @binding(5) var<storage, read_write> res4: array<vec4<S>>;
 
 // k-major, as vec4s along the tile so that the product reads one per operand: A[m0 + r, k0 + kk] at
 // [kk * 16 + r / 4][r % 4], B'[k0 + kk, n0 + c] at [kk * 16 + c / 4][c % 4].

@@ -21,9 +21,14 @@ fn a_run(a_base: u32, row: u32, k: u32) -> vec4<f32> {
     return vec4<f32>(a4[(a_base + row * p.k + k) / 4u]);
 }
 
-@compute @workgroup_size(64)
-fn matmul_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
-                   @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+// Where a thread's block of C lies: its first row and its first column.
+struct BlockAt {
+    m0: u32,
+    col: u32,
+}
+
+// The product into the thread's accumulators, for either epilogue below.
+fn multiply_subgroup(wid: vec3<u32>, sg: u32, sg_size: u32, lane: u32) -> BlockAt {
     let threads = 64u / p.row_groups; // a group's, a multiple of the subgroup size (kernels.rs)
     let q = sg * sg_size + lane;
     let m0 = (wid.y * p.row_groups + q / threads) * SG_ROWS;
@@ -66,11 +71,49 @@ fn matmul_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) 
         }
         fma_broadcast_rows(a_lo, a_hi, b0, b1, b2, b3);
     }
-    if (!in_n) { return; }
+    return BlockAt(m0, col);
+}
+
+// Any N: each element through store_run.
+@compute @workgroup_size(64)
+fn matmul_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+                   @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let at = multiply_subgroup(wid, sg, sg_size, lane);
+    if (at.col >= p.n) { return; }
     for (var r = 0u; r < 8u; r++) {
-        if (m0 + r < p.m) { store_run(wid.z, m0 + r, col, block_acc(r, 0u)); }
-        if (m0 + 8u + r < p.m) { store_run(wid.z, m0 + 8u + r, col, block_acc(r, 1u)); }
+        if (at.m0 + r < p.m) { store_run(wid.z, at.m0 + r, at.col, block_acc(r, 0u)); }
+        if (at.m0 + 8u + r < p.m) { store_run(wid.z, at.m0 + 8u + r, at.col, block_acc(r, 1u)); }
     }
+}
+
+// N % 4 == 0: a thread's runs are whole and 16-byte aligned, so its column bias is one load and each row's run one
+// vec4 through the epilogue, read and stored through the vec4 views (an entry point of its own: no entry point may
+// use a binding's two views).
+@compute @workgroup_size(64)
+fn matmul_subgroup_runs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+                        @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let at = multiply_subgroup(wid, sg, sg_size, lane);
+    if (at.col >= p.n) { return; }
+    var col_bias = vec4<f32>(0.0);
+    if (p.bias_mode == 1u) { col_bias = vec4<f32>(bias4[at.col / 4u]); }
+    for (var r = 0u; r < 8u; r++) {
+        if (at.m0 + r < p.m) { store_run4(wid.z, at.m0 + r, at.col, block_acc(r, 0u) + col_bias); }
+        if (at.m0 + 8u + r < p.m) { store_run4(wid.z, at.m0 + 8u + r, at.col, block_acc(r, 1u) + col_bias); }
+    }
+}
+
+// store_run for a whole run with its column bias added: a row's bias, the activation, one vec4 of the residual,
+// one vec4 store.
+fn store_run4(batch: u32, row: u32, col: u32, v4: vec4<f32>) {
+    var v = v4;
+    if (p.bias_mode == 2u) { v += f32(bias4[row / 4u][row % 4u]); }
+    if (p.act != 0u) {
+        v = vec4<f32>(activate(v.x, p.act, 1.0), activate(v.y, p.act, 1.0), activate(v.z, p.act, 1.0),
+                      activate(v.w, p.act, 1.0));
+    }
+    let at = ((batch * p.m + row) * p.n + col) / 4u;
+    if (p.residual == 1u) { v += vec4<f32>(res4[at]); }
+    c4[at] = vec4<S>(v);
 }
 
 // The implicit-GEMM convolution (matmul.wgsl's conv2d_gemm: groups = 1, NCHW) on the same threads and broadcasts:
@@ -94,9 +137,8 @@ fn im2col_gather(x_base: u32, k: u32, iy0: vec4<u32>, ix0: vec4<u32>, on_map: ve
     return v;
 }
 
-@compute @workgroup_size(64)
-fn conv2d_gemm_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
-                        @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+// The convolution's product into the thread's accumulators, for either epilogue below.
+fn convolve_subgroup(wid: vec3<u32>, sg: u32, sg_size: u32, lane: u32) -> BlockAt {
     let groups = cv.row_groups;
     let threads = 64u / groups;
     let q = sg * sg_size + lane;
@@ -119,9 +161,39 @@ fn conv2d_gemm_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup
                            im2col_gather(x_base, k + 2u, iy0, ix0, on_map),
                            im2col_gather(x_base, k + 3u, iy0, ix0, on_map));
     }
-    if (col >= pixels) { return; }
+    return BlockAt(m0, col);
+}
+
+// Any output size: each element through store_conv_run.
+@compute @workgroup_size(64)
+fn conv2d_gemm_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+                        @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let at = convolve_subgroup(wid, sg, sg_size, lane);
+    if (at.col >= cv.oh * cv.ow) { return; }
     for (var r = 0u; r < 8u; r++) {
-        if (m0 + r < cv.o) { store_conv_run(wid.z, m0 + r, col, block_acc(r, 0u)); }
-        if (m0 + 8u + r < cv.o) { store_conv_run(wid.z, m0 + 8u + r, col, block_acc(r, 1u)); }
+        if (at.m0 + r < cv.o) { store_conv_run(wid.z, at.m0 + r, at.col, block_acc(r, 0u)); }
+        if (at.m0 + 8u + r < cv.o) { store_conv_run(wid.z, at.m0 + 8u + r, at.col, block_acc(r, 1u)); }
+    }
+}
+
+// Output maps of a multiple of four pixels: matmul_subgroup_runs' epilogue, a vec4 per row's run.
+@compute @workgroup_size(64)
+fn conv2d_gemm_subgroup_runs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
+                             @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let at = convolve_subgroup(wid, sg, sg_size, lane);
+    let pixels = cv.oh * cv.ow;
+    if (at.col >= pixels) { return; }
+    for (var r = 0u; r < 16u; r++) {
+        let row = at.m0 + r;
+        if (row >= cv.o) { break; }
+        var v = block_acc(r % 8u, r / 8u);
+        if (cv.has_bias == 1u) { v += f32(bias[row]); }
+        if (cv.act != 0u) {
+            v = vec4<f32>(activate(v.x, cv.act, 1.0), activate(v.y, cv.act, 1.0), activate(v.z, cv.act, 1.0),
+                          activate(v.w, cv.act, 1.0));
+        }
+        let i = ((wid.z * cv.o + row) * pixels + at.col) / 4u;
+        if (cv.residual == 1u) { v += vec4<f32>(res4[i]); }
+        c4[i] = vec4<S>(v);
     }
 }

@@ -305,16 +305,24 @@ fn conv_family() {
             })
         })
         .collect();
-    // The epilogues fused at load (an activation, then a residual): on the implicit GEMM and on the 1x1 matmul.
-    for (name, ws, p) in [("3x3 pad 1", [70, 6, 3, 3], 1), ("1x1", [70, 6, 1, 1], 0)] {
-        cases.push(case(&format!("conv2d {name}, GELU, + r (fused)"), TRANSCENDENTAL, |b| {
-            let x = b.input(&[2, 6, 11, 13], 1.0);
-            let r = b.input(&[2, 70, 11, 13], 1.0);
-            let (w, bias) = (b.weight(&ws, 0.3), b.weight(&[70], 1.0));
-            let y = b.g.conv2d(x, w, Some(bias), [1, 1], [p, p], 1)?;
-            let y = b.g.unary(y, Activation::GeluErf)?;
-            b.g.add(y, r)
-        }));
+    // The epilogues fused at load (an activation, then a residual): on the implicit GEMM and on the 1x1 matmul,
+    // element by element (6 channels, 143 pixels) and, on the subgroup kernels, a vec4 a run (8 channels, 120
+    // pixels; 68 outputs: whole runs of per-row bias for the 1x1).
+    let fused = [(3, 70, 6, [11, 13]), (1, 70, 6, [11, 13]), (3, 70, 8, [12, 10]), (1, 68, 8, [12, 10])];
+    for (kernel, o, c, [h, w]) in fused {
+        cases.push(case(
+            &format!("conv2d {kernel}x{kernel} {c} to {o} over {h} x {w}, GELU, + r (fused)"),
+            TRANSCENDENTAL,
+            |b| {
+                let x = b.input(&[2, c, h, w], 1.0);
+                let r = b.input(&[2, o, h, w], 1.0);
+                let (w, bias) = (b.weight(&[o, c, kernel, kernel], 0.3), b.weight(&[o], 1.0));
+                let p = kernel / 2;
+                let y = b.g.conv2d(x, w, Some(bias), [1, 1], [p, p], 1)?;
+                let y = b.g.unary(y, Activation::GeluErf)?;
+                b.g.add(y, r)
+            },
+        ));
     }
     check_forced(cases);
 }

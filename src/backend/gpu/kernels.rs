@@ -278,7 +278,10 @@ fn matmul_desc(
     }
     if let Some(g) = row_groups {
         let workgroups = grid(name, n.div_ceil(256 / g), m.div_ceil(16 * g), batch)?;
-        return Ok(DispatchDesc { kernel: k("matmul.wgsl", "matmul_subgroup"), params, binds, workgroups });
+        // Whole runs of four columns, and a per-row bias read as vec4s only where it is whole ones too.
+        let runs = n % 4 == 0 && (bias_mode != 2 || m % 4 == 0);
+        let entry = if runs { "matmul_subgroup_runs" } else { "matmul_subgroup" };
+        return Ok(DispatchDesc { kernel: k("matmul.wgsl", entry), params, binds, workgroups });
     }
     if vec4 && large_tiles(m, n, batch, rule.large_from) {
         let workgroups = grid(name, n.div_ceil(128), m.div_ceil(128), batch)?;
@@ -656,7 +659,9 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                     let mut params = params;
                     params[CONV_ROW_GROUPS] = g as u32;
                     let workgroups = grid(name, pixels.div_ceil(256 / g), ws[0].div_ceil(16 * g), xs[0])?;
-                    return one(k("matmul.wgsl", "conv2d_gemm_subgroup"), params, binds, workgroups);
+                    // Whole runs of four pixels: matmul_subgroup_runs' vec4 epilogue.
+                    let entry = if pixels % 4 == 0 { "conv2d_gemm_subgroup_runs" } else { "conv2d_gemm_subgroup" };
+                    return one(k("matmul.wgsl", entry), params, binds, workgroups);
                 }
                 let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], rule.large_from) {
                     true => ("conv2d_gemm_128", 128),
@@ -1130,9 +1135,11 @@ mod tests {
             let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(SG8), None), KeySplits::Auto).unwrap();
             (d[0].kernel.entry, d[0].params[10], d[0].workgroups)
         };
-        assert_eq!(kernel(260, 64, 64, false), ("matmul_subgroup", 4, [1, 5, 1]));
+        assert_eq!(kernel(260, 64, 64, false), ("matmul_subgroup_runs", 4, [1, 5, 1]));
+        // Columns that end in a partial run take the element-wise epilogue.
+        assert_eq!(kernel(260, 64, 67, true), ("matmul_subgroup", 2, [1, 9, 1]));
         // The action head's 16-row linears on a software adapter (one workgroup of 16 x 256), on a card few_rows.
-        assert_eq!(kernel(16, 64, 64, true), ("matmul_subgroup", 1, [1, 1, 1]));
+        assert_eq!(kernel(16, 64, 64, true), ("matmul_subgroup_runs", 1, [1, 1, 1]));
         let on_card = rule(Auto, false, Some(SG32), None);
         let mut g = Graph::new();
         let (x, w) = (g.input("x", [16, 64]).unwrap(), g.input("w", [64, 64]).unwrap());
@@ -1142,7 +1149,7 @@ mod tests {
             lower(&g, g.nodes.last().unwrap(), on_card, KeySplits::Auto).unwrap()[0].kernel.entry,
             "linear_few_rows"
         );
-        assert_eq!(kernel(197, 64, 768, true), ("matmul_subgroup", 1, [3, 13, 1]));
+        assert_eq!(kernel(197, 64, 768, true), ("matmul_subgroup_runs", 1, [3, 13, 1]));
         // Vec4 loads only.
         assert_eq!(kernel(197, 63, 768, true).0, "matmul_scalar");
         // Dense convolutions on the same rule, any shape: ConvNeXt-Base's stem at 448 px (128 outputs over 112 x 112
@@ -1157,7 +1164,8 @@ mod tests {
             let d = lower(&g, g.nodes.last().unwrap(), rule(Auto, true, Some(SG8), None), KeySplits::Auto).unwrap();
             (d[0].kernel.entry, d[0].params[CONV_ROW_GROUPS], d[0].workgroups)
         };
-        assert_eq!(conv(2, 3, 448, 128, 4, 4), ("conv2d_gemm_subgroup", 1, [49, 8, 2]));
+        assert_eq!(conv(2, 3, 448, 128, 4, 4), ("conv2d_gemm_subgroup_runs", 1, [49, 8, 2]));
+        assert_eq!(conv(1, 3, 30, 128, 4, 4).0, "conv2d_gemm_subgroup"); // 7 x 7 pixels
         assert_eq!(conv(1, 16, 16, 16, 3, 1), ("conv2d_gemm", 0, [4, 1, 1]));
         // Depthwise at stride 1: runs of four outputs where barrier-free, the workgroup-memory tile elsewhere.
         let depthwise = |rule: MatmulRule, stride| {
