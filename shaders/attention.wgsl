@@ -320,16 +320,12 @@ struct GroupedParams {
     head_dim: u32,
     scale: f32,
     sg_blocks: u32,  // grouped_attention_subgroup only: the subgroups of a workgroup that take a (query, head)
-    kv_stride: u32,  // the width of gk's and gv's rows: d dense, more when packed, k and v from k_col and v_col
-    k_col: u32,
-    v_col: u32,
     _pad1: u32,
-    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> gp: GroupedParams;
 @group(0) @binding(1) var<storage, read_write> gq: array<S>; // [batch * groups, d]
-@group(0) @binding(2) var<storage, read_write> gk: array<S>; // [batch * groups, keys, kv_stride]
-@group(0) @binding(3) var<storage, read_write> gv: array<S>; // [batch * groups, keys, kv_stride]
+@group(0) @binding(2) var<storage, read_write> gk: array<S>; // [batch * groups, keys, d]
+@group(0) @binding(3) var<storage, read_write> gv: array<S>; // [batch * groups, keys, d]
 @group(0) @binding(4) var<storage, read_write> go: array<S>; // [batch * groups, d]
 
 const GROUP_WG: u32 = 64u;
@@ -361,7 +357,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         let s = s0 + lid;
         var score = NEG_BIG;
         if (s < gp.keys) {
-            let kbase = (g * gp.keys + s) * gp.kv_stride + gp.k_col + col0;
+            let kbase = (g * gp.keys + s) * gp.d + col0;
             var dot = 0.0;
             for (var j = 0u; j < hd; j++) { dot += g_query[j] * f32(gk[kbase + j]); }
             score = dot;
@@ -380,7 +376,7 @@ fn grouped_attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         let n_keys = min(GROUP_WG, gp.keys - s0);
         for (var kk = 0u; kk < n_keys; kk++) {
             let w = g_weight[kk];
-            let vbase = (g * gp.keys + s0 + kk) * gp.kv_stride + gp.v_col + col0;
+            let vbase = (g * gp.keys + s0 + kk) * gp.d + col0;
             l += w;
             if (lid < hd) { acc0 += w * f32(gv[vbase + lid]); }
             if (lid + GROUP_WG < hd) { acc1 += w * f32(gv[vbase + lid + GROUP_WG]); }

@@ -341,13 +341,13 @@ fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
     var l = 0.0;
     var m = NEG_BIG;
     for (var s = 0u; s < gp.keys; s++) {
-        let at = (g * gp.keys + s) * gp.kv_stride + col;
+        let at = (g * gp.keys + s) * gp.d + col;
         var key = vec4<f32>(0.0);
         var value = vec4<f32>(0.0);
         if (mine) {
             for (var u = 0u; u < 4u; u++) {
-                key[u] = f32(gk[at + gp.k_col + u]);
-                value[u] = f32(gv[at + gp.v_col + u]);
+                key[u] = f32(gk[at + u]);
+                value[u] = f32(gv[at + u]);
             }
         }
         let score = subgroupAdd(dot(query, key));

@@ -619,12 +619,6 @@ fn attention_family() {
             },
         ));
     }
-    for (bsz, g, s, d, heads) in [(2, 12, 9, 32, 4), (1, 3, 70, 128, 1), (1, 5, 7, 12, 3)] {
-        cases.push(case(&format!("grouped attention q[{bsz},{g},{d}] packed kv[..,{s},2x{d}]"), TRANSCENDENTAL, |b| {
-            let (q, kv) = (b.input(&[bsz, g, d], 1.0), b.input(&[bsz, g, s, 2 * d], 1.0));
-            b.g.grouped_attention_kv(q, kv, heads, 1.0 / ((d / heads) as f32).sqrt())
-        }));
-    }
     check_forced(cases);
 }
 
@@ -753,7 +747,7 @@ fn split_attention_equals_attention_over_the_concatenation() {
 }
 
 /// Packed attention against dense attention over the packed columns, sliced out: q | k | v, k | v with a mask,
-/// two packed key segments, grouped k | v. On the CPU and, where there is one, the GPU adapter.
+/// two packed key segments. On the CPU and, where there is one, the GPU adapter.
 #[test]
 fn packed_attention_equals_attention_over_the_sliced_columns() {
     let mut g = Graph::new();
@@ -761,18 +755,15 @@ fn packed_attention_equals_attention_over_the_sliced_columns() {
     let qkv = g.input("qkv", [2, 11, 3 * d]).unwrap();
     let kv = g.input("kv", [2, 7, 2 * d]).unwrap();
     let kv2 = g.input("kv2", [2, 3, 2 * d]).unwrap();
-    let grouped = g.input("grouped", [2, 11, 5, 2 * d]).unwrap();
     let mask = g.input("mask", [11, 7]).unwrap();
     let cols = |g: &mut Graph, t, axis, i: usize| g.slice(t, axis, i * d, (i + 1) * d).unwrap();
     let (q, k, v) = (cols(&mut g, qkv, 2, 0), cols(&mut g, qkv, 2, 1), cols(&mut g, qkv, 2, 2));
     let (k1, v1) = (cols(&mut g, kv, 2, 0), cols(&mut g, kv, 2, 1));
     let (k2, v2) = (cols(&mut g, kv2, 2, 0), cols(&mut g, kv2, 2, 1));
-    let (gk, gv) = (cols(&mut g, grouped, 3, 0), cols(&mut g, grouped, 3, 1));
     let pairs = [
         (g.attention_qkv(qkv, None, 3, 0.3).unwrap(), g.attention(q, k, v, None, 3, 0.3).unwrap()),
         (g.attention_kv(q, kv, Some(mask), 2, 0.3).unwrap(), g.attention(q, k1, v1, Some(mask), 2, 0.3).unwrap()),
         (g.attention_split_kv(q, kv, kv2, 2, 0.3).unwrap(), g.attention_split(q, (k1, v1), (k2, v2), 2, 0.3).unwrap()),
-        (g.grouped_attention_kv(q, grouped, 4, 0.3).unwrap(), g.grouped_attention(q, gk, gv, 4, 0.3).unwrap()),
     ];
     for (packed, sliced) in pairs {
         g.output(packed);

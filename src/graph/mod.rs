@@ -141,7 +141,6 @@ pub enum Op {
     GroupedAttention {
         heads: usize,
         scale: f32,
-        cols: AttentionCols,
     },
     /// NCHW nearest upsampling with PyTorch's legacy rule src = floor(dst * in / out).
     UpsampleNearest {
@@ -215,7 +214,8 @@ impl Op {
 
 /// Where an attention's q, k and v start in their inputs' rows: D columns from these, each row as wide as its
 /// input's last dim. One linear's packed output (q | k | v, or k | v) is read in place, so a projection is one
-/// product, not three. Both key segments of a split attention share k's and v's. Dense inputs are all 0.
+/// product, not three. Both key segments of a split attention share k's and v's. Dense inputs are all 0. (The
+/// grouped attention's keys stay dense: see `model::perception`'s `KeysValues`.)
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct AttentionCols {
     pub q: usize,
@@ -751,29 +751,11 @@ impl Graph {
         self.push(op, ins, Shape::new([batch, lq, d]))
     }
 
-    /// Patch-grouped attention of q [B, G, D] over k and v [B, G, S, D] (Op::GroupedAttention).
     pub fn grouped_attention(
         &mut self,
         q: TensorId,
         k: TensorId,
         v: TensorId,
-        heads: usize,
-        scale: f32,
-    ) -> Result<TensorId> {
-        self.grouped_attention_at(q, (k, v), AttentionCols::default(), heads, scale)
-    }
-
-    /// `grouped_attention` over one linear's packed output kv [B, G, S, 2D] (k | v), read in place.
-    pub fn grouped_attention_kv(&mut self, q: TensorId, kv: TensorId, heads: usize, scale: f32) -> Result<TensorId> {
-        let d = self.shape(q).last();
-        self.grouped_attention_at(q, (kv, kv), AttentionCols { q: 0, k: 0, v: d }, heads, scale)
-    }
-
-    fn grouped_attention_at(
-        &mut self,
-        q: TensorId,
-        (k, v): (TensorId, TensorId),
-        cols: AttentionCols,
         heads: usize,
         scale: f32,
     ) -> Result<TensorId> {
@@ -784,14 +766,15 @@ impl Graph {
             && sk == sv
             && sk.dims()[0] == sq.dims()[0]
             && sk.dims()[1] == sq.dims()[1]
-            && cols.q == 0
-            && cols.k.max(cols.v) + sq.last() == sk.last();
+            && sk.dims()[3] == sq.dims()[2];
         if !ok {
-            let kv = if cols.v > 0 { "kv [B, G, S, 2D]" } else { "k and v [B, G, S, D]" };
-            return shape_err("grouped_attention", format!("q [B, G, D], {kv} needed, got {}", self.describe(&ins)));
+            return shape_err(
+                "grouped_attention",
+                format!("q [B, G, D], k and v [B, G, S, D] needed, got {}", self.describe(&ins)),
+            );
         }
         check_heads("grouped_attention", sq.dims()[2], heads)?;
-        self.push(Op::GroupedAttention { heads, scale, cols }, ins, sq)
+        self.push(Op::GroupedAttention { heads, scale }, ins, sq)
     }
 
     pub fn upsample_nearest(&mut self, x: TensorId, size: [usize; 2]) -> Result<TensorId> {

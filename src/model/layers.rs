@@ -35,15 +35,6 @@ pub fn self_attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d:
     Ok([qkv, linear_params(g, r, &format!("{name}.out_proj"), d, d)?])
 }
 
-/// Cross-attention's weights: q's rows of in_proj (the queries come from another input), its k | v rows as one
-/// linear whose output the attention reads in place (`Graph::attention_kv`), and out_proj.
-pub fn cross_attention_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<[Affine; 3]> {
-    let packed = in_proj(r, name, d)?;
-    let q = rows_of(g, &format!("{name}.q"), &packed, 0, d)?;
-    let kv = rows_of(g, &format!("{name}.kv"), &packed, d, 3 * d)?;
-    Ok([q, kv, linear_params(g, r, &format!("{name}.out_proj"), d, d)?])
-}
-
 pub fn norm_params(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize) -> Result<Affine> {
     let w = g.weight(&format!("{name}.weight"), r.take(&format!("{name}.weight"), &[d])?)?;
     let b = g.weight(&format!("{name}.bias"), r.take(&format!("{name}.bias"), &[d])?)?;

@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, TensorId};
 use crate::model::convnext::{ConvNext, ConvNextConfig};
 use crate::model::fpn::{Fpn, FpnConfig};
-use crate::model::layers::{cross_attention_params, linear_params, norm_params, Affine};
+use crate::model::layers::{in_proj, linear_params, norm_params, rows_of, Affine};
 use crate::model::vit::{Vit, VitConfig};
 use crate::model::weights::WeightReader;
 use serde::{Deserialize, Serialize};
@@ -119,21 +119,51 @@ impl PerceptionConfig {
     }
 }
 
+/// How a cross-attention projects its keys and values.
+enum KeysValues {
+    /// One linear, k | v, read in place by the attention.
+    Packed(Affine),
+    /// Two: the fusion's keys, [B, N, M^2, D], are the step's largest tensors (77 MB each at the real-world preset),
+    /// and k | v in one would pass WebGPU's default 128 MiB binding.
+    Apart(Affine, Affine),
+}
+
 /// Pre-LN cross-attention and MLP, both residual.
 struct CrossBlock {
     norm_q: Affine,
     norm_kv: Affine,
-    attn: [Affine; 3], // q, k | v, out
+    q: Affine,
+    kv: KeysValues,
+    out: Affine,
     norm_mlp: Affine,
     mlp: [Affine; 2],
 }
 
 impl CrossBlock {
-    fn declare(g: &mut Graph, r: &mut WeightReader, name: &str, d: usize, hidden: usize) -> Result<CrossBlock> {
+    /// `grouped`: the fusion's block, whose keys and values stay apart (`KeysValues::Apart`).
+    fn declare(
+        g: &mut Graph,
+        r: &mut WeightReader,
+        name: &str,
+        d: usize,
+        hidden: usize,
+        grouped: bool,
+    ) -> Result<Self> {
+        let attn = format!("{name}.attn");
+        let in_proj = in_proj(r, &attn, d)?;
+        let kv = match grouped {
+            true => KeysValues::Apart(
+                rows_of(g, &format!("{attn}.k"), &in_proj, d, 2 * d)?,
+                rows_of(g, &format!("{attn}.v"), &in_proj, 2 * d, 3 * d)?,
+            ),
+            false => KeysValues::Packed(rows_of(g, &format!("{attn}.kv"), &in_proj, d, 3 * d)?),
+        };
         Ok(CrossBlock {
             norm_q: norm_params(g, r, &format!("{name}.norm_q"), d)?,
             norm_kv: norm_params(g, r, &format!("{name}.norm_kv"), d)?,
-            attn: cross_attention_params(g, r, &format!("{name}.attn"), d)?,
+            q: rows_of(g, &format!("{attn}.q"), &in_proj, 0, d)?,
+            kv,
+            out: linear_params(g, r, &format!("{attn}.out_proj"), d, d)?,
             norm_mlp: norm_params(g, r, &format!("{name}.norm_mlp"), d)?,
             mlp: [
                 linear_params(g, r, &format!("{name}.mlp.0"), hidden, d)?,
@@ -148,15 +178,22 @@ impl CrossBlock {
         let lin = |g: &mut Graph, t, p: Affine, act| g.linear(t, p.0, Some(p.1), act);
         let q = g.layer_norm(x, Some(self.norm_q.0), Some(self.norm_q.1), LN_EPS)?;
         let kvn = g.layer_norm(kv, Some(self.norm_kv.0), Some(self.norm_kv.1), LN_EPS)?;
-        // k and v in one product, read in place.
-        let (q, kv) = (lin(g, q, self.attn[0], None)?, lin(g, kvn, self.attn[1], None)?);
+        let q = lin(g, q, self.q, None)?;
         let scale = 1.0 / ((d / heads) as f32).sqrt();
-        let a = if g.shape(kv).rank() == 4 {
-            g.grouped_attention_kv(q, kv, heads, scale)?
-        } else {
-            g.attention_kv(q, kv, None, heads, scale)?
+        let a = match self.kv {
+            KeysValues::Packed(kv_proj) => {
+                let kv = lin(g, kvn, kv_proj, None)?;
+                g.attention_kv(q, kv, None, heads, scale)?
+            }
+            KeysValues::Apart(k, v) => {
+                let (k, v) = (lin(g, kvn, k, None)?, lin(g, kvn, v, None)?);
+                match g.shape(kv).rank() {
+                    4 => g.grouped_attention(q, k, v, heads, scale)?,
+                    _ => g.attention(q, k, v, None, heads, scale)?,
+                }
+            }
         };
-        let a = lin(g, a, self.attn[2], None)?;
+        let a = lin(g, a, self.out, None)?;
         let x = g.add(x, a)?;
         let m = g.layer_norm(x, Some(self.norm_mlp.0), Some(self.norm_mlp.1), LN_EPS)?;
         let m = lin(g, m, self.mlp[0], Some(Activation::GeluErf))?;
@@ -198,10 +235,10 @@ impl Perception {
         let hr_smooth = conv(g, r, "hr_smooth", [c, c, 3, 3])?;
         let (w, b) = conv(g, r, "hr_proj", [d, c, 1, 1])?;
         let hr_proj = (g.reshape(w, [d, c])?, b);
-        let fusion = CrossBlock::declare(g, r, "fusion", d, hidden)?;
+        let fusion = CrossBlock::declare(g, r, "fusion", d, hidden, true)?;
         let mask_proj = linear_params(g, r, "mask_proj", d, d)?;
         let injection = (0..cfg.injection_blocks)
-            .map(|i| CrossBlock::declare(g, r, &format!("injection.{i}"), d, hidden))
+            .map(|i| CrossBlock::declare(g, r, &format!("injection.{i}"), d, hidden, false))
             .collect::<Result<_>>()?;
         Ok(Perception { cfg: cfg.clone(), vit, convnext, fpn, hr_smooth, hr_proj, fusion, mask_proj, injection })
     }
@@ -258,5 +295,55 @@ impl Perception {
             x = blk.forward(g, x, f_mask, c.injection_heads)?;
         }
         Ok(x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::planner::{plan, PlanLimits};
+    use crate::model::weights::WeightFile;
+    use safetensors::tensor::{serialize, Dtype, TensorView};
+
+    /// The fusion block at the real-world preset (D = 768, 196 low-res tokens of two views, M = 8: 64 keys each)
+    /// plans within WebGPU's default 128 MiB binding: its keys and values, 77 MB each, must stay apart.
+    #[test]
+    fn the_real_world_fusion_fits_webgpus_default_binding() {
+        let cfg = PerceptionConfig::real_world();
+        let (d, hidden, tokens) = (cfg.vit.width, cfg.block_mlp_ratio * cfg.vit.width, cfg.vit.grid().pow(2));
+        let shapes: Vec<(String, Vec<usize>)> = [
+            ("norm_q.weight", vec![d]),
+            ("norm_q.bias", vec![d]),
+            ("norm_kv.weight", vec![d]),
+            ("norm_kv.bias", vec![d]),
+            ("attn.in_proj_weight", vec![3 * d, d]),
+            ("attn.in_proj_bias", vec![3 * d]),
+            ("attn.out_proj.weight", vec![d, d]),
+            ("attn.out_proj.bias", vec![d]),
+            ("norm_mlp.weight", vec![d]),
+            ("norm_mlp.bias", vec![d]),
+            ("mlp.0.weight", vec![hidden, d]),
+            ("mlp.0.bias", vec![hidden]),
+            ("mlp.2.weight", vec![d, hidden]),
+            ("mlp.2.bias", vec![d]),
+        ]
+        .into_iter()
+        .map(|(k, s)| (format!("fusion.{k}"), s))
+        .collect();
+        let bytes: Vec<Vec<u8>> = shapes.iter().map(|(_, s)| vec![0u8; 4 * s.iter().product::<usize>()]).collect();
+        let views = shapes
+            .iter()
+            .zip(&bytes)
+            .map(|((k, s), b)| (k.clone(), TensorView::new(Dtype::F32, s.clone(), b).unwrap()))
+            .collect::<Vec<_>>();
+        let file = WeightFile::from_bytes(&serialize(views, None).unwrap(), "fusion.safetensors").unwrap();
+        let mut g = Graph::new();
+        let block = file.read("", |r| CrossBlock::declare(&mut g, r, "fusion", d, hidden, true)).unwrap();
+        let lr = g.input("f_lr", [2, tokens, d]).unwrap();
+        let hr = g.input("f_hr", [2, tokens, cfg.m() * cfg.m(), d]).unwrap();
+        let y = block.forward(&mut g, lr, hr, cfg.fusion_heads).unwrap();
+        g.output(y);
+        let limits = PlanLimits { max_binding_bytes: 128 << 20, offset_alignment: 256, elem_bytes: 4 };
+        plan(&g, limits).unwrap();
     }
 }

@@ -327,38 +327,33 @@ fn exp<S: Simd>(simd: S, x: S::f32s) -> S::f32s {
     simd.select_f32s(simd.equal_f32s(x, x), simd.mul_f32s(p, pow2), x)
 }
 
-/// The shape of a grouped attention: S keys a group, D = heads * head_dim, and the row width of the keys' and
-/// values' input (D when dense, more when packed: the slices then start at their columns).
-pub struct GroupedShape {
-    pub keys: usize,
-    pub d: usize,
-    pub kv_stride: usize,
-    pub heads: usize,
-    pub scale: f32,
-}
-
 /// q [B, G, D], k and v [B, G, S, D] -> out [B, G, D]: query g attends only to the S keys of group g.
-pub fn grouped_attention(q: &[f32], k: &[f32], v: &[f32], s: &GroupedShape, out: &mut [f32]) {
-    let (d, keys, stride) = (s.d, s.keys, s.kv_stride);
-    let dh = d / s.heads;
+pub fn grouped_attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    s_keys: usize,
+    d: usize,
+    heads: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
+    let dh = d / heads;
     out.par_chunks_mut(d).enumerate().for_each(|(g, o)| {
-        // Key (or value) j of head h: the same columns of k's and of v's slice.
-        let row = |j: usize, h: usize| {
-            let at = (g * keys + j) * stride + h * dh;
-            at..at + dh
-        };
-        let mut scores = vec![0.0f32; keys];
-        let mut p = vec![0.0f32; keys];
-        for h in 0..s.heads {
+        let kg = &k[g * s_keys * d..(g + 1) * s_keys * d];
+        let vg = &v[g * s_keys * d..(g + 1) * s_keys * d];
+        let mut scores = vec![0.0f32; s_keys];
+        let mut p = vec![0.0f32; s_keys];
+        for h in 0..heads {
             let qh = &q[g * d + h * dh..][..dh];
             for (j, sc) in scores.iter_mut().enumerate() {
-                *sc = qh.iter().zip(&k[row(j, h)]).map(|(a, b)| a * b).sum::<f32>() * s.scale;
+                *sc = qh.iter().zip(&kg[j * d + h * dh..][..dh]).map(|(a, b)| a * b).sum::<f32>() * scale;
             }
             softmax_row(&scores, &mut p);
             let oh = &mut o[h * dh..(h + 1) * dh];
             oh.fill(0.0);
             for (j, &pj) in p.iter().enumerate() {
-                oh.iter_mut().zip(&v[row(j, h)]).for_each(|(o, v)| *o += pj * v);
+                oh.iter_mut().zip(&vg[j * d + h * dh..][..dh]).for_each(|(o, v)| *o += pj * v);
             }
         }
     });

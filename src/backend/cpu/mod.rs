@@ -528,11 +528,9 @@ pub fn run_node(g: &Graph, node: &Node, ins: &[&[f32]], out: &mut [f32]) {
             };
             attention::attention(&ins[0][cols.q..], &segments, mask, &s, out)
         }
-        Op::GroupedAttention { heads, scale, cols } => {
+        Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
-            let s =
-                attention::GroupedShape { keys: sk[2], d: os.last(), kv_stride: sk[3], heads: *heads, scale: *scale };
-            attention::grouped_attention(ins[0], &ins[1][cols.k..], &ins[2][cols.v..], &s, out)
+            attention::grouped_attention(ins[0], ins[1], ins[2], sk[2], sk[3], *heads, *scale, out)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();

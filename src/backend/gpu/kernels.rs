@@ -868,32 +868,20 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                 },
             ])
         }
-        Op::GroupedAttention { heads, scale, cols } => {
+        Op::GroupedAttention { heads, scale } => {
             let sk = shape(1).dims();
-            let (n, d) = (sk[0] * sk[1] * heads, os.last());
-            let hd = d / heads;
-            // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves; four columns a
-            // lane: head dims up to 4x the smallest subgroup.
-            let subgroup = rule.subgroup.filter(|sg| hd % 4 == 0 && hd <= 4 * sg.min as usize);
-            let blocks = subgroup.map_or(1, |sg| (64 / sg.max.min(64)) as usize);
-            let params = Params::default()
-                .u(n)
-                .u(*heads)
-                .u(sk[2])
-                .u(d)
-                .u(hd)
-                .f(*scale)
-                .u(blocks)
-                .u(sk[3])
-                .u(cols.k)
-                .u(cols.v)
-                .done();
+            let n = sk[0] * sk[1] * heads;
+            let hd = sk[3] / heads;
+            let params = Params::default().u(n).u(*heads).u(sk[2]).u(sk[3]).u(hd).f(*scale);
             let binds = vec![x, Bind::Tensor(node.inputs[1]), Bind::Tensor(node.inputs[2]), out];
-            if subgroup.is_some() {
+            // Four columns a lane: head dims up to 4x the smallest subgroup.
+            if let Some(sg) = rule.subgroup.filter(|sg| hd % 4 == 0 && hd <= 4 * sg.min as usize) {
+                // A (query, head) a subgroup, as many subgroups a workgroup as the largest size leaves.
+                let blocks = (64 / sg.max.min(64)) as usize;
                 let kernel = k("attention.wgsl", "grouped_attention_subgroup");
-                return one(kernel, params, binds, fold(name, n.div_ceil(blocks), 1)?);
+                return one(kernel, params.u(blocks).done(), binds, fold(name, n.div_ceil(blocks), 1)?);
             }
-            one(k("attention.wgsl", "grouped_attention"), params, binds, fold(name, n, 1)?)
+            one(k("attention.wgsl", "grouped_attention"), params.done(), binds, fold(name, n, 1)?)
         }
         Op::UpsampleNearest { size } => {
             let xs = shape(0).dims();
