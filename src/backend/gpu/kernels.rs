@@ -279,7 +279,7 @@ fn matmul_desc(
     if let Some(g) = row_groups {
         let workgroups = grid(name, n.div_ceil(256 / g), m.div_ceil(16 * g), batch)?;
         // Whole runs of four columns, and a per-row bias read as vec4s only where it is whole ones too.
-        let runs = n % 4 == 0 && (bias_mode != 2 || m % 4 == 0);
+        let runs = n.is_multiple_of(4) && (bias_mode != 2 || m.is_multiple_of(4));
         let entry = if runs { "matmul_subgroup_runs" } else { "matmul_subgroup" };
         return Ok(DispatchDesc { kernel: k("matmul.wgsl", entry), params, binds, workgroups });
     }
@@ -660,7 +660,8 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
                     params[CONV_ROW_GROUPS] = g as u32;
                     let workgroups = grid(name, pixels.div_ceil(256 / g), ws[0].div_ceil(16 * g), xs[0])?;
                     // Whole runs of four pixels: matmul_subgroup_runs' vec4 epilogue.
-                    let entry = if pixels % 4 == 0 { "conv2d_gemm_subgroup_runs" } else { "conv2d_gemm_subgroup" };
+                    let entry =
+                        if pixels.is_multiple_of(4) { "conv2d_gemm_subgroup_runs" } else { "conv2d_gemm_subgroup" };
                     return one(k("matmul.wgsl", entry), params, binds, workgroups);
                 }
                 let (entry, tile) = match large_tiles(ws[0], pixels, xs[0], rule.large_from) {
