@@ -16,6 +16,15 @@
 
 const SG_KEYS: u32 = 32u;
 
+// q, k, v, o, k2 and v2 four at a time: head_dim % 4 == 0, so every run of four columns this kernel reads or writes
+// is whole and 16-byte aligned (packed inputs too: their row widths and columns are multiples of d).
+@group(0) @binding(1) var<storage, read_write> q_runs: array<vec4<S>>;
+@group(0) @binding(2) var<storage, read_write> k_runs: array<vec4<S>>;
+@group(0) @binding(3) var<storage, read_write> v_runs: array<vec4<S>>;
+@group(0) @binding(5) var<storage, read_write> o_runs: array<vec4<S>>;
+@group(0) @binding(6) var<storage, read_write> k2_runs: array<vec4<S>>;
+@group(0) @binding(7) var<storage, read_write> v2_runs: array<vec4<S>>;
+
 var<private> o0: vec4<f32>;
 var<private> o1: vec4<f32>;
 var<private> o2: vec4<f32>;
@@ -38,11 +47,9 @@ var<private> query_sum: array<f32, 16>;
 
 // Four columns from col of query `row` (scaled; zero past lq).
 fn query_run(batch: u32, row: u32, col: u32) -> vec4<f32> {
-    var x = vec4<f32>(0.0);
-    if (row >= p.lq) { return x; }
+    if (row >= p.lq) { return vec4<f32>(0.0); }
     let at = (batch * p.lq + row) * p.q_stride + p.q_col + col;
-    for (var u = 0u; u < 4u; u++) { x[u] = f32(q[at + u]); }
-    return x * p.scale;
+    return vec4<f32>(q_runs[at / 4u]) * p.scale;
 }
 
 // Four columns from col of key (or value) `key`, the two key segments read as one sequence; zero past lk.
@@ -51,19 +58,11 @@ fn key_run(batch: u32, key: u32, col: u32, values: bool) -> vec4<f32> {
     var x = vec4<f32>(0.0);
     let c = col + select(p.k_col, p.v_col, values);
     if (key < p.lk1) {
-        let at = (batch * p.lk1 + key) * p.kv_stride + c;
-        if (values) {
-            for (var u = 0u; u < 4u; u++) { x[u] = f32(v[at + u]); }
-        } else {
-            for (var u = 0u; u < 4u; u++) { x[u] = f32(k[at + u]); }
-        }
+        let at = ((batch * p.lk1 + key) * p.kv_stride + c) / 4u;
+        if (values) { x = vec4<f32>(v_runs[at]); } else { x = vec4<f32>(k_runs[at]); }
     } else if (key < p.lk) {
-        let at = (batch * (p.lk - p.lk1) + key - p.lk1) * p.kv_stride + c;
-        if (values) {
-            for (var u = 0u; u < 4u; u++) { x[u] = f32(v2[at + u]); }
-        } else {
-            for (var u = 0u; u < 4u; u++) { x[u] = f32(k2[at + u]); }
-        }
+        let at = ((batch * (p.lk - p.lk1) + key - p.lk1) * p.kv_stride + c) / 4u;
+        if (values) { x = vec4<f32>(v2_runs[at]); } else { x = vec4<f32>(k2_runs[at]); }
     }
     return x;
 }
@@ -191,12 +190,12 @@ fn value_rows(batch: u32, key: u32, col0: u32, col: u32, rows: ptr<function, arr
     for (var u = 0u; u < 4u; u++) { (*rows)[u] = key_run(batch, key + u, col0 + col, true); }
 }
 
-// Row r's output at the thread's columns from col, normalised by its weight sum (zeros for a row whose keys were
-// all masked); nothing past lq or the head dim.
-fn store_query(batch: u32, row: u32, col: u32, cols: u32, x: vec4<f32>, sum: f32) {
-    if (row >= p.lq) { return; }
+// Row r's output at the thread's four columns from col, normalised by its weight sum (zeros for a row whose keys
+// were all masked); nothing past lq or the head dim (`mine` false).
+fn store_query(batch: u32, row: u32, col: u32, mine: bool, x: vec4<f32>, sum: f32) {
+    if (row >= p.lq || !mine) { return; }
     let inv = select(1.0 / sum, 0.0, sum == 0.0);
-    for (var u = 0u; u < cols; u++) { o[(batch * p.lq + row) * p.d + col + u] = S(x[u] * inv); }
+    o_runs[((batch * p.lq + row) * p.d + col) / 4u] = vec4<S>(x * inv);
 }
 
 @compute @workgroup_size(64)
@@ -279,44 +278,44 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
         }
     }
     let col = col0 + out_col;
-    let cols = min(4u, p.head_dim - min(out_col, p.head_dim));
+    let mine = out_col < p.head_dim;
     if (wide) {
         let col2 = col0 + out_col2;
-        let cols2 = min(4u, p.head_dim - min(out_col2, p.head_dim));
-        store_query(batch, q0, col, cols, o0, query_sum[0]);
-        store_query(batch, q0, col2, cols2, o8, query_sum[0]);
-        store_query(batch, q0 + 1u, col, cols, o1, query_sum[1]);
-        store_query(batch, q0 + 1u, col2, cols2, o9, query_sum[1]);
-        store_query(batch, q0 + 2u, col, cols, o2, query_sum[2]);
-        store_query(batch, q0 + 2u, col2, cols2, o10, query_sum[2]);
-        store_query(batch, q0 + 3u, col, cols, o3, query_sum[3]);
-        store_query(batch, q0 + 3u, col2, cols2, o11, query_sum[3]);
-        store_query(batch, q0 + 4u, col, cols, o4, query_sum[4]);
-        store_query(batch, q0 + 4u, col2, cols2, o12, query_sum[4]);
-        store_query(batch, q0 + 5u, col, cols, o5, query_sum[5]);
-        store_query(batch, q0 + 5u, col2, cols2, o13, query_sum[5]);
-        store_query(batch, q0 + 6u, col, cols, o6, query_sum[6]);
-        store_query(batch, q0 + 6u, col2, cols2, o14, query_sum[6]);
-        store_query(batch, q0 + 7u, col, cols, o7, query_sum[7]);
-        store_query(batch, q0 + 7u, col2, cols2, o15, query_sum[7]);
+        let mine2 = out_col2 < p.head_dim;
+        store_query(batch, q0, col, mine, o0, query_sum[0]);
+        store_query(batch, q0, col2, mine2, o8, query_sum[0]);
+        store_query(batch, q0 + 1u, col, mine, o1, query_sum[1]);
+        store_query(batch, q0 + 1u, col2, mine2, o9, query_sum[1]);
+        store_query(batch, q0 + 2u, col, mine, o2, query_sum[2]);
+        store_query(batch, q0 + 2u, col2, mine2, o10, query_sum[2]);
+        store_query(batch, q0 + 3u, col, mine, o3, query_sum[3]);
+        store_query(batch, q0 + 3u, col2, mine2, o11, query_sum[3]);
+        store_query(batch, q0 + 4u, col, mine, o4, query_sum[4]);
+        store_query(batch, q0 + 4u, col2, mine2, o12, query_sum[4]);
+        store_query(batch, q0 + 5u, col, mine, o5, query_sum[5]);
+        store_query(batch, q0 + 5u, col2, mine2, o13, query_sum[5]);
+        store_query(batch, q0 + 6u, col, mine, o6, query_sum[6]);
+        store_query(batch, q0 + 6u, col2, mine2, o14, query_sum[6]);
+        store_query(batch, q0 + 7u, col, mine, o7, query_sum[7]);
+        store_query(batch, q0 + 7u, col2, mine2, o15, query_sum[7]);
         return;
     }
-    store_query(batch, q0, col, cols, o0, query_sum[0]);
-    store_query(batch, q0 + 1u, col, cols, o1, query_sum[1]);
-    store_query(batch, q0 + 2u, col, cols, o2, query_sum[2]);
-    store_query(batch, q0 + 3u, col, cols, o3, query_sum[3]);
-    store_query(batch, q0 + 4u, col, cols, o4, query_sum[4]);
-    store_query(batch, q0 + 5u, col, cols, o5, query_sum[5]);
-    store_query(batch, q0 + 6u, col, cols, o6, query_sum[6]);
-    store_query(batch, q0 + 7u, col, cols, o7, query_sum[7]);
-    store_query(batch, q0 + 8u, col, cols, o8, query_sum[8]);
-    store_query(batch, q0 + 9u, col, cols, o9, query_sum[9]);
-    store_query(batch, q0 + 10u, col, cols, o10, query_sum[10]);
-    store_query(batch, q0 + 11u, col, cols, o11, query_sum[11]);
-    store_query(batch, q0 + 12u, col, cols, o12, query_sum[12]);
-    store_query(batch, q0 + 13u, col, cols, o13, query_sum[13]);
-    store_query(batch, q0 + 14u, col, cols, o14, query_sum[14]);
-    store_query(batch, q0 + 15u, col, cols, o15, query_sum[15]);
+    store_query(batch, q0, col, mine, o0, query_sum[0]);
+    store_query(batch, q0 + 1u, col, mine, o1, query_sum[1]);
+    store_query(batch, q0 + 2u, col, mine, o2, query_sum[2]);
+    store_query(batch, q0 + 3u, col, mine, o3, query_sum[3]);
+    store_query(batch, q0 + 4u, col, mine, o4, query_sum[4]);
+    store_query(batch, q0 + 5u, col, mine, o5, query_sum[5]);
+    store_query(batch, q0 + 6u, col, mine, o6, query_sum[6]);
+    store_query(batch, q0 + 7u, col, mine, o7, query_sum[7]);
+    store_query(batch, q0 + 8u, col, mine, o8, query_sum[8]);
+    store_query(batch, q0 + 9u, col, mine, o9, query_sum[9]);
+    store_query(batch, q0 + 10u, col, mine, o10, query_sum[10]);
+    store_query(batch, q0 + 11u, col, mine, o11, query_sum[11]);
+    store_query(batch, q0 + 12u, col, mine, o12, query_sum[12]);
+    store_query(batch, q0 + 13u, col, mine, o13, query_sum[13]);
+    store_query(batch, q0 + 14u, col, mine, o14, query_sum[14]);
+    store_query(batch, q0 + 15u, col, mine, o15, query_sum[15]);
 }
 
 // The fusion's grouped attention (attention.wgsl's grouped_attention: each query over its own group of keys) with
