@@ -708,9 +708,9 @@ pub fn lower(g: &Graph, node: &Node, rule: MatmulRule, key_splits: KeySplits) ->
         Op::LayerNorm { eps } => {
             let n = os.last();
             let rows = os.numel() / n;
-            // Barrier-free: a row's lanes within one subgroup, summed by shuffles.
-            let (entry, lanes) = match rule.subgroup {
-                Some(sg) => ("layer_norm_subgroup", row_lanes(n).min(sg.min as usize)),
+            // Barrier-free: a row's lanes within one subgroup, summed by shuffles, rows read four at a time.
+            let (entry, lanes) = match rule.subgroup.filter(|_| n.is_multiple_of(4)) {
+                Some(sg) => ("layer_norm_subgroup", row_lanes(n / 4).min(sg.min as usize)),
                 None => ("layer_norm", row_lanes(n)),
             };
             let params = Params::default()
@@ -1193,7 +1193,9 @@ mod tests {
             (d[0].kernel.entry, d[0].params[5])
         };
         assert_eq!(norm(rule(Auto, true, Some(SG8), None), 768), ("layer_norm_subgroup", 8));
-        assert_eq!(norm(rule(Auto, true, Some(SG8), None), 20), ("layer_norm_subgroup", 4));
+        assert_eq!(norm(rule(Auto, true, Some(SG8), None), 20), ("layer_norm_subgroup", 1));
+        // Rows of a multiple of four only: read four at a time.
+        assert_eq!(norm(rule(Auto, true, Some(SG8), None), 21), ("layer_norm", 4));
         assert_eq!(norm(rule(Auto, false, Some(SG32), None), 768), ("layer_norm", 128));
     }
 
