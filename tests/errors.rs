@@ -39,6 +39,14 @@ fn mismatched_shapes_are_refused_when_the_graph_is_built() {
     shape_error(g.permute(q, &[0, 0, 1]), "permute", "not a permutation");
     let k = g.input("k", [1, 4, 9, 31]).unwrap();
     shape_error(g.grouped_attention(q, k, k, 2, 1.0), "grouped_attention", "k and v [B, G, S, D]");
+    // Packed projections: rows exactly as wide as the runs they pack, named with their columns.
+    let qkv = g.input("qkv", [1, 4, 91]).unwrap();
+    shape_error(g.attention_qkv(qkv, None, 2, 1.0), "attention", "qkv [1, 4, 91]");
+    let kv = g.input("kv", [1, 6, 50]).unwrap();
+    shape_error(g.attention_kv(q, kv, None, 2, 1.0), "attention", "v from 30");
+    let kv2 = g.input("kv2", [2, 3, 60]).unwrap();
+    let kv = g.input("kv_ok", [1, 6, 60]).unwrap();
+    shape_error(g.attention_split_kv(q, kv, kv2, 2, 1.0), "attention", "two segments");
     let tw = g.weight("upscale.weight", Tensor::zeros([4, 2, 2, 2])).unwrap();
     shape_error(g.conv_transpose2d(img, tw, None, [2, 2], [0, 0]), "conv_transpose2d", "upscale.weight [4, 2, 2, 2]");
     let small = g.input("small", [1, 4, 1, 1]).unwrap();
