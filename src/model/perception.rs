@@ -151,12 +151,13 @@ impl CrossBlock {
     ) -> Result<Self> {
         let attn = format!("{name}.attn");
         let in_proj = in_proj(r, &attn, d)?;
-        let kv = match grouped {
-            true => KeysValues::Apart(
+        let kv = if grouped {
+            KeysValues::Apart(
                 rows_of(g, &format!("{attn}.k"), &in_proj, d, 2 * d)?,
                 rows_of(g, &format!("{attn}.v"), &in_proj, 2 * d, 3 * d)?,
-            ),
-            false => KeysValues::Packed(rows_of(g, &format!("{attn}.kv"), &in_proj, d, 3 * d)?),
+            )
+        } else {
+            KeysValues::Packed(rows_of(g, &format!("{attn}.kv"), &in_proj, d, 3 * d)?)
         };
         Ok(CrossBlock {
             norm_q: norm_params(g, r, &format!("{name}.norm_q"), d)?,

@@ -37,9 +37,9 @@ pub struct KeySegment<'a> {
     pub len: usize,
 }
 
-/// q [B, Lq, D] (rows q_stride apart) over the keys of every segment (Lk in all) -> out [B, Lq, D]; head h uses columns
-/// [h * dh, (h + 1) * dh). Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by gemm, all
-/// through strides.
+/// q [B, Lq, D] (rows q_stride apart) over the keys of every segment (Lk in all) -> out [B, Lq, D]; head h uses
+/// columns [h * dh, (h + 1) * dh). Per (batch, head): scores = q_h k_h^T by gemm, row softmax, out_h = p v_h by
+/// gemm, all through strides.
 pub fn attention(q: &[f32], segments: &[KeySegment], mask: Option<&[f32]>, s: &AttentionShape, out: &mut [f32]) {
     let dh = s.d / s.heads;
     let batch = out.len() / (s.lq * s.d);
