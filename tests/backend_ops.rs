@@ -567,8 +567,8 @@ fn attention_family() {
         let (k2, v2) = (b.weight(&[3, 2, 96], 1.0), b.weight(&[3, 2, 96], 1.0));
         b.g.attention_split(q, (k, v), (k2, v2), 3, 0.2)
     }));
-    // One linear's packed output read in place (graph::AttentionCols): q | k | v, k | v, per head bias, head dims
-    // that leave columns of a vec4 to the next run, the few-query path, both key segments, the wide form.
+    // One linear's packed output read in place (graph::AttentionCols): q | k | v, k | v, a per-head bias, a head
+    // dim of 6 (runs of four across heads), the few-query path, both key segments, the wide form.
     cases.push(case("packed qkv attention [2,37,3x48] 3 heads", TRANSCENDENTAL, |b| {
         let qkv = b.input(&[2, 37, 144], 1.0);
         b.g.attention_qkv(qkv, None, 3, 0.25)
