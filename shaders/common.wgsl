@@ -32,6 +32,12 @@ fn activate(x: f32, act: u32, factor: f32) -> f32 {
     }
 }
 
+// `activate` on four values (factor 1): the vec4 epilogues'.
+fn activate4(x: vec4<f32>, act: u32) -> vec4<f32> {
+    return vec4<f32>(activate(x.x, act, 1.0), activate(x.y, act, 1.0), activate(x.z, act, 1.0),
+                     activate(x.w, act, 1.0));
+}
+
 // Abramowitz & Stegun 7.1.28, absolute error below 3e-7 (WGSL has no erf; the CPU backend uses the same formula).
 fn erf(x: f32) -> f32 {
     let a = abs(x);

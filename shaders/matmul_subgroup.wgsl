@@ -107,10 +107,7 @@ fn matmul_subgroup_runs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup
 fn store_run4(batch: u32, row: u32, col: u32, v4: vec4<f32>) {
     var v = v4;
     if (p.bias_mode == 2u) { v += f32(bias4[row / 4u][row % 4u]); }
-    if (p.act != 0u) {
-        v = vec4<f32>(activate(v.x, p.act, 1.0), activate(v.y, p.act, 1.0), activate(v.z, p.act, 1.0),
-                      activate(v.w, p.act, 1.0));
-    }
+    if (p.act != 0u) { v = activate4(v, p.act); }
     let at = ((batch * p.m + row) * p.n + col) / 4u;
     if (p.residual == 1u) { v += vec4<f32>(res4[at]); }
     c4[at] = vec4<S>(v);
@@ -181,19 +178,20 @@ fn conv2d_gemm_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup
 fn conv2d_gemm_subgroup_runs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_id) sg: u32,
                              @builtin(subgroup_size) sg_size: u32, @builtin(subgroup_invocation_id) lane: u32) {
     let at = convolve_subgroup(wid, sg, sg_size, lane);
-    let pixels = cv.oh * cv.ow;
-    if (at.col >= pixels) { return; }
-    for (var r = 0u; r < 16u; r++) {
-        let row = at.m0 + r;
-        if (row >= cv.o) { break; }
-        var v = block_acc(r % 8u, r / 8u);
-        if (cv.has_bias == 1u) { v += f32(bias[row]); }
-        if (cv.act != 0u) {
-            v = vec4<f32>(activate(v.x, cv.act, 1.0), activate(v.y, cv.act, 1.0), activate(v.z, cv.act, 1.0),
-                          activate(v.w, cv.act, 1.0));
-        }
-        let i = ((wid.z * cv.o + row) * pixels + at.col) / 4u;
-        if (cv.residual == 1u) { v += vec4<f32>(res4[i]); }
-        c4[i] = vec4<S>(v);
+    if (at.col >= cv.oh * cv.ow) { return; }
+    for (var r = 0u; r < 8u; r++) {
+        if (at.m0 + r < cv.o) { store_conv_run4(wid.z, at.m0 + r, at.col, block_acc(r, 0u)); }
+        if (at.m0 + 8u + r < cv.o) { store_conv_run4(wid.z, at.m0 + 8u + r, at.col, block_acc(r, 1u)); }
     }
+}
+
+// store_conv_run for a whole run of four pixels: the output channel's bias, the activation, one vec4 of the
+// residual, one vec4 store.
+fn store_conv_run4(batch: u32, row: u32, col: u32, v4: vec4<f32>) {
+    var v = v4;
+    if (cv.has_bias == 1u) { v += f32(bias[row]); }
+    if (cv.act != 0u) { v = activate4(v, cv.act); }
+    let at = ((batch * cv.o + row) * cv.oh * cv.ow + col) / 4u;
+    if (cv.residual == 1u) { v += vec4<f32>(res4[at]); }
+    c4[at] = vec4<S>(v);
 }
