@@ -13,7 +13,7 @@
 use crate::error::{Error, Result};
 use crate::graph::{Activation, Graph, Sinusoidal, TensorId};
 use crate::model::layers::{
-    in_proj, linear_params, norm_params, rows_of, self_attention, self_attention_params, Affine,
+    in_proj, linear_params, norm_params, rows, rows_of, self_attention, self_attention_params, Affine,
 };
 use crate::model::weights::WeightReader;
 use crate::tensor::Tensor;
@@ -255,8 +255,9 @@ impl Dit {
                     let proj = rows_of(g, &name("kv"), &blk.ca_in, d, 3 * d)?;
                     BlockMemory::Projected { kv: g.linear(tokens, proj.0, Some(proj.1), None)?, proj }
                 }
+                // b_k shifts every score of a row alike: the softmax drops it, so it is not declared.
                 MemoryForm::Absorbed => BlockMemory::Absorbed {
-                    wk: rows_of(g, &name("k"), &blk.ca_in, d, 2 * d)?.0,
+                    wk: rows(g, &name("k.weight"), &blk.ca_in.0, d, 2 * d)?,
                     wv: rows_of(g, &name("v"), &blk.ca_in, 2 * d, 3 * d)?,
                 },
             });

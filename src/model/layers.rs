@@ -19,12 +19,17 @@ pub fn in_proj(r: &mut WeightReader, name: &str, d: usize) -> Result<(Tensor, Te
     Ok((r.take(&format!("{name}.in_proj_weight"), &[3 * d, d])?, r.take(&format!("{name}.in_proj_bias"), &[3 * d])?))
 }
 
+/// Rows [from, to) of a weight [rows, cols] (or a bias [rows]) as a weight of the graph.
+pub fn rows(g: &mut Graph, name: &str, t: &Tensor, from: usize, to: usize) -> Result<TensorId> {
+    let cols = if t.shape.rank() > 1 { t.shape.last() } else { 1 };
+    let mut dims = t.shape.dims().to_vec();
+    dims[0] = to - from;
+    g.weight(name, Tensor::new(dims, t.data[from * cols..to * cols].to_vec())?)
+}
+
 /// Rows [from, to) of a weight [rows, cols] and of its bias, as one linear.
 pub fn rows_of(g: &mut Graph, name: &str, (w, b): &(Tensor, Tensor), from: usize, to: usize) -> Result<Affine> {
-    let cols = w.shape.last();
-    let wr = Tensor::new([to - from, cols], w.data[from * cols..to * cols].to_vec())?;
-    let br = Tensor::new([to - from], b.data[from..to].to_vec())?;
-    Ok((g.weight(&format!("{name}.weight"), wr)?, g.weight(&format!("{name}.bias"), br)?))
+    Ok((rows(g, &format!("{name}.weight"), w, from, to)?, rows(g, &format!("{name}.bias"), b, from, to)?))
 }
 
 /// Self-attention's weights: in_proj whole, one linear whose q | k | v the attention reads in place
