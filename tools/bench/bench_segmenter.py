@@ -12,6 +12,8 @@ alternate, --rounds times; each ratio is the median of the rounds' ratios. `gpu`
 adapter (absolute times count only on a real GPU; lavapipe's are a sanity check).
 Usage: python tools/bench/bench_segmenter.py [--sizes 1024 512 256] [--objects 1 3] [--reps 3] [--rounds 3]
        python tools/bench/bench_segmenter.py --config weights/demo/segmenter.json --frame 128x128 --backends cpu gpu
+--exe runs a segmenter_bench binary built elsewhere (tools/bench/gpu_check.sh's, on a machine with no Rust) instead
+of building it here; --json also writes the rows and the setting to a file.
 """
 import argparse
 import json
@@ -74,6 +76,8 @@ def main():
     ap.add_argument("--config", help="a shipped segmenter.json (its weights beside it) instead of MobileSAM")
     ap.add_argument("--frame", default="640x480", help="WIDTHxHEIGHT of the camera frame")
     ap.add_argument("--backends", nargs="+", default=["cpu"], help="the runtime's: cpu, gpu")
+    ap.add_argument("--exe", help="a built examples/segmenter_bench (default: cargo builds it here)")
+    ap.add_argument("--json", help="also write the rows and the setting to this file")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
@@ -90,8 +94,10 @@ def main():
         weights = os.path.join(tempfile.mkdtemp(prefix="imitdiff_segmenter_"), "segmenter.safetensors")
         save_file(convert(sam.state_dict()), weights)
         config, sizes, model = "mobile_sam", args.sizes or [1024, 512, 256], "MobileSAM (random weights)"
-    subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "segmenter_bench"], cwd=ROOT, check=True)
-    exe = os.path.join(ROOT, "target", "release", "examples", "segmenter_bench")
+    exe = args.exe
+    if exe is None:
+        subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "segmenter_bench"], cwd=ROOT, check=True)
+        exe = os.path.join(ROOT, "target", "release", "examples", "segmenter_bench")
     frame = gradient(width, height)
     rows, names = [], {}
     for size in sizes:
@@ -127,10 +133,15 @@ def main():
     print("|---|---|---|---|---|---|")
     for size, n, b, o, t, ratio in rows:
         print(f"| {size} px | {n} | {b} | {o:.1f} | {t:.1f} | {ratio:.2f} |")
-    print(f"\n{model}; a {width} x {height} frame, the whole step each side; "
-          + "; ".join(f"{b}: {name}" for b, name in names.items())
-          + f"; torch {torch.__version__}, {torch.get_num_threads()} threads, f32; medians over {args.rounds} rounds "
-          f"of {args.reps} runs, the ratio the median of the rounds' ratios.")
+    setting = (f"{model}; a {width} x {height} frame, the whole step each side; "
+               + "; ".join(f"{b}: {name}" for b, name in names.items())
+               + f"; torch {torch.__version__}, {torch.get_num_threads()} threads, f32; medians over {args.rounds} "
+               f"rounds of {args.reps} runs, the ratio the median of the rounds' ratios.")
+    print(f"\n{setting}")
+    if args.json:
+        keys = ["image_size", "objects", "backend", "imitdiff_ms", "torch_cpu_ms", "ratio"]
+        with open(args.json, "w") as f:
+            json.dump({"setting": setting, "backends": names, "rows": [dict(zip(keys, r)) for r in rows]}, f, indent=1)
 
 
 if __name__ == "__main__":

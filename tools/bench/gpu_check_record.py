@@ -26,6 +26,8 @@ def main():
         name = os.path.basename(path)[:-4]
         if name.startswith(("bench_", "profile_", "kernels_", "torch_")):
             record[name] = parsed(path)
+    for path in sorted(glob.glob(os.path.join(work, "segmenter_*.json"))):  # bench_segmenter.py's --json
+        record[os.path.basename(path)[:-5]] = parsed(path)
     with open(dest, "w") as f:
         json.dump(record, f, indent=1)
     if "--summary" in sys.argv:
