@@ -213,7 +213,7 @@ impl Segmenter {
 
     pub fn backend_name(&self) -> String {
         match &self.gpu {
-            Some(gpu) => format!("gpu ({})", gpu.info().name),
+            Some(gpu) => format!("gpu ({})", gpu.label()),
             None => "cpu".into(),
         }
     }

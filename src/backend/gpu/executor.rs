@@ -633,8 +633,8 @@ impl Executable for GpuExecutable {
 
     fn backend_name(&self) -> String {
         match self.precision {
-            Precision::F32 => format!("gpu ({})", self.gpu.info().name),
-            Precision::F16 => format!("gpu ({}, f16 storage)", self.gpu.info().name),
+            Precision::F32 => format!("gpu ({})", self.gpu.label()),
+            Precision::F16 => format!("gpu ({}, f16 storage)", self.gpu.label()),
         }
     }
 

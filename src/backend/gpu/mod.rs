@@ -33,7 +33,8 @@ pub enum AdapterChoice {
     /// `IMITDIFF_ADAPTER` overrides this. (`BackendChoice::Auto` uses [`Gpu::auto`], which skips software ones.)
     #[default]
     Auto,
-    /// The first adapter whose name contains this (case-insensitive), or whose index this is.
+    /// The adapter at this index (a number below the adapter count), else the first whose name contains this
+    /// (case-insensitive).
     Named(String),
 }
 
@@ -102,6 +103,17 @@ fn instance() -> wgpu::Instance {
 /// Every adapter wgpu can see, in the order `Auto` ranks them.
 pub fn adapters() -> Vec<wgpu::AdapterInfo> {
     ranked_adapters(&instance()).iter().map(|a| a.get_info()).collect()
+}
+
+/// Which of the ranked adapters' `names` an `AdapterChoice::Named` picks. A number that is an index is that index,
+/// though names hold digits ("LLVM 15.0.6", "RTX 3060"): index 1 must not pick adapter 0 for its "15". Anything
+/// else (a number past the last index too) is a case-insensitive part of a name.
+fn pick_adapter(names: &[String], want: &str) -> Option<usize> {
+    let want = want.trim().to_lowercase();
+    match want.parse::<usize>() {
+        Ok(index) if index < names.len() => Some(index),
+        _ => names.iter().position(|n| n.to_lowercase().contains(&want)),
+    }
 }
 
 fn ranked_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
@@ -178,23 +190,18 @@ impl Gpu {
         };
         let instance = instance();
         let ranked = ranked_adapters(&instance);
-        let names: Vec<String> = ranked.iter().map(|a| a.get_info().name).collect();
+        let infos: Vec<wgpu::AdapterInfo> = ranked.iter().map(|a| a.get_info()).collect();
+        let names: Vec<String> = infos.iter().map(|i| i.name.clone()).collect();
+        let listed: Vec<String> =
+            infos.iter().enumerate().map(|(n, i)| format!("[{n}] {} ({:?})", i.name, i.backend)).collect();
         let adapter = match &choice {
             AdapterChoice::Auto => ranked.into_iter().next(),
-            AdapterChoice::Named(want) => {
-                let lower = want.to_lowercase();
-                let by_index = want.parse::<usize>().ok();
-                ranked
-                    .into_iter()
-                    .enumerate()
-                    .find(|(i, a)| Some(*i) == by_index || a.get_info().name.to_lowercase().contains(&lower))
-                    .map(|(_, a)| a)
-            }
+            AdapterChoice::Named(want) => pick_adapter(&names, want).and_then(|i| ranked.into_iter().nth(i)),
         };
         let adapter = adapter.ok_or_else(|| {
             Error::NoAdapter(match &choice {
                 AdapterChoice::Auto => "wgpu found no adapter (on Linux without a GPU, install Mesa's lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)".to_string(),
-                AdapterChoice::Named(n) => format!("none matches `{n}`; available: {names:?}"),
+                AdapterChoice::Named(n) => format!("none matches `{n}`; available: {}", listed.join(", ")),
             })
         })?;
         Self::open(adapter)
@@ -265,6 +272,12 @@ impl Gpu {
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
         &self.info
+    }
+
+    /// The adapter's name and wgpu backend, as reports name it: one machine can show the same adapter through
+    /// several backends (lavapipe through Vulkan and llvmpipe through OpenGL are both "llvmpipe").
+    pub fn label(&self) -> String {
+        format!("{}, {}", self.info.name, self.info.backend.to_str())
     }
 
     /// The limits requested for (and granted to) the device.
@@ -366,5 +379,23 @@ impl Gpu {
     /// Plans the graph for this device, uploads its weights and builds every pipeline and bind group.
     pub fn load(&self, graph: Graph, options: GpuOptions) -> Result<GpuExecutable> {
         GpuExecutable::new(self, graph, options)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pick_adapter;
+
+    #[test]
+    fn a_number_picks_by_index_and_anything_else_by_name() {
+        let names = ["llvmpipe (LLVM 15.0.6, 256 bits)", "llvmpipe (LLVM 15.0.6, 256 bits)", "NVIDIA RTX 3060"]
+            .map(String::from);
+        assert_eq!(pick_adapter(&names, "1"), Some(1), "not adapter 0 for the 1 in its name");
+        assert_eq!(pick_adapter(&names, " 2 "), Some(2));
+        assert_eq!(pick_adapter(&names, "7"), None, "past the last index and in no name");
+        assert_eq!(pick_adapter(&names, "3060"), Some(2), "past the last index: a part of a name");
+        assert_eq!(pick_adapter(&names, "nvidia"), Some(2));
+        assert_eq!(pick_adapter(&names, "LLVMpipe"), Some(0));
+        assert_eq!(pick_adapter(&names, "gtx"), None);
     }
 }
