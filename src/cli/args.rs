@@ -16,7 +16,8 @@ const BACKENDS: &str =
     version,
     about = "Run the ImitDiff visuomotor diffusion policy on any GPU (wgpu/WGSL) or on the CPU",
     after_help = "Environment:\n  IMITDIFF_POLICY   the policy directory when --policy is not given\n  \
-                  IMITDIFF_ADAPTER  the GPU adapter to use: a substring of its name (llvmpipe, nvidia) or its index"
+                  IMITDIFF_ADAPTER  the GPU adapter to use: a substring of its name (llvmpipe, nvidia) or its index\n  \
+                  WGPU_BACKEND      the wgpu backends to open adapters through: vulkan, metal, dx12 or gl"
 )]
 pub struct Cli {
     #[command(subcommand)]
