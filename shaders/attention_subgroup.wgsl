@@ -204,8 +204,11 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
     let head = wid.y;
     let batch = wid.z;
     let wide = p.wide == 1u;
-    let q0 = (wid.x * p.sg_blocks + sg) * select(SG_ROWS, 8u, wide);
-    if (sg >= p.sg_blocks || q0 >= p.lq) { return; } // whole subgroups
+    // No return before the subgroup operations, not even one that whole subgroups take: WGSL counts subgroup_id
+    // as non-uniform, so the operations after it would be in non-uniform control flow (lavapipe lost outputs of
+    // grouped_attention_subgroup below to such returns). A subgroup past the work takes rows from lq on, which
+    // load zeros and store nothing.
+    let q0 = select(p.lq, (wid.x * p.sg_blocks + sg) * select(SG_ROWS, 8u, wide), sg < p.sg_blocks);
     let col0 = head * p.head_dim;
     let key_lane = lane % 8u;
     let out_col = 4u * lane; // the thread's output columns in the head, if below head_dim
@@ -320,16 +323,20 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
 
 // The fusion's grouped attention (attention.wgsl's grouped_attention: each query over its own group of keys) with
 // the head dim split across a subgroup, as llama.cpp's Vulkan flash attention splits it: lane l holds columns
-// 4l..+3 of the query, each key's score is the subgroupAdd of the lanes' partial dot products, and the online
+// 4l..+3 of the query, each key's score is the subgroup's sum of the lanes' partial dot products, and the online
 // softmax runs on every lane alike. A subgroup per (query, head), the first gp.sg_blocks of a workgroup's. Needs
 // head_dim % 4 == 0 and head_dim <= 4 x the smallest subgroup. 1-D dispatch over ceil(n / sg_blocks), folded.
 @compute @workgroup_size(64)
 fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                              @builtin(subgroup_id) sg: u32, @builtin(subgroup_invocation_id) lane: u32) {
+                              @builtin(subgroup_id) sg: u32, @builtin(subgroup_size) sg_size: u32,
+                              @builtin(subgroup_invocation_id) lane: u32) {
+    // No return anywhere (see attention_subgroup; on lavapipe one even after the loop lost other subgroups'
+    // outputs): a subgroup past the work computes the last (query, head) again and stores nothing.
     let i = (wid.y * nwg.x + wid.x) * gp.sg_blocks + sg;
-    if (sg >= gp.sg_blocks || i >= gp.n) { return; } // whole subgroups
-    let head = i % gp.heads;
-    let g = i / gp.heads;
+    let live = sg < gp.sg_blocks && i < gp.n;
+    let item = min(i, gp.n - 1u);
+    let head = item % gp.heads;
+    let g = item / gp.heads;
     let col = head * gp.head_dim + 4u * lane;
     let mine = 4u * lane < gp.head_dim;
     var query = vec4<f32>(0.0);
@@ -349,7 +356,9 @@ fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
                 value[u] = f32(gv[at + u]);
             }
         }
-        let score = subgroupAdd(dot(query, key));
+        // The lanes' sum as a butterfly of shuffles: lavapipe's subgroupAdd here summed only 8 of 16 lanes.
+        var score = dot(query, key);
+        for (var offset = 1u; offset < sg_size; offset *= 2u) { score += subgroupShuffleXor(score, offset); }
         let m_new = max(m, score);
         let correction = exp(m - m_new);
         let w = exp(score - m_new);
@@ -357,6 +366,7 @@ fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
         l = l * correction + w;
         m = m_new;
     }
-    if (!mine) { return; }
-    for (var u = 0u; u < 4u; u++) { go[g * gp.d + col + u] = S(acc[u] / l); }
+    if (live && mine) {
+        for (var u = 0u; u < 4u; u++) { go[g * gp.d + col + u] = S(acc[u] / l); }
+    }
 }
