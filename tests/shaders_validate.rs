@@ -110,6 +110,5 @@ fn every_entry_point_translates_for_metal_directx_and_opengl() {
             translated += 1;
         }
     }
-    eprintln!("translated {translated}");
     assert!(translated >= 40, "expected every kernel's entry points, translated {translated}");
 }

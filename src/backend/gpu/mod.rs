@@ -277,7 +277,7 @@ impl Gpu {
     /// The adapter's name and wgpu backend, as reports name it: one machine can show the same adapter through
     /// several backends (lavapipe through Vulkan and llvmpipe through OpenGL are both "llvmpipe").
     pub fn label(&self) -> String {
-        format!("{}, {}", self.info.name, self.info.backend.to_str())
+        format!("{}, {:?}", self.info.name, self.info.backend)
     }
 
     /// The limits requested for (and granted to) the device.
