@@ -49,6 +49,7 @@ pub fn info() -> imitdiff::Result<()> {
                 (false, _) => String::new(),
                 (true, Some(s)) if s.min == s.max => format!(", the subgroup ones in subgroups of {}", s.min),
                 (true, Some(s)) => format!(", the subgroup ones in subgroups of {}-{}", s.min, s.max),
+                (true, None) if !gpu.has_subgroups() => ", no subgroup ones (the adapter has no SUBGROUP)".to_string(),
                 (true, None) => ", no subgroup ones (they need subgroups of 8 threads or more)".to_string(),
             };
             let kernels =
