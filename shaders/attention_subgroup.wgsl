@@ -356,7 +356,8 @@ fn grouped_attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(nu
                 value[u] = f32(gv[at + u]);
             }
         }
-        // The lanes' sum as a butterfly of shuffles: lavapipe's subgroupAdd here summed only 8 of 16 lanes.
+        // The lanes' sum as a butterfly of shuffles: Mesa 22.3's lavapipe summed only 8 of 16 lanes in the
+        // subgroupAdd that stood here (25.0 sums all 16).
         var score = dot(query, key);
         for (var offset = 1u; offset < sg_size; offset *= 2u) { score += subgroupShuffleXor(score, offset); }
         let m_new = max(m, score);
